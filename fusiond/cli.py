@@ -1,0 +1,72 @@
+"""The ``fusiond`` command line: one sub-command per job.
+
+Each sub-command lives in its own module and is imported only when it is
+called, so ``fusiond status`` or ``fusiond run`` never pays for torch or
+matplotlib.  A module registered here provides ``add_arguments(parser)`` and
+``main(args) -> int``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("fusiond.service.cli", "run the fusion daemon"),
+    "status": ("fusiond.service.status_cli", "print the daemon's health (status socket)"),
+    "replay": ("fusiond.replay", "run the fusion core over a recording"),
+    "simulate": ("fusiond.sim.cli", "simulate the controllers: stream over UDP or write an MCAP session"),
+    "summarize": ("fusiond.recording_cli", "summarise a recording: duration, rates, gaps"),
+    "train": ("fusiond.learn.train", "train OCasLSTM / PCasLSTM on recordings"),
+    "evaluate": ("fusiond.learn.evaluate", "Table 1 / Fig. 5 and baselines on the test split"),
+    "export": ("fusiond.learn.export", "export trained checkpoints to ONNX"),
+    "demo": ("fusiond.demo", "simulated controllers -> daemon -> client, with live figures"),
+    "stereo": ("stereo.cli", "the visual controller: calibrate, track markers, send positions"),
+}
+
+
+def _top_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="fusiond",
+        description="Visual-inertial fusion daemon for maglev haptic interaction.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="commands:\n" + "\n".join(f"  {n:<10} {h}" for n, (_, h) in COMMANDS.items())
+        + "\n\nRun 'fusiond COMMAND --help' for a command's options.",
+    )
+    p.add_argument("--version", action="store_true", help="print the version and exit")
+    p.add_argument("command", nargs="?", help="one of the commands below")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        top = _top_parser()
+        ns, _ = top.parse_known_args(argv[:1])
+        if ns.version:
+            from fusiond import __version__
+
+            print(f"fusiond {__version__}")
+            return 0
+        if ns.command and ns.command not in COMMANDS:
+            top.print_usage(sys.stderr)
+            print(f"fusiond: unknown command {ns.command!r}; see 'fusiond --help'", file=sys.stderr)
+            return 2
+        top.print_help()
+        return 0
+    name = argv[0]
+    module_name, help_text = COMMANDS[name]
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(prog=f"fusiond {name}", description=help_text)
+    module.add_arguments(parser)
+    args = parser.parse_args(argv[1:])
+    try:
+        return int(module.main(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

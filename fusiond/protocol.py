@@ -1,0 +1,489 @@
+"""Protocol v1: typed messages, ``encode`` and a validating ``decode``.
+
+Every component of fusiond (simulated and real controllers, the daemon, its
+clients) exchanges one MessagePack map per UDP datagram, at most
+:data:`MAX_DATAGRAM` bytes.  The contract is written out in
+``docs/PROTOCOL.md``; this module is its single implementation.
+
+``decode`` never raises anything but :class:`ProtocolError`, whose
+``reason`` is one of :data:`REASONS`, so the daemon can count and drop a bad
+datagram without it touching the estimator.
+
+Units: position mm, acceleration m/s^2, angular rate rad/s, time integer
+microseconds.  Quaternions are ``(w, x, y, z)``, body -> fusion frame (ENU).
+
+The decoder is on the daemon's hot path (one call per datagram, up to 4 kHz):
+it is written as straight-line checks on the unpacked dict, without
+reflection, and measured by ``bench/codec.py``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Union
+
+import msgpack
+
+PROTOCOL_VERSION = 1
+MAX_DATAGRAM = 1200  # bytes, one MessagePack map per datagram
+LEASE_S = 5  # subscription lease, seconds
+
+REASONS = (
+    "bad_msgpack",
+    "not_a_map",
+    "bad_version",
+    "unknown_type",
+    "missing_key",
+    "bad_type",
+    "non_finite",
+    "out_of_range",
+    "too_large",
+)
+
+GRAVITY = 9.80665  # m/s^2, standard gravity
+UINT32_MAX = 2**32 - 1
+UINT64_MAX = 2**64 - 1
+
+
+class ProtocolError(ValueError):
+    """A datagram that is not a valid protocol v1 message.
+
+    Parameters
+    ----------
+    reason : str
+        One of :data:`REASONS`; the daemon counts rejections under it.
+    detail : str
+        Human-readable detail (which key, which value).
+    """
+
+    __slots__ = ("reason", "detail")
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+        self.detail = detail
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Physical ranges a sensor message must respect to be accepted.
+
+    Parameters
+    ----------
+    accel_max : float
+        Largest accepted |a_i|, m/s^2 (MPU-6050 full scale, 16 g).
+    gyro_max : float
+        Largest accepted |g_i|, rad/s (2000 deg/s).
+    quat_norm_tol : float
+        Accepted | ||q|| - 1 |.
+    workspace_min, workspace_max : tuple of float
+        Accepted box for positions, mm, fusion frame.
+    """
+
+    accel_max: float = 16.0 * GRAVITY
+    gyro_max: float = math.radians(2000.0)
+    quat_norm_tol: float = 1e-3
+    workspace_min: tuple[float, float, float] = (-1000.0, -1000.0, -1000.0)
+    workspace_max: tuple[float, float, float] = (1000.0, 1000.0, 1000.0)
+
+
+DEFAULT_LIMITS = Limits()
+
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class Imu:
+    """Raw accelerometer + gyroscope sample (inertial controller, 200 Hz).
+
+    ``a`` is specific force in the body frame (m/s^2), ``g`` angular rate in
+    the body frame (rad/s), ``ts`` the sampling instant on the sender's clock.
+    """
+
+    dev: int
+    seq: int
+    ts: int
+    a: Vec3
+    g: Vec3
+    tx: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Dmp:
+    """Orientation from the MPU-6050 Digital Motion Processor (100 Hz)."""
+
+    dev: int
+    seq: int
+    ts: int
+    q: Quat
+    tx: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Pos:
+    """Triangulated tip position from the visual controller (20 Hz).
+
+    ``p`` is ``None`` when the markers are not seen (occlusion).  ``e`` is the
+    reprojection error in px and ``n`` the number of markers used, both
+    optional.
+    """
+
+    dev: int
+    seq: int
+    ts: int
+    p: Vec3 | None
+    tx: int | None = None
+    e: float | None = None
+    n: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Pose:
+    """Fused pose the daemon publishes, one per processed IMU sample.
+
+    ``ts`` is the IMU sample's instant on the daemon's wall clock (UNIX epoch,
+    microseconds); ``m`` holds flags :data:`M_POS` and :data:`M_ORI`; ``lat``
+    is microseconds from the IMU datagram's arrival to this pose's send.
+    """
+
+    dev: int
+    seq: int
+    ts: int
+    imu_seq: int
+    p: Vec3
+    q: Quat
+    ypr: Vec3
+    m: int
+    lat: int
+    tx: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Sub:
+    """Subscription (lease of :data:`LEASE_S` s); ``dev`` None means all styluses."""
+
+    dev: int | None
+    seq: int | None = None
+    ts: int | None = None
+    tx: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Unsub:
+    """Ends the sender's lease at once."""
+
+    dev: int | None = None
+    seq: int | None = None
+    ts: int | None = None
+    tx: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Ack:
+    """Answer to each ``sub``."""
+
+    lease_s: int = LEASE_S
+    dev: int | None = None
+    seq: int | None = None
+    ts: int | None = None
+    tx: int | None = None
+
+
+Message = Union[Imu, Dmp, Pos, Pose, Sub, Unsub, Ack]
+
+M_POS = 1  # pose flag: position measured at this tick
+M_ORI = 2  # pose flag: orientation measured at this tick
+
+TYPE_NAMES = {Imu: "imu", Dmp: "dmp", Pos: "pos", Pose: "pose", Sub: "sub", Unsub: "unsub", Ack: "ack"}
+SENSOR_TYPES = ("imu", "dmp", "pos")
+
+# ----------------------------------------------------------------------------
+# encode
+
+
+def _opt(d: dict, key: str, value) -> None:
+    if value is not None:
+        d[key] = value
+
+
+def _header(msg, t: str) -> dict:
+    d = {"v": PROTOCOL_VERSION, "t": t, "dev": msg.dev, "seq": msg.seq, "ts": msg.ts}
+    _opt(d, "tx", msg.tx)
+    return d
+
+
+def to_dict(msg: Message) -> dict:
+    """The MessagePack map of ``msg`` as a plain dict (keys of PROTOCOL.md)."""
+    tm = type(msg)
+    if tm is Imu:
+        d = _header(msg, "imu")
+        d["a"] = list(msg.a)
+        d["g"] = list(msg.g)
+    elif tm is Dmp:
+        d = _header(msg, "dmp")
+        d["q"] = list(msg.q)
+    elif tm is Pos:
+        d = _header(msg, "pos")
+        d["p"] = None if msg.p is None else list(msg.p)
+        _opt(d, "e", msg.e)
+        _opt(d, "n", msg.n)
+    elif tm is Pose:
+        d = _header(msg, "pose")
+        d["imu_seq"] = msg.imu_seq
+        d["p"] = list(msg.p)
+        d["q"] = list(msg.q)
+        d["ypr"] = list(msg.ypr)
+        d["m"] = msg.m
+        d["lat"] = msg.lat
+    elif tm is Sub or tm is Unsub or tm is Ack:
+        d = {"v": PROTOCOL_VERSION, "t": TYPE_NAMES[tm], "dev": msg.dev}
+        if tm is Ack:
+            d["lease_s"] = msg.lease_s
+            if msg.dev is None:
+                del d["dev"]
+        elif tm is Unsub and msg.dev is None:
+            del d["dev"]
+        _opt(d, "seq", msg.seq)
+        _opt(d, "ts", msg.ts)
+        _opt(d, "tx", msg.tx)
+    else:
+        raise TypeError(f"not a protocol message: {msg!r}")
+    return d
+
+
+_packer = msgpack.Packer(use_bin_type=True)
+
+
+def encode(msg: Message) -> bytes:
+    """Serialize ``msg`` to one datagram (MessagePack map).
+
+    Raises
+    ------
+    ProtocolError
+        ``too_large`` if the datagram would exceed :data:`MAX_DATAGRAM`.
+    """
+    data = _packer.pack(to_dict(msg))
+    if len(data) > MAX_DATAGRAM:
+        raise ProtocolError("too_large", f"{len(data)} bytes > {MAX_DATAGRAM}")
+    return data
+
+
+# ----------------------------------------------------------------------------
+# decode
+
+_MISSING = object()
+
+
+def _int(d: dict, key: str, lo: int, hi: int) -> int:
+    x = d.get(key, _MISSING)
+    if x is _MISSING:
+        raise ProtocolError("missing_key", key)
+    if type(x) is not int:
+        raise ProtocolError("bad_type", f"{key} must be an integer")
+    if x < lo or x > hi:
+        raise ProtocolError("out_of_range", f"{key}={x} outside [{lo}, {hi}]")
+    return x
+
+
+def _opt_int(d: dict, key: str, lo: int, hi: int) -> int | None:
+    x = d.get(key)
+    if x is None:
+        return None
+    if type(x) is not int:
+        raise ProtocolError("bad_type", f"{key} must be an integer")
+    if x < lo or x > hi:
+        raise ProtocolError("out_of_range", f"{key}={x} outside [{lo}, {hi}]")
+    return x
+
+
+def _num(x, key: str) -> float:
+    tx = type(x)
+    if tx is float:
+        if x - x != 0.0:  # nan - nan is nan, inf - inf is nan
+            raise ProtocolError("non_finite", key)
+        return x
+    if tx is int:
+        return float(x)
+    raise ProtocolError("bad_type", f"{key} must hold numbers")
+
+
+def _vec(d: dict, key: str, n: int) -> tuple:
+    x = d.get(key, _MISSING)
+    if x is _MISSING:
+        raise ProtocolError("missing_key", key)
+    if type(x) is not tuple or len(x) != n:
+        raise ProtocolError("bad_type", f"{key} must be an array of {n} numbers")
+    return tuple([_num(c, key) for c in x])
+
+
+def _bound(v: tuple, key: str, limit: float) -> None:
+    for c in v:
+        if c > limit or c < -limit:
+            raise ProtocolError("out_of_range", f"|{key}| > {limit:g}")
+
+
+def _head(d: dict) -> tuple[int, int, int, int | None]:
+    return (
+        _int(d, "dev", 0, 255),
+        _int(d, "seq", 0, UINT32_MAX),
+        _int(d, "ts", 0, UINT64_MAX),
+        _opt_int(d, "tx", 0, UINT64_MAX),
+    )
+
+
+def _quat(d: dict, key: str, limits: Limits) -> Quat:
+    q = _vec(d, key, 4)
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if abs(norm - 1.0) > limits.quat_norm_tol:
+        raise ProtocolError("out_of_range", f"|{key}|={norm:.6f} is not a unit quaternion")
+    return q
+
+
+def _position(d: dict, key: str, limits: Limits) -> Vec3:
+    p = _vec(d, key, 3)
+    lo, hi = limits.workspace_min, limits.workspace_max
+    if not (lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]):
+        raise ProtocolError("out_of_range", f"{key}={p} outside the workspace")
+    return p
+
+
+def _imu(d: dict, limits: Limits) -> Imu:
+    dev, seq, ts, tx = _head(d)
+    a = _vec(d, "a", 3)
+    _bound(a, "a", limits.accel_max)
+    g = _vec(d, "g", 3)
+    _bound(g, "g", limits.gyro_max)
+    return Imu(dev, seq, ts, a, g, tx)
+
+
+def _dmp(d: dict, limits: Limits) -> Dmp:
+    dev, seq, ts, tx = _head(d)
+    return Dmp(dev, seq, ts, _quat(d, "q", limits), tx)
+
+
+def _pos(d: dict, limits: Limits) -> Pos:
+    dev, seq, ts, tx = _head(d)
+    if "p" not in d:
+        raise ProtocolError("missing_key", "p")
+    p = None if d["p"] is None else _position(d, "p", limits)
+    e = d.get("e")
+    if e is not None:
+        e = _num(e, "e")
+        if e < 0.0:
+            raise ProtocolError("out_of_range", "e < 0")
+    n = _opt_int(d, "n", 0, 255)
+    return Pos(dev, seq, ts, p, tx, e, n)
+
+
+def _pose(d: dict, limits: Limits) -> Pose:
+    dev, seq, ts, tx = _head(d)
+    imu_seq = _int(d, "imu_seq", 0, UINT32_MAX)
+    p = _vec(d, "p", 3)
+    q = _quat(d, "q", limits)
+    ypr = _vec(d, "ypr", 3)
+    m = _int(d, "m", 0, 3)
+    lat = _int(d, "lat", -(2**63), 2**63 - 1)
+    return Pose(dev, seq, ts, imu_seq, p, q, ypr, m, lat, tx)
+
+
+def _client_dev(d: dict) -> int | None:
+    dev = d.get("dev")
+    if dev is None:
+        return None
+    if type(dev) is not int:
+        raise ProtocolError("bad_type", "dev must be an integer or nil")
+    if dev < 0 or dev > 255:
+        raise ProtocolError("out_of_range", f"dev={dev} outside [0, 255]")
+    return dev
+
+
+def _client_tail(d: dict) -> tuple:
+    return (
+        _opt_int(d, "seq", 0, UINT32_MAX),
+        _opt_int(d, "ts", 0, UINT64_MAX),
+        _opt_int(d, "tx", 0, UINT64_MAX),
+    )
+
+
+def _sub(d: dict, limits: Limits) -> Sub:
+    if "dev" not in d:
+        raise ProtocolError("missing_key", "dev")
+    return Sub(_client_dev(d), *_client_tail(d))
+
+
+def _unsub(d: dict, limits: Limits) -> Unsub:
+    return Unsub(_client_dev(d), *_client_tail(d))
+
+
+def _ack(d: dict, limits: Limits) -> Ack:
+    return Ack(_int(d, "lease_s", 0, 3600), _client_dev(d), *_client_tail(d))
+
+
+_PARSERS = {"imu": _imu, "dmp": _dmp, "pos": _pos, "pose": _pose, "sub": _sub, "unsub": _unsub, "ack": _ack}
+
+
+def decode(data: bytes, limits: Limits = DEFAULT_LIMITS) -> Message:
+    """Parse and validate one datagram.
+
+    Parameters
+    ----------
+    data : bytes
+        The datagram's payload.
+    limits : Limits
+        Physical ranges (sensor full scales, workspace box in mm).
+
+    Returns
+    -------
+    Message
+        An :class:`Imu`, :class:`Dmp`, :class:`Pos`, :class:`Pose`,
+        :class:`Sub`, :class:`Unsub` or :class:`Ack`.  Unknown keys are
+        ignored (the protocol's extension rule).
+
+    Raises
+    ------
+    ProtocolError
+        With ``reason`` in :data:`REASONS`; never any other exception.
+    """
+    if len(data) > MAX_DATAGRAM:
+        raise ProtocolError("too_large", f"{len(data)} bytes > {MAX_DATAGRAM}")
+    try:
+        d = msgpack.unpackb(data, raw=False, use_list=False, strict_map_key=False)
+    except Exception as exc:  # msgpack raises a zoo of types; all mean the same here
+        raise ProtocolError("bad_msgpack", type(exc).__name__) from None
+    if type(d) is not dict:
+        raise ProtocolError("not_a_map", type(d).__name__)
+    v = d.get("v", _MISSING)
+    if v is _MISSING:
+        raise ProtocolError("missing_key", "v")
+    if type(v) is not int:
+        raise ProtocolError("bad_type", "v must be an integer")
+    if v != PROTOCOL_VERSION:
+        raise ProtocolError("bad_version", f"v={v}")
+    t = d.get("t", _MISSING)
+    if t is _MISSING:
+        raise ProtocolError("missing_key", "t")
+    if type(t) is not str:
+        raise ProtocolError("bad_type", "t must be a string")
+    parser = _PARSERS.get(t)
+    if parser is None:
+        raise ProtocolError("unknown_type", repr(t)[:40])
+    return parser(d, limits)
+
+
+def quat_to_ypr_deg(q: Quat) -> Vec3:
+    """Euler angles of PROTOCOL.md: ``[yaw, pitch, roll]`` in degrees, intrinsic Z-Y'-X''.
+
+    Written out by hand (not scipy) because it runs once per published pose.
+
+    yaw   = atan2(2(wz + xy), 1 - 2(y^2 + z^2))
+    pitch = asin(2(wy - zx))
+    roll  = atan2(2(wx + yz), 1 - 2(x^2 + y^2))
+    """
+    w, x, y, z = q
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    s = 2.0 * (w * y - z * x)
+    pitch = math.asin(1.0 if s > 1.0 else -1.0 if s < -1.0 else s)
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    return (math.degrees(yaw), math.degrees(pitch), math.degrees(roll))
