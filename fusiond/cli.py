@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("fusiond.learn.export", "export trained checkpoints to ONNX"),
     "demo": ("fusiond.demo", "simulated controllers -> daemon -> client, with live figures"),
     "stereo": ("stereo.cli", "the visual controller: calibrate, track markers, send positions"),
+    "serial-bridge": ("fusiond.serial_bridge", "forward an inertial controller's serial link to UDP"),
 }
 
 
