@@ -1,0 +1,173 @@
+"""Trajectory accuracy: a pure metrics core (numpy + scipy), in the manner of evo.
+
+Every function takes arrays and returns arrays or plain dicts; nothing here
+reads files or clocks, so replay, the demo, the benches and the evaluation all
+score poses the same way.
+
+Conventions
+-----------
+- Times are integer microseconds on one clock (the daemon clock).
+- Positions in mm, quaternions ``(w, x, y, z)`` body -> ENU.
+- Orientation error is the angle of the relative rotation
+  ``dR = R_ref^T R_est`` (deg), optionally after removing the constant
+  rotation offset between the two trajectories (``align=True``): the DMP's
+  mounting misalignment and yaw reference are not observable by any fusion of
+  these sensors, so scoring against the simulator's truth without removing it
+  would measure the sensor, not the estimator.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+
+def wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
+    """Reorder quaternions from the protocol's ``(w, x, y, z)`` to scipy's ``(x, y, z, w)``."""
+    q = np.asarray(q, dtype=float)
+    return q[..., [1, 2, 3, 0]]
+
+
+def xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
+    """Reorder quaternions from scipy's ``(x, y, z, w)`` to ``(w, x, y, z)``."""
+    q = np.asarray(q, dtype=float)
+    return q[..., [3, 0, 1, 2]]
+
+
+def rotations(q_wxyz: np.ndarray) -> Rotation:
+    """scipy Rotation from ``(w, x, y, z)`` quaternions (normalised by scipy)."""
+    return Rotation.from_quat(wxyz_to_xyzw(q_wxyz))
+
+
+def interpolate_reference(
+    ref_ts: np.ndarray, ref_p: np.ndarray, ref_q: np.ndarray, ts: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Reference pose at the instants ``ts``.
+
+    Position by linear interpolation, orientation by slerp.  Instants outside
+    the reference's span are flagged invalid rather than extrapolated.
+
+    Parameters
+    ----------
+    ref_ts : (K,) int, us, strictly increasing
+    ref_p : (K, 3) float, mm
+    ref_q : (K, 4) float, wxyz
+    ts : (M,) int, us
+
+    Returns
+    -------
+    p : (M, 3) mm
+    q : (M, 4) wxyz
+    valid : (M,) bool, ``ref_ts[0] <= ts <= ref_ts[-1]``
+    """
+    ref_ts = np.asarray(ref_ts, dtype=np.int64)
+    ts = np.asarray(ts, dtype=np.int64)
+    valid = (ts >= ref_ts[0]) & (ts <= ref_ts[-1])
+    tc = np.clip(ts, ref_ts[0], ref_ts[-1])
+    t0 = ref_ts[0]
+    rel_ref = (ref_ts - t0).astype(float)
+    rel = (tc - t0).astype(float)
+    p = np.stack([np.interp(rel, rel_ref, np.asarray(ref_p)[:, i]) for i in range(3)], axis=1)
+    slerp = Slerp(rel_ref, rotations(ref_q))
+    q = xyzw_to_wxyz(slerp(rel).as_quat())
+    return p, q, valid
+
+
+def rotation_offset(est_q: np.ndarray, ref_q: np.ndarray) -> Rotation:
+    """The constant rotation ``C`` that best maps the reference onto the estimate.
+
+    ``R_est ~= C R_ref`` for a fixed world-frame offset (yaw reference, mounting
+    misalignment expressed in the world frame); ``C`` is the chordal mean of
+    ``R_est R_ref^T`` (scipy ``Rotation.mean``).
+    """
+    return (rotations(est_q) * rotations(ref_q).inv()).mean()
+
+
+def orientation_error_deg(est_q: np.ndarray, ref_q: np.ndarray, align: bool = True) -> np.ndarray:
+    """Angle (deg) of ``dR = (C R_ref)^T R_est`` per sample; ``C = I`` unless ``align``."""
+    r_est = rotations(est_q)
+    r_ref = rotations(ref_q)
+    if align:
+        r_ref = rotation_offset(est_q, ref_q) * r_ref
+    return np.degrees((r_ref.inv() * r_est).magnitude())
+
+
+def ypr_error_deg(est_q: np.ndarray, ref_q: np.ndarray, align: bool = True) -> np.ndarray:
+    """Per-axis Euler error ``[yaw, pitch, roll]`` (deg) after optional alignment, wrapped to (-180, 180]."""
+    r_est = rotations(est_q)
+    r_ref = rotations(ref_q)
+    if align:
+        r_ref = rotation_offset(est_q, ref_q) * r_ref
+    d = r_est.as_euler("ZYX", degrees=True) - r_ref.as_euler("ZYX", degrees=True)
+    return (d + 180.0) % 360.0 - 180.0
+
+
+def pose_errors(
+    ts: np.ndarray,
+    p: np.ndarray,
+    q: np.ndarray,
+    ref_ts: np.ndarray,
+    ref_p: np.ndarray,
+    ref_q: np.ndarray,
+    align: bool = True,
+) -> dict:
+    """Score an estimated trajectory against a reference.
+
+    Returns
+    -------
+    dict
+        ``n`` scored samples; ``pos_mae_mm`` (mean |e| over the three axes),
+        ``pos_mae_axis_mm`` [x, y, z], ``pos_rmse_mm`` (of the error norm),
+        ``pos_p99_mm`` (error norm), ``ori_mae_deg`` (mean rotation angle),
+        ``ori_mae_ypr_deg`` [yaw, pitch, roll], ``ori_p99_deg``.
+    """
+    rp, rq, valid = interpolate_reference(ref_ts, ref_p, ref_q, ts)
+    p = np.asarray(p, dtype=float)[valid]
+    q = np.asarray(q, dtype=float)[valid]
+    rp, rq = rp[valid], rq[valid]
+    if len(p) == 0:
+        return {"n": 0}
+    e = p - rp
+    norm = np.linalg.norm(e, axis=1)
+    ang = orientation_error_deg(q, rq, align=align)
+    ypr = np.abs(ypr_error_deg(q, rq, align=align))
+    return {
+        "n": int(len(p)),
+        "pos_mae_mm": float(np.mean(np.abs(e))),
+        "pos_mae_axis_mm": np.mean(np.abs(e), axis=0).tolist(),
+        "pos_rmse_mm": float(np.sqrt(np.mean(norm**2))),
+        "pos_p99_mm": float(np.percentile(norm, 99)),
+        "ori_mae_deg": float(np.mean(ang)),
+        "ori_mae_ypr_deg": np.mean(ypr, axis=0).tolist(),
+        "ori_p99_deg": float(np.percentile(ang, 99)),
+    }
+
+
+def hold_newest(
+    query_us: np.ndarray, avail_us: np.ndarray, values: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The "hold the newest fix" baseline: at each query instant, the newest value already available.
+
+    Parameters
+    ----------
+    query_us : (M,) int, us
+        When a pose is wanted (e.g. the IMU datagram's arrival).
+    avail_us : (K,) int, us, non-decreasing
+        When each fix became available (its arrival at the daemon).
+    values : (K, D)
+        The fixes (rows with NaN, e.g. occluded positions, are skipped).
+
+    Returns
+    -------
+    held : (M, D) the held value (NaN before the first fix)
+    valid : (M,) bool
+    """
+    values = np.asarray(values, dtype=float)
+    ok = ~np.isnan(values).any(axis=1)
+    avail = np.asarray(avail_us, dtype=np.int64)[ok]
+    vals = values[ok]
+    idx = np.searchsorted(avail, np.asarray(query_us, dtype=np.int64), side="right") - 1
+    valid = idx >= 0
+    held = np.full((len(idx), values.shape[1]), np.nan)
+    held[valid] = vals[idx[valid]]
+    return held, valid
