@@ -1,0 +1,429 @@
+"""Rig calibration: cameras, stereo extrinsics, rig -> ENU transform, stylus layout.
+
+Frames and units
+----------------
+* Rig frame: the left camera's frame (x right, y down, z forward), mm.
+* A point ``X_r`` in the right camera is ``X_r = R X_l + T`` (OpenCV's
+  ``stereoCalibrate`` convention), ``T`` in mm.
+* The fusion frame (ENU) is reached by the rigid transform
+  ``p_enu = R_re p_rig + t_re`` stored under ``rig_to_enu``.
+
+The JSON file (``version`` 1) holds everything the visual controller needs;
+:func:`calibrate_stereo` makes the camera part from chessboard image pairs and
+:func:`fit_rig_to_enu` the rigid transform from tip positions measured at
+known ENU points.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+CALIB_VERSION = 1
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Pinhole camera with OpenCV distortion.
+
+    Parameters
+    ----------
+    K : numpy.ndarray
+        3x3 intrinsic matrix, px.
+    dist : numpy.ndarray
+        Distortion coefficients ``(k1, k2, p1, p2[, k3, ...])``.
+    """
+
+    K: np.ndarray
+    dist: np.ndarray
+
+    def to_json(self) -> dict:
+        return {"K": np.asarray(self.K).tolist(), "dist": np.asarray(self.dist).ravel().tolist()}
+
+    @staticmethod
+    def from_json(d: dict, where: str) -> "CameraModel":
+        K = _array(d, "K", (3, 3), where)
+        dist = np.asarray(d.get("dist", [0.0] * 5), dtype=float).ravel()
+        if dist.size not in (4, 5, 8, 12, 14):
+            raise ValueError(f"{where}.dist: need 4, 5, 8, 12 or 14 coefficients, got {dist.size}")
+        return CameraModel(K, dist)
+
+
+@dataclass(frozen=True)
+class RigToEnu:
+    """Rigid transform ``p_enu = R p_rig + t`` (mm)."""
+
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t_mm: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def apply(self, p_rig: np.ndarray) -> np.ndarray:
+        """Map Nx3 (or 3,) rig points, mm, to ENU, mm."""
+        return np.asarray(p_rig, float) @ self.R.T + self.t_mm  # p_enu = R p + t
+
+    def to_json(self) -> dict:
+        return {"R": self.R.tolist(), "t_mm": self.t_mm.tolist()}
+
+    @staticmethod
+    def from_json(d: dict, where: str) -> "RigToEnu":
+        R = _array(d, "R", (3, 3), where)
+        if abs(np.linalg.det(R) - 1.0) > 1e-6 or np.abs(R.T @ R - np.eye(3)).max() > 1e-6:
+            raise ValueError(f"{where}.R is not a rotation matrix (need R^T R = I, det R = +1)")
+        return RigToEnu(R, _array(d, "t_mm", (3,), where))
+
+
+@dataclass(frozen=True)
+class StylusGeometry:
+    """Markers along the stylus axis.
+
+    Parameters
+    ----------
+    marker_offsets_mm : tuple of float
+        Distance of each marker's centre from the tip along the axis, mm,
+        strictly increasing.  Unequal gaps let three or more markers fix which
+        end is the tip.
+    markers_up_hint : tuple of float
+        ENU direction the tip -> markers axis usually points to (the stylus is
+        held tip-down: ``(0, 0, 1)``); it only breaks ties when the visible
+        markers cannot tell the two ends apart (e.g. two markers).
+    """
+
+    marker_offsets_mm: tuple[float, ...] = (30.0, 55.0, 100.0)
+    markers_up_hint: tuple[float, float, float] = (0.0, 0.0, 1.0)
+
+    def __post_init__(self) -> None:
+        d = self.marker_offsets_mm
+        if len(d) < 2 or any(b <= a for a, b in zip(d, d[1:])):
+            raise ValueError(f"stylus.marker_offsets_mm must hold >= 2 strictly increasing distances, got {d}")
+        if np.linalg.norm(self.markers_up_hint) == 0.0:
+            raise ValueError("stylus.markers_up_hint must be a non-zero vector")
+
+    def to_json(self) -> dict:
+        return {"marker_offsets_mm": list(self.marker_offsets_mm), "markers_up_hint": list(self.markers_up_hint)}
+
+    @staticmethod
+    def from_json(d: dict) -> "StylusGeometry":
+        base = StylusGeometry()
+        return StylusGeometry(
+            tuple(float(x) for x in d.get("marker_offsets_mm", base.marker_offsets_mm)),
+            tuple(float(x) for x in d.get("markers_up_hint", base.markers_up_hint)),
+        )
+
+
+@dataclass(frozen=True)
+class StereoCalibration:
+    """Everything the visual controller needs, as stored in ``calib.json``.
+
+    Parameters
+    ----------
+    image_size : tuple of int
+        ``(width, height)``, px.
+    left, right : CameraModel
+        Intrinsics.
+    R : numpy.ndarray
+        3x3 rotation, left camera -> right camera.
+    T : numpy.ndarray
+        Translation, mm (``X_r = R X_l + T``); ``|T|`` is the baseline.
+    rms_px : float
+        RMS reprojection error of the calibration, px (nan if unknown).
+    rig_to_enu : RigToEnu
+        Rig (left camera) frame -> fusion frame.
+    stylus : StylusGeometry
+        Marker layout.
+    """
+
+    image_size: tuple[int, int]
+    left: CameraModel
+    right: CameraModel
+    R: np.ndarray
+    T: np.ndarray
+    rms_px: float = math.nan
+    rig_to_enu: RigToEnu = field(default_factory=RigToEnu)
+    stylus: StylusGeometry = field(default_factory=StylusGeometry)
+
+    @property
+    def baseline_mm(self) -> float:
+        """``|T|``, mm."""
+        return float(np.linalg.norm(self.T))
+
+    def projection_matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """``P1 = K1 [I | 0]``, ``P2 = K2 [R | T]`` (3x4, px and mm)."""
+        P1 = self.left.K @ np.hstack([np.eye(3), np.zeros((3, 1))])
+        P2 = self.right.K @ np.hstack([self.R, self.T.reshape(3, 1)])
+        return P1, P2
+
+    def fundamental(self) -> np.ndarray:
+        """``F = K2^-T [T]x R K1^-1``, so that ``x2^T F x1 = 0`` for undistorted px."""
+        t = self.T.ravel()
+        tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+        F = np.linalg.inv(self.right.K).T @ tx @ self.R @ np.linalg.inv(self.left.K)
+        return F / np.linalg.norm(F)
+
+    def rectification(self) -> dict:
+        """``cv2.stereoRectify`` outputs (R1, R2, P1, P2, Q) for display and dense work."""
+        R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
+            self.left.K, self.left.dist, self.right.K, self.right.dist, tuple(self.image_size), self.R, self.T,
+            alpha=0,
+        )
+        return {"R1": R1.tolist(), "R2": R2.tolist(), "P1": P1.tolist(), "P2": P2.tolist(), "Q": Q.tolist()}
+
+    def with_rig_to_enu(self, rig_to_enu: RigToEnu) -> "StereoCalibration":
+        return replace(self, rig_to_enu=rig_to_enu)
+
+    def with_stylus(self, stylus: StylusGeometry) -> "StereoCalibration":
+        return replace(self, stylus=stylus)
+
+    # -- file ---------------------------------------------------------------
+    def to_json(self) -> dict:
+        return {
+            "version": CALIB_VERSION,
+            "units": "mm, px",
+            "image_size": list(self.image_size),
+            "left": self.left.to_json(),
+            "right": self.right.to_json(),
+            "R": self.R.tolist(),
+            "T_mm": self.T.ravel().tolist(),
+            "baseline_mm": self.baseline_mm,
+            "rms_px": None if math.isnan(self.rms_px) else self.rms_px,
+            "rectify": self.rectification(),
+            "rig_to_enu": self.rig_to_enu.to_json(),
+            "stylus": self.stylus.to_json(),
+        }
+
+    def save(self, path: str | Path) -> None:
+        """Write the calibration as JSON (atomically: temp file then rename)."""
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(self.to_json(), indent=2) + "\n")
+        tmp.replace(path)
+
+    @staticmethod
+    def from_json(d: dict) -> "StereoCalibration":
+        if d.get("version") != CALIB_VERSION:
+            raise ValueError(f"calibration: version must be {CALIB_VERSION}, got {d.get('version')!r}")
+        size = d.get("image_size")
+        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(x, int) and x > 0 for x in size)):
+            raise ValueError(f"calibration.image_size must be [width, height] in px, got {size!r}")
+        for key in ("left", "right"):
+            if not isinstance(d.get(key), dict):
+                raise ValueError(f"calibration.{key} is missing (needs K and dist)")
+        R = _array(d, "R", (3, 3), "calibration")
+        if abs(np.linalg.det(R) - 1.0) > 1e-6:
+            raise ValueError("calibration.R is not a rotation matrix (det != 1)")
+        rms = d.get("rms_px")
+        return StereoCalibration(
+            image_size=(size[0], size[1]),
+            left=CameraModel.from_json(d["left"], "calibration.left"),
+            right=CameraModel.from_json(d["right"], "calibration.right"),
+            R=R,
+            T=_array(d, "T_mm", (3,), "calibration"),
+            rms_px=math.nan if rms is None else float(rms),
+            rig_to_enu=RigToEnu.from_json(d["rig_to_enu"], "calibration.rig_to_enu") if "rig_to_enu" in d
+            else RigToEnu(),
+            stylus=StylusGeometry.from_json(d.get("stylus", {})),
+        )
+
+    @staticmethod
+    def load(path: str | Path) -> "StereoCalibration":
+        """Read a calibration file; errors name the file and the bad key."""
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise FileNotFoundError(
+                f"{path}: no calibration file; make one with 'fusiond stereo calibrate --left DIR --right DIR "
+                f"--board 9x6 --square-mm 20 --out {path}'"
+            ) from None
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not JSON ({exc})") from None
+        try:
+            return StereoCalibration.from_json(d)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
+
+
+def _array(d: dict, key: str, shape: tuple, where: str) -> np.ndarray:
+    if key not in d:
+        raise ValueError(f"{where}.{key} is missing")
+    try:
+        a = np.asarray(d[key], dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}.{key} must be numbers of shape {shape}") from None
+    if a.shape != shape or not np.all(np.isfinite(a)):
+        raise ValueError(f"{where}.{key} must be finite numbers of shape {shape}, got shape {a.shape}")
+    return a
+
+
+# ----------------------------------------------------------------------------
+# chessboard stereo calibration
+
+
+def parse_board(text: str) -> tuple[int, int]:
+    """``"9x6"`` -> ``(9, 6)``: inner corners per row and per column."""
+    try:
+        cols, rows = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--board must look like 9x6 (inner corners), got {text!r}") from None
+    if cols < 2 or rows < 2:
+        raise ValueError(f"--board needs at least 2x2 inner corners, got {text!r}")
+    return cols, rows
+
+
+def board_points(board: tuple[int, int], square_mm: float) -> np.ndarray:
+    """Inner-corner coordinates on the board plane (z = 0), mm, OpenCV's row-major order."""
+    cols, rows = board
+    g = np.zeros((rows * cols, 3), np.float32)
+    g[:, :2] = np.mgrid[0:cols, 0:rows].T.reshape(-1, 2) * square_mm  # (i * s, j * s, 0)
+    return g
+
+
+def find_corners(image: np.ndarray, board: tuple[int, int]) -> np.ndarray | None:
+    """Sub-pixel inner corners of a chessboard (Nx1x2 float32), or None if not found."""
+    gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    ok, corners = cv2.findChessboardCorners(gray, board, flags)
+    if not ok:
+        return None
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
+    return cv2.cornerSubPix(gray, corners, (5, 5), (-1, -1), crit)
+
+
+@dataclass(frozen=True)
+class CalibrationReport:
+    """What :func:`calibrate_stereo` used and achieved."""
+
+    pairs_total: int
+    pairs_used: int
+    rms_px: float
+    rms_left_px: float
+    rms_right_px: float
+
+
+def calibrate_stereo(
+    pairs: Sequence[tuple[np.ndarray, np.ndarray]],
+    board: tuple[int, int],
+    square_mm: float,
+    fix_k3: bool = True,
+    min_pairs: int = 5,
+) -> tuple[StereoCalibration, CalibrationReport]:
+    """Calibrate a stereo rig from chessboard image pairs.
+
+    Each camera is first calibrated alone (``cv2.calibrateCamera``), then the
+    extrinsics are refined jointly with ``cv2.stereoCalibrate`` starting from
+    those intrinsics (``CALIB_USE_INTRINSIC_GUESS``).
+
+    Parameters
+    ----------
+    pairs : sequence of (left, right) images
+        Same size; pairs where either side misses the board are skipped.
+    board : (int, int)
+        Inner corners ``(cols, rows)``.
+    square_mm : float
+        Square side, mm (sets the unit of ``T``).
+    fix_k3 : bool
+        Fix the sixth-order radial term (advisable below ~90 deg field of view).
+    min_pairs : int
+        Fewer usable pairs is an error.
+
+    Returns
+    -------
+    (StereoCalibration, CalibrationReport)
+    """
+    if square_mm <= 0:
+        raise ValueError(f"--square-mm must be > 0, got {square_mm}")
+    obj = board_points(board, square_mm)
+    objs, lefts, rights = [], [], []
+    size = None
+    for i, (left, right) in enumerate(pairs):
+        if left.shape[:2] != right.shape[:2]:
+            raise ValueError(f"pair {i}: left {left.shape[:2]} and right {right.shape[:2]} differ in size")
+        s = (left.shape[1], left.shape[0])
+        if size is None:
+            size = s
+        elif s != size:
+            raise ValueError(f"pair {i}: size {s} differs from the first pair's {size}")
+        cl, cr = find_corners(left, board), find_corners(right, board)
+        if cl is None or cr is None:
+            continue
+        objs.append(obj)
+        lefts.append(cl)
+        rights.append(cr)
+    if len(objs) < min_pairs:
+        raise ValueError(
+            f"only {len(objs)} of {len(pairs)} image pairs show the {board[0]}x{board[1]} board in both views; "
+            f"need at least {min_pairs} (check --board: it counts inner corners)"
+        )
+    flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
+    rms_l, K1, D1, _, _ = cv2.calibrateCamera(objs, lefts, size, None, None, flags=flags)
+    rms_r, K2, D2, _, _ = cv2.calibrateCamera(objs, rights, size, None, None, flags=flags)
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-6)
+    rms, K1, D1, K2, D2, R, T, _, _ = cv2.stereoCalibrate(
+        objs, lefts, rights, K1, D1, K2, D2, size, criteria=crit, flags=cv2.CALIB_USE_INTRINSIC_GUESS | flags
+    )
+    calib = StereoCalibration(
+        image_size=(int(size[0]), int(size[1])),
+        left=CameraModel(K1, D1.ravel()),
+        right=CameraModel(K2, D2.ravel()),
+        R=R,
+        T=T.ravel(),
+        rms_px=float(rms),
+    )
+    return calib, CalibrationReport(len(pairs), len(objs), float(rms), float(rms_l), float(rms_r))
+
+
+def load_image_pairs(left_dir: str | Path, right_dir: str | Path) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Read image pairs matched by sorted file name from two folders (png, jpg, bmp, tif)."""
+    exts = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
+    files = []
+    for d in (Path(left_dir), Path(right_dir)):
+        if not d.is_dir():
+            raise FileNotFoundError(f"{d}: not a folder of calibration images")
+        files.append(sorted(p for p in d.iterdir() if p.suffix.lower() in exts))
+    if len(files[0]) != len(files[1]) or not files[0]:
+        raise ValueError(
+            f"need the same non-zero number of images in {left_dir} ({len(files[0])}) and {right_dir} ({len(files[1])})"
+        )
+    pairs = []
+    for fl, fr in zip(*files):
+        il, ir = cv2.imread(str(fl)), cv2.imread(str(fr))
+        if il is None or ir is None:
+            raise ValueError(f"cannot read {fl if il is None else fr} as an image")
+        pairs.append((il, ir))
+    return pairs
+
+
+# ----------------------------------------------------------------------------
+# rig -> ENU
+
+
+def fit_rig_to_enu(p_rig: np.ndarray, p_enu: np.ndarray) -> tuple[RigToEnu, float]:
+    """Least-squares rigid transform from point pairs (Kabsch / Umeyama without scale).
+
+    Parameters
+    ----------
+    p_rig, p_enu : numpy.ndarray
+        Nx3 corresponding points, mm (N >= 3, not collinear).
+
+    Returns
+    -------
+    (RigToEnu, float)
+        The transform and the RMS residual ``sqrt(mean |R p_rig + t - p_enu|^2)``, mm.
+    """
+    a, b = np.asarray(p_rig, float), np.asarray(p_enu, float)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3 or a.shape[0] < 3:
+        raise ValueError(f"need two Nx3 arrays of corresponding points with N >= 3, got {a.shape} and {b.shape}")
+    ca, cb = a.mean(0), b.mean(0)
+    H = (a - ca).T @ (b - cb)  # cross-covariance
+    U, S, Vt = np.linalg.svd(H)
+    if S[1] < 1e-9 * max(S[0], 1e-12):
+        raise ValueError("the reference points are collinear: use at least 3 points not on one line")
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T  # R = V diag(1, 1, det(V U^T)) U^T
+    t = cb - R @ ca  # t = mean(b) - R mean(a)
+    resid = a @ R.T + t - b
+    return RigToEnu(R, t), float(np.sqrt((resid**2).sum(1).mean()))

@@ -1,0 +1,150 @@
+"""Red marker detection in one BGR image.
+
+Red sits at both ends of OpenCV's hue circle (H in 0..179), so the mask is the
+union of two ranges, ``H <= 10`` and ``H >= 170``, with saturation and value
+above about 100 to reject skin, wood and grey clutter.  The mask is opened
+(removes specks) and closed (fills highlights), its outer contours are
+filtered by area and circularity ``4 pi A / P^2`` (1 for a disc), and each
+kept blob's centroid is the first-order image moment of the *unfiltered* mask
+inside the contour, which keeps the anti-aliased edge pixels and gives
+sub-pixel precision (typically 0.05-0.2 px for a disc of radius 5-15 px).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class MarkerDetectorConfig:
+    """Thresholds of the red-marker detector.
+
+    Parameters
+    ----------
+    hue_low_max : int
+        Upper end of the low red hue range ``[0, hue_low_max]`` (OpenCV H, 0..179).
+    hue_high_min : int
+        Lower end of the high red hue range ``[hue_high_min, 179]``.
+    sat_min, val_min : int
+        Minimum saturation and value (0..255).
+    open_px, close_px : int
+        Sizes of the elliptical opening and closing kernels, px (0 disables).
+    min_area_px, max_area_px : float
+        Accepted blob area, px^2.
+    min_circularity : float
+        Minimum ``4 pi A / P^2`` (a disc is 1, a 4:1 bar about 0.5).
+    max_blobs : int
+        At most this many blobs are returned (largest first).
+    """
+
+    hue_low_max: int = 10
+    hue_high_min: int = 170
+    sat_min: int = 100
+    val_min: int = 100
+    open_px: int = 3
+    close_px: int = 5
+    min_area_px: float = 12.0
+    max_area_px: float = 40000.0
+    min_circularity: float = 0.65
+    max_blobs: int = 12
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.hue_low_max < self.hue_high_min <= 179:
+            raise ValueError(
+                f"MarkerDetectorConfig: need 0 <= hue_low_max < hue_high_min <= 179, "
+                f"got {self.hue_low_max}, {self.hue_high_min}"
+            )
+        if not 0.0 < self.min_circularity <= 1.0:
+            raise ValueError(f"MarkerDetectorConfig.min_circularity must be in (0, 1], got {self.min_circularity}")
+        if self.min_area_px <= 0 or self.max_area_px <= self.min_area_px:
+            raise ValueError("MarkerDetectorConfig: need 0 < min_area_px < max_area_px")
+
+
+@dataclass(frozen=True)
+class Blob:
+    """One detected marker.
+
+    Parameters
+    ----------
+    u, v : float
+        Sub-pixel centroid, px (u right, v down; pixel centres at integers).
+    area : float
+        Contour area, px^2.
+    circularity : float
+        ``4 pi A / P^2``.
+    """
+
+    u: float
+    v: float
+    area: float
+    circularity: float
+
+
+def red_mask(bgr: np.ndarray, cfg: MarkerDetectorConfig = MarkerDetectorConfig()) -> np.ndarray:
+    """Binary mask (uint8 0/255) of red pixels: ``H in [0, h1] or [h2, 179]``, ``S >= s0``, ``V >= v0``."""
+    if bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8:
+        raise ValueError(f"detect_markers needs an HxWx3 uint8 BGR image, got {bgr.shape} {bgr.dtype}")
+    hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
+    low = cv2.inRange(hsv, (0, cfg.sat_min, cfg.val_min), (cfg.hue_low_max, 255, 255))
+    high = cv2.inRange(hsv, (cfg.hue_high_min, cfg.sat_min, cfg.val_min), (179, 255, 255))
+    return cv2.bitwise_or(low, high)
+
+
+def _kernel(size: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+
+
+def detect_markers(bgr: np.ndarray, cfg: MarkerDetectorConfig = MarkerDetectorConfig()) -> list[Blob]:
+    """Find red, roughly circular blobs in a BGR image.
+
+    Parameters
+    ----------
+    bgr : numpy.ndarray
+        HxWx3 uint8 image in OpenCV's BGR order.
+    cfg : MarkerDetectorConfig
+        Thresholds.
+
+    Returns
+    -------
+    list of Blob
+        Largest first, at most ``cfg.max_blobs``.
+    """
+    raw = red_mask(bgr, cfg)
+    mask = raw
+    if cfg.open_px > 0:
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _kernel(cfg.open_px))
+    if cfg.close_px > 0:
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _kernel(cfg.close_px))
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    blobs: list[Blob] = []
+    h, w = raw.shape
+    for c in contours:
+        area = cv2.contourArea(c)
+        if area < cfg.min_area_px or area > cfg.max_area_px:
+            continue
+        perim = cv2.arcLength(c, True)
+        if perim <= 0.0:
+            continue
+        circ = 4.0 * math.pi * area / (perim * perim)  # 4 pi A / P^2
+        if circ < cfg.min_circularity:
+            continue
+        x, y, bw, bh = cv2.boundingRect(c)
+        # one pixel of margin keeps the anti-aliased rim the opening may have eaten
+        x0, y0 = max(x - 1, 0), max(y - 1, 0)
+        x1, y1 = min(x + bw + 1, w), min(y + bh + 1, h)
+        region = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.drawContours(region, [c - np.array([x0, y0])], -1, 255, thickness=cv2.FILLED)
+        region = cv2.dilate(region, _kernel(3))
+        roi = cv2.bitwise_and(raw[y0:y1, x0:x1], region)
+        m = cv2.moments(roi, binaryImage=True)
+        if m["m00"] <= 0.0:
+            continue
+        u = x0 + m["m10"] / m["m00"]  # u = sum(x) / N
+        v = y0 + m["m01"] / m["m00"]  # v = sum(y) / N
+        blobs.append(Blob(float(u), float(v), float(area), float(min(circ, 1.0))))
+    blobs.sort(key=lambda b: -b.area)
+    return blobs[: cfg.max_blobs]
