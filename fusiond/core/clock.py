@@ -1,0 +1,588 @@
+"""Clock alignment: map a controller's clock onto the daemon clock.
+
+Every sensor message carries ``ts`` (sampling instant) and optionally ``tx``
+(transmission instant), both on the *sender's* clock; the daemon stamps each
+datagram's arrival on its own clock.  For a sender clock with offset ``o`` and
+a constant rate error (drift) ``r`` the observations obey
+
+    d_i = arrival_i - sender_i = o + r * (sender_i - t_ref) + delay_i,   delay_i >= 0
+
+where ``delay_i`` is transport + processing latency (with ``tx``: network and
+OS only; with ``ts``: also the sender's processing).  Delays are never
+negative, so the clock is the *lower envelope* of the points ``(sender_i,
+d_i)``.  We estimate it as the line that lies below every point and is as high
+as possible on average,
+
+    maximise  sum_i line(t_i)   subject to  line(t_i) <= d_i  for all i
+
+a two-variable linear program whose optimum is the edge of the lower convex
+hull of the points that spans the mean time ``t_bar`` (the classic
+"convex-hull skew estimate").  Late packets lie above the hull and do not move
+it; only the fastest packets matter.  The constant minimum latency is not
+separable from the offset (nothing can separate it without a round trip), so
+``to_local(ts)`` is the sampling instant plus that minimum latency: a constant
+bias common to all the sender's samples.
+
+Online (:class:`ClockAligner`): points are reduced to one minimum per bin of
+``bin_s`` seconds of sender time over a sliding window of ``window_s``
+seconds, and the hull line is refitted when a bin opens or a point falls
+below the current line.  Until the window spans ``drift_span_s`` the slope is
+held at its previous estimate (0 at start) and only the offset is fitted.
+A sender clock jump shows as residuals ``r_i = d_i - line(t_i)`` far outside
+the envelope:
+
+- ``r_i < -jump_us`` for ``jump_count`` consecutive packets: the packets
+  arrive earlier than any physical delay allows, so the sender clock jumped
+  forward;
+- ``r_i > +jump_us`` for ``jump_count`` consecutive packets whose arrivals are
+  spread like their sender times (arrival span >= half the sender span): the
+  sender clock went backwards (restart, resync).  A burst of packets released
+  after a network stall also has large residuals, but arrives bunched, and a
+  single late packet never makes a run.
+
+On a jump the window is cleared, refilled with the run's packets, and the
+drift estimate is kept (the oscillator did not change), so the estimate is
+usable again after ``jump_count`` packets (25 ms at 200 Hz, 250 ms at 20 Hz).
+
+Offline (:func:`fit_clock`): the same estimator over a whole recording, split
+into segments at detected jumps, with one hull line per ``chunk_s`` of sender
+time joined into a piecewise-linear map (slow drift changes are followed).
+
+All times are integer microseconds; the module is pure (reads no clock).
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["ClockConfig", "ClockAligner", "ClockFit", "fit_clock"]
+
+
+@dataclass(frozen=True)
+class ClockConfig:
+    """Parameters of the lower-envelope clock estimator.
+
+    Parameters
+    ----------
+    window_s : float
+        Sliding window of sender time over which the envelope is fitted, s.
+    bin_s : float
+        Width of the bins reduced to their minimum ``arrival - sender``, s.
+    drift_span_s : float
+        The slope (drift) is fitted only once the envelope points span this
+        much sender time, s; before that the previous slope is kept.
+    max_drift_ppm : float
+        Largest accepted |drift|, parts per million; fitted slopes are clipped.
+    jump_us : int
+        A residual beyond +/- this many microseconds is outside the envelope.
+    jump_count : int
+        Consecutive out-of-envelope packets that declare a sender clock jump.
+    ready_samples : int
+        Packets needed (since start or the last jump) before ``ready``.
+    ready_span_s : float
+        Sender-time span those packets must cover before ``ready``, s.
+    """
+
+    window_s: float = 4.0
+    bin_s: float = 0.1
+    drift_span_s: float = 1.0
+    max_drift_ppm: float = 2000.0
+    jump_us: int = 50_000
+    jump_count: int = 5
+    ready_samples: int = 5
+    ready_span_s: float = 0.2
+
+    def __post_init__(self) -> None:
+        def bad(key: str, why: str) -> None:
+            raise ValueError(f"ClockConfig.{key}: {why} (got {getattr(self, key)!r})")
+
+        if not self.bin_s > 0:
+            bad("bin_s", "must be > 0")
+        if not self.window_s >= 2 * self.bin_s:
+            bad("window_s", "must be at least two bins (2 * bin_s)")
+        if not 0 < self.drift_span_s <= self.window_s:
+            bad("drift_span_s", "must be in (0, window_s]")
+        if not self.max_drift_ppm >= 0:
+            bad("max_drift_ppm", "must be >= 0")
+        if not (isinstance(self.jump_us, int) and self.jump_us > 0):
+            bad("jump_us", "must be a positive integer (microseconds)")
+        if not (isinstance(self.jump_count, int) and self.jump_count >= 1):
+            bad("jump_count", "must be an integer >= 1")
+        if not (isinstance(self.ready_samples, int) and self.ready_samples >= 1):
+            bad("ready_samples", "must be an integer >= 1")
+        if not self.ready_span_s >= 0:
+            bad("ready_span_s", "must be >= 0")
+
+
+# ----------------------------------------------------------------------------
+# the envelope line (shared by the online and offline estimators)
+
+
+def _lower_hull(ts: list[float], ds: list[float]) -> list[tuple[float, float]]:
+    """Lower convex hull of points sorted by ``t`` (Andrew's monotone chain)."""
+    hull: list[tuple[float, float]] = []
+    for p in zip(ts, ds):
+        while len(hull) >= 2:
+            (ot, od), (at, ad) = hull[-2], hull[-1]
+            # cross((o, a), (o, p)) <= 0: a is not strictly below the chord o-p
+            if (at - ot) * (p[1] - od) - (ad - od) * (p[0] - ot) <= 0.0:
+                hull.pop()
+            else:
+                break
+        hull.append(p)
+    return hull
+
+
+def _envelope_line(
+    ts: list[float], ds: list[float], prior_slope: float, max_slope: float, min_span: float
+) -> tuple[float, float, float]:
+    """Fit the lower-envelope line to points sorted by time.
+
+    Returns ``(t_a, d_a, slope)`` with line(t) = d_a + slope * (t - t_a), t_a the
+    points' mean time.  If the points span at least ``min_span`` the slope is
+    the hull edge over t_a (clipped to +/- max_slope), else ``prior_slope``;
+    with a given slope, d_a = min_i (d_i - slope * (t_i - t_a)) puts the line
+    on the lowest point.
+    """
+    n = len(ts)
+    t_a = math.fsum(ts) / n  # t_bar
+    slope = prior_slope
+    if n >= 2 and ts[-1] - ts[0] >= min_span:
+        hull = _lower_hull(ts, ds)
+        if len(hull) >= 2:
+            i = 0
+            while i < len(hull) - 2 and hull[i + 1][0] < t_a:
+                i += 1
+            (t1, d1), (t2, d2) = hull[i], hull[i + 1]
+            if t2 > t1:
+                s = (d2 - d1) / (t2 - t1)  # slope of the hull edge spanning t_bar
+                if -max_slope <= s <= max_slope:
+                    return t_a, d1 + s * (t_a - t1), s
+                slope = max_slope if s > 0 else -max_slope
+    d_a = min(d - slope * (t - t_a) for t, d in zip(ts, ds))  # line through the lowest point
+    return t_a, d_a, slope
+
+
+# ----------------------------------------------------------------------------
+# online
+
+
+class ClockAligner:
+    """Online lower-envelope estimate of one sender clock (see the module docstring).
+
+    Parameters
+    ----------
+    config : ClockConfig
+        Estimator parameters.
+
+    Notes
+    -----
+    Feed every datagram of one sender with :meth:`update` (its ``tx`` when
+    present, else its ``ts``, and its arrival on the daemon clock), then map
+    sample instants with :meth:`to_local`.  ``update`` costs O(1) except when
+    a bin opens or the envelope moves (a refit over ``window_s / bin_s``
+    points).
+    """
+
+    __slots__ = (
+        "config", "_bin_us", "_nbins", "_jump", "_max_slope", "_drift_span", "_ready_span",
+        "_slope", "_resets", "_restarts", "_seen", "_last_restart_at",
+        "_ref", "_idx", "_bt", "_bd", "_t_a", "_d_a", "_max_t", "_min_t", "_count",
+        "_run", "_run_sign",
+    )
+
+    def __init__(self, config: ClockConfig = ClockConfig()) -> None:
+        self.config = config
+        self._bin_us = max(1, int(round(config.bin_s * 1e6)))
+        self._nbins = max(2, int(math.ceil(config.window_s / config.bin_s)))
+        self._jump = config.jump_us
+        self._max_slope = config.max_drift_ppm * 1e-6
+        self._drift_span = config.drift_span_s * 1e6
+        self._ready_span = config.ready_span_s * 1e6
+        self._slope = 0.0  # d(arrival - sender)/d(sender), dimensionless; survives jumps
+        self._resets = 0  # jumps detected while ready
+        self._restarts = 0  # every clear, including ones before ready
+        self._seen = 0  # updates so far
+        self._last_restart_at = 0  # update index of the first packet of the last restart run
+        self._clear()
+
+    def _clear(self) -> None:
+        self._ref: int | None = None  # sender instant all internal times are relative to
+        self._idx: list[int] = []  # bin indices, ascending
+        self._bt: list[int] = []  # per bin: sender time of its minimum (relative, us)
+        self._bd: list[int] = []  # per bin: minimum arrival - sender (us)
+        self._t_a = 0.0
+        self._d_a = 0.0
+        self._max_t = 0
+        self._min_t = 0
+        self._count = 0
+        self._run: list[tuple[int, int]] = []  # pending out-of-envelope packets (sender, arrival)
+        self._run_sign = 0
+
+    # -- properties --------------------------------------------------------
+
+    @property
+    def ready(self) -> bool:
+        """True once ``ready_samples`` packets spanning ``ready_span_s`` were accepted since start or the last jump."""
+        return (
+            self._ref is not None
+            and self._count >= self.config.ready_samples
+            and self._max_t - self._min_t >= self._ready_span
+        )
+
+    @property
+    def offset_us(self) -> int:
+        """Current ``daemon - sender`` offset (incl. the minimum latency) at the newest sender instant, us; 0 before data."""
+        if self._ref is None:
+            return 0
+        return int(round(self._d_a + self._slope * (self._max_t - self._t_a)))
+
+    @property
+    def drift_ppm(self) -> float:
+        """Estimated rate error of the sender clock relative to the daemon clock, ppm (positive: sender slow)."""
+        return self._slope * 1e6
+
+    @property
+    def resets(self) -> int:
+        """Number of sender clock jumps detected (while ready)."""
+        return self._resets
+
+    # -- mapping -----------------------------------------------------------
+
+    def to_local(self, sender_us: int) -> int:
+        """Map a sender-clock instant to the daemon clock, us.
+
+        local = sender + d_a + slope * (sender - ref - t_a), monotone
+        non-decreasing in ``sender_us`` (|slope| < 1).
+
+        Raises
+        ------
+        RuntimeError
+            If :meth:`update` was never called.
+        """
+        if self._ref is None:
+            raise RuntimeError("ClockAligner.to_local called before any update(): no clock estimate yet")
+        s = int(sender_us)
+        return s + int(round(self._d_a + self._slope * ((s - self._ref) - self._t_a)))
+
+    # -- update ------------------------------------------------------------
+
+    def update(self, sender_us: int, arrival_us: int) -> None:
+        """Add one observation.
+
+        Parameters
+        ----------
+        sender_us : int
+            The datagram's ``tx`` if present, else its ``ts`` (sender clock, us).
+        arrival_us : int
+            The datagram's arrival on the daemon clock, us.
+        """
+        s = int(sender_us)
+        a = int(arrival_us)
+        self._seen += 1
+        if self._ref is None:
+            self._accept(s, a)
+            return
+        t = s - self._ref
+        r = (a - s) - (self._d_a + self._slope * (t - self._t_a))  # residual over the envelope
+        jump = self._jump
+        if r < -jump:
+            sign = -1
+        elif r > jump:
+            sign = 1
+        else:
+            if self._run:
+                self._run = []
+                self._run_sign = 0
+            self._accept(s, a)
+            return
+        if sign < 0 and not self.ready:
+            # before the estimate is ready a lower point just lowers the envelope
+            self._accept(s, a)
+            return
+        if sign != self._run_sign:
+            self._run = []
+            self._run_sign = sign
+        run = self._run
+        run.append((s, a))
+        k = self.config.jump_count
+        if len(run) > 10 * k:
+            del run[0]
+        if len(run) < k:
+            return
+        if sign > 0:
+            s_span = run[-1][0] - run[0][0]
+            a_span = run[-1][1] - run[0][1]
+            if 2 * a_span < s_span:  # bunched arrivals: a burst after a stall, not a clock jump
+                return
+        self._restart(run)
+
+    def _restart(self, run: list[tuple[int, int]]) -> None:
+        """Sender clock jump: refill a cleared window with the run's packets (drift kept)."""
+        if self.ready:
+            self._resets += 1
+        self._restarts += 1
+        self._last_restart_at = self._seen - len(run)
+        pts = list(run)
+        self._clear()
+        for s, a in pts:
+            self._accept(s, a)
+
+    def _accept(self, s: int, a: int) -> None:
+        """Put one in-envelope observation into its bin and refit when the envelope may move."""
+        if self._ref is None:
+            self._ref = s
+        t = s - self._ref
+        d = a - s
+        self._count += 1
+        if self._count == 1:
+            self._min_t = self._max_t = t
+        elif t > self._max_t:
+            self._max_t = t
+        elif t < self._min_t:
+            self._min_t = t
+        b = t // self._bin_us
+        idx = self._idx
+        refit = False
+        if not idx or b > idx[-1]:
+            idx.append(b)
+            self._bt.append(t)
+            self._bd.append(d)
+            drop = 0
+            while idx[drop] <= b - self._nbins:
+                drop += 1
+            if drop:
+                del idx[:drop], self._bt[:drop], self._bd[:drop]
+                self._min_t = self._bt[0] if self._bt[0] > self._min_t else self._min_t
+            refit = True
+        else:
+            j = bisect.bisect_left(idx, b)
+            if j < len(idx) and idx[j] == b:
+                if d < self._bd[j]:
+                    self._bt[j] = t
+                    self._bd[j] = d
+                    refit = d < self._d_a + self._slope * (t - self._t_a)
+            elif j > 0 or len(idx) < self._nbins:
+                # an older bin not yet seen (reordering); older than the window: ignored
+                idx.insert(j, b)
+                self._bt.insert(j, t)
+                self._bd.insert(j, d)
+                refit = True
+        if refit:
+            self._t_a, self._d_a, self._slope = _envelope_line(
+                self._bt, self._bd, self._slope, self._max_slope, self._drift_span
+            )
+
+
+# ----------------------------------------------------------------------------
+# offline
+
+
+@dataclass(frozen=True)
+class _Segment:
+    start: int  # first index (in the fitted series) of the segment
+    sender_lo: int  # smallest sender instant in the segment, us
+    sender_hi: int  # largest sender instant in the segment, us
+    knot_t: np.ndarray  # knot sender instants relative to sender_lo, us (float64, ascending)
+    knot_d: np.ndarray  # envelope value (daemon - sender) at the knots, us
+    slope_lo: float  # slope used before the first knot
+    slope_hi: float  # slope used after the last knot
+
+    def offset(self, sender_us: np.ndarray) -> np.ndarray:
+        t = (sender_us - self.sender_lo).astype(np.float64)
+        kt, kd = self.knot_t, self.knot_d
+        out = np.interp(t, kt, kd)  # piecewise-linear envelope between knots
+        lo = t < kt[0]
+        hi = t > kt[-1]
+        out[lo] = kd[0] + self.slope_lo * (t[lo] - kt[0])
+        out[hi] = kd[-1] + self.slope_hi * (t[hi] - kt[-1])
+        return out
+
+
+@dataclass(frozen=True)
+class ClockFit:
+    """Offline clock map of one sender stream (result of :func:`fit_clock`).
+
+    Attributes
+    ----------
+    segments : tuple
+        One piecewise-linear envelope per stretch between detected clock jumps.
+    """
+
+    segments: tuple[_Segment, ...]
+
+    @property
+    def resets(self) -> int:
+        """Number of sender clock jumps found in the series."""
+        return len(self.segments) - 1
+
+    @property
+    def offset_us(self) -> int:
+        """``daemon - sender`` offset at the start of the first segment, us."""
+        seg = self.segments[0]
+        return int(round(float(seg.offset(np.array([seg.sender_lo], dtype=np.int64))[0])))
+
+    @property
+    def drift_ppm(self) -> float:
+        """Mean drift of the first segment, ppm."""
+        seg = self.segments[0]
+        if len(seg.knot_t) >= 2 and seg.knot_t[-1] > seg.knot_t[0]:
+            return float((seg.knot_d[-1] - seg.knot_d[0]) / (seg.knot_t[-1] - seg.knot_t[0]) * 1e6)
+        return seg.slope_lo * 1e6
+
+    def segment_index(self, index: np.ndarray) -> np.ndarray:
+        """Segment of each position of the fitted series (positions in the order given to :func:`fit_clock`)."""
+        starts = np.array([s.start for s in self.segments], dtype=np.int64)
+        return np.searchsorted(starts, np.asarray(index, dtype=np.int64), side="right") - 1
+
+    def to_local(self, sender_us: np.ndarray, index: np.ndarray | None = None) -> np.ndarray:
+        """Map sender-clock instants to the daemon clock.
+
+        Parameters
+        ----------
+        sender_us : array of int
+            Sender instants, us (e.g. the stream's ``ts``).
+        index : array of int, optional
+            Position of each value in the series given to :func:`fit_clock`,
+            which picks its segment unambiguously when the clock jumped.
+            Without it, each value uses the last segment whose sender range
+            contains it (else the nearest one).
+
+        Returns
+        -------
+        numpy.ndarray of int64
+            Daemon-clock instants, us.
+        """
+        x = np.asarray(sender_us, dtype=np.int64)
+        out = np.empty(x.shape, dtype=np.int64)
+        if len(self.segments) == 1:
+            seg_of = np.zeros(x.shape, dtype=np.int64)
+        elif index is not None:
+            seg_of = self.segment_index(index)
+        else:
+            seg_of = np.full(x.shape, -1, dtype=np.int64)
+            dist = np.full(x.shape, np.inf)
+            for k, seg in enumerate(self.segments):
+                gap = np.maximum(seg.sender_lo - x, x - seg.sender_hi).astype(np.float64)
+                gap = np.maximum(gap, 0.0)
+                better = gap <= dist  # ties (both contain x) go to the later segment
+                seg_of[better] = k
+                dist[better] = gap[better]
+        for k, seg in enumerate(self.segments):
+            sel = seg_of == k
+            if np.any(sel):
+                out[sel] = x[sel] + np.rint(seg.offset(x[sel])).astype(np.int64)
+        return out
+
+
+def _bin_minima(t: np.ndarray, d: np.ndarray, bin_us: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per bin of ``bin_us`` sender time, the point with the smallest d (sorted by time)."""
+    b = t // bin_us
+    order = np.lexsort((d, b))
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = b[order][1:] != b[order][:-1]
+    sel = order[first]
+    sel = sel[np.argsort(t[sel], kind="stable")]
+    return t[sel], d[sel]
+
+
+def fit_clock(
+    sender_us: np.ndarray,
+    arrival_us: np.ndarray,
+    config: ClockConfig = ClockConfig(),
+    chunk_s: float = 30.0,
+    bin_s: float = 0.5,
+) -> ClockFit:
+    """Fit the lower envelope of ``arrival - sender`` over a whole recording.
+
+    Parameters
+    ----------
+    sender_us : array of int
+        ``tx`` (or ``ts`` where there is no ``tx``) of each datagram of one
+        sender stream, in arrival order, us.
+    arrival_us : array of int
+        Arrival of each datagram on the daemon clock, us.
+    config : ClockConfig
+        Jump detection parameters (the online detector is run over the series
+        to split it into segments between sender clock jumps).
+    chunk_s : float
+        Sender-time length of the pieces of the piecewise-linear map, s.
+    bin_s : float
+        Bin width for the envelope minima, s.
+
+    Returns
+    -------
+    ClockFit
+
+    Raises
+    ------
+    ValueError
+        On empty or mismatched inputs.
+    """
+    s = np.asarray(sender_us, dtype=np.int64).ravel()
+    a = np.asarray(arrival_us, dtype=np.int64).ravel()
+    if s.size == 0 or s.size != a.size:
+        raise ValueError(f"fit_clock needs two equal-length non-empty series (got {s.size} and {a.size})")
+    if not chunk_s > 0 or not bin_s > 0:
+        raise ValueError("fit_clock: chunk_s and bin_s must be > 0")
+    bin_us = max(1, int(round(bin_s * 1e6)))
+    chunk_us = chunk_s * 1e6
+    max_slope = config.max_drift_ppm * 1e-6
+    min_span = config.drift_span_s * 1e6
+
+    # segments between sender clock jumps, found by the online detector
+    det = ClockAligner(config)
+    starts = [0]
+    restarts = 0
+    for i in range(s.size):
+        det.update(int(s[i]), int(a[i]))
+        if det._restarts != restarts:
+            restarts = det._restarts
+            starts.append(det._last_restart_at)
+    starts = sorted(set(starts))
+    bounds = starts + [s.size]
+
+    segments = []
+    prior = 0.0
+    for k in range(len(starts)):
+        i0, i1 = bounds[k], bounds[k + 1]
+        if i1 <= i0:
+            continue
+        ss = s[i0:i1]
+        lo = int(ss.min())
+        t = ss - lo
+        d = a[i0:i1] - ss
+        bt, bd = _bin_minima(t, d, bin_us)
+        bt_l = bt.astype(np.float64).tolist()
+        bd_l = bd.astype(np.float64).tolist()
+        t_g, d_g, slope = _envelope_line(bt_l, bd_l, prior, max_slope, min_span)
+        prior = slope
+        span = float(bt[-1] - bt[0])
+        n_chunks = int(span // chunk_us)
+        if n_chunks >= 2:
+            edges = np.linspace(float(bt[0]), float(bt[-1]) + 1.0, n_chunks + 1)
+            kt, kd = [], []
+            for c in range(n_chunks):
+                m = (bt >= edges[c]) & (bt < edges[c + 1])
+                if np.count_nonzero(m) < 2:
+                    continue
+                tc, dc, _ = _envelope_line(
+                    bt[m].astype(np.float64).tolist(), bd[m].astype(np.float64).tolist(), slope, max_slope, min_span
+                )
+                kt.append(tc)
+                kd.append(dc)
+            knot_t, knot_d = np.array(kt), np.array(kd)
+            if knot_t.size >= 2:
+                s_lo = (knot_d[1] - knot_d[0]) / (knot_t[1] - knot_t[0])
+                s_hi = (knot_d[-1] - knot_d[-2]) / (knot_t[-1] - knot_t[-2])
+            else:
+                s_lo = s_hi = slope
+        else:
+            knot_t, knot_d = np.array([t_g]), np.array([d_g])
+            s_lo = s_hi = slope
+        segments.append(_Segment(i0, lo, int(ss.max()), knot_t, knot_d, float(s_lo), float(s_hi)))
+    return ClockFit(tuple(segments))
