@@ -1,0 +1,149 @@
+"""Hyper-parameters of OCasLSTM / PCasLSTM and of their training, as frozen dataclasses.
+
+Defaults are sized for the project's 2-core machine: the paper's whole protocol
+(five OCasLSTM ratios and three PCasLSTM initialisations on 30,000 IMU samples)
+has to train in under 20 minutes together (see ``fusiond/learn/train.py``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+GAMMA_KINDS = ("uniform_velocity", "uniform_acceleration", "random")
+GAMMA_ALIASES = {"u": "uniform_velocity", "ua": "uniform_acceleration", "r": "random"}
+TARGETS = ("orientation", "position")
+
+
+def _check(cond: bool, key: str, reason: str) -> None:
+    if not cond:
+        raise ValueError(f"bad config: {key}: {reason}")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Shape of a cascade-LSTM model.
+
+    Parameters
+    ----------
+    target : str
+        ``"orientation"`` (OCasLSTM, increments [dyaw, dpitch, droll] deg) or
+        ``"position"`` (PCasLSTM, increments [dx, dy, dz] mm, ENU).
+    m : int
+        IMU samples seen by one shared LSTM cell.
+    n : int
+        Ratio: cells per CasLSTM unit (label step / IMU step).
+    k : int
+        CasLSTM units of PCasLSTM (ignored, 1, for orientation).
+    hidden : int
+        LSTM hidden size.
+    layers : int
+        Stacked LSTM layers in a cell.
+    features : str
+        Feature layout of :mod:`fusiond.core.features`.
+    gamma : str
+        Initialisation of PCasLSTM, one of :data:`GAMMA_KINDS`.
+    """
+
+    target: str = "orientation"
+    m: int = 10
+    n: int = 2
+    k: int = 1
+    hidden: int = 32
+    layers: int = 1
+    features: str = "ag"
+    gamma: str = "uniform_velocity"
+
+    def __post_init__(self) -> None:
+        _check(self.target in TARGETS, "target", f"{self.target!r} not in {TARGETS}")
+        _check(self.m >= 1, "m", f"must be >= 1, got {self.m}")
+        _check(self.n >= 1, "n", f"must be >= 1, got {self.n}")
+        _check(self.k >= 1, "k", f"must be >= 1, got {self.k}")
+        _check(self.hidden >= 1, "hidden", f"must be >= 1, got {self.hidden}")
+        _check(self.layers >= 1, "layers", f"must be >= 1, got {self.layers}")
+        _check(self.gamma in GAMMA_KINDS, "gamma", f"{self.gamma!r} not in {GAMMA_KINDS}")
+        from fusiond.core.features import LAYOUTS
+
+        _check(self.features in LAYOUTS, "features", f"{self.features!r} not in {sorted(LAYOUTS)}")
+        if self.target == "orientation":
+            _check(self.k == 1, "k", "OCasLSTM has a single unit (k = 1)")
+
+    @property
+    def window(self) -> int:
+        """N = m + n - 1, IMU samples in one CasLSTM input."""
+        return self.m + self.n - 1
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings.
+
+    Parameters
+    ----------
+    lr : float
+        Adam learning rate.
+    epochs : int
+        Upper bound on epochs.
+    batch : int
+        Windows per batch.
+    patience : int
+        Epochs without a validation improvement before stopping (best weights restored).
+    seed : int
+        Seed of torch, numpy and the batch order.
+    threads : int
+        ``torch.set_num_threads`` (2 cores on the project machine).
+    stride : int
+        Use every ``stride``-th training window (consecutive windows overlap in
+        all but one sample, so a stride of 2 costs little accuracy and halves the epoch).
+    loss_weighting : str
+        PCasLSTM: ``"sum"`` (every unit's loss counts the same) or ``"linear"``
+        (unit i of k weighted i / sum(1..k), favouring the last unit, the one
+        that runs in the daemon).
+    max_minutes : float
+        Wall-clock budget; training stops (best weights restored) when it is spent.
+    """
+
+    lr: float = 3e-3
+    epochs: int = 30
+    batch: int = 256
+    patience: int = 5
+    seed: int = 0
+    threads: int = 2
+    stride: int = 1
+    loss_weighting: str = "sum"
+    max_minutes: float = 10.0
+
+    def __post_init__(self) -> None:
+        _check(self.lr > 0, "lr", f"must be > 0, got {self.lr}")
+        _check(self.epochs >= 1, "epochs", f"must be >= 1, got {self.epochs}")
+        _check(self.batch >= 1, "batch", f"must be >= 1, got {self.batch}")
+        _check(self.patience >= 1, "patience", f"must be >= 1, got {self.patience}")
+        _check(self.threads >= 1, "threads", f"must be >= 1, got {self.threads}")
+        _check(self.stride >= 1, "stride", f"must be >= 1, got {self.stride}")
+        _check(self.loss_weighting in ("sum", "linear"), "loss_weighting", "'sum' or 'linear'")
+        _check(self.max_minutes > 0, "max_minutes", "must be > 0")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+def default_model_config(target: str, n: int, gamma: str = "uniform_velocity", **kw) -> ModelConfig:
+    """The project's default shape for ``target`` (features chosen by measurement, see train.py)."""
+    if target == "orientation":
+        base = dict(target=target, m=10, n=n, k=1, hidden=32, features="ag_up", gamma="uniform_velocity")
+    else:
+        base = dict(target=target, m=10, n=n, k=3, hidden=32, features="enu", gamma=gamma)
+    base.update({k: v for k, v in kw.items() if v is not None})
+    return ModelConfig(**base)
