@@ -1,0 +1,509 @@
+"""Daemon configuration: a frozen dataclass tree, read from TOML, overridden by flags.
+
+The file is optional (``/etc/fusiond/fusiond.toml`` when present, or ``--config``);
+every key has a default, and command-line flags win over the file.  Validation is
+strict: an unknown key, a value of the wrong type or a bad value raises
+:class:`ConfigError`, which names the file, the dotted key and the reason; ``fusiond
+run`` prints it and exits with status 2.
+
+The ``[fusion]`` and ``[limits]`` tables are passed through to the core's
+``FusionConfig`` and to :class:`fusiond.protocol.Limits`: their keys are checked
+against those dataclasses' fields, so the daemon's file follows the core without
+this module repeating its parameters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import ipaddress
+import os
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+DEFAULT_CONFIG_PATH = "/etc/fusiond/fusiond.toml"
+DEFAULT_INGEST = "0.0.0.0:47800"
+DEFAULT_PUBLISH = "0.0.0.0:47810"
+LOOPBACK_NETS = ("127.0.0.0/8", "::1/128")
+LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
+MiB = 1 << 20
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot be used.
+
+    Parameters
+    ----------
+    source : str
+        The file (or ``"command line"``) the value came from.
+    key : str
+        Dotted key (``publish.max_subscribers``) or flag (``--ingest``).
+    reason : str
+        What is wrong with it, in words a user can act on.
+    """
+
+    def __init__(self, source: str, key: str, reason: str) -> None:
+        super().__init__(f"{source}: {key}: {reason}")
+        self.source = source
+        self.key = key
+        self.reason = reason
+
+
+# ----------------------------------------------------------------------------
+# value parsers (raise ValueError with the reason)
+
+
+def parse_hostport(text: str) -> tuple[str, int]:
+    """Split ``HOST:PORT`` (``[v6]:PORT`` for IPv6) into ``(host, port)``.
+
+    Parameters
+    ----------
+    text : str
+        ``"0.0.0.0:47800"``, ``"localhost:47810"``, ``"[::1]:47800"``.
+
+    Returns
+    -------
+    tuple of (str, int)
+        Host (without brackets) and port in 0..65535.
+
+    Raises
+    ------
+    ValueError
+        When the text is not of that form.
+    """
+    if not isinstance(text, str) or not text:
+        raise ValueError("expected 'HOST:PORT'")
+    if text.startswith("["):
+        host, sep, port = text[1:].partition("]:")
+        if not sep:
+            raise ValueError(f"expected '[IPv6]:PORT', got {text!r}")
+    else:
+        host, sep, port = text.rpartition(":")
+        if not sep or ":" in host:
+            raise ValueError(f"expected 'HOST:PORT' (IPv6 as '[addr]:PORT'), got {text!r}")
+    if not host:
+        raise ValueError(f"missing host in {text!r}")
+    if not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"port must be an integer in 0..65535, got {port!r}")
+    return host, int(port)
+
+
+def parse_network(text: str) -> ipaddress.IPv4Network | ipaddress.IPv6Network:
+    """An address (``192.168.1.7``) or network (``192.168.1.0/24``); ``"any"`` is 0.0.0.0/0.
+
+    Raises
+    ------
+    ValueError
+        When the text is neither.
+    """
+    try:
+        return ipaddress.ip_network(text, strict=False)
+    except ValueError:
+        raise ValueError(f"{text!r} is not an IP address or network (e.g. '192.168.1.0/24')") from None
+
+
+def _networks(value: tuple[str, ...]) -> tuple[str, ...]:
+    out = []
+    for item in value:
+        if item == "any":
+            out += ["0.0.0.0/0", "::/0"]
+        else:
+            out.append(str(parse_network(item)))
+    return tuple(out)
+
+
+def _hostport(value: str) -> str:
+    parse_hostport(value)
+    return value
+
+
+def _log_level(value: str) -> str:
+    v = value.lower()
+    if v not in LOG_LEVELS:
+        raise ValueError(f"must be one of {', '.join(LOG_LEVELS)}, got {value!r}")
+    return v
+
+
+def _positive(value: int) -> int:
+    if value < 1:
+        raise ValueError(f"must be >= 1, got {value}")
+    return value
+
+
+def _dev(value: int | None) -> int | None:
+    if value is not None and not 0 <= value <= 255:
+        raise ValueError(f"dev must be in 0..255, got {value}")
+    return value
+
+
+# ----------------------------------------------------------------------------
+# the tree
+
+
+def _check(fn):
+    return {"check": fn}
+
+
+@dataclass(frozen=True)
+class AllowConfig:
+    """Controllers allowed to send each sensor stream (addresses or networks; ``"any"``).
+
+    ``None`` (the key is absent) means loopback only; the daemon warns at start when it
+    listens on a non-loopback address with no allowlist at all.
+    """
+
+    imu: tuple[str, ...] | None = field(default=None, metadata=_check(_networks))
+    dmp: tuple[str, ...] | None = field(default=None, metadata=_check(_networks))
+    pos: tuple[str, ...] | None = field(default=None, metadata=_check(_networks))
+
+    @property
+    def configured(self) -> bool:
+        """True when at least one stream has an explicit allowlist."""
+        return any(v is not None for v in (self.imu, self.dmp, self.pos))
+
+    def networks(self, stream: str) -> tuple[str, ...]:
+        """The effective networks of ``stream`` (loopback when not configured)."""
+        v = getattr(self, stream)
+        return LOOPBACK_NETS if v is None else v
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """The sensor ingest socket.
+
+    Attributes
+    ----------
+    listen : str
+        ``HOST:PORT`` to bind (UDP).
+    rcvbuf_bytes : int
+        SO_RCVBUF asked for, bytes (the kernel may grant less; the daemon logs it).
+    allow : AllowConfig
+        Per-stream sender allowlists.
+    """
+
+    listen: str = field(default=DEFAULT_INGEST, metadata=_check(_hostport))
+    rcvbuf_bytes: int = field(default=4 * MiB, metadata=_check(_positive))
+    allow: AllowConfig = AllowConfig()
+
+
+@dataclass(frozen=True)
+class StaticDestination:
+    """A destination that receives poses without subscribing (e.g. a haptic controller).
+
+    Attributes
+    ----------
+    address : str
+        ``HOST:PORT`` (UDP).
+    dev : int or None
+        Only this stylus, or all styluses when None.
+    """
+
+    address: str = field(default="", metadata=_check(_hostport))
+    dev: int | None = field(default=None, metadata=_check(_dev))
+
+
+@dataclass(frozen=True)
+class PublishConfig:
+    """The pose publishing socket and who may subscribe.
+
+    Attributes
+    ----------
+    listen : str
+        ``HOST:PORT`` to bind (UDP); poses are sent from it and ``sub`` is received on it.
+    clients : tuple of str
+        Networks allowed to subscribe (default loopback).
+    max_subscribers : int
+        Cap on simultaneous subscribers (distinct client addresses).
+    static : tuple of StaticDestination
+        Destinations that always receive poses (``"HOST:PORT"`` strings or tables).
+    """
+
+    listen: str = field(default=DEFAULT_PUBLISH, metadata=_check(_hostport))
+    clients: tuple[str, ...] = field(default=LOOPBACK_NETS, metadata=_check(_networks))
+    max_subscribers: int = field(default=16, metadata=_check(_positive))
+    static: tuple[StaticDestination, ...] = ()
+
+
+@dataclass(frozen=True)
+class StatusConfig:
+    """The AF_UNIX status socket; ``socket`` None: ``$RUNTIME_DIRECTORY/status.sock``, else ``/run/fusiond/status.sock``."""
+
+    socket: str | None = None
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Where the ONNX cells are; ``dir`` None: the repository's ``models/``."""
+
+    dir: str | None = None
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """``path``: an MCAP file that receives every ingested datagram and published pose (None: off)."""
+
+    path: str | None = None
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    """``level``: one of debug, info, warning, error, critical."""
+
+    level: str = field(default="info", metadata=_check(_log_level))
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """Everything ``fusiond run`` needs, one frozen tree.
+
+    ``fusion`` and ``limits`` hold validated ``(key, value)`` pairs for the core's
+    ``FusionConfig`` and for :class:`fusiond.protocol.Limits`; build them with
+    :meth:`fusion_config` and :meth:`limits_config`.
+    """
+
+    ingest: IngestConfig = IngestConfig()
+    publish: PublishConfig = PublishConfig()
+    status: StatusConfig = StatusConfig()
+    model: ModelConfig = ModelConfig()
+    record: RecordConfig = RecordConfig()
+    log: LogConfig = LogConfig()
+    fusion: tuple[tuple[str, Any], ...] = ()
+    limits: tuple[tuple[str, Any], ...] = ()
+    source: str = "defaults"
+
+    def fusion_config(self):
+        """The core's ``FusionConfig`` with this file's overrides."""
+        from fusiond.core.fusion import FusionConfig
+
+        return FusionConfig(**dict(self.fusion))
+
+    def limits_config(self):
+        """:class:`fusiond.protocol.Limits` with this file's overrides."""
+        from fusiond.protocol import Limits
+
+        return Limits(**dict(self.limits))
+
+    def status_socket_path(self, env: typing.Mapping[str, str] | None = None) -> str:
+        """The status socket path: the configured one, else ``$RUNTIME_DIRECTORY/status.sock``, else ``/run/fusiond/status.sock``."""
+        if self.status.socket:
+            return self.status.socket
+        return default_status_socket(os.environ if env is None else env)
+
+    def model_dir(self) -> str:
+        """The model directory: the configured one, else the repository's ``models/``."""
+        return self.model.dir or str(default_model_dir())
+
+
+def default_status_socket(env: typing.Mapping[str, str]) -> str:
+    """``$RUNTIME_DIRECTORY/status.sock`` (first entry when systemd lists several), else ``/run/fusiond/status.sock``."""
+    rd = env.get("RUNTIME_DIRECTORY", "")
+    if rd:
+        return os.path.join(rd.split(":")[0], "status.sock")
+    return "/run/fusiond/status.sock"
+
+
+def default_model_dir() -> Path:
+    """The repository's ``models/`` directory (next to the ``fusiond`` package)."""
+    import fusiond
+
+    return Path(fusiond.__file__).resolve().parent.parent / "models"
+
+
+# ----------------------------------------------------------------------------
+# TOML -> tree
+
+_TYPE_WORDS = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
+
+
+def _describe(tp) -> str:
+    if tp in _TYPE_WORDS:
+        return _TYPE_WORDS[tp]
+    if dataclasses.is_dataclass(tp):
+        return "a table"
+    if typing.get_origin(tp) is tuple:
+        return "an array"
+    return str(tp)
+
+
+def _strip_optional(tp):
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1:
+            return args[0]
+    return tp
+
+
+def _convert(tp, value, key: str, source: str):
+    """Check ``value`` (from TOML) against the annotation ``tp``; return the converted value."""
+    tp = _strip_optional(tp)
+    if dataclasses.is_dataclass(tp):
+        if tp is StaticDestination and isinstance(value, str):
+            value = {"address": value}
+        if not isinstance(value, dict):
+            raise ConfigError(source, key, f"must be {_describe(tp)}, got {type(value).__name__}")
+        return _build(tp, value, key, source)
+    if typing.get_origin(tp) is tuple:
+        if not isinstance(value, list):
+            raise ConfigError(source, key, f"must be an array, got {type(value).__name__}")
+        args = typing.get_args(tp)
+        item_tp = args[0] if args else Any
+        return tuple(_convert(item_tp, v, f"{key}[{i}]", source) for i, v in enumerate(value))
+    if tp is Any:
+        return value
+    if tp is float:
+        if type(value) not in (int, float):
+            raise ConfigError(source, key, f"must be a number, got {type(value).__name__} {value!r}")
+        return float(value)
+    if tp in (int, str, bool):
+        if type(value) is not tp:
+            raise ConfigError(source, key, f"must be {_describe(tp)}, got {type(value).__name__} {value!r}")
+        return value
+    return value  # an annotation we do not check here: the target's constructor does
+
+
+def _build(cls, table: dict, prefix: str, source: str):
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name != "source"}
+    kwargs = {}
+    for k, v in table.items():
+        key = f"{prefix}.{k}" if prefix else k
+        f = fields.get(k)
+        if f is None:
+            raise ConfigError(source, key, f"unknown key (expected one of: {', '.join(fields)})")
+        if k in ("fusion", "limits") and cls is DaemonConfig:
+            kwargs[k] = _passthrough(k, v, source)
+            continue
+        value = _convert(hints[k], v, key, source)
+        check = f.metadata.get("check")
+        if check is not None:
+            try:
+                value = check(value)
+            except ValueError as exc:
+                raise ConfigError(source, key, str(exc)) from None
+        kwargs[k] = value
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(source, prefix or "(top level)", str(exc)) from None
+
+
+def _passthrough(name: str, table, source: str) -> tuple[tuple[str, Any], ...]:
+    """Validate ``[fusion]`` / ``[limits]`` against the target dataclass; return sorted pairs."""
+    if not isinstance(table, dict):
+        raise ConfigError(source, name, f"must be a table, got {type(table).__name__}")
+    if name == "limits":
+        from fusiond.protocol import Limits as target
+    else:
+        try:
+            from fusiond.core.fusion import FusionConfig as target
+        except ImportError as exc:
+            raise ConfigError(source, name, f"the fusion core is not available ({exc})") from None
+    hints = typing.get_type_hints(target)
+    names = [f.name for f in dataclasses.fields(target)]
+    pairs = []
+    for k, v in table.items():
+        key = f"{name}.{k}"
+        if k not in names:
+            raise ConfigError(source, key, f"unknown key (expected one of: {', '.join(names)})")
+        value = _convert(hints.get(k, Any), v, key, source)
+        if isinstance(value, list):
+            value = tuple(value)
+        pairs.append((k, value))
+    pairs.sort()
+    try:
+        target(**dict(pairs))
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(source, name, str(exc)) from None
+    return tuple(pairs)
+
+
+def parse_config(table: dict, source: str = "config") -> DaemonConfig:
+    """Build a :class:`DaemonConfig` from a parsed TOML table.
+
+    Parameters
+    ----------
+    table : dict
+        The TOML document (``tomllib.loads``).
+    source : str
+        Named in errors (the file path).
+
+    Raises
+    ------
+    ConfigError
+        On an unknown key, a wrong type or a bad value.
+    """
+    cfg = _build(DaemonConfig, table, "", source)
+    return dataclasses.replace(cfg, source=source)
+
+
+def load_config(path: str | os.PathLike | None) -> DaemonConfig:
+    """Read a TOML file (or return the defaults when ``path`` is None).
+
+    Raises
+    ------
+    ConfigError
+        When the file cannot be read, is not TOML, or holds a bad value.
+    """
+    if path is None:
+        return DaemonConfig()
+    source = str(path)
+    try:
+        with open(path, "rb") as fh:
+            table = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(source, "(file)", "no such file") from None
+    except OSError as exc:
+        raise ConfigError(source, "(file)", f"cannot read it: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(source, "(file)", f"not valid TOML: {exc}") from None
+    return parse_config(table, source)
+
+
+def resolve_config_path(flag: str | None) -> str | None:
+    """The config file to read: ``--config`` when given, else the system file when present."""
+    if flag:
+        return flag
+    return DEFAULT_CONFIG_PATH if os.path.exists(DEFAULT_CONFIG_PATH) else None
+
+
+def apply_overrides(cfg: DaemonConfig, *, ingest: str | None = None, publish: str | None = None,
+                    status_socket: str | None = None, model: str | None = None, record: str | None = None,
+                    log_level: str | None = None) -> DaemonConfig:
+    """Return ``cfg`` with the command-line flags that were given (not None) applied.
+
+    Raises
+    ------
+    ConfigError
+        Naming the flag, when a flag's value is bad.
+    """
+    src = "command line"
+    r = dataclasses.replace
+    try:
+        if ingest is not None:
+            cfg = r(cfg, ingest=r(cfg.ingest, listen=_hostport(ingest)))
+    except ValueError as exc:
+        raise ConfigError(src, "--ingest", str(exc)) from None
+    try:
+        if publish is not None:
+            cfg = r(cfg, publish=r(cfg.publish, listen=_hostport(publish)))
+    except ValueError as exc:
+        raise ConfigError(src, "--publish", str(exc)) from None
+    if status_socket is not None:
+        if not status_socket:
+            raise ConfigError(src, "--status-socket", "must be a path")
+        cfg = r(cfg, status=r(cfg.status, socket=status_socket))
+    if model is not None:
+        cfg = r(cfg, model=r(cfg.model, dir=model))
+    if record is not None:
+        if not record.endswith(".mcap"):
+            raise ConfigError(src, "--record", f"must name an .mcap file, got {record!r}")
+        cfg = r(cfg, record=r(cfg.record, path=record))
+    try:
+        if log_level is not None:
+            cfg = r(cfg, log=r(cfg.log, level=_log_level(log_level)))
+    except ValueError as exc:
+        raise ConfigError(src, "--log-level", str(exc)) from None
+    return cfg

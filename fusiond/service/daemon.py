@@ -1,0 +1,822 @@
+"""The daemon: a thin asyncio shell around the pure fusion core.
+
+Staged start (each stage fails with a clear message and an exit status):
+
+1. load the ONNX cells and build ``Fusion`` (a missing model: exit 3, with how to train one);
+2. open the recorder when ``--record`` is given;
+3. bind the ingest and publish UDP sockets (exit 1 when a port is taken);
+4. bind the status socket, install the signal handlers, send ``READY=1``.
+
+Then every ingest datagram is handled to the end inside ``datagram_received``:
+read the clock once, check the sender, decode, count, hand the message to
+``Fusion.ingest`` and send the poses it returns at once.  Nothing is queued between
+arrival and publication, so a stop between two datagrams leaves nothing half-done.
+
+Stop (SIGTERM/SIGINT): close the sockets, send ``STOPPING=1``, flush and close the
+recorder, remove the status socket; exit 0.  SIGHUP re-reads the config file and
+applies what is safe to change live (allowlists, subscriber cap, static
+destinations, decode limits, log level); what needs a restart is logged.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import json
+import logging
+import os
+import queue
+import signal
+import socket
+import stat
+import sys
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import msgpack
+
+import fusiond
+from fusiond.protocol import LEASE_S, SENSOR_TYPES, Ack, Dmp, Imu, Pos, Pose, ProtocolError, Sub, Unsub, decode, encode
+from fusiond.service.access import AllowList, LeaseTable, SenderPolicy
+from fusiond.service.config import ConfigError, DaemonConfig, parse_hostport
+from fusiond.service.sdnotify import Notifier
+from fusiond.service.stats import LatencyWindow, SourceStats, new_reason_counts
+
+log = logging.getLogger("fusiond")
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_CONFIG = 2
+EXIT_NO_MODEL = 3
+
+HOUSEKEEPING_S = 0.1  # lease expiry, recorder hand-off, idle watchdog
+STATUS_LINE_S = 5.0  # sd_notify STATUS= refresh
+STATUS_CLIENT_TIMEOUT_S = 1.0
+
+_time_ns = time.time_ns
+_STREAM = {Imu: "imu", Dmp: "dmp", Pos: "pos"}
+
+
+class StartupError(RuntimeError):
+    """A start-up stage failed; ``code`` is the process exit status."""
+
+    def __init__(self, code: int, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+# ----------------------------------------------------------------------------
+# engine (Fusion + cells)
+
+
+def model_info(cells) -> dict:
+    """``{"name", "sha256", "orientation": {...}, "position": {...}}`` of a ``CellSet``."""
+    parts = {}
+    for role in ("orientation", "position"):
+        cell = getattr(cells, role, None)
+        if cell is not None:
+            parts[role] = {"name": getattr(cell, "name", None), "sha256": getattr(cell, "sha256", None)}
+    names = [p["name"] for p in parts.values() if p["name"]]
+    info: dict[str, Any] = {"name": getattr(cells, "name", None) or "+".join(dict.fromkeys(names)) or None,
+                            "sha256": getattr(cells, "sha256", None)}
+    if info["sha256"] is None and parts:
+        import hashlib
+
+        # one digest naming the pair: sha256(orientation sha256 + position sha256)
+        info["sha256"] = hashlib.sha256("".join(str(p["sha256"]) for p in parts.values()).encode()).hexdigest()
+    info.update(parts)
+    return info
+
+
+def load_engine(cfg: DaemonConfig):
+    """Load the cells of ``cfg.model_dir()`` and build the core's ``Fusion``.
+
+    Returns
+    -------
+    (Fusion, dict)
+        The core and its model description for the status document.
+
+    Raises
+    ------
+    StartupError
+        Exit 3 when there is no model (the message says how to train one), 1 otherwise.
+    """
+    try:
+        from fusiond.core.cells import ModelNotFoundError, load_cells
+        from fusiond.core.fusion import Fusion
+    except ImportError as exc:
+        raise StartupError(EXIT_FAILURE, f"the fusion core is not installed: {exc}") from None
+    try:
+        cells = load_cells(cfg.model_dir())
+    except ModelNotFoundError as exc:
+        raise StartupError(EXIT_NO_MODEL, str(exc)) from None
+    except (OSError, ValueError) as exc:
+        raise StartupError(EXIT_FAILURE, f"cannot load the model in {cfg.model_dir()}: {exc}") from None
+    try:
+        fusion = Fusion(cfg.fusion_config(), cells)
+    except (TypeError, ValueError) as exc:
+        raise StartupError(EXIT_CONFIG, f"{cfg.source}: fusion: {exc}") from None
+    return fusion, model_info(cells)
+
+
+# ----------------------------------------------------------------------------
+# recorder (MCAP in a thread; the loop hands it batches)
+
+
+class Recorder:
+    """Writes datagrams to an MCAP file from a background thread.
+
+    The event loop appends ``(stream, data, log_time_us, publish_time_us)`` tuples to a
+    list (:attr:`add`, no locking, no wake-up) and :meth:`handoff` passes the batch to
+    the writer thread every :data:`HOUSEKEEPING_S`, so the tick path never waits for
+    serialisation or compression.
+    """
+
+    def __init__(self, path: str, metadata: dict[str, str]) -> None:
+        from fusiond.recording import RecordingWriter
+
+        self.path = path
+        self.writer = RecordingWriter(path, metadata)
+        self.batch: list[tuple] = []
+        self.add = self.batch.append
+        self.written = 0
+        self.errors = 0
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="fusiond-recorder", daemon=True)
+        self._thread.start()
+
+    def handoff(self) -> None:
+        """Pass the pending batch to the writer thread."""
+        if self.batch:
+            self._q.put(self.batch)
+            self.batch = []
+            self.add = self.batch.append
+
+    def _run(self) -> None:
+        write = self.writer.write
+        while True:
+            batch = self._q.get()
+            if batch is None:
+                break
+            for item in batch:
+                try:
+                    write(*item)
+                    self.written += 1
+                except Exception:  # a bad record must not stop the others
+                    self.errors += 1
+        self.writer.close()
+
+    def close(self, timeout_s: float = 0.8) -> bool:
+        """Hand off the last batch, finish writing, close the file; True when done in time."""
+        self.handoff()
+        self._q.put(None)
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+
+def _peek(data: bytes) -> tuple[str, int | None]:
+    """Topic and ``ts`` of a rejected datagram, as far as they can be read.
+
+    A recording has one topic per sensor stream and no topic for garbage; a datagram
+    whose type cannot be read is filed under ``"imu"`` (the bulk of the ingest
+    traffic), where a replay's decode rejects it for the same reason the daemon did.
+    """
+    try:
+        d = msgpack.unpackb(data, raw=False, strict_map_key=False)
+    except Exception:
+        return "imu", None
+    if not isinstance(d, dict):
+        return "imu", None
+    t, ts = d.get("t"), d.get("ts")
+    topic = t if t in SENSOR_TYPES else "imu"
+    return topic, ts if type(ts) is int and 0 <= ts < 2**63 else None
+
+
+# ----------------------------------------------------------------------------
+# sockets
+
+
+def _bind_udp(listen: str, rcvbuf: int | None = None) -> tuple[socket.socket, int | None]:
+    host, port = parse_hostport(listen)
+    infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM, flags=socket.AI_PASSIVE)
+    family, _, _, _, addr = infos[0]
+    sock = socket.socket(family, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+    granted = None
+    try:
+        if family == socket.AF_INET6:
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 0)  # accept IPv4-mapped too
+        if rcvbuf:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+            granted = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        sock.setblocking(False)
+        sock.bind(addr)
+    except OSError:
+        sock.close()
+        raise
+    return sock, granted
+
+
+def _is_loopback_host(host: str) -> bool:
+    import ipaddress
+
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
+def _errname(exc: OSError) -> str:
+    if isinstance(exc, ConnectionRefusedError):
+        return "refused"
+    if isinstance(exc, BlockingIOError):
+        return "would_block"
+    return errno.errorcode.get(exc.errno or 0, type(exc).__name__).lower()
+
+
+class _IngestProtocol(asyncio.DatagramProtocol):
+    def __init__(self, daemon: "Daemon") -> None:
+        self.datagram_received = daemon._on_sensor_datagram  # type: ignore[method-assign]
+        self._daemon = daemon
+
+    def error_received(self, exc: Exception) -> None:  # ICMP errors: count, never stop
+        self._daemon.socket_errors[_errname(exc)] = self._daemon.socket_errors.get(_errname(exc), 0) + 1
+
+
+class _PublishProtocol(asyncio.DatagramProtocol):
+    def __init__(self, daemon: "Daemon") -> None:
+        self.datagram_received = daemon._on_client_datagram  # type: ignore[method-assign]
+        self._daemon = daemon
+
+    def error_received(self, exc: Exception) -> None:  # ECONNREFUSED from a vanished client
+        self._daemon.bump_send_error(_errname(exc))
+
+
+# ----------------------------------------------------------------------------
+# the daemon
+
+
+class Daemon:
+    """``fusiond run``: sockets, leases, status socket, sd_notify and signals around ``Fusion``.
+
+    Parameters
+    ----------
+    cfg : DaemonConfig
+        The configuration (file + flags).
+    reload_config : callable, optional
+        ``() -> DaemonConfig``: re-reads the file with the same flags (SIGHUP); None: SIGHUP
+        only logs that there is no file to re-read.
+    engine_factory : callable, optional
+        ``(cfg) -> (fusion, model_info)``; default :func:`load_engine`.  Tests pass fakes.
+    env : mapping, optional
+        Environment for ``NOTIFY_SOCKET`` / ``WATCHDOG_USEC`` / ``RUNTIME_DIRECTORY``.
+    """
+
+    def __init__(self, cfg: DaemonConfig, reload_config: Callable[[], DaemonConfig] | None = None,
+                 engine_factory: Callable | None = None, env: dict | None = None) -> None:
+        self.cfg = cfg
+        self._reload_config = reload_config
+        self._engine_factory = engine_factory or load_engine
+        self.env = dict(os.environ if env is None else env)
+        self.notifier = Notifier(self.env)
+        self.status_path = cfg.status_socket_path(self.env)
+        self.fusion = None
+        self.model: dict = {}
+        self.recorder: Recorder | None = None
+        self.ingest_sock: socket.socket | None = None
+        self.publish_sock: socket.socket | None = None
+        self._transports: list[asyncio.BaseTransport] = []
+        self._status_server: asyncio.AbstractServer | None = None
+        self._stop: asyncio.Event | None = None
+        self._housekeeping: asyncio.TimerHandle | None = None
+        self.started_mono = time.monotonic()
+        self.rcvbuf_granted: int | None = None
+        # counters
+        self.rejected = new_reason_counts()
+        self.send_errors: dict[str, int] = {}
+        self.socket_errors: dict[str, int] = {}
+        self.sources = {s: SourceStats() for s in SENSOR_TYPES}
+        self.latency = LatencyWindow()
+        self.ticks = 0
+        self.published = 0
+        self.datagrams_sent = 0
+        self.subs_received = 0
+        self._core_errors_seen: set[str] = set()
+        self._pose_seq: dict[int, int] = {}
+        self._last_status_line = 0.0
+        self.leases = LeaseTable(cfg.publish.max_subscribers, LEASE_S * 1_000_000)
+        self._apply_live(cfg)
+
+    # -- live-applicable parts of the config --------------------------------
+
+    def _apply_live(self, cfg: DaemonConfig) -> None:
+        allow = cfg.ingest.allow
+        self.policy = SenderPolicy(allow.networks("imu"), allow.networks("dmp"), allow.networks("pos"))
+        self.clients = AllowList(cfg.publish.clients)
+        self.leases.max_subscribers = cfg.publish.max_subscribers
+        self.limits = cfg.limits_config()
+        self.static_cfg = cfg.publish.static
+        self._static: dict[int | None, tuple] = {}  # resolved once the publish socket exists
+        self._static_by_dev: dict[int, tuple] = {}
+        logging.getLogger("fusiond").setLevel(cfg.log.level.upper())
+
+    def _resolve_static(self) -> None:
+        """Resolve the static destinations for the publish socket's address family."""
+        fam = self.publish_sock.family
+        resolved: dict[int | None, list] = {}
+        for i, dest in enumerate(self.static_cfg):
+            host, port = parse_hostport(dest.address)
+            flags = socket.AI_V4MAPPED if fam == socket.AF_INET6 else 0
+            try:
+                info = socket.getaddrinfo(host, port, family=fam, type=socket.SOCK_DGRAM, flags=flags)
+            except socket.gaierror as exc:
+                raise ConfigError(self.cfg.source, f"publish.static[{i}]",
+                                  f"cannot resolve {dest.address!r} for the publish socket: {exc.strerror}") from None
+            resolved.setdefault(dest.dev, []).append(info[0][4])
+        self._static = {k: tuple(v) for k, v in resolved.items()}
+        self._static_by_dev = {}
+
+    def _static_targets(self, dev: int) -> tuple:
+        t = self._static_by_dev.get(dev)
+        if t is None:
+            t = self._static.get(None, ()) + self._static.get(dev, ())
+            self._static_by_dev[dev] = t
+        return t
+
+    # -- hot path -------------------------------------------------------------
+
+    def _on_sensor_datagram(self, data: bytes, addr) -> None:
+        now = _time_ns() // 1000  # arrival on the daemon clock, us: read once per datagram
+        host = addr[0]
+        if not self.policy.may_send_any(host):
+            self.rejected["not_allowed"] += 1
+            return
+        rec = self.recorder
+        try:
+            msg = decode(data, self.limits)
+        except ProtocolError as exc:
+            self.rejected[exc.reason] += 1
+            if rec is not None:
+                topic, ts = _peek(data)
+                rec.add((topic, data, now, now if ts is None else ts))
+            return
+        stream = _STREAM.get(type(msg))
+        if stream is None:
+            self.rejected["wrong_port"] += 1
+            if rec is not None:
+                rec.add(("imu", data, now, now))
+            return
+        if not self.policy.may_send(stream, host):
+            self.rejected["not_allowed"] += 1
+            return
+        self.sources[stream].add(now)
+        if rec is not None:
+            rec.add((stream, data, now, msg.ts))
+        try:
+            poses = self.fusion.ingest(msg, now)
+        except Exception as exc:  # a core bug must not stop the daemon or the other styluses
+            self.rejected["core_error"] += 1
+            kind = type(exc).__name__
+            if kind not in self._core_errors_seen:
+                self._core_errors_seen.add(kind)
+                log.exception("fusion core raised %s on a %s datagram (dev %s); counting further ones "
+                              "under rejected.core_error", kind, stream, msg.dev)
+            return
+        if poses:
+            self.publish(poses)
+        self.notifier.watchdog(now)
+
+    def publish(self, poses) -> None:
+        """Send each ``PoseEstimate`` to its stylus's subscribers and static destinations."""
+        sock = self.publish_sock
+        leases = self.leases
+        rec = self.recorder
+        seqs = self._pose_seq
+        for pe in poses:
+            dev = pe.dev
+            seq = seqs.get(dev, 0)
+            seqs[dev] = (seq + 1) & 0xFFFFFFFF  # seq wraps at 2^32
+            self.ticks += 1
+            targets = leases.targets(dev)
+            static = self._static_targets(dev)
+            if not targets and not static and rec is None:
+                self.latency.add(_time_ns() // 1000 - pe.arrival_us)
+                continue
+            sent_us = _time_ns() // 1000
+            data = encode(Pose(dev, seq, pe.ts_us, pe.imu_seq, _seq3(pe.p), _seq3(pe.q), _seq3(pe.ypr),
+                               int(pe.m), sent_us - pe.arrival_us))  # lat = send time - arrival, us
+            ok = 0
+            for addr in targets:
+                ok += self._sendto(sock, data, addr)
+            for addr in static:
+                ok += self._sendto(sock, data, addr)
+            if ok:
+                self.published += 1
+                self.datagrams_sent += ok
+            if rec is not None:
+                rec.add(("pose", data, sent_us, pe.ts_us))
+            self.latency.add(_time_ns() // 1000 - pe.arrival_us)  # tick latency: arrival -> sent, us
+
+    def _sendto(self, sock: socket.socket, data: bytes, addr) -> int:
+        try:
+            sock.sendto(data, addr)
+            return 1
+        except ConnectionRefusedError:
+            # Linux reports an earlier datagram's ICMP error on the next call; that error
+            # is now consumed, so this datagram is sent again once.
+            self.bump_send_error("refused")
+            try:
+                sock.sendto(data, addr)
+                return 1
+            except OSError as exc:
+                self.bump_send_error(_errname(exc))
+        except OSError as exc:  # ENOBUFS, EAGAIN, EHOSTUNREACH, ...: drop, count, go on
+            self.bump_send_error(_errname(exc))
+        return 0
+
+    def bump_send_error(self, reason: str) -> None:
+        """Count one send error under ``reason``."""
+        self.send_errors[reason] = self.send_errors.get(reason, 0) + 1
+
+    def _on_client_datagram(self, data: bytes, addr) -> None:
+        now = _time_ns() // 1000
+        if not self.clients.allows(addr[0]):
+            self.rejected["not_allowed"] += 1
+            return
+        try:
+            msg = decode(data, self.limits)
+        except ProtocolError as exc:
+            self.rejected[exc.reason] += 1
+            return
+        tm = type(msg)
+        if tm is Sub:
+            self.subs_received += 1
+            refused = self.leases.subscribe(addr, msg.dev, now)
+            if refused:
+                self.rejected[refused] += 1
+                return
+            self._sendto(self.publish_sock, encode(Ack(LEASE_S, msg.dev, msg.seq)), addr)
+        elif tm is Unsub:
+            self.leases.unsubscribe(addr, msg.dev)
+        else:
+            self.rejected["wrong_port"] += 1
+
+    # -- status ---------------------------------------------------------------
+
+    def status_document(self, now_us: int | None = None) -> dict:
+        """The JSON status document (keys of the protocol's status document, and more)."""
+        now = _time_ns() // 1000 if now_us is None else now_us
+        styluses = {}
+        if self.fusion is not None:
+            try:
+                styluses = self.fusion.status(now)
+            except Exception as exc:  # status must answer even when the core misbehaves
+                styluses = {"error": f"{type(exc).__name__}: {exc}"}
+        per_dev = styluses.get("styluses", styluses) if isinstance(styluses, dict) else {}
+        return {
+            "state": overall_state(per_dev, self.sources["imu"], now),
+            "uptime_s": round(time.monotonic() - self.started_mono, 3),
+            "ticks": self.ticks,
+            "published": self.published,
+            "subscribers": len(self.leases),
+            "sources": {s: st.to_dict(now) for s, st in self.sources.items()},
+            "rejected": dict(self.rejected),
+            "tick_latency_us": self.latency.summary(),
+            "model": self.model,
+            "styluses": _jsonable(styluses),
+            "datagrams_sent": self.datagrams_sent,
+            "send_errors": dict(self.send_errors),
+            "socket_errors": dict(self.socket_errors),
+            "static_destinations": len(self.static_cfg),
+            "leases": [{"addr": f"{lease.addr[0]}:{lease.addr[1]}", "dev": lease.dev,
+                        "expires_in_s": round((lease.expires_us - now) / 1e6, 2)} for lease in self.leases.leases()],
+            "ingest": self.cfg.ingest.listen,
+            "publish": self.cfg.publish.listen,
+            "rcvbuf_bytes": self.rcvbuf_granted,
+            "record": None if self.recorder is None else {"path": self.recorder.path,
+                                                          "written": self.recorder.written,
+                                                          "errors": self.recorder.errors},
+            "version": fusiond.__version__,
+            "pid": os.getpid(),
+            "now_us": now,
+        }
+
+    async def _status_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            writer.write(json.dumps(self.status_document(), separators=(",", ":")).encode() + b"\n")
+            await writer.drain()
+            if writer.can_write_eof():
+                writer.write_eof()
+            # read the optional "status\n" (or the client's close) so nothing is left unread
+            await asyncio.wait_for(reader.read(256), STATUS_CLIENT_TIMEOUT_S)
+        except (asyncio.TimeoutError, ConnectionError, OSError):
+            pass
+        finally:
+            writer.close()
+
+    # -- start / stop ---------------------------------------------------------
+
+    def _prepare_status_path(self) -> None:
+        path = self.status_path
+        parent = os.path.dirname(path) or "."
+        try:
+            os.makedirs(parent, exist_ok=True)
+        except OSError as exc:
+            raise StartupError(EXIT_FAILURE, f"cannot create {parent} for the status socket: {exc.strerror}") from None
+        try:
+            st = os.lstat(path)
+        except FileNotFoundError:
+            return
+        if not stat.S_ISSOCK(st.st_mode):
+            raise StartupError(EXIT_FAILURE, f"{path} exists and is not a socket; remove it or pass --status-socket")
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        probe.settimeout(0.2)
+        try:
+            probe.connect(path)
+        except OSError:
+            os.unlink(path)  # stale socket of a daemon that did not clean up
+        else:
+            raise StartupError(EXIT_FAILURE, f"another fusiond answers on {path}; stop it or pass --status-socket")
+        finally:
+            probe.close()
+
+    async def start(self) -> None:
+        """Run the start-up stages; raises :class:`StartupError` on failure."""
+        loop = asyncio.get_running_loop()
+        cfg = self.cfg
+        # stage 1: model (ONNX sessions loaded before any socket is bound)
+        t0 = time.monotonic()
+        self.fusion, self.model = self._engine_factory(cfg)
+        log.info("model %s (sha256 %s) loaded in %.0f ms", self.model.get("name"),
+                 str(self.model.get("sha256"))[:12], (time.monotonic() - t0) * 1e3)
+        # stage 2: recorder
+        if cfg.record.path:
+            try:
+                self.recorder = Recorder(cfg.record.path, self._recording_metadata())
+            except ImportError as exc:
+                raise StartupError(EXIT_FAILURE, f"--record needs fusiond.recording: {exc}") from None
+            except OSError as exc:
+                raise StartupError(EXIT_FAILURE, f"cannot open {cfg.record.path} for recording: {exc}") from None
+            log.info("recording to %s", cfg.record.path)
+        # stage 3: UDP sockets
+        for name, listen in (("ingest", cfg.ingest.listen), ("publish", cfg.publish.listen)):
+            try:
+                sock, granted = _bind_udp(listen, cfg.ingest.rcvbuf_bytes if name == "ingest" else None)
+            except OSError as exc:
+                raise StartupError(EXIT_FAILURE, f"cannot bind the {name} socket to {listen}: {exc.strerror or exc}")
+            if name == "ingest":
+                self.ingest_sock, self.rcvbuf_granted = sock, granted
+                # Linux reports twice the usable size (bookkeeping overhead); capped by net.core.rmem_max
+                log.info("ingest on %s (udp), SO_RCVBUF asked %d, kernel granted %s%s", listen,
+                         cfg.ingest.rcvbuf_bytes, granted,
+                         "" if granted is None or granted >= cfg.ingest.rcvbuf_bytes
+                         else " (raise net.core.rmem_max to get more)")
+                proto = _IngestProtocol(self)
+            else:
+                self.publish_sock = sock
+                log.info("publishing from %s (udp)", listen)
+                proto = _PublishProtocol(self)
+            transport, _ = await loop.create_datagram_endpoint(lambda p=proto: p, sock=sock)
+            self._transports.append(transport)
+        try:
+            self._resolve_static()
+        except ConfigError as exc:
+            raise StartupError(EXIT_CONFIG, str(exc)) from None
+        self._warn_open_ingest()
+        # stage 4: status socket, signals, ready
+        self._prepare_status_path()
+        try:
+            self._status_server = await asyncio.start_unix_server(self._status_client, path=self.status_path)
+            os.chmod(self.status_path, 0o666)  # read-only health: any local user may ask
+        except OSError as exc:
+            raise StartupError(EXIT_FAILURE, f"cannot bind the status socket {self.status_path}: "
+                                             f"{exc.strerror or exc}") from None
+        self._stop = asyncio.Event()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, self.request_stop, sig)
+        loop.add_signal_handler(signal.SIGHUP, self.reload)
+        self._housekeeping = loop.call_later(HOUSEKEEPING_S, self._housekeep)
+        self.notifier.ready(self._status_line())
+        log.info("ready: status on %s, watchdog %s", self.status_path,
+                 f"every {self.notifier.ping_every_us / 1e6:g} s" if self.notifier.ping_every_us else "off")
+
+    def _recording_metadata(self) -> dict[str, str]:
+        """What a replay needs to reproduce this run: model, fusion config, decode limits."""
+        import dataclasses
+
+        def as_json(obj) -> str:
+            try:
+                return json.dumps(_jsonable(dataclasses.asdict(obj)))
+            except (TypeError, ValueError):
+                return "{}"
+
+        fusion_cfg = getattr(self.fusion, "config", None)
+        if fusion_cfg is None or not dataclasses.is_dataclass(fusion_cfg):
+            try:
+                fusion_cfg = self.cfg.fusion_config()
+            except Exception:
+                fusion_cfg = None
+        return {
+            "source": "fusiond run",
+            "fusiond_version": fusiond.__version__,
+            "model": str(self.model.get("name")),
+            "model_sha256": str(self.model.get("sha256")),
+            "model_dir": self.cfg.model_dir(),
+            "fusion_config": as_json(fusion_cfg) if fusion_cfg is not None else "{}",
+            "limits": as_json(self.limits),
+            "ingest": self.cfg.ingest.listen,
+        }
+
+    def _warn_open_ingest(self) -> None:
+        cfg = self.cfg
+        host, _ = parse_hostport(cfg.ingest.listen)
+        if not _is_loopback_host(host) and not cfg.ingest.allow.configured:
+            log.warning("ingest listens on %s but [ingest.allow] is not set: sensor data is accepted from "
+                        "loopback only; list the controllers' addresses in the config (see docs/DEPLOY.md)",
+                        cfg.ingest.listen)
+
+    def _housekeep(self) -> None:
+        now = _time_ns() // 1000
+        self.leases.expire(now)
+        if self.recorder is not None:
+            self.recorder.handoff()
+        self.notifier.watchdog(now)  # proves the loop runs when no sensor data arrives
+        mono = time.monotonic()
+        if self.notifier.enabled and mono - self._last_status_line >= STATUS_LINE_S:
+            self._last_status_line = mono
+            self.notifier.status(self._status_line())
+        if self._stop is not None and not self._stop.is_set():
+            self._housekeeping = asyncio.get_running_loop().call_later(HOUSEKEEPING_S, self._housekeep)
+
+    def _status_line(self) -> str:
+        doc_state = "initializing" if self.ticks == 0 else self.status_document()["state"]
+        return (f"{doc_state}; ticks {self.ticks}, published {self.published}, "
+                f"subscribers {len(self.leases)}, rejected {sum(self.rejected.values())}")
+
+    def request_stop(self, sig: int | None = None) -> None:
+        """Ask the daemon to stop (signal handler)."""
+        if self._stop is not None and not self._stop.is_set():
+            log.info("%s: stopping", signal.Signals(sig).name if sig else "stop requested")
+            self._stop.set()
+
+    def reload(self) -> None:
+        """SIGHUP: re-read the config and apply what can change while running."""
+        if self._reload_config is None:
+            log.warning("SIGHUP: no config file was given; nothing to re-read")
+            return
+        try:
+            new = self._reload_config()
+        except ConfigError as exc:
+            log.error("SIGHUP: config not reloaded, keeping the running one: %s", exc)
+            return
+        old = self.cfg
+        restart = [key for key, a, b in (
+            ("ingest.listen", old.ingest.listen, new.ingest.listen),
+            ("ingest.rcvbuf_bytes", old.ingest.rcvbuf_bytes, new.ingest.rcvbuf_bytes),
+            ("publish.listen", old.publish.listen, new.publish.listen),
+            ("status.socket", old.status_socket_path(self.env), new.status_socket_path(self.env)),
+            ("model.dir", old.model_dir(), new.model_dir()),
+            ("record.path", old.record.path, new.record.path),
+            ("fusion", old.fusion, new.fusion),
+        ) if a != b]
+        keep_static, keep_static_cfg = self._static, self.static_cfg
+        self.cfg = _merge_live(old, new)
+        self._apply_live(self.cfg)
+        try:
+            self._resolve_static()
+        except ConfigError as exc:
+            log.error("SIGHUP: %s; keeping the previous static destinations", exc)
+            self._static, self.static_cfg, self._static_by_dev = keep_static, keep_static_cfg, {}
+        dropped = self.leases.retain(lambda a: self.clients.allows(a[0]))
+        log.info("SIGHUP: reloaded %s (allowlists, subscriber cap, static destinations, limits, log level)%s",
+                 new.source, f"; ended {dropped} lease(s) no longer allowed" if dropped else "")
+        if restart:
+            log.warning("SIGHUP: not applied, needs a restart: %s", ", ".join(restart))
+
+    async def serve(self) -> None:
+        """Wait for a stop signal."""
+        assert self._stop is not None
+        await self._stop.wait()
+
+    async def shutdown(self) -> None:
+        """Close the sockets, flush the recorder, remove the status socket, tell systemd."""
+        loop = asyncio.get_running_loop()
+        self.notifier.stopping("stopping")
+        if self._housekeeping is not None:
+            self._housekeeping.cancel()
+        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+            try:
+                loop.remove_signal_handler(sig)
+            except (ValueError, RuntimeError):
+                pass
+        for t in self._transports:  # no datagram is handled after this: nothing is half-done
+            t.close()
+        self._transports.clear()
+        if self._status_server is not None:
+            self._status_server.close()
+            try:
+                await asyncio.wait_for(self._status_server.wait_closed(), 0.2)
+            except asyncio.TimeoutError:
+                pass
+            try:
+                os.unlink(self.status_path)
+            except FileNotFoundError:
+                pass
+        if self.recorder is not None:
+            done = await loop.run_in_executor(None, self.recorder.close)
+            if done:
+                log.info("recording closed: %s (%d records)", self.recorder.path, self.recorder.written)
+            else:
+                log.error("recording %s was not closed in time; it may be truncated", self.recorder.path)
+        self.notifier.close()
+        log.info("stopped after %d ticks, %d poses published", self.ticks, self.published)
+
+    async def run(self) -> int:
+        """Start, serve until a signal, shut down; returns the exit status."""
+        try:
+            await self.start()
+        except StartupError:
+            await self._abort()
+            raise
+        try:
+            await self.serve()
+        finally:
+            await self.shutdown()
+        return EXIT_OK
+
+    async def _abort(self) -> None:
+        for t in self._transports:
+            t.close()
+        for s in (self.ingest_sock, self.publish_sock):
+            if s is not None:
+                s.close()
+        if self.recorder is not None:
+            self.recorder.close()
+
+
+def _merge_live(old: DaemonConfig, new: DaemonConfig) -> DaemonConfig:
+    """``old`` with the live-applicable parts of ``new``."""
+    import dataclasses
+
+    r = dataclasses.replace
+    return r(old,
+             ingest=r(old.ingest, allow=new.ingest.allow),
+             publish=r(old.publish, clients=new.publish.clients, max_subscribers=new.publish.max_subscribers,
+                       static=new.publish.static),
+             limits=new.limits, log=new.log, source=new.source)
+
+
+def overall_state(per_dev: dict, imu: SourceStats, now_us: int, stale_us: int = 1_000_000) -> str:
+    """One word for the whole daemon from the styluses' states.
+
+    ``degraded`` when a stylus is degraded or the IMU stream stopped (no packet for
+    ``stale_us``); ``tracking`` when every stylus tracks; else ``initializing``.
+    """
+    states = [v.get("state") for v in per_dev.values() if isinstance(v, dict) and "state" in v]
+    if not states:
+        return "initializing"
+    if "degraded" in states or (imu.last_us is not None and now_us - imu.last_us > stale_us):
+        return "degraded"
+    if all(s == "tracking" for s in states):
+        return "tracking"
+    return "initializing"
+
+
+def _seq3(x) -> list:
+    return x.tolist() if hasattr(x, "tolist") else [float(c) for c in x]
+
+
+def _jsonable(x):
+    """Plain JSON types from the core's status (numpy scalars/arrays, int keys)."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if hasattr(x, "tolist"):
+        return _jsonable(x.tolist())
+    if isinstance(x, float) and x != x:
+        return None
+    return x
+
+
+def new_event_loop_factory():
+    """uvloop's loop factory, or None (the default loop) with one log line when uvloop is missing."""
+    try:
+        import uvloop
+    except ImportError:
+        log.info("uvloop is not installed: using the default asyncio event loop")
+        return None
+    return uvloop.new_event_loop
+
+
+def run_daemon(cfg: DaemonConfig, reload_config=None, engine_factory=None) -> int:
+    """Run :class:`Daemon` on uvloop (or asyncio) until SIGTERM/SIGINT; returns the exit status."""
+    factory = new_event_loop_factory()
+    daemon = Daemon(cfg, reload_config, engine_factory)
+    try:
+        with asyncio.Runner(loop_factory=factory) as runner:
+            return runner.run(daemon.run())
+    except StartupError as exc:
+        print(f"fusiond run: {exc}", file=sys.stderr)
+        return exc.code
