@@ -48,7 +48,7 @@ import json
 import math
 import os
 import warnings
-from collections import Counter
+from collections import Counter, defaultdict
 from dataclasses import asdict, dataclass, field, is_dataclass
 from typing import Any, Iterable, Iterator
 
@@ -84,6 +84,7 @@ _INT64_MAX = 2**63 - 1
 LOADER_REASONS = (
     "wrong_stream",  # a valid message of another type on this topic (e.g. a dmp on "imu")
     "int64_overflow",  # a valid uint64 time/seq that does not fit the int64 arrays
+    "unknown_stream",  # a message on a topic that is not one of STREAMS (another tool's file)
 )
 
 _TYPE_OF_STREAM = {"imu": Imu, "dmp": Dmp, "pos": Pos, "pose": Pose}
@@ -423,6 +424,8 @@ class Recording:
         :data:`LOADER_REASONS`).
     devs : list of int
         Styluses seen in any stream, sorted.
+    rejected_by_stream : dict of str to dict of str to int
+        The same counts split by topic.
     counts : dict of str to int
         Messages per topic in the file (valid or not).
     path : str
@@ -436,6 +439,7 @@ class Recording:
     pose: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)
     metadata: dict[str, str] = field(default_factory=dict)
     rejected: dict[str, int] = field(default_factory=dict)
+    rejected_by_stream: dict[str, dict[str, int]] = field(default_factory=dict)
     devs: list[int] = field(default_factory=list)
     counts: dict[str, int] = field(default_factory=dict)
     path: str = ""
@@ -582,16 +586,20 @@ def load_recording(path: str | os.PathLike, limits: Limits = DEFAULT_LIMITS) -> 
     """
     path = os.fspath(path)
     rows: dict[str, dict[int, list[tuple]]] = {s: {} for s in STREAMS}
-    rejected: Counter[str] = Counter()
+    rejected: dict[str, Counter[str]] = defaultdict(Counter)
     counts: Counter[str] = Counter()
     for dg in read_datagrams(path):
         stream = dg.stream
         counts[stream] += 1
+        bad = rejected[stream]
+        if stream not in rows:
+            bad["unknown_stream"] += 1
+            continue
         try:
             if stream == "truth":
                 r = decode_truth(dg.data)
                 if not _fits(r["ts"], r["imu_seq"]):
-                    rejected["int64_overflow"] += 1
+                    bad["int64_overflow"] += 1
                     continue
                 rows[stream].setdefault(r["dev"], []).append(
                     (r["ts"], r["imu_seq"], r["p"], r["q"], r["v"], r["w"])
@@ -599,20 +607,20 @@ def load_recording(path: str | os.PathLike, limits: Limits = DEFAULT_LIMITS) -> 
                 continue
             msg = decode(dg.data, limits)
         except ProtocolError as exc:
-            rejected[exc.reason] += 1
+            bad[exc.reason] += 1
             continue
         if type(msg) is not _TYPE_OF_STREAM.get(stream):
-            rejected["wrong_stream"] += 1
+            bad["wrong_stream"] += 1
             continue
         arrival = dg.log_time_us
         if stream == "pose":
             if not _fits(msg.ts, msg.tx):
-                rejected["int64_overflow"] += 1
+                bad["int64_overflow"] += 1
                 continue
             row = (msg.seq, msg.ts, msg.imu_seq, arrival, msg.lat, msg.m, msg.p, msg.q, msg.ypr)
         else:
             if not _fits(msg.ts, msg.tx):
-                rejected["int64_overflow"] += 1
+                bad["int64_overflow"] += 1
                 continue
             head = (msg.seq, msg.ts, msg.ts if msg.tx is None else msg.tx, arrival, msg.tx is not None)
             if stream == "imu":
@@ -627,7 +635,16 @@ def load_recording(path: str | os.PathLike, limits: Limits = DEFAULT_LIMITS) -> 
                 )
         rows[stream].setdefault(msg.dev, []).append(row)
 
-    rec = Recording(path=path, metadata=read_metadata(path), rejected=dict(rejected), counts=dict(counts))
+    total: Counter[str] = Counter()
+    for c in rejected.values():
+        total.update(c)
+    rec = Recording(
+        path=path,
+        metadata=read_metadata(path),
+        rejected=dict(total),
+        rejected_by_stream={s: dict(c) for s, c in rejected.items() if c},
+        counts=dict(counts),
+    )
     devs: set[int] = set()
     for stream in STREAMS:
         per_dev = {dev: _arrays(r, _SPECS[stream]) for dev, r in sorted(rows[stream].items())}
