@@ -1,0 +1,334 @@
+"""``fusiond train orientation|position``: train OCasLSTM / PCasLSTM on recordings.
+
+Pipeline: recordings -> :func:`fusiond.learn.data.build_dataset` (windows of
+N = m + n - 1 IMU samples, labels, 8:1:1 time-ordered split) -> feature rows
+(:mod:`fusiond.core.features`) -> Adam on the MSE of normalised targets, one
+loss per unit for PCasLSTM, validation-based early stopping (best weights
+restored) -> test-split metrics -> a self-describing checkpoint and its model
+card (:mod:`fusiond.learn.checkpoint`).
+
+Everything is seeded (torch, numpy, batch order, the random Gamma) and the
+torch thread count is set for the 2-core project machine.
+
+Metrics on the test split (all MAE per axis, in label units):
+
+``mae_label``
+    n-step increment predicted by the (last unit of the) cascade vs the label.
+``mae_truth``
+    the same against the truth channel's increment (NaN without truth).
+``per_unit``
+    PCasLSTM: each unit's MAE (the paper's Fig. 5).
+``mae_label_selffed``
+    PCasLSTM: the last unit run the way the daemon runs it, its auxiliary
+    input fed by its own previous outputs (Gamma for the first m entries),
+    one cell call per step; the gap to ``mae_label`` measures the train/run
+    mismatch of design point (a) in ``models.py``.
+``baseline_mae_label``
+    constant-rate extrapolation: the increment of the previous n steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fusiond.core.cells import gamma_steps
+from fusiond.core.features import feature_rows
+from fusiond.learn.checkpoint import Checkpoint, git_revision, save_checkpoint
+from fusiond.learn.config import GAMMA_ALIASES, ModelConfig, TrainConfig, default_model_config
+from fusiond.learn.models import PCasLSTM, build_model, unit_losses
+
+
+@dataclass
+class Prepared:
+    """One split as tensors: features ``x [W, N, F]``, Gamma ``gamma [W, N, 3]`` (position), labels."""
+
+    x: torch.Tensor
+    gamma: torch.Tensor | None
+    y: torch.Tensor  # [W, 3] physical label increment
+    y_truth: torch.Tensor  # [W, 3], NaN without truth
+    y_prev: np.ndarray  # [W, 2, 3]
+
+    def __len__(self) -> int:
+        return self.x.shape[0]
+
+
+def prepare(windows, cfg: ModelConfig, rng: np.random.Generator, stride: int = 1) -> Prepared:
+    """Feature rows and Gamma for a ``Windows`` object (every ``stride``-th window)."""
+    sl = slice(None, None, stride)
+    imu = np.asarray(windows.imu)[sl]
+    if imu.shape[1] != cfg.window:
+        raise ValueError(f"windows have {imu.shape[1]} samples, the model needs N = m + n - 1 = {cfg.window}")
+    x = feature_rows(cfg.features, imu, np.asarray(windows.q)[sl])
+    y_prev = np.asarray(windows.y_prev, dtype=np.float32)[sl]
+    gamma = None
+    if cfg.target == "position":
+        gamma = torch.from_numpy(gamma_steps(cfg.gamma, y_prev, cfg.n, cfg.window, rng))
+    y_truth = getattr(windows, "y_truth", None)
+    y = np.asarray(windows.y, dtype=np.float32)[sl]
+    y_truth = np.full_like(y, np.nan) if y_truth is None else np.asarray(y_truth, dtype=np.float32)[sl]
+    return Prepared(torch.from_numpy(x), gamma, torch.from_numpy(y), torch.from_numpy(y_truth), y_prev)
+
+
+def _batches(n_items: int, batch: int, gen: torch.Generator | None):
+    idx = torch.randperm(n_items, generator=gen) if gen is not None else torch.arange(n_items)
+    for i in range(0, n_items, batch):
+        yield idx[i : i + batch]
+
+
+def _weights(k: int, how: str) -> torch.Tensor:
+    if how == "linear":
+        w = torch.arange(1, k + 1, dtype=torch.float32)  # w_i = i / sum(1..k)
+        return w / w.sum() * k
+    return torch.ones(k)
+
+
+@torch.no_grad()
+def predict_units(model, data: Prepared, batch: int = 2048) -> list[np.ndarray]:
+    """Physical n-step increments of every unit, ``[k]`` arrays of ``[W, 3]``."""
+    model.eval()
+    outs: list[list[np.ndarray]] = []
+    for idx in _batches(len(data), batch, None):
+        g = None if data.gamma is None else data.gamma[idx]
+        res = [model.increment(d).numpy() for d in model(data.x[idx], g)]
+        outs.append(res)
+    return [np.concatenate([o[u] for o in outs]) for u in range(len(outs[0]))] if outs else []
+
+
+@torch.no_grad()
+def predict_selffed(model: PCasLSTM, data: Prepared, batch: int = 2048) -> np.ndarray:
+    """n-step increments from the last unit run as in the daemon: aux fed by its own outputs.
+
+    aux_j = Gamma_j for j < m; then for each of the n windows: dy = cell(x_j.., aux_j..),
+    and dy becomes the aux entry of the next sample.
+    """
+    model.eval()
+    m, n = model.cfg.m, model.cfg.n
+    cell = model.last_cell()
+    res = []
+    for idx in _batches(len(data), batch, None):
+        xn = model.norm_x(data.x[idx])
+        aux = model.step_to_norm(data.gamma[idx]).clone()  # [B, N, 3]
+        total = torch.zeros(len(idx), 3)
+        for j in range(n):
+            d = cell(torch.cat([xn[:, j : j + m], aux[:, j : j + m]], dim=-1))  # step m-1+j
+            if j + m < aux.shape[1]:
+                aux[:, j + m] = d  # the aux at sample j+m is the estimate of step j+m-1
+            total += model.step_to_phys(d)
+        res.append(total.numpy())
+    return np.concatenate(res)
+
+
+def _mae(pred: np.ndarray, ref: np.ndarray) -> list[float]:
+    err = np.abs(pred - ref)
+    with np.errstate(all="ignore"):
+        out = np.nanmean(err, axis=0) if np.isfinite(err).any() else np.full(3, np.nan)
+    return [float(v) for v in out]
+
+
+def evaluate(model, data: Prepared) -> dict:
+    """Test metrics (see the module docstring)."""
+    units = predict_units(model, data)
+    y, yt = data.y.numpy(), data.y_truth.numpy()
+    last = units[-1]
+    n = model.cfg.n
+    m = {
+        "windows": int(len(data)),
+        "mae_label": _mae(last, y),
+        "mae_truth": _mae(last, yt),
+        "mae_label_step": [v / n for v in _mae(last, y)],
+        "baseline": "previous n-step increment",
+        "baseline_mae_label": _mae(data.y_prev[:, 1], y),
+    }
+    if isinstance(model, PCasLSTM):
+        m["per_unit"] = [{"mae_label": _mae(u, y), "mae_truth": _mae(u, yt)} for u in units]
+        m["mae_label_selffed"] = _mae(predict_selffed(model, data), y)
+    return m
+
+
+@torch.no_grad()
+def _val_loss(model, data: Prepared, batch: int = 4096) -> float:
+    model.eval()
+    tot, cnt = 0.0, 0
+    for idx in _batches(len(data), batch, None):
+        g = None if data.gamma is None else data.gamma[idx]
+        outs = model(data.x[idx], g)
+        tot += float(unit_losses(outs[-1:], model.norm_y(data.y[idx]))[0]) * len(idx)
+        cnt += len(idx)
+    return tot / max(cnt, 1)
+
+
+def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress: bool = True, log=print):
+    """Train a model on ``splits`` (``.train``, ``.val``, ``.test`` Windows).
+
+    Returns
+    -------
+    model : OCasLSTM or PCasLSTM
+        With the best validation weights, in eval mode.
+    history : list of dict
+        ``epoch``, ``train_loss`` (weighted sum over units), ``val_loss``
+        (last unit, normalised MSE), ``seconds``.
+    stats : dict
+        Normalisation ``feat_mean``, ``feat_std``, ``y_mean``, ``y_std``.
+    prepared : dict
+        ``train``/``val``/``test`` :class:`Prepared`.
+    """
+    torch.manual_seed(tcfg.seed)
+    torch.set_num_threads(tcfg.threads)
+    rng = np.random.default_rng(tcfg.seed)
+    tr = prepare(splits.train, mcfg, rng, tcfg.stride)
+    va = prepare(splits.val, mcfg, np.random.default_rng(tcfg.seed + 1))
+    te = prepare(splits.test, mcfg, np.random.default_rng(tcfg.seed + 2))
+    if len(tr) == 0 or len(va) == 0:
+        raise ValueError(f"need training and validation windows, got {len(tr)} and {len(va)}")
+    flat = tr.x.reshape(-1, tr.x.shape[-1]).numpy().astype(np.float64)
+    stats = {
+        "feat_mean": flat.mean(axis=0),
+        "feat_std": flat.std(axis=0) + 1e-6,
+        "y_mean": tr.y.numpy().astype(np.float64).mean(axis=0),
+        "y_std": tr.y.numpy().astype(np.float64).std(axis=0) + 1e-9,
+    }
+    model = build_model(mcfg)
+    model.set_stats(stats["feat_mean"], stats["feat_std"], stats["y_mean"], stats["y_std"])
+    opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr)
+    weights = _weights(mcfg.k, tcfg.loss_weighting)
+    gen = torch.Generator().manual_seed(tcfg.seed)
+    y_norm = model.norm_y(tr.y)
+    best = (math.inf, None, 0)
+    history = []
+    t_start = time.monotonic()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=tcfg.epochs, desc=f"{mcfg.target} n={mcfg.n}", unit="epoch", leave=True)
+    for epoch in range(1, tcfg.epochs + 1):
+        t0 = time.monotonic()
+        model.train()
+        if mcfg.target == "position" and mcfg.gamma == "random":
+            tr.gamma = torch.from_numpy(gamma_steps("random", tr.y_prev, mcfg.n, mcfg.window, rng))  # fresh draw
+        tot, cnt = 0.0, 0
+        for idx in _batches(len(tr), tcfg.batch, gen):
+            g = None if tr.gamma is None else tr.gamma[idx]
+            losses = unit_losses(model(tr.x[idx], g), y_norm[idx])
+            loss = (losses * weights).sum()  # one loss per unit, summed (or weighted)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            tot += float(loss) * len(idx)
+            cnt += len(idx)
+        val = _val_loss(model, va)
+        h = {"epoch": epoch, "train_loss": tot / cnt, "val_loss": val, "seconds": time.monotonic() - t0}
+        history.append(h)
+        if val < best[0]:
+            best = (val, {k: v.detach().clone() for k, v in model.state_dict().items()}, epoch)
+        if bar is not None:
+            bar.set_postfix(train=f"{h['train_loss']:.4f}", val=f"{val:.4f}", best=f"{best[0]:.4f}@{best[2]}")
+            bar.update(1)
+        if epoch - best[2] >= tcfg.patience:
+            log(f"early stop at epoch {epoch}: no validation gain for {tcfg.patience} epochs")
+            break
+        if time.monotonic() - t_start > tcfg.max_minutes * 60:
+            log(f"time budget of {tcfg.max_minutes} min spent at epoch {epoch}")
+            break
+    if bar is not None:
+        bar.close()
+    model.load_state_dict(best[1])
+    model.eval()
+    return model, history, stats, {"train": tr, "val": va, "test": te}
+
+
+def train(splits, mcfg: ModelConfig, tcfg: TrainConfig, out: str | Path, window: dict | None = None,
+          sources: list | None = None, progress: bool = True, log=print) -> Checkpoint:
+    """:func:`fit`, :func:`evaluate` on the test split, and save the checkpoint + model card at ``out``."""
+    t0 = time.monotonic()
+    model, history, stats, prep = fit(splits, mcfg, tcfg, progress=progress, log=log)
+    metrics = evaluate(model, prep["test"]) if len(prep["test"]) else {"windows": 0}
+    metrics["train_seconds"] = time.monotonic() - t0
+    out = Path(out)
+    ckpt = Checkpoint(
+        name=out.stem, model=mcfg, train=tcfg, state_dict=model.state_dict(), window=window or {},
+        stats=stats, sources=list(sources or []), metrics=metrics, history=history, git_rev=git_revision(),
+    )
+    save_checkpoint(out, ckpt)
+    return ckpt
+
+
+# ----------------------------------------------------------------------------
+# command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("target", choices=["orientation", "position"])
+    parser.add_argument("--data", nargs="+", required=True, metavar="REC.mcap", help="recordings with truth or not")
+    parser.add_argument("--ratio", "-n", type=int, default=None, help="n: label step / IMU step (2 ori, 10 pos)")
+    parser.add_argument("--init", default="u", choices=sorted(GAMMA_ALIASES), help="PCasLSTM Gamma: u, ua, r")
+    parser.add_argument("--out", required=True, help="checkpoint to write, models/NAME.pt (card NAME.md beside)")
+    parser.add_argument("--epochs", type=int, default=None)
+    parser.add_argument("--hidden", type=int, default=None)
+    parser.add_argument("--m", type=int, default=None, help="IMU samples per cell window")
+    parser.add_argument("--k", type=int, default=None, help="PCasLSTM units")
+    parser.add_argument("--features", default=None, help="feature layout (fusiond.core.features.LAYOUTS)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--samples", type=int, default=30000, help="first IMU samples per recording (0 = all)")
+    parser.add_argument("--batch", type=int, default=None)
+    parser.add_argument("--lr", type=float, default=None)
+    parser.add_argument("--stride", type=int, default=None, help="use every s-th training window")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--quick", action="store_true", help="a small, fast run (smoke test): 6000 samples, 3 epochs")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def main(args) -> int:
+    from fusiond.learn.data import WindowConfig, build_dataset
+
+    n = args.ratio if args.ratio is not None else (2 if args.target == "orientation" else 10)
+    mcfg = default_model_config(args.target, n, GAMMA_ALIASES[args.init], m=args.m, k=args.k, hidden=args.hidden,
+                                features=args.features)
+    tkw = {"seed": args.seed, "threads": args.threads}
+    for key in ("epochs", "batch", "lr", "stride"):
+        if getattr(args, key) is not None:
+            tkw[key] = getattr(args, key)
+    samples = None if args.samples == 0 else args.samples
+    if args.quick:
+        samples = min(samples or 6000, 6000)
+        tkw.setdefault("epochs", 3)
+        tkw["patience"] = 3
+    tcfg = TrainConfig(**tkw)
+    wcfg = WindowConfig(target=args.target, m=mcfg.m, n=mcfg.n, samples=samples)
+    t0 = time.monotonic()
+    splits = build_dataset(list(args.data), wcfg)
+    print(f"dataset: {len(splits.train.y)} train / {len(splits.val.y)} val / {len(splits.test.y)} test windows "
+          f"(N={mcfg.window}) in {time.monotonic() - t0:.1f} s")
+    window = {"target": wcfg.target, "m": wcfg.m, "n": wcfg.n, "samples": wcfg.samples, "split": list(wcfg.split)}
+    ckpt = train(splits, mcfg, tcfg, args.out, window=window, sources=getattr(splits, "sources", []),
+                 progress=not args.no_progress)
+    _print_metrics(ckpt)
+    print(f"checkpoint: {args.out}  card: {Path(args.out).with_suffix('.md')}")
+    return 0
+
+
+def _print_metrics(ckpt: Checkpoint) -> None:
+    m = ckpt.metrics
+    unit = "deg" if ckpt.model.target == "orientation" else "mm"
+    axes = "yaw/pitch/roll" if ckpt.model.target == "orientation" else "x/y/z"
+
+    def f(v):
+        return " ".join(f"{x:.4g}" for x in v)
+
+    print(f"test MAE over n={ckpt.model.n} steps ({axes}, {unit}): labels {f(m['mae_label'])}; "
+          f"truth {f(m['mae_truth'])}; baseline {f(m['baseline_mae_label'])}")
+    for i, u in enumerate(m.get("per_unit", []), 1):
+        print(f"  unit {i}: labels {f(u['mae_label'])}  truth {f(u['mae_truth'])}")
+    if "mae_label_selffed" in m:
+        print(f"  last unit self-fed (as run in the daemon): labels {f(m['mae_label_selffed'])}")
+    print(f"trained in {m.get('train_seconds', 0):.0f} s")
+
+
+__all__ = ["fit", "train", "evaluate", "prepare", "predict_units", "predict_selffed", "add_arguments", "main"]
