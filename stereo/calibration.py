@@ -167,7 +167,7 @@ class StereoCalibration:
     def rectification(self) -> dict:
         """``cv2.stereoRectify`` outputs (R1, R2, P1, P2, Q) for display and dense work."""
         R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
-            self.left.K, self.left.dist, self.right.K, self.right.dist, tuple(self.image_size), self.R, self.T,
+            self.left.K, self.left.dist, self.right.K, self.right.dist, tuple(self.image_size), self.R, self.T.reshape(3, 1).astype(np.float64),
             alpha=0,
         )
         return {"R1": R1.tolist(), "R2": R2.tolist(), "P1": P1.tolist(), "P2": P2.tolist(), "Q": Q.tolist()}

@@ -39,6 +39,9 @@ class MarkerDetectorConfig:
         Minimum ``4 pi A / P^2`` (a disc is 1, a 4:1 bar about 0.5).
     max_blobs : int
         At most this many blobs are returned (largest first).
+    border_px : int
+        Blobs whose bounding box comes this close to the image edge are
+        dropped: a disc cut by the edge has a biased centroid.
     """
 
     hue_low_max: int = 10
@@ -51,6 +54,7 @@ class MarkerDetectorConfig:
     max_area_px: float = 40000.0
     min_circularity: float = 0.65
     max_blobs: int = 12
+    border_px: int = 1
 
     def __post_init__(self) -> None:
         if not 0 <= self.hue_low_max < self.hue_high_min <= 179:
@@ -133,6 +137,9 @@ def detect_markers(bgr: np.ndarray, cfg: MarkerDetectorConfig = MarkerDetectorCo
         if circ < cfg.min_circularity:
             continue
         x, y, bw, bh = cv2.boundingRect(c)
+        b = cfg.border_px
+        if x < b or y < b or x + bw > w - b or y + bh > h - b:
+            continue
         # one pixel of margin keeps the anti-aliased rim the opening may have eaten
         x0, y0 = max(x - 1, 0), max(y - 1, 0)
         x1, y1 = min(x + bw + 1, w), min(y + bh + 1, h)

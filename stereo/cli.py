@@ -1,0 +1,221 @@
+"""``fusiond stereo ...``: calibrate the rig, locate, register to ENU, measure stills, run the sender."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def _hostport(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    return host or "127.0.0.1", int(port)
+
+
+def _markers(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated mm distances like 30,55,100, got {text!r}") from None
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
+
+    c = sub.add_parser("calibrate", help="stereo calibration from chessboard image pairs")
+    c.add_argument("--left", required=True, help="folder of left images (paired by sorted name)")
+    c.add_argument("--right", required=True, help="folder of right images")
+    c.add_argument("--board", default="9x6", help="inner corners COLSxROWS (default 9x6)")
+    c.add_argument("--square-mm", type=float, required=True, help="chessboard square side, mm")
+    c.add_argument("--markers", type=_markers, default=None, help="stylus marker distances from the tip, mm")
+    c.add_argument("--out", required=True, help="calibration file to write (JSON)")
+
+    def cams(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--left", default="0", help="left camera: index, device path, file or URL")
+        p.add_argument("--right", default="1", help="right camera")
+        p.add_argument("--width", type=int, default=None, help="requested capture width, px")
+        p.add_argument("--height", type=int, default=None, help="requested capture height, px")
+        p.add_argument("--calib", required=True, help="calibration file (JSON)")
+
+    r = sub.add_parser("run", help="track the stylus and send pos datagrams")
+    cams(r)
+    r.add_argument("--to", type=_hostport, default=("127.0.0.1", 47800), help="daemon ingest HOST:PORT")
+    r.add_argument("--dev", type=int, default=0, help="stylus id 0..255")
+    r.add_argument("--rate", type=float, default=20.0, help="frame-pair rate, Hz")
+    r.add_argument("--latency-us", type=int, default=0, help="exposure -> grab delay to subtract, µs")
+    r.add_argument("--clock", choices=("monotonic", "realtime"), default="monotonic", help="controller clock")
+    r.add_argument("--frames", type=int, default=None, help="stop after this many frame pairs")
+    r.add_argument("--verbose", action="store_true", help="print one line per frame")
+
+    lo = sub.add_parser("locate", help="average the tip in the rig frame (for 'register')")
+    cams(lo)
+    lo.add_argument("--frames", type=int, default=20, help="frame pairs to average")
+
+    g = sub.add_parser("register", help="fit the rig -> ENU transform from tip/reference point pairs")
+    g.add_argument("--calib", required=True, help="calibration file to update")
+    g.add_argument("--points", required=True, help="CSV with columns x_rig,y_rig,z_rig,x_enu,y_enu,z_enu (mm)")
+    g.add_argument("--out", default=None, help="write here instead of updating --calib")
+
+    m = sub.add_parser("measure", help="measure the tip in one still image pair")
+    m.add_argument("--calib", required=True)
+    m.add_argument("--left", required=True, help="left image file")
+    m.add_argument("--right", required=True, help="right image file")
+
+
+def _open(src: str, width: int | None, height: int | None):
+    import cv2
+
+    cap = cv2.VideoCapture(int(src) if src.isdigit() else src)
+    if not cap.isOpened():
+        raise SystemExit(f"fusiond stereo: cannot open camera {src!r}")
+    if width:
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
+    if height:
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
+    cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # keep the newest frame, not a queue of old ones
+    return cap
+
+
+def _calibrate(args) -> int:
+    from stereo.calibration import StylusGeometry, calibrate_stereo, load_image_pairs, parse_board
+
+    board = parse_board(args.board)
+    pairs = load_image_pairs(args.left, args.right)
+    calib, rep = calibrate_stereo(pairs, board, args.square_mm)
+    if args.markers:
+        calib = calib.with_stylus(StylusGeometry(args.markers))
+    calib.save(args.out)
+    print(
+        f"used {rep.pairs_used}/{rep.pairs_total} pairs; rms {rep.rms_px:.3f} px "
+        f"(left {rep.rms_left_px:.3f}, right {rep.rms_right_px:.3f}); baseline {calib.baseline_mm:.2f} mm; "
+        f"fx {calib.left.K[0, 0]:.1f} / {calib.right.K[0, 0]:.1f} px -> {args.out}"
+    )
+    return 0
+
+
+def _check_size(calib, img, which: str) -> None:
+    h, w = img.shape[:2]
+    if (w, h) != tuple(calib.image_size):
+        raise SystemExit(f"fusiond stereo: {which} frames are {w}x{h} but the calibration is for "
+                         f"{calib.image_size[0]}x{calib.image_size[1]} (use --width/--height)")
+
+
+def _run(args) -> int:
+    import socket
+
+    from stereo.calibration import StereoCalibration
+    from stereo.pipeline import VisualController
+    from stereo.sender import CLOCKS, GrabError, SenderConfig, StereoSender
+
+    calib = StereoCalibration.load(args.calib)
+    cfg = SenderConfig(dev=args.dev, rate_hz=args.rate, capture_latency_us=args.latency_us)
+    left, right = _open(args.left, args.width, args.height), _open(args.right, args.width, args.height)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sender = StereoSender(left, right, VisualController(calib), sock, args.to, cfg, CLOCKS[args.clock])
+    shot = sender.capture()
+    if shot is None:
+        raise SystemExit("fusiond stereo: the cameras gave no first frame")
+    _check_size(calib, shot[1], "left")
+    _check_size(calib, shot[2], "right")
+    print(f"sending pos for dev {args.dev} to {args.to[0]}:{args.to[1]} at {args.rate:g} Hz (Ctrl-C stops)")
+    try:
+        if args.verbose:
+            while args.frames is None or sender.stats.frames < args.frames:
+                sender.run(max_frames=sender.stats.frames + 1)
+                m = sender.last
+                print(f"seq {sender.seq - 1} n {m.n} e {m.e if m.e is None else round(m.e, 3)} p "
+                      f"{None if m.p is None else np.round(m.p, 2).tolist()} ({m.reason})")
+        else:
+            sender.run(max_frames=args.frames)
+    except GrabError as exc:
+        print(f"fusiond stereo: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        pass
+    finally:
+        left.release()
+        right.release()
+    s = sender.stats
+    print(f"frames {s.frames} sent {s.sent} seen {s.seen} not_seen {s.not_seen} "
+          f"outside_workspace {s.outside_workspace} grab_failures {s.grab_failures} late {s.late_ticks}")
+    return 0
+
+
+def _locate(args) -> int:
+    from stereo.calibration import RigToEnu, StereoCalibration
+    from stereo.pipeline import VisualController
+
+    calib = StereoCalibration.load(args.calib).with_rig_to_enu(RigToEnu())  # identity: report rig frame
+    vc = VisualController(calib)
+    left, right = _open(args.left, args.width, args.height), _open(args.right, args.width, args.height)
+    tips = []
+    try:
+        for _ in range(args.frames):
+            if not (left.grab() and right.grab()):
+                continue
+            ok_l, il = left.retrieve()
+            ok_r, ir = right.retrieve()
+            if ok_l and ok_r:
+                m = vc.process(il, ir)
+                if m.p is not None:
+                    tips.append(m.p)
+    finally:
+        left.release()
+        right.release()
+    if not tips:
+        print("fusiond stereo: the stylus was not seen in any frame", file=sys.stderr)
+        return 1
+    t = np.array(tips)
+    mean, sd = t.mean(0), t.std(0)
+    print(f"{mean[0]:.3f},{mean[1]:.3f},{mean[2]:.3f}   # rig frame mm, {len(t)} frames, sd {np.round(sd, 3).tolist()}")
+    return 0
+
+
+def _register(args) -> int:
+    from stereo.calibration import StereoCalibration, fit_rig_to_enu
+
+    calib = StereoCalibration.load(args.calib)
+    cols = ("x_rig", "y_rig", "z_rig", "x_enu", "y_enu", "z_enu")
+    with open(args.points, newline="") as fh:
+        reader = csv.DictReader(fh)
+        missing = [c for c in cols if c not in (reader.fieldnames or [])]
+        if missing:
+            raise SystemExit(f"fusiond stereo: {args.points} lacks columns {missing} (need {','.join(cols)})")
+        rows = np.array([[float(r[c]) for c in cols] for r in reader])
+    transform, rms = fit_rig_to_enu(rows[:, :3], rows[:, 3:])
+    out = Path(args.out or args.calib)
+    calib.with_rig_to_enu(transform).save(out)
+    print(f"rig -> ENU from {len(rows)} points: rms residual {rms:.3f} mm -> {out}")
+    print(json.dumps(transform.to_json()))
+    return 0
+
+
+def _measure(args) -> int:
+    import cv2
+
+    from stereo.calibration import StereoCalibration
+    from stereo.pipeline import VisualController
+
+    calib = StereoCalibration.load(args.calib)
+    il, ir = cv2.imread(args.left), cv2.imread(args.right)
+    if il is None or ir is None:
+        raise SystemExit(f"fusiond stereo: cannot read {args.left if il is None else args.right}")
+    m = VisualController(calib).process(il, ir)
+    print(json.dumps({"p": None if m.p is None else m.p.tolist(), "e": m.e, "n": m.n, "reason": m.reason,
+                      "blobs_left": len(m.left), "blobs_right": len(m.right)}))
+    return 0 if m.p is not None else 1
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        return {"calibrate": _calibrate, "run": _run, "locate": _locate, "register": _register,
+                "measure": _measure}[args.action](args)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"fusiond stereo {args.action}: {exc}", file=sys.stderr)
+        return 2

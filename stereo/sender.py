@@ -1,0 +1,215 @@
+"""The visual controller's sender loop: two cameras -> ``pos`` datagrams at 20 Hz.
+
+Timing
+------
+Each tick grabs both cameras back to back (``grab()`` latches a frame without
+decoding, so the two exposures are as close as the driver allows), then
+decodes them (``retrieve()``).  The exposure instant is estimated as the
+midpoint of the two grabs minus ``capture_latency_us``, the rig's measured
+delay from exposure to the frame reaching ``grab()`` (USB cameras: one frame
+period or more; measure it with an LED, see docs/CONTROLLERS.md).  ``ts`` is
+that instant, ``tx`` the clock just before the datagram is sent, both on the
+controller's clock (``CLOCK_MONOTONIC`` by default, which never jumps; the
+daemon estimates the offset).
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+
+from fusiond.protocol import DEFAULT_LIMITS, UINT32_MAX, Limits, Pos, encode
+from stereo.pipeline import Measurement, VisualController
+
+
+class FrameSource(Protocol):
+    """What the sender needs from a camera (``cv2.VideoCapture`` has it)."""
+
+    def grab(self) -> bool: ...
+
+    def retrieve(self) -> tuple[bool, np.ndarray]: ...
+
+
+def monotonic_us() -> int:
+    """``CLOCK_MONOTONIC`` in integer microseconds."""
+    return time.monotonic_ns() // 1000
+
+
+def realtime_us() -> int:
+    """UNIX epoch in integer microseconds."""
+    return time.time_ns() // 1000
+
+
+CLOCKS: dict[str, Callable[[], int]] = {"monotonic": monotonic_us, "realtime": realtime_us}
+
+
+@dataclass(frozen=True)
+class SenderConfig:
+    """Sender loop parameters.
+
+    Parameters
+    ----------
+    dev : int
+        Stylus id (0..255).
+    rate_hz : float
+        Frame-pair rate, Hz.
+    capture_latency_us : int
+        Exposure -> ``grab()`` delay subtracted from the grab midpoint, µs.
+    max_grab_failures : int
+        Consecutive failed grabs after which the loop stops with an error.
+    limits : Limits
+        A tip outside ``limits``' workspace is sent as ``p: nil`` (the daemon would reject it).
+    """
+
+    dev: int = 0
+    rate_hz: float = 20.0
+    capture_latency_us: int = 0
+    max_grab_failures: int = 20
+    limits: Limits = field(default_factory=lambda: DEFAULT_LIMITS)
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.dev <= 255:
+            raise ValueError(f"SenderConfig.dev must be in 0..255, got {self.dev}")
+        if not 0.0 < self.rate_hz <= 200.0:
+            raise ValueError(f"SenderConfig.rate_hz must be in (0, 200], got {self.rate_hz}")
+        if self.capture_latency_us < 0:
+            raise ValueError("SenderConfig.capture_latency_us must be >= 0")
+
+
+@dataclass
+class SenderStats:
+    """Counters of a sender run."""
+
+    frames: int = 0
+    sent: int = 0
+    seen: int = 0
+    not_seen: int = 0
+    outside_workspace: int = 0
+    grab_failures: int = 0
+    late_ticks: int = 0
+
+
+class GrabError(RuntimeError):
+    """The cameras stopped delivering frames."""
+
+
+class StereoSender:
+    """Grab, measure, stamp and send ``pos`` datagrams.
+
+    Parameters
+    ----------
+    left, right : FrameSource
+        The two cameras (``cv2.VideoCapture`` or a fake).
+    controller : VisualController
+        Frame-pair pipeline.
+    sock : socket.socket
+        A UDP socket.
+    addr : (str, int)
+        Destination, the daemon's ingest port.
+    cfg : SenderConfig
+        Loop parameters.
+    clock_us : callable
+        The controller clock, integer µs.
+    sleep : callable
+        ``sleep(seconds)``, replaceable in tests.
+    """
+
+    def __init__(
+        self,
+        left: FrameSource,
+        right: FrameSource,
+        controller: VisualController,
+        sock: socket.socket,
+        addr: tuple[str, int],
+        cfg: SenderConfig = SenderConfig(),
+        clock_us: Callable[[], int] = monotonic_us,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.left, self.right = left, right
+        self.controller = controller
+        self.sock, self.addr = sock, addr
+        self.cfg = cfg
+        self.clock_us = clock_us
+        self.sleep = sleep
+        self.seq = 0
+        self.stats = SenderStats()
+        self.last: Measurement | None = None
+
+    def capture(self) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """Grab both cameras; returns ``(ts_us, left, right)`` or None if a camera failed."""
+        t0 = self.clock_us()
+        ok_l = self.left.grab()
+        ok_r = self.right.grab()
+        t1 = self.clock_us()
+        if not (ok_l and ok_r):
+            return None
+        ok_l, img_l = self.left.retrieve()
+        ok_r, img_r = self.right.retrieve()
+        if not (ok_l and ok_r) or img_l is None or img_r is None:
+            return None
+        ts = (t0 + t1) // 2 - self.cfg.capture_latency_us  # exposure = grab midpoint - latency
+        return max(ts, 0), img_l, img_r
+
+    def _message(self, ts: int, m: Measurement) -> Pos:
+        p = None
+        if m.p is not None:
+            lo, hi = self.cfg.limits.workspace_min, self.cfg.limits.workspace_max
+            if all(lo[i] <= m.p[i] <= hi[i] for i in range(3)):
+                p = (float(m.p[0]), float(m.p[1]), float(m.p[2]))
+            else:
+                self.stats.outside_workspace += 1
+        if p is None:
+            self.stats.not_seen += 1
+            return Pos(self.cfg.dev, self.seq, ts, None, self.clock_us(), None, 0)
+        self.stats.seen += 1
+        return Pos(self.cfg.dev, self.seq, ts, p, self.clock_us(), float(m.e), int(m.n))
+
+    def step(self) -> Pos | None:
+        """One frame pair: capture, measure, send.  Returns the sent message (None if the grab failed)."""
+        shot = self.capture()
+        if shot is None:
+            self.stats.grab_failures += 1
+            return None
+        ts, img_l, img_r = shot
+        self.stats.frames += 1
+        m = self.controller.process(img_l, img_r)
+        self.last = m
+        msg = self._message(ts, m)
+        self.sock.sendto(encode(msg), self.addr)
+        self.stats.sent += 1
+        self.seq = (self.seq + 1) & UINT32_MAX  # wraps at 2^32
+        return msg
+
+    def run(self, max_frames: int | None = None, should_stop: Callable[[], bool] = lambda: False) -> SenderStats:
+        """Send at ``rate_hz`` until ``max_frames`` pairs or ``should_stop()``.
+
+        Raises
+        ------
+        GrabError
+            After ``max_grab_failures`` consecutive failed grabs.
+        """
+        period = 1.0 / self.cfg.rate_hz
+        deadline = time.monotonic()
+        failures = 0
+        while not should_stop() and (max_frames is None or self.stats.frames < max_frames):
+            msg = self.step()
+            if msg is None and self.stats.grab_failures:
+                failures += 1
+                if failures >= self.cfg.max_grab_failures:
+                    raise GrabError(
+                        f"{failures} consecutive failed grabs: check the cameras (--left/--right) are connected"
+                    )
+            else:
+                failures = 0
+            deadline += period  # fixed-rate schedule, t_k = t_0 + k T
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                self.sleep(delay)
+            elif delay < -period:
+                self.stats.late_ticks += 1
+                deadline = time.monotonic()  # fell behind by more than a frame: resynchronise
+        return self.stats

@@ -1,0 +1,118 @@
+"""End-to-end: synthetic stereo pairs of red markers -> tip position."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from stereo.calibration import RigToEnu, StylusGeometry
+from stereo.pipeline import VisualController
+from stereo.synthetic import render_markers
+from stereo.triangulate import project
+
+from .conftest import stylus_points
+
+TIP_BOUND_MM = 1.0  # 640x480, f 554 px, B 150 mm, tip at 300-500 mm, markers 30/55/100 mm from the tip
+
+
+def _random_pose(rng, calib):
+    """A tip at 300-500 mm with the markers above it, all markers well inside both images."""
+    w, h = calib.image_size
+    while True:
+        tip_rig = np.array([75.0, 20.0, 400.0]) + rng.uniform([-60, -40, -100], [60, 40, 100])
+        axis_rig = rng.normal(size=3)
+        axis_rig[1] = -abs(axis_rig[1]) - 1.0  # markers above the tip: -y is up in the camera
+        axis_rig /= np.linalg.norm(axis_rig)
+        uv = np.vstack(project(calib, stylus_points(tip_rig, axis_rig, calib.stylus.marker_offsets_mm)))
+        if uv.min() > 20 and uv[:, 0].max() < w - 20 and uv[:, 1].max() < h - 20:
+            return tip_rig, axis_rig
+
+
+def _camera_up_calib(rig):
+    # rig frame -> ENU: camera x -> east, camera z (forward) -> north, camera -y -> up
+    R = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+    return rig.calibration().with_rig_to_enu(RigToEnu(R, np.array([10.0, -400.0, 250.0])))
+
+
+def test_tip_from_cluttered_synthetic_pairs_is_within_bound(rig):
+    calib = _camera_up_calib(rig)
+    vc = VisualController(calib)
+    rng = np.random.default_rng(7)
+    errors = []
+    for k in range(12):
+        tip_rig, axis = _random_pose(rng, calib)
+        left, right = render_markers(calib, stylus_points(tip_rig, axis, calib.stylus.marker_offsets_mm), seed=k)
+        m = vc.process(left, right)
+        assert m.reason == "ok" and m.n == 3
+        assert 0.0 <= m.e < 0.5  # px
+        errors.append(np.linalg.norm(m.p - calib.rig_to_enu.apply(tip_rig)))
+    assert max(errors) < TIP_BOUND_MM
+    assert np.median(errors) < 0.5 * TIP_BOUND_MM
+
+
+def test_tip_is_reported_in_the_fusion_frame(rig):
+    R = Rotation.from_euler("zyx", [30, -10, 5], degrees=True).as_matrix()
+    t = np.array([100.0, -50.0, 20.0])
+    base = rig.calibration()
+    tip_rig, axis = np.array([70.0, 10.0, 380.0]), np.array([0.2, -1.0, -0.1])
+    pts = stylus_points(tip_rig, axis, base.stylus.marker_offsets_mm)
+    left, right = render_markers(base, pts, seed=1)
+    hint = tuple(R @ (-np.array([0.0, 1.0, 0.0])))  # camera up, expressed in ENU
+    calib = base.with_rig_to_enu(RigToEnu(R, t)).with_stylus(StylusGeometry(base.stylus.marker_offsets_mm, hint))
+    m = VisualController(calib).process(left, right)
+    assert np.linalg.norm(m.p - (R @ tip_rig + t)) < TIP_BOUND_MM
+
+
+def test_markers_on_one_epipolar_line_are_matched_by_the_stylus_model(rig):
+    calib = _camera_up_calib(rig)
+    tip_rig = np.array([20.0, 0.0, 420.0])
+    axis = np.array([1.0, 0.0, 0.0])  # parallel to the baseline: all three markers on one image row
+    pts = stylus_points(tip_rig, axis, calib.stylus.marker_offsets_mm)
+    left, right = render_markers(calib, pts, seed=2)
+    uvl, uvr = project(calib, pts)
+    assert np.ptp(uvl[:, 1]) < 3.0 and np.ptp(uvr[:, 1]) < 3.0  # the ambiguity is real
+    m = VisualController(calib).process(left, right)
+    assert m.n == 3
+    assert np.linalg.norm(m.p - calib.rig_to_enu.apply(tip_rig)) < TIP_BOUND_MM
+
+
+def test_unequal_spacing_finds_the_tip_even_against_the_up_hint(rig):
+    calib = _camera_up_calib(rig)
+    tip_rig = np.array([60.0, -60.0, 420.0])
+    axis = np.array([0.1, 1.0, 0.2])  # held upside down: markers below the tip
+    left, right = render_markers(calib, stylus_points(tip_rig, axis, calib.stylus.marker_offsets_mm), seed=3)
+    m = VisualController(calib).process(left, right)
+    assert m.n == 3
+    assert np.linalg.norm(m.p - calib.rig_to_enu.apply(tip_rig)) < TIP_BOUND_MM
+
+
+def test_one_occluded_marker_leaves_a_two_marker_fix(rig):
+    calib = _camera_up_calib(rig)
+    tip_rig, axis = np.array([80.0, 30.0, 400.0]), np.array([0.3, -1.0, 0.2])
+    pts = stylus_points(tip_rig, axis, calib.stylus.marker_offsets_mm)
+    left, right = render_markers(calib, pts, seed=4, visible_left=np.array([True, False, True]))
+    m = VisualController(calib).process(left, right)
+    assert m.n == 2
+    assert np.linalg.norm(m.p - calib.rig_to_enu.apply(tip_rig)) < 2 * TIP_BOUND_MM
+
+
+@pytest.mark.parametrize(
+    "vis_left, vis_right",
+    [([False, False, False], [True, True, True]), ([True, True, True], [False, False, True]),
+     ([True, False, False], [False, True, False])],
+)
+def test_occluded_markers_give_no_position(rig, vis_left, vis_right):
+    calib = _camera_up_calib(rig)
+    pts = stylus_points(np.array([80.0, 30.0, 400.0]), np.array([0.3, -1.0, 0.2]), calib.stylus.marker_offsets_mm)
+    left, right = render_markers(calib, pts, seed=5, visible_left=np.array(vis_left), visible_right=np.array(vis_right))
+    m = VisualController(calib).process(left, right)
+    assert m.p is None and m.n == 0
+    assert m.reason in ("no_blobs", "no_match", "no_fit")
+
+
+def test_unrelated_red_blobs_do_not_fake_a_stylus(rig):
+    calib = _camera_up_calib(rig)
+    # three markers at spacings the stylus model cannot explain (15 mm and 135 mm apart)
+    pts = np.array([[40.0, 0.0, 400.0], [55.0, 0.0, 400.0], [190.0, 0.0, 400.0]])
+    left, right = render_markers(calib, pts, seed=6)
+    m = VisualController(calib).process(left, right)
+    assert m.p is None and m.reason == "no_fit"
