@@ -221,7 +221,7 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress: bool = True, log
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            tot += float(loss) * len(idx)
+            tot += float(loss.detach()) * len(idx)
             cnt += len(idx)
         val = _val_loss(model, va)
         h = {"epoch": epoch, "train_loss": tot / cnt, "val_loss": val, "seconds": time.monotonic() - t0}

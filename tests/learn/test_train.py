@@ -1,0 +1,146 @@
+"""Training, checkpoints and export on a small physics toy shaped like fusiond.learn.data's Windows."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from fusiond.core.cells import OrientationCell, PositionModel
+from fusiond.learn.checkpoint import load_checkpoint
+from fusiond.learn.config import ModelConfig, TrainConfig
+from fusiond.learn.export import export_checkpoint
+from fusiond.learn.models import build_model
+from fusiond.learn.train import _val_loss, evaluate, fit, prepare, train
+
+G = 9.80665
+DT = 0.005  # s, 200 Hz IMU
+
+
+def _smooth(rng, t, amp, k=4):
+    """Sum of k random sinusoids (0.2-3 Hz) per axis: [T, 3]."""
+    out = np.zeros((t.size, 3))
+    for _ in range(k):
+        f = rng.uniform(0.2, 3.0, 3)
+        ph = rng.uniform(0, 2 * np.pi, 3)
+        out += amp / k * np.sin(2 * np.pi * f * t[:, None] + ph)
+    return out
+
+
+def toy_splits(target: str, m: int, n: int, samples: int = 2400, seed: int = 0):
+    """A rigid body with smooth rotation and translation; Windows-like splits (8:1:1 in time order)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(samples) * DT
+    w = _smooth(rng, t, 1.5)  # rad/s body
+    rots = [Rotation.identity()]
+    for i in range(samples - 1):
+        rots.append(rots[-1] * Rotation.from_rotvec(w[i] * DT))
+    r = Rotation.concatenate(rots)
+    acc = _smooth(rng, t, 2.0)  # m/s^2 ENU
+    vel = np.cumsum(acc, axis=0) * DT + rng.normal(0, 0.05, 3)
+    pos = np.cumsum(vel, axis=0) * DT * 1000.0  # mm
+    a_body = r.inv().apply(acc + [0.0, 0.0, G]) + rng.normal(0, 0.02, (samples, 3))
+    g_body = w + rng.normal(0, 0.002, (samples, 3))
+    imu = np.hstack([a_body, g_body]).astype(np.float32)
+    q = np.roll(r.as_quat(), 1, axis=1).astype(np.float32)
+    if target == "orientation":
+        label = r.as_euler("ZYX", degrees=True)
+        label = np.unwrap(label, period=360.0, axis=0)
+    else:
+        label = pos
+    big_n = m + n - 1
+    ends = np.arange(big_n - 1 + 2 * n, samples)
+    idx = ends[:, None] + np.arange(-big_n + 1, 1)[None, :]
+    s = ends - n  # start of the last n steps
+    win = dict(
+        imu=imu[idx], q=q[idx],
+        y=(label[ends] - label[s]).astype(np.float32),
+        y_prev=np.stack([label[s - n] - label[s - 2 * n], label[s] - label[s - n]], axis=1).astype(np.float32),
+        y0=label[s].astype(np.float32),
+        t_end=(ends * 5000).astype(np.int64), recording=np.zeros(ends.size, np.int32),
+    )
+    win["y_truth"] = win["y"].copy()
+    cut = [int(ends.size * 0.8), int(ends.size * 0.9)]
+    parts = [slice(0, cut[0] - big_n), slice(cut[0], cut[1] - big_n), slice(cut[1], None)]
+    sp = [SimpleNamespace(**{k: v[p] for k, v in win.items()}) for p in parts]
+    return SimpleNamespace(train=sp[0], val=sp[1], test=sp[2], stats={}, sources=[])
+
+
+QUICK = TrainConfig(epochs=4, batch=64, lr=5e-3, patience=4, threads=1, seed=0)
+
+
+def test_tiny_orientation_training_reduces_validation_loss():
+    cfg = ModelConfig("orientation", m=6, n=2, hidden=16, features="ag_up")
+    splits = toy_splits("orientation", cfg.m, cfg.n)
+    model, history, stats, prep = fit(splits, cfg, QUICK, progress=False, log=lambda *_: None)
+    torch.manual_seed(QUICK.seed)
+    untrained = build_model(cfg)
+    untrained.set_stats(stats["feat_mean"], stats["feat_std"], stats["y_mean"], stats["y_std"])
+    before = _val_loss(untrained, prep["val"])
+    after = min(h["val_loss"] for h in history)
+    assert after < 0.5 * before, (before, after)
+    # the restored weights are the best epoch's
+    assert _val_loss(model, prep["val"]) == pytest.approx(after, rel=1e-5)
+    metrics = evaluate(model, prep["test"])
+    assert all(np.isfinite(metrics["mae_label"]))
+
+
+def test_position_training_reports_every_unit_and_the_self_fed_cell():
+    cfg = ModelConfig("position", m=4, n=5, k=2, hidden=8, features="enu", gamma="uniform_velocity")
+    splits = toy_splits("position", cfg.m, cfg.n, samples=1500)
+    tcfg = TrainConfig(epochs=2, batch=64, threads=1, seed=0)
+    model, history, _, prep = fit(splits, cfg, tcfg, progress=False, log=lambda *_: None)
+    m = evaluate(model, prep["test"])
+    assert len(m["per_unit"]) == 2
+    assert len(m["mae_label_selffed"]) == 3 and all(np.isfinite(m["mae_label_selffed"]))
+    assert m["mae_truth"] == pytest.approx(m["mae_label"])  # toy truth == labels
+
+
+def test_training_is_deterministic_for_a_seed():
+    cfg = ModelConfig("orientation", m=4, n=2, hidden=8, features="ag")
+    splits = toy_splits("orientation", cfg.m, cfg.n, samples=800)
+    tcfg = TrainConfig(epochs=1, batch=64, threads=1, seed=5)
+    a = fit(splits, cfg, tcfg, progress=False)[1][0]["val_loss"]
+    b = fit(splits, cfg, tcfg, progress=False)[1][0]["val_loss"]
+    assert a == b
+
+
+def test_checkpoint_round_trip_and_exported_cells_reproduce_the_test_metrics(tmp_path):
+    cfg = ModelConfig("position", m=4, n=3, k=2, hidden=8, features="enu", gamma="uniform_acceleration")
+    splits = toy_splits("position", cfg.m, cfg.n, samples=1200)
+    out = tmp_path / "pos.pt"
+    ckpt = train(splits, cfg, TrainConfig(epochs=1, batch=64, threads=1), out, window={"m": 4, "n": 3},
+                 sources=[{"path": "toy", "sha256": "0" * 64, "samples": 1200}], progress=False)
+    assert (tmp_path / "pos.md").read_text().startswith("# pos: PCasLSTM")
+    back = load_checkpoint(out)
+    assert back.model == cfg and back.train == ckpt.train
+    assert back.sources[0]["sha256"] == "0" * 64 and back.metrics["windows"] == ckpt.metrics["windows"]
+    for k, v in ckpt.state_dict.items():
+        torch.testing.assert_close(back.state_dict[k], v)
+
+    export_checkpoint(back, tmp_path / "pos.onnx")
+    pm = PositionModel(tmp_path / "pos.json")
+    te = prepare(splits.test, cfg, np.random.default_rng(0))
+    aux = pm.initialize(te.x.numpy(), te.gamma.numpy())
+    model = back.build()
+    with torch.no_grad():
+        ref = model.init_aux(te.x, te.gamma).numpy()
+    np.testing.assert_allclose(aux, ref, atol=1e-4)
+
+
+def test_orientation_export_runs_on_feature_rows_of_the_runtime(tmp_path):
+    cfg = ModelConfig("orientation", m=4, n=2, hidden=8, features="ag_up")
+    splits = toy_splits("orientation", cfg.m, cfg.n, samples=800)
+    train(splits, cfg, TrainConfig(epochs=1, batch=64, threads=1), tmp_path / "ori.pt", progress=False)
+    export_checkpoint(tmp_path / "ori.pt", tmp_path / "ori.onnx")
+    cell = OrientationCell(tmp_path / "ori.json")
+    w = splits.test
+    rows = np.stack([cell.features(w.imu[0, i, :3], w.imu[0, i, 3:], w.q[0, i]) for i in range(cfg.m)])
+    model = load_checkpoint(tmp_path / "ori.pt").build()
+    x = prepare(w, cfg, np.random.default_rng(0)).x[:1, : cfg.m]
+    from fusiond.learn.models import CellGraph
+
+    with torch.no_grad():
+        ref = CellGraph(model)(x).numpy()
+    np.testing.assert_allclose(cell.predict(rows[None]), ref, atol=1e-5)
