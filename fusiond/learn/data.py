@@ -1,0 +1,611 @@
+"""Learning datasets: recordings -> the windows the cascade LSTMs train on.
+
+One target at a time (``"orientation"`` or ``"position"``).  For each
+recording and stylus:
+
+1. **Clocks.**  Every stream's ``ts`` is mapped onto the daemon clock with
+   :func:`fusiond.core.clock.fit_clock`, fitted on that stream's own
+   ``tx`` (``ts`` where absent) against its arrivals.  IMU and DMP come from the
+   inertial controller's clock, ``pos`` from the visual controller's.
+2. **IMU series.**  Samples sorted by mapped time, duplicates (same ``seq``)
+   dropped, the first ``samples`` kept.  A *gap* sits before sample ``j``
+   when ``seq`` does not step by one (a dropped datagram) or when the time
+   step exceeds ``gap_factor`` nominal periods; no window spans a gap.
+3. **Labels at the IMU instants.**  Orientation: the DMP quaternions are
+   interpolated with :class:`scipy.spatial.transform.RotationSpline` (C2
+   cubic in the rotation vector, per run of DMP samples without a gap) and
+   converted to ``[yaw, pitch, roll]`` degrees, intrinsic Z-Y'-X''; yaw and
+   roll are unwrapped along each run, and increments are wrapped to
+   (-180, 180].  Position: the stereo fixes are interpolated with a cubic
+   spline per run of consecutive fixes; a run ends at an occlusion (``nil``)
+   or a stereo gap, so no label interval touches either.  The DMP
+   orientation ``q`` is interpolated at the IMU instants for both targets.
+4. **Windows.**  A window ends at IMU sample ``e`` and holds the N = m + n - 1
+   samples ``e-N+1 .. e``.  With ``L(t)`` the label at sample ``t``:
+
+       y          = L(e) - L(e - n)                       (increment over the last n steps)
+       y_prev[0]  = L(e - 2n) - L(e - 3n),  y_prev[1] = L(e - n) - L(e - 2n)
+       y0         = L(e - n)
+       y_truth    = T(e) - T(e - n)                       (T: the simulator's truth, NaN without)
+
+   so a window's *extent* is the samples ``e - max(N - 1, 3n) .. e``; it is kept
+   only if the extent has no IMU gap, every label in it is defined, and ``q``
+   is defined over its N samples.
+5. **Splits.**  Each stylus series is cut 8:1:1 (``split``) in time order by
+   IMU sample index; a window belongs to a split only if its whole extent lies
+   inside it, so no window crosses a boundary.  Normalisation statistics come
+   from the training split only.
+
+Any ``n`` works, whatever the ratio of the IMU rate to the label rate: labels
+are interpolated at the IMU instants, which in general fall between label
+samples anyway (the clocks are not phase-locked).  When ``n`` is not a multiple
+of that ratio (odd ``n`` for a 100 Hz DMP under a 200 Hz IMU, ``n`` not a
+multiple of 10 for 20 Hz stereo) the increment simply spans a fraction of a
+label period and rests more on the interpolator.
+
+Units: a m/s^2, g rad/s (raw body frame), angles deg, positions mm,
+times int64 microseconds on the daemon clock.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.spatial.transform import Rotation, RotationSpline
+
+from fusiond.core.clock import fit_clock
+
+__all__ = [
+    "WindowConfig",
+    "Windows",
+    "DatasetSplits",
+    "StylusSeries",
+    "build_dataset",
+    "recording_windows",
+    "stylus_series",
+    "file_sha256",
+    "quat_wxyz_to_ypr_deg",
+    "wrap_deg",
+]
+
+TARGETS = ("orientation", "position")
+_SPLITS = ("train", "val", "test")
+
+
+@dataclass(frozen=True)
+class WindowConfig:
+    """What windows to cut from the recordings.
+
+    Parameters
+    ----------
+    target : {"orientation", "position"}
+        Which label: DMP ``[yaw, pitch, roll]`` (deg) or stereo ``[x, y, z]`` (mm).
+    m : int
+        IMU samples in one shared-LSTM cell's input window.
+    n : int
+        Cells in the cascade = IMU steps the label increment spans (the ratio).
+    samples : int or None
+        IMU samples taken from the start of each stylus series (30,000 as in
+        the paper); None takes all.
+    split : tuple of int
+        Train : validation : test proportions, in time order.
+    stride : int
+        Step between consecutive window ends, IMU samples.
+    gap_factor : float
+        A time step longer than this many nominal periods is a gap (IMU, DMP
+        and stereo streams alike).
+    min_run : int
+        Fewest label samples in a run between gaps for it to be interpolated.
+    devs : tuple of int or None
+        Styluses to use; None uses every stylus with IMU data.
+    """
+
+    target: str
+    m: int = 10
+    n: int = 2
+    samples: int | None = 30000
+    split: tuple = (8, 1, 1)
+    stride: int = 1
+    gap_factor: float = 1.5
+    min_run: int = 4
+    devs: tuple | None = None
+
+    def __post_init__(self) -> None:
+        def bad(key: str, why: str) -> None:
+            raise ValueError(f"WindowConfig.{key}: {why} (got {getattr(self, key)!r})")
+
+        if self.target not in TARGETS:
+            bad("target", f"must be one of {TARGETS}")
+        for key in ("m", "n", "stride"):
+            v = getattr(self, key)
+            if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1):
+                bad(key, "must be an integer >= 1")
+        if self.samples is not None and not (isinstance(self.samples, (int, np.integer)) and self.samples >= 1):
+            bad("samples", "must be a positive integer or None")
+        if not (
+            isinstance(self.split, tuple)
+            and len(self.split) == 3
+            and all(isinstance(x, (int, float)) and x >= 0 for x in self.split)
+            and self.split[0] > 0
+        ):
+            bad("split", "must be a tuple of three non-negative numbers, train > 0")
+        if not self.gap_factor > 1.0:
+            bad("gap_factor", "must be > 1")
+        if not (isinstance(self.min_run, int) and self.min_run >= 2):
+            bad("min_run", "must be an integer >= 2")
+
+    @property
+    def N(self) -> int:
+        """IMU samples per window, N = m + n - 1."""
+        return self.m + self.n - 1
+
+    @property
+    def extent(self) -> int:
+        """IMU steps a window reaches back from its last sample: max(N - 1, 3n)."""
+        return max(self.N - 1, 3 * self.n)
+
+
+@dataclass
+class Windows:
+    """W windows of N = m + n - 1 IMU samples, with labels (see the module docstring).
+
+    Attributes
+    ----------
+    imu : float32 [W, N, 6]
+        ``[ax, ay, az]`` m/s^2 and ``[gx, gy, gz]`` rad/s, raw body frame.
+    q : float32 [W, N, 4]
+        DMP orientation at each IMU sample, ``(w, x, y, z)`` body -> ENU.
+    y : float32 [W, 3]
+        Label increment over the last n IMU steps: ``[dyaw, dpitch, droll]``
+        deg or ``[dx, dy, dz]`` mm.
+    y_prev : float32 [W, 2, 3]
+        Label increments of the two n-step intervals before those, earliest first.
+    y0 : float32 [W, 3]
+        Label value at the start of the last n steps (ypr deg or p mm).
+    y_truth : float32 [W, 3]
+        The increment ``y`` from the truth channel; NaN without truth.
+    t_end : int64 [W]
+        Daemon-clock instant of the last sample, us.
+    recording : int32 [W]
+        Index of the source recording in the ``paths`` given.
+    dev : int32 [W] or None
+        Stylus id of each window.
+    """
+
+    imu: np.ndarray
+    q: np.ndarray
+    y: np.ndarray
+    y_prev: np.ndarray
+    y0: np.ndarray
+    y_truth: np.ndarray
+    t_end: np.ndarray
+    recording: np.ndarray
+    dev: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return int(self.y.shape[0])
+
+    @classmethod
+    def empty(cls, N: int) -> "Windows":
+        """No windows, with the right shapes and dtypes."""
+        f = np.float32
+        return cls(
+            imu=np.zeros((0, N, 6), f), q=np.zeros((0, N, 4), f), y=np.zeros((0, 3), f),
+            y_prev=np.zeros((0, 2, 3), f), y0=np.zeros((0, 3), f), y_truth=np.zeros((0, 3), f),
+            t_end=np.zeros(0, np.int64), recording=np.zeros(0, np.int32), dev=np.zeros(0, np.int32),
+        )
+
+    @staticmethod
+    def concat(parts: list["Windows"], N: int) -> "Windows":
+        """Concatenate windows (in the order given)."""
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return Windows.empty(N)
+        return Windows(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(Windows)})
+
+    def select(self, idx: np.ndarray) -> "Windows":
+        """The windows at ``idx`` (indices or boolean mask)."""
+        return Windows(**{f.name: getattr(self, f.name)[idx] for f in fields(Windows)})
+
+
+@dataclass
+class DatasetSplits:
+    """Train / validation / test windows with training-split statistics.
+
+    Attributes
+    ----------
+    train, val, test : Windows
+    stats : dict of str to numpy.ndarray
+        ``imu_mean``, ``imu_std`` [6] over the training windows' samples and
+        ``y_mean``, ``y_std`` [3] over the training labels (float32; a std
+        below 1e-6 is raised to 1e-6).
+    sources : list of dict
+        Per recording: ``path``, ``sha256``, ``samples`` (IMU samples used,
+        all styluses), ``windows`` (per split).
+    config : WindowConfig
+    """
+
+    train: Windows
+    val: Windows
+    test: Windows
+    stats: dict[str, np.ndarray]
+    sources: list[dict[str, Any]]
+    config: WindowConfig | None = None
+
+
+# ----------------------------------------------------------------------------
+# helpers
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 of a file's bytes, hex."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def wrap_deg(x: np.ndarray) -> np.ndarray:
+    """Wrap angles to (-180, 180] deg."""
+    return 180.0 - np.mod(180.0 - x, 360.0)
+
+
+def quat_wxyz_to_ypr_deg(q: np.ndarray) -> np.ndarray:
+    """``(w, x, y, z)`` quaternions [K, 4] -> ``[yaw, pitch, roll]`` deg [K, 3], intrinsic Z-Y'-X''."""
+    q = np.asarray(q, dtype=np.float64)
+    return Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_euler("ZYX", degrees=True)
+
+
+def _unwrap_runs(ypr: np.ndarray, run_id: np.ndarray) -> np.ndarray:
+    """Unwrap yaw and roll (columns 0 and 2) along each run of equal ``run_id`` (>= 0)."""
+    out = ypr.copy()
+    if run_id.size == 0:
+        return out
+    starts = np.flatnonzero(np.r_[True, run_id[1:] != run_id[:-1]])
+    ends = np.r_[starts[1:], run_id.size]
+    for s, e in zip(starts, ends):
+        if run_id[s] < 0:
+            continue
+        for c in (0, 2):
+            out[s:e, c] = np.unwrap(ypr[s:e, c], period=360.0)
+    return out
+
+
+def _runs(t: np.ndarray, ok: np.ndarray, gap_us: float) -> list[tuple[int, int]]:
+    """Maximal index ranges [i, j) of consecutive ``ok`` samples with steps <= gap_us."""
+    brk = np.ones(t.size, dtype=bool)  # a run starts at i
+    brk[1:] = (np.diff(t) > gap_us) | ~ok[1:] | ~ok[:-1]
+    starts = np.flatnonzero(brk)
+    ends = np.r_[starts[1:], t.size]
+    return [(int(s), int(e)) for s, e in zip(starts, ends) if ok[s]]
+
+
+def _sorted_unique(t_local: np.ndarray, seq: np.ndarray) -> np.ndarray:
+    """Indices ordering a stream by mapped time with duplicate ``seq`` (first arrival kept) dropped."""
+    _, first = np.unique(seq, return_index=True)  # first occurrence in arrival order
+    keep = np.sort(first)
+    order = keep[np.argsort(t_local[keep], kind="stable")]
+    if order.size > 1:  # identical mapped times would break the splines: keep the first
+        dup = np.r_[False, np.diff(t_local[order]) <= 0]
+        order = order[~dup]
+    return order
+
+
+def _nominal_period(t: np.ndarray) -> float:
+    d = np.diff(t)
+    d = d[d > 0]
+    if d.size == 0:
+        return float("inf")
+    return float(np.median(d))
+
+
+def _map_stream(s: dict[str, np.ndarray]) -> np.ndarray:
+    """Daemon-clock instants of a stream's samples (fit on tx/arrival, in arrival order)."""
+    fit = fit_clock(s["tx"], s["arrival"])
+    return fit.to_local(s["ts"], index=np.arange(s["ts"].size))
+
+
+# ----------------------------------------------------------------------------
+# per stylus series
+
+
+@dataclass
+class StylusSeries:
+    """One stylus's IMU series with its labels at every IMU sample.
+
+    Attributes
+    ----------
+    t : int64 [K]
+        IMU sample instants on the daemon clock, us.
+    imu : float32 [K, 6]
+        Raw accelerometer (m/s^2) and gyroscope (rad/s).
+    gap_before : bool [K]
+        True when sample j does not follow sample j-1 contiguously.
+    q : float64 [K, 4]
+        DMP orientation interpolated at the IMU instants (NaN where undefined).
+    label : float64 [K, 3]
+        Target label at the IMU instants (NaN where undefined).
+    truth : float64 [K, 3]
+        The same quantity from the truth channel (NaN where absent).
+    imu_seq : int64 [K]
+    """
+
+    t: np.ndarray
+    imu: np.ndarray
+    gap_before: np.ndarray
+    q: np.ndarray
+    label: np.ndarray
+    truth: np.ndarray
+    imu_seq: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    def __len__(self) -> int:
+        return int(self.t.size)
+
+
+def _orientation_at(t_imu: np.ndarray, dmp: dict[str, np.ndarray], cfg: WindowConfig, origin: int):
+    """DMP quaternion (wxyz) and unwrapped ypr (deg) at the IMU instants; NaN outside the DMP runs."""
+    K = t_imu.size
+    q_out = np.full((K, 4), np.nan)
+    ypr = np.full((K, 3), np.nan)
+    run_of = np.full(K, -1, dtype=np.int64)
+    if dmp is None or dmp["ts"].size < cfg.min_run:
+        return q_out, ypr
+    td = _map_stream(dmp)
+    order = _sorted_unique(td, dmp["seq"])
+    td = td[order]
+    qd = dmp["q"][order]
+    qd = qd / np.linalg.norm(qd, axis=1, keepdims=True)
+    gap = cfg.gap_factor * _nominal_period(td)
+    for k, (i, j) in enumerate(_runs(td, np.ones(td.size, bool), gap)):
+        if j - i < cfg.min_run:
+            continue
+        ts = (td[i:j] - origin) / 1e6  # s
+        spline = RotationSpline(ts, Rotation.from_quat(qd[i:j][:, [1, 2, 3, 0]]))
+        lo = np.searchsorted(t_imu, td[i], side="left")
+        hi = np.searchsorted(t_imu, td[j - 1], side="right")
+        if hi <= lo:
+            continue
+        rot = spline((t_imu[lo:hi] - origin) / 1e6)
+        xyzw = rot.as_quat()
+        xyzw *= np.where(xyzw[:, 3:4] < 0, -1.0, 1.0)  # w >= 0
+        q_out[lo:hi] = xyzw[:, [3, 0, 1, 2]]
+        ypr[lo:hi] = rot.as_euler("ZYX", degrees=True)
+        run_of[lo:hi] = k
+    return q_out, _unwrap_runs(ypr, run_of)
+
+
+def _position_at(t_imu: np.ndarray, pos: dict[str, np.ndarray] | None, cfg: WindowConfig, origin: int):
+    """Stereo tip position (mm) at the IMU instants by cubic spline per run of fixes; NaN elsewhere."""
+    K = t_imu.size
+    out = np.full((K, 3), np.nan)
+    if pos is None or pos["ts"].size < cfg.min_run:
+        return out
+    tp = _map_stream(pos)
+    order = _sorted_unique(tp, pos["seq"])
+    tp = tp[order]
+    pp = pos["p"][order]
+    seen = np.all(np.isfinite(pp), axis=1)  # False at an occlusion (nil)
+    gap = cfg.gap_factor * _nominal_period(tp)
+    for i, j in _runs(tp, seen, gap):
+        if j - i < cfg.min_run:
+            continue
+        spline = CubicSpline((tp[i:j] - origin) / 1e6, pp[i:j], axis=0)
+        lo = np.searchsorted(t_imu, tp[i], side="left")
+        hi = np.searchsorted(t_imu, tp[j - 1], side="right")
+        if hi > lo:
+            out[lo:hi] = spline((t_imu[lo:hi] - origin) / 1e6)
+    return out
+
+
+def _truth_at(imu_seq: np.ndarray, truth: dict[str, np.ndarray] | None, target: str) -> np.ndarray:
+    """Truth label ([yaw, pitch, roll] deg unwrapped, or p mm) at each IMU sample, matched by imu_seq."""
+    K = imu_seq.size
+    out = np.full((K, 3), np.nan)
+    if truth is None or truth["ts"].size == 0:
+        return out
+    tseq = truth["imu_seq"]
+    order = np.argsort(tseq, kind="stable")
+    tseq_s = tseq[order]
+    pos = np.clip(np.searchsorted(tseq_s, imu_seq), 0, tseq_s.size - 1)
+    hit = tseq_s[pos] == imu_seq
+    src = order[pos[hit]]
+    if target == "position":
+        out[hit] = truth["p"][src]
+    else:
+        ypr = quat_wxyz_to_ypr_deg(truth["q"][src])
+        run = np.zeros(ypr.shape[0], dtype=np.int64)
+        full = np.full((K, 3), np.nan)
+        full[hit] = _unwrap_runs(ypr, run)
+        out = full
+    return out
+
+
+def stylus_series(rec: Any, dev: int, cfg: WindowConfig) -> StylusSeries | None:
+    """Build one stylus's IMU series and labels from a loaded recording.
+
+    Parameters
+    ----------
+    rec : fusiond.recording.Recording
+        A loaded recording (``imu``, ``dmp``, ``pos``, ``truth`` dicts per dev).
+    dev : int
+        Stylus id.
+    cfg : WindowConfig
+
+    Returns
+    -------
+    StylusSeries or None
+        None when the stylus has fewer IMU samples than one window needs.
+    """
+    imu = rec.imu.get(dev)
+    if imu is None or imu["ts"].size < cfg.extent + 1:
+        return None
+    ti = _map_stream(imu)
+    order = _sorted_unique(ti, imu["seq"])
+    if cfg.samples is not None:
+        order = order[: cfg.samples]
+    t = ti[order]
+    seq = imu["seq"][order]
+    x = np.concatenate([imu["a"][order], imu["g"][order]], axis=1).astype(np.float32)
+    period = _nominal_period(t)
+    gap_before = np.zeros(t.size, dtype=bool)
+    gap_before[0] = True
+    gap_before[1:] = (np.mod(np.diff(seq), 2**32) != 1) | (np.diff(t) > cfg.gap_factor * period)
+    origin = int(t[0])
+    q, ypr = _orientation_at(t, rec.dmp.get(dev), cfg, origin)
+    if cfg.target == "orientation":
+        label = ypr
+    else:
+        label = _position_at(t, rec.pos.get(dev), cfg, origin)
+    truth = _truth_at(seq, rec.truth.get(dev), cfg.target)
+    return StylusSeries(t=t, imu=x, gap_before=gap_before, q=q, label=label, truth=truth, imu_seq=seq)
+
+
+def _split_bounds(K: int, split: tuple) -> list[tuple[int, int]]:
+    """Sample-index ranges [lo, hi) of the train, val and test parts of a K-sample series."""
+    w = np.asarray(split, dtype=np.float64)
+    c = np.round(np.cumsum(w) / w.sum() * K).astype(np.int64)
+    c[-1] = K
+    lo = np.r_[0, c[:-1]]
+    return [(int(a), int(b)) for a, b in zip(lo, c)]
+
+
+def series_windows(series: StylusSeries, cfg: WindowConfig, recording: int = 0, dev: int = 0) -> dict[str, Windows]:
+    """Cut one stylus series into windows, per split (see the module docstring).
+
+    Returns
+    -------
+    dict of str to Windows
+        ``"train"``, ``"val"``, ``"test"``.
+    """
+    K = len(series)
+    n, N, L = cfg.n, cfg.N, cfg.extent
+    out = {name: Windows.empty(N) for name in _SPLITS}
+    if K < L + 1:
+        return out
+    e = np.arange(L, K, cfg.stride, dtype=np.int64)  # candidate window ends
+    ok = np.ones(e.size, dtype=bool)
+
+    def none_in(flags: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """No flag set at indices lo..hi inclusive."""
+        cs = np.r_[0, np.cumsum(flags, dtype=np.int64)]
+        return cs[hi + 1] - cs[lo] == 0
+
+    ok &= none_in(series.gap_before, e - L + 1, e)  # no gap inside the extent
+    ok &= none_in(~np.all(np.isfinite(series.label), axis=1), e - 3 * n, e)  # labels defined
+    ok &= none_in(~np.all(np.isfinite(series.q), axis=1), e - N + 1, e)  # q defined
+    e = e[ok]
+    lab = series.label
+    y = lab[e] - lab[e - n]  # y = L(e) - L(e - n)
+    y_prev = np.stack([lab[e - 2 * n] - lab[e - 3 * n], lab[e - n] - lab[e - 2 * n]], axis=1)
+    y0 = lab[e - n]
+    y_truth = series.truth[e] - series.truth[e - n]
+    if cfg.target == "orientation":
+        y, y_prev, y_truth = wrap_deg(y), wrap_deg(y_prev), wrap_deg(y_truth)
+    idx = e[:, None] + np.arange(-N + 1, 1)[None, :]
+    allw = Windows(
+        imu=series.imu[idx].astype(np.float32),
+        q=series.q[idx].astype(np.float32),
+        y=y.astype(np.float32),
+        y_prev=y_prev.astype(np.float32),
+        y0=y0.astype(np.float32),
+        y_truth=y_truth.astype(np.float32),
+        t_end=series.t[e].astype(np.int64),
+        recording=np.full(e.size, recording, dtype=np.int32),
+        dev=np.full(e.size, dev, dtype=np.int32),
+    )
+    for name, (lo, hi) in zip(_SPLITS, _split_bounds(K, cfg.split)):
+        inside = (e - L >= lo) & (e < hi)  # the whole extent lies in [lo, hi)
+        out[name] = allw.select(inside)
+    return out
+
+
+def recording_windows(rec: Any, cfg: WindowConfig, recording: int = 0) -> tuple[dict[str, Windows], int]:
+    """Windows of every (selected) stylus of a loaded recording, per split, and the IMU samples used."""
+    parts: dict[str, list[Windows]] = {name: [] for name in _SPLITS}
+    used = 0
+    devs = sorted(rec.imu) if cfg.devs is None else [d for d in cfg.devs if d in rec.imu]
+    for dev in devs:
+        series = stylus_series(rec, dev, cfg)
+        if series is None:
+            continue
+        used += len(series)
+        for name, w in series_windows(series, cfg, recording, dev).items():
+            parts[name].append(w)
+    return {name: Windows.concat(parts[name], cfg.N) for name in _SPLITS}, used
+
+
+def _stats(train: Windows) -> dict[str, np.ndarray]:
+    x = train.imu.reshape(-1, 6).astype(np.float64)
+    y = train.y.astype(np.float64)
+    return {
+        "imu_mean": x.mean(axis=0).astype(np.float32),
+        "imu_std": np.maximum(x.std(axis=0), 1e-6).astype(np.float32),
+        "y_mean": y.mean(axis=0).astype(np.float32),
+        "y_std": np.maximum(y.std(axis=0), 1e-6).astype(np.float32),
+    }
+
+
+def build_dataset(paths: list[str], cfg: WindowConfig, progress: bool | None = None) -> DatasetSplits:
+    """Build train / val / test windows for one target from MCAP recordings.
+
+    Parameters
+    ----------
+    paths : list of str
+        Recordings (:mod:`fusiond.recording` MCAP files).
+    cfg : WindowConfig
+    progress : bool, optional
+        Show a progress bar over the files (default: when stderr is a terminal).
+
+    Returns
+    -------
+    DatasetSplits
+
+    Raises
+    ------
+    ValueError
+        If ``paths`` is empty or no training window could be cut.
+    FileNotFoundError
+        If a recording does not exist.
+    """
+    from fusiond.recording import load_recording  # floor-2 module, imported when used
+
+    paths = [os.fspath(p) for p in paths]
+    if not paths:
+        raise ValueError("build_dataset: no recordings given (record or simulate one: `fusiond simulate ...`)")
+    for p in paths:
+        if not os.path.isfile(p):
+            raise FileNotFoundError(f"build_dataset: recording {p!r} does not exist")
+    if progress is None:
+        progress = sys.stderr.isatty()
+    it = paths
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(paths, desc=f"windows ({cfg.target})", unit="file")
+    parts: dict[str, list[Windows]] = {name: [] for name in _SPLITS}
+    sources = []
+    for i, p in enumerate(it):
+        rec = load_recording(p)
+        per_split, used = recording_windows(rec, cfg, recording=i)
+        for name in _SPLITS:
+            parts[name].append(per_split[name])
+        sources.append(
+            {"path": p, "sha256": file_sha256(p), "samples": used, "windows": {k: len(v) for k, v in per_split.items()}}
+        )
+    splits = {name: Windows.concat(parts[name], cfg.N) for name in _SPLITS}
+    if len(splits["train"]) == 0:
+        raise ValueError(
+            f"build_dataset: no training window for target {cfg.target!r} with m={cfg.m}, n={cfg.n} in {paths} "
+            "(too few samples, or no DMP/stereo labels)"
+        )
+    return DatasetSplits(
+        train=splits["train"], val=splits["val"], test=splits["test"], stats=_stats(splits["train"]),
+        sources=sources, config=cfg,
+    )
