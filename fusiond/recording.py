@@ -317,10 +317,12 @@ def _iter_mcap(path: str) -> Iterator[tuple[Any, Any]]:
     from mcap.stream_reader import StreamReader, breakup_chunk
 
     channels: dict[int, Any] = {}
+    records = 0
     with open(path, "rb") as f:
         try:
             reader = StreamReader(f, record_size_limit=1 << 30)
             for record in reader.records:
+                records += 1
                 if isinstance(record, Chunk):
                     inner = breakup_chunk(record)
                 else:
@@ -333,7 +335,7 @@ def _iter_mcap(path: str) -> Iterator[tuple[Any, Any]]:
                         if ch is not None:
                             yield ch, r
         except Exception as exc:  # mcap raises EndOfFile, struct.error, zstd errors... on a cut file
-            if not channels:
+            if not records:  # not even a header: this is no MCAP file
                 raise RecordingError(f"{path}: not a readable MCAP recording ({type(exc).__name__}: {exc})") from exc
             # truncated tail (the writer died): keep what was read, and say so
             warnings.warn(
@@ -370,19 +372,32 @@ def read_metadata(path: str | os.PathLike) -> dict[str, str]:
     Keys of the ``"fusiond"`` record are returned as they are; keys of other
     metadata records as ``"<record name>.<key>"``.
     """
+    from mcap.reader import SeekingReader
     from mcap.records import Metadata
     from mcap.stream_reader import StreamReader
 
+    path = os.fspath(path)
+
+    def add(record: Any, out: dict[str, str]) -> None:
+        for k, v in record.metadata.items():
+            out[k if record.name == METADATA_NAME else f"{record.name}.{k}"] = v
+
     out: dict[str, str] = {}
-    with open(os.fspath(path), "rb") as f:
-        try:
+    with open(path, "rb") as f:
+        try:  # closed file: the summary's metadata index, a few seeks
+            for record in SeekingReader(f).iter_metadata():
+                add(record, out)
+            return out
+        except Exception:
+            out = {}
+        f.seek(0)
+        try:  # no summary (the writer died): scan the file
             for record in StreamReader(f, emit_chunks=True, record_size_limit=1 << 30).records:
                 if isinstance(record, Metadata):
-                    for k, v in record.metadata.items():
-                        out[k if record.name == METADATA_NAME else f"{record.name}.{k}"] = v
-        except Exception as exc:  # truncated tail: keep what was read
+                    add(record, out)
+        except Exception as exc:
             if not out and not _has_magic(path):
-                raise RecordingError(f"{path}: no readable metadata ({type(exc).__name__}: {exc})") from exc
+                raise RecordingError(f"{path}: not a readable MCAP recording ({type(exc).__name__}: {exc})") from exc
     return out
 
 
