@@ -1,0 +1,280 @@
+"""The pure fusion core: one tracker per stylus, fed datagrams with their arrival times.
+
+:class:`Fusion` is what the daemon (``fusiond run``) and the replay
+(``fusiond replay``) drive: both hand it every decoded sensor message with
+the arrival time on the daemon clock, and publish the :class:`PoseEstimate`
+it returns.  Nothing here reads a clock, opens a socket or imports torch, so
+a replay of the same datagrams with the same times yields the same poses.
+The shape follows robot_localization: the filter math lives apart from the
+node, every measurement carries its own time, and late measurements rewind a
+short history.
+
+The per-stylus rules (states, the paper's four cases per IMU tick, fixes
+placed by sample time, gap / duplicate handling) are in
+:mod:`fusiond.core.tracker`; the rewind in :mod:`fusiond.core.history`.
+
+Batching: :meth:`Fusion.ingest_many` takes several datagrams at once and
+runs the cells once per stage for all styluses that tick together (one ORT
+call of batch B instead of B calls); per stylus, datagrams are processed in
+the order given, so the result equals ``ingest`` one by one (poses are
+grouped per round, so the order across styluses may differ).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from fusiond.core.clock import ClockConfig
+from fusiond.core.tracker import DEGRADED, INITIALIZING, TICK, TRACKING, PoseEstimate, Tracker
+from fusiond.protocol import Dmp, Imu, Pos
+
+__all__ = ["FusionConfig", "Fusion", "PoseEstimate"]
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Parameters of the fusion core (flat and JSON-friendly: the recorder stores them).
+
+    Parameters
+    ----------
+    degraded_after_s : float
+        A stylus whose newest valid stereo fix or DMP fix was sampled more
+        than this long before the current IMU tick is ``degraded``, s.
+    history_s : float
+        Span of ticks kept for placing late fixes, s (vision is 20-60 ms late).
+    max_imu_rate_hz : float
+        Highest IMU rate the history is sized for (history_s * rate ticks), Hz.
+    nominal_imu_rate_hz : float
+        IMU rate assumed until the period is measured from the stream, Hz.
+    max_bridge_samples : int
+        IMU gaps of up to this many missing samples are bridged by
+        interpolation; longer gaps re-initialise the tracker.
+    imu_timeout_s : float
+        No IMU datagram for this long (arrival time) re-initialises, s.
+    restart_seq_back : int
+        An IMU ``seq`` more than this far behind the newest means a sender
+        restart (re-initialise); closer behind, a late packet (dropped).
+    rewind : bool
+        True: late fixes re-anchor the track at their sample time.  False:
+        every fix is applied on arrival (for measuring the gain).
+    init_max_fix_age_s : float
+        Fixes used for initialisation must be at most this old at the tick, s.
+    init_min_pos_fixes : int
+        Valid stereo fixes needed before initialising (Gamma needs position
+        increments: with one fix it could only assume rest).
+    time_jump_us : int
+        A mapped IMU sample time further than this from the previous tick +
+        seq step * period is replaced by the expected time, us.
+    max_future_s : float
+        Fixes sampled further than this ahead of the newest tick are dropped, s.
+    seed : int
+        Seed of the Gamma ``random`` initialisation (per stylus: seed + dev).
+    """
+
+    degraded_after_s: float = 0.5
+    history_s: float = 0.5
+    max_imu_rate_hz: float = 1000.0
+    nominal_imu_rate_hz: float = 200.0
+    max_bridge_samples: int = 4
+    imu_timeout_s: float = 0.5
+    restart_seq_back: int = 256
+    rewind: bool = True
+    init_max_fix_age_s: float = 0.5
+    init_min_pos_fixes: int = 2
+    time_jump_us: int = 20_000
+    max_future_s: float = 1.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        def bad(key: str, why: str) -> None:
+            raise ValueError(f"FusionConfig.{key}: {why} (got {getattr(self, key)!r})")
+
+        for key in ("degraded_after_s", "history_s", "max_imu_rate_hz", "nominal_imu_rate_hz", "imu_timeout_s",
+                    "init_max_fix_age_s", "max_future_s"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                bad(key, "must be a number > 0")
+        for key, lo in (("max_bridge_samples", 0), ("init_min_pos_fixes", 1), ("restart_seq_back", 1), ("time_jump_us", 1), ("seed", 0)):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                bad(key, f"must be an integer >= {lo}")
+        if not isinstance(self.rewind, bool):
+            bad("rewind", "must be true or false")
+        if self.nominal_imu_rate_hz > self.max_imu_rate_hz:
+            bad("nominal_imu_rate_hz", "must not exceed max_imu_rate_hz")
+
+    def to_dict(self) -> dict:
+        """The fields as a plain dict (for JSON metadata)."""
+        return asdict(self)
+
+
+class Fusion:
+    """All styluses' trackers behind one ``ingest``.
+
+    Parameters
+    ----------
+    config : FusionConfig
+        Passed whole to every tracker.
+    cells : CellSet
+        ``orientation`` and ``position`` runtime cells (shared by all styluses;
+        they are stateless, the trackers keep the windows).
+    gamma_fn : callable, optional
+        ``gamma_steps(kind, y_prev, n, N, rng)``; default
+        :func:`fusiond.core.cells.gamma_steps`.
+    clock_config : ClockConfig, optional
+        For every clock aligner; default ``ClockConfig()``.
+    """
+
+    def __init__(self, config: FusionConfig, cells, gamma_fn=None, clock_config: ClockConfig | None = None) -> None:
+        if gamma_fn is None:
+            from fusiond.core.cells import gamma_steps as gamma_fn  # numpy only; no ORT session is made
+        self.config = config
+        self.cells = cells
+        self._gamma_fn = gamma_fn
+        self._clock_config = clock_config or ClockConfig()
+        self._trackers: dict[int, Tracker] = {}
+        self._ocell = cells.orientation
+        self._pcell = cells.position
+
+    def tracker(self, dev: int) -> Tracker:
+        """The tracker of ``dev``, created on first use."""
+        tr = self._trackers.get(dev)
+        if tr is None:
+            tr = Tracker(dev, self.config, self.cells, self._gamma_fn, self._clock_config)
+            self._trackers[dev] = tr
+        return tr
+
+    @property
+    def devs(self) -> list[int]:
+        """Styluses seen so far, ascending."""
+        return sorted(self._trackers)
+
+    def ingest(self, msg: Imu | Dmp | Pos, arrival_us: int) -> list[PoseEstimate]:
+        """Process one sensor message.
+
+        Parameters
+        ----------
+        msg : Imu, Dmp or Pos
+            A decoded sensor datagram.
+        arrival_us : int
+            Its arrival on the daemon clock (UNIX epoch), us.
+
+        Returns
+        -------
+        list of PoseEstimate
+            The poses this datagram produces (one per IMU tick it completes;
+            none for fixes, duplicates, drops and ticks while initializing).
+        """
+        tr = self._trackers.get(msg.dev)
+        if tr is None:
+            tr = self.tracker(msg.dev)
+        tm = type(msg)
+        out: list[PoseEstimate] = []
+        if tm is Imu:
+            if tr.begin(msg, arrival_us, out) == TICK:
+                d = self._ocell.predict(tr.o_window()[None])[0] if tr.need_o else None
+                tr.orient(d)
+                d = self._pcell.predict(tr.p_window()[None], tr.aux_window()[None])[0] if tr.need_p else None
+                out.append(tr.finish(d))
+        elif tm is Pos:
+            tr.on_pos(msg, arrival_us)
+        elif tm is Dmp:
+            tr.on_dmp(msg, arrival_us)
+        else:
+            raise TypeError(f"Fusion.ingest takes Imu, Dmp or Pos messages, not {tm.__name__}")
+        return out
+
+    def ingest_many(self, items) -> list[PoseEstimate]:
+        """Process several messages, batching the cell calls across styluses.
+
+        Parameters
+        ----------
+        items : iterable of (msg, arrival_us)
+            Sensor messages with their arrival times, in arrival order.
+
+        Returns
+        -------
+        list of PoseEstimate
+            The same poses as calling :meth:`ingest` on each item in order;
+            in order per stylus, grouped by round across styluses.
+        """
+        queues: dict[int, list] = {}
+        for item in items:
+            queues.setdefault(item[0].dev, []).append(item)
+        out: list[PoseEstimate] = []
+        pos = dict.fromkeys(queues, 0)
+        active = list(queues)
+        ocell, pcell = self._ocell, self._pcell
+        while active:
+            ticking: list[Tracker] = []
+            for dev in active:
+                q = queues[dev]
+                i = pos[dev]
+                tr = self.tracker(dev)
+                while i < len(q):
+                    msg, arrival = q[i]
+                    i += 1
+                    tm = type(msg)
+                    if tm is Imu:
+                        if tr.begin(msg, arrival, out) == TICK:
+                            ticking.append(tr)
+                            break
+                    elif tm is Pos:
+                        tr.on_pos(msg, arrival)
+                    elif tm is Dmp:
+                        tr.on_dmp(msg, arrival)
+                    else:
+                        raise TypeError(f"Fusion.ingest_many takes Imu, Dmp or Pos messages, not {tm.__name__}")
+                pos[dev] = i
+            if ticking:
+                need = [tr for tr in ticking if tr.need_o]
+                res = ocell.predict(np.stack([tr.o_window() for tr in need])) if need else ()
+                it = iter(res)
+                for tr in ticking:
+                    tr.orient(next(it) if tr.need_o else None)
+                need = [tr for tr in ticking if tr.need_p]
+                if need:
+                    res = pcell.predict(np.stack([tr.p_window() for tr in need]),
+                                        np.stack([tr.aux_window() for tr in need]))
+                it = iter(res if need else ())
+                for tr in ticking:
+                    out.append(tr.finish(next(it) if tr.need_p else None))
+            active = [d for d in active if pos[d] < len(queues[d])]
+        return out
+
+    def status(self, now_us: int) -> dict:
+        """Health of the core at daemon-clock instant ``now_us`` (us).
+
+        Returns
+        -------
+        dict
+            ``state``: the worst stylus state (``initializing`` when none yet);
+            ``ticks``, ``poses``: totals; ``styluses``: ``{str(dev): {...}}``
+            with, per stylus, ``state``, ``degraded`` (reasons: ``vision``,
+            ``dmp``), ``ticks``, ``poses``, ``cases`` (``imu_only``,
+            ``pos_fix``, ``ori_fix``, ``both``), ``last_fix_age_ms``
+            (``imu``, ``dmp``, ``pos``: now minus the newest sample instant),
+            ``clock`` (per source ``offset_us``, ``drift_ppm``, ``ready``,
+            ``resets``), ``imu_period_us``, ``packets``, ``drops`` (duplicates,
+            out of order, missing, bridged, time fix-ups, nil positions, fixes
+            too old / too far ahead), ``rewinds`` (``pos``, ``ori``),
+            ``initializations``, ``reinitializations``.
+        """
+        per = {str(dev): self._trackers[dev].status(now_us) for dev in sorted(self._trackers)}
+        states = [s["state"] for s in per.values()]
+        if not states:
+            state = INITIALIZING
+        elif DEGRADED in states:
+            state = DEGRADED
+        elif INITIALIZING in states:
+            state = INITIALIZING
+        else:
+            state = TRACKING
+        return {
+            "state": state,
+            "ticks": sum(s["ticks"] for s in per.values()),
+            "poses": sum(s["poses"] for s in per.values()),
+            "styluses": per,
+        }

@@ -1,0 +1,823 @@
+"""One stylus's tracker: the paper's four-case IMU tick, fixes placed by sample time.
+
+A :class:`Tracker` owns everything about one stylus ``dev``: a clock aligner
+per source (imu, dmp, pos), the rolling feature windows of the two cells, the
+position cell's auxiliary window, the pose, a short :class:`TickHistory`
+and counters.  It is driven by :class:`fusiond.core.fusion.Fusion`, which
+also batches the cell calls of several styluses; the tracker exposes its tick
+in three stages for that (``begin`` -> ``orient`` -> ``finish``, with the
+cell predictions made between them by the caller).
+
+States
+------
+``initializing``
+    Until there are ``init_min_pos_fixes`` valid position fixes (default 2:
+    Gamma needs an increment) and an orientation fix, the newest of each at most
+    ``init_max_fix_age_s`` older than the newest IMU sample, and N = m + n - 1
+    consecutive IMU samples (m, n of the position model; at least the
+    orientation cell's m).  Then the orientation at each of those samples is
+    interpolated from the recent DMP fixes (yaw unwrapped), the feature rows
+    are computed, Gamma's per-step increments come from the recent stereo fixes
+    (``y_prev``: the increments over the two n-step intervals before the
+    window's last n steps, linearly interpolated / extrapolated between fixes),
+    and the whole PCasLSTM runs once (``PositionModel.initialize``) to fill the
+    last unit's auxiliary window, as the paper prescribes.  The initial pose is
+    the newest DMP orientation and the newest stereo position extrapolated to
+    the tick with the velocity between the two newest fixes; it is published
+    with ``m = 3`` (set from measurements).  Ticks before that publish nothing.
+``tracking``
+    Per IMU tick, the four cases (counted in the status):
+
+    * only IMU: predict both increments; pose = previous pose + increments;
+    * a position fix for this tick: predict the orientation increment only,
+      take the fixed position;
+    * an orientation fix for this tick: predict the position increment only,
+      take the fixed orientation;
+    * both: take both, predict nothing.
+
+    Orientation increments are ``[dyaw, dpitch, droll]`` deg added in Euler
+    angles (yaw kept unwrapped internally, wrapped to [-180, 180) for output;
+    the output quaternion is built from the Euler angles).
+``degraded``
+    As tracking, when no valid stereo fix (``vision``) or no DMP fix
+    (``dmp``) has been sampled for more than ``degraded_after_s`` before the
+    tick; the tracker keeps predicting from the IMU and says why in
+    ``status()["degraded"]``.
+
+Fixes and sample time
+---------------------
+Every message is placed at its ``ts`` mapped onto the daemon clock by its
+source's :class:`~fusiond.core.clock.ClockAligner` (fed ``tx`` when present,
+else ``ts``, with the arrival).  With ``tol`` = half the measured IMU period:
+
+* a fix more than ``tol`` after the newest processed tick is *pending*; the
+  tick within ``tol`` of it takes it (one of the cases above); a pending fix
+  that a tick overtakes by more than ``tol`` (after an IMU gap) is placed
+  like a late fix once that tick is done;
+* a fix for an instant at or before the newest tick (the usual case for
+  vision) is *late*: it re-anchors the track at its instant, interpolating
+  between the two ticks around it, and the stored increments since are
+  re-applied (:meth:`TickHistory.reanchor`: a constant shift; no cell
+  re-runs), so the very next pose benefits; fixes older than the history are
+  dropped and counted (``fix_too_old``).  Out-of-order fixes are placed by
+  time the same way, and stop at ticks a newer fix already anchored.
+* With ``FusionConfig.rewind = False`` every fix is applied on arrival
+  instead (the current pose is set to it, whatever its sample time), so a
+  benchmark can measure what placing by sample time gains.
+
+Pose flags ``m``: bit 1 (:data:`~fusiond.protocol.M_POS`) is set on a pose
+when its position comes from a stereo fix not yet reflected in the previous
+pose of this stylus: a fix taken at this tick, or a late fix re-anchored
+since the previous pose (the first pose after the rewind carries the flag).
+Bit 2 (:data:`~fusiond.protocol.M_ORI`) likewise for DMP fixes.
+
+IMU stream rules
+----------------
+``seq`` (uint32, wrapping) decides: the same ``seq`` as the newest sample is
+a duplicate (dropped, ``imu_duplicate``); a sample up to
+``restart_seq_back`` behind is late (dropped, ``imu_out_of_order``); further
+behind means the sender restarted (re-initialise).  A gap of ``missing``
+samples (seq step ``missing + 1``) with ``missing <= max_bridge_samples`` is
+bridged: the missing samples are linearly interpolated between their
+neighbours (a, g and time) and run as internal ticks (their increments are
+applied; they publish no pose); a longer gap, or no IMU datagram for
+``imu_timeout_s`` of arrival time, re-initialises (windows and history
+cleared, fixes kept).  The tick time is the mapped ``ts``, unless it departs
+from the previous tick + seq step * period by more than ``time_jump_us``
+(a sender clock jump the aligner has not yet re-converged on): then the
+expected time is used (``imu_time_fixups``), for at most ~1.5 s in a row.
+"""
+
+from __future__ import annotations
+
+import bisect
+import inspect
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from fusiond.core.clock import ClockAligner
+from fusiond.core.history import APPLIED, TOO_OLD, TickHistory
+from fusiond.protocol import M_ORI, M_POS, quat_to_ypr_deg
+
+__all__ = ["Tracker", "PoseEstimate", "ypr_to_quat", "INITIALIZING", "TRACKING", "DEGRADED", "CASES"]
+
+INITIALIZING = "initializing"
+TRACKING = "tracking"
+DEGRADED = "degraded"
+
+CASES = ("imu_only", "pos_fix", "ori_fix", "both")
+
+# begin() results
+NONE = 0  # nothing more to do for this datagram
+TICK = 1  # a tick is in progress: call orient() then finish()
+
+_DEG = 180.0 / math.pi
+_RAD = math.pi / 180.0
+_U32 = 0xFFFFFFFF
+_HALF_U32 = 1 << 31
+_FIX_KEEP = 8  # recent valid fixes kept per kind (for Gamma and initialisation)
+_SEQ_KEEP = 16  # recent fix seqs kept per source (duplicate detection)
+
+
+@dataclass(frozen=True, slots=True)
+class PoseEstimate:
+    """One fused pose, produced per processed IMU tick (re-exported by :mod:`fusiond.core.fusion`).
+
+    Attributes
+    ----------
+    dev : int
+        Stylus id.
+    imu_seq : int
+        ``seq`` of the IMU datagram of this tick.
+    ts_us : int
+        The IMU sample instant on the daemon clock (UNIX epoch), us.
+    p : tuple of 3 float
+        Tip position, mm, ENU fusion frame.
+    q : tuple of 4 float
+        Orientation (w, x, y, z), body -> ENU.
+    ypr : tuple of 3 float
+        ``[yaw, pitch, roll]`` deg, intrinsic Z-Y'-X'', yaw in [-180, 180).
+    m : int
+        Flags: :data:`~fusiond.protocol.M_POS` (1) position from a stereo fix
+        at this tick, :data:`~fusiond.protocol.M_ORI` (2) orientation from a
+        DMP fix (see the module docstring for late fixes).
+    arrival_us : int
+        Arrival of the IMU datagram on the daemon clock, us.
+    """
+
+    dev: int
+    imu_seq: int
+    ts_us: int
+    p: tuple[float, float, float]
+    q: tuple[float, float, float, float]
+    ypr: tuple[float, float, float]
+    m: int
+    arrival_us: int
+
+
+def ypr_to_quat(yaw: float, pitch: float, roll: float) -> tuple[float, float, float, float]:
+    """Unit quaternion (w, x, y, z) of intrinsic Z-Y'-X'' Euler angles in degrees.
+
+    q = q_z(yaw) * q_y(pitch) * q_x(roll), the inverse of
+    :func:`fusiond.protocol.quat_to_ypr_deg`.
+    """
+    hy, hp, hr = 0.5 * yaw * _RAD, 0.5 * pitch * _RAD, 0.5 * roll * _RAD
+    cy, sy = math.cos(hy), math.sin(hy)
+    cp, sp = math.cos(hp), math.sin(hp)
+    cr, sr = math.cos(hr), math.sin(hr)
+    return (
+        cr * cp * cy + sr * sp * sy,  # w
+        sr * cp * cy - cr * sp * sy,  # x
+        cr * sp * cy + sr * cp * sy,  # y
+        cr * cp * sy - sr * sp * cy,  # z
+    )
+
+
+def _wrap180(x: float) -> float:
+    """Angle in degrees wrapped into [-180, 180)."""
+    return (x + 180.0) % 360.0 - 180.0
+
+
+def _accepts_out(fn) -> bool:
+    try:
+        return "out" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+class _Ring:
+    """Rolling window of the last ``size`` rows, contiguous without copying.
+
+    Each row is written twice (at ``i`` and ``i + size``) so that the window,
+    oldest row first, is always the contiguous slice ``buf[pos:pos + size]``.
+    """
+
+    __slots__ = ("size", "buf", "pos", "count")
+
+    def __init__(self, size: int, width: int) -> None:
+        self.size = size
+        self.buf = np.zeros((2 * size, width), dtype=np.float32)
+        self.pos = 0
+        self.count = 0
+
+    def push(self, row) -> None:
+        p = self.pos
+        self.buf[p] = row
+        self.buf[p + self.size] = row
+        self.pos = p + 1 if p + 1 < self.size else 0
+        self.count += 1
+
+    def fill(self, rows: np.ndarray) -> None:
+        """Replace the content by the last ``size`` of ``rows`` (oldest first)."""
+        rows = rows[-self.size :]
+        k = rows.shape[0]
+        self.buf[self.size - k : self.size] = rows
+        self.buf[2 * self.size - k :] = rows
+        self.pos = 0
+        self.count = k
+
+    def window(self) -> np.ndarray:
+        return self.buf[self.pos : self.pos + self.size]
+
+    def last(self) -> np.ndarray:
+        return self.buf[self.pos + self.size - 1]
+
+
+class _Fixes:
+    """The newest few valid fixes of one kind, sorted by sample time."""
+
+    __slots__ = ("t", "v")
+
+    def __init__(self) -> None:
+        self.t: list[int] = []
+        self.v: list[np.ndarray] = []
+
+    def add(self, t: int, v: np.ndarray) -> None:
+        i = bisect.bisect_right(self.t, t)
+        self.t.insert(i, t)
+        self.v.insert(i, v)
+        if len(self.t) > _FIX_KEEP:
+            del self.t[0], self.v[0]
+
+    def newest_t(self) -> int | None:
+        return self.t[-1] if self.t else None
+
+    def at(self, t: float) -> np.ndarray:
+        """Linear interpolation between fixes; linear extrapolation beyond the two end fixes."""
+        ts, vs = self.t, self.v
+        if len(ts) == 1:
+            return vs[0].copy()
+        i = bisect.bisect_right(ts, t)
+        i = min(max(i, 1), len(ts) - 1)
+        t0, t1 = ts[i - 1], ts[i]
+        if t1 == t0:
+            return vs[i].copy()
+        alpha = (t - t0) / (t1 - t0)
+        return vs[i - 1] + alpha * (vs[i] - vs[i - 1])  # v(t) = v0 + (t - t0)/(t1 - t0) (v1 - v0)
+
+
+class Tracker:
+    """Tracker of one stylus (see the module docstring for the rules).
+
+    Parameters
+    ----------
+    dev : int
+        Stylus id.
+    config : FusionConfig
+        The fusion configuration (passed whole).
+    cells : CellSet
+        ``orientation`` (OrientationCell) and ``position`` (PositionModel).
+    gamma_fn : callable
+        ``gamma_steps(kind, y_prev [B, 2, 3], n, N, rng) -> [B, N, 3]``.
+    clock_config : ClockConfig
+        For the three clock aligners.
+    """
+
+    def __init__(self, dev: int, config, cells, gamma_fn, clock_config) -> None:
+        self.dev = dev
+        self.cfg = config
+        self._ocell = cells.orientation
+        self._pcell = cells.position
+        self._gamma_fn = gamma_fn
+        self.m_o = int(self._ocell.m)
+        self.m_p = int(self._pcell.m)
+        self.n_p = int(self._pcell.n)
+        self.N = self.m_p + self.n_p - 1
+        self.n_raw = max(self.N, self.m_o)
+        self.clk_imu = ClockAligner(clock_config)
+        self.clk_dmp = ClockAligner(clock_config)
+        self.clk_pos = ClockAligner(clock_config)
+        self._rng = np.random.default_rng(config.seed + dev)
+
+        probe = ((0.0, 0.0, 9.80665), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))
+        f_o = int(np.asarray(self._ocell.features(*probe)).shape[-1])
+        f_p = int(np.asarray(self._pcell.features(*probe)).shape[-1])
+        self._o_out = _accepts_out(self._ocell.features)
+        self._p_out = _accepts_out(self._pcell.features)
+        self._orow = np.zeros(f_o, dtype=np.float32)
+        self._prow = np.zeros(f_p, dtype=np.float32)
+        self.o_ring = _Ring(self.m_o, f_o)
+        self.p_ring = _Ring(self.m_p, f_p)
+        self.aux = _Ring(self.m_p, 3)
+        # raw samples while initializing: t, a, g
+        self._raw_t = np.zeros(self.n_raw, dtype=np.int64)
+        self._raw_ag = np.zeros((self.n_raw, 6), dtype=np.float64)
+        self._raw_count = 0
+
+        rate = float(config.max_imu_rate_hz)
+        self.history = TickHistory(max(4, int(math.ceil(config.history_s * rate)) + 2))
+        self._degraded_us = int(config.degraded_after_s * 1e6)
+        self._init_age_us = int(config.init_max_fix_age_s * 1e6)
+        self._init_min_fixes = min(int(config.init_min_pos_fixes), _FIX_KEEP)
+        self._timeout_us = int(config.imu_timeout_s * 1e6)
+        self._future_us = int(config.max_future_s * 1e6)
+        self._jump_us = int(config.time_jump_us)
+        self._rewind = bool(config.rewind)
+
+        self.state = INITIALIZING
+        self.degraded: tuple[str, ...] = ()
+        self.p = np.zeros(3)  # mm, ENU
+        self.ypr = np.zeros(3)  # deg, yaw unwrapped
+        self.q = (1.0, 0.0, 0.0, 0.0)
+        self._dypr_last = np.zeros(3)
+        self._flag = 0  # fix flags owed to the next pose (late fixes re-anchored)
+
+        self._seq: int | None = None
+        self._t_last: int | None = None  # newest processed IMU sample instant (daemon clock, us)
+        self._arr_last: int | None = None
+        self._period = 1e6 / float(config.nominal_imu_rate_hz)  # us, measured EMA
+        self._period_n = 0
+        self._fixups_run = 0
+        self._max_fixups = int(1.5 * rate)
+        self._a_last = (0.0, 0.0, 0.0)
+        self._g_last = (0.0, 0.0, 0.0)
+
+        self.pos_fixes = _Fixes()
+        self.ori_fixes = _Fixes()
+        self._pend: tuple[list, list] = ([], [])  # pending fixes (t, value) per kind, sorted by t
+        self._late: list = []  # (kind, t, value) overtaken pending fixes to place after the tick
+        self._recent_seq = {"dmp": [], "pos": []}
+        self.last_t = {"imu": None, "dmp": None, "pos": None}  # newest sample instant per source
+
+        # tick in progress
+        self._t_cur = 0
+        self._seq_cur = 0
+        self._arr_cur = 0
+        self._a = self._a_last
+        self._g = self._g_last
+        self._take = [None, None]
+        self.need_o = False
+        self.need_p = False
+        self._publish = True
+
+        self.counts = {
+            "ticks": 0,
+            "poses": 0,
+            "imu_packets": 0,
+            "dmp_packets": 0,
+            "pos_packets": 0,
+            "imu_duplicate": 0,
+            "imu_out_of_order": 0,
+            "imu_missing": 0,
+            "imu_bridged": 0,
+            "imu_time_fixups": 0,
+            "dmp_duplicate": 0,
+            "pos_duplicate": 0,
+            "pos_nil": 0,
+            "fix_too_old": 0,
+            "fix_too_far_ahead": 0,
+            "rewinds_pos": 0,
+            "rewinds_ori": 0,
+            "reinitializations": 0,
+            "initializations": 0,
+        }
+        self.cases = dict.fromkeys(CASES, 0)
+
+    # ------------------------------------------------------------------
+    # properties used by Fusion
+
+    @property
+    def tol_us(self) -> float:
+        """Fix-to-tick matching tolerance: half the measured IMU period, us."""
+        return 0.5 * self._period
+
+    def o_window(self) -> np.ndarray:
+        """Orientation cell input ``[m_o, F_o]`` (view)."""
+        return self.o_ring.window()
+
+    def p_window(self) -> np.ndarray:
+        """Position cell input ``[m_p, F_p]`` (view)."""
+        return self.p_ring.window()
+
+    def aux_window(self) -> np.ndarray:
+        """Position cell auxiliary input ``[m_p, 3]`` (view)."""
+        return self.aux.window()
+
+    # ------------------------------------------------------------------
+    # fixes
+
+    def _dup(self, source: str, seq: int) -> bool:
+        recent = self._recent_seq[source]
+        if seq in recent:
+            return True
+        recent.append(seq)
+        if len(recent) > _SEQ_KEEP:
+            del recent[0]
+        return False
+
+    def on_dmp(self, msg, arrival_us: int) -> None:
+        """Ingest one DMP orientation (an orientation fix)."""
+        c = self.counts
+        c["dmp_packets"] += 1
+        clk = self.clk_dmp
+        clk.update(msg.ts if msg.tx is None else msg.tx, arrival_us)
+        if self._dup("dmp", msg.seq):
+            c["dmp_duplicate"] += 1
+            return
+        t = clk.to_local(msg.ts)
+        y, pi, r = quat_to_ypr_deg(msg.q)
+        v = np.array((y, pi, r))
+        self.ori_fixes.add(t, v)
+        if self.last_t["dmp"] is None or t > self.last_t["dmp"]:
+            self.last_t["dmp"] = t
+        if self.state != INITIALIZING:
+            self._place(1, t, v)
+
+    def on_pos(self, msg, arrival_us: int) -> None:
+        """Ingest one stereo position (a position fix, or an occlusion when ``p`` is nil)."""
+        c = self.counts
+        c["pos_packets"] += 1
+        clk = self.clk_pos
+        clk.update(msg.ts if msg.tx is None else msg.tx, arrival_us)
+        if self._dup("pos", msg.seq):
+            c["pos_duplicate"] += 1
+            return
+        if msg.p is None:
+            c["pos_nil"] += 1
+            return
+        t = clk.to_local(msg.ts)
+        v = np.array(msg.p, dtype=np.float64)
+        self.pos_fixes.add(t, v)
+        if self.last_t["pos"] is None or t > self.last_t["pos"]:
+            self.last_t["pos"] = t
+        if self.state != INITIALIZING:
+            self._place(0, t, v)
+
+    def _place(self, kind: int, t: int, v: np.ndarray) -> None:
+        """Place a fix (0 position mm, 1 orientation ypr deg) by its sample time."""
+        cur = self.p if kind == 0 else self.ypr
+        if not self._rewind:  # apply on arrival, whatever its sample time
+            c = v - cur
+            if kind == 1:
+                c[0] = _wrap180(c[0])
+            cur += c
+            if kind == 1:
+                self.q = ypr_to_quat(*self.ypr)
+            self.history.set_last(kind, cur)
+            self._flag |= M_POS if kind == 0 else M_ORI
+            return
+        t_last = self._t_last
+        tol = 0.5 * self._period
+        if t > t_last + tol:
+            if t - t_last > self._future_us:
+                self.counts["fix_too_far_ahead"] += 1
+                return
+            pend = self._pend[kind]
+            if not pend or t >= pend[-1][0]:
+                pend.append((t, v))
+            else:
+                bisect.insort(pend, (t, v), key=lambda e: e[0])
+            return
+        code, c = self.history.reanchor(kind, t, v, tol, kind == 1)
+        if code == TOO_OLD:
+            self.counts["fix_too_old"] += 1
+            return
+        self.counts["rewinds_pos" if kind == 0 else "rewinds_ori"] += 1
+        if code == APPLIED:
+            cur += c
+            if kind == 1:
+                self.q = ypr_to_quat(*self.ypr)
+            self._flag |= M_POS if kind == 0 else M_ORI
+
+    # ------------------------------------------------------------------
+    # IMU tick, stage 1
+
+    def _reinit(self) -> None:
+        self.state = INITIALIZING
+        self.degraded = ()
+        self._raw_count = 0
+        self.o_ring.count = 0
+        self.p_ring.count = 0
+        self.aux.count = 0
+        self.history.clear()
+        self._pend[0].clear()
+        self._pend[1].clear()
+        self._late.clear()
+        self._flag = 0
+        self.counts["reinitializations"] += 1
+
+    def begin(self, msg, arrival_us: int, out: list) -> int:
+        """Stage 1 of an IMU tick: stream checks, gaps, initialisation, the orientation feature row.
+
+        Returns :data:`TICK` when a tracking tick is in progress (the caller
+        then supplies the orientation prediction if ``need_o``, calls
+        :meth:`orient`, the position prediction if ``need_p``, and
+        :meth:`finish`), else :data:`NONE`.  Poses produced on the way (the
+        initial pose) are appended to ``out``.
+        """
+        c = self.counts
+        c["imu_packets"] += 1
+        clk = self.clk_imu
+        clk.update(msg.ts if msg.tx is None else msg.tx, arrival_us)
+        t_map = clk.to_local(msg.ts)
+        seq = msg.seq
+        prev = self._seq
+        step = 1
+        if prev is not None:
+            d = (seq - prev) & _U32
+            if d == 0:
+                c["imu_duplicate"] += 1
+                return NONE
+            if d >= _HALF_U32:
+                if (1 << 32) - d <= self.cfg.restart_seq_back:
+                    c["imu_out_of_order"] += 1
+                    return NONE
+                self._reinit()  # sender restart: far behind
+                prev = None
+            elif d - 1 > self.cfg.max_bridge_samples:
+                c["imu_missing"] += d - 1
+                self._reinit()
+                prev = None
+            else:
+                step = d
+            if prev is not None and arrival_us - self._arr_last > self._timeout_us:
+                self._reinit()
+                prev = None
+        if prev is None:
+            t = t_map
+            if self._t_last is not None and t <= self._t_last:
+                t = self._t_last + 1
+            self._fixups_run = 0
+        else:
+            t = self._tick_time(t_map, step)
+        self._seq = seq
+        self._arr_last = arrival_us
+        a, g = msg.a, msg.g
+        if step > 1:
+            c["imu_missing"] += step - 1
+            self._bridge(step, t, a, g, out)
+        self._a_last, self._g_last = a, g
+        self._t_last = t
+        self.last_t["imu"] = t
+        if self.state == INITIALIZING:
+            self._push_raw(t, a, g)
+            self._try_init(seq, arrival_us, out)
+            return NONE
+        self._start_tick(t, seq, arrival_us, a, g, True)
+        return TICK
+
+    def _tick_time(self, t_map: int, step: int) -> int:
+        """The tick's daemon-clock instant from the mapped ``ts`` (see 'IMU stream rules')."""
+        t_prev = self._t_last
+        expected = t_prev + step * self._period
+        if abs(t_map - expected) > self._jump_us and self._fixups_run < self._max_fixups:
+            self._fixups_run += 1
+            self.counts["imu_time_fixups"] += 1
+            return int(expected)
+        self._fixups_run = 0
+        dt = (t_map - t_prev) / step
+        if dt > 0:
+            k = self._period_n
+            if k < 20:  # running mean over the first samples, then an EMA
+                self._period = dt if k == 0 else self._period + (dt - self._period) / (k + 1)
+                self._period_n = k + 1
+            else:
+                self._period += 0.01 * (dt - self._period)  # period <- period + 0.01 (dt - period)
+        return t_map if t_map > t_prev else t_prev + 1
+
+    def _bridge(self, step: int, t: int, a, g, out: list) -> None:
+        """Run the ``step - 1`` missing samples, interpolated between the neighbours, as internal ticks."""
+        t0 = self._t_last
+        a0, g0 = self._a_last, self._g_last
+        self.counts["imu_bridged"] += step - 1
+        for k in range(1, step):
+            w = k / step  # x_k = x_0 + k/step (x_1 - x_0)
+            ak = (a0[0] + w * (a[0] - a0[0]), a0[1] + w * (a[1] - a0[1]), a0[2] + w * (a[2] - a0[2]))
+            gk = (g0[0] + w * (g[0] - g0[0]), g0[1] + w * (g[1] - g0[1]), g0[2] + w * (g[2] - g0[2]))
+            tk = int(round(t0 + w * (t - t0)))
+            self._t_last = tk
+            if self.state == INITIALIZING:
+                self._push_raw(tk, ak, gk)
+                continue
+            self._start_tick(tk, self._seq_cur, self._arr_cur, ak, gk, False)
+            dypr = self._ocell.predict(self.o_window()[None])[0] if self.need_o else None
+            self.orient(dypr)
+            dp = self._pcell.predict(self.p_window()[None], self.aux_window()[None])[0] if self.need_p else None
+            self.finish(dp)
+
+    def _push_raw(self, t: int, a, g) -> None:
+        k = self._raw_count % self.n_raw
+        self._raw_t[k] = t
+        self._raw_ag[k] = (a[0], a[1], a[2], g[0], g[1], g[2])
+        self._raw_count += 1
+
+    def _start_tick(self, t: int, seq: int, arrival_us: int, a, g, publish: bool) -> None:
+        self._t_cur = t
+        self._seq_cur = seq
+        self._arr_cur = arrival_us
+        self._a, self._g = a, g
+        self._publish = publish
+        take = self._take
+        take[0] = take[1] = None
+        tol = 0.5 * self._period
+        for kind in (0, 1):
+            pend = self._pend[kind]
+            while pend and pend[0][0] <= t + tol:
+                tf, v = pend.pop(0)
+                if tf >= t - tol:
+                    take[kind] = v
+                else:
+                    self._late.append((kind, tf, v))
+        if self._o_out:
+            row = self._ocell.features(a, g, self.q, out=self._orow)
+        else:
+            row = self._ocell.features(a, g, self.q)
+        self.o_ring.push(row)
+        self.need_o = take[1] is None
+
+    # ------------------------------------------------------------------
+    # stages 2 and 3
+
+    def orient(self, dypr) -> None:
+        """Stage 2: apply the orientation increment (deg) or take the orientation fix; position feature row."""
+        v = self._take[1]
+        ypr = self.ypr
+        if v is None:
+            self._dypr_last[:] = dypr
+            ypr += self._dypr_last  # ypr_t = ypr_{t-1} + [dyaw, dpitch, droll]
+        else:
+            ypr[0] = ypr[0] + _wrap180(v[0] - ypr[0])  # unwrap the fix's yaw next to the track's
+            ypr[1] = v[1]
+            ypr[2] = v[2]
+        self.q = ypr_to_quat(ypr[0], ypr[1], ypr[2])
+        if self._p_out:
+            row = self._pcell.features(self._a, self._g, self.q, out=self._prow)
+        else:
+            row = self._pcell.features(self._a, self._g, self.q)
+        self.p_ring.push(row)
+        self.need_p = self._take[0] is None
+
+    def finish(self, dp):
+        """Stage 3: apply the position increment (mm) or take the fix; history, flags, state; the pose.
+
+        Returns the :class:`~fusiond.core.fusion.PoseEstimate` of the tick, or
+        None for an internal (bridged) tick.
+        """
+        take_p, take_o = self._take
+        p = self.p
+        aux = self.aux
+        if take_p is None:
+            aux.push(dp)
+            p += aux.last()  # p_t = p_{t-1} + [dx, dy, dz]
+        else:
+            aux.push(aux.last().copy())  # no prediction this tick: the velocity-like state is held
+            p[:] = take_p
+        t = self._t_cur
+        h = self.history
+        h.push(t, p, self.ypr, aux.last(), self._dypr_last, take_p is not None, take_o is not None)
+        if self._late:
+            late = self._late
+            self._late = []
+            for kind, tf, v in late:
+                self._place(kind, tf, v)
+        m = self._flag
+        self._flag = 0
+        if take_p is not None:
+            m |= M_POS
+        if take_o is not None:
+            m |= M_ORI
+        cs = self.cases
+        if take_p is None:
+            cs["imu_only" if take_o is None else "ori_fix"] += 1
+        else:
+            cs["pos_fix" if take_o is None else "both"] += 1
+        self.counts["ticks"] += 1
+        self._update_state(t)
+        if not self._publish:
+            self._flag |= m  # an internal tick owes its fixes to the next published pose
+            return None
+        self.counts["poses"] += 1
+        return self._pose(m)
+
+    def _pose(self, m: int) -> "PoseEstimate":
+        p, ypr = self.p, self.ypr
+        return PoseEstimate(
+            self.dev,
+            self._seq_cur,
+            self._t_cur,
+            (float(p[0]), float(p[1]), float(p[2])),
+            self.q,
+            (_wrap180(float(ypr[0])), float(ypr[1]), float(ypr[2])),
+            m,
+            self._arr_cur,
+        )
+
+    def _update_state(self, t: int) -> None:
+        lim = self._degraded_us
+        lp, lo = self.last_t["pos"], self.last_t["dmp"]
+        bad_v = lp is None or t - lp > lim
+        bad_o = lo is None or t - lo > lim
+        if bad_v or bad_o:
+            self.state = DEGRADED
+            self.degraded = ("vision",) * bad_v + ("dmp",) * bad_o
+        elif self.state != TRACKING:
+            self.state = TRACKING
+            self.degraded = ()
+
+    # ------------------------------------------------------------------
+    # initialisation
+
+    def _try_init(self, seq: int, arrival_us: int, out: list) -> None:
+        if self._raw_count < self.n_raw:
+            return
+        t = self._t_last
+        tp, to = self.pos_fixes.newest_t(), self.ori_fixes.newest_t()
+        if tp is None or to is None or len(self.pos_fixes.t) < self._init_min_fixes:
+            return
+        if t - tp > self._init_age_us or t - to > self._init_age_us:
+            return
+        self._initialize(seq, arrival_us, out)
+
+    def _initialize(self, seq: int, arrival_us: int, out: list) -> None:
+        """Fill the windows from the raw samples, run the whole PCasLSTM once, publish the initial pose."""
+        nr = self.n_raw
+        order = (np.arange(nr) + self._raw_count) % nr  # oldest first
+        ts = self._raw_t[order]
+        ag = self._raw_ag[order]
+        # orientation at every sample from the DMP fixes (yaw unwrapped along the fixes)
+        fx = self.ori_fixes
+        yaw_unwrapped = np.unwrap(np.array([v[0] for v in fx.v]) * _RAD) * _DEG
+        unwrapped = _Fixes()
+        for tf, v, yw in zip(fx.t, fx.v, yaw_unwrapped):
+            unwrapped.add(tf, np.array((yw, v[1], v[2])))
+        # hold (no extrapolation) outside the DMP fixes: orientation is not extrapolated from two fixes
+        t_lo, t_hi = unwrapped.t[0], unwrapped.t[-1]
+        yprs = [unwrapped.at(min(max(float(tk), t_lo), t_hi)) for tk in ts]
+        qs = [ypr_to_quat(*y) for y in yprs]
+        o_rows = np.stack(
+            [np.asarray(self._ocell.features(ag[k, :3], ag[k, 3:], qs[max(k - 1, 0)]), dtype=np.float32) for k in range(nr)]
+        )
+        p_rows = np.stack(
+            [np.asarray(self._pcell.features(ag[k, :3], ag[k, 3:], qs[k]), dtype=np.float32) for k in range(nr)]
+        )
+        self.o_ring.fill(o_rows)
+        self.p_ring.fill(p_rows)
+        # Gamma from the stereo fixes: y_prev = [P(t-2nD) - P(t-3nD), P(t-nD) - P(t-2nD)], D the IMU period
+        t_end = float(ts[-1])
+        span = self.n_p * self._period
+        pf = self.pos_fixes
+        p3, p2, p1 = pf.at(t_end - 3 * span), pf.at(t_end - 2 * span), pf.at(t_end - span)
+        y_prev = np.array([[p2 - p3, p1 - p2]], dtype=np.float32)
+        gam = self._gamma_fn(self._pcell.gamma, y_prev, self.n_p, self.N, self._rng)
+        win = np.ascontiguousarray(p_rows[-self.N :][None], dtype=np.float32)
+        aux0 = np.asarray(self._pcell.initialize(win, np.ascontiguousarray(gam, dtype=np.float32)))[0]
+        self.aux.fill(aux0.astype(np.float32))
+        # initial pose
+        self.ypr[:] = yprs[-1]
+        self.ypr[0] = _wrap180(self.ypr[0])
+        self.q = ypr_to_quat(*self.ypr)
+        p_new = pf.v[-1].copy()
+        if len(pf.t) >= 2 and 0 < pf.t[-1] - pf.t[-2] <= 4 * span:
+            vel = (pf.v[-1] - pf.v[-2]) / (pf.t[-1] - pf.t[-2])  # mm/us between the two newest fixes
+            p_new += vel * (t_end - pf.t[-1])  # p = p_f + v (t - t_f)
+        self.p[:] = p_new
+        self._dypr_last[:] = 0.0
+        self.history.clear()
+        self.history.push(int(ts[-1]), self.p, self.ypr, self.aux.last(), self._dypr_last, False, False)
+        self._pend[0].clear()
+        self._pend[1].clear()
+        self.state = TRACKING
+        self.counts["initializations"] += 1
+        self.counts["ticks"] += 1
+        self._update_state(int(ts[-1]))
+        self._seq_cur, self._t_cur, self._arr_cur = seq, int(ts[-1]), arrival_us
+        self._flag = 0
+        self.counts["poses"] += 1
+        out.append(self._pose(M_POS | M_ORI))
+
+    # ------------------------------------------------------------------
+    # status
+
+    def status(self, now_us: int) -> dict:
+        """This stylus's status (see :meth:`fusiond.core.fusion.Fusion.status`)."""
+
+        def age(t):
+            return None if t is None else round((now_us - t) / 1000.0, 3)
+
+        def clk(c: ClockAligner) -> dict:
+            return {"offset_us": c.offset_us, "drift_ppm": round(c.drift_ppm, 3), "ready": c.ready, "resets": c.resets}
+
+        c = self.counts
+        return {
+            "state": self.state,
+            "degraded": list(self.degraded),
+            "ticks": c["ticks"],
+            "poses": c["poses"],
+            "cases": dict(self.cases),
+            "last_fix_age_ms": {"imu": age(self.last_t["imu"]), "dmp": age(self.last_t["dmp"]), "pos": age(self.last_t["pos"])},
+            "clock": {"imu": clk(self.clk_imu), "dmp": clk(self.clk_dmp), "pos": clk(self.clk_pos)},
+            "imu_period_us": round(self._period, 2),
+            "packets": {"imu": c["imu_packets"], "dmp": c["dmp_packets"], "pos": c["pos_packets"]},
+            "drops": {
+                k: c[k]
+                for k in (
+                    "imu_duplicate", "imu_out_of_order", "imu_missing", "imu_bridged", "imu_time_fixups",
+                    "dmp_duplicate", "pos_duplicate", "pos_nil", "fix_too_old", "fix_too_far_ahead",
+                )
+            },
+            "rewinds": {"pos": c["rewinds_pos"], "ori": c["rewinds_ori"]},
+            "initializations": c["initializations"],
+            "reinitializations": c["reinitializations"],
+        }

@@ -1,0 +1,98 @@
+"""Unit behaviours of the tracker's pieces: Euler/quaternion helper, rolling window, tick history."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fusiond.core.history import APPLIED, STOPPED, TOO_OLD, TickHistory
+from fusiond.core.tracker import _Fixes, _Ring, ypr_to_quat
+from fusiond.protocol import quat_to_ypr_deg
+
+
+@pytest.mark.parametrize("ypr", [(0, 0, 0), (30, 10, -5), (-170, -40, 60), (179.5, 5, 0), (90, 0, 90)])
+def test_ypr_to_quat_inverts_quat_to_ypr(ypr):
+    q = ypr_to_quat(*ypr)
+    assert abs(np.linalg.norm(q) - 1.0) < 1e-12
+    back = quat_to_ypr_deg(q)
+    d = np.array(back) - np.array(ypr)
+    d[0] = (d[0] + 180) % 360 - 180
+    assert np.max(np.abs(d)) < 1e-9
+
+
+def test_ring_window_is_contiguous_and_oldest_first():
+    r = _Ring(3, 2)
+    for k in range(7):
+        r.push((k, -k))
+        w = r.window()
+        assert w.flags.c_contiguous
+        assert w[-1, 0] == k
+    assert r.window()[:, 0].tolist() == [4.0, 5.0, 6.0]
+    r.fill(np.array([[10, 0], [11, 0], [12, 0], [13, 0]], dtype=np.float32))
+    assert r.window()[:, 0].tolist() == [11.0, 12.0, 13.0]
+    r.push((14, 0))
+    assert r.window()[:, 0].tolist() == [12.0, 13.0, 14.0]
+
+
+def test_fixes_interpolate_and_extrapolate_linearly():
+    f = _Fixes()
+    f.add(2000, np.array([2.0, 0, 0]))
+    f.add(0, np.array([0.0, 0, 0]))  # out of order: kept sorted
+    assert f.t == [0, 2000]
+    assert f.at(1000)[0] == pytest.approx(1.0)
+    assert f.at(3000)[0] == pytest.approx(3.0)
+    assert f.at(-1000)[0] == pytest.approx(-1.0)
+
+
+def _history_line(n=10, dt=5000):
+    h = TickHistory(64)
+    for k in range(n):
+        h.push(k * dt, (k * 1.0, 0, 0), (0, 0, 0), (1.0, 0, 0), (0, 0, 0), False, False)
+    return h
+
+
+def test_reanchor_interpolates_between_ticks_and_shifts_the_rest():
+    h = _history_line()
+    # track at t = 22500 (between ticks 4 and 5) is x = 4.5; the fix says 6.5 -> c = +2
+    code, c = h.reanchor(0, 22_500, np.array([6.5, 0, 0]), 2500, False)
+    assert code == APPLIED
+    assert c[0] == pytest.approx(2.0)
+    x = h.val[0, : h.n, 0]
+    assert x[:5].tolist() == [0, 1, 2, 3, 4]  # before the fix: untouched
+    assert np.allclose(x[5:], np.arange(5, 10) + 2.0)
+    assert h.anch[0, 5] and not h.anch[0, 4]
+
+
+def test_reanchor_stops_at_a_newer_anchored_tick():
+    h = _history_line()
+    code, _ = h.reanchor(0, 40_000, np.array([8.0, 0, 0]), 2500, False)  # newer fix first, at tick 8
+    assert code == APPLIED
+    code, c = h.reanchor(0, 10_000, np.array([3.0, 0, 0]), 2500, False)  # then an older one, at tick 2
+    assert code == STOPPED
+    x = h.val[0, : h.n, 0]
+    assert np.allclose(x[2:8], np.arange(2, 8) + 1.0)  # shifted by c = 1 up to the anchored tick
+    assert np.allclose(x[8:], [8.0, 9.0])  # the newer fix still rules from its tick on
+
+
+def test_reanchor_refuses_fixes_older_than_history():
+    h = _history_line()
+    code, _ = h.reanchor(0, -10_000, np.array([0.0, 0, 0]), 2500, False)
+    assert code == TOO_OLD
+
+
+def test_reanchor_wraps_the_yaw_correction():
+    h = TickHistory(8)
+    for k in range(4):
+        h.push(k * 5000, (0, 0, 0), (179.0 + k, 0, 0), (0, 0, 0), (1.0, 0, 0), False, False)
+    # track yaw at tick 2 is 181 (unwrapped); a fix of -178 is 182: correction +1, not -359
+    code, c = h.reanchor(1, 10_000, np.array([-178.0, 0, 0]), 2500, True)
+    assert code == APPLIED and c[0] == pytest.approx(1.0)
+
+
+def test_history_compacts_and_stays_time_ordered():
+    h = TickHistory(4)
+    for k in range(30):
+        h.push(k, (k, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), False, False)
+    assert 4 <= h.n <= 8
+    t = h.t[: h.n]
+    assert np.all(np.diff(t) == 1) and t[-1] == 29
