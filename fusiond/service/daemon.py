@@ -467,15 +467,15 @@ class Daemon:
     def status_document(self, now_us: int | None = None) -> dict:
         """The JSON status document (keys of the protocol's status document, and more)."""
         now = _time_ns() // 1000 if now_us is None else now_us
-        styluses = {}
+        core: dict = {}
         if self.fusion is not None:
             try:
-                styluses = self.fusion.status(now)
+                core = self.fusion.status(now)
             except Exception as exc:  # status must answer even when the core misbehaves
-                styluses = {"error": f"{type(exc).__name__}: {exc}"}
-        per_dev = styluses.get("styluses", styluses) if isinstance(styluses, dict) else {}
+                core = {"error": f"{type(exc).__name__}: {exc}"}
+        styluses = core.get("styluses", {}) if isinstance(core, dict) else {}
         return {
-            "state": overall_state(per_dev, self.sources["imu"], now),
+            "state": overall_state(styluses, self.sources["imu"], now),
             "uptime_s": round(time.monotonic() - self.started_mono, 3),
             "ticks": self.ticks,
             "published": self.published,
@@ -485,14 +485,15 @@ class Daemon:
             "tick_latency_us": self.latency.summary(),
             "model": self.model,
             "styluses": _jsonable(styluses),
+            "core": _jsonable({k: v for k, v in core.items() if k != "styluses"}),
             "datagrams_sent": self.datagrams_sent,
             "send_errors": dict(self.send_errors),
             "socket_errors": dict(self.socket_errors),
             "static_destinations": len(self.static_cfg),
             "leases": [{"addr": f"{lease.addr[0]}:{lease.addr[1]}", "dev": lease.dev,
                         "expires_in_s": round((lease.expires_us - now) / 1e6, 2)} for lease in self.leases.leases()],
-            "ingest": self.cfg.ingest.listen,
-            "publish": self.cfg.publish.listen,
+            "ingest": _sockname(self.ingest_sock) or self.cfg.ingest.listen,
+            "publish": _sockname(self.publish_sock) or self.cfg.publish.listen,
             "rcvbuf_bytes": self.rcvbuf_granted,
             "record": None if self.recorder is None else {"path": self.recorder.path,
                                                           "written": self.recorder.written,
@@ -781,6 +782,14 @@ def overall_state(per_dev: dict, imu: SourceStats, now_us: int, stale_us: int = 
     if all(s == "tracking" for s in states):
         return "tracking"
     return "initializing"
+
+
+def _sockname(sock: socket.socket | None) -> str | None:
+    """``HOST:PORT`` a socket is bound to (``[v6]:PORT`` for IPv6), None when closed."""
+    if sock is None or sock.fileno() < 0:
+        return None
+    host, port = sock.getsockname()[:2]
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
 
 def _seq3(x) -> list:

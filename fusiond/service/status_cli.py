@@ -84,23 +84,26 @@ def _counts(d: dict | None) -> str:
 
 
 def _stylus_rows(styluses) -> list[str]:
+    """One line per stylus: state, ticks, the four cases, fix ages, drops, re-initialisations."""
     if not isinstance(styluses, dict) or not styluses:
         return ["styluses: none yet"]
-    if "error" in styluses and not isinstance(styluses.get("error"), dict):
-        return [f"styluses: status error: {styluses['error']}"]
-    rows = []
+    rows = [f"{'dev':<5}{'state':<18}{'ticks':>8}  {'cases imu/pos/ori/both':<24}{'fix age ms imu/dmp/pos':<24}"
+            f"{'drops':>6}{'reinit':>7}"]
     for dev, st in sorted(styluses.items(), key=lambda kv: str(kv[0])):
         if not isinstance(st, dict):
-            rows.append(f"  {dev}: {st}")
+            rows.append(f"{dev:<5}{st}")
             continue
-        bits = [f"{k} {_fmt(v)}" for k, v in st.items()
-                if k != "state" and isinstance(v, (int, float, str)) and not isinstance(v, bool)][:8]
-        nested = {k: v for k, v in st.items() if isinstance(v, dict)}
-        ages = nested.get("last_fix_age_ms") or nested.get("last_fix_ms") or {}
-        if ages:
-            bits.append("fix age " + "/".join(f"{k} {_fmt(v, ' ms')}" for k, v in ages.items()))
-        rows.append(f"  dev {dev:<3} {str(st.get('state', '?')):<12} " + "  ".join(bits))
-    return ["styluses:"] + rows
+        state = str(st.get("state", "?"))
+        if st.get("degraded"):
+            state += "(" + ",".join(map(str, st["degraded"])) + ")"
+        cases = st.get("cases") or {}
+        case_txt = "/".join(_fmt(cases.get(k)) for k in ("imu_only", "pos_fix", "ori_fix", "both"))
+        ages = st.get("last_fix_age_ms") or {}
+        age_txt = "/".join(_fmt(None if ages.get(k) is None else round(ages[k])) for k in ("imu", "dmp", "pos"))
+        drops = sum(v for v in (st.get("drops") or {}).values() if isinstance(v, (int, float)))
+        rows.append(f"{dev:<5}{state:<18}{_fmt(st.get('ticks')):>8}  {case_txt:<24}{age_txt:<24}"
+                    f"{drops:>6}{_fmt(st.get('reinitializations')):>7}")
+    return rows
 
 
 def render(doc: dict) -> str:
