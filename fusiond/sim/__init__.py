@@ -1,0 +1,39 @@
+"""Sensor simulator: stylus motion, raw MPU-6050, DMP, stereo cameras, controller clocks.
+
+Public API (the agreed interface)::
+
+    from fusiond.sim import SimConfig, simulate, iter_datagrams, SimDatagram, SimSession
+
+``simulate(seed, duration_s, styluses=1, config=SimConfig(), t0_us=...)`` returns a
+:class:`SimSession`; :func:`iter_datagrams` streams the same datagrams in arrival
+order, endlessly when ``duration_s`` is None.  ``docs/SIMULATOR.md`` describes the
+models and every parameter.
+"""
+
+from fusiond.sim.config import (
+    ClockConfig,
+    ConfigError,
+    DmpConfig,
+    ImuConfig,
+    MotionConfig,
+    NetworkConfig,
+    Range,
+    SimConfig,
+    StereoConfig,
+    Workspace,
+)
+from fusiond.sim.session import (
+    DEFAULT_T0_US,
+    STREAMS,
+    SimDatagram,
+    SimSession,
+    encode_truth,
+    iter_datagrams,
+    simulate,
+)
+
+__all__ = [
+    "ClockConfig", "ConfigError", "DmpConfig", "ImuConfig", "MotionConfig", "NetworkConfig", "Range",
+    "SimConfig", "StereoConfig", "Workspace", "DEFAULT_T0_US", "STREAMS", "SimDatagram", "SimSession",
+    "encode_truth", "iter_datagrams", "simulate",
+]

@@ -1,0 +1,104 @@
+"""Controller clocks and the LAN between a controller and the daemon.
+
+The simulation's true time is the daemon clock (UNIX epoch, us).  Internally
+times are seconds since the session start ``t0`` (float64, exact enough).
+A controller's clock counts microseconds since its boot and runs fast or slow
+by ``drift_ppm``::
+
+    c(t) = boot + (t - t0) (1 + drift)                    (before a restart)
+    c(t) = restart_to + (t - t_restart) (1 + drift)       (after it)
+
+A message carries ``ts`` (sampling instant on ``c``) and ``tx`` (``c`` at
+transmission); it reaches the daemon after a LAN delay ``base + Exp(jitter)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fusiond.sim.config import ClockConfig, NetworkConfig
+
+
+class ControllerClock:
+    """One controller's clock (offset, drift, optional restart).
+
+    Parameters
+    ----------
+    cfg : ClockConfig
+        Ranges for the boot offset and drift; optional restart event.
+    rng : numpy.random.Generator
+        Draws the offset and the drift.
+    randomize : bool
+        Draw from the ranges (else nominal).
+    """
+
+    def __init__(self, cfg: ClockConfig, rng: np.random.Generator, randomize: bool) -> None:
+        self.boot_us = float(round(cfg.boot_s.draw(rng, randomize) * 1e6))
+        self.drift = cfg.drift_ppm.draw(rng, randomize) * 1e-6  # fractional rate error
+        self.restart_at = cfg.restart_at_s
+        self.restart_to_us = float(round(cfg.restart_to_s * 1e6))
+        self.params = {"boot_us": int(self.boot_us), "drift_ppm": self.drift * 1e6,
+                       "restart_at_s": self.restart_at, "restart_to_us": int(self.restart_to_us)}
+
+    @property
+    def rate(self) -> float:
+        """Controller seconds per true second, ``1 + drift``."""
+        return 1.0 + self.drift
+
+    def read(self, t: np.ndarray) -> np.ndarray:
+        """Clock value (int64 us) at true instants ``t`` (s since t0)."""
+        t = np.asarray(t, dtype=float)
+        c = self.boot_us + t * 1e6 * self.rate  # c = boot + (t - t0)(1 + drift)
+        if self.restart_at is not None:
+            after = t >= self.restart_at
+            c = np.where(after, self.restart_to_us + (t - self.restart_at) * 1e6 * self.rate, c)
+        return np.rint(c).astype(np.int64)
+
+
+class Link:
+    """Processing delay before ``tx`` and LAN delay to the daemon, with loss and duplicates.
+
+    Parameters
+    ----------
+    cfg : NetworkConfig
+        Delay, loss and duplicate parameters.
+    rng : numpy.random.Generator
+        Draws the session's parameters and, later, every per-message delay.
+    randomize : bool
+        Draw the session's parameters from their ranges (else nominal).
+    """
+
+    def __init__(self, cfg: NetworkConfig, rng: np.random.Generator, randomize: bool) -> None:
+        self.cfg = cfg
+        self.rng = rng
+        self.base_s = cfg.base_delay_us.draw(rng, randomize) * 1e-6
+        self.jitter_s = cfg.jitter_us.draw(rng, randomize) * 1e-6
+        self.loss = cfg.loss.draw(rng, randomize)
+        self.duplicate = cfg.duplicate.draw(rng, randomize)
+        self.imu_proc_s = cfg.imu_proc_us.draw(rng, randomize) * 1e-6
+        self.params = {"base_delay_us": self.base_s * 1e6, "jitter_us": self.jitter_s * 1e6,
+                       "loss": self.loss, "duplicate": self.duplicate, "imu_proc_us": self.imu_proc_s * 1e6}
+
+    def proc_jitter(self, n: int) -> np.ndarray:
+        """Extra processing delays (s) before ``tx``, Exp(mean ``proc_jitter_us``)."""
+        return self.rng.exponential(self.cfg.proc_jitter_us * 1e-6, n)
+
+    def deliver(self, t_tx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Arrival instants of messages sent at true instants ``t_tx`` (s).
+
+        Returns
+        -------
+        arrival : ndarray [n]
+            Arrival, s since t0 (``t_tx + base + Exp(jitter)``).
+        kept : ndarray of bool [n]
+            False for lost datagrams.
+        dup_arrival : ndarray [n]
+            Arrival of a second copy, NaN when not duplicated.
+        """
+        n = len(t_tx)
+        arrival = t_tx + self.base_s + self.rng.exponential(self.jitter_s, n) if self.jitter_s > 0 else t_tx + self.base_s
+        kept = self.rng.random(n) >= self.loss
+        dup = self.rng.random(n) < self.duplicate
+        extra = self.rng.exponential(max(self.jitter_s, 1e-6), n)
+        dup_arrival = np.where(dup & kept, arrival + extra, np.nan)
+        return arrival, kept, dup_arrival
