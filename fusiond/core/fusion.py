@@ -167,10 +167,12 @@ class Fusion:
             The poses this datagram produces (one per IMU tick it completes;
             none for fixes, duplicates, drops and ticks while initializing).
         """
+        tm = type(msg)
+        if tm is not Imu and tm is not Pos and tm is not Dmp:
+            raise TypeError(f"Fusion.ingest takes Imu, Dmp or Pos messages, not {tm.__name__}")
         tr = self._trackers.get(msg.dev)
         if tr is None:
             tr = self.tracker(msg.dev)
-        tm = type(msg)
         out: list[PoseEstimate] = []
         if tm is Imu:
             if tr.begin(msg, arrival_us, out) == TICK:
@@ -180,10 +182,8 @@ class Fusion:
                 out.append(tr.finish(d))
         elif tm is Pos:
             tr.on_pos(msg, arrival_us)
-        elif tm is Dmp:
-            tr.on_dmp(msg, arrival_us)
         else:
-            raise TypeError(f"Fusion.ingest takes Imu, Dmp or Pos messages, not {tm.__name__}")
+            tr.on_dmp(msg, arrival_us)
         return out
 
     def ingest_many(self, items) -> list[PoseEstimate]:
@@ -202,6 +202,9 @@ class Fusion:
         """
         queues: dict[int, list] = {}
         for item in items:
+            tm = type(item[0])
+            if tm is not Imu and tm is not Pos and tm is not Dmp:
+                raise TypeError(f"Fusion.ingest_many takes Imu, Dmp or Pos messages, not {tm.__name__}")
             queues.setdefault(item[0].dev, []).append(item)
         out: list[PoseEstimate] = []
         pos = dict.fromkeys(queues, 0)
@@ -223,10 +226,8 @@ class Fusion:
                             break
                     elif tm is Pos:
                         tr.on_pos(msg, arrival)
-                    elif tm is Dmp:
-                        tr.on_dmp(msg, arrival)
                     else:
-                        raise TypeError(f"Fusion.ingest_many takes Imu, Dmp or Pos messages, not {tm.__name__}")
+                        tr.on_dmp(msg, arrival)
                 pos[dev] = i
             if ticking:
                 need = [tr for tr in ticking if tr.need_o]
