@@ -272,18 +272,12 @@ def test_summarize_reports_nil_fixes_rejections_and_prints_json(mixed_recording,
 # the sample session (tools/replay/sample.mcap)
 
 
-def _simulator():
-    import fusiond.sim as sim
-
-    if not hasattr(sim, "simulate"):  # TEMPORARY: until the simulator lands; then this guard goes
-        pytest.skip("fusiond.sim.simulate is not there yet")
-    return sim
-
-
 def test_replaying_the_sample_gives_back_the_simulated_datagrams_byte_for_byte():
-    sim = _simulator()
+    from fusiond.sim import simulate
+
     assert SAMPLE.exists(), "run tools/replay/make_sample.py"
-    session = sim.simulate(SAMPLE_SEED, SAMPLE_DURATION_S, styluses=1)
+    session = simulate(SAMPLE_SEED, SAMPLE_DURATION_S, styluses=1)
+    assert len(session.datagrams) > 1000 and len(session.truth) > 500
     recorded = list(read_datagrams(SAMPLE))
     sensor = [(d.stream, d.log_time_us, d.publish_time_us, d.data) for d in recorded if d.stream != "truth"]
     truth = [(d.stream, d.log_time_us, d.publish_time_us, d.data) for d in recorded if d.stream == "truth"]
@@ -293,8 +287,18 @@ def test_replaying_the_sample_gives_back_the_simulated_datagrams_byte_for_byte()
     assert arrivals == sorted(arrivals)  # file order is arrival order
 
 
+def test_sample_loads_with_truth_aligned_to_the_imu_sequence():
+    rec = load_recording(SAMPLE)
+    assert rec.devs == [0] and rec.rejected == {}
+    imu, truth = rec.imu[0], rec.truth[0]
+    # one truth record per IMU sampling instant, dropped samples included
+    assert len(truth["ts"]) >= len(imu["ts"])
+    assert set(imu["seq"].tolist()) <= set(truth["imu_seq"].tolist())
+    assert np.allclose(np.linalg.norm(truth["q"], axis=1), 1.0, atol=1e-6)
+    assert np.isfinite(truth["v"]).all()
+
+
 def test_sample_summary_shows_the_nominal_rates():
-    _simulator()
     assert SAMPLE.exists(), "run tools/replay/make_sample.py"
     summary = recording_cli.summarize_recording(SAMPLE)
     rates = {s["stream"]: s["rate_hz"] for s in summary["streams"] if s["dev"] == 0}
@@ -303,4 +307,6 @@ def test_sample_summary_shows_the_nominal_rates():
     assert rates["pos"] == pytest.approx(20.0, rel=0.1)
     assert rates["truth"] == pytest.approx(200.0, rel=0.05)
     assert summary["metadata"]["seed"] == str(SAMPLE_SEED)
+    assert summary["metadata"]["source"] == "fusiond.sim" and "sim_params" in summary["metadata"]
+    assert summary["rejected"] == {}
     assert all(s["duration_s"] == pytest.approx(SAMPLE_DURATION_S, abs=0.2) for s in summary["streams"])
