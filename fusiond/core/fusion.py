@@ -69,6 +69,13 @@ class FusionConfig:
         seq step * period is replaced by the expected time, us.
     max_future_s : float
         Fixes sampled further than this ahead of the newest tick are dropped, s.
+    velocity_feedback : float
+        Gain (0..1) of an optional correction of the position cell's
+        velocity-like auxiliary window by each stereo fix: a correction ``c``
+        of the track at a fix ``K`` IMU steps after the previous one adds
+        ``gain * c / K`` to every auxiliary row (a complementary filter on
+        the step increments).  0 (default) is the paper: fixes reset the
+        position only.
     seed : int
         Seed of the Gamma ``random`` initialisation (per stylus: seed + dev).
     """
@@ -85,6 +92,7 @@ class FusionConfig:
     init_min_pos_fixes: int = 2
     time_jump_us: int = 20_000
     max_future_s: float = 1.0
+    velocity_feedback: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -100,6 +108,9 @@ class FusionConfig:
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 bad(key, f"must be an integer >= {lo}")
+        if isinstance(self.velocity_feedback, bool) or not isinstance(self.velocity_feedback, (int, float)) \
+                or not 0.0 <= self.velocity_feedback <= 1.0:
+            bad("velocity_feedback", "must be a number in [0, 1]")
         if not isinstance(self.rewind, bool):
             bad("rewind", "must be true or false")
         if self.nominal_imu_rate_hz > self.max_imu_rate_hz:

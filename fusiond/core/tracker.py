@@ -315,6 +315,8 @@ class Tracker:
         self._future_us = int(config.max_future_s * 1e6)
         self._jump_us = int(config.time_jump_us)
         self._rewind = bool(config.rewind)
+        self._vgain = float(config.velocity_feedback)
+        self._t_fix_p: int | None = None  # sample instant of the previous position fix applied
 
         self.state = INITIALIZING
         self.degraded: tuple[str, ...] = ()
@@ -445,6 +447,17 @@ class Tracker:
         if self.state != INITIALIZING:
             self._place(0, t, v)
 
+    def _feedback(self, t_f: int, c: np.ndarray) -> None:
+        """Optional velocity feedback: aux rows += gain * c / K, K steps since the previous position fix."""
+        t0 = self._t_fix_p
+        if t0 is None or t_f > t0:
+            self._t_fix_p = t_f
+        if self._vgain == 0.0 or t0 is None or t_f <= t0:
+            return
+        k = (t_f - t0) / self._period
+        if k >= 1.0:
+            self.aux.buf += (self._vgain / k) * c  # d_j <- d_j + gain c / K (both halves of the ring)
+
     def _place(self, kind: int, t: int, v: np.ndarray) -> None:
         """Place a fix (0 position mm, 1 orientation ypr deg) by its sample time."""
         cur = self.p if kind == 0 else self.ypr
@@ -455,6 +468,8 @@ class Tracker:
             cur += c
             if kind == 1:
                 self.q = ypr_to_quat(*self.ypr)
+            else:
+                self._feedback(t, c)
             self.history.set_last(kind, cur)
             self._flag |= M_POS if kind == 0 else M_ORI
             return
@@ -479,6 +494,8 @@ class Tracker:
             cur += c
             if kind == 1:
                 self.q = ypr_to_quat(*self.ypr)
+            else:
+                self._feedback(t, c)
             self._flag |= M_POS if kind == 0 else M_ORI
 
     # ------------------------------------------------------------------
@@ -663,7 +680,9 @@ class Tracker:
             p += aux.last()  # p_t = p_{t-1} + [dx, dy, dz]
         else:
             aux.push(aux.last().copy())  # no prediction this tick: the velocity-like state is held
+            c = take_p - (p + aux.last())
             p[:] = take_p
+            self._feedback(self._t_cur, c)
         t = self._t_cur
         h = self.history
         h.push(t, p, self.ypr, aux.last(), self._dypr_last, take_p is not None, take_o is not None)
@@ -775,6 +794,7 @@ class Tracker:
         self.p[:] = p_new
         self._dypr_last[:] = 0.0
         self.history.clear()
+        self._t_fix_p = None
         self.history.push(int(ts[-1]), self.p, self.ypr, self.aux.last(), self._dypr_last, False, False)
         self._pend[0].clear()
         self._pend[1].clear()

@@ -407,3 +407,53 @@ def test_ingest_rejects_non_sensor_messages():
 
     with pytest.raises(TypeError, match="Imu, Dmp or Pos"):
         Fusion(FusionConfig(), fake_cells(M, M)).ingest(Sub(None), 0)
+
+
+def test_velocity_feedback_bounds_drift_of_a_biased_position_cell():
+    class Biased(type(fake_cells().position)):
+        def predict(self, windows, aux):
+            return super().predict(windows, aux) + np.float32(0.002)  # 0.4 mm/s per step of velocity bias
+
+    err = {}
+    for gain in (0.0, 0.3):
+        sess = synth_session(4.0)
+        cells = fake_cells(M, M)
+        cells = type(cells)(cells.orientation, Biased(M, M))
+        poses = run(Fusion(FusionConfig(velocity_feedback=gain), cells), sess.items)
+        err[gain] = float(np.mean(errors(sess, poses)[0][-200:]))
+    assert err[0.3] < 0.5 * err[0.0], err
+    with pytest.raises(ValueError, match="velocity_feedback"):
+        FusionConfig(velocity_feedback=2.0)
+
+
+def test_simulated_session_is_tracked_with_a_pose_per_imu_sample():
+    import msgpack
+
+    from fusiond.protocol import decode, quat_to_ypr_deg
+    from fusiond.sim import simulate
+
+    sim = simulate(3, 6.0)
+    truth = {}
+    for d in sim.truth:
+        r = msgpack.unpackb(d.data)
+        truth[r["imu_seq"]] = r
+    fusion = Fusion(FusionConfig(), fake_cells(M, M))
+    poses, imu_seqs = [], []
+    for d in sim.datagrams:
+        msg = decode(d.data)
+        if type(msg) is Imu:
+            imu_seqs.append(msg.seq)
+        poses += fusion.ingest(msg, d.arrival_us)
+    st = fusion.status(poses[-1].ts_us)["styluses"]["0"]
+    assert st["state"] == "tracking" and st["reinitializations"] == 0
+    got = [p.imu_seq for p in poses]
+    first = imu_seqs.index(got[0])
+    assert got == sorted(set(imu_seqs[first:]), key=imu_seqs[first:].index)  # one pose per distinct IMU sample
+    assert st["rewinds"]["pos"] > 50 and st["rewinds"]["ori"] > 300
+    # orientation follows the DMP (which sits within its mounting misalignment of the truth)
+    ey = np.array([np.subtract(p.ypr, quat_to_ypr_deg(truth[p.imu_seq]["q"])) for p in poses])
+    ey[:, 0] = (ey[:, 0] + 180.0) % 360.0 - 180.0
+    assert np.percentile(np.abs(ey), 95) < 6.0
+    # pose times are the true sampling instants up to the clock estimate
+    dt = np.array([p.ts_us - truth[p.imu_seq]["ts"] for p in poses])
+    assert np.percentile(np.abs(dt), 95) < 3000
