@@ -1,0 +1,244 @@
+"""The real daemon as a subprocess on loopback: real core, ONNX cells exported here, a paced session.
+
+Checks: READY/WATCHDOG/STOPPING over a real notify socket, subscribe -> ack, a pose for
+every IMU sample after initialization, the status document, the recording (every
+datagram, every pose) and that a replay of it gives the poses the daemon published,
+and a clean SIGTERM exit 0.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fusiond.protocol import Dmp, Imu, Pos, Sub, decode, encode
+from fusiond.protocol import Pose as PoseMsg
+from fusiond.service.status_cli import query
+
+pytestmark = pytest.mark.integration
+
+IMU_HZ = 200
+DURATION_S = 2.0
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory):
+    """Small, untrained cells exported through the learning engineer's export API (torch only here)."""
+    torch = pytest.importorskip("torch")
+    from fusiond.learn.checkpoint import Checkpoint
+    from fusiond.learn.config import ModelConfig, TrainConfig
+    from fusiond.learn.export import export_checkpoint
+    from fusiond.learn.models import build_model
+
+    d = tmp_path_factory.mktemp("models")
+    rng = np.random.default_rng(7)
+    for name, cfg in {
+        "orientation": ModelConfig("orientation", m=6, n=2, hidden=8, features="ag_up"),
+        "position": ModelConfig("position", m=6, n=3, k=2, hidden=8, features="enu", gamma="uniform_velocity"),
+    }.items():
+        torch.manual_seed(0)
+        model = build_model(cfg).eval()
+        f = model.feat_mean.numel()
+        # small outputs: y_std 0.01 keeps the untrained cells' increments tiny
+        model.set_stats(np.zeros(f), np.ones(f), np.zeros(3), np.full(3, 0.01))
+        ck = Checkpoint(name=name, model=cfg, train=TrainConfig(), state_dict=model.state_dict(), metrics={})
+        export_checkpoint(ck, d / f"{name}.onnx")
+    return d
+
+
+def synthetic_session(start_us: int):
+    """(offset_s, bytes, kind) in send order: a stylus turning slowly about up, tip on a circle.
+
+    The inertial controller's clock runs 123.456 ms ahead of the daemon's; the visual
+    controller's 50 ms behind; stereo fixes arrive 30 ms after their exposure.
+    """
+    off_i, off_v = 123_456, -50_000
+    out = []
+    dt = 1_000_000 // IMU_HZ
+    w = math.radians(10.0)  # yaw rate, rad/s
+    for k in range(int(DURATION_S * IMU_HZ)):
+        t = start_us + k * dt
+        ts = t + off_i
+        out.append((k * dt, encode(Imu(0, k, ts, (0.0, 0.0, 9.80665), (0.0, 0.0, w), ts + 300)), "imu"))
+        if k % 2 == 1:
+            yaw = w * k * dt / 1e6
+            q = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+            out.append((k * dt + 200, encode(Dmp(0, k // 2, ts, q, ts + 2_000)), "dmp"))
+        if k % 10 == 9:
+            te = t - 30_000  # exposure instant, daemon clock
+            a = 2 * math.pi * 0.5 * (te - start_us) / 1e6
+            p = (20.0 * math.cos(a), 20.0 * math.sin(a), 100.0)
+            tsv = te + off_v
+            out.append((k * dt + 400, encode(Pos(0, k // 10, tsv, p, tsv + 30_000, 0.2, 3)), "pos"))
+    return out
+
+
+class PoseReceiver(threading.Thread):
+    """Subscribes (renewing every second), collects poses until stopped."""
+
+    def __init__(self, publish_addr) -> None:
+        super().__init__(daemon=True)
+        self.addr = publish_addr
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.1)
+        self.poses: list[PoseMsg] = []
+        self.acks = 0
+        self.stop = threading.Event()
+
+    def subscribe(self) -> None:
+        self.sock.sendto(encode(Sub(None)), self.addr)
+
+    def run(self) -> None:
+        last_sub = 0.0
+        while not self.stop.is_set():
+            if time.monotonic() - last_sub > 1.0:
+                self.subscribe()
+                last_sub = time.monotonic()
+            try:
+                data = self.sock.recv(2048)
+            except socket.timeout:
+                continue
+            msg = decode(data)
+            if type(msg) is PoseMsg:
+                self.poses.append(msg)
+            else:
+                self.acks += 1
+        self.sock.close()
+
+
+def _wait(pred, timeout_s: float, what: str):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.01)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path, model_dir):
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify_path = str(tmp_path / "notify.sock")
+    notify.bind(notify_path)
+    notify.settimeout(0.05)
+    notes: list[str] = []
+
+    def drain_notes():
+        while True:
+            try:
+                notes.extend(notify.recv(4096).decode().split("\n"))
+            except (socket.timeout, BlockingIOError):
+                return notes
+
+    status_path = str(tmp_path / "status.sock")
+    rec_path = tmp_path / "live.mcap"
+    env = {k: v for k, v in os.environ.items() if k not in ("RUNTIME_DIRECTORY",)}
+    env.update(NOTIFY_SOCKET=notify_path, WATCHDOG_USEC="1000000", PYTHONUNBUFFERED="1")
+    cmd = [sys.executable, "-m", "fusiond", "run", "--ingest", "127.0.0.1:0", "--publish", "127.0.0.1:0",
+           "--status-socket", status_path, "--model", str(model_dir), "--record", str(rec_path)]
+    t_start = time.monotonic()
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=str(tmp_path))
+    receiver = None
+    try:
+        _wait(lambda: "READY=1" in drain_notes() or proc.poll() is not None, 30, "READY=1")
+        assert proc.poll() is None, proc.communicate()[1]
+        doc = query(status_path)
+        print(f"ready after {time.monotonic() - t_start:.2f} s (incl. interpreter start)")
+        assert doc["state"] == "initializing" and doc["ticks"] == 0
+        assert doc["model"]["orientation"]["name"] == "orientation"
+
+        def addr(text):
+            h, p = text.rsplit(":", 1)
+            return h, int(p)
+
+        ingest, publish = addr(doc["ingest"]), addr(doc["publish"])
+        receiver = PoseReceiver(publish)
+        receiver.start()
+        _wait(lambda: receiver.acks >= 1, 5, "ack")
+
+        sensor = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        start_us = time.time_ns() // 1000
+        session = synthetic_session(start_us)
+        t0 = time.monotonic()
+        for off_us, data, _ in session:  # paced at real time
+            lag = off_us / 1e6 - (time.monotonic() - t0)
+            if lag > 0:
+                time.sleep(lag)
+            sensor.sendto(data, ingest)
+        sent_imu = sum(1 for *_, kind in session if kind == "imu")
+        sensor.sendto(b"\x00not a message", ingest)  # one bad datagram: counted and recorded
+        sensor.close()
+        doc = _wait(lambda: (lambda d: d if d["ticks"] >= 1 and d["sources"]["imu"]["packets"] == sent_imu
+                             and d["rejected"]["bad_msgpack"] == 1 else None)(
+            query(status_path)), 5, "all datagrams handled")
+        _wait(lambda: len(receiver.poses) >= doc["published"], 5, "poses")
+        receiver.stop.set()
+        receiver.join(2)
+
+        # a pose for every IMU sample after initialization, in order, once each
+        seqs = [p.imu_seq for p in receiver.poses]
+        assert seqs, "no pose arrived"
+        assert seqs == list(range(seqs[0], sent_imu)), (seqs[:5], seqs[-5:], sent_imu)
+        assert seqs[0] < IMU_HZ // 2  # initialized within half a second
+        assert [p.seq for p in receiver.poses] == list(range(len(seqs)))
+        assert all(p.dev == 0 and p.lat >= 0 for p in receiver.poses)
+        assert all(abs(sum(c * c for c in p.q) - 1.0) < 1e-6 for p in receiver.poses)
+
+        # the status document after the session
+        assert doc["ticks"] == len(seqs) and doc["published"] == len(seqs)
+        assert doc["state"] in ("tracking", "degraded")  # degraded once the stream has stopped
+        assert doc["sources"]["dmp"]["packets"] == sum(1 for *_, k in session if k == "dmp")
+        assert doc["sources"]["pos"]["packets"] == sum(1 for *_, k in session if k == "pos")
+        assert doc["sources"]["imu"]["rate_hz"] == pytest.approx(IMU_HZ, rel=0.2)
+        st = doc["styluses"]["0"]
+        print("stylus 0:", st)
+        assert st["ticks"] >= len(seqs) and set(st["cases"]) == {"imu_only", "pos_fix", "ori_fix", "both"}
+        lat = doc["tick_latency_us"]
+        assert lat["n"] == len(seqs) and 0 < lat["p50"] <= lat["p99"] <= lat["max"]
+        print(f"tick latency over {lat['n']} poses: p50 {lat['p50']} us, p99 {lat['p99']} us, max {lat['max']} us")
+        assert any(n == "WATCHDOG=1" for n in drain_notes())
+
+        # SIGTERM: clean exit 0, recorder flushed, socket removed
+        t_term = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=10)
+        print(f"SIGTERM -> exit {rc} in {time.monotonic() - t_term:.3f} s")
+        err = proc.stderr.read()
+        assert rc == 0, err
+        assert "STOPPING=1" in drain_notes()
+        assert not os.path.exists(status_path)
+    finally:
+        if receiver is not None:
+            receiver.stop.set()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        notify.close()
+
+    from fusiond.recording import read_datagrams
+    from fusiond.replay import replay
+
+    recorded = list(read_datagrams(rec_path))
+    topics = [d.stream for d in recorded]
+    assert topics.count("imu") == sent_imu + 1  # + the rejected datagram
+    assert topics.count("dmp") == doc["sources"]["dmp"]["packets"]
+    assert topics.count("pose") == len(seqs)
+    # replay of the recording with the same models reproduces the published poses exactly
+    res = replay(rec_path, model_dir)
+    assert [p.imu_seq for p in res.poses] == seqs
+    live = np.array([p.p for p in receiver.poses])
+    again = np.array([p.p for p in res.poses], dtype=float)
+    np.testing.assert_array_equal(again, live)
