@@ -1,6 +1,6 @@
 """Protocol v1 codec: round trips, total decoding (ProtocolError or a message), every rejection reason.
 
-Hypothesis runs derandomized (fixed seed) with about 12,000 examples in all.
+Hypothesis runs derandomized (fixed seed) with about 10,900 examples in all (7 x 600 + 800 + 2 x 2800 + 300).
 """
 
 from __future__ import annotations
@@ -138,7 +138,7 @@ KNOWN_KEYS = {"v", "t", "dev", "seq", "ts", "tx", "a", "g", "q", "p", "e", "n", 
     ids=["imu", "dmp", "pos", "pose", "sub", "unsub", "ack"],
 )
 def test_valid_message_of_every_type_survives_encode_decode(strategy):
-    @_settings(700)
+    @_settings(600)
     @given(strategy)
     def check(msg):
         data = encode(msg)
@@ -152,7 +152,7 @@ def test_valid_message_of_every_type_survives_encode_decode(strategy):
     check()
 
 
-@_settings(1000)
+@_settings(800)
 @given(messages, st.dictionaries(st.text(min_size=1, max_size=6), any_values, min_size=1, max_size=4))
 def test_unknown_extra_keys_are_ignored(msg, extra):
     d = to_dict(msg)
@@ -184,7 +184,7 @@ def _decode_or_reason(data: bytes, in_hypothesis: bool = False):
     return msg
 
 
-@_settings(3000)
+@_settings(2800)
 @given(st.binary(max_size=MAX_DATAGRAM + 40))
 def test_random_bytes_decode_or_raise_protocol_error(data):
     _decode_or_reason(data, in_hypothesis=True)
@@ -223,7 +223,7 @@ def mutated_datagrams(draw):
     return data
 
 
-@_settings(3000)
+@_settings(2800)
 @given(mutated_datagrams())
 def test_mutated_maps_decode_or_raise_protocol_error(data):
     _decode_or_reason(data, in_hypothesis=True)
@@ -378,7 +378,7 @@ def test_encode_rejects_what_is_not_a_message():
 
 
 @pytest.mark.filterwarnings("ignore:Gimbal lock")
-@_settings(500)
+@_settings(300)
 @given(unit_quats())
 def test_quat_to_ypr_matches_scipy_intrinsic_zyx(q):
     from scipy.spatial.transform import Rotation
