@@ -569,14 +569,14 @@ class Daemon:
             if name == "ingest":
                 self.ingest_sock, self.rcvbuf_granted = sock, granted
                 # Linux reports twice the usable size (bookkeeping overhead); capped by net.core.rmem_max
-                log.info("ingest on %s (udp), SO_RCVBUF asked %d, kernel granted %s%s", listen,
+                log.info("ingest on %s (udp), SO_RCVBUF asked %d, kernel granted %s%s", _sockname(sock),
                          cfg.ingest.rcvbuf_bytes, granted,
                          "" if granted is None or granted >= cfg.ingest.rcvbuf_bytes
                          else " (raise net.core.rmem_max to get more)")
                 proto = _IngestProtocol(self)
             else:
                 self.publish_sock = sock
-                log.info("publishing from %s (udp)", listen)
+                log.info("publishing from %s (udp)", _sockname(sock))
                 proto = _PublishProtocol(self)
             transport, _ = await loop.create_datagram_endpoint(lambda p=proto: p, sock=sock)
             self._transports.append(transport)

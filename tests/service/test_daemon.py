@@ -314,3 +314,46 @@ def test_send_errors_are_counted_and_dropped_and_refused_is_retried_once(tmp_pat
     assert d._sendto(s, b"x", ("127.0.0.1", 1)) == 0
     assert d._sendto(s, b"x", ("127.0.0.1", 1)) == 1
     assert d.send_errors == {"refused": 1, "would_block": 1, "enobufs": 1}
+
+
+def test_taken_port_is_a_startup_error_naming_the_address(tmp_path, run, svc):
+    import socket
+
+    from fusiond.service.daemon import StartupError
+
+    taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    taken.bind(("127.0.0.1", 0))
+    port = taken.getsockname()[1]
+
+    async def body():
+        try:
+            await svc.start_daemon(svc.loopback_config(tmp_path, ingest={"listen": f"127.0.0.1:{port}"}))
+        except StartupError as exc:
+            assert exc.code == 1 and f"127.0.0.1:{port}" in str(exc)
+        else:
+            raise AssertionError("started on a taken port")
+
+    try:
+        run(body())
+    finally:
+        taken.close()
+    assert not (tmp_path / "status.sock").exists()
+
+
+def test_open_ingest_without_allowlist_warns_at_start(tmp_path, run, svc, caplog):
+    async def body():
+        with caplog.at_level("WARNING", logger="fusiond"):
+            d = await svc.start_daemon(svc.loopback_config(tmp_path, ingest={"listen": "0.0.0.0:0"}))
+        await d.shutdown()
+
+    run(body())
+    assert "[ingest.allow] is not set" in caplog.text
+
+
+def test_missing_uvloop_falls_back_to_asyncio_with_one_log_line(monkeypatch, caplog):
+    from fusiond.service import daemon
+
+    monkeypatch.setitem(sys.modules, "uvloop", None)  # import uvloop now raises ImportError
+    with caplog.at_level("INFO", logger="fusiond"):
+        assert daemon.new_event_loop_factory() is None
+    assert caplog.text.count("uvloop is not installed") == 1

@@ -146,8 +146,11 @@ def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path,
     rec_path = tmp_path / "live.mcap"
     env = {k: v for k, v in os.environ.items() if k not in ("RUNTIME_DIRECTORY",)}
     env.update(NOTIFY_SOCKET=notify_path, WATCHDOG_USEC="1000000", PYTHONUNBUFFERED="1")
-    cmd = [sys.executable, "-m", "fusiond", "run", "--ingest", "127.0.0.1:0", "--publish", "127.0.0.1:0",
-           "--status-socket", status_path, "--model", str(model_dir), "--record", str(rec_path)]
+    conf = tmp_path / "fusiond.toml"
+    conf.write_text('[publish]\nmax_subscribers = 4\n[log]\nlevel = "info"\n')
+    cmd = [sys.executable, "-m", "fusiond", "run", "--config", str(conf), "--ingest", "127.0.0.1:0",
+           "--publish", "127.0.0.1:0", "--status-socket", status_path, "--model", str(model_dir),
+           "--record", str(rec_path)]
     t_start = time.monotonic()
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=str(tmp_path))
@@ -211,6 +214,12 @@ def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path,
         print(f"tick latency over {lat['n']} poses: p50 {lat['p50']} us, p99 {lat['p99']} us, max {lat['max']} us")
         assert any(n == "WATCHDOG=1" for n in drain_notes())
 
+        # SIGHUP: live settings applied, the rest reported; the daemon keeps answering
+        conf.write_text('[publish]\nmax_subscribers = 2\n[ingest]\nrcvbuf_bytes = 1048576\n')
+        proc.send_signal(signal.SIGHUP)
+        time.sleep(0.2)
+        assert query(status_path)["ticks"] == len(seqs)
+
         # SIGTERM: clean exit 0, recorder flushed, socket removed
         t_term = time.monotonic()
         proc.send_signal(signal.SIGTERM)
@@ -218,6 +227,7 @@ def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path,
         print(f"SIGTERM -> exit {rc} in {time.monotonic() - t_term:.3f} s")
         err = proc.stderr.read()
         assert rc == 0, err
+        assert "SIGHUP: reloaded" in err and "needs a restart: ingest.rcvbuf_bytes" in err, err
         assert "STOPPING=1" in drain_notes()
         assert not os.path.exists(status_path)
     finally:
@@ -242,3 +252,23 @@ def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path,
     live = np.array([p.p for p in receiver.poses])
     again = np.array([p.p for p in res.poses], dtype=float)
     np.testing.assert_array_equal(again, live)
+
+
+def test_missing_model_exits_3_saying_how_to_train_one(tmp_path):
+    empty = tmp_path / "models"
+    empty.mkdir()
+    r = subprocess.run([sys.executable, "-m", "fusiond", "run", "--ingest", "127.0.0.1:0", "--publish", "127.0.0.1:0",
+                        "--status-socket", str(tmp_path / "s.sock"), "--model", str(empty)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 3, r.stderr
+    assert "fusiond train" in r.stderr and str(empty) in r.stderr
+    assert not (tmp_path / "s.sock").exists()  # nothing was bound
+
+
+def test_bad_config_file_exits_2_naming_file_key_and_reason(tmp_path):
+    conf = tmp_path / "bad.toml"
+    conf.write_text('[ingest]\nlisten = "nowhere"\n')
+    r = subprocess.run([sys.executable, "-m", "fusiond", "run", "--config", str(conf)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert str(conf) in r.stderr and "ingest.listen" in r.stderr and "HOST:PORT" in r.stderr
