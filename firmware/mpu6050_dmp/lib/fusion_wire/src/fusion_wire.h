@@ -1,0 +1,145 @@
+// fusion_wire: the portable half of the inertial controller firmware.
+//
+// Protocol v1 encoding (one MessagePack map per UDP datagram), MPU-6050 raw
+// register and DMP FIFO conversions, raw-sensor register configuration, SLIP
+// framing.  No Arduino, no heap, no exceptions: it compiles on the ESP32 and on
+// the host, where tests/firmware/ checks its output against fusiond.protocol.
+//
+// Units on the wire: acceleration m/s^2 (specific force, body frame), angular
+// rate rad/s, quaternion (w, x, y, z) unit, time integer microseconds.
+#pragma once
+
+#include <stddef.h>
+#include <stdint.h>
+
+namespace fw {
+
+constexpr double kGravity = 9.80665;          // m/s^2, standard gravity (as fusiond.protocol.GRAVITY)
+constexpr double kPi = 3.14159265358979323846;
+constexpr size_t kMaxDatagram = 1200;         // bytes, protocol limit
+constexpr uint8_t kProtocolVersion = 1;
+
+// ---------------------------------------------------------------------------
+// MessagePack writer (the subset protocol v1 needs)
+
+struct Writer {
+  uint8_t* buf;
+  size_t cap;
+  size_t len;
+  bool ok;  // false once anything did not fit; the datagram must then be dropped
+};
+
+Writer writer(uint8_t* buf, size_t cap);
+void put_map(Writer& w, uint8_t n);      // n <= 15 (fixmap)
+void put_array(Writer& w, uint8_t n);    // n <= 15 (fixarray)
+void put_str(Writer& w, const char* s);  // strlen(s) <= 31 (fixstr)
+void put_uint(Writer& w, uint64_t x);    // smallest unsigned form
+void put_f32(Writer& w, float x);        // 0xca, IEEE-754 big-endian
+void put_nil(Writer& w);
+
+// ---------------------------------------------------------------------------
+// Protocol v1 sensor messages.  Return the datagram length, 0 if it did not fit.
+
+struct Header {
+  uint8_t dev;   // stylus id
+  uint32_t seq;  // per sender and type, +1 per message, wraps at 2^32
+  uint64_t ts;   // sampling instant, µs on the controller clock
+  uint64_t tx;   // controller clock at transmission, µs
+};
+
+// {"v":1,"t":"imu","dev","seq","ts","tx","a":[ax,ay,az] m/s^2,"g":[gx,gy,gz] rad/s}
+size_t encode_imu(uint8_t* out, size_t cap, const Header& h, const float a[3], const float g[3]);
+// {"v":1,"t":"dmp","dev","seq","ts","tx","q":[w,x,y,z]}
+size_t encode_dmp(uint8_t* out, size_t cap, const Header& h, const float q[4]);
+
+// ---------------------------------------------------------------------------
+// MPU-6050 raw sensor
+
+enum AccelRange : uint8_t { kAccel2g = 0, kAccel4g = 1, kAccel8g = 2, kAccel16g = 3 };     // AFS_SEL
+enum GyroRange : uint8_t { kGyro250 = 0, kGyro500 = 1, kGyro1000 = 2, kGyro2000 = 3 };   // FS_SEL
+
+float accel_lsb_per_g(AccelRange r);   // 16384 / 2^AFS_SEL
+float gyro_lsb_per_dps(GyroRange r);   // 131, 65.5, 32.8, 16.4
+
+// Registers 0x3B..0x48 in one burst: ACCEL_{X,Y,Z}, TEMP, GYRO_{X,Y,Z}, int16 big-endian.
+struct RawSample {
+  int16_t accel[3];
+  int16_t temp;
+  int16_t gyro[3];
+};
+RawSample parse_raw(const uint8_t regs[14]);
+
+// a_i = raw_i / LSB_per_g * g0           (m/s^2)
+// w_i = (raw_i - bias_i) / LSB_per_dps * pi / 180   (rad/s), bias in LSB
+// Both are rounded to float32 toward zero, so saturated readings stay within full scale.
+void raw_to_si(const RawSample& s, AccelRange ar, GyroRange gr, const float gyro_bias_lsb[3], float a[3], float g[3]);
+
+// Die temperature, degC: T = raw / 340 + 36.53 (register map 4.18).
+float raw_temperature_c(int16_t raw);
+
+// Sensor axes -> stylus body axes: out[i] = sign(map[i]) * in[|map[i]| - 1], map entries in +-{1,2,3}.
+bool remap_axes(const float in[3], const int8_t map[3], float out[3]);
+
+// Mean of the first n gyro samples at rest, LSB (zero-rate offset, +-20 deg/s before calibration).
+struct GyroBias {
+  uint32_t target;
+  uint32_t count;
+  int64_t sum[3];
+  float bias_lsb[3];
+  bool ready;
+};
+GyroBias gyro_bias(uint32_t samples);
+void gyro_bias_add(GyroBias& b, const RawSample& s);  // no-op once ready
+
+// One register write of the raw sensor's configuration.
+struct RegWrite {
+  uint8_t reg;
+  uint8_t value;
+};
+namespace reg {
+constexpr uint8_t SMPLRT_DIV = 0x19, CONFIG = 0x1A, GYRO_CONFIG = 0x1B, ACCEL_CONFIG = 0x1C, INT_PIN_CFG = 0x37,
+                  INT_ENABLE = 0x38, INT_STATUS = 0x3A, ACCEL_XOUT_H = 0x3B, USER_CTRL = 0x6A, PWR_MGMT_1 = 0x6B,
+                  WHO_AM_I = 0x75;
+}
+
+// Writes that configure the raw sensor: wake on the X-gyro PLL, DLPF_CFG, sample rate divider
+// (rate = 1 kHz / (1 + SMPLRT_DIV) with the DLPF on, 8 kHz / (1 + div) with DLPF_CFG 0 or 7),
+// full scales, INT pin active-high push-pull cleared by any read, data-ready interrupt on.
+// Returns the number of writes (0 if rate_hz cannot be reached or cap is too small);
+// *achieved_hz receives the exact output rate.
+size_t raw_config(uint16_t rate_hz, uint8_t dlpf_cfg, AccelRange ar, GyroRange gr, RegWrite* out, size_t cap,
+                  float* achieved_hz);
+
+// ---------------------------------------------------------------------------
+// DMP (MotionApps 2.0, 42-byte FIFO packets)
+
+constexpr size_t kDmpPacketSize = 42;
+
+// Quaternion as i2cdevlib's dmpGetQuaternion: the high 16 bits of each big-endian Q30 int32
+// (bytes 0-1, 4-5, 8-9, 12-13) divided by 16384 (= 2^30 / 2^16), then renormalised so the
+// decoder's 1e-3 unit-norm check holds.  Returns false for a packet whose norm is far from 1
+// (|n - 1| > 0.05: a desynchronised FIFO), leaving q untouched.
+bool dmp_quaternion(const uint8_t packet[kDmpPacketSize], float q[4]);
+
+// Full-precision variant: int32 / 2^30, renormalised.
+bool dmp_quaternion_q30(const uint8_t packet[kDmpPacketSize], float q[4]);
+
+// ---------------------------------------------------------------------------
+// SLIP framing (RFC 1055) for the serial link: END, payload with END/ESC escaped, END.
+
+constexpr uint8_t kSlipEnd = 0xC0, kSlipEsc = 0xDB, kSlipEscEnd = 0xDC, kSlipEscEsc = 0xDD;
+
+size_t slip_encode(const uint8_t* in, size_t n, uint8_t* out, size_t cap);  // 0 if it does not fit
+
+struct SlipDecoder {
+  uint8_t* buf;
+  size_t cap;
+  size_t len;
+  bool esc;
+  bool overflow;  // current frame exceeded cap: it is discarded at the next END
+};
+SlipDecoder slip_decoder(uint8_t* buf, size_t cap);
+// Feed one byte; returns the length of a completed non-empty frame (in dec.buf), else 0.
+size_t slip_feed(SlipDecoder& dec, uint8_t byte);
+
+}  // namespace fw
