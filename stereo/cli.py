@@ -1,4 +1,4 @@
-"""``fusiond stereo ...``: calibrate the rig, locate, register to ENU, measure stills, run the sender."""
+"""``fusiond stereo ...``: capture and calibrate the rig, locate, register to ENU, measure stills, run the sender."""
 
 from __future__ import annotations
 
@@ -61,6 +61,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--calib", required=True, help="calibration file to update")
     g.add_argument("--points", required=True, help="CSV with columns x_rig,y_rig,z_rig,x_enu,y_enu,z_enu (mm)")
     g.add_argument("--out", default=None, help="write here instead of updating --calib")
+
+    cp = sub.add_parser("capture", help="save chessboard image pairs for 'calibrate'")
+    cp.add_argument("--left", default="0", help="left camera")
+    cp.add_argument("--right", default="1", help="right camera")
+    cp.add_argument("--width", type=int, default=None, help="requested capture width, px")
+    cp.add_argument("--height", type=int, default=None, help="requested capture height, px")
+    cp.add_argument("--board", default="9x6", help="inner corners COLSxROWS")
+    cp.add_argument("--out", required=True, help="folder; pairs go to OUT/left and OUT/right")
+    cp.add_argument("--count", type=int, default=20, help="pairs to keep")
+    cp.add_argument("--every-s", type=float, default=1.5, help="least time between kept pairs (move the board)")
 
     m = sub.add_parser("measure", help="measure the tip in one still image pair")
     m.add_argument("--calib", required=True)
@@ -196,6 +206,41 @@ def _register(args) -> int:
     return 0
 
 
+def _capture(args) -> int:
+    import time
+
+    import cv2
+
+    from stereo.calibration import find_corners, parse_board
+
+    board = parse_board(args.board)
+    out_l, out_r = Path(args.out) / "left", Path(args.out) / "right"
+    out_l.mkdir(parents=True, exist_ok=True)
+    out_r.mkdir(parents=True, exist_ok=True)
+    left, right = _open(args.left, args.width, args.height), _open(args.right, args.width, args.height)
+    kept, last = 0, 0.0
+    try:
+        while kept < args.count:
+            if not (left.grab() and right.grab()):
+                raise SystemExit("fusiond stereo capture: a camera stopped delivering frames")
+            _, il = left.retrieve()
+            _, ir = right.retrieve()
+            if time.monotonic() - last < args.every_s:
+                continue
+            if find_corners(il, board) is None or find_corners(ir, board) is None:
+                continue
+            cv2.imwrite(str(out_l / f"{kept:03d}.png"), il)
+            cv2.imwrite(str(out_r / f"{kept:03d}.png"), ir)
+            kept += 1
+            last = time.monotonic()
+            print(f"pair {kept}/{args.count} saved; move the board")
+    finally:
+        left.release()
+        right.release()
+    print(f"now: fusiond stereo calibrate --left {out_l} --right {out_r} --board {args.board} --square-mm S --out calib.json")
+    return 0
+
+
 def _measure(args) -> int:
     import cv2
 
@@ -215,7 +260,7 @@ def _measure(args) -> int:
 def main(args: argparse.Namespace) -> int:
     try:
         return {"calibrate": _calibrate, "run": _run, "locate": _locate, "register": _register,
-                "measure": _measure}[args.action](args)
+                "measure": _measure, "capture": _capture}[args.action](args)
     except (ValueError, FileNotFoundError) as exc:
         print(f"fusiond stereo {args.action}: {exc}", file=sys.stderr)
         return 2

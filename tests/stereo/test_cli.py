@@ -69,3 +69,70 @@ def test_register_then_measure_reports_the_tip_in_enu(tmp_path, capsys):
     res = json.loads(capsys.readouterr().out)
     assert res["n"] == 3
     assert np.linalg.norm(np.array(res["p"]) - (R @ tip + t)) < 1.0
+
+
+def _write_sequence(folder, images):
+    folder.mkdir()
+    for k, img in enumerate(images):
+        cv2.imwrite(str(folder / f"{k:03d}.png"), img)
+    return str(folder / "%03d.png")  # cv2.VideoCapture reads numbered image sequences like a camera
+
+
+def test_run_command_sends_decodable_pos_datagrams_from_real_videocaptures(tmp_path, capsys):
+    import socket
+
+    from fusiond.protocol import decode
+
+    rig = SyntheticRig()
+    calib = rig.calibration()
+    calib.save(tmp_path / "calib.json")
+    tips = [np.array([60.0 + 4 * k, 10.0, 420.0]) for k in range(4)]
+    pairs = [render_markers(calib, stylus_points(t, [0.1, -1.0, 0.2], calib.stylus.marker_offsets_mm), seed=k,
+                            visible_left=None if k != 3 else np.zeros(3, bool)) for k, t in enumerate(tips)]
+    left = _write_sequence(tmp_path / "L", [p[0] for p in pairs])
+    right = _write_sequence(tmp_path / "R", [p[1] for p in pairs])
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(5.0)
+    try:
+        host, port = rx.getsockname()
+        rc = main(["stereo", "run", "--left", left, "--right", right, "--calib", str(tmp_path / "calib.json"),
+                   "--to", f"{host}:{port}", "--dev", "4", "--frames", "3", "--rate", "50"])
+        msgs = [decode(rx.recv(2048)) for _ in range(3)]
+    finally:
+        rx.close()
+    assert rc == 0
+    assert "frames 3 sent 3 seen 2 not_seen 1" in capsys.readouterr().out
+    # the first pair is used to check the frame size, so pairs 1..3 are sent
+    assert [m.seq for m in msgs] == [0, 1, 2] and all(m.dev == 4 for m in msgs)
+    for m, tip in zip(msgs[:2], tips[1:3]):
+        assert np.linalg.norm(np.array(m.p) - tip) < 1.0 and m.n == 3
+    assert msgs[2].p is None
+
+
+def test_run_command_refuses_frames_of_another_size(tmp_path, capsys):
+    calib = SyntheticRig(width=320, height=240).calibration()
+    calib.save(tmp_path / "calib.json")
+    img = np.zeros((480, 640, 3), np.uint8)
+    left = _write_sequence(tmp_path / "L", [img, img])
+    right = _write_sequence(tmp_path / "R", [img, img])
+    try:
+        main(["stereo", "run", "--left", left, "--right", right, "--calib", str(tmp_path / "calib.json"),
+              "--frames", "1"])
+    except SystemExit as exc:
+        assert "640x480 but the calibration is for 320x240" in str(exc)
+    else:
+        raise AssertionError("a size mismatch must stop the sender")
+
+
+def test_capture_command_keeps_pairs_showing_the_board(tmp_path, capsys):
+    rig = SyntheticRig()
+    pairs = chessboard_pairs(rig, (9, 6), 20.0, n=3, seed=4)
+    blank = np.full_like(pairs[0][0], 128)
+    left = _write_sequence(tmp_path / "L", [pairs[0][0], blank, pairs[1][0], pairs[2][0]])
+    right = _write_sequence(tmp_path / "R", [pairs[0][1], pairs[1][1], pairs[1][1], pairs[2][1]])
+    rc = main(["stereo", "capture", "--left", left, "--right", right, "--out", str(tmp_path / "cap"),
+               "--count", "3", "--every-s", "0"])
+    assert rc == 0
+    assert len(list((tmp_path / "cap" / "left").glob("*.png"))) == 3  # the pair with a blank view is skipped
+    assert len(list((tmp_path / "cap" / "right").glob("*.png"))) == 3
