@@ -12,7 +12,9 @@ N(0, sigma_u) noise, and the point is triangulated::
     d = u_L - u_R,   Z = f B / d,   X = (u_L - c_x) Z / f,   Y = ((v_L + v_R) / 2 - c_y) Z / f
 
 which gives, to first order, depth noise ``sigma_Z = Z^2 / (f B) sigma_d`` with
-``sigma_d = sqrt(2) sigma_u`` and lateral noise ``Z / f sigma_u`` (SENSORS).  The
+``sigma_d = sqrt(2) sigma_u`` and lateral noise ``Z / f sigma_u`` per image (SENSORS);
+near the rig's midline the triangulated point averages the two images, so its
+lateral noise is ``Z / f sigma_u / sqrt(2)``.  The
 reprojection error ``e`` is the rms residual of the two image points,
 ``|v_L - v_R| / 2`` px.  The calibration that maps the rig frame (and the marker) to
 the fusion frame and the tip is taken as exact.
@@ -82,7 +84,7 @@ class StereoRig:
         return Z_mm * Z_mm / (self.f * self.B) * math.sqrt(2.0) * self.sigma_u
 
     def lateral_sigma_mm(self, Z_mm: float) -> float:
-        """First-order lateral noise ``Z / f sigma_u`` (mm) at depth ``Z`` mm."""
+        """First-order single-image lateral noise ``Z / f sigma_u`` (mm) at depth ``Z`` mm."""
         return Z_mm / self.f * self.sigma_u
 
     def to_camera(self, p_w: np.ndarray) -> np.ndarray:

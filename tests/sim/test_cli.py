@@ -1,0 +1,52 @@
+"""``fusiond simulate``: MCAP output with truth, UDP streaming, argument errors."""
+
+from __future__ import annotations
+
+import socket
+
+import pytest
+
+from fusiond import protocol
+from fusiond.cli import main
+
+
+def test_simulate_out_writes_a_recording_with_truth(tmp_path, capsys):
+    path = tmp_path / "s.mcap"
+    assert main(["simulate", "--out", str(path), "--duration", "2", "--styluses", "2", "--seed", "3"]) == 0
+    from fusiond.recording import load_recording
+
+    rec = load_recording(str(path))
+    assert sorted(rec.devs) == [0, 1]
+    assert not rec.rejected
+    assert len(rec.truth[0]["ts"]) == 400 and len(rec.imu[0]["ts"]) >= 390
+    assert len(rec.dmp[1]["ts"]) >= 195 and len(rec.pos[1]["ts"]) >= 38
+    out = capsys.readouterr().out
+    assert "imu=" in out and "truth=800" in out
+
+
+@pytest.mark.integration
+def test_simulate_to_sends_decodable_datagrams_over_udp(capsys):
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(0.0)
+    port = rx.getsockname()[1]
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    assert main(["simulate", "--to", f"127.0.0.1:{port}", "--duration", "0.5", "--seed", "1"]) == 0
+    got = {"imu": 0, "dmp": 0, "pos": 0}
+    while True:
+        try:
+            data = rx.recv(2048)
+        except BlockingIOError:
+            break
+        got[protocol.TYPE_NAMES[type(protocol.decode(data))]] += 1
+    rx.close()
+    out = capsys.readouterr().out
+    assert f"imu={got['imu']}" in out and f"pos={got['pos']}" in out
+    assert 90 <= got["imu"] <= 100 and 45 <= got["dmp"] <= 50 and 9 <= got["pos"] <= 10
+
+
+def test_simulate_rejects_bad_arguments(capsys):
+    assert main(["simulate", "--to", "localhost"]) == 2
+    assert "HOST:PORT" in capsys.readouterr().err
+    assert main(["simulate", "--out", "/tmp/never.mcap", "--imu-rate", "300"]) == 2
+    assert "imu_rate_hz" in capsys.readouterr().err

@@ -1,0 +1,149 @@
+"""Sensor models: DLPF, DMP (latency, wander, Q30), stereo noise and latency, controller clocks."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy import signal
+from scipy.spatial.transform import Rotation
+
+from fusiond.sim import SimConfig, simulate
+from fusiond.sim.config import DLPF_ACCEL, DLPF_GYRO, ClockConfig, Range, fixed
+from fusiond.sim.dmp import q30_quantize
+from fusiond.sim.imu import dlpf_design
+from fusiond.sim.session import _Stylus
+
+
+@pytest.mark.parametrize("table", [DLPF_ACCEL, DLPF_GYRO], ids=["accel", "gyro"])
+def test_dlpf_matches_datasheet_bandwidth_and_delay(table):
+    for bw, delay_ms in table[1:]:
+        b, a, pure = dlpf_design(bw, delay_ms * 1e-3)
+        _, h = signal.freqz(b, a, worN=np.array([bw]), fs=1000.0)
+        assert 20 * np.log10(abs(h[0])) == pytest.approx(-3.01, abs=0.05)
+        gd = signal.group_delay((b, a), w=[1e-4])[1][0] * 1e-3 + pure
+        assert gd == pytest.approx(delay_ms * 1e-3, abs=2e-5)
+
+
+def test_gyro_output_lags_by_the_dlpf_delay():
+    base = SimConfig(imu_rate_hz=1000.0).noise_free()
+    cfg = replace(base, imu=replace(base.imu, dlpf_cfg=3))
+    s = simulate(21, 4.0, config=cfg)
+    from fusiond import protocol
+
+    g = np.array([protocol.decode(d.data).g for d in s.datagrams if d.stream == "imu"])
+    import msgpack
+
+    w = np.array([msgpack.unpackb(d.data)["w"] for d in s.truth])
+    lags = np.arange(0, 12)
+    err = [np.abs(g[20 + L:] - w[20:len(w) - L]).mean() for L in lags]
+    assert int(np.argmin(err)) == 5  # 4.8 ms at 1 kHz
+
+
+def test_dmp_quaternion_is_q30_high_word_over_16384(streams):
+    s = simulate(3, 2.0)
+    q = streams(s)["dmp"]["q"]
+    np.testing.assert_array_equal(q * 16384.0, np.round(q * 16384.0))
+    assert np.all(np.abs(np.linalg.norm(q, axis=1) - 1.0) < 1e-3)
+    np.testing.assert_array_equal(q30_quantize(np.array([[1.0, -0.5, 0.25, -1e-9]])),
+                                  [[1.0, -0.5, 0.25, -1.0 / 16384]])  # int32 >> 16 floors
+
+
+def test_dmp_reports_truth_from_latency_ago_with_its_misalignment(streams):
+    base = SimConfig().noise_free()
+    cfg = replace(base, dmp=replace(base.dmp, latency_ms=fixed(15.0), misalignment_deg=fixed(2.0)))
+    seed = 4
+    s = simulate(seed, 3.0, config=cfg)
+    dmp = streams(s)["dmp"]
+    sty = _Stylus(seed, 0, cfg)
+    t = sty.instants(1, dmp["seq"] - sty.seq0[1])
+    q_true = Rotation.from_quat(sty.motion.orientation(t - 0.015)[:, [1, 2, 3, 0]])
+    q_now = Rotation.from_quat(sty.motion.orientation(t)[:, [1, 2, 3, 0]])
+    q_dmp = Rotation.from_quat(dmp["q"][:, [1, 2, 3, 0]])
+    mis = np.degrees((q_true.inv() * q_dmp).magnitude())
+    np.testing.assert_allclose(mis, 2.0, atol=1e-6)
+    assert np.degrees((q_now.inv() * q_dmp).magnitude()).max() > 2.5  # the latency shows while moving
+
+
+def _yaw_error(seed: int, warmup: float, duration: float) -> tuple[np.ndarray, dict]:
+    base = SimConfig().noise_free()
+    cfg = replace(base, dmp=replace(SimConfig().dmp, warmup_s=warmup, noise=False, latency_ms=fixed(0.0),
+                                    misalignment_deg=fixed(0.0), quantize=False))
+    sty = _Stylus(seed, 0, cfg)
+    t = np.arange(0.0, duration, 0.5)
+    return sty.dmp.yaw_error_deg(t), sty.dmp.params
+
+
+def test_cold_start_dmp_yaw_wanders_tens_of_degrees_then_drifts_slowly():
+    e, p = _yaw_error(7, 0.0, 60.0)
+    assert e[0] == 0.0
+    assert 10.0 * 0.9 <= abs(e[30]) <= 40.0 + 1  # after 15 s most of the wander is there
+    slope = (e[-1] - e[-41]) / 20.0 * 60.0  # deg/min over the last 20 s
+    assert 0.1 * 0.9 <= abs(slope) <= 0.5 * 1.3
+
+
+def test_warm_dmp_yaw_only_drifts_during_the_session():
+    e, p = _yaw_error(7, 20.0, 60.0)
+    assert abs(e).max() < 0.2 * abs(p["yaw_wander_deg"]) + 0.5
+
+
+def test_stereo_noise_follows_the_depth_and_lateral_formulas(streams):
+    base = SimConfig().at_rest()
+    cfg = replace(base, randomize=False, stereo=replace(base.stereo, occlusions_per_min=fixed(0.0)))
+    seed = 2
+    s = simulate(seed, 60.0, config=cfg)
+    p = streams(s)["pos"]["p"]
+    sty = _Stylus(seed, 0, cfg)
+    rig = sty.stereo
+    pc = rig.to_camera(p)
+    Z = rig.to_camera(np.array([cfg.workspace.center]))[0, 2]
+    std = pc.std(axis=0)
+    assert std[2] == pytest.approx(rig.depth_sigma_mm(Z), rel=0.12)
+    # laterally the two images' errors average (at the rig's midline): Z / f sigma_u / sqrt(2)
+    assert std[0] == pytest.approx(rig.lateral_sigma_mm(Z) / np.sqrt(2), rel=0.12)
+    assert std[1] == pytest.approx(rig.lateral_sigma_mm(Z) / np.sqrt(2), rel=0.12)
+    assert rig.f == pytest.approx(554.3, abs=0.5)
+    # SENSORS example: 640x480, B 0.15 m, Z 0.4 m, 0.1 px -> 0.27 mm depth, 0.07 mm lateral
+    assert rig.depth_sigma_mm(400.0) == pytest.approx(0.27, abs=0.01)
+    assert rig.lateral_sigma_mm(400.0) == pytest.approx(0.072, abs=0.002)
+
+
+def test_stereo_latency_is_tx_minus_ts(streams):
+    s = simulate(3, 10.0)
+    pos = streams(s)["pos"]
+    lat = s.params[0]["stereo"]["latency_ms"] * 1e3
+    assert np.median(pos["tx"] - pos["ts"]) == pytest.approx(lat, rel=0.05)
+    assert 20e3 <= lat <= 60e3
+
+
+def test_controllers_have_different_clocks(streams):
+    s = simulate(13, 10.0)
+    st = streams(s)
+    p = s.params[0]
+    off_imu = np.median(st["imu"]["arrival"] - st["imu"]["ts"])
+    off_pos = np.median(st["pos"]["arrival"] - st["pos"]["ts"])
+    assert abs(off_imu - off_pos) > 1e6  # seconds apart: different boots
+    assert p["inertial_clock"]["boot_us"] != p["visual_clock"]["boot_us"]
+    assert p["inertial_clock"]["drift_ppm"] != p["visual_clock"]["drift_ppm"]
+    # the drift is visible: sender ts against true instants has slope 1 + drift
+    tr = st["truth"]
+    idx = np.searchsorted(tr["imu_seq"], st["imu"]["seq"])
+    slope = np.polyfit((tr["ts"][idx] - tr["ts"][0]) * 1.0, st["imu"]["ts"] * 1.0 - st["imu"]["ts"][0], 1)[0]
+    assert (slope - 1.0) * 1e6 == pytest.approx(p["inertial_clock"]["drift_ppm"], abs=3.0)  # ts jitter <= 100 us
+    # arrival after transmission after sampling
+    for k in ("imu", "dmp", "pos"):
+        assert np.all(st[k]["tx"] >= st[k]["ts"])
+
+
+def test_clock_restart_steps_ts_back_and_keeps_seq(streams):
+    cfg = replace(SimConfig(), inertial_clock=ClockConfig(restart_at_s=2.0, restart_to_s=1.0))
+    s = simulate(1, 4.0, config=cfg)
+    imu = streams(s)["imu"]
+    jumps = np.flatnonzero(np.diff(imu["ts"]) < 0)
+    assert len(jumps) == 1
+    k = jumps[0] + 1
+    assert abs(imu["ts"][k] - 1_000_000) < 10_000
+    assert np.all(np.diff(imu["seq"]) >= 1)
+    vis = streams(s)["pos"]["ts"]
+    assert np.all(np.diff(vis) > 0)  # the visual controller is unaffected
