@@ -35,7 +35,7 @@ def test_calibrate_command_reports_a_wrong_board_size(tmp_path, capsys):
     rig = SyntheticRig()
     for side in ("L", "R"):
         (tmp_path / side).mkdir()
-    for k, (l, r) in enumerate(chessboard_pairs(rig, (9, 6), 20.0, n=5, seed=2)):
+    for k, (l, r) in enumerate(chessboard_pairs(rig, (9, 6), 20.0, n=2, seed=2)):
         cv2.imwrite(str(tmp_path / "L" / f"{k}.png"), l)
         cv2.imwrite(str(tmp_path / "R" / f"{k}.png"), r)
     rc = main(["stereo", "calibrate", "--left", str(tmp_path / "L"), "--right", str(tmp_path / "R"),

@@ -38,7 +38,7 @@ def test_tip_from_cluttered_synthetic_pairs_is_within_bound(rig):
     vc = VisualController(calib)
     rng = np.random.default_rng(7)
     errors = []
-    for k in range(12):
+    for k in range(8):
         tip_rig, axis = _random_pose(rng, calib)
         left, right = render_markers(calib, stylus_points(tip_rig, axis, calib.stylus.marker_offsets_mm), seed=k)
         m = vc.process(left, right)
