@@ -2,10 +2,11 @@
 
 Every sensor message carries ``ts`` (sampling instant) and optionally ``tx``
 (transmission instant), both on the *sender's* clock; the daemon stamps each
-datagram's arrival on its own clock.  For a sender clock with offset ``o`` and
-a constant rate error (drift) ``r`` the observations obey
+datagram's arrival on its own clock.  For a sender clock with offset ``o`` that
+runs fast by ``drift`` (sender = daemon * (1 + drift) + const) the observations obey
 
     d_i = arrival_i - sender_i = o + r * (sender_i - t_ref) + delay_i,   delay_i >= 0
+    r = 1 / (1 + drift) - 1  (about -drift)
 
 where ``delay_i`` is transport + processing latency (with ``tx``: network and
 OS only; with ``ts``: also the sender's processing).  Delays are never
@@ -243,8 +244,12 @@ class ClockAligner:
 
     @property
     def drift_ppm(self) -> float:
-        """Estimated rate error of the sender clock relative to the daemon clock, ppm (positive: sender slow)."""
-        return self._slope * 1e6
+        """Rate error of the sender clock against the daemon clock, ppm (positive: the sender runs fast).
+
+        drift = d(sender)/d(daemon) - 1 = 1 / (1 + slope) - 1 = -slope / (1 + slope),
+        with slope = d(arrival - sender)/d(sender) the envelope's slope.
+        """
+        return -self._slope / (1.0 + self._slope) * 1e6
 
     @property
     def resets(self) -> int:
@@ -428,11 +433,13 @@ class ClockFit:
 
     @property
     def drift_ppm(self) -> float:
-        """Mean drift of the first segment, ppm."""
+        """Mean rate error of the sender clock over the first segment, ppm (positive: the sender runs fast)."""
         seg = self.segments[0]
         if len(seg.knot_t) >= 2 and seg.knot_t[-1] > seg.knot_t[0]:
-            return float((seg.knot_d[-1] - seg.knot_d[0]) / (seg.knot_t[-1] - seg.knot_t[0]) * 1e6)
-        return seg.slope_lo * 1e6
+            slope = float((seg.knot_d[-1] - seg.knot_d[0]) / (seg.knot_t[-1] - seg.knot_t[0]))
+        else:
+            slope = seg.slope_lo
+        return -slope / (1.0 + slope) * 1e6  # drift = 1 / (1 + slope) - 1
 
     def segment_index(self, index: np.ndarray) -> np.ndarray:
         """Segment of each position of the fitted series (positions in the order given to :func:`fit_clock`)."""

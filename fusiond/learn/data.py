@@ -5,10 +5,11 @@ recording and stylus:
 
 1. **Clocks.**  Every stream's ``ts`` is mapped onto the daemon clock with
    :func:`fusiond.core.clock.fit_clock`, fitted on that stream's own
-   ``tx`` (``ts`` where absent) against its arrivals.  IMU and DMP come from the
+   ``tx`` (``ts`` where absent) against its arrivals (a sender clock jump
+   splits the fit into segments, see :func:`fusiond.core.clock.fit_clock`).  IMU and DMP come from the
    inertial controller's clock, ``pos`` from the visual controller's.
-2. **IMU series.**  Samples sorted by mapped time, duplicates (same ``seq``)
-   dropped, the first ``samples`` kept.  A *gap* sits before sample ``j``
+2. **IMU series.**  Samples sorted by mapped time, duplicates (same ``seq``
+   and ``ts``) dropped, the first ``samples`` kept.  A *gap* sits before sample ``j``
    when ``seq`` does not step by one (a dropped datagram) or when the time
    step exceeds ``gap_factor`` nominal periods; no window spans a gap.
 3. **Labels at the IMU instants.**  Orientation: the DMP quaternions are
@@ -207,11 +208,17 @@ class Windows:
         parts = [p for p in parts if len(p)]
         if not parts:
             return Windows.empty(N)
-        return Windows(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(Windows)})
+        out = {}
+        for f in fields(Windows):
+            cols = [getattr(p, f.name) for p in parts]
+            out[f.name] = None if any(c is None for c in cols) else np.concatenate(cols)
+        return Windows(**out)
 
     def select(self, idx: np.ndarray) -> "Windows":
         """The windows at ``idx`` (indices or boolean mask)."""
-        return Windows(**{f.name: getattr(self, f.name)[idx] for f in fields(Windows)})
+        return Windows(**{
+            f.name: None if getattr(self, f.name) is None else getattr(self, f.name)[idx] for f in fields(Windows)
+        })
 
 
 @dataclass
@@ -287,9 +294,9 @@ def _runs(t: np.ndarray, ok: np.ndarray, gap_us: float) -> list[tuple[int, int]]
     return [(int(s), int(e)) for s, e in zip(starts, ends) if ok[s]]
 
 
-def _sorted_unique(t_local: np.ndarray, seq: np.ndarray) -> np.ndarray:
-    """Indices ordering a stream by mapped time with duplicate ``seq`` (first arrival kept) dropped."""
-    _, first = np.unique(seq, return_index=True)  # first occurrence in arrival order
+def _sorted_unique(t_local: np.ndarray, seq: np.ndarray, ts: np.ndarray) -> np.ndarray:
+    """Indices ordering a stream by mapped time, duplicates (same ``seq`` and ``ts``; first arrival kept) dropped."""
+    _, first = np.unique(np.stack([seq, ts], axis=1), axis=0, return_index=True)  # first occurrence in arrival order
     keep = np.sort(first)
     order = keep[np.argsort(t_local[keep], kind="stable")]
     if order.size > 1:  # identical mapped times would break the splines: keep the first
@@ -358,7 +365,7 @@ def _orientation_at(t_imu: np.ndarray, dmp: dict[str, np.ndarray], cfg: WindowCo
     if dmp is None or dmp["ts"].size < cfg.min_run:
         return q_out, ypr
     td = _map_stream(dmp)
-    order = _sorted_unique(td, dmp["seq"])
+    order = _sorted_unique(td, dmp["seq"], dmp["ts"])
     td = td[order]
     qd = dmp["q"][order]
     qd = qd / np.linalg.norm(qd, axis=1, keepdims=True)
@@ -388,7 +395,7 @@ def _position_at(t_imu: np.ndarray, pos: dict[str, np.ndarray] | None, cfg: Wind
     if pos is None or pos["ts"].size < cfg.min_run:
         return out
     tp = _map_stream(pos)
-    order = _sorted_unique(tp, pos["seq"])
+    order = _sorted_unique(tp, pos["seq"], pos["ts"])
     tp = tp[order]
     pp = pos["p"][order]
     seen = np.all(np.isfinite(pp), axis=1)  # False at an occlusion (nil)
@@ -447,7 +454,7 @@ def stylus_series(rec: Any, dev: int, cfg: WindowConfig) -> StylusSeries | None:
     if imu is None or imu["ts"].size < cfg.extent + 1:
         return None
     ti = _map_stream(imu)
-    order = _sorted_unique(ti, imu["seq"])
+    order = _sorted_unique(ti, imu["seq"], imu["ts"])
     if cfg.samples is not None:
         order = order[: cfg.samples]
     t = ti[order]

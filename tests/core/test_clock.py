@@ -22,13 +22,13 @@ def sender_series(
 ):
     """True instants, sender clock readings and arrivals of a periodic sender.
 
-    sender(T) = T - offset - drift * (T - T0)   (a slow sender clock for drift > 0)
+    sender(T) = T - offset + drift * (T - T0)   (the sender clock runs fast for drift > 0)
     arrival   = T + MIN_DELAY + Exp(jitter_mean)
     """
     rng = np.random.default_rng(seed)
     n = int(seconds * rate_hz)
     true = t_start + np.round(np.arange(n) * 1e6 / rate_hz).astype(np.int64)
-    sender = true - offset_us - np.round(drift_ppm * 1e-6 * (true - T0)).astype(np.int64)
+    sender = true - offset_us + np.round(drift_ppm * 1e-6 * (true - T0)).astype(np.int64)
     arrival = true + MIN_DELAY + np.round(rng.exponential(jitter_mean_us, n)).astype(np.int64)
     return true, sender, arrival
 
@@ -47,8 +47,8 @@ def test_converges_to_offset_and_drift_under_jitter():
     err = np.array([al.to_local(s) for s in sender[-400:].tolist()]) - (true[-400:] + MIN_DELAY)
     assert np.max(np.abs(err)) < 100, np.max(np.abs(err))
     assert abs(al.drift_ppm - 80.0) < 20.0, al.drift_ppm
-    # offset = daemon - sender at the newest sample = offset + drift * elapsed + min latency
-    expected = -123_456_789 + 80.0e-6 * (true[-1] - T0) + MIN_DELAY
+    # offset = daemon - sender at the newest sample = offset - drift * elapsed + min latency
+    expected = -123_456_789 - 80.0e-6 * (true[-1] - T0) + MIN_DELAY
     assert abs(al.offset_us - expected) < 100
     assert al.resets == 0
 
@@ -178,3 +178,34 @@ def test_fit_clock_splits_at_a_clock_jump():
     assert np.max(np.abs(err)) < 100
     with pytest.raises(ValueError, match="equal-length"):
         fit_clock(sender[:3], arrival[:2])
+
+
+def test_aligner_maps_simulated_controller_traffic_to_true_sample_instants():
+    # the simulator's LAN model (base delay + exponential jitter, loss, duplicates) and clocks
+    import msgpack
+
+    from fusiond.protocol import decode
+    from fusiond.sim import simulate
+
+    s = simulate(21, 6.0)
+    truth_ts = {}
+    for d in s.truth:
+        r = msgpack.unpackb(d.data)
+        truth_ts[r["imu_seq"]] = r["ts"]
+    base = s.params[0]["inertial_net"]["base_delay_us"]
+    al = ClockAligner()
+    errs = []
+    for d in s.datagrams:
+        if d.stream != "imu":
+            continue
+        m = decode(d.data)
+        al.update(m.tx if m.tx is not None else m.ts, d.arrival_us)
+        if al.ready and (d.arrival_us - s.t0_us) > 3e6:
+            errs.append(al.to_local(m.ts) - truth_ts[m.seq])
+    errs = np.array(errs)
+    # to_local(ts) = true sampling instant + the LAN's minimum delay (+ the sim's time-stamp jitter)
+    assert errs.size > 400
+    assert abs(np.median(errs) - base) < 150, (np.median(errs), base)
+    assert np.percentile(np.abs(errs - np.median(errs)), 99) < 400
+    assert abs(al.drift_ppm - s.params[0]["inertial_clock"]["drift_ppm"]) < 25
+    assert al.resets == 0

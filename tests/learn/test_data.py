@@ -283,3 +283,58 @@ def test_wrap_and_euler_helpers():
     np.testing.assert_allclose(wrap_deg(np.array([190.0, -190.0, 180.0, 540.0])), [-170.0, 170.0, 180.0, 180.0])
     q = Rotation.from_euler("ZYX", [[30.0, 10.0, -5.0]], degrees=True).as_quat()[:, [3, 0, 1, 2]]
     np.testing.assert_allclose(quat_wxyz_to_ypr_deg(q), [[30.0, 10.0, -5.0]], atol=1e-9)
+
+
+# ----------------------------------------------------------------------------
+# on simulated sessions (fusiond.sim)
+
+
+def _sim_recording(tmp_path, name, seconds, config, seed=11):
+    from fusiond.recording import write_session
+    from fusiond.sim import simulate
+
+    path = tmp_path / f"{name}.mcap"
+    write_session(path, simulate(seed, seconds, config=config))
+    return str(path)
+
+
+def test_labels_match_truth_on_a_noise_free_simulated_session(tmp_path):
+    from fusiond.sim import SimConfig
+    from fusiond.sim.config import fixed
+
+    base = SimConfig().noise_free()
+    # without tremor: 6-12 Hz tremor is above what 20 Hz stereo can resolve (see the report)
+    cfg = replace(base, motion=replace(base.motion, tremor_rms_um=fixed(0.0), tremor_rms_deg=fixed(0.0)))
+    path = _sim_recording(tmp_path, "nf", 30.0, cfg)
+    o = build_dataset([path], WindowConfig("orientation", n=2, samples=None)).train
+    assert len(o) > 4000
+    assert np.all(np.abs(o.y - o.y_truth).mean(axis=0) < 1e-3)
+    p = build_dataset([path], WindowConfig("position", n=10, samples=None)).train
+    assert len(p) > 4000
+    assert np.all(np.abs(p.y - p.y_truth).mean(axis=0) < 0.01)  # mm
+    assert np.abs(p.y).mean() > 0.1  # the stylus did move
+
+
+def test_default_simulated_session_gives_labels_within_sensor_error(tmp_path):
+    from fusiond.sim import SimConfig
+
+    path = _sim_recording(tmp_path, "default", 30.0, SimConfig())
+    o = build_dataset([path], WindowConfig("orientation", n=2, samples=None))
+    e = np.abs(o.train.y - o.train.y_truth).mean(axis=0)
+    assert np.all(e < 0.1), e  # DMP latency, noise and quantisation: a few hundredths of a degree
+    p = build_dataset([path], WindowConfig("position", n=10, samples=None))
+    e = np.abs(p.train.y - p.train.y_truth).mean(axis=0)
+    assert np.all(e < 1.0), e  # stereo noise dominates: tenths of a mm
+
+
+def test_inertial_clock_restart_mid_session_keeps_labels_aligned(tmp_path):
+    from fusiond.sim import SimConfig
+
+    base = SimConfig().noise_free()
+    cfg = replace(base, inertial_clock=replace(base.inertial_clock, restart_at_s=12.0))
+    path = _sim_recording(tmp_path, "restart", 24.0, cfg, seed=12)
+    o = build_dataset([path], WindowConfig("orientation", n=2, samples=None, split=(1, 0, 0))).train
+    # windows on both sides of the restart, all matching the truth
+    t = (o.t_end - o.t_end[0]) / 1e6
+    assert t.max() > 20.0 and np.any((t > 5) & (t < 10))
+    assert np.all(np.abs(o.y - o.y_truth).mean(axis=0) < 5e-3)
