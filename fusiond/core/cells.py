@@ -79,9 +79,13 @@ def gamma_steps(kind: str, y_prev: np.ndarray, n: int, N: int, rng: np.random.Ge
         ``"uniform_acceleration"`` (``"ua"``): steps linear in time through
         the two interval means, ``d(e) = y1/n + (y1 - y0)/n^2 * (e - c1)``
         with ``c1 = (2m - 3 - n) / 2`` the centre of the y1 interval.
-        ``"random"`` (``"r"``): i.i.d. normal steps of zero mean and standard
-        deviation ``sqrt((y0^2 + y1^2) / 2) / n`` per axis (the motion's
-        scale, no direction).
+        ``"random"`` (``"r"``): a random motion state around the known mean
+        rate, ``d(e) = u_e * y1 / n`` with ``u_e ~ U(0, 2)`` i.i.d. per step
+        and axis (mean 1: the expected increment over n steps is ``y1``).
+        Gamma always knows the previous increment and its duration (paper,
+        III-B); a Gamma that also threw that away (zero-mean noise) was
+        measured to leave the initial velocity unobservable: ~10x the
+        position error of the other two on the training toy.
     y_prev : array [B, 2, 3]
         Label increments (mm) of the two n-step intervals before the last n
         steps, earliest first.
@@ -114,8 +118,7 @@ def gamma_steps(kind: str, y_prev: np.ndarray, n: int, N: int, rng: np.random.Ge
         out = y1 / n + (y1 - y0) / (n * n) * (e - c1)  # d(e) = y1/n + (y1-y0)/n^2 (e - c1)
     elif kind == "random":
         rng = np.random.default_rng(0) if rng is None else rng
-        s = np.sqrt((y0 * y0 + y1 * y1) / 2.0) / n  # per-axis scale of one step
-        out = rng.standard_normal((b, N, 3)) * s
+        out = rng.uniform(0.0, 2.0, (b, N, 3)) * (y1 / n)  # d(e) = u_e y1 / n, E[u_e] = 1
     else:
         raise ValueError(f"unknown gamma kind {kind!r}; choose one of {GAMMA_KINDS} (or u, ua, r)")
     return np.ascontiguousarray(out, dtype=np.float32)

@@ -30,6 +30,7 @@ Metrics on the test split (all MAE per axis, in label units):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -306,7 +307,7 @@ def main(args) -> int:
     splits = build_dataset(list(args.data), wcfg)
     print(f"dataset: {len(splits.train.y)} train / {len(splits.val.y)} val / {len(splits.test.y)} test windows "
           f"(N={mcfg.window}) in {time.monotonic() - t0:.1f} s")
-    window = {"target": wcfg.target, "m": wcfg.m, "n": wcfg.n, "samples": wcfg.samples, "split": list(wcfg.split)}
+    window = dataclasses.asdict(wcfg)
     ckpt = train(splits, mcfg, tcfg, args.out, window=window, sources=getattr(splits, "sources", []),
                  progress=not args.no_progress)
     _print_metrics(ckpt)

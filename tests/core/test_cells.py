@@ -161,16 +161,16 @@ def test_uniform_acceleration_gamma_reproduces_both_previous_intervals():
     np.testing.assert_allclose(d, np.broadcast_to(d[:, :1], d.shape), atol=1e-5)  # linear in time
 
 
-def test_random_gamma_is_seeded_and_scaled_by_the_motion():
-    y_prev = np.tile(np.array([[3.0, 0.0, 30.0], [4.0, 0.0, 40.0]]), (2000, 1, 1))
+def test_random_gamma_is_seeded_and_centred_on_the_known_rate():
+    y_prev = np.tile(np.array([[3.0, 0.0, 30.0], [4.0, -10.0, 40.0]]), (2000, 1, 1))
     a = gamma_steps("r", y_prev, 5, 14, np.random.default_rng(7))
     b = gamma_steps("r", y_prev, 5, 14, np.random.default_rng(7))
     c = gamma_steps("r", y_prev, 5, 14, np.random.default_rng(8))
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
-    std = a.reshape(-1, 3).std(axis=0)
-    expected = np.sqrt((np.array([3, 0, 30]) ** 2 + np.array([4, 0, 40]) ** 2) / 2) / 5
-    np.testing.assert_allclose(std, expected, rtol=0.05)
+    steps = a.reshape(-1, 3)
+    np.testing.assert_allclose(steps.mean(axis=0), [0.8, -2.0, 8.0], rtol=0.02)  # E[d] = y1 / n
+    np.testing.assert_allclose(steps.std(axis=0), np.abs([0.8, -2.0, 8.0]) / np.sqrt(3), rtol=0.05)  # U(0, 2)
 
 
 def test_unknown_gamma_kind_is_rejected():
