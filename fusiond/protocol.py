@@ -72,7 +72,7 @@ class Limits:
     Parameters
     ----------
     accel_max : float
-        Largest accepted |a_i|, m/s^2 (MPU-6050 full scale, 16 g).
+        Largest accepted |a_i|, m/s^2 (MPU-6050 full scale, 16 g, plus 0.1 % for float32 rounding).
     gyro_max : float
         Largest accepted |g_i|, rad/s (2000 deg/s).
     quat_norm_tol : float
@@ -81,7 +81,7 @@ class Limits:
         Accepted box for positions, mm, fusion frame.
     """
 
-    accel_max: float = 16.0 * GRAVITY
+    accel_max: float = 16.0 * GRAVITY * 1.001  # 0.1 % margin: a saturated int16 sent as float32 rounds past 16 g
     gyro_max: float = math.radians(2000.0)
     quat_norm_tol: float = 1e-3
     workspace_min: tuple[float, float, float] = (-1000.0, -1000.0, -1000.0)
@@ -208,6 +208,11 @@ def _opt(d: dict, key: str, value) -> None:
         d[key] = value
 
 
+def _floats(v) -> list:
+    # float() so numpy scalars (float32/float64) pack as MessagePack floats
+    return [float(c) for c in v]
+
+
 def _header(msg, t: str) -> dict:
     d = {"v": PROTOCOL_VERSION, "t": t, "dev": msg.dev, "seq": msg.seq, "ts": msg.ts}
     _opt(d, "tx", msg.tx)
@@ -219,22 +224,22 @@ def to_dict(msg: Message) -> dict:
     tm = type(msg)
     if tm is Imu:
         d = _header(msg, "imu")
-        d["a"] = list(msg.a)
-        d["g"] = list(msg.g)
+        d["a"] = _floats(msg.a)
+        d["g"] = _floats(msg.g)
     elif tm is Dmp:
         d = _header(msg, "dmp")
-        d["q"] = list(msg.q)
+        d["q"] = _floats(msg.q)
     elif tm is Pos:
         d = _header(msg, "pos")
-        d["p"] = None if msg.p is None else list(msg.p)
+        d["p"] = None if msg.p is None else _floats(msg.p)
         _opt(d, "e", msg.e)
         _opt(d, "n", msg.n)
     elif tm is Pose:
         d = _header(msg, "pose")
         d["imu_seq"] = msg.imu_seq
-        d["p"] = list(msg.p)
-        d["q"] = list(msg.q)
-        d["ypr"] = list(msg.ypr)
+        d["p"] = _floats(msg.p)
+        d["q"] = _floats(msg.q)
+        d["ypr"] = _floats(msg.ypr)
         d["m"] = msg.m
         d["lat"] = msg.lat
     elif tm is Sub or tm is Unsub or tm is Ack:
