@@ -180,12 +180,17 @@ class IngestConfig:
         ``HOST:PORT`` to bind (UDP).
     rcvbuf_bytes : int
         SO_RCVBUF asked for, bytes (the kernel may grant less; the daemon logs it).
+    batch_max : int
+        Most datagrams handled in one core call: when datagrams are already waiting in
+        the socket, up to this many are taken at once and their cell calls batched
+        across styluses (1: one datagram per call).
     allow : AllowConfig
         Per-stream sender allowlists.
     """
 
     listen: str = field(default=DEFAULT_INGEST, metadata=_check(_hostport))
     rcvbuf_bytes: int = field(default=4 * MiB, metadata=_check(_positive))
+    batch_max: int = field(default=32, metadata=_check(_positive))
     allow: AllowConfig = AllowConfig()
 
 

@@ -38,7 +38,7 @@ from typing import Any
 import msgpack
 
 import fusiond
-from fusiond.protocol import LEASE_S, SENSOR_TYPES, Ack, Dmp, Imu, Pos, Pose, ProtocolError, Sub, Unsub, decode, encode
+from fusiond.protocol import LEASE_S, MAX_DATAGRAM, SENSOR_TYPES, Ack, Dmp, Imu, Pos, Pose, ProtocolError, Sub, Unsub, decode, encode
 from fusiond.service.access import AllowList, LeaseTable, SenderPolicy
 from fusiond.service.config import ConfigError, DaemonConfig, parse_hostport
 from fusiond.service.sdnotify import Notifier
@@ -54,6 +54,7 @@ EXIT_NO_MODEL = 3
 HOUSEKEEPING_S = 0.1  # lease expiry, recorder hand-off, idle watchdog
 STATUS_LINE_S = 5.0  # sd_notify STATUS= refresh
 STATUS_CLIENT_TIMEOUT_S = 1.0
+_RECV_BYTES = MAX_DATAGRAM + 1  # a longer datagram is still seen (and rejected) as too_large
 
 _time_ns = time.time_ns
 _STREAM = {Imu: "imu", Dmp: "dmp", Pos: "pos"}
@@ -302,6 +303,8 @@ class Daemon:
         self.published = 0
         self.datagrams_sent = 0
         self.subs_received = 0
+        self.batches = 0  # core calls that took more than one datagram
+        self.batched = 0  # datagrams in those calls
         self._core_errors_seen: set[str] = set()
         self._pose_seq: dict[int, int] = {}
         self._last_status_line = 0.0
@@ -315,6 +318,7 @@ class Daemon:
         self.policy = SenderPolicy(allow.networks("imu"), allow.networks("dmp"), allow.networks("pos"))
         self.clients = AllowList(cfg.publish.clients)
         self.leases.max_subscribers = cfg.publish.max_subscribers
+        self.batch_max = cfg.ingest.batch_max
         self.limits = cfg.limits_config()
         self.static_cfg = cfg.publish.static
         self._static: dict[int | None, tuple] = {}  # resolved once the publish socket exists
@@ -346,12 +350,12 @@ class Daemon:
 
     # -- hot path -------------------------------------------------------------
 
-    def _on_sensor_datagram(self, data: bytes, addr) -> None:
-        now = _time_ns() // 1000  # arrival on the daemon clock, us: read once per datagram
+    def _admit(self, data: bytes, addr, now: int):
+        """Check, decode, count and record one ingest datagram; the sensor message or None."""
         host = addr[0]
         if not self.policy.may_send_any(host):
             self.rejected["not_allowed"] += 1
-            return
+            return None
         rec = self.recorder
         try:
             msg = decode(data, self.limits)
@@ -360,32 +364,76 @@ class Daemon:
             if rec is not None:
                 topic, ts = _peek(data)
                 rec.add((topic, data, now, now if ts is None else ts))
-            return
+            return None
         stream = _STREAM.get(type(msg))
         if stream is None:
             self.rejected["wrong_port"] += 1
             if rec is not None:
                 rec.add(("imu", data, now, now))
-            return
+            return None
         if not self.policy.may_send(stream, host):
             self.rejected["not_allowed"] += 1
-            return
+            return None
         self.sources[stream].add(now)
         if rec is not None:
             rec.add((stream, data, now, msg.ts))
+        return msg
+
+    def _on_sensor_datagram(self, data: bytes, addr) -> None:
+        now = _time_ns() // 1000  # arrival on the daemon clock, us: read once per datagram
+        msg = self._admit(data, addr, now)
+        batch = None
+        if self.batch_max > 1:
+            # Datagrams already waiting in the kernel (the loop fell behind, or several
+            # styluses ticked together) are taken now and run through the core as one
+            # batch (Fusion.ingest_many: one cell call per stage for all styluses).
+            recvfrom = self.ingest_sock.recvfrom
+            for _ in range(self.batch_max - 1):
+                try:
+                    data, addr = recvfrom(_RECV_BYTES)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError as exc:
+                    self.socket_errors[_errname(exc)] = self.socket_errors.get(_errname(exc), 0) + 1
+                    break
+                t = _time_ns() // 1000
+                m = self._admit(data, addr, t)
+                if m is not None:
+                    if batch is None:
+                        batch = [] if msg is None else [(msg, now)]
+                    batch.append((m, t))
+            if batch is not None:
+                self.batches += 1
+                self.batched += len(batch)
+        if batch is None:
+            if msg is None:
+                return
+            poses = self._ingest_one(msg, now)
+        else:
+            try:
+                poses = self.fusion.ingest_many(batch)
+            except Exception:
+                # A core bug on one datagram must not cost the others: run the batch again
+                # one by one.  Datagrams the failed call had already taken come back as
+                # duplicates (the core drops them by seq), so only their poses are lost.
+                poses = []
+                for m, t in batch:
+                    poses += self._ingest_one(m, t)
+        if poses:
+            self.publish(poses)
+        self.notifier.watchdog(now)
+
+    def _ingest_one(self, msg, now: int) -> list:
         try:
-            poses = self.fusion.ingest(msg, now)
+            return self.fusion.ingest(msg, now)
         except Exception as exc:  # a core bug must not stop the daemon or the other styluses
             self.rejected["core_error"] += 1
             kind = type(exc).__name__
             if kind not in self._core_errors_seen:
                 self._core_errors_seen.add(kind)
                 log.exception("fusion core raised %s on a %s datagram (dev %s); counting further ones "
-                              "under rejected.core_error", kind, stream, msg.dev)
-            return
-        if poses:
-            self.publish(poses)
-        self.notifier.watchdog(now)
+                              "under rejected.core_error", kind, type(msg).__name__.lower(), msg.dev)
+            return []
 
     def publish(self, poses) -> None:
         """Send each ``PoseEstimate`` to its stylus's subscribers and static destinations."""
@@ -487,6 +535,7 @@ class Daemon:
             "styluses": _jsonable(styluses),
             "core": _jsonable({k: v for k, v in core.items() if k != "styluses"}),
             "datagrams_sent": self.datagrams_sent,
+            "batches": {"count": self.batches, "datagrams": self.batched},
             "send_errors": dict(self.send_errors),
             "socket_errors": dict(self.socket_errors),
             "static_destinations": len(self.static_cfg),
@@ -762,7 +811,7 @@ def _merge_live(old: DaemonConfig, new: DaemonConfig) -> DaemonConfig:
 
     r = dataclasses.replace
     return r(old,
-             ingest=r(old.ingest, allow=new.ingest.allow),
+             ingest=r(old.ingest, allow=new.ingest.allow, batch_max=new.ingest.batch_max),
              publish=r(old.publish, clients=new.publish.clients, max_subscribers=new.publish.max_subscribers,
                        static=new.publish.static),
              limits=new.limits, log=new.log, source=new.source)

@@ -33,6 +33,7 @@ class FakeFusion:
 
     def __init__(self, fail_on_dev: int | None = None) -> None:
         self.seen: list = []
+        self.batches: list[int] = []
         self.fail_on_dev = fail_on_dev
 
     def ingest(self, msg, arrival_us: int):
@@ -43,6 +44,10 @@ class FakeFusion:
             return []
         return [PoseEstimate(msg.dev, msg.seq, msg.ts, (float(msg.seq), 0.0, 0.0), (1.0, 0.0, 0.0, 0.0),
                              (0.0, 0.0, 0.0), 0, arrival_us)]
+
+    def ingest_many(self, items):
+        self.batches.append(len(items))
+        return [pe for msg, t in items for pe in self.ingest(msg, t)]
 
     def status(self, now_us: int) -> dict:
         devs = sorted({m.dev for m, _ in self.seen})

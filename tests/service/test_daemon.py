@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import msgpack
+import pytest
 
 from fusiond.protocol import Dmp, Imu, Pos, Sub, Unsub, decode, encode
 from fusiond.protocol import Pose as PoseMsg
@@ -184,17 +185,21 @@ def test_static_destination_receives_poses_without_subscribing(tmp_path, run, sv
     run(body())
 
 
-def test_core_error_is_counted_and_other_styluses_keep_going(tmp_path, run, svc):
+@pytest.mark.parametrize("batch_max", [1, 8])
+def test_core_error_is_counted_and_other_styluses_keep_going(tmp_path, run, svc, batch_max):
+    import socket
+
     async def body():
-        d = await svc.start_daemon(svc.loopback_config(tmp_path), svc.FakeFusion(fail_on_dev=1))
-        loop = asyncio.get_running_loop()
+        fusion = svc.FakeFusion(fail_on_dev=1)
+        d = await svc.start_daemon(svc.loopback_config(tmp_path, ingest={"batch_max": batch_max}), fusion)
         ingest = addr_of(d.status_document()["ingest"])
-        sensor = svc.udp_client()
+        sensor = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            await loop.sock_sendto(sensor, imu(0, dev=1), ingest)
-            await loop.sock_sendto(sensor, imu(0, dev=0), ingest)
+            sensor.sendto(imu(0, dev=1), ingest)  # both wait in the kernel: one batch when batch_max > 1
+            sensor.sendto(imu(0, dev=0), ingest)
             await svc.settle(d, lambda: d.ticks == 1)
             assert d.rejected["core_error"] == 1
+            assert fusion.batches == ([] if batch_max == 1 else [2])
         finally:
             sensor.close()
             await d.shutdown()
@@ -357,3 +362,30 @@ def test_missing_uvloop_falls_back_to_asyncio_with_one_log_line(monkeypatch, cap
     with caplog.at_level("INFO", logger="fusiond"):
         assert daemon.new_event_loop_factory() is None
     assert caplog.text.count("uvloop is not installed") == 1
+
+
+def test_waiting_datagrams_are_taken_as_one_core_batch_and_all_published(tmp_path, run, svc):
+    import socket
+
+    async def body():
+        fusion = svc.FakeFusion()
+        d = await svc.start_daemon(svc.loopback_config(tmp_path, ingest={"batch_max": 8}), fusion)
+        loop = asyncio.get_running_loop()
+        ingest, publish = addr_of(d.status_document()["ingest"]), addr_of(d.status_document()["publish"])
+        client = svc.udp_client()
+        sensor = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            await loop.sock_sendto(client, encode(Sub(None)), publish)
+            await svc.recv(client)
+            for k in range(10):  # sent while the loop does not run: all wait in the kernel
+                sensor.sendto(imu(k, dev=k % 2), ingest)
+            await svc.settle(d, lambda: d.ticks == 10)
+            assert fusion.batches == [8, 2]  # batch_max caps a batch
+            assert d.status_document()["batches"] == {"count": 2, "datagrams": 10}
+            got = sorted((p.dev, p.imu_seq) for p in [decode(await svc.recv(client)) for _ in range(10)])
+            assert got == sorted((k % 2, k) for k in range(10))
+        finally:
+            client.close(), sensor.close()
+            await d.shutdown()
+
+    run(body())
