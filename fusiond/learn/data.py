@@ -18,8 +18,9 @@ recording and stylus:
    converted to ``[yaw, pitch, roll]`` degrees, intrinsic Z-Y'-X''; yaw and
    roll are unwrapped along each run, and increments are wrapped to
    (-180, 180].  Position: the stereo fixes are interpolated with a cubic
-   spline per run of consecutive fixes; a run ends at an occlusion (``nil``)
-   or a stereo gap, so no label interval touches either.  The DMP
+   spline per run of consecutive fixes (optionally a GCV smoothing spline,
+   ``pos_spline="smoothing"``); a run ends at an occlusion (``nil``) or a
+   stereo gap, so no label interval touches either.  The DMP
    orientation ``q`` is interpolated at the IMU instants for both targets.
 4. **Windows.**  A window ends at IMU sample ``e`` and holds the N = m + n - 1
    samples ``e-N+1 .. e``.  With ``L(t)`` the label at sample ``t``:
@@ -57,7 +58,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+from scipy.interpolate import CubicSpline, make_smoothing_spline
 from scipy.spatial.transform import Rotation, RotationSpline
 
 from fusiond.core.clock import fit_clock
@@ -105,6 +106,11 @@ class WindowConfig:
         Fewest label samples in a run between gaps for it to be interpolated.
     devs : tuple of int or None
         Styluses to use; None uses every stylus with IMU data.
+    pos_spline : {"cubic", "smoothing"}
+        Position labels: the interpolating cubic spline through the stereo
+        fixes (as the paper), or a cubic smoothing spline per axis with its
+        smoothing chosen by generalised cross-validation, which averages out
+        part of the stereo noise (and, like any 20 Hz label, cannot see tremor).
     """
 
     target: str
@@ -116,6 +122,7 @@ class WindowConfig:
     gap_factor: float = 1.5
     min_run: int = 4
     devs: tuple | None = None
+    pos_spline: str = "cubic"
 
     def __post_init__(self) -> None:
         def bad(key: str, why: str) -> None:
@@ -140,6 +147,8 @@ class WindowConfig:
             bad("gap_factor", "must be > 1")
         if not (isinstance(self.min_run, int) and self.min_run >= 2):
             bad("min_run", "must be an integer >= 2")
+        if self.pos_spline not in ("cubic", "smoothing"):
+            bad("pos_spline", 'must be "cubic" or "smoothing"')
 
     @property
     def N(self) -> int:
@@ -400,14 +409,22 @@ def _position_at(t_imu: np.ndarray, pos: dict[str, np.ndarray] | None, cfg: Wind
     pp = pos["p"][order]
     seen = np.all(np.isfinite(pp), axis=1)  # False at an occlusion (nil)
     gap = cfg.gap_factor * _nominal_period(tp)
+    smooth = cfg.pos_spline == "smoothing"
+    min_run = max(cfg.min_run, 5) if smooth else cfg.min_run  # a smoothing spline needs 5 points
     for i, j in _runs(tp, seen, gap):
-        if j - i < cfg.min_run:
+        if j - i < min_run:
             continue
-        spline = CubicSpline((tp[i:j] - origin) / 1e6, pp[i:j], axis=0)
+        ts = (tp[i:j] - origin) / 1e6  # s
         lo = np.searchsorted(t_imu, tp[i], side="left")
         hi = np.searchsorted(t_imu, tp[j - 1], side="right")
-        if hi > lo:
-            out[lo:hi] = spline((t_imu[lo:hi] - origin) / 1e6)
+        if hi <= lo:
+            continue
+        x = (t_imu[lo:hi] - origin) / 1e6
+        if smooth:
+            # argmin_f sum (p_i - f(t_i))^2 + lam * int f''^2, lam by GCV, per axis
+            out[lo:hi] = np.stack([make_smoothing_spline(ts, pp[i:j, c])(x) for c in range(3)], axis=1)
+        else:
+            out[lo:hi] = CubicSpline(ts, pp[i:j], axis=0)(x)
     return out
 
 

@@ -338,3 +338,16 @@ def test_inertial_clock_restart_mid_session_keeps_labels_aligned(tmp_path):
     t = (o.t_end - o.t_end[0]) / 1e6
     assert t.max() > 20.0 and np.any((t > 5) & (t < 10))
     assert np.all(np.abs(o.y - o.y_truth).mean(axis=0) < 5e-3)
+
+
+def test_smoothing_spline_position_labels_are_closer_to_truth_on_noisy_fixes(tmp_path):
+    path = tmp_path / "noisy.mcap"
+    write_synthetic(path, seconds=12.0, seed=3, pos_noise_mm=0.3)
+    raw = build_dataset([str(path)], WindowConfig("position", n=10, samples=None)).train
+    smooth = build_dataset([str(path)], WindowConfig("position", n=10, samples=None, pos_spline="smoothing")).train
+    np.testing.assert_array_equal(raw.t_end, smooth.t_end)
+    e_raw = np.abs(raw.y - raw.y_truth).mean(axis=0)
+    e_smooth = np.abs(smooth.y - smooth.y_truth).mean(axis=0)
+    assert np.all(e_smooth < 0.6 * e_raw), (e_raw, e_smooth)
+    with pytest.raises(ValueError, match="pos_spline"):
+        WindowConfig("position", pos_spline="linear")
