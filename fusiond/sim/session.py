@@ -23,7 +23,7 @@ import numpy as np
 
 from fusiond.protocol import Dmp, Imu, Pos, encode
 from fusiond.sim.clocks import ControllerClock, Link
-from fusiond.sim.config import SimConfig, config_to_dict
+from fusiond.sim.config import SimConfig
 from fusiond.sim.dmp import Dmp as DmpModel
 from fusiond.sim.imu import INTERNAL_HZ, Mpu6050
 from fusiond.sim.motion import StylusMotion
@@ -78,6 +78,8 @@ class SimSession:
         The configuration.
     seed, duration_s, styluses, t0_us
         The call's arguments.
+    counts : dict
+        Datagrams per stream (duplicates included), and truth records.
     """
 
     datagrams: list[SimDatagram]
@@ -332,8 +334,3 @@ def simulate(seed: int, duration_s: float, styluses: int = 1, config: SimConfig 
     counts["truth"] = len(truth)
     return SimSession(datagrams=sensors, truth=truth, params=gen.params, config=config, seed=int(seed),
                       duration_s=float(duration_s), styluses=styluses, t0_us=int(t0_us), counts=counts)
-
-
-def session_config_dict(config: SimConfig) -> dict:
-    """The configuration as nested JSON-friendly dicts."""
-    return config_to_dict(config)
