@@ -141,7 +141,7 @@ class DmpConfig:
     warmup_s: float = 20.0  # controller running this long before the session (0: cold start)
     misalignment_deg: Range = Range(1.5, 0.0, 3.0)  # SENSORS (est.) mounting misalignment to the raw IMU
     latency_ms: Range = Range(10.0, 5.0, 20.0)  # SENSORS (est.): output reflects the orientation this long before ts
-    noise_deg: Range = Range(0.01, 0.005, 0.03)  # (est.) white rotation noise per axis, rms
+    noise_deg: Range = Range(0.002, 0.001, 0.005)  # (est.) white rotation noise per axis, rms; see docs/SIMULATOR.md
     yaw_wander_deg: Range = Range(25.0, 10.0, 40.0)  # SENSORS: tens of degrees after start (sign random)
     yaw_settle_s: Range = Range(12.0, 8.0, 15.0)  # SENSORS: wander lasts ~8-15 s (time constant = settle / 3)
     yaw_drift_deg_min: Range = Range(0.3, 0.1, 0.5)  # SENSORS: then ~0.1-0.5 deg/min (sign random)
