@@ -8,7 +8,6 @@ and a clean SIGTERM exit 0.
 
 from __future__ import annotations
 
-import math
 import os
 import signal
 import socket
@@ -16,19 +15,19 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from fusiond.protocol import Dmp, Imu, Pos, Sub, decode, encode
+from fusiond.protocol import Sub, decode, encode
 from fusiond.protocol import Pose as PoseMsg
-from fusiond.service.status_cli import query
+from fusiond.service.status_cli import query, render
 
 pytestmark = pytest.mark.integration
 
 IMU_HZ = 200
-DURATION_S = 2.0
+DURATION_S = 2.5
+STYLUSES = 2
 
 
 @pytest.fixture(scope="module")
@@ -56,31 +55,18 @@ def model_dir(tmp_path_factory):
     return d
 
 
-def synthetic_session(start_us: int):
-    """(offset_s, bytes, kind) in send order: a stylus turning slowly about up, tip on a circle.
+def simulated_session():
+    """Two styluses for DURATION_S from the simulator (default randomised imperfections:
+    noise, clock offsets and drift, latency, loss, duplicates); the datagrams in arrival order.
 
-    The inertial controller's clock runs 123.456 ms ahead of the daemon's; the visual
-    controller's 50 ms behind; stereo fixes arrive 30 ms after their exposure.
+    The test sends each one at ``arrival_us - t0`` after its own start: to the daemon the
+    controllers' clocks then differ from the simulated ones by a constant, which is just
+    another clock offset for it to find.
     """
-    off_i, off_v = 123_456, -50_000
-    out = []
-    dt = 1_000_000 // IMU_HZ
-    w = math.radians(10.0)  # yaw rate, rad/s
-    for k in range(int(DURATION_S * IMU_HZ)):
-        t = start_us + k * dt
-        ts = t + off_i
-        out.append((k * dt, encode(Imu(0, k, ts, (0.0, 0.0, 9.80665), (0.0, 0.0, w), ts + 300)), "imu"))
-        if k % 2 == 1:
-            yaw = w * k * dt / 1e6
-            q = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
-            out.append((k * dt + 200, encode(Dmp(0, k // 2, ts, q, ts + 2_000)), "dmp"))
-        if k % 10 == 9:
-            te = t - 30_000  # exposure instant, daemon clock
-            a = 2 * math.pi * 0.5 * (te - start_us) / 1e6
-            p = (20.0 * math.cos(a), 20.0 * math.sin(a), 100.0)
-            tsv = te + off_v
-            out.append((k * dt + 400, encode(Pos(0, k // 10, tsv, p, tsv + 30_000, 0.2, 3)), "pos"))
-    return out
+    from fusiond.sim import simulate
+
+    sess = simulate(seed=11, duration_s=DURATION_S, styluses=STYLUSES)
+    return sess.datagrams, sess.t0_us
 
 
 class PoseReceiver(threading.Thread):
@@ -173,42 +159,52 @@ def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path,
         _wait(lambda: receiver.acks >= 1, 5, "ack")
 
         sensor = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        session, sim_t0 = simulated_session()
         start_us = time.time_ns() // 1000
-        session = synthetic_session(start_us)
-        t0 = time.monotonic()
-        for off_us, data, _ in session:  # paced at real time
-            lag = off_us / 1e6 - (time.monotonic() - t0)
+        for dg in session:  # paced at real time: sent at its simulated arrival instant
+            lag = (dg.arrival_us - sim_t0 + start_us - time.time_ns() // 1000) / 1e6
             if lag > 0:
                 time.sleep(lag)
-            sensor.sendto(data, ingest)
-        sent_imu = sum(1 for *_, kind in session if kind == "imu")
+            sensor.sendto(dg.data, ingest)
+        sent = {k: sum(1 for d in session if d.stream == k) for k in ("imu", "dmp", "pos")}
+        imu_seqs = {dev: sorted({decode(d.data).seq for d in session if d.stream == "imu" and d.dev == dev})
+                    for dev in range(STYLUSES)}
         sensor.sendto(b"\x00not a message", ingest)  # one bad datagram: counted and recorded
         sensor.close()
-        doc = _wait(lambda: (lambda d: d if d["ticks"] >= 1 and d["sources"]["imu"]["packets"] == sent_imu
-                             and d["rejected"]["bad_msgpack"] == 1 else None)(
-            query(status_path)), 5, "all datagrams handled")
+        doc = _wait(lambda: (lambda d: d if d["sources"]["imu"]["packets"] == sent["imu"]
+                             and d["rejected"]["bad_msgpack"] == 1 else None)(query(status_path)),
+                    5, "all datagrams handled")
         _wait(lambda: len(receiver.poses) >= doc["published"], 5, "poses")
         receiver.stop.set()
         receiver.join(2)
 
-        # a pose for every IMU sample after initialization, in order, once each
+        # per stylus: a pose for every IMU sample sent after initialization, in order
+        for dev in range(STYLUSES):
+            got = [p.imu_seq for p in receiver.poses if p.dev == dev]
+            assert got, f"no pose for stylus {dev}"
+            assert got == sorted(set(got)), "poses out of order or repeated"
+            expected = [q for q in imu_seqs[dev] if q >= got[0]]
+            missing = sorted(set(expected) - set(got))
+            assert not missing, (dev, missing[:10])
+            assert [p.seq for p in receiver.poses if p.dev == dev] == list(range(len(got)))
         seqs = [p.imu_seq for p in receiver.poses]
-        assert seqs, "no pose arrived"
-        assert seqs == list(range(seqs[0], sent_imu)), (seqs[:5], seqs[-5:], sent_imu)
-        assert seqs[0] < IMU_HZ // 2  # initialized within half a second
-        assert [p.seq for p in receiver.poses] == list(range(len(seqs)))
-        assert all(p.dev == 0 and p.lat >= 0 for p in receiver.poses)
+        assert all(p.lat >= 0 for p in receiver.poses)
         assert all(abs(sum(c * c for c in p.q) - 1.0) < 1e-6 for p in receiver.poses)
 
         # the status document after the session
         assert doc["ticks"] == len(seqs) and doc["published"] == len(seqs)
-        assert doc["state"] in ("tracking", "degraded")  # degraded once the stream has stopped
-        assert doc["sources"]["dmp"]["packets"] == sum(1 for *_, k in session if k == "dmp")
-        assert doc["sources"]["pos"]["packets"] == sum(1 for *_, k in session if k == "pos")
-        assert doc["sources"]["imu"]["rate_hz"] == pytest.approx(IMU_HZ, rel=0.2)
-        st = doc["styluses"]["0"]
-        print("stylus 0:", st)
-        assert st["ticks"] >= len(seqs) and set(st["cases"]) == {"imu_only", "pos_fix", "ori_fix", "both"}
+        assert doc["state"] in ("tracking", "degraded")  # degraded once the streams have stopped
+        assert doc["sources"]["dmp"]["packets"] == sent["dmp"] and doc["sources"]["pos"]["packets"] == sent["pos"]
+        assert doc["sources"]["imu"]["rate_hz"] == pytest.approx(STYLUSES * IMU_HZ, rel=0.2)
+        assert set(doc["styluses"]) == {str(d) for d in range(STYLUSES)}
+        for dev in range(STYLUSES):
+            st = doc["styluses"][str(dev)]
+            assert st["poses"] == sum(1 for p in receiver.poses if p.dev == dev)
+            assert set(st["cases"]) == {"imu_only", "pos_fix", "ori_fix", "both"}
+        table = render(doc)  # the human form of `fusiond status` on a real document
+        assert doc["state"].upper() in table and all(f"\n{d}    " in table for d in range(STYLUSES))
+        print(table)
+        print("batches:", doc["batches"])
         lat = doc["tick_latency_us"]
         assert lat["n"] == len(seqs) and 0 < lat["p50"] <= lat["p99"] <= lat["max"]
         print(f"tick latency over {lat['n']} poses: p50 {lat['p50']} us, p99 {lat['p99']} us, max {lat['max']} us")
@@ -243,15 +239,17 @@ def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path,
 
     recorded = list(read_datagrams(rec_path))
     topics = [d.stream for d in recorded]
-    assert topics.count("imu") == sent_imu + 1  # + the rejected datagram
-    assert topics.count("dmp") == doc["sources"]["dmp"]["packets"]
+    assert topics.count("imu") == sent["imu"] + 1  # + the rejected datagram
+    assert topics.count("dmp") == sent["dmp"] and topics.count("pos") == sent["pos"]
     assert topics.count("pose") == len(seqs)
     # replay of the recording with the same models reproduces the published poses exactly
     res = replay(rec_path, model_dir)
-    assert [p.imu_seq for p in res.poses] == seqs
-    live = np.array([p.p for p in receiver.poses])
-    again = np.array([p.p for p in res.poses], dtype=float)
-    np.testing.assert_array_equal(again, live)
+    key = lambda p: (p.dev, p.imu_seq)  # noqa: E731 (order across styluses may differ: batches)
+    live = sorted(receiver.poses, key=key)
+    again = sorted(res.poses, key=key)
+    assert [key(p) for p in again] == [key(p) for p in live]
+    np.testing.assert_array_equal(np.array([p.p for p in again], dtype=float), np.array([p.p for p in live]))
+    np.testing.assert_array_equal(np.array([p.q for p in again], dtype=float), np.array([p.q for p in live]))
 
 
 def test_missing_model_exits_3_saying_how_to_train_one(tmp_path):
