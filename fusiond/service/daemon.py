@@ -402,6 +402,8 @@ class Daemon:
                     if batch is None:
                         batch = [] if msg is None else [(msg, now)]
                     batch.append((m, t))
+            if batch is not None and len(batch) == 1:
+                (msg, now), batch = batch[0], None
             if batch is not None:
                 self.batches += 1
                 self.batched += len(batch)
@@ -439,6 +441,7 @@ class Daemon:
         """Send each ``PoseEstimate`` to its stylus's subscribers and static destinations."""
         sock = self.publish_sock
         leases = self.leases
+        leases.expire(_time_ns() // 1000)  # O(1) until the earliest lease is due
         rec = self.recorder
         seqs = self._pose_seq
         for pe in poses:
