@@ -195,7 +195,8 @@ def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path,
         assert doc["ticks"] == len(seqs) and doc["published"] == len(seqs)
         assert doc["state"] in ("tracking", "degraded")  # degraded once the streams have stopped
         assert doc["sources"]["dmp"]["packets"] == sent["dmp"] and doc["sources"]["pos"]["packets"] == sent["pos"]
-        assert doc["sources"]["imu"]["rate_hz"] == pytest.approx(STYLUSES * IMU_HZ, rel=0.5)  # last 1 s window; pacing jitters under load
+        # rate over the last 1 s window: the test's pacing jitters on a loaded machine
+        assert doc["sources"]["imu"]["rate_hz"] == pytest.approx(STYLUSES * IMU_HZ, rel=0.5)
         assert set(doc["styluses"]) == {str(d) for d in range(STYLUSES)}
         for dev in range(STYLUSES):
             st = doc["styluses"][str(dev)]
