@@ -141,20 +141,43 @@ class _Client:
             self.sock.close()
 
 
-def _errors(poses: list[protocol.Pose], truth: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Position error norms (mm), orientation error angles (deg, offset removed) and pose ts of matched poses."""
-    from fusiond.metrics import orientation_error_deg
+class _Scorer:
+    """Errors of received poses against the simulator's truth, matched by (dev, imu_seq).
 
-    rows = [(p, truth[(p.dev, p.imu_seq)]) for p in poses if (p.dev, p.imu_seq) in truth]
-    if not rows:
-        return np.zeros(0), np.zeros(0), np.zeros(0)
-    est_p = np.array([r[0].p for r in rows])
-    est_q = np.array([r[0].q for r in rows])
-    ref_p = np.array([r[1][1] for r in rows])
-    ref_q = np.array([r[1][2] for r in rows])
-    pe = np.linalg.norm(est_p - ref_p, axis=1)
-    oe = orientation_error_deg(est_q, ref_q, align=True) if len(rows) > 1 else np.zeros(len(rows))
-    return pe, oe, np.array([r[0].ts for r in rows])
+    The constant rotation between the DMP's frame and the truth is estimated
+    once per stylus, from its first :data:`ALIGN_POSES` matched poses, and then
+    held fixed, so the live line cannot hide a slowly growing error.
+    """
+
+    ALIGN_POSES = 400  # 2 s at 200 Hz
+
+    def __init__(self, truth: dict):
+        self.truth = truth
+        self.offset: dict = {}
+
+    def errors(self, poses: list[protocol.Pose]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position error norms (mm), orientation error angles (deg, offset removed) and ts of matched poses."""
+        from fusiond.metrics import rotation_offset, rotations
+
+        rows = [(p, self.truth[(p.dev, p.imu_seq)]) for p in poses if (p.dev, p.imu_seq) in self.truth]
+        if not rows:
+            return np.zeros(0), np.zeros(0), np.zeros(0)
+        dev = np.array([r[0].dev for r in rows])
+        est_p = np.array([r[0].p for r in rows])
+        est_q = np.array([r[0].q for r in rows])
+        ref_p = np.array([r[1][1] for r in rows])
+        ref_q = np.array([r[1][2] for r in rows])
+        pe = np.linalg.norm(est_p - ref_p, axis=1)
+        oe = np.full(len(rows), np.nan)
+        for d in np.unique(dev):
+            sel = dev == d
+            if d not in self.offset:
+                if sel.sum() < self.ALIGN_POSES:
+                    continue
+                self.offset[d] = rotation_offset(est_q[sel][: self.ALIGN_POSES], ref_q[sel][: self.ALIGN_POSES])
+            rel = (self.offset[d] * rotations(ref_q[sel])).inv() * rotations(est_q[sel])
+            oe[sel] = np.degrees(rel.magnitude())
+        return pe, oe, np.array([r[0].ts for r in rows])
 
 
 def _figure(path: str, client: _Client, sim: _Simulator) -> None:
@@ -183,7 +206,7 @@ def _figure(path: str, client: _Client, sim: _Simulator) -> None:
             ax.plot(ft, fp, ".", color="C3", ms=4, label="stereo fixes (at arrival)")
         ax.set_ylabel(f"{name} (mm)")
     axes[0].legend(loc="upper right", fontsize=8)
-    pe, oe, ts = _errors(poses, sim.truth)
+    pe, oe, ts = _Scorer(sim.truth).errors(poses)
     axes[3].plot((ts - t0) / 1e6, pe, color="C0", lw=0.8, label="|position error| (mm)")
     ax2 = axes[3].twinx()
     ax2.plot((ts - t0) / 1e6, oe, color="C2", lw=0.8, label="orientation error (deg)")
@@ -228,17 +251,19 @@ def main(args: argparse.Namespace) -> int:
         print(f"{'t (s)':>6} {'poses/s':>8} {'lat p50':>8} {'lat p99':>8} {'|dp| mm':>8} {'dq deg':>8} {'state':>12}")
         t_start = time.monotonic()
         shown = 0
+        scorer = _Scorer(sim.truth)
         while sim.is_alive() or time.monotonic() - t_start < 1.0:
             tick_end = time.monotonic() + 1.0
             client.pump(tick_end)
             new = client.poses[shown:]
             shown = len(client.poses)
             lat = np.array([p.lat for p in new]) if new else np.zeros(1)
-            pe, oe, _ = _errors(new, sim.truth)
+            pe, oe, _ = scorer.errors(client.poses[:shown])
+            pe, oe = pe[-len(new):] if new else pe[:0], oe[-len(new):] if new else oe[:0]
             st = _read_status(status_sock) or {}
             print(f"{time.monotonic() - t_start:6.1f} {len(new):8d} {np.percentile(lat, 50):6.0f}us "
                   f"{np.percentile(lat, 99):6.0f}us {np.mean(pe) if len(pe) else float('nan'):8.3f} "
-                  f"{np.mean(oe) if len(oe) else float('nan'):8.4f} {st.get('state', '?'):>12}", flush=True)
+                  f"{np.nanmean(oe) if np.isfinite(oe).any() else float('nan'):8.4f} {st.get('state', '?'):>12}", flush=True)
         client.pump(time.monotonic() + 0.3)
         status = _read_status(status_sock) or {}
         client.close()
@@ -249,7 +274,7 @@ def main(args: argparse.Namespace) -> int:
         except subprocess.TimeoutExpired:
             daemon.kill()
             rc = daemon.wait()
-    pe, oe, _ = _errors(client.poses, sim.truth)
+    pe, oe, _ = _Scorer(sim.truth).errors(client.poses)
     n_imu = sim.sent["imu"]
     lat = np.array([p.lat for p in client.poses]) if client.poses else np.zeros(1)
     print("\nsummary")
@@ -258,7 +283,8 @@ def main(args: argparse.Namespace) -> int:
     print(f"  latency lat: p50 {np.percentile(lat, 50):.0f} us, p99 {np.percentile(lat, 99):.0f} us, "
           f"max {lat.max():.0f} us")
     if len(pe):
-        print(f"  against truth: position MAE {np.mean(pe):.3f} mm (|e|), orientation MAE {np.mean(oe):.4f} deg")
+        print(f"  against truth: position MAE {np.mean(pe):.3f} mm (|e|), orientation MAE {np.nanmean(oe):.4f} deg "
+              f"(constant DMP frame offset removed, estimated on the first 2 s)")
     if status:
         print(f"  daemon: state {status.get('state')}, ticks {status.get('ticks')}, published {status.get('published')}, "
               f"rejected {sum(status.get('rejected', {}).values())}")
