@@ -48,9 +48,19 @@ predicted (its own previous outputs).
   stateless; the caller carries two rolling windows (features [m, F], aux
   [m, 3]) and nothing else.
 * The train/run mismatch this leaves: in training the last unit's aux comes
-  from unit k-1, at run time from itself.  The cascade's units converge to
-  similar estimates (the paper's Fig. 5), which is what makes this sound; the
-  rollout metric of ``train.py`` measures it.
+  from unit k-1 (from Gamma when k = 1), at run time from itself.  Measured
+  with ``train.py``'s self-fed metric (last unit fed by its own outputs over
+  n = 10 steps from a Gamma start) on the rigid-body toy of
+  ``tests/learn/test_train.py``, uniform-velocity Gamma, MAE x/y/z mm:
+  k = 1: cascade 0.25/0.21/0.13, self-fed 1.74/1.86/1.92 (worse than the
+  constant-rate baseline 1.32/1.44/1.28: a unit trained on a lagging constant
+  Gamma velocity double-counts acceleration when fed current velocities);
+  k = 3: cascade 0.28/0.25/0.12, self-fed 0.44/0.38/0.16.  Later units are
+  trained on aux that looks like the run-time aux, so **k >= 2 is required**
+  for the tick-by-tick cell (default k = 3).  The tracker should also re-run
+  ``initialize`` whenever a new position fix gives it fresh ``y_prev``
+  (one init call per 10 ticks), which bounds the self-fed stretch to what
+  this metric measures.
 
 Design point (b), the features, is settled in :mod:`fusiond.core.features`
 and measured in ``train.py``'s module docstring.
