@@ -212,6 +212,8 @@ def run_once(styluses: int, imu_rate: int, duration: float, seed: int, model: st
         "pos_err_norm_mean_mm": float(np.mean(pe)) if len(pe) else float("nan"),
         "ori_mae_deg": float(np.mean(oe)) if len(oe) else float("nan"),
         "daemon_rejected": sum((status.get("rejected") or {}).values()),
+        "daemon_published": status.get("published", -1),
+        "daemon_ticks": status.get("ticks", -1),
     }
 
 
@@ -235,7 +237,8 @@ def main() -> int:
             rows.append(r)
             print("  run {}: poses {poses}/{imu_sent} lost {lost_ticks} drops {kernel_drops} lat p50 {lat_p50_us:.0f} "
                   "p99 {lat_p99_us:.0f} max {lat_max_us:.0f} us  cpu {cpu_pct:.1f} %  rss {rss_peak_mb:.0f} MB  "
-                  "|dp| {pos_err_norm_mean_mm:.3f} mm  dq {ori_mae_deg:.4f} deg  (sender late {sender_late})"
+                  "|dp| {pos_err_norm_mean_mm:.3f} mm  dq {ori_mae_deg:.4f} deg  (sender late {sender_late}, "
+                  "daemon published {daemon_published}, ticks {daemon_ticks})"
                   .format(i + 1, **r), flush=True)
         med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
         checks = [("lost ticks == 0", max(r["lost_ticks"] for r in rows) == 0),

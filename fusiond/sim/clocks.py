@@ -10,6 +10,9 @@ by ``drift_ppm``::
 
 A message carries ``ts`` (sampling instant on ``c``) and ``tx`` (``c`` at
 transmission); it reaches the daemon after a LAN delay ``base + Exp(jitter)``.
+A link is a FIFO per stream, as one sender's datagrams through one switched
+path are: a datagram never arrives before one its controller sent earlier,
+``arrival_i = max(t_tx_i + base + Exp(jitter), arrival_{i-1})``.
 """
 
 from __future__ import annotations
@@ -78,18 +81,22 @@ class Link:
         self.imu_proc_s = cfg.imu_proc_us.draw(rng, randomize) * 1e-6
         self.params = {"base_delay_us": self.base_s * 1e6, "jitter_us": self.jitter_s * 1e6,
                        "loss": self.loss, "duplicate": self.duplicate, "imu_proc_us": self.imu_proc_s * 1e6}
+        self._last_arrival: dict[str, float] = {}  # per stream, for FIFO delivery across chunks
 
     def proc_jitter(self, n: int) -> np.ndarray:
         """Extra processing delays (s) before ``tx``, Exp(mean ``proc_jitter_us``)."""
         return self.rng.exponential(self.cfg.proc_jitter_us * 1e-6, n)
 
-    def deliver(self, t_tx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Arrival instants of messages sent at true instants ``t_tx`` (s).
+    def deliver(self, t_tx: np.ndarray, stream: str = "") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Arrival instants of messages sent, in this order, at true instants ``t_tx`` (s).
+
+        ``stream`` names the FIFO: successive calls for one stream keep its order.
 
         Returns
         -------
         arrival : ndarray [n]
-            Arrival, s since t0 (``t_tx + base + Exp(jitter)``).
+            Arrival, s since t0 (``t_tx + base + Exp(jitter)``, held back behind
+            the previous datagram of the stream: FIFO).
         kept : ndarray of bool [n]
             False for lost datagrams.
         dup_arrival : ndarray [n]
@@ -97,6 +104,10 @@ class Link:
         """
         n = len(t_tx)
         arrival = t_tx + self.base_s + self.rng.exponential(self.jitter_s, n) if self.jitter_s > 0 else t_tx + self.base_s
+        if n:
+            # FIFO: arrival_i = max(raw_i, arrival_{i-1}), across chunk boundaries too
+            arrival = np.maximum.accumulate(np.concatenate(([self._last_arrival.get(stream, -np.inf)], arrival)))[1:]
+            self._last_arrival[stream] = float(arrival[-1])
         kept = self.rng.random(n) >= self.loss
         dup = self.rng.random(n) < self.duplicate
         extra = self.rng.exponential(max(self.jitter_s, 1e-6), n)

@@ -166,7 +166,7 @@ class _Stylus:
         ts = self.iclock.read(t_out + self.imu.stamp_jitter(K))
         t_tx = t_out + self.inet.imu_proc_s + self.inet.proc_jitter(K)
         tx = np.maximum(self.iclock.read(t_tx), ts)
-        arr, kept, dup = self.inet.deliver(t_tx)
+        arr, kept, dup = self.inet.deliver(t_tx, "imu")
         seq = (self.seq0[0] + k) % _U32
         sel = np.ones(K, bool) if end_s is None else t_out < end_s
         truth_ts = t0_us + np.rint(t_out * 1e6).astype(np.int64)
@@ -185,7 +185,7 @@ class _Stylus:
         ts = self.iclock.read(t_d)
         t_tx = t_d + self.dmp.read_delay_s + self.inet.proc_jitter(N)
         tx = np.maximum(self.iclock.read(t_tx), ts)
-        arr, kept, dup = self.inet.deliver(t_tx)
+        arr, kept, dup = self.inet.deliver(t_tx, "dmp")
         seq = (self.seq0[1] + n) % _U32
         sel = np.ones(N, bool) if end_s is None else t_d < end_s
         self._emit(out, "dmp", dev, sel, kept, arr, dup, t0_us, ts,
@@ -198,7 +198,7 @@ class _Stylus:
         ts = self.vclock.read(t_f)
         t_tx = t_f + self.stereo.latencies(F)
         tx = np.maximum(self.vclock.read(t_tx), ts)
-        arr, kept, dup = self.vnet.deliver(t_tx)
+        arr, kept, dup = self.vnet.deliver(t_tx, "pos")
         seq = (self.seq0[2] + fi) % _U32
         sel = np.ones(F, bool) if end_s is None else t_f < end_s
         seen = ~np.isnan(p[:, 0])
