@@ -25,6 +25,32 @@ Metrics on the test split (all MAE per axis, in label units):
     mismatch of design point (a) in ``models.py``.
 ``baseline_mae_label``
     constant-rate extrapolation: the increment of the previous n steps.
+
+Design point (b), measured: feature layouts (``fusiond.core.features``)
+-----------------------------------------------------------------------
+Test MAE per axis, m = 10, n = 10, hidden 32.  Toy = the rigid-body toy of
+``tests/learn/test_train.py`` (12,000 samples, 12 epochs, k = 1); sim = a
+160 s simulated session (``fusiond simulate --seed 0``, first 30,000 IMU
+samples, 8 epochs, stride 2; orientation k = 1, position k = 2).
+
+============  ========  ===========================  ==========================
+target        layout    toy vs labels                sim vs labels / vs truth
+============  ========  ===========================  ==========================
+orientation   ag        0.074 0.071 0.064 deg        0.110 0.078 0.073 / 0.158 0.149 0.132
+orientation   ag_up     0.036 0.038 0.034 deg        0.121 0.071 0.077 / 0.169 0.142 0.133
+position      ag        1.00 1.33 0.24 mm            0.320 0.410 0.681 / 0.323 0.328 0.436
+position      enu       0.25 0.21 0.13 mm            0.315 0.409 0.694 / 0.284 0.307 0.426
+position      enu_ag    0.40 0.28 0.18 mm            (not run)
+============  ========  ===========================  ==========================
+
+Constant-rate baselines: toy orientation 0.60 0.79 0.66 deg, position 1.32
+1.44 1.28 mm; sim orientation 0.367 0.302 0.295 deg, position 0.407 0.589
+0.889 mm.  Chosen defaults: ``ag_up`` for orientation (half the toy error;
+on the sim a tie, better pitch, worse yaw) and ``enu`` for position (4x
+better on the toy, where the body rotates fast; on the sim better against
+truth on every axis).  On the simulator the position labels (stereo, 20 Hz,
+spline-interpolated) are noisy at the scale of a 10-step increment, which
+caps what any model scores against them.
 """
 
 from __future__ import annotations
