@@ -144,3 +144,26 @@ def test_orientation_export_runs_on_feature_rows_of_the_runtime(tmp_path):
     with torch.no_grad():
         ref = CellGraph(model)(x).numpy()
     np.testing.assert_allclose(cell.predict(rows[None]), ref, atol=1e-5)
+
+
+def test_train_command_runs_end_to_end_on_a_simulated_recording(tmp_path):
+    import argparse
+
+    from fusiond.learn import train as train_cmd
+    from fusiond.recording import write_session
+    from fusiond.sim import simulate
+
+    rec = tmp_path / "s.mcap"
+    write_session(str(rec), simulate(seed=3, duration_s=12.0))
+    parser = argparse.ArgumentParser()
+    train_cmd.add_arguments(parser)
+    out = tmp_path / "pos.pt"
+    args = parser.parse_args(["position", "--data", str(rec), "--ratio", "4", "--init", "ua", "--k", "2",
+                              "--hidden", "8", "--epochs", "1", "--threads", "1", "--quick", "--no-progress",
+                              "--out", str(out)])
+    assert train_cmd.main(args) == 0
+    ckpt = load_checkpoint(out)
+    assert ckpt.model.gamma == "uniform_acceleration" and ckpt.model.k == 2 and ckpt.model.n == 4
+    assert ckpt.sources and len(ckpt.sources[0]["sha256"]) == 64
+    assert ckpt.metrics["windows"] > 0 and len(ckpt.metrics["mae_truth"]) == 3
+    assert (tmp_path / "pos.md").exists()
