@@ -92,6 +92,9 @@ class ProtocolConfig:
         Epoch bounds.
     ori_stride, pos_stride : int
         Every s-th training window per epoch (consecutive windows share all but one sample).
+    val_stride : int
+        Every s-th validation window for early stopping (the validation pass of a 10-unit
+        PCasLSTM costs as much as a tenth of its training epoch otherwise).
     batch : int
         Windows per batch.
     lr : float
@@ -111,7 +114,7 @@ class ProtocolConfig:
         Length of the Fig. 4 stretch, s.
     """
 
-    seeds: tuple = (101, 102, 103, 104)
+    seeds: tuple = (101, 102, 103)
     duration_s: float = 152.0
     samples: int | None = 30000
     m: int = 10
@@ -120,15 +123,16 @@ class ProtocolConfig:
     pos_k: int = 10
     inits: tuple = GAMMA_KINDS
     hidden: int = 32
-    ori_epochs: int = 6
-    pos_epochs: int = 4
+    ori_epochs: int = 8
+    pos_epochs: int = 3
     ori_stride: int = 6
-    pos_stride: int = 12
+    pos_stride: int = 20
+    val_stride: int = 4
     batch: int = 256
     lr: float = 3e-3
     patience: int = 3
-    ori_minutes: float = 1.6
-    pos_minutes: float = 3.0
+    ori_minutes: float = 1.2
+    pos_minutes: float = 2.6
     threads: int = 2
     seed: int = 0
     kalman_warmup_s: float = 2.0
@@ -330,11 +334,15 @@ def _dt_of(windows) -> float:
     return float(np.median(d[same])) * 1e-6 if np.any(same) else 0.005
 
 
-def _train_model(splits, mcfg, tcfg, progress: bool, log):
+def _train_model(splits, mcfg, tcfg, progress: bool, log, val_stride: int = 1):
+    from types import SimpleNamespace
+
     from fusiond.learn.train import fit, predict_units
 
     t0 = time.monotonic()
-    model, history, _, prep = fit(splits, mcfg, tcfg, progress=progress, log=log)
+    view = SimpleNamespace(train=splits.train, val=splits.val.select(np.arange(0, len(splits.val), val_stride)),
+                           test=splits.test)
+    model, history, _, prep = fit(view, mcfg, tcfg, progress=progress, log=log)
     seconds = time.monotonic() - t0
     units = predict_units(model, prep["test"])
     return units, history, seconds, prep
@@ -400,7 +408,7 @@ def run_protocol(cfg: ProtocolConfig, data: list[str] | None = None, workdir: st
         mcfg = default_model_config("orientation", int(n), m=cfg.m, hidden=cfg.hidden)
         tcfg = TrainConfig(epochs=cfg.ori_epochs, stride=cfg.ori_stride, max_minutes=cfg.ori_minutes, **tkw)
         log(f"OCasLSTM n={n}: {len(splits.train)} train / {len(splits.val)} val / {len(splits.test)} test windows")
-        units, history, secs, _ = _train_model(splits, mcfg, tcfg, progress, log)
+        units, history, secs, _ = _train_model(splits, mcfg, tcfg, progress, log, cfg.val_stride)
         te = splits.test
         dt = _dt_of(te)
         pred = units[-1]
@@ -431,7 +439,7 @@ def run_protocol(cfg: ProtocolConfig, data: list[str] | None = None, workdir: st
                               "hidden": cfg.hidden})
         tcfg = TrainConfig(epochs=cfg.pos_epochs, stride=cfg.pos_stride, max_minutes=cfg.pos_minutes, **tkw)
         log(f"PCasLSTM {init} n={n} k={cfg.pos_k}: {len(splits.train)} train / {len(te)} test windows")
-        units, history, secs, _ = _train_model(splits, mcfg, tcfg, progress, log)
+        units, history, secs, _ = _train_model(splits, mcfg, tcfg, progress, log, cfg.val_stride)
         base = baseline_predictions(te, "position", cfg.m, n, dt, init=init, seed=cfg.seed)
         res["position"][init] = {
             "model": mcfg.to_dict(), "train": tcfg.to_dict(), "train_seconds": secs, "epochs": len(history),

@@ -1,0 +1,81 @@
+"""``fusiond evaluate``: metrics core on known answers, and the whole protocol in a small quick variant."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from fusiond.learn.evaluate import (
+    ProtocolConfig,
+    kalman_increments,
+    mae,
+    make_figures,
+    quick_config,
+    run_protocol,
+    score,
+    target_checks,
+    write_report,
+)
+
+
+def test_mae_ignores_nan_pairs_and_wraps_angles():
+    pred = np.array([[179.0, 1.0, np.nan], [0.0, 3.0, 2.0]])
+    ref = np.array([[-179.0, 2.0, 1.0], [1.0, np.nan, 4.0]])
+    assert mae(pred, ref, wrap=True) == pytest.approx([1.5, 1.0, 2.0])  # 179 vs -179 is 2 deg apart
+    assert mae(pred, ref)[0] == pytest.approx((358.0 + 1.0) / 2)
+
+
+def test_score_reports_label_and_truth_errors_separately():
+    w = SimpleNamespace(y=np.ones((4, 3)), y_truth=np.full((4, 3), 2.0))
+    s = score(np.zeros((4, 3)), w, "position")
+    assert s["label"] == pytest.approx([1.0] * 3)
+    assert s["truth"] == pytest.approx([2.0] * 3)
+
+
+class _Windows(SimpleNamespace):
+    def __len__(self):
+        return self.t_end.size
+
+
+def test_kalman_increments_difference_the_track_at_window_ends():
+    t = np.arange(100, dtype=np.int64) * 5000 + 10**9
+    track = {(0, 0): {"t": t, "p": np.arange(100)[:, None] * np.array([1.0, 2.0, 3.0]), "ypr": np.zeros((100, 3))}}
+    windows = _Windows(t_end=t[[20, 50, 99]], recording=np.zeros(3, np.int32), dev=np.zeros(3, np.int32))
+    inc = kalman_increments(track, windows, "position", 10)
+    np.testing.assert_allclose(inc, np.tile([10.0, 20.0, 30.0], (3, 1)))  # est(e) - est(e - 10)
+    # a window from a stream the filter did not run on stays NaN
+    other = _Windows(t_end=t[[20]], recording=np.ones(1, np.int32), dev=np.zeros(1, np.int32))
+    assert np.isnan(kalman_increments(track, other, "position", 10)).all()
+
+
+def test_protocol_config_names_a_bad_key():
+    with pytest.raises(ValueError, match="ProtocolConfig.inits"):
+        ProtocolConfig(inits=("linear",))
+
+
+def test_quick_protocol_yields_finite_table1_and_fig5_and_a_report(tmp_path):
+    # the --quick protocol shrunk further for the test (same code paths: sim, windows, training, baselines,
+    # Kalman filter, figures, report)
+    cfg = quick_config(duration_s=24.0, ratios=(2,), pos_k=2, hidden=8, ori_stride=8, pos_stride=16,
+                       val_stride=2, fig4_seconds=2.0)
+    res = run_protocol(cfg, workdir=tmp_path / "sim", progress=False, log=lambda *_: None)
+    r2 = res["orientation"]["2"]
+    assert np.all(np.isfinite(r2["ocaslstm"]["label"])) and np.all(np.isfinite(r2["ocaslstm"]["truth"]))
+    for b in ("zero_order_hold", "constant_velocity", "strapdown", "kalman"):
+        assert np.all(np.isfinite(r2["baselines"][b]["label"])), b
+    assert set(res["position"]) == {"uniform_velocity", "uniform_acceleration", "random"}
+    for init, r in res["position"].items():
+        assert len(r["units"]) == 2
+        assert all(np.all(np.isfinite(u["label"])) for u in r["units"]), init
+        assert np.all(np.isfinite(r["baselines"]["kalman"]["label"]))
+    # zero-order hold scores exactly the mean |increment|
+    np.testing.assert_allclose(r2["baselines"]["zero_order_hold"]["label"], r2["mean_abs_increment"])
+    assert res["data"]["sessions"][0]["seed"] == 101
+    figs = make_figures(res, tmp_path / "figures")
+    for key in ("table1", "fig4_n2", "fig5"):
+        assert (tmp_path / "figures").joinpath(figs[key].split("/")[-1]).stat().st_size > 5000, key
+    out = write_report(res, tmp_path / "RESULTS.md", figs, "fusiond evaluate --quick")
+    text = out.read_text()
+    assert "## Table 1" in text and "## Fig. 5" in text and "fusiond evaluate --quick" in text
+    assert "figures/fig5_position_units.png" in text
+    assert len(target_checks(res)) >= 4
