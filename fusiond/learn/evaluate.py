@@ -102,7 +102,9 @@ class ProtocolConfig:
     patience : int
         Early-stopping patience, epochs.
     ori_minutes, pos_minutes : float
-        Wall-clock bound per model (the training loop stops after the epoch that passes it).
+        Wall-clock bound per model (the training loop stops after the epoch that passes it): with
+        the epoch bounds set high, this is what keeps the whole protocol inside 20 minutes, so the
+        epochs reached depend on the machine's load (the report lists them).
     threads : int
         torch threads.
     seed : int
@@ -123,16 +125,16 @@ class ProtocolConfig:
     pos_k: int = 10
     inits: tuple = GAMMA_KINDS
     hidden: int = 32
-    ori_epochs: int = 8
-    pos_epochs: int = 3
+    ori_epochs: int = 60
+    pos_epochs: int = 40
     ori_stride: int = 6
     pos_stride: int = 20
     val_stride: int = 4
     batch: int = 256
     lr: float = 3e-3
-    patience: int = 3
-    ori_minutes: float = 1.2
-    pos_minutes: float = 2.6
+    patience: int = 4
+    ori_minutes: float = 1.4
+    pos_minutes: float = 2.8
     threads: int = 2
     seed: int = 0
     kalman_warmup_s: float = 2.0
@@ -576,6 +578,7 @@ def make_figures(res: dict, figdir: str | Path) -> dict[str, str]:
                 ax.axhline(float(np.nanmean(any_init["baselines"][b][ref])), color="k", ls=st, lw=1, label=b)
             ax.set_title(f"position MAE per CasLSTM unit vs {'stereo labels' if ref == 'label' else 'truth'}")
             ax.set_xlabel("CasLSTM unit")
+            ax.set_xticks(range(1, len(any_init["units"]) + 1))
             ax.set_ylabel("MAE, mean of x/y/z (mm)")
             ax.grid(True, alpha=0.3)
         axs[0].legend(fontsize=7)
@@ -668,7 +671,7 @@ def write_report(res: dict, out: str | Path, figures: dict[str, str], command: s
     a("|---|---|---|---|---|---|---|")
     for n in sorted(res["orientation"], key=int):
         r = res["orientation"][n]
-        a(f"| {n} | {_row(_pry(r['ocaslstm']['label']))} | {_row(_pry(r['mean_abs_increment']), '{:.3f}')} "
+        a(f"| {n} | {_row(_pry(r['ocaslstm']['label']))} | {_row(_pry(r['mean_abs_increment']), '{:.3f}').replace(' | ', ' / ')} "
           f"| {r['epochs']} | {r['train_seconds']:.0f} |")
     a("")
     a("Against the simulator's truth (the DMP labels themselves lag and drift, see below):")
