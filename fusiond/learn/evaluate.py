@@ -106,7 +106,9 @@ class ProtocolConfig:
         the epoch bounds set high, this is what keeps the whole protocol inside 20 minutes, so the
         epochs reached depend on the machine's load (the report lists them).
     threads : int
-        torch threads.
+        torch threads.  1 by default: on the shared 2-core machine two intra-op threads were
+        measured 35-70x slower per batch than one (OpenMP threads spinning against other
+        processes' load; bench: 1190 ms vs 17-34 ms for an n=4 OCasLSTM batch of 256).
     seed : int
         Training seed.
     kalman_warmup_s : float
@@ -127,15 +129,15 @@ class ProtocolConfig:
     hidden: int = 32
     ori_epochs: int = 60
     pos_epochs: int = 40
-    ori_stride: int = 6
-    pos_stride: int = 20
-    val_stride: int = 4
+    ori_stride: int = 2
+    pos_stride: int = 4
+    val_stride: int = 2
     batch: int = 256
     lr: float = 3e-3
     patience: int = 4
     ori_minutes: float = 1.4
     pos_minutes: float = 2.8
-    threads: int = 2
+    threads: int = 1
     seed: int = 0
     kalman_warmup_s: float = 2.0
     fig4_seconds: float = 8.0
@@ -422,6 +424,7 @@ def run_protocol(cfg: ProtocolConfig, data: list[str] | None = None, workdir: st
             "ocaslstm": score(pred, te, "orientation"),
             "baselines": {k: score(v, te, "orientation") for k, v in base.items()},
             "mean_abs_increment": mae(np.zeros_like(te.y), te.y, True),
+            "label_vs_truth": mae(te.y, te.y_truth, True),  # how far the labels' increments are from the truth
         }
         timings[f"OCasLSTM n={n}"] = secs
         log(f"  trained {len(history)} epochs in {secs:.0f} s; MAE (yaw/pitch/roll deg) "
@@ -450,6 +453,7 @@ def run_protocol(cfg: ProtocolConfig, data: list[str] | None = None, workdir: st
             "units": [score(u, te, "position") for u in units],
             "baselines": {k: score(v, te, "position") for k, v in base.items()},
             "mean_abs_increment": mae(np.zeros_like(te.y), te.y),
+            "label_vs_truth": mae(te.y, te.y_truth),
         }
         timings[f"PCasLSTM {init}"] = secs
         log(f"  trained {len(history)} epochs in {secs:.0f} s; last unit MAE (x/y/z mm) "
@@ -634,6 +638,27 @@ def target_checks(res: dict) -> list[dict]:
     return checks
 
 
+def kalman_comparison(res: dict) -> list[str]:
+    """Plain sentences: each learned model against the Kalman filter, per reference (label, truth)."""
+    lines = []
+    for n in sorted(res["orientation"], key=int):
+        r = res["orientation"][n]
+        parts = []
+        for ref in ("label", "truth"):
+            mine, kf = np.mean(r["ocaslstm"][ref]), np.mean(r["baselines"]["kalman"][ref])
+            parts.append(f"vs {ref} {mine:.4f} against {kf:.4f} deg ({'better' if mine < kf else 'worse'}, "
+                         f"x{mine / kf:.2f})")
+        lines.append(f"OCasLSTM n={n} against the Kalman filter, mean over axes: " + "; ".join(parts) + ".")
+    for init, r in res["position"].items():
+        parts = []
+        for ref in ("label", "truth"):
+            mine, kf = np.mean(r["units"][-1][ref]), np.mean(r["baselines"]["kalman"][ref])
+            parts.append(f"vs {ref} {mine:.3f} against {kf:.3f} mm ({'better' if mine < kf else 'worse'}, "
+                         f"x{mine / kf:.2f})")
+        lines.append(f"PCasLSTM {init} (last unit) against the Kalman filter: " + "; ".join(parts) + ".")
+    return lines
+
+
 def write_report(res: dict, out: str | Path, figures: dict[str, str], command: str) -> Path:
     """Write the Markdown report (tables, figures, baselines, data, timings, the command) to ``out``."""
     out = Path(out)
@@ -664,6 +689,23 @@ def write_report(res: dict, out: str | Path, figures: dict[str, str], command: s
         meas = f"{c['measured']:.4f}" if c["limit"] is not None else f"worst ratio to baseline {c['measured']:.2f}"
         a(f"| {c['what']} | {meas} | {'yes' if c['met'] else '**no**'} |")
     a("")
+    a("### Compared with the Kalman filter")
+    a("")
+    for line in kalman_comparison(res):
+        a(f"- {line}")
+    a("")
+    a("### How far the labels themselves are from the truth (MAE of the label increment vs the truth increment)")
+    a("")
+    a("| model | n | per axis |")
+    a("|---|---|---|")
+    for n in sorted(res["orientation"], key=int):
+        a(f"| OCasLSTM (yaw / pitch / roll deg) | {n} | "
+          f"{_row(res['orientation'][n]['label_vs_truth']).replace(' | ', ' / ')} |")
+    if res["position"]:
+        r0 = next(iter(res["position"].values()))
+        floor = _row(r0["label_vs_truth"], "{:.3f}").replace(" | ", " / ")
+        a(f"| PCasLSTM (x / y / z mm) | {cfg['pos_ratio']} | {floor} |")
+    a("")
     # table 1
     a("## Table 1: OCasLSTM orientation MAE (deg), against the DMP labels")
     a("")
@@ -671,10 +713,10 @@ def write_report(res: dict, out: str | Path, figures: dict[str, str], command: s
     a("|---|---|---|---|---|---|---|")
     for n in sorted(res["orientation"], key=int):
         r = res["orientation"][n]
-        a(f"| {n} | {_row(_pry(r['ocaslstm']['label']))} | {_row(_pry(r['mean_abs_increment']), '{:.3f}').replace(' | ', ' / ')} "
-          f"| {r['epochs']} | {r['train_seconds']:.0f} |")
+        inc = _row(_pry(r["mean_abs_increment"]), "{:.3f}").replace(" | ", " / ")
+        a(f"| {n} | {_row(_pry(r['ocaslstm']['label']))} | {inc} | {r['epochs']} | {r['train_seconds']:.0f} |")
     a("")
-    a("Against the simulator's truth (the DMP labels themselves lag and drift, see below):")
+    a("Against the simulator's truth (the DMP labels themselves lag and drift: see the label-vs-truth table above):")
     a("")
     a("| ratio n | pitch | roll | yaw |")
     a("|---|---|---|---|")
@@ -773,6 +815,27 @@ def write_report(res: dict, out: str | Path, figures: dict[str, str], command: s
     other = {k: v for k, v in res["timings"].items() if not k.startswith(("OCasLSTM", "PCasLSTM"))}
     a("Other stages: " + "; ".join(f"{k} {v:.0f} s" for k, v in other.items()) + ".")
     a("")
+    a("## How the baselines and the filter are computed")
+    a("")
+    a("- **zero-order hold**: increment 0 (its MAE is the mean |increment| of the test windows).")
+    a("- **constant velocity**: the label increment of the previous n steps, repeated.")
+    a("- **strapdown**, orientation: the gyro integrated (trapezoid per IMU step) from the DMP orientation "
+      "at the start of the last n steps, converted to the Euler increment. Position: the specific force "
+      "rotated by the window's DMP orientation, gravity removed, integrated twice from the initialization's "
+      "velocity (uniform velocity: previous increment / its duration; uniform acceleration: extrapolated "
+      "half an interval; random: the random Gamma's draw around the known rate). `strapdown_lever` also "
+      "moves from the accelerometer to the tip with the stylus' design lever arm (90 mm along body z).")
+    a("- **Kalman filter** (`fusiond/learn/kalman.py`): an error-state attitude filter (orientation, gyro bias; "
+      "gyro prediction, DMP quaternion updates) and a linear position filter (accelerometer position and "
+      "velocity in ENU, accelerometer bias, IMU-to-DMP misalignment, IMU-to-tip lever arm; IMU prediction with "
+      "the attitude filter's orientation, stereo tip updates). It runs causally over each test part (from "
+      f"{cfg['kalman_warmup_s']:g} s before it; it learns nothing, so that is no leak), each measurement "
+      "applied at the first IMU instant at or after its time stamp, and is scored by differencing its "
+      "estimate at the same windows' ends: `est(e) - est(e - n)`. It sees no label; it is tuned once "
+      "(accelerometer process noise 0.3 m/s^2, stereo 0.3 mm, DMP 0.02 deg), not per session.")
+    a("- Models are trained with a wall-clock budget per model (the epoch bound is set high), so the epochs "
+      "reached, listed above, depend on the machine's load at the time of the run.")
+    a("")
     a(f"Regenerate: `{command}`")
     a("")
     out.write_text("\n".join(L) + "\n")
@@ -807,11 +870,43 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="simulator seeds, one session each")
     parser.add_argument("--duration", type=float, default=None, help="seconds per simulated session")
     parser.add_argument("--ratios", type=int, nargs="+", default=None, help="OCasLSTM ratios (Table 1)")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1: see ProtocolConfig.threads)")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--report-only", default=None, metavar="RESULTS.json",
+                        help="rewrite the Markdown from a saved results.json (figures already in --figures)")
+
+
+def _report_only(args) -> int:
+    """Rewrite the report from a results.json of an earlier run, with the PNGs beside it."""
+    src = Path(args.report_only)
+    if not src.is_file():
+        print(f"fusiond evaluate: {src} does not exist (run `fusiond evaluate` first)", file=sys.stderr)
+        return 2
+    res = json.loads(src.read_text())
+    for part in ("orientation", "position"):
+        res[part] = {k: _nan_back(v) for k, v in res[part].items()}
+    out = Path(args.out)
+    figdir = Path(args.figures) if args.figures else src.parent
+    names = {"table1": "table1_orientation_mae.png", "fig5": "fig5_position_units.png"}
+    names.update({f"fig4_n{n}": f"fig4_orientation_n{n}.png" for n in res["orientation"]})
+    figs = {k: str(figdir / v) for k, v in names.items() if (figdir / v).is_file()}
+    write_report(res, out, figs, res.get("command", "fusiond evaluate"))
+    print(f"report: {out} (from {src})")
+    return 0
+
+
+def _nan_back(x):
+    """JSON null -> NaN inside the metric lists."""
+    if isinstance(x, dict):
+        return {k: _nan_back(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [math.nan if v is None else _nan_back(v) for v in x]
+    return x
 
 
 def main(args) -> int:
+    if args.report_only:
+        return _report_only(args)
     t0 = time.monotonic()
     kw = {"threads": args.threads}
     if args.seeds:
@@ -837,7 +932,8 @@ def main(args) -> int:
     res["timings"]["total"] = time.monotonic() - t0
     command = "fusiond evaluate " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 1 \
         and sys.argv[1] == "evaluate" else "fusiond evaluate" + (" --quick" if args.quick else "")
-    write_report(res, out, figs, command.strip())
+    res["command"] = command.strip()
+    write_report(res, out, figs, res["command"])
     (figdir / "results.json").write_text(json.dumps(_jsonable(res), indent=1, sort_keys=True) + "\n")
     print(f"report: {out}  figures: {figdir}  ({res['timings']['total']:.0f} s)")
     for c in target_checks(res):

@@ -238,7 +238,8 @@ def run_kalman(t_imu: np.ndarray, imu: np.ndarray, dmp_t: np.ndarray, dmp_q: np.
             Fa = np.eye(6)
             Fa[:3, :3] -= _skew(w) * dt  # d(dtheta)/dt = -[w]x dtheta - db_g
             Fa[:3, 3:] = -eye3 * dt
-            Qa = np.diag([(cfg.gyro_noise * dt) ** 2] * 3 + [cfg.gyro_bias_rw ** 2 * dt] * 3)  # angle noise (sigma_g dt)^2
+            # angle noise (sigma_g dt)^2, bias random walk sigma_bg^2 dt
+            Qa = np.diag([(cfg.gyro_noise * dt) ** 2] * 3 + [cfg.gyro_bias_rw ** 2 * dt] * 3)
             Pa = Fa @ Pa @ Fa.T + Qa
             # --- position prediction (only once a fix has started the track)
             if started:
