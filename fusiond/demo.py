@@ -248,7 +248,8 @@ def main(args: argparse.Namespace) -> int:
         client = _Client(publish)
         sim = _Simulator(args.seed, args.duration, args.styluses, ingest)
         sim.start()
-        print(f"{'t (s)':>6} {'poses/s':>8} {'lat p50':>8} {'lat p99':>8} {'|dp| mm':>8} {'dq deg':>8} {'state':>12}")
+        print(f"{'t (s)':>6} {'imu Hz':>7} {'dmp Hz':>7} {'pos Hz':>7} {'poses/s':>8} {'lat p50':>8} {'lat p99':>8} "
+              f"{'|dp| mm':>8} {'dq deg':>8} {'state':>12}")
         t_start = time.monotonic()
         shown = 0
         scorer = _Scorer(sim.truth)
@@ -261,7 +262,9 @@ def main(args: argparse.Namespace) -> int:
             pe, oe, _ = scorer.errors(client.poses[:shown])
             pe, oe = pe[-len(new):] if new else pe[:0], oe[-len(new):] if new else oe[:0]
             st = _read_status(status_sock) or {}
-            print(f"{time.monotonic() - t_start:6.1f} {len(new):8d} {np.percentile(lat, 50):6.0f}us "
+            src = st.get("sources", {})
+            rates = " ".join(f"{src.get(k, {}).get('rate_hz', 0.0):7.1f}" for k in ("imu", "dmp", "pos"))
+            print(f"{time.monotonic() - t_start:6.1f} {rates} {len(new):8d} {np.percentile(lat, 50):6.0f}us "
                   f"{np.percentile(lat, 99):6.0f}us {np.mean(pe) if len(pe) else float('nan'):8.3f} "
                   f"{np.nanmean(oe) if np.isfinite(oe).any() else float('nan'):8.4f} {st.get('state', '?'):>12}", flush=True)
         client.pump(time.monotonic() + 0.3)
@@ -286,6 +289,9 @@ def main(args: argparse.Namespace) -> int:
         print(f"  against truth: position MAE {np.mean(pe):.3f} mm (|e|), orientation MAE {np.nanmean(oe):.4f} deg "
               f"(constant DMP frame offset removed, estimated on the first 2 s)")
     if status:
+        src = status.get("sources", {})
+        print("  ingest per stream: " + ", ".join(
+            f"{k} {src.get(k, {}).get('packets', 0)} packets" for k in ("imu", "dmp", "pos")))
         print(f"  daemon: state {status.get('state')}, ticks {status.get('ticks')}, published {status.get('published')}, "
               f"rejected {sum(status.get('rejected', {}).values())}")
     print(f"  daemon exit status after SIGTERM: {rc}")
