@@ -166,7 +166,7 @@ def message_count(path: str | Path) -> int | None:
 
 def replay_datagrams(datagrams, cells, fusion_config=None, limits: protocol.Limits = protocol.DEFAULT_LIMITS,
                      speed: float | None = None, on_pose=None, progress=None,
-                     clock=time.perf_counter, sleep=time.sleep) -> ReplayResult:
+                     clock=None, sleep=None) -> ReplayResult:
     """Run a fresh fusion core over recorded datagrams, in the order given.
 
     Parameters
@@ -188,8 +188,9 @@ def replay_datagrams(datagrams, cells, fusion_config=None, limits: protocol.Limi
         Receives each PoseEstimate as it is produced.
     progress : tqdm-like, optional
         ``update(n)`` is called with the number of messages read (all topics).
-    clock, sleep : callables
-        Seconds clock and sleep used for pacing and timing (tests pass fakes).
+    clock, sleep : callables, optional
+        Seconds clock and sleep for pacing and timing; default ``time.perf_counter``
+        and ``time.sleep`` (looked up at call time, so tests can substitute them).
 
     Returns
     -------
@@ -197,6 +198,8 @@ def replay_datagrams(datagrams, cells, fusion_config=None, limits: protocol.Limi
     """
     from fusiond.core.fusion import Fusion, FusionConfig
 
+    clock = time.perf_counter if clock is None else clock
+    sleep = time.sleep if sleep is None else sleep
     fusion = Fusion(FusionConfig() if fusion_config is None else fusion_config, cells)
     ingest = fusion.ingest
     decode = protocol.decode
@@ -249,7 +252,7 @@ def replay_datagrams(datagrams, cells, fusion_config=None, limits: protocol.Limi
 
 def replay(path: str | Path, model_dir: str | Path | None = None, fusion_config=None, speed: float | None = None,
            limits: protocol.Limits | None = None, on_pose=None, *, cells=None, progress: bool = False,
-           clock=time.perf_counter, sleep=time.sleep) -> ReplayResult:
+           clock=None, sleep=None) -> ReplayResult:
     """Run the fusion core over the sensor datagrams of a recording.
 
     Parameters

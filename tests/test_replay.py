@@ -1,0 +1,265 @@
+"""``fusiond replay``: bad datagrams change nothing, styluses are independent, the CLI's outputs, errors, pacing.
+
+Sessions come from the simulator (default randomised imperfections: noise, clock
+offsets and drift, latency, loss, duplicates) and are replayed through the real
+core with small exported cells (``small_model_dir``).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fusiond import protocol
+from fusiond.cli import main as cli
+from fusiond.recording import load_recording, read_datagrams, write_session
+from fusiond.replay import check_recording, read_poses_csv, replay
+
+DURATION_S = 3.0
+
+
+@pytest.fixture(scope="module")
+def cells(small_model_dir):
+    from fusiond.core.cells import load_cells
+
+    return load_cells(small_model_dir)
+
+
+@pytest.fixture(scope="module")
+def two_stylus(tmp_path_factory, acc):
+    """A two-stylus simulated session: (recording path, Items in arrival order)."""
+    from fusiond.sim import simulate
+
+    sess = simulate(seed=5, duration_s=DURATION_S, styluses=2)
+    path = tmp_path_factory.mktemp("rec") / "two.mcap"
+    write_session(path, sess)
+    return path, acc.session_items(sess)
+
+
+@pytest.fixture(scope="module")
+def one_stylus_file(tmp_path_factory):
+    """``fusiond simulate --out`` of a short single-stylus session (with truth)."""
+    path = tmp_path_factory.mktemp("cli") / "short.mcap"
+    assert cli(["simulate", "--out", str(path), "--duration", str(DURATION_S), "--seed", "3"]) == 0
+    return path
+
+
+def assert_same_poses(got, want) -> None:
+    """Same poses, every field (dev, imu_seq, ts, p, q, ypr, m, arrival), same order."""
+    assert len(got) == len(want), (len(got), len(want))
+    for i, (a, b) in enumerate(zip(got, want)):
+        assert a == b, f"pose {i} differs:\n  {a}\n  {b}"
+
+
+def test_malformed_datagrams_of_every_reason_change_no_replayed_pose_and_are_counted(tmp_path, two_stylus, cells,
+                                                                                       acc):
+    path, items = two_stylus
+    dirty_items, injected = acc.interleave_malformed(items, fraction=0.1, seed=1)
+    n_clean = sum(1 for it in items if it.stream in ("imu", "dmp", "pos"))
+    assert sum(injected.values()) == round(0.1 * n_clean)
+    assert set(injected) == set(protocol.REASONS) and min(injected.values()) > 0
+    dirty = acc.write_items(tmp_path / "dirty.mcap", dirty_items)
+
+    clean_res = replay(path, cells=cells)
+    dirty_res = replay(dirty, cells=cells)
+
+    assert len(clean_res.poses) > 0.8 * 2 * DURATION_S * 200  # both styluses tracked most of the session
+    assert_same_poses(dirty_res.poses, clean_res.poses)
+    assert {k: dirty_res.rejected[k] for k in protocol.REASONS} == injected
+    assert dirty_res.rejected["wrong_port"] == 0
+    assert not any(clean_res.rejected.values())
+    assert dirty_res.datagrams == clean_res.datagrams + sum(injected.values())
+    assert dirty_res.status["styluses"] == clean_res.status["styluses"]  # no counter of the core moved
+
+
+def test_malformed_datagrams_claiming_another_stylus_create_no_track_and_change_nothing(tmp_path, cells, acc):
+    from fusiond.sim import simulate
+
+    sess = simulate(seed=8, duration_s=DURATION_S, styluses=1)
+    items = acc.session_items(sess)
+    clean = acc.write_items(tmp_path / "clean.mcap", items)
+    # corrupted copies of stylus 0's datagrams that say they are stylus 1's next samples
+    dirty_items, injected = acc.interleave_malformed(items, fraction=0.1, seed=2, dev=1)
+    dirty = acc.write_items(tmp_path / "dirty.mcap", dirty_items)
+
+    a, b = replay(clean, cells=cells), replay(dirty, cells=cells)
+
+    assert_same_poses(b.poses, a.poses)
+    assert set(b.status["styluses"]) == {"0"}, "a rejected datagram created a tracker"
+    assert {k: b.rejected[k] for k in protocol.REASONS} == injected
+
+
+def test_two_styluses_replay_exactly_as_each_stylus_alone(tmp_path, two_stylus, cells, acc):
+    path, items = two_stylus
+    both = replay(path, cells=cells)
+    for dev in (0, 1):
+        mine = [it for it in items if protocol.decode(it.data).dev == dev]
+        alone = replay(acc.write_items(tmp_path / f"dev{dev}.mcap", mine), cells=cells)
+        assert alone.poses, f"stylus {dev} produced no pose alone"
+        assert_same_poses([p for p in both.poses if p.dev == dev], alone.poses)
+        # every counter equal (ages differ: the status is taken at each replay's last datagram)
+        drop_age = lambda st: {k: v for k, v in st.items() if k != "last_fix_age_ms"}  # noqa: E731
+        assert drop_age(both.status["styluses"][str(dev)]) == drop_age(alone.status["styluses"][str(dev)])
+
+
+def test_replaying_a_recording_twice_gives_identical_poses(two_stylus, cells):
+    path, _ = two_stylus
+    assert_same_poses(replay(path, cells=cells).poses, replay(path, cells=cells).poses)
+
+
+def test_speed_10_hands_each_datagram_over_at_a_tenth_of_its_recorded_offset(two_stylus, cells):
+    path, _ = two_stylus
+    now = [0.0]  # a fake clock: sleeping advances it, processing takes no time
+    handed: list[float] = []
+    res = replay(path, cells=cells, speed=10, clock=lambda: now[0],
+                 sleep=lambda s: now.__setitem__(0, now[0] + s), on_pose=lambda p: handed.append(now[0]))
+    t_log = [d.log_time_us for d in read_datagrams(path, ("imu", "dmp", "pos"))]
+    span_s = (t_log[-1] - t_log[0]) / 1e6
+    assert res.span_us == t_log[-1] - t_log[0]
+    assert now[0] == pytest.approx(span_s / 10, abs=1e-6)  # t_due = (t_log - t_log0) / speed
+    assert res.slept_s == pytest.approx(span_s / 10, abs=1e-6)
+    # each pose appears when its IMU datagram is due, not before
+    arrival0 = t_log[0]
+    for t, p in zip(handed, res.poses):
+        assert t == pytest.approx((p.arrival_us - arrival0) / 1e6 / 10, abs=1e-6)
+
+
+def test_cli_fast_prints_speed_accuracy_vs_truth_and_hold_newest_and_writes_csv(one_stylus_file, small_model_dir,
+                                                                              tmp_path, capsys, cells):
+    out = tmp_path / "poses.csv"
+    rc = cli(["replay", str(one_stylus_file), "--fast", "--model", str(small_model_dir), "--out", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "poses/s" in text and "as fast as possible" in text
+    assert "stylus 0 against the truth channel" in text
+    assert "fused " in text and "hold newest fix" in text and "position MAE" in text and "orientation MAE" in text
+    ref = replay(one_stylus_file, cells=cells).poses
+    cols = read_poses_csv(out)
+    assert len(cols["imu_seq"]) == len(ref)
+    np.testing.assert_array_equal(cols["imu_seq"], [p.imu_seq for p in ref])
+    np.testing.assert_array_equal(cols["ts"], [p.ts_us for p in ref])
+    np.testing.assert_array_equal(cols["p"], [p.p for p in ref])  # bit-exact: floats written with repr
+    np.testing.assert_array_equal(cols["q"], [p.q for p in ref])
+    np.testing.assert_array_equal(cols["ypr"], [p.ypr for p in ref])
+    np.testing.assert_array_equal(cols["m"], [p.m for p in ref])
+
+
+def test_cli_writes_mcap_poses_that_read_back_as_protocol_pose_datagrams(one_stylus_file, small_model_dir, tmp_path,
+                                                                       capsys, cells):
+    out = tmp_path / "poses.mcap"
+    rc = cli(["replay", str(one_stylus_file), "--model", str(small_model_dir), "--out", str(out), "--json"])
+    summary = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    ref = replay(one_stylus_file, cells=cells).poses
+    assert summary["poses"] == len(ref) and summary["poses_per_stylus"] == {"0": len(ref)}
+    assert summary["poses_per_s"] > 0 and summary["out"] == str(out)
+    fused, hold = summary["accuracy"]["0"]["fused"], summary["accuracy"]["0"]["hold_newest_fix"]
+    assert fused["n"] > 0.9 * len(ref) and hold["n"] > 0.9 * len(ref)
+    rec = load_recording(out)
+    assert rec.rejected == {} and list(rec.pose) == [0]
+    back = rec.pose[0]
+    np.testing.assert_array_equal(back["imu_seq"], [p.imu_seq for p in ref])
+    np.testing.assert_array_equal(back["ts"], [p.ts_us for p in ref])
+    np.testing.assert_array_equal(back["arrival"], [p.arrival_us for p in ref])
+    np.testing.assert_array_equal(back["p"], [p.p for p in ref])
+    np.testing.assert_array_equal(back["q"], [p.q for p in ref])
+    np.testing.assert_array_equal(back["m"], [p.m for p in ref])
+    np.testing.assert_array_equal(back["seq"], np.arange(len(ref)))
+
+
+def test_cli_speed_10_paces_and_still_scores(one_stylus_file, small_model_dir, monkeypatch, capsys):
+    import time
+
+    now = [1000.0]
+    monkeypatch.setattr(time, "perf_counter", lambda: now[0])
+    monkeypatch.setattr(time, "sleep", lambda s: now.__setitem__(0, now[0] + s))
+    rc = cli(["replay", str(one_stylus_file), "--speed", "10", "--model", str(small_model_dir), "--json"])
+    summary = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    assert summary["speed"] == 10.0
+    assert summary["wall_s"] == pytest.approx(summary["session_s"] / 10, abs=2e-3)  # fake clock: only the pace
+    assert summary["accuracy"]["0"]["fused"]["n"] > 0
+
+
+def test_cli_progress_bar_on_request(one_stylus_file, small_model_dir, capsys):
+    assert cli(["replay", str(one_stylus_file), "--progress", "--model", str(small_model_dir)]) == 0
+    err = capsys.readouterr().err
+    total = sum(1 for _ in read_datagrams(one_stylus_file))  # the bar's total: every message of the file
+    assert "replay:" in err and "100%" in err and "msg/s" in err
+    assert f"{total / 1000:.3g}k/{total / 1000:.3g}k" in err
+
+
+def test_cli_reports_the_recorded_poses_reproduced(tmp_path, small_model_dir, capsys, cells):
+    # a recording that carries the poses of a run (as `fusiond run --record` writes them)
+    from fusiond.replay import write_poses
+    from fusiond.sim import simulate
+
+    src = tmp_path / "s.mcap"
+    write_session(src, simulate(seed=4, duration_s=1.5))
+    poses = replay(src, cells=cells).poses
+    write_poses(tmp_path / "p.mcap", poses)
+    merged = tmp_path / "live.mcap"
+    from fusiond.recording import RecordingWriter
+
+    rows = sorted(list(read_datagrams(src)) + list(read_datagrams(tmp_path / "p.mcap")),
+                  key=lambda d: d.log_time_us)
+    with RecordingWriter(merged) as w:
+        for d in rows:
+            w.write(d.stream, d.data, d.log_time_us, d.publish_time_us)
+    assert cli(["replay", str(merged), "--model", str(small_model_dir)]) == 0
+    assert f"{len(poses)} replayed poses identical to the {len(poses)} recorded ones" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("case", ["missing", "directory", "text", "empty"])
+def test_cli_names_a_file_it_cannot_replay_and_exits_2(case, tmp_path, small_model_dir, capsys):
+    path = tmp_path / "x.mcap"
+    if case == "directory":
+        path.mkdir()
+    elif case == "text":
+        path.write_text("ts,x,y,z\n1,2,3,4\n")
+    elif case == "empty":
+        path.write_bytes(b"")
+    rc = cli(["replay", str(path), "--model", str(small_model_dir)])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert str(path) in err
+    expected = {"missing": "no such file", "directory": "is a directory", "text": "not an MCAP recording",
+                "empty": "not an MCAP recording"}[case]
+    assert expected in err
+
+
+def test_cli_missing_model_says_how_to_train_one(one_stylus_file, tmp_path, capsys):
+    empty = tmp_path / "models"
+    empty.mkdir()
+    rc = cli(["replay", str(one_stylus_file), "--model", str(empty)])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "fusiond train" in err and "fusiond export" in err and str(empty) in err
+
+
+@pytest.mark.parametrize("argv,expected", [
+    (["--out", "poses.txt"], "use a .csv or .mcap"),
+    (["--out", "/nonexistent-dir/p.csv"], "does not exist"),
+    (["--speed", "0"], "--speed must be > 0"),
+])
+def test_cli_rejects_bad_options_before_replaying(argv, expected, one_stylus_file, small_model_dir, capsys):
+    rc = cli(["replay", str(one_stylus_file), "--model", str(small_model_dir), *argv])
+    assert rc == 2
+    assert expected in capsys.readouterr().err
+
+
+def test_check_recording_accepts_a_simulated_session(one_stylus_file):
+    assert check_recording(one_stylus_file) == one_stylus_file
+
+
+def test_fusiond_replay_entry_point_runs_as_a_process(one_stylus_file, small_model_dir, tmp_path):
+    out = tmp_path / "p.csv"
+    r = subprocess.run([sys.executable, "-m", "fusiond", "replay", str(one_stylus_file), "--fast", "--model",
+                        str(small_model_dir), "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "poses/s" in r.stdout and out.exists()
+    print(r.stdout)
