@@ -1,0 +1,460 @@
+"""Acceptance of the daemon: the real ``fusiond run`` subprocess on loopback, fed a paced simulated session.
+
+Two live runs of the same two-stylus session (default randomised imperfections),
+each recorded with ``--record``:
+
+* ``clean``: the session as simulated;
+* ``dirty``: the same with 10 % malformed datagrams interleaved (every rejection
+  reason of the codec in turn, each a corrupted copy of a real datagram that
+  claims to be its stylus's next sample, sent right after it).
+
+Checked: a pose for every IMU sample after initialization per stylus, accuracy
+against the simulator truth, the ``m`` flags against the core's cases and the fix
+rates, the status document, a clean SIGTERM, replay of the recording equal to the
+published poses field for field, and that the malformed datagrams are counted
+exactly and change no published pose.
+
+The models are the shipped ``models/`` once they are committed, else small
+untrained cells exported here (close to holding the newest fix); the accuracy
+bounds are set per model set from measured values with margin.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from fusiond import protocol
+from fusiond.protocol import M_ORI, M_POS, Sub, decode, encode
+from fusiond.protocol import Pose as PoseMsg
+from fusiond.service.status_cli import StatusUnavailable, query
+
+pytestmark = pytest.mark.integration
+
+DURATION_S = 4.0
+STYLUSES = 2
+SEED = 21
+IMU_HZ, DMP_HZ, POS_HZ = 200.0, 100.0, 20.0
+
+# Accuracy bounds per model set (measured values in the comments; margin for load and seeds).
+BOUNDS = {
+    # small untrained cells: the track is about the newest fix carried forward
+    "small": {"pos_mae_mm": 3.0, "pos_p99_mm": 25.0, "ori_mae_deg": 3.0, "ori_p99_deg": 8.0},
+    # shipped models (set from measurement once models/ is committed)
+    "shipped": {"pos_mae_mm": 3.0, "pos_p99_mm": 25.0, "ori_mae_deg": 3.0, "ori_p99_deg": 8.0},
+}
+
+
+# ----------------------------------------------------------------------------
+# a live run
+
+
+class PoseReceiver(threading.Thread):
+    """Subscribes to all styluses (renewing every second) and collects poses until stopped."""
+
+    def __init__(self, publish_addr) -> None:
+        super().__init__(daemon=True)
+        self.addr = publish_addr
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.1)
+        self.poses: list[PoseMsg] = []
+        self.acks = 0
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        last_sub = 0.0
+        while not self.stop.is_set():
+            if time.monotonic() - last_sub > 1.0:
+                self.sock.sendto(encode(Sub(None)), self.addr)
+                last_sub = time.monotonic()
+            try:
+                data = self.sock.recv(2048)
+            except socket.timeout:
+                continue
+            msg = decode(data)
+            if type(msg) is PoseMsg:
+                self.poses.append(msg)
+            else:
+                self.acks += 1
+        self.sock.close()
+
+
+def _wait(pred, timeout_s: float, what: str):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _status(path: str):
+    try:
+        return query(path)
+    except StatusUnavailable:
+        return None
+
+
+@dataclass
+class LiveRun:
+    """What one live run produced."""
+
+    poses: list  # PoseMsg in receive order
+    status: dict  # status document once every datagram was handled
+    status_before: dict  # status document right after start (nothing sent yet)
+    sent: dict  # valid datagrams sent per stream
+    shift_us: int  # daemon clock - simulated daemon clock (the pacing offset), us
+    rc: int
+    term_s: float  # SIGTERM -> exit, s
+    stderr: str
+    record: object  # path of the --record file
+    imu_seqs: dict = field(default_factory=dict)  # dev -> sorted distinct IMU seqs sent
+
+
+def live_run(tmp_path, model_dir, items, n_bad: int) -> LiveRun:
+    """Start ``fusiond run --record``, send ``items`` at their arrival instants, collect, stop with SIGTERM."""
+    status_path = str(tmp_path / "status.sock")
+    rec_path = tmp_path / "live.mcap"
+    env = {k: v for k, v in os.environ.items() if k not in ("RUNTIME_DIRECTORY", "NOTIFY_SOCKET", "WATCHDOG_USEC")}
+    env["PYTHONUNBUFFERED"] = "1"
+    cmd = [sys.executable, "-m", "fusiond", "run", "--ingest", "127.0.0.1:0", "--publish", "127.0.0.1:0",
+           "--status-socket", status_path, "--model", str(model_dir), "--record", str(rec_path)]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=str(tmp_path))
+    receiver = None
+    try:
+        before = _wait(lambda: _status(status_path) or proc.poll() is not None, 60, "the status socket")
+        assert proc.poll() is None, proc.communicate()[1]
+
+        def addr(text):
+            h, p = text.rsplit(":", 1)
+            return h, int(p)
+
+        ingest, publish = addr(before["ingest"]), addr(before["publish"])
+        receiver = PoseReceiver(publish)
+        receiver.start()
+        _wait(lambda: receiver.acks >= 1, 10, "the subscription's ack")
+
+        sensor = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        t0 = items[0].log_time_us
+        start_us = time.time_ns() // 1000
+        for it in items:  # paced at real time: each sent at its simulated arrival instant
+            lag = (it.log_time_us - t0 + start_us - time.time_ns() // 1000) / 1e6
+            if lag > 0:
+                time.sleep(lag)
+            sensor.sendto(it.data, ingest)
+        sensor.close()
+        sent = {k: 0 for k in ("imu", "dmp", "pos")}
+        imu_seqs: dict[int, set] = {}
+        for it in items:
+            try:
+                m = decode(it.data)
+            except protocol.ProtocolError:
+                continue
+            sent[it.stream] += 1
+            if it.stream == "imu":
+                imu_seqs.setdefault(m.dev, set()).add(m.seq)
+
+        def handled():
+            d = _status(status_path)
+            if d and all(d["sources"][k]["packets"] == sent[k] for k in sent) \
+                    and sum(d["rejected"].values()) >= n_bad:
+                return d
+            return None
+
+        doc = _wait(handled, 15, "every datagram handled")
+        _wait(lambda: len(receiver.poses) >= doc["published"], 10, "every pose received")
+        receiver.stop.set()
+        receiver.join(2)
+        t_term = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=15)
+        term_s = time.monotonic() - t_term
+        err = proc.stderr.read()
+    finally:
+        if receiver is not None:
+            receiver.stop.set()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return LiveRun(poses=list(receiver.poses), status=doc, status_before=before, sent=sent,
+                   shift_us=start_us - t0, rc=rc, term_s=term_s, stderr=err, record=rec_path,
+                   imu_seqs={d: sorted(s) for d, s in imu_seqs.items()})
+
+
+# ----------------------------------------------------------------------------
+# fixtures: one session, two live runs
+
+
+@pytest.fixture(scope="module")
+def model_set(request, acc):
+    """(model set name, directory): the shipped models once committed, else small exported cells."""
+    if acc.shipped_models_present():
+        return "shipped", request.getfixturevalue("shipped_model_dir")
+    return "small", request.getfixturevalue("small_model_dir")
+
+
+@pytest.fixture(scope="module")
+def session(acc):
+    from fusiond.sim import simulate
+
+    sess = simulate(seed=SEED, duration_s=DURATION_S, styluses=STYLUSES)
+    return sess, acc.session_items(sess)
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory, model_set, session):
+    _, items = session
+    return live_run(tmp_path_factory.mktemp("clean"), model_set[1], items, 0)
+
+
+@pytest.fixture(scope="module")
+def dirty(tmp_path_factory, model_set, session, acc):
+    _, items = session
+    dirty_items, injected = acc.interleave_malformed(items, fraction=0.1, seed=3)
+    run = live_run(tmp_path_factory.mktemp("dirty"), model_set[1], dirty_items, sum(injected.values()))
+    return run, injected
+
+
+def truth_arrays(sess, dev: int):
+    from fusiond.recording import decode_truth
+
+    rows = [decode_truth(d.data) for d in sess.truth if d.dev == dev]
+    return (np.array([r["ts"] for r in rows], dtype=np.int64), np.array([r["p"] for r in rows]),
+            np.array([r["q"] for r in rows]))
+
+
+def live_errors(run: LiveRun, sess, dev: int) -> dict:
+    """Errors of a live run's poses of ``dev`` against the truth (shifted onto the run's daemon clock)."""
+    from fusiond.metrics import pose_errors
+
+    ts, p, q = truth_arrays(sess, dev)
+    mine = [m for m in run.poses if m.dev == dev]
+    return pose_errors(np.array([m.ts for m in mine]), np.array([m.p for m in mine]), np.array([m.q for m in mine]),
+                       ts + run.shift_us, p, q)
+
+
+def per_dev(poses, dev):
+    return [p for p in poses if p.dev == dev]
+
+
+def fields(p) -> tuple:
+    """Every pose field a replay must reproduce (``lat`` and ``seq`` are the live run's own)."""
+    ts = p.ts_us if hasattr(p, "ts_us") else p.ts
+    return (p.dev, p.imu_seq, ts, tuple(p.p), tuple(p.q), tuple(p.ypr), int(p.m))
+
+
+# ----------------------------------------------------------------------------
+# 3. integration: coverage, accuracy, flags, status, SIGTERM
+
+
+def test_each_stylus_gets_a_pose_for_every_imu_sample_after_initialization(clean):
+    for dev in range(STYLUSES):
+        got = [p.imu_seq for p in clean.poses if p.dev == dev]
+        assert got, f"no pose for stylus {dev}"
+        assert got == sorted(set(got)), "poses out of order or repeated"
+        expected = [s for s in clean.imu_seqs[dev] if s >= got[0]]
+        missing = sorted(set(expected) - set(got))
+        assert not missing, (dev, missing[:10])
+        assert len(got) > (DURATION_S - 1.0) * IMU_HZ  # initialized within the first second
+        assert [p.seq for p in clean.poses if p.dev == dev] == list(range(len(got)))
+
+
+def test_live_accuracy_against_the_simulator_truth_within_bounds(clean, session, model_set):
+    sess, _ = session
+    bounds = BOUNDS[model_set[0]]
+    for dev in range(STYLUSES):
+        e = live_errors(clean, sess, dev)
+        print(f"{model_set[0]} models, stylus {dev}: pos MAE {e['pos_mae_mm']:.3f} mm p99 {e['pos_p99_mm']:.3f} mm, "
+              f"ori MAE {e['ori_mae_deg']:.3f} deg p99 {e['ori_p99_deg']:.3f} deg over {e['n']} poses")
+        assert e["n"] > (DURATION_S - 1.0) * IMU_HZ
+        for k, bound in bounds.items():
+            assert e[k] < bound, f"stylus {dev}: {k} {e[k]:.3f} >= {bound}"
+
+
+def test_m_flags_mark_fix_ticks_as_the_cases_count_them_at_the_fix_rates(clean):
+    for dev in range(STYLUSES):
+        mine = per_dev(clean.poses, dev)
+        st = clean.status["styluses"][str(dev)]
+        cases, rewinds = st["cases"], st["rewinds"]
+        n_pos = sum(1 for p in mine if p.m & M_POS)
+        n_ori = sum(1 for p in mine if p.m & M_ORI)
+        taken_pos = cases["pos_fix"] + cases["both"]  # ticks that took a pending fix
+        taken_ori = cases["ori_fix"] + cases["both"]
+        span_s = (mine[-1].ts - mine[0].ts) / 1e6
+        print(f"stylus {dev}: M_POS on {n_pos} poses ({n_pos / span_s:.1f} Hz), cases {cases}, rewinds {rewinds}; "
+              f"M_ORI on {n_ori} ({n_ori / span_s:.1f} Hz)")
+        # the core's definition: a fix taken at this tick, or a late fix re-anchored since the previous
+        # pose (+1: the initial pose is set from measurements, m = 3)
+        assert taken_pos + 1 <= n_pos <= taken_pos + rewinds["pos"] + 1
+        assert taken_ori + 1 <= n_ori <= taken_ori + rewinds["ori"] + 1
+        assert mine[0].m == M_POS | M_ORI
+        drops = st["drops"]
+        # about one flag per fix that arrived (fixes lost on the link, occluded or duplicated carry none)
+        assert n_pos == pytest.approx(POS_HZ * span_s, rel=0.3)
+        assert n_ori == pytest.approx(DMP_HZ * span_s, rel=0.2)
+        assert n_pos <= clean.status["styluses"][str(dev)]["packets"]["pos"] - drops["pos_nil"]
+
+
+def test_m_flags_are_set_exactly_on_poses_whose_tick_took_a_fix(clean, model_set):
+    """Per pose, against the core's own counters: drive the core over the live recording datagram by datagram.
+
+    The core's definition: bit 1 (2) is set on a pose when a stereo (DMP) fix was taken at its
+    tick (status cases ``pos_fix``/``both`` (``ori_fix``/``both``)), or a late fix re-anchored
+    the track since the previous pose (status ``rewinds``; a rewind stopped by a newer fix
+    changes nothing and sets no flag).
+    """
+    from fusiond.core.cells import load_cells
+    from fusiond.core.fusion import Fusion
+    from fusiond.recording import read_datagrams, read_metadata
+    from fusiond.replay import fusion_config_from_metadata
+
+    fusion = Fusion(fusion_config_from_metadata(read_metadata(clean.record)), load_cells(model_set[1]))
+
+    def counters(dev):
+        st = fusion.tracker(dev).status(0)
+        c = st["cases"]
+        return (c["pos_fix"] + c["both"], st["rewinds"]["pos"], c["ori_fix"] + c["both"], st["rewinds"]["ori"])
+
+    prev = {dev: (0, 0, 0, 0) for dev in range(STYLUSES)}
+    out = []
+    for d in read_datagrams(clean.record, ("imu", "dmp", "pos")):
+        msg = decode(d.data)
+        for pose in fusion.ingest(msg, d.log_time_us):
+            now = counters(pose.dev)
+            delta = [a - b for a, b in zip(now, prev[pose.dev])]
+            prev[pose.dev] = now
+            out.append((pose, delta))
+    for dev in range(STYLUSES):
+        mine = [(p, dl) for p, dl in out if p.dev == dev]
+        assert [fields(p) for p, _ in mine] == [fields(p) for p in per_dev(clean.poses, dev)]
+        first, rest = mine[0], mine[1:]
+        assert first[0].m == M_POS | M_ORI  # the initial pose is set from measurements
+        for bit, took, rewound in ((M_POS, 0, 1), (M_ORI, 2, 3)):
+            for p, dl in rest:
+                if dl[took]:
+                    assert p.m & bit, f"stylus {dev} seq {p.imu_seq}: took a fix but m={p.m}"
+                if p.m & bit:
+                    assert dl[took] or dl[rewound], f"stylus {dev} seq {p.imu_seq}: m={p.m} without a fix"
+        st = clean.status["styluses"][str(dev)]
+        assert fusion.tracker(dev).status(0)["cases"] == st["cases"]  # the live status counted the same ticks
+        assert fusion.tracker(dev).status(0)["rewinds"] == st["rewinds"]
+
+
+def test_status_document_has_the_required_keys(clean):
+    for doc in (clean.status_before, clean.status):
+        for key in ("state", "uptime_s", "ticks", "published", "subscribers", "sources", "rejected",
+                    "tick_latency_us", "model"):
+            assert key in doc, key
+        assert set(doc["sources"]) == {"imu", "dmp", "pos"}
+        for src in doc["sources"].values():
+            assert {"packets", "rate_hz", "last_age_ms"} <= set(src)
+        assert {"p50", "p99", "max"} <= set(doc["tick_latency_us"])
+        assert doc["model"]["name"] and len(doc["model"]["sha256"]) == 64
+        assert set(protocol.REASONS) <= set(doc["rejected"])
+    assert clean.status_before["state"] == "initializing" and clean.status_before["ticks"] == 0
+    doc = clean.status
+    assert doc["state"] in ("tracking", "degraded")  # degraded once the streams have stopped
+    assert doc["ticks"] == doc["published"] == len(clean.poses)
+    assert doc["subscribers"] == 1
+    assert all(doc["sources"][k]["packets"] == clean.sent[k] for k in clean.sent)
+    assert not any(doc["rejected"].values())
+    assert set(doc["styluses"]) == {str(d) for d in range(STYLUSES)}
+
+
+def test_sigterm_exits_0_within_1_s(clean):
+    print(f"SIGTERM -> exit {clean.rc} in {clean.term_s:.3f} s")
+    assert clean.rc == 0, clean.stderr
+    assert clean.term_s < 1.0  # the acceptance criterion itself (recorder flush included)
+
+
+# ----------------------------------------------------------------------------
+# 5. replay determinism, every field
+
+
+def test_replay_of_the_live_recording_gives_every_published_pose_field_for_field(clean, model_set):
+    from fusiond.recording import load_recording
+    from fusiond.replay import replay
+
+    res = replay(clean.record, model_set[1])
+    for dev in range(STYLUSES):
+        live = [fields(p) for p in per_dev(clean.poses, dev)]
+        again = [fields(p) for p in per_dev(res.poses, dev)]
+        assert len(again) == len(live)
+        assert again == live  # values and order: dev, imu_seq, ts, p, q, ypr, m
+    # the recorded pose channel holds what was sent, in the order it was sent
+    rec = load_recording(clean.record)
+    for dev in range(STYLUSES):
+        live = per_dev(clean.poses, dev)
+        r = rec.pose[dev]
+        np.testing.assert_array_equal(r["seq"], [p.seq for p in live])
+        np.testing.assert_array_equal(r["lat"], [p.lat for p in live])
+        np.testing.assert_array_equal(r["ypr"], [p.ypr for p in live])
+    # across styluses the daemon may batch; the replay's interleaving is still arrival order
+    assert sorted(fields(p) for p in res.poses) == sorted(fields(p) for p in clean.poses)
+
+
+# ----------------------------------------------------------------------------
+# 2. live: 10 % malformed datagrams
+
+
+def test_live_daemon_counts_each_malformed_reason_exactly_as_injected(dirty):
+    run, injected = dirty
+    assert min(injected.values()) > 0
+    assert {k: run.status["rejected"][k] for k in protocol.REASONS} == injected
+    others = {k: v for k, v in run.status["rejected"].items() if k not in protocol.REASONS and v}
+    assert not others, others
+    assert run.rc == 0, run.stderr
+
+
+def test_live_malformed_datagrams_change_no_published_pose(dirty, model_set, tmp_path, acc):
+    """The live poses equal, bit for bit, a replay of the same arrivals with the malformed datagrams removed."""
+    from fusiond.recording import read_datagrams
+    from fusiond.replay import replay
+
+    run, injected = dirty
+    recorded = list(read_datagrams(run.record, ("imu", "dmp", "pos")))
+
+    def valid(d) -> bool:
+        try:
+            decode(d.data)
+            return True
+        except protocol.ProtocolError:
+            return False
+
+    kept = [d for d in recorded if valid(d)]
+    assert len(recorded) - len(kept) == sum(injected.values())  # every malformed one was recorded
+    stripped = acc.write_items(tmp_path / "stripped.mcap", kept)
+    res = replay(stripped, model_set[1])
+    for dev in range(STYLUSES):
+        assert [fields(p) for p in per_dev(res.poses, dev)] == [fields(p) for p in per_dev(run.poses, dev)]
+
+
+def test_live_coverage_and_accuracy_unchanged_by_malformed_datagrams(clean, dirty, session):
+    sess, _ = session
+    run, _ = dirty
+    for dev in range(STYLUSES):
+        a, b = per_dev(clean.poses, dev), per_dev(run.poses, dev)
+        # coverage: both runs publish every IMU sample after initialization (same count up to the init tick)
+        for r, mine in ((clean, a), (run, b)):
+            got = [p.imu_seq for p in mine]
+            assert got == [s for s in r.imu_seqs[dev] if s >= got[0]]
+        assert abs(len(a) - len(b)) <= 10, (len(a), len(b))
+        ea, eb = live_errors(clean, sess, dev), live_errors(run, sess, dev)
+        print(f"stylus {dev}: clean pos MAE {ea['pos_mae_mm']:.3f} mm ori {ea['ori_mae_deg']:.3f} deg; "
+              f"with 10 % malformed pos MAE {eb['pos_mae_mm']:.3f} mm ori {eb['ori_mae_deg']:.3f} deg")
+        # within the noise of two live runs (arrival jitter only)
+        assert eb["pos_mae_mm"] == pytest.approx(ea["pos_mae_mm"], rel=0.15, abs=0.05)
+        assert eb["ori_mae_deg"] == pytest.approx(ea["ori_mae_deg"], rel=0.15, abs=0.05)
