@@ -364,13 +364,20 @@ def _find(model_dir: Path, kind: str, name: str | None) -> Path:
     )
 
 
-def load_cells(model_dir: str | os.PathLike, orientation: str | None = None, position: str | None = None) -> CellSet:
+def default_model_dir() -> Path:
+    """The shipped models: the repository's ``models/`` directory (beside the ``fusiond`` package)."""
+    return Path(__file__).resolve().parents[2] / "models"
+
+
+def load_cells(model_dir: str | os.PathLike | None = None, orientation: str | None = None,
+               position: str | None = None) -> CellSet:
     """Load the orientation cell and the position model from ``model_dir``.
 
     Parameters
     ----------
-    model_dir : path
-        Directory of exported models.
+    model_dir : path, optional
+        Directory of exported models; None: the shipped ones
+        (:func:`default_model_dir`, trained by ``tools/train_shipped.py``).
     orientation, position : str, optional
         Model names (sidecar stems).  By default ``orientation.json`` /
         ``position.json``, else the only sidecar of that kind.
@@ -380,5 +387,5 @@ def load_cells(model_dir: str | os.PathLike, orientation: str | None = None, pos
     ModelNotFoundError
         A model is missing; the message says how to train and export one.
     """
-    d = Path(model_dir)
+    d = default_model_dir() if model_dir is None else Path(model_dir)
     return CellSet(OrientationCell(_find(d, "orientation", orientation)), PositionModel(_find(d, "position", position)))

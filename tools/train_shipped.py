@@ -1,0 +1,185 @@
+"""Train, export and document the shipped models (``models/orientation.*``, ``models/position.*``).
+
+Deterministic: simulated sessions with fixed seeds, fixed epoch counts (no
+wall-clock budget decides anything), one torch thread, seeded torch / numpy.
+The same command on the same code gives the same weights.
+
+Usage::
+
+    .venv/bin/python tools/train_shipped.py                 # both models into models/
+    .venv/bin/python tools/train_shipped.py --only position
+    .venv/bin/python tools/train_shipped.py --out /tmp/m    # somewhere else
+
+Data: ``TRAIN_SEEDS`` sessions of ``DURATION_S`` seconds with ``STYLUSES``
+styluses each, every stylus drawing its own sensor, clock, latency and
+misalignment parameters from the simulator's randomisation ranges
+(``SimConfig(randomize=True)``, the default).  Each stylus series is cut
+8:1:1 in time (train / validation for early stopping / test).  The seeds
+used for evaluation (``bench/accuracy.py``: ``EVAL_SEEDS``; the evaluation's
+101-103; the demo's 7; bench/daemon's 101+) are disjoint from these.
+
+Outputs, per model NAME: ``NAME.pt`` (checkpoint), ``NAME.onnx`` (+
+``position-init.onnx``), ``NAME.json`` (sidecar), ``NAME.md`` (model card).
+See docs/LEARNING.md for the choices and the measured figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+TRAIN_SEEDS = tuple(range(1000, 1006))  # simulator seeds of the training sessions
+EVAL_SEEDS = tuple(range(2000, 2005))  # never trained on (bench/accuracy.py, tests use 2100+)
+DURATION_S = 120.0
+STYLUSES = 2
+
+# (model config overrides, window config overrides, train config overrides)
+RECIPES = {
+    "orientation": dict(
+        model=dict(n=2, m=10, hidden=32, features="ag_up"),
+        window=dict(),
+        train=dict(epochs=25, patience=5, stride=2, batch=256, lr=3e-3),
+    ),
+    "position": dict(
+        model=dict(n=10, m=10, k=3, hidden=32, features="enu", gamma="uniform_velocity"),
+        window=dict(pos_spline="smoothing"),
+        train=dict(epochs=10, patience=4, stride=6, batch=256, lr=3e-3, loss_weighting="linear"),
+    ),
+}
+
+
+def simulate_training_data(workdir: Path, seeds=TRAIN_SEEDS, duration_s: float = DURATION_S,
+                           styluses: int = STYLUSES, log=print) -> list[Path]:
+    """Write one MCAP recording per seed into ``workdir`` (kept when already there); returns the paths."""
+    from fusiond.recording import write_session
+    from fusiond.sim import simulate
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for seed in seeds:
+        p = workdir / f"train-seed{seed}-{duration_s:g}s-{styluses}st.mcap"
+        if not p.exists():
+            t0 = time.monotonic()
+            write_session(p, simulate(seed=seed, duration_s=duration_s, styluses=styluses))
+            log(f"simulated seed {seed}: {p.name} ({time.monotonic() - t0:.1f} s)")
+        paths.append(p)
+    return paths
+
+
+def drawn_parameters(paths) -> list[dict]:
+    """Per stylus of each training recording: the DMP latency / misalignment and stereo latency it drew."""
+    from fusiond.recording import read_metadata
+
+    out = []
+    for p in paths:
+        meta = read_metadata(p)
+        seed = json.loads(meta.get("seed", "null"))
+        for st in json.loads(meta.get("sim_params", "[]")):
+            dmp, ste = st.get("dmp", {}), st.get("stereo", {})
+            out.append({"seed": seed, "dev": st.get("dev"), "dmp_latency_ms": dmp.get("latency_ms"),
+                        "dmp_misalignment_deg": dmp.get("misalignment_deg"), "stereo_latency_ms": ste.get("latency_ms")})
+    return out
+
+
+def train_one(kind: str, paths, out_dir: Path, log=print) -> dict:
+    """Train, save, export one shipped model; returns a summary (seconds, metrics)."""
+    import torch
+
+    from fusiond.learn.config import TrainConfig, default_model_config
+    from fusiond.learn.data import WindowConfig, build_dataset
+    from fusiond.learn.export import export_checkpoint
+    from fusiond.learn.train import train
+
+    torch.set_num_threads(1)  # two threads were 35-70x slower on the shared 2-core machine
+    r = RECIPES[kind]
+    mk = dict(r["model"])
+    n = mk.pop("n")
+    mcfg = default_model_config(kind, n, **mk)
+    tcfg = TrainConfig(seed=0, threads=1, max_minutes=60.0, **r["train"])
+    wcfg = WindowConfig(target=kind, m=mcfg.m, n=mcfg.n, samples=None, **r["window"])
+    t0 = time.monotonic()
+    splits = build_dataset([str(p) for p in paths], wcfg, progress=False)
+    t_data = time.monotonic() - t0
+    log(f"{kind}: {len(splits.train)} train / {len(splits.val)} val / {len(splits.test)} test windows "
+        f"(N={mcfg.window}) in {t_data:.1f} s")
+    sources = [dict(s, path=Path(s["path"]).name) for s in splits.sources]
+    ckpt = train(splits, mcfg, tcfg, out_dir / f"{kind}.pt", window=dataclasses.asdict(wcfg), sources=sources,
+                 progress=False, log=log)
+    export_checkpoint(ckpt, out_dir / f"{kind}.onnx")
+    secs = time.monotonic() - t0
+    log(f"{kind}: trained in {ckpt.metrics['train_seconds']:.0f} s ({len(ckpt.history)} epochs), total {secs:.0f} s")
+    return {"seconds": secs, "data_seconds": t_data, "epochs": len(ckpt.history), "metrics": ckpt.metrics,
+            "model": mcfg.to_dict(), "train": tcfg.to_dict(), "window": dataclasses.asdict(wcfg)}
+
+
+def _f3(v, fmt="{:.4f}") -> str:
+    return " / ".join(fmt.format(float(x)) for x in v)
+
+
+def write_card(kind: str, out_dir: Path, summary: dict, params: list[dict]) -> Path:
+    """Append the shipped-model section (command, seeds, drawn parameters, metrics) to ``NAME.md``."""
+    card = out_dir / f"{kind}.md"
+    base = card.read_text() if card.exists() else f"# {kind}\n"
+    m = summary["metrics"]
+    unit = "deg (yaw / pitch / roll)" if kind == "orientation" else "mm (x / y / z)"
+    lines = [
+        "", "## Shipped model", "",
+        f"- command: `.venv/bin/python tools/train_shipped.py --only {kind}` (deterministic: fixed seeds and epochs, "
+        "one torch thread)",
+        f"- training sessions: simulator seeds {', '.join(map(str, TRAIN_SEEDS))}; {DURATION_S:g} s each, "
+        f"{STYLUSES} styluses, every parameter drawn from its randomisation range",
+        f"- never trained on (evaluation): bench/accuracy.py seeds {', '.join(map(str, EVAL_SEEDS))}; "
+        "tests 2100+; fusiond evaluate 101-103; demo 7",
+        f"- windows: {summary['window']}",
+        f"- time: {summary['seconds']:.0f} s on the shared 2-core machine ({summary['epochs']} epochs, "
+        f"data {summary['data_seconds']:.0f} s)",
+        "", f"Test split (last tenth of every training stylus series), n-step increments, MAE {unit}:", "",
+        f"- vs labels: {_f3(m['mae_label'])}",
+        f"- vs truth: {_f3(m['mae_truth'])}",
+        f"- constant-rate baseline vs labels: {_f3(m['baseline_mae_label'])}",
+    ]
+    if "mae_label_selffed" in m:
+        lines.append(f"- last unit self-fed over n steps (as the daemon runs it) vs labels: {_f3(m['mae_label_selffed'])}")
+    lines += ["", "Sensor parameters the training styluses drew (the spread the model has seen):", "",
+              "| seed | dev | DMP latency ms | DMP misalignment deg | stereo latency ms |", "|---|---|---|---|---|"]
+    for p in params:
+        def g(x):
+            return "-" if x is None else f"{x:.1f}" if isinstance(x, (int, float)) else str(x)
+        lines.append(f"| {p['seed']} | {p['dev']} | {g(p['dmp_latency_ms'])} | {g(p['dmp_misalignment_deg'])} "
+                     f"| {g(p['stereo_latency_ms'])} |")
+    lines += ["", "Accuracy through the whole daemon on unseen sessions: `bench/accuracy.py` (docs/LEARNING.md).", ""]
+    card.write_text(base.rstrip("\n") + "\n" + "\n".join(lines))
+    return card
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default=str(ROOT / "models"), help="model directory (default: the shipped models/)")
+    ap.add_argument("--only", choices=sorted(RECIPES), help="train one model only")
+    ap.add_argument("--data-dir", default=None, help="where to keep the simulated training recordings "
+                    "(default: a temporary directory)")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    with tempfile.TemporaryDirectory() as tmp:
+        data_dir = Path(args.data_dir) if args.data_dir else Path(tmp)
+        paths = simulate_training_data(data_dir)
+        params = drawn_parameters(paths)
+        for kind in ([args.only] if args.only else ["orientation", "position"]):
+            summary = train_one(kind, paths, out)
+            write_card(kind, out, summary, params)
+    print(f"done in {time.monotonic() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
