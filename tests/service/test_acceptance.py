@@ -45,12 +45,27 @@ STYLUSES = 2
 SEED = 21
 IMU_HZ, DMP_HZ, POS_HZ = 200.0, 100.0, 20.0
 
-# Accuracy bounds per model set (measured values in the comments; margin for load and seeds).
+# Accuracy bounds per model set, over both styluses of the SEED session, live (pos mm, ori deg).
+# Measured values (stylus 0 / stylus 1) in the comments; the margin (~1.5x) covers pacing jitter on a
+# loaded machine (two live runs of the same session differ by ~0.001 mm / 0.001 deg).
 BOUNDS = {
-    # small untrained cells: the track is about the newest fix carried forward
-    "small": {"pos_mae_mm": 3.0, "pos_p99_mm": 25.0, "ori_mae_deg": 3.0, "ori_p99_deg": 8.0},
-    # shipped models (set from measurement once models/ is committed)
-    "shipped": {"pos_mae_mm": 3.0, "pos_p99_mm": 25.0, "ori_mae_deg": 3.0, "ori_p99_deg": 8.0},
+    # small untrained cells (tests/conftest.py): the track is about the newest fix carried forward
+    "small": {"pos_mae_mm": 1.2,  # 0.504 / 0.727
+              "pos_p99_mm": 16.0,  # 3.24 / 9.84
+              "ori_mae_deg": 1.6,  # 0.390 / 1.060
+              "ori_p99_deg": 4.0},  # 1.09 / 2.53
+    # shipped models of commit 3fba987 (orientation.onnx sha256 28ef851ad93a..., position.onnx 515b0af23bc6...)
+    "shipped": {"pos_mae_mm": 5.0,  # 3.34 / 2.23
+                "pos_p99_mm": 16.0,  # 10.9 / 9.5
+                "ori_mae_deg": 1.3,  # 0.335 / 0.875
+                "ori_p99_deg": 2.3},  # 0.80 / 1.49
+}
+# Fused MAE / hold-newest-fix MAE, both against the truth (measured stylus 0 / stylus 1).
+RATIO_TO_HOLD = {
+    "small": {"pos": 1.1, "ori": 1.1},  # 1.00 / 1.00 and 1.00 / 1.00: tiny increments, about the baseline
+    # shipped (3fba987): orientation beats holding the DMP (0.86 / 0.83); position does NOT beat holding the
+    # stereo fix (6.7 / 3.1, the models' own target is < 1/3): this bound only guards against worse
+    "shipped": {"pos": 9.0, "ori": 0.95},
 }
 
 
@@ -200,8 +215,11 @@ def live_run(tmp_path, model_dir, items, n_bad: int) -> LiveRun:
 
 @pytest.fixture(scope="module")
 def model_set(request, acc):
-    """(model set name, directory): the shipped models once committed, else small exported cells."""
-    if acc.shipped_models_present():
+    """(model set name, directory): the shipped models once committed, else small exported cells.
+
+    ``FUSIOND_ACCEPTANCE_MODELS=small`` forces the small cells (to check the suite without the shipped ones).
+    """
+    if acc.shipped_models_present() and os.environ.get("FUSIOND_ACCEPTANCE_MODELS") != "small":
         return "shipped", request.getfixturevalue("shipped_model_dir")
     return "small", request.getfixturevalue("small_model_dir")
 
@@ -282,6 +300,38 @@ def test_live_accuracy_against_the_simulator_truth_within_bounds(clean, session,
         assert e["n"] > (DURATION_S - 1.0) * IMU_HZ
         for k, bound in bounds.items():
             assert e[k] < bound, f"stylus {dev}: {k} {e[k]:.3f} >= {bound}"
+
+
+def test_live_fused_poses_against_holding_the_newest_fix(clean, session, model_set):
+    """Fused error / hold-newest-fix error, both against the truth, per stylus (position and orientation).
+
+    The baseline holds, at each pose's IMU arrival, the newest stereo position and DMP
+    orientation that had arrived by then (from the live recording).
+    """
+    from fusiond.metrics import hold_newest, pose_errors
+    from fusiond.recording import load_recording
+    from fusiond.replay import replay
+
+    sess, _ = session
+    rec = load_recording(clean.record)
+    res = replay(clean.record, model_set[1])  # the live poses with their arrival times
+    max_ratio = RATIO_TO_HOLD[model_set[0]]
+    for dev in range(STYLUSES):
+        mine = per_dev(res.poses, dev)
+        arr = np.array([p.arrival_us for p in mine])
+        ts = np.array([p.ts_us for p in mine])
+        hp, vp = hold_newest(arr, rec.pos[dev]["arrival"], rec.pos[dev]["p"])
+        hq, vq = hold_newest(arr, rec.dmp[dev]["arrival"], rec.dmp[dev]["q"])
+        ok = vp & vq
+        t_ts, t_p, t_q = truth_arrays(sess, dev)
+        fused = pose_errors(ts[ok], np.array([p.p for p in mine])[ok], np.array([p.q for p in mine])[ok],
+                            t_ts + clean.shift_us, t_p, t_q)
+        hold = pose_errors(ts[ok], hp[ok], hq[ok], t_ts + clean.shift_us, t_p, t_q)
+        rp, ro = fused["pos_mae_mm"] / hold["pos_mae_mm"], fused["ori_mae_deg"] / hold["ori_mae_deg"]
+        print(f"{model_set[0]} models, stylus {dev}: position MAE {fused['pos_mae_mm']:.3f} mm vs hold "
+              f"{hold['pos_mae_mm']:.3f} mm (x{rp:.3f}); orientation {fused['ori_mae_deg']:.4f} deg vs hold "
+              f"{hold['ori_mae_deg']:.4f} deg (x{ro:.3f})")
+        assert rp < max_ratio["pos"] and ro < max_ratio["ori"], (rp, ro)
 
 
 def test_m_flags_mark_fix_ticks_as_the_cases_count_them_at_the_fix_rates(clean):
