@@ -263,3 +263,28 @@ def test_fusiond_replay_entry_point_runs_as_a_process(one_stylus_file, small_mod
     assert r.returncode == 0, r.stderr
     assert "poses/s" in r.stdout and out.exists()
     print(r.stdout)
+
+
+def test_replay_decodes_with_the_limits_the_live_run_recorded(tmp_path, cells, acc):
+    """A daemon with a narrower workspace rejected fixes outside it; its replay must reject the same ones."""
+    import dataclasses
+
+    from fusiond.sim import simulate
+
+    sess = simulate(seed=6, duration_s=DURATION_S)
+    items = acc.session_items(sess)
+    xs = [protocol.decode(it.data).p[0] for it in items if it.stream == "pos" and protocol.decode(it.data).p]
+    cut = float(np.median(xs))  # half the fixes lie beyond x = cut
+    narrow = dataclasses.replace(protocol.DEFAULT_LIMITS, workspace_max=(cut, 1000.0, 1000.0))
+    meta = {"limits": json.dumps(dataclasses.asdict(narrow))}
+    path = acc.write_items(tmp_path / "narrow.mcap", items, meta)
+    res = replay(path, cells=cells)
+    beyond = sum(1 for x in xs if x > cut)
+    assert beyond > 0 and res.rejected["out_of_range"] == beyond
+    assert replay(path, cells=cells, limits=protocol.DEFAULT_LIMITS).rejected["out_of_range"] == 0
+
+
+def test_cli_defaults_to_the_shipped_models(one_stylus_file, shipped_model_dir, capsys):
+    assert cli(["replay", str(one_stylus_file), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["poses"] > 0.8 * DURATION_S * 200 and summary["accuracy"]["0"]["fused"]["n"] > 0
