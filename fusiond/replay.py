@@ -510,7 +510,7 @@ def _err(text: str) -> int:
 
 def main(args: argparse.Namespace) -> int:
     """Run ``fusiond replay``; returns the exit status (0 ok, 2 bad input or no model)."""
-    from fusiond.core.cells import ModelNotFoundError
+    from fusiond.core.cells import ModelNotFoundError, load_cells
     from fusiond.recording import load_recording
 
     if args.speed is not None and not args.speed > 0:
@@ -524,14 +524,17 @@ def main(args: argparse.Namespace) -> int:
     if progress is None:
         n = message_count(path)
         progress = sys.stderr.isatty() and n is not None and n >= PROGRESS_MIN_MESSAGES
+    model_dir = Path(args.model) if args.model else default_model_dir()
     try:
-        res = replay(path, args.model, speed=args.speed, progress=progress)
+        cells = load_cells(model_dir)
     except ModelNotFoundError as exc:
         return _err(str(exc))
+    except (OSError, ValueError) as exc:  # a sidecar that is not ours, an unreadable ONNX file
+        return _err(f"cannot load the model in {model_dir}: {exc}")
+    try:
+        res = replay(path, cells=cells, speed=args.speed, progress=progress)
     except ReplayError as exc:
         return _err(str(exc))
-    except ValueError as exc:  # a model sidecar that is not ours
-        return _err(f"cannot load the model: {exc}")
     if out is not None:
         write_poses(out, res.poses, {"recording": str(path)})
     rec = load_recording(path)

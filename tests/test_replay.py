@@ -288,3 +288,12 @@ def test_cli_defaults_to_the_shipped_models(one_stylus_file, shipped_model_dir, 
     assert cli(["replay", str(one_stylus_file), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["poses"] > 0.8 * DURATION_S * 200 and summary["accuracy"]["0"]["fused"]["n"] > 0
+
+
+def test_cli_names_a_model_directory_it_cannot_load(one_stylus_file, tmp_path, capsys):
+    bad = tmp_path / "models"
+    bad.mkdir()
+    (bad / "orientation.json").write_text("{not json")
+    rc = cli(["replay", str(one_stylus_file), "--model", str(bad)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot load the model" in err and "orientation.json" in err
