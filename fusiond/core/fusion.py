@@ -71,11 +71,33 @@ class FusionConfig:
         Fixes sampled further than this ahead of the newest tick are dropped, s.
     velocity_feedback : float
         Gain (0..1) of an optional correction of the position cell's
-        velocity-like auxiliary window by each stereo fix: a correction ``c``
+        velocity-like auxiliary window by each stereo fix: an innovation ``c``
         of the track at a fix ``K`` IMU steps after the previous one adds
         ``gain * c / K`` to every auxiliary row (a complementary filter on
-        the step increments).  0 (default) is the paper: fixes reset the
-        position only.
+        the step increments), and the ticks between the fix's instant and
+        now get the matching ramp (``gain * c * (t - t_f) / (K D)``).  0 is
+        the paper: fixes reset the position only.
+    pos_fix_gain : float
+        Share (0..1] of a stereo fix's innovation applied to the position:
+        1 is the paper (the fix is the position); below 1 blends noisy fixes
+        with the track (a fixed-gain filter), see the tracker docstring.
+    coast_tau_s : float
+        While no stereo fix has been sampled for ``coast_after_s``, the
+        auxiliary (velocity-like) window decays with this time constant, s,
+        so the track coasts to rest instead of drifting; 0 disables.
+    coast_after_s : float
+        Age of the newest stereo fix after which coasting starts, s.
+    reinit_on_fix : bool
+        Re-run the whole PCasLSTM (``initialize``) on every stereo fix placed
+        by sample time: Gamma from the fixes, a fresh auxiliary window, and
+        the increments of the ticks since the fix re-estimated (see the
+        tracker docstring).  False is the paper (one initialisation).
+    gamma_smooth_s : float
+        With ``reinit_on_fix``: Gamma's ``y_prev`` from a least-squares
+        quadratic through the stereo fixes of the last ``gamma_smooth_s``
+        seconds instead of straight lines between fixes (stereo noise and
+        aliased tremor make two-fix increments noisy; the training labels
+        were smoothed too); 0 uses the lines.
     seed : int
         Seed of the Gamma ``random`` initialisation (per stylus: seed + dev).
     """
@@ -93,6 +115,11 @@ class FusionConfig:
     time_jump_us: int = 20_000
     max_future_s: float = 1.0
     velocity_feedback: float = 0.0
+    pos_fix_gain: float = 1.0
+    coast_tau_s: float = 0.0
+    coast_after_s: float = 0.15
+    reinit_on_fix: bool = False
+    gamma_smooth_s: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -111,6 +138,15 @@ class FusionConfig:
         if isinstance(self.velocity_feedback, bool) or not isinstance(self.velocity_feedback, (int, float)) \
                 or not 0.0 <= self.velocity_feedback <= 1.0:
             bad("velocity_feedback", "must be a number in [0, 1]")
+        if isinstance(self.pos_fix_gain, bool) or not isinstance(self.pos_fix_gain, (int, float)) \
+                or not 0.0 < self.pos_fix_gain <= 1.0:
+            bad("pos_fix_gain", "must be a number in (0, 1]")
+        for key in ("coast_tau_s", "coast_after_s", "gamma_smooth_s"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
+                bad(key, "must be a number >= 0")
+        if not isinstance(self.reinit_on_fix, bool):
+            bad("reinit_on_fix", "must be true or false")
         if not isinstance(self.rewind, bool):
             bad("rewind", "must be true or false")
         if self.nominal_imu_rate_hz > self.max_imu_rate_hz:

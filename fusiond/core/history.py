@@ -102,7 +102,8 @@ class TickHistory:
             self.val[kind, self.n - 1] = value
             self.anch[kind, self.n - 1] = True
 
-    def reanchor(self, kind: int, t_f: int, fix: np.ndarray, tol_us: float, wrap_yaw: bool) -> tuple[int, np.ndarray]:
+    def reanchor(self, kind: int, t_f: int, fix: np.ndarray, tol_us: float, wrap_yaw: bool, gain: float = 1.0,
+                 rate_gain: float = 0.0, innovation: bool = False):
         """Place a fix for a past instant and shift the track after it.
 
         Parameters
@@ -119,6 +120,16 @@ class TickHistory:
         wrap_yaw : bool
             Wrap the yaw component of the correction into [-180, 180) deg (the
             fix's yaw is in that range, the track's is unwrapped).
+        gain : float
+            Share of the innovation ``c`` applied as a constant shift (1: the
+            fix is taken outright; < 1 blends a noisy fix with the track).
+        rate_gain : float
+            Share of ``c`` per microsecond added as a ramp from ``t_f`` on
+            (a rate correction: the track after the fix also gets
+            ``rate_gain c (t_i - t_f)``); 0 for none.
+        innovation : bool
+            Return ``(code, c, shift)``: the innovation and the shift applied
+            at the newest tick (``gain c + rate_gain c (t_newest - t_f)``).
 
         Returns
         -------
@@ -126,12 +137,13 @@ class TickHistory:
             ``code`` is :data:`TOO_OLD` (nothing changed), :data:`STOPPED`
             (history shifted up to a newer anchored tick; the current state is
             unaffected) or :data:`APPLIED` (the newest tick was shifted too:
-            add ``c`` to the current state); ``c`` the correction [3].
+            add ``c`` to the current state); ``c`` the correction [3]
+            (with ``innovation``, ``(code, c, shift)``: add ``shift``).
         """
         n = self.n
         t = self.t
         if n == 0 or t_f < t[0] - tol_us:
-            return TOO_OLD, _ZERO
+            return (TOO_OLD, _ZERO, _ZERO) if innovation else (TOO_OLD, _ZERO)
         val = self.val[kind]
         step = self.step[kind]
         j = int(np.searchsorted(t[:n], t_f, side="left"))  # first tick at or after t_f
@@ -150,8 +162,17 @@ class TickHistory:
         stop = n
         if later.any():
             stop = j + 1 + int(np.argmax(later))
-        val[j:stop] += c
+        if gain == 1.0 and rate_gain == 0.0:
+            val[j:stop] += c
+            shift = c
+        else:
+            # shift_i = gain c + rate_gain c (t_i - t_f): a position correction and a rate correction from t_f on
+            dt = (t[j:stop] - t_f).astype(np.float64)[:, None]
+            val[j:stop] += gain * c + rate_gain * dt * c
+            shift = gain * c + rate_gain * float(t[n - 1] - t_f) * c
         self.anch[kind, j] = True
+        if innovation:
+            return (APPLIED if stop == n else STOPPED), c, shift
         return (APPLIED if stop == n else STOPPED), c
 
 

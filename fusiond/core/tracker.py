@@ -117,7 +117,7 @@ _DEG = 180.0 / math.pi
 _RAD = math.pi / 180.0
 _U32 = 0xFFFFFFFF
 _HALF_U32 = 1 << 31
-_FIX_KEEP = 8  # recent valid fixes kept per kind (for Gamma and initialisation)
+_FIX_KEEP = 12  # recent valid fixes kept per kind (for Gamma and initialisation)
 _SEQ_KEEP = 16  # recent fix seqs kept per source (duplicate detection)
 
 
@@ -241,6 +241,24 @@ class _Fixes:
         if len(self.t) > _FIX_KEEP:
             del self.t[0], self.v[0]
 
+    def smooth_at(self, ts, span_us: float, deg: int = 2) -> np.ndarray | None:
+        """Least-squares polynomial (degree ``deg``) through the fixes of the last ``span_us``, at ``ts`` [K, 3].
+
+        None when fewer than ``deg + 2`` fixes lie in the span (fall back to :meth:`at`).
+        """
+        t = self.t
+        if len(t) < deg + 2:
+            return None
+        t_new = t[-1]
+        i = bisect.bisect_left(t, t_new - span_us)
+        if len(t) - i < deg + 2:
+            return None
+        x = (np.asarray(t[i:], dtype=np.float64) - t_new) * 1e-6  # s, newest fix at 0
+        y = np.stack(self.v[i:])
+        coef = np.polyfit(x, y, deg)  # min sum |p(x_i) - y_i|^2
+        xs = (np.asarray(ts, dtype=np.float64) - t_new) * 1e-6
+        return np.stack([np.polyval(coef[:, c], xs) for c in range(y.shape[1])], axis=1)
+
     def newest_t(self) -> int | None:
         return self.t[-1] if self.t else None
 
@@ -300,6 +318,7 @@ class Tracker:
         self._prow = np.zeros(f_p, dtype=np.float32)
         self.o_ring = _Ring(self.m_o, f_o)
         self.p_ring = _Ring(self.m_p, f_p)
+        self.pN_ring = _Ring(self.N, f_p)  # the last N position feature rows, for re-initialising on fixes
         self.aux = _Ring(self.m_p, 3)
         # raw samples while initializing: t, a, g
         self._raw_t = np.zeros(self.n_raw, dtype=np.int64)
@@ -316,7 +335,15 @@ class Tracker:
         self._jump_us = int(config.time_jump_us)
         self._rewind = bool(config.rewind)
         self._vgain = float(config.velocity_feedback)
+        self._alpha = float(config.pos_fix_gain)
+        tau = float(config.coast_tau_s)
+        # aux rows decay by exp(-D / tau) per tick while vision is absent (D the nominal IMU period)
+        self._coast_k = math.exp(-1.0 / (tau * float(config.nominal_imu_rate_hz))) if tau > 0 else 1.0
+        self._coast_after_us = int(config.coast_after_s * 1e6)
+        self._reinit_fix = bool(config.reinit_on_fix)
+        self._smooth_us = float(config.gamma_smooth_s) * 1e6
         self._t_fix_p: int | None = None  # sample instant of the previous position fix applied
+        self._yprev = np.zeros((1, 2, 3), dtype=np.float32)
 
         self.state = INITIALIZING
         self.degraded: tuple[str, ...] = ()
@@ -374,6 +401,7 @@ class Tracker:
             "rewinds_ori": 0,
             "reinitializations": 0,
             "initializations": 0,
+            "refreshes": 0,
         }
         self.cases = dict.fromkeys(CASES, 0)
 
@@ -458,6 +486,44 @@ class Tracker:
         if k >= 1.0:
             self.aux.buf += (self._vgain / k) * c  # d_j <- d_j + gain c / K (both halves of the ring)
 
+    def _refresh(self, t_f: int) -> None:
+        """Re-run the whole PCasLSTM after a position fix at ``t_f``: fresh aux window, re-estimated recent steps.
+
+        Gamma comes from the fixes (``y_prev`` over the two n-step intervals
+        before the last n ticks, as at initialisation); the cascade's
+        estimates of the last ``m`` steps replace the auxiliary window, and
+        those of the ticks after ``t_f`` replace the increments the history
+        had applied there (the current position moves by their difference).
+        """
+        ring = self.pN_ring
+        h = self.history
+        nh = h.n
+        if ring.count < self.N or nh < 2:
+            return
+        t_end = float(h.t[nh - 1])
+        span = self.n_p * self._period
+        pf = self.pos_fixes
+        sm = pf.smooth_at((t_end - 3 * span, t_end - 2 * span, t_end - span), self._smooth_us) if self._smooth_us else None
+        if sm is None:
+            p3, p2, p1 = pf.at(t_end - 3 * span), pf.at(t_end - 2 * span), pf.at(t_end - span)
+        else:
+            p3, p2, p1 = sm
+        yp = self._yprev
+        yp[0, 0] = p2 - p3  # y_prev = [P(t-2nD) - P(t-3nD), P(t-nD) - P(t-2nD)]
+        yp[0, 1] = p1 - p2
+        gam = self._gamma_fn(self._pcell.gamma, yp, self.n_p, self.N, self._rng)
+        out = np.asarray(self._pcell.initialize(ring.window()[None], gam))[0]  # [m, 3] last m steps
+        self.counts["refreshes"] += 1
+        j = int(np.searchsorted(h.t[:nh], t_f, side="right"))  # first tick after the fix
+        k = min(nh - j, out.shape[0], nh - 1)
+        if k > 0:
+            new = out[-k:].astype(np.float64)
+            d = new - h.step[0, nh - k : nh]
+            h.val[0, nh - k : nh] += np.cumsum(d, axis=0)  # y_i <- y_i + sum_{l <= i} (dy_new_l - dy_old_l)
+            h.step[0, nh - k : nh] = new
+            self.p += d.sum(axis=0)
+        self.aux.fill(out.astype(np.float32))
+
     def _place(self, kind: int, t: int, v: np.ndarray) -> None:
         """Place a fix (0 position mm, 1 orientation ypr deg) by its sample time."""
         cur = self.p if kind == 0 else self.ypr
@@ -485,15 +551,25 @@ class Tracker:
             else:
                 bisect.insort(pend, (t, v), key=lambda e: e[0])
             return
-        code, c = self.history.reanchor(kind, t, v, tol, kind == 1)
+        if kind == 1:
+            code, c = self.history.reanchor(1, t, v, tol, True)
+            shift = c
+        else:
+            t0 = self._t_fix_p
+            # the velocity correction's ramp over the ticks since the fix: gain c / (t_f - t_prev_fix) per us
+            rg = self._vgain / (t - t0) if self._vgain and t0 is not None and t - t0 >= self._period else 0.0
+            code, c, shift = self.history.reanchor(0, t, v, tol, False, self._alpha, rg, True)
         if code == TOO_OLD:
             self.counts["fix_too_old"] += 1
             return
         self.counts["rewinds_pos" if kind == 0 else "rewinds_ori"] += 1
         if code == APPLIED:
-            cur += c
+            cur += shift
             if kind == 1:
                 self.q = ypr_to_quat(*self.ypr)
+            elif self._reinit_fix:
+                self._t_fix_p = t if self._t_fix_p is None or t > self._t_fix_p else self._t_fix_p
+                self._refresh(t)
             else:
                 self._feedback(t, c)
             self._flag |= M_POS if kind == 0 else M_ORI
@@ -507,6 +583,7 @@ class Tracker:
         self._raw_count = 0
         self.o_ring.count = 0
         self.p_ring.count = 0
+        self.pN_ring.count = 0
         self.aux.count = 0
         self.history.clear()
         self._pend[0].clear()
@@ -664,7 +741,8 @@ class Tracker:
         else:
             row = self._pcell.features(self._a, self._g, self.q)
         self.p_ring.push(row)
-        self.need_p = self._take[0] is None
+        self.pN_ring.push(row)
+        self.need_p = self._take[0] is None or self._alpha < 1.0
 
     def finish(self, dp):
         """Stage 3: apply the position increment (mm) or take the fix; history, flags, state; the pose.
@@ -675,15 +753,25 @@ class Tracker:
         take_p, take_o = self._take
         p = self.p
         aux = self.aux
+        t = self._t_cur
         if take_p is None:
             aux.push(dp)
             p += aux.last()  # p_t = p_{t-1} + [dx, dy, dz]
+            lp = self.last_t["pos"]
+            if self._coast_k < 1.0 and (lp is None or t - lp > self._coast_after_us):
+                aux.buf *= self._coast_k  # coasting without vision: d_j <- d_j exp(-D / tau)
         else:
-            aux.push(aux.last().copy())  # no prediction this tick: the velocity-like state is held
-            c = take_p - (p + aux.last())
-            p[:] = take_p
-            self._feedback(self._t_cur, c)
-        t = self._t_cur
+            if dp is None:
+                aux.push(aux.last().copy())  # no prediction this tick: the velocity-like state is held
+            else:
+                aux.push(dp)
+            pred = p + aux.last()
+            c = take_p - pred  # innovation of the fix
+            if self._alpha == 1.0:
+                p[:] = take_p  # the paper: the fix is the position
+            else:
+                p[:] = pred + self._alpha * c  # p = p_pred + alpha (p_fix - p_pred)
+            self._feedback(t, c)
         h = self.history
         h.push(t, p, self.ypr, aux.last(), self._dypr_last, take_p is not None, take_o is not None)
         if self._late:
@@ -773,6 +861,7 @@ class Tracker:
         )
         self.o_ring.fill(o_rows)
         self.p_ring.fill(p_rows)
+        self.pN_ring.fill(p_rows)
         # Gamma from the stereo fixes: y_prev = [P(t-2nD) - P(t-3nD), P(t-nD) - P(t-2nD)], D the IMU period
         t_end = float(ts[-1])
         span = self.n_p * self._period
