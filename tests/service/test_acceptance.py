@@ -33,6 +33,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
+# the core imported at collection, close to the daemons' start, so the replays here run the code they ran
+import fusiond.core.cells  # noqa: F401
+import fusiond.core.fusion  # noqa: F401
 from fusiond import protocol
 from fusiond.protocol import M_ORI, M_POS, Sub, decode, encode
 from fusiond.protocol import Pose as PoseMsg
@@ -264,6 +267,17 @@ def live_errors(run: LiveRun, sess, dev: int) -> dict:
                        ts + run.shift_us, p, q)
 
 
+def assert_same_fields(got, want, what: str) -> None:
+    """Equal pose fields in the same order; on failure, name the first difference."""
+    a, b = [fields(p) for p in got], [fields(p) for p in want]
+    if a != b:
+        i = next((k for k, (x, y) in enumerate(zip(a, b)) if x != y), min(len(a), len(b)))
+        raise AssertionError(f"{what}: {len(a)} vs {len(b)} poses, first difference at {i}:\n"
+                             f"  {a[i] if i < len(a) else None}\n  {b[i] if i < len(b) else None}\n"
+                             "(if fusiond/core changed on disk during the run, the daemon and the replay ran "
+                             "different code)")
+
+
 def per_dev(poses, dev):
     return [p for p in poses if p.dev == dev]
 
@@ -389,7 +403,7 @@ def test_m_flags_are_set_exactly_on_poses_whose_tick_took_a_fix(clean, model_set
             out.append((pose, delta))
     for dev in range(STYLUSES):
         mine = [(p, dl) for p, dl in out if p.dev == dev]
-        assert [fields(p) for p, _ in mine] == [fields(p) for p in per_dev(clean.poses, dev)]
+        assert_same_fields([p for p, _ in mine], per_dev(clean.poses, dev), f"stylus {dev} core vs live")
         first, rest = mine[0], mine[1:]
         assert first[0].m == M_POS | M_ORI  # the initial pose is set from measurements
         for bit, took, rewound in ((M_POS, 0, 1), (M_ORI, 2, 3)):
@@ -440,10 +454,8 @@ def test_replay_of_the_live_recording_gives_every_published_pose_field_for_field
 
     res = replay(clean.record, model_set[1])
     for dev in range(STYLUSES):
-        live = [fields(p) for p in per_dev(clean.poses, dev)]
-        again = [fields(p) for p in per_dev(res.poses, dev)]
-        assert len(again) == len(live)
-        assert again == live  # values and order: dev, imu_seq, ts, p, q, ypr, m
+        # values and order: dev, imu_seq, ts, p, q, ypr, m
+        assert_same_fields(per_dev(res.poses, dev), per_dev(clean.poses, dev), f"stylus {dev} replay vs live")
     # the recorded pose channel holds what was sent, in the order it was sent
     rec = load_recording(clean.record)
     for dev in range(STYLUSES):
@@ -489,7 +501,7 @@ def test_live_malformed_datagrams_change_no_published_pose(dirty, model_set, tmp
     stripped = acc.write_items(tmp_path / "stripped.mcap", kept)
     res = replay(stripped, model_set[1])
     for dev in range(STYLUSES):
-        assert [fields(p) for p in per_dev(res.poses, dev)] == [fields(p) for p in per_dev(run.poses, dev)]
+        assert_same_fields(per_dev(res.poses, dev), per_dev(run.poses, dev), f"stylus {dev} stripped replay vs live")
 
 
 def test_live_coverage_and_accuracy_unchanged_by_malformed_datagrams(clean, dirty, session):
