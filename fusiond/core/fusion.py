@@ -98,6 +98,13 @@ class FusionConfig:
         seconds instead of straight lines between fixes (stereo noise and
         aliased tremor make two-fix increments noisy; the training labels
         were smoothed too); 0 uses the lines.
+    velocity_bias_gain : float
+        With ``reinit_on_fix``: gain of an integral correction ``v_b`` (mm
+        per IMU step) added to the re-estimated increments, fed by each fix's
+        innovation ``c`` over the ``K`` steps since the previous fix
+        (``v_b += gain c / K``).  A per-device accelerometer bias the cells
+        cannot know integrates into a steady velocity error over the
+        cascade's window; 0 disables.
     seed : int
         Seed of the Gamma ``random`` initialisation (per stylus: seed + dev).
     """
@@ -116,10 +123,11 @@ class FusionConfig:
     max_future_s: float = 1.0
     velocity_feedback: float = 0.0
     pos_fix_gain: float = 1.0
-    coast_tau_s: float = 0.0
-    coast_after_s: float = 0.15
-    reinit_on_fix: bool = False
-    gamma_smooth_s: float = 0.0
+    coast_tau_s: float = 0.01
+    coast_after_s: float = 0.08
+    reinit_on_fix: bool = True
+    gamma_smooth_s: float = 0.4
+    velocity_bias_gain: float = 0.1
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -141,7 +149,7 @@ class FusionConfig:
         if isinstance(self.pos_fix_gain, bool) or not isinstance(self.pos_fix_gain, (int, float)) \
                 or not 0.0 < self.pos_fix_gain <= 1.0:
             bad("pos_fix_gain", "must be a number in (0, 1]")
-        for key in ("coast_tau_s", "coast_after_s", "gamma_smooth_s"):
+        for key in ("coast_tau_s", "coast_after_s", "gamma_smooth_s", "velocity_bias_gain"):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
                 bad(key, "must be a number >= 0")
@@ -151,6 +159,19 @@ class FusionConfig:
             bad("rewind", "must be true or false")
         if self.nominal_imu_rate_hz > self.max_imu_rate_hz:
             bad("nominal_imu_rate_hz", "must not exceed max_imu_rate_hz")
+
+    @classmethod
+    def paper(cls, **kw) -> "FusionConfig":
+        """The paper's fusion, every measured deviation off (fixes taken outright, one initialisation).
+
+        ``pos_fix_gain=1``, ``velocity_feedback=0``, ``reinit_on_fix=False``,
+        ``coast_tau_s=0``, ``velocity_bias_gain=0``, ``gamma_smooth_s=0``;
+        other fields as given in ``kw`` or their defaults.
+        """
+        base = dict(pos_fix_gain=1.0, velocity_feedback=0.0, reinit_on_fix=False, coast_tau_s=0.0,
+                    velocity_bias_gain=0.0, gamma_smooth_s=0.0)
+        base.update(kw)
+        return cls(**base)
 
     def to_dict(self) -> dict:
         """The fields as a plain dict (for JSON metadata)."""

@@ -342,6 +342,8 @@ class Tracker:
         self._coast_after_us = int(config.coast_after_s * 1e6)
         self._reinit_fix = bool(config.reinit_on_fix)
         self._smooth_us = float(config.gamma_smooth_s) * 1e6
+        self._bgain = float(config.velocity_bias_gain)
+        self._vcorr = np.zeros(3)  # mm per IMU step added to the refreshed increments
         self._t_fix_p: int | None = None  # sample instant of the previous position fix applied
         self._yprev = np.zeros((1, 2, 3), dtype=np.float32)
 
@@ -513,6 +515,8 @@ class Tracker:
         yp[0, 1] = p1 - p2
         gam = self._gamma_fn(self._pcell.gamma, yp, self.n_p, self.N, self._rng)
         out = np.asarray(self._pcell.initialize(ring.window()[None], gam))[0]  # [m, 3] last m steps
+        if self._bgain:
+            out = out + self._vcorr  # dy_j <- dy_j + v_b (mm per step)
         self.counts["refreshes"] += 1
         j = int(np.searchsorted(h.t[:nh], t_f, side="right"))  # first tick after the fix
         k = min(nh - j, out.shape[0], nh - 1)
@@ -568,7 +572,11 @@ class Tracker:
             if kind == 1:
                 self.q = ypr_to_quat(*self.ypr)
             elif self._reinit_fix:
-                self._t_fix_p = t if self._t_fix_p is None or t > self._t_fix_p else self._t_fix_p
+                t0 = self._t_fix_p
+                if self._bgain and t0 is not None and t - t0 >= self._period:
+                    # v_b <- v_b + g c / K: integral action on a persistent velocity error (accelerometer bias)
+                    self._vcorr += (self._bgain * self._period / (t - t0)) * c
+                self._t_fix_p = t if t0 is None or t > t0 else t0
                 self._refresh(t)
             else:
                 self._feedback(t, c)

@@ -52,7 +52,7 @@ def sender_ts(fusion, dev, source, t_local, ref_ts):
     return int(t_local - (clk.to_local(ref_ts) - ref_ts))
 
 
-def tracking_fusion(duration_s=2.0, config=FusionConfig(), **kw):
+def tracking_fusion(duration_s=2.0, config=FusionConfig.paper(), **kw):
     sess = synth_session(duration_s, **kw)
     fusion = Fusion(config, fake_cells(M, M))
     poses = run(fusion, sess.items)
@@ -64,7 +64,7 @@ def tracking_fusion(duration_s=2.0, config=FusionConfig(), **kw):
 
 def test_initializes_after_fix_orientation_and_full_window():
     sess = synth_session(1.0)
-    fusion = Fusion(FusionConfig(), fake_cells(M, M))
+    fusion = Fusion(FusionConfig.paper(), fake_cells(M, M))
     imu = [it for it in sess.items if type(it[0]) is Imu]
     fixes = [it for it in sess.items if type(it[0]) is not Imu]
     # a full window of IMU alone: nothing published, still initializing
@@ -118,7 +118,7 @@ def _fix_before_next_tick(sess, kind):
 @pytest.mark.parametrize("kinds", [("pos",), ("dmp",), ("pos", "dmp")])
 def test_fix_for_this_tick_is_taken_and_the_other_increment_predicted(kinds):
     sess = synth_session(1.5)
-    fusion = Fusion(FusionConfig(), fake_cells(M, M))
+    fusion = Fusion(FusionConfig.paper(), fake_cells(M, M))
     head, (imu, imu_arr) = _fix_before_next_tick(sess, kinds)
     run(fusion, head)
     tr = fusion.tracker(0)
@@ -152,7 +152,7 @@ def test_fix_for_this_tick_is_taken_and_the_other_increment_predicted(kinds):
 
 def test_late_vision_fix_reanchors_track():
     sess = synth_session(1.5)
-    fusion = Fusion(FusionConfig(), fake_cells(M, M))
+    fusion = Fusion(FusionConfig.paper(), fake_cells(M, M))
     head, (imu, imu_arr) = _fix_before_next_tick(sess, ("pos",))
     run(fusion, head)
     tr = fusion.tracker(0)
@@ -180,7 +180,7 @@ def test_late_vision_fix_reanchors_track():
 def test_rewind_beats_applying_fixes_on_arrival():
     err = {}
     for rewind in (True, False):
-        sess, fusion, poses = tracking_fusion(4.0, FusionConfig(rewind=rewind), vision_latency_us=50_000)
+        sess, fusion, poses = tracking_fusion(4.0, FusionConfig.paper(rewind=rewind), vision_latency_us=50_000)
         ep, _ = errors(sess, poses)
         err[rewind] = float(np.mean(ep[100:]))
     assert err[True] < 0.5 * err[False], err
@@ -220,7 +220,7 @@ def test_duplicate_imu_datagram_is_dropped():
 
 def test_out_of_order_imu_sample_is_dropped_and_counted():
     sess = synth_session(1.0)
-    fusion = Fusion(FusionConfig(), fake_cells(M, M))
+    fusion = Fusion(FusionConfig.paper(), fake_cells(M, M))
     poses = run(fusion, sess.items)
     last = last_ts(sess.items, Imu)
     old = Imu(0, last.seq - 3, last.ts - 15_000, last.a, last.g, last.tx - 15_000)
@@ -231,7 +231,7 @@ def test_out_of_order_imu_sample_is_dropped_and_counted():
 
 def test_out_of_order_fix_is_placed_by_sample_time():
     sess = synth_session(1.5)
-    fusion = Fusion(FusionConfig(), fake_cells(M, M))
+    fusion = Fusion(FusionConfig.paper(), fake_cells(M, M))
     head, (imu, imu_arr) = _fix_before_next_tick(sess, ("pos",))
     run(fusion, head)
     tr = fusion.tracker(0)
@@ -268,7 +268,7 @@ def test_fix_older_than_history_is_dropped_and_counted():
 
 def test_vision_loss_turns_degraded_and_keeps_predicting():
     sess = synth_session(4.0, occlude=((1.5, 3.0),))
-    fusion = Fusion(FusionConfig(degraded_after_s=0.5), fake_cells(M, M))
+    fusion = Fusion(FusionConfig.paper(degraded_after_s=0.5), fake_cells(M, M))
     states = {}
     poses = []
     for msg, arr in sess.items:
@@ -290,7 +290,7 @@ def test_vision_loss_turns_degraded_and_keeps_predicting():
 
 def test_vision_loss_is_reported_in_status():
     sess = synth_session(3.0, occlude=((1.5, 3.0),))
-    fusion = Fusion(FusionConfig(), fake_cells(M, M))
+    fusion = Fusion(FusionConfig.paper(), fake_cells(M, M))
     poses = run(fusion, sess.items)
     st = fusion.status(poses[-1].ts_us)
     assert st["state"] == "degraded"
@@ -304,8 +304,8 @@ def test_two_styluses_do_not_affect_each_other():
     a = synth_session(2.0, dev=0)
     b = synth_session(2.0, dev=1, seed=5, motion=Motion(c=(10.0, -20.0, 30.0), freq=(0.9, 0.3, 0.6)),
                       duplicate_imu=(100,), drop_imu=tuple(range(200, 230)))
-    alone = run(Fusion(FusionConfig(), fake_cells(M, M)), a.items)
-    fusion = Fusion(FusionConfig(), fake_cells(M, M))
+    alone = run(Fusion(FusionConfig.paper(), fake_cells(M, M)), a.items)
+    fusion = Fusion(FusionConfig.paper(), fake_cells(M, M))
     both = run(fusion, merge(a, b))
     mine = [p for p in both if p.dev == 0]
     assert mine == alone
@@ -317,9 +317,9 @@ def test_ingest_many_batches_cells_and_matches_ingest():
     a = synth_session(1.5, dev=0)
     b = synth_session(1.5, dev=1, seed=3, motion=Motion(c=(5.0, 5.0, 20.0)))
     items = merge(a, b)
-    ref = run(Fusion(FusionConfig(), fake_cells(M, M)), items)
+    ref = run(Fusion(FusionConfig.paper(), fake_cells(M, M)), items)
     cells = fake_cells(M, M)
-    fusion = Fusion(FusionConfig(), cells)
+    fusion = Fusion(FusionConfig.paper(), cells)
     got = []
     for k in range(0, len(items), 16):
         got += fusion.ingest_many(items[k:k + 16])
@@ -357,7 +357,7 @@ def test_long_imu_gap_reinitializes():
 
 def test_imu_silence_reinitializes():
     sess = synth_session(2.0)
-    fusion = Fusion(FusionConfig(imu_timeout_s=0.3), fake_cells(M, M))
+    fusion = Fusion(FusionConfig.paper(imu_timeout_s=0.3), fake_cells(M, M))
     poses = run(fusion, sess.items)
     last = last_ts(sess.items, Imu)
     fusion.ingest(Imu(0, last.seq + 1, last.ts + 5000, last.a, last.g, None), sess.items[-1][1] + 600_000)
@@ -406,7 +406,7 @@ def test_ingest_rejects_non_sensor_messages():
     from fusiond.protocol import Sub
 
     with pytest.raises(TypeError, match="Imu, Dmp or Pos"):
-        Fusion(FusionConfig(), fake_cells(M, M)).ingest(Sub(None), 0)
+        Fusion(FusionConfig.paper(), fake_cells(M, M)).ingest(Sub(None), 0)
 
 
 def test_velocity_feedback_bounds_drift_of_a_biased_position_cell():
@@ -419,7 +419,7 @@ def test_velocity_feedback_bounds_drift_of_a_biased_position_cell():
         sess = synth_session(4.0)
         cells = fake_cells(M, M)
         cells = type(cells)(cells.orientation, Biased(M, M))
-        poses = run(Fusion(FusionConfig(velocity_feedback=gain), cells), sess.items)
+        poses = run(Fusion(FusionConfig.paper(velocity_feedback=gain), cells), sess.items)
         err[gain] = float(np.mean(errors(sess, poses)[0][-200:]))
     assert err[0.3] < 0.5 * err[0.0], err
     with pytest.raises(ValueError, match="velocity_feedback"):
@@ -437,7 +437,7 @@ def test_simulated_session_is_tracked_with_a_pose_per_imu_sample():
     for d in sim.truth:
         r = msgpack.unpackb(d.data)
         truth[r["imu_seq"]] = r
-    fusion = Fusion(FusionConfig(), fake_cells(M, M))
+    fusion = Fusion(FusionConfig.paper(), fake_cells(M, M))
     poses, imu_seqs = [], []
     for d in sim.datagrams:
         msg = decode(d.data)
