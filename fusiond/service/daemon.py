@@ -414,6 +414,13 @@ class Daemon:
         else:
             try:
                 poses = self.fusion.ingest_many(batch)
+                if len(poses) > 1:
+                    # Publish in the order one-by-one ingest calls would give (poses of an
+                    # earlier IMU datagram first), which is the order replay reproduces; the
+                    # values do not depend on batching (the cells compute rows independently).
+                    order = {(m.dev, m.seq): i for i, (m, _) in enumerate(batch) if type(m) is Imu}
+                    last = len(batch)
+                    poses.sort(key=lambda pe: order.get((pe.dev, pe.imu_seq), last))
             except Exception:
                 # A core bug on one datagram must not cost the others: run the batch again
                 # one by one.  Datagrams the failed call had already taken come back as

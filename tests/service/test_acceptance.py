@@ -464,8 +464,9 @@ def test_replay_of_the_live_recording_gives_every_published_pose_field_for_field
         np.testing.assert_array_equal(r["seq"], [p.seq for p in live])
         np.testing.assert_array_equal(r["lat"], [p.lat for p in live])
         np.testing.assert_array_equal(r["ypr"], [p.ypr for p in live])
-    # across styluses the daemon may batch; the replay's interleaving is still arrival order
-    assert sorted(fields(p) for p in res.poses) == sorted(fields(p) for p in clean.poses)
+    # across styluses too: the daemon publishes a batch in one-by-one order, so the whole
+    # stream, interleaving included, is the replay's
+    assert [fields(p) for p in res.poses] == [fields(p) for p in clean.poses]
 
 
 # ----------------------------------------------------------------------------
