@@ -937,4 +937,5 @@ class Tracker:
             "rewinds": {"pos": c["rewinds_pos"], "ori": c["rewinds_ori"]},
             "initializations": c["initializations"],
             "reinitializations": c["reinitializations"],
+            "refreshes": c["refreshes"],
         }
