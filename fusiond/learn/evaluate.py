@@ -46,7 +46,7 @@ from fusiond.learn import baselines as bl
 GAMMA_KINDS = ("uniform_velocity", "uniform_acceleration", "random")
 AXES = {"orientation": ("yaw", "pitch", "roll"), "position": ("x", "y", "z")}
 UNITS = {"orientation": "deg", "position": "mm"}
-BASELINES = ("zero_order_hold", "constant_velocity", "strapdown", "kalman")
+BASELINES = ("zero_order_hold", "constant_velocity", "strapdown", "strapdown_lever", "kalman", "kalman_open_loop")
 
 __all__ = [
     "ProtocolConfig",
@@ -282,12 +282,18 @@ def kalman_tracks(paths: list[str], test_windows, cfg: ProtocolConfig, wcfg, kcf
         tr = run_kalman(series.t[lo:], series.imu[lo:], _mapped_times(dmp), dmp["q"], _mapped_times(pos),
                         pos["p"], kcfg)
         out[(rec_i, dev)] = {"t": series.t[lo:], "p": tr.p, "ypr": tr.ypr, "lever": tr.lever[-1],
-                             "seconds": time.monotonic() - t0}
+                             "imu": series.imu[lo:], "track": tr, "seconds": time.monotonic() - t0}
     return out
 
 
-def kalman_increments(tracks: dict, windows, target: str, n: int) -> np.ndarray:
-    """The filter's n-step increments at the windows' ends, ``est(e) - est(e - n)`` ([W, 3], NaN where not run)."""
+def kalman_increments(tracks: dict, windows, target: str, n: int, open_loop: bool = False) -> np.ndarray:
+    """The filter's n-step increments at the windows' ends ([W, 3], NaN where not run).
+
+    ``open_loop=False``: ``est(e) - est(e - n)`` of the causal filter (it has used every measurement
+    up to e, including the stereo fix inside the last n steps).  ``open_loop=True``: the state at
+    ``e - n`` propagated with the IMU alone (:func:`fusiond.learn.kalman.open_loop_increments`), the
+    learned models' information setting.
+    """
     out = np.full((len(windows), 3), np.nan)
     key = "ypr" if target == "orientation" else "p"
     for (rec_i, dev), tr in tracks.items():
@@ -297,10 +303,15 @@ def kalman_increments(tracks: dict, windows, target: str, n: int) -> np.ndarray:
         e = np.searchsorted(tr["t"], windows.t_end[sel])
         ok = (e < tr["t"].size) & (e - n >= 0)
         ok[ok] &= tr["t"][e[ok]] == windows.t_end[sel[ok]]
-        est = tr[key]
-        d = est[e[ok]] - est[e[ok] - n]  # dY = est(e) - est(e - n)
-        if target == "orientation":
-            d = bl.wrap_deg(d)
+        if open_loop:
+            from fusiond.learn.kalman import open_loop_increments
+
+            d = open_loop_increments(tr["track"], tr["t"], tr["imu"], e[ok], n, target)
+        else:
+            est = tr[key]
+            d = est[e[ok]] - est[e[ok] - n]  # dY = est(e) - est(e - n)
+            if target == "orientation":
+                d = bl.wrap_deg(d)
         out[sel[ok]] = d
     return out
 
@@ -465,11 +476,14 @@ def run_protocol(cfg: ProtocolConfig, data: list[str] | None = None, workdir: st
     timings["kalman"] = time.monotonic() - t0
     for nn in cfg.ratios:
         te_o = datasets[("orientation", nn)][1].test
-        res["orientation"][str(nn)]["baselines"]["kalman"] = score(
-            kalman_increments(tracks, te_o, "orientation", int(nn)), te_o, "orientation")
+        for name, ol in (("kalman", False), ("kalman_open_loop", True)):
+            res["orientation"][str(nn)]["baselines"][name] = score(
+                kalman_increments(tracks, te_o, "orientation", int(nn), ol), te_o, "orientation")
     k_pos = score(kalman_increments(tracks, te, "position", n), te, "position")
+    k_pos_ol = score(kalman_increments(tracks, te, "position", n, True), te, "position")
     for init in cfg.inits:
         res["position"][init]["baselines"]["kalman"] = k_pos
+        res["position"][init]["baselines"]["kalman_open_loop"] = k_pos_ol
     res["kalman"] = {f"{r}/{d}": {"seconds": v["seconds"], "lever_mm": [float(x) for x in v["lever"]]}
                      for (r, d), v in tracks.items()}
 
@@ -527,7 +541,7 @@ def make_figures(res: dict, figdir: str | Path) -> dict[str, str]:
         fig, axs = plt.subplots(1, 3, figsize=(13, 4), sharey=False)
         for ax, (c, name) in zip(axs, ((1, "pitch"), (2, "roll"), (0, "yaw"))):
             series = {"OCasLSTM": [res["orientation"][str(n)]["ocaslstm"]["label"][c] for n in ratios]}
-            for b in ("constant_velocity", "strapdown", "kalman"):
+            for b in ("constant_velocity", "strapdown", "kalman", "kalman_open_loop"):
                 series[b] = [res["orientation"][str(n)]["baselines"][b]["label"][c] for n in ratios]
             for lab, ys in series.items():
                 ax.plot(ratios, ys, marker="o", lw=2 if lab == "OCasLSTM" else 1, label=lab)
@@ -578,7 +592,7 @@ def make_figures(res: dict, figdir: str | Path) -> dict[str, str]:
                 ax.plot(range(1, len(ys) + 1), ys, marker="o", color=f"C{i}", label=f"PCasLSTM {init}")
                 ax.axhline(float(np.nanmean(r["baselines"]["strapdown"][ref])), color=f"C{i}", ls=":", lw=1,
                            label=f"strapdown ({init} velocity)")
-            for b, st in (("constant_velocity", "--"), ("kalman", "-.")):
+            for b, st in (("constant_velocity", "--"), ("kalman", "-."), ("kalman_open_loop", (0, (1, 3)))):
                 ax.axhline(float(np.nanmean(any_init["baselines"][b][ref])), color="k", ls=st, lw=1, label=b)
             ax.set_title(f"position MAE per CasLSTM unit vs {'stereo labels' if ref == 'label' else 'truth'}")
             ax.set_xlabel("CasLSTM unit")
@@ -644,18 +658,20 @@ def kalman_comparison(res: dict) -> list[str]:
     for n in sorted(res["orientation"], key=int):
         r = res["orientation"][n]
         parts = []
-        for ref in ("label", "truth"):
-            mine, kf = np.mean(r["ocaslstm"][ref]), np.mean(r["baselines"]["kalman"][ref])
-            parts.append(f"vs {ref} {mine:.4f} against {kf:.4f} deg ({'better' if mine < kf else 'worse'}, "
-                         f"x{mine / kf:.2f})")
-        lines.append(f"OCasLSTM n={n} against the Kalman filter, mean over axes: " + "; ".join(parts) + ".")
+        for kname, label in (("kalman", "filter"), ("kalman_open_loop", "open loop")):
+            for ref in ("label", "truth"):
+                mine, kf = np.mean(r["ocaslstm"][ref]), np.mean(r["baselines"][kname][ref])
+                parts.append(f"{label} vs {ref}: {mine:.4f} against {kf:.4f} deg "
+                             f"({'better' if mine < kf else 'worse'}, x{mine / kf:.2f})")
+        lines.append(f"OCasLSTM n={n}, mean over axes: " + "; ".join(parts) + ".")
     for init, r in res["position"].items():
         parts = []
-        for ref in ("label", "truth"):
-            mine, kf = np.mean(r["units"][-1][ref]), np.mean(r["baselines"]["kalman"][ref])
-            parts.append(f"vs {ref} {mine:.3f} against {kf:.3f} mm ({'better' if mine < kf else 'worse'}, "
-                         f"x{mine / kf:.2f})")
-        lines.append(f"PCasLSTM {init} (last unit) against the Kalman filter: " + "; ".join(parts) + ".")
+        for kname, label in (("kalman", "filter"), ("kalman_open_loop", "open loop")):
+            for ref in ("label", "truth"):
+                mine, kf = np.mean(r["units"][-1][ref]), np.mean(r["baselines"][kname][ref])
+                parts.append(f"{label} vs {ref}: {mine:.3f} against {kf:.3f} mm "
+                             f"({'better' if mine < kf else 'worse'}, x{mine / kf:.2f})")
+        lines.append(f"PCasLSTM {init} (last unit), mean over axes: " + "; ".join(parts) + ".")
     return lines
 
 
@@ -691,6 +707,12 @@ def write_report(res: dict, out: str | Path, figures: dict[str, str], command: s
     a("")
     a("### Compared with the Kalman filter")
     a("")
+    a("Two ways to score the filter: *filter* differences its causal estimate at the window's ends, so it has "
+      "used every measurement up to the window's end, including the stereo fix (20 Hz) and the DMP samples "
+      "inside the last n steps, which the learned models never see as labels; *open loop* propagates its state "
+      "at the start of the last n steps with the IMU alone (and the attitude filter's orientation, as the "
+      "models get the window's DMP orientation): the models' own information setting.")
+    a("")
     for line in kalman_comparison(res):
         a(f"- {line}")
     a("")
@@ -725,7 +747,7 @@ def write_report(res: dict, out: str | Path, figures: dict[str, str], command: s
     a("")
     a("### Baselines on the same windows (pitch / roll / yaw, deg)")
     a("")
-    names = ("zero_order_hold", "constant_velocity", "strapdown", "kalman")
+    names = ("zero_order_hold", "constant_velocity", "strapdown", "kalman", "kalman_open_loop")
     a("| ratio n | reference | " + " | ".join(["OCasLSTM"] + list(names)) + " |")
     a("|---|---|" + "---|" * (len(names) + 1))
     for n in sorted(res["orientation"], key=int):
@@ -764,14 +786,13 @@ def write_report(res: dict, out: str | Path, figures: dict[str, str], command: s
     a("Baselines on the same windows (x / y / z mm; strapdown starts from each initialization's velocity, "
       "`strapdown_lever` adds the stylus' design lever arm of 90 mm):")
     a("")
-    a("| initialization | reference | last unit | " + " | ".join(
-        ("zero_order_hold", "constant_velocity", "strapdown", "strapdown_lever", "kalman")) + " |")
-    a("|---|---|---|---|---|---|---|---|")
+    pnames = ("zero_order_hold", "constant_velocity", "strapdown", "strapdown_lever", "kalman", "kalman_open_loop")
+    a("| initialization | reference | last unit | " + " | ".join(pnames) + " |")
+    a("|---|---|---|" + "---|" * len(pnames))
     for init, r in res["position"].items():
         for ref in ("label", "truth"):
             cells = [_row(r["units"][-1][ref], "{:.3f}").replace(" | ", " / ")]
-            cells += [_row(r["baselines"][b][ref], "{:.3f}").replace(" | ", " / ")
-                      for b in ("zero_order_hold", "constant_velocity", "strapdown", "strapdown_lever", "kalman")]
+            cells += [_row(r["baselines"][b][ref], "{:.3f}").replace(" | ", " / ") for b in pnames]
             a(f"| {init} | {ref} | " + " | ".join(cells) + " |")
     a("")
     if "fig5" in rel:

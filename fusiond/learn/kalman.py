@@ -35,7 +35,7 @@ from scipy.spatial.transform import Rotation
 
 from fusiond.core.features import GRAVITY, rotation_matrices
 
-__all__ = ["KalmanConfig", "KalmanTrack", "run_kalman"]
+__all__ = ["KalmanConfig", "KalmanTrack", "run_kalman", "open_loop_increments"]
 
 
 @dataclass(frozen=True)
@@ -109,6 +109,10 @@ class KalmanTrack:
         Estimated tip relative to the accelerometer, body frame, mm.
     accel_bias : float64 [K, 3]
         m/s^2, body frame.
+    x : float64 [K, 15]
+        Position-filter state ``[p_imu, v, b_a, phi, r]`` after each sample (NaN before the first fix).
+    gyro_bias : float64 [K, 3]
+        rad/s, body frame.
     """
 
     p: np.ndarray
@@ -116,6 +120,8 @@ class KalmanTrack:
     ypr: np.ndarray
     lever: np.ndarray
     accel_bias: np.ndarray
+    x: np.ndarray | None = None
+    gyro_bias: np.ndarray | None = None
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -225,6 +231,8 @@ def run_kalman(t_imu: np.ndarray, imu: np.ndarray, dmp_t: np.ndarray, dmp_q: np.
     out_q = np.empty((K, 4))
     out_r = np.empty((K, 3))
     out_b = np.empty((K, 3))
+    out_x = np.full((K, 15), np.nan)
+    out_bg = np.empty((K, 3))
     jd = jp = 0
     eye3 = np.eye(3)
     for k in range(K):
@@ -296,9 +304,71 @@ def run_kalman(t_imu: np.ndarray, imu: np.ndarray, dmp_t: np.ndarray, dmp_q: np.
         out_q[k] = q if q[0] >= 0 else -q
         out_r[k] = x[12:15]
         out_b[k] = x[6:9]
+        out_bg[k] = bg
         if started:
+            out_x[k] = x
             out_p[k] = x[0:3] + rotation_matrices(q) @ x[12:15]  # tip = p_imu + R r
     ypr = Rotation.from_quat(out_q[:, [1, 2, 3, 0]]).as_euler("ZYX", degrees=True)
     for c in (0, 2):
         ypr[:, c] = np.unwrap(ypr[:, c], period=360.0)
-    return KalmanTrack(p=out_p, q=out_q, ypr=ypr, lever=out_r, accel_bias=out_b)
+    return KalmanTrack(p=out_p, q=out_q, ypr=ypr, lever=out_r, accel_bias=out_b, x=out_x, gyro_bias=out_bg)
+
+
+def open_loop_increments(track: KalmanTrack, t_imu: np.ndarray, imu: np.ndarray, ends: np.ndarray, n: int,
+                         target: str) -> np.ndarray:
+    """n-step increments from the filter's state at ``e - n`` propagated to ``e`` with no measurement.
+
+    This puts the filter in the learned models' information setting: everything up to
+    sample ``e - n``, then only the IMU (and, for position, the attitude filter's orientation,
+    as the models get the window's DMP orientation) over the last n steps.
+
+    Parameters
+    ----------
+    track : KalmanTrack
+        From :func:`run_kalman` over ``t_imu``, ``imu``.
+    t_imu : int64 [K]
+        us.
+    imu : array [K, 6]
+    ends : int array [W]
+        Sample indices ``e`` of the window ends (``e >= n``).
+    n : int
+    target : {"orientation", "position"}
+
+    Returns
+    -------
+    ndarray float64 [W, 3]
+        ``[dyaw, dpitch, droll]`` deg (wrapped) or ``[dx, dy, dz]`` mm of the tip; NaN where the
+        position filter had not started at ``e - n``.
+    """
+    ends = np.asarray(ends, dtype=np.int64)
+    s0 = ends - n
+    if np.any(s0 < 0):
+        raise ValueError("open_loop_increments: every window end needs n samples before it")
+    dt = np.diff(np.asarray(t_imu, dtype=np.int64)).astype(np.float64) * 1e-6  # dt[k-1]: step k-1 -> k, s
+    imu = np.asarray(imu, dtype=np.float64)
+    if target == "orientation":
+        q0 = track.q[s0]
+        start = Rotation.from_quat(q0[:, [1, 2, 3, 0]])
+        rot = start
+        bg = track.gyro_bias[s0]
+        for j in range(1, n + 1):
+            k = s0 + j
+            rot = rot * Rotation.from_rotvec((imu[k, 3:] - bg) * dt[k - 1][:, None])  # q <- q Exp((g - b_g) dt)
+        d = rot.as_euler("ZYX", degrees=True) - start.as_euler("ZYX", degrees=True)
+        return 180.0 - np.mod(180.0 - d, 360.0)
+    x = track.x[s0]
+    p, v, ba, phi, r = x[:, 0:3].copy(), x[:, 3:6].copy(), x[:, 6:9], x[:, 9:12], x[:, 12:15]
+    for j in range(1, n + 1):
+        k = s0 + j
+        R = rotation_matrices(track.q[k])
+        f = imu[k, :3]
+        fc = f - ba + np.cross(phi, f)
+        a = np.einsum("wij,wj->wi", R, fc)
+        a[:, 2] -= GRAVITY  # a = R f_c - G e_z
+        a *= 1000.0  # mm/s^2
+        h = dt[k - 1][:, None]
+        p += v * h + 0.5 * a * h * h  # p += v dt + a dt^2 / 2
+        v += a * h
+    tip_end = p + np.einsum("wij,wj->wi", rotation_matrices(track.q[ends]), r)  # tip = p_imu + R r
+    tip_start = x[:, 0:3] + np.einsum("wij,wj->wi", rotation_matrices(track.q[s0]), r)
+    return tip_end - tip_start

@@ -144,3 +144,27 @@ def test_kalman_filter_needs_a_dmp_sample():
     with pytest.raises(ValueError, match="no DMP sample"):
         run_kalman(np.arange(5) * 5000, np.zeros((5, 6)), np.zeros(0, np.int64), np.zeros((0, 4)),
                    np.zeros(0, np.int64), np.zeros((0, 3)))
+
+
+def test_kalman_open_loop_increment_follows_the_imu_on_a_constant_velocity_track():
+    from fusiond.learn.kalman import open_loop_increments
+
+    rng = np.random.default_rng(8)
+    K = 2000
+    t_us = np.arange(K, dtype=np.int64) * 5000
+    v_true = np.array([20.0, -10.0, 5.0])  # mm/s
+    p_true = np.array([0.0, 0.0, 25.0]) + (t_us[:, None] * 1e-6) * v_true
+    imu = np.zeros((K, 6))
+    imu[:, 2] = GRAVITY
+    imu[:, 3:] = rng.normal(0, 1e-4, (K, 3))
+    dmp_t = t_us[::2]
+    dmp_q = np.tile([1.0, 0.0, 0.0, 0.0], (dmp_t.size, 1))
+    pos_t = t_us[::10]
+    pos_p = p_true[::10] + rng.normal(0, 0.1, (pos_t.size, 3))
+    tr = run_kalman(t_us, imu, dmp_t, dmp_q, pos_t, pos_p, KalmanConfig(accel_noise=0.05))
+    ends = np.arange(K // 2, K, 7)
+    n = 10
+    inc = open_loop_increments(tr, t_us, imu, ends, n, "position")
+    np.testing.assert_allclose(inc.mean(axis=0), v_true * n * 0.005, atol=0.02)  # mm over 50 ms
+    ori = open_loop_increments(tr, t_us, imu, ends, n, "orientation")
+    assert np.abs(ori).max() < 0.01  # deg: level and still

@@ -61,13 +61,14 @@ def test_quick_protocol_yields_finite_table1_and_fig5_and_a_report(tmp_path):
     res = run_protocol(cfg, workdir=tmp_path / "sim", progress=False, log=lambda *_: None)
     r2 = res["orientation"]["2"]
     assert np.all(np.isfinite(r2["ocaslstm"]["label"])) and np.all(np.isfinite(r2["ocaslstm"]["truth"]))
-    for b in ("zero_order_hold", "constant_velocity", "strapdown", "kalman"):
+    for b in ("zero_order_hold", "constant_velocity", "strapdown", "kalman", "kalman_open_loop"):
         assert np.all(np.isfinite(r2["baselines"][b]["label"])), b
     assert set(res["position"]) == {"uniform_velocity", "uniform_acceleration", "random"}
     for init, r in res["position"].items():
         assert len(r["units"]) == 2
         assert all(np.all(np.isfinite(u["label"])) for u in r["units"]), init
         assert np.all(np.isfinite(r["baselines"]["kalman"]["label"]))
+        assert np.all(np.isfinite(r["baselines"]["kalman_open_loop"]["label"]))
     # zero-order hold scores exactly the mean |increment|
     np.testing.assert_allclose(r2["baselines"]["zero_order_hold"]["label"], r2["mean_abs_increment"])
     assert res["data"]["sessions"][0]["seed"] == 101
