@@ -418,7 +418,10 @@ class Daemon:
                     # Publish in the order one-by-one ingest calls would give (poses of an
                     # earlier IMU datagram first), which is the order replay reproduces; the
                     # values do not depend on batching (the cells compute rows independently).
-                    order = {(m.dev, m.seq): i for i, (m, _) in enumerate(batch) if type(m) is Imu}
+                    order: dict = {}
+                    for i, (m, _) in enumerate(batch):
+                        if type(m) is Imu:
+                            order.setdefault((m.dev, m.seq), i)  # a duplicate keeps the first copy's place
                     last = len(batch)
                     poses.sort(key=lambda pe: order.get((pe.dev, pe.imu_seq), last))
             except Exception:
