@@ -575,6 +575,8 @@ class Daemon:
             await asyncio.wait_for(reader.read(256), STATUS_CLIENT_TIMEOUT_S)
         except (asyncio.TimeoutError, ConnectionError, OSError):
             pass
+        except asyncio.CancelledError:
+            pass  # the daemon is stopping while a client holds its connection: it has its answer
         finally:
             writer.close()
 
