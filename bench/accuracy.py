@@ -68,15 +68,44 @@ def make_session(seed: int, duration_s: float, path: Path, sim_config=None) -> d
     return {"dmp_latency_ms": p["dmp"].get("latency_ms"), "dmp_misalignment_deg": p["dmp"].get("misalignment_deg")}
 
 
-def score(path: Path, model_dir, config: FusionConfig) -> dict:
+def ori_mae_two_sided(ts, q_est, ref_ts, ref_p, ref_q, iters: int = 5) -> float:
+    """Orientation MAE (deg) after removing a constant world-frame *and* a constant body-frame rotation.
+
+    ``R_est ~= C_w R_ref C_b``: the DMP reports its own frame, offset from the
+    truth both in heading (world side) and by its mounting misalignment to the
+    raw IMU (body side); both are constant.  Fitted by alternating chordal
+    means.  An informative second reading: the targets are judged on
+    :func:`fusiond.metrics.pose_errors` (world side only).
+    """
+    from scipy.spatial.transform import Rotation
+
+    from fusiond.metrics import interpolate_reference, rotations
+
+    _, rq, valid = interpolate_reference(ref_ts, ref_p, ref_q, ts)
+    re, rr = rotations(np.asarray(q_est)[valid]), rotations(rq[valid])
+    cb = Rotation.identity()
+    for _ in range(iters):
+        cw = (re * (rr * cb).inv()).mean()  # C_w = mean(R_est (R_ref C_b)^T)
+        cb = ((cw * rr).inv() * re).mean()  # C_b = mean((C_w R_ref)^T R_est)
+    return float(np.degrees(((cw * rr * cb).inv() * re).magnitude()).mean())
+
+
+def score(path: Path, model_dir, config: FusionConfig, two_sided: bool = True) -> dict:
     """Replay ``path`` through the core with ``config``; fused and hold-newest errors, cases, wall time."""
-    from fusiond.replay import accuracy_against_truth, replay
+    from fusiond.recording import load_recording
+    from fusiond.replay import accuracy_against_truth, poses_to_arrays, replay
 
     res = replay(path, model_dir, fusion_config=config)
     acc = accuracy_against_truth(path, res.poses)[0]
     st = res.status["styluses"]["0"]
-    return {"fused": acc["fused"], "hold": acc.get("hold_newest_fix", {}), "poses": len(res.poses),
-            "cases": st["cases"], "wall_s": res.wall_s, "us_per_pose": 1e6 * res.wall_s / max(len(res.poses), 1)}
+    out = {"fused": acc["fused"], "hold": acc.get("hold_newest_fix", {}), "poses": len(res.poses),
+           "cases": st["cases"], "wall_s": res.wall_s, "us_per_pose": 1e6 * res.wall_s / max(len(res.poses), 1),
+           "dmp_lag_est_ms": st.get("dmp_lag_ms")}
+    if two_sided:
+        tr = load_recording(path).truth[0]
+        c = poses_to_arrays(res.poses)
+        out["fused"]["ori_mae2_deg"] = ori_mae_two_sided(c["ts"], c["q"], tr["ts"], tr["p"], tr["q"])
+    return out
 
 
 def parse_set(items) -> dict:
@@ -101,14 +130,16 @@ def run(seeds, duration_s: float, model_dir, config: FusionConfig, arrival: bool
             r = score(path, model_dir, config)
             row = {"seed": seed, **drawn, **r}
             if arrival:
-                row["arrival"] = score(path, model_dir, dataclasses.replace(config, rewind=False))["fused"]
+                row["arrival"] = score(path, model_dir, dataclasses.replace(config, rewind=False), False)["fused"]
             rows.append(row)
             f, h = r["fused"], r["hold"]
             log(f"seed {seed}: pos {f['pos_mae_mm']:.3f} mm (hold {h.get('pos_mae_mm', float('nan')):.3f})  "
                 f"ori {f['ori_mae_deg']:.4f} deg (hold {h.get('ori_mae_deg', float('nan')):.4f})  "
                 + (f"on arrival pos {row['arrival']['pos_mae_mm']:.3f} ori {row['arrival']['ori_mae_deg']:.4f}  "
                    if arrival else "")
-                + f"[DMP lag {drawn['dmp_latency_ms']:.1f} ms]  {r['us_per_pose']:.0f} us/pose")
+                + f"ori(world+mount offsets) {f['ori_mae2_deg']:.4f}  "
+                + f"[DMP lag {drawn['dmp_latency_ms']:.1f} ms, est {r['dmp_lag_est_ms']} + gyro delay, "
+                  f"mount {drawn['dmp_misalignment_deg']:.1f} deg]  {r['us_per_pose']:.0f} us/pose")
 
     def med(get):
         return float(np.median([get(r) for r in rows]))
@@ -118,6 +149,7 @@ def run(seeds, duration_s: float, model_dir, config: FusionConfig, arrival: bool
         "ori_deg": med(lambda r: r["fused"]["ori_mae_deg"]),
         "hold_pos_mm": med(lambda r: r["hold"]["pos_mae_mm"]),
         "hold_ori_deg": med(lambda r: r["hold"]["ori_mae_deg"]),
+        "ori2_deg": med(lambda r: r["fused"]["ori_mae2_deg"]),
         "pos_p99_mm": med(lambda r: r["fused"]["pos_p99_mm"]),
         "ori_p99_deg": med(lambda r: r["fused"]["ori_p99_deg"]),
         "us_per_pose": med(lambda r: r["us_per_pose"]),
@@ -140,6 +172,7 @@ def report(result: dict, log=print) -> bool:
         if f"arrival_{key}_{unit}" in s:
             line += f"{s[f'arrival_{key}_{unit}']:>12.4f}"
         log(line)
+    log(f"orientation MAE with the mounting offset removed too (informative): {s['ori2_deg']:.4f} deg")
     log(f"p99 error: position {s['pos_p99_mm']:.3f} mm, orientation {s['ori_p99_deg']:.4f} deg; "
         f"replay {s['us_per_pose']:.0f} us per pose")
     checks = [

@@ -90,6 +90,53 @@ def bench(cells, styluses: int, ticks: int, runs: int) -> np.ndarray:
     return out
 
 
+def ready_time(model_dir: str | None, runs: int = 3) -> tuple[list[float], list[float]]:
+    """Seconds from spawning ``fusiond run`` to its ``READY=1`` (sd_notify), and ``load_cells`` alone in-process.
+
+    The daemon gets a private ``NOTIFY_SOCKET`` (a Unix datagram socket here)
+    and loopback ports; it is stopped with SIGTERM after READY.
+    """
+    import os
+    import signal
+    import socket
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    spawn = []
+    for i in range(runs):
+        with tempfile.TemporaryDirectory() as tmp:
+            nsock = os.path.join(tmp, "notify.sock")
+            srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            srv.bind(nsock)
+            srv.settimeout(15.0)
+            ports = []
+            for _ in range(2):
+                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                    s.bind(("127.0.0.1", 0))
+                    ports.append(s.getsockname()[1])
+            cmd = [sys.executable, "-m", "fusiond", "run", "--ingest", f"127.0.0.1:{ports[0]}", "--publish",
+                   f"127.0.0.1:{ports[1]}", "--status-socket", os.path.join(tmp, "status.sock"), "--log-level",
+                   "warning"] + (["--model", model_dir] if model_dir else [])
+            t0 = time.perf_counter()
+            proc = subprocess.Popen(cmd, cwd=root, env=dict(os.environ, NOTIFY_SOCKET=nsock))
+            try:
+                while True:
+                    msg = srv.recv(4096).decode()
+                    if "READY=1" in msg:
+                        spawn.append(time.perf_counter() - t0)
+                        break
+            finally:
+                proc.send_signal(signal.SIGTERM)
+                proc.wait(timeout=10)
+                srv.close()
+    load = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        load_cells(model_dir)
+        load.append(time.perf_counter() - t0)
+    return spawn, load
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--models", help="model directory (default: random-weight models of the default shape)")
@@ -99,7 +146,14 @@ def main() -> int:
     ap.add_argument("--k", type=int, default=3)
     ap.add_argument("--ticks", type=int, default=2000)
     ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--ready", action="store_true",
+                    help="also time `fusiond run` from spawn to READY=1 with these models (default: shipped)")
     args = ap.parse_args()
+    if args.ready:
+        spawn, load = ready_time(args.models)
+        print(f"daemon spawn -> READY=1: median {np.median(spawn):.3f} s (runs {', '.join(f'{x:.3f}' for x in spawn)}); "
+              f"load_cells alone: median {1e3 * np.median(load):.1f} ms; target < 1 s: "
+              f"{'met' if np.median(spawn) < 1.0 else 'NOT met'}")
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(args.models) if args.models else Path(tmp)
         if not args.models:

@@ -105,6 +105,26 @@ class FusionConfig:
         (``v_b += gain c / K``).  A per-device accelerometer bias the cells
         cannot know integrates into a steady velocity error over the
         cascade's window; 0 disables.
+    selffed_bias_gain : float
+        With ``reinit_on_fix``: gain of an integral correction ``v_s`` (mm
+        per IMU step) added to the per-tick cell's self-fed increments, fed
+        at each re-initialisation by the mean difference between the
+        cascade's re-estimates and the self-fed increments of the ticks it
+        re-estimated (``v_s += gain * mean(dy_cascade - dy_selffed)``); 0
+        disables.
+    dmp_lag_estimate : bool
+        Estimate the DMP's lag behind the raw gyroscope online
+        (:class:`~fusiond.core.tracker.DmpLagEstimator`) and place every DMP
+        fix at its stamp minus that lag.  The shipped orientation cell is
+        trained on labels moved the same way (tools/train_shipped.py).
+    dmp_lag_prior_ms : float
+        Lag behind the gyro assumed until the estimate is ready (~2 s of DMP
+        fixes), ms (nominal DMP latency 10 ms minus the gyro's 4.8 ms).
+    gyro_delay_ms : float
+        Delay of the raw gyro behind the motion, ms: the MPU-6050 low-pass
+        filter's (DLPF_CFG 3: 4.8 ms, datasheet register 26).  With
+        ``dmp_lag_estimate``, a DMP fix is placed at its stamp minus the
+        estimated lag minus this, i.e. at the instant of the motion it shows.
     seed : int
         Seed of the Gamma ``random`` initialisation (per stylus: seed + dev).
     """
@@ -128,6 +148,10 @@ class FusionConfig:
     reinit_on_fix: bool = True
     gamma_smooth_s: float = 0.4
     velocity_bias_gain: float = 0.1
+    selffed_bias_gain: float = 0.0
+    dmp_lag_estimate: bool = True
+    dmp_lag_prior_ms: float = 5.0
+    gyro_delay_ms: float = 4.8
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -149,10 +173,19 @@ class FusionConfig:
         if isinstance(self.pos_fix_gain, bool) or not isinstance(self.pos_fix_gain, (int, float)) \
                 or not 0.0 < self.pos_fix_gain <= 1.0:
             bad("pos_fix_gain", "must be a number in (0, 1]")
-        for key in ("coast_tau_s", "coast_after_s", "gamma_smooth_s", "velocity_bias_gain"):
+        for key in ("coast_tau_s", "coast_after_s", "gamma_smooth_s", "velocity_bias_gain",
+                    "selffed_bias_gain"):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
                 bad(key, "must be a number >= 0")
+        if not isinstance(self.dmp_lag_estimate, bool):
+            bad("dmp_lag_estimate", "must be true or false")
+        if isinstance(self.dmp_lag_prior_ms, bool) or not isinstance(self.dmp_lag_prior_ms, (int, float)) \
+                or not -50.0 <= self.dmp_lag_prior_ms <= 100.0:
+            bad("dmp_lag_prior_ms", "must be a number in [-50, 100] ms")
+        if isinstance(self.gyro_delay_ms, bool) or not isinstance(self.gyro_delay_ms, (int, float)) \
+                or not 0.0 <= self.gyro_delay_ms <= 50.0:
+            bad("gyro_delay_ms", "must be a number in [0, 50] ms")
         if not isinstance(self.reinit_on_fix, bool):
             bad("reinit_on_fix", "must be true or false")
         if not isinstance(self.rewind, bool):
@@ -169,7 +202,8 @@ class FusionConfig:
         other fields as given in ``kw`` or their defaults.
         """
         base = dict(pos_fix_gain=1.0, velocity_feedback=0.0, reinit_on_fix=False, coast_tau_s=0.0,
-                    velocity_bias_gain=0.0, gamma_smooth_s=0.0)
+                    velocity_bias_gain=0.0, gamma_smooth_s=0.0, dmp_lag_estimate=False,
+                    selffed_bias_gain=0.0)
         base.update(kw)
         return cls(**base)
 

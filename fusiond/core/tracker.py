@@ -71,6 +71,51 @@ pose of this stylus: a fix taken at this tick, or a late fix re-anchored
 since the previous pose (the first pose after the rewind carries the flag).
 Bit 2 (:data:`~fusiond.protocol.M_ORI`) likewise for DMP fixes.
 
+Deviations from the paper (defaults; ``FusionConfig.paper()`` turns them off)
+----------------------------------------------------------------------------
+Measured with ``bench/accuracy.py`` (60 s unseen simulated sessions, stereo
+latency 35 ms, occlusions on, medians of seeds 2000-2004; docs/LEARNING.md
+has the full tables).  The four cases, their counts and the ``m`` flags are
+unchanged: a fix still makes its tick (or, late, the next pose) a
+``pos_fix`` / ``ori_fix`` pose; what changes is how the state around it is
+re-estimated.
+
+* ``reinit_on_fix`` (position): the paper initialises PCasLSTM once and lets
+  the last unit run on its own outputs.  Self-fed for a whole session its
+  velocity-like auxiliary state wanders: position MAE 3.97 mm against 0.54 mm
+  for holding the newest fix.  Every stereo fix placed by sample time now
+  re-runs the whole cascade (``initialize``, ~0.3 ms, 20 times a second) on
+  the last N feature rows with Gamma from the fixes, replaces the auxiliary
+  window and the increments of the ticks since the fix
+  (:meth:`Tracker._refresh`); the self-fed stretch is then at most one fix
+  interval, which is what ``train.py``'s self-fed metric measures.
+* ``gamma_smooth_s`` (position): Gamma's ``y_prev`` from a quadratic least
+  squares fit through the fixes of the last 0.4 s, not lines between two
+  fixes: stereo noise (0.14 mm MAE per fix) and 6-12 Hz tremor aliased by
+  the 20 Hz camera make two-fix increments a poor velocity; the training
+  labels were a smoothing spline too.
+* ``velocity_bias_gain`` (position): an integral correction of the
+  re-estimated increments by the fix innovations.  A per-device
+  accelerometer bias (+-10 mg after calibration) integrates over the
+  cascade's 95 ms window into a steady velocity error (z drift of -11 mm/s
+  on seed 2000, signed error -0.85 mm 85 ms after a fix; 0.0 with it).
+* ``coast_tau_s`` / ``coast_after_s`` (position): 80 ms after the newest
+  stereo fix the auxiliary window decays with a 10 ms time constant, so an
+  occlusion (0.1-2 s) coasts to rest instead of integrating a drifting
+  velocity (seed 2000 error during occlusions 21-38 mm -> 3-6 mm).
+* ``dmp_lag_estimate`` (orientation): the DMP's 5-20 ms latency differs per
+  device; :class:`DmpLagEstimator` finds it online (within ~0.3 ms of the
+  simulator's, relative to the gyro) and each DMP fix is placed at its stamp
+  minus that lag minus the gyro's filter delay (``gyro_delay_ms``, 4.8 ms).
+  The shipped orientation cell is trained on labels moved the same way
+  (tools/train_shipped.py), so it predicts the increment at the motion's
+  instant: its test MAE against the truth per 10 ms went 0.022 -> 0.005 deg.
+* Tried and left off (measured worse): ``pos_fix_gain`` < 1 (blending
+  fixes; 0.6: 0.545 mm, 0.8: 0.529 mm against 0.52 taken outright, because the
+  re-initialisation already averages the fixes through Gamma), the
+  ``velocity_feedback`` ramp alone (1.16-1.44 mm), ``selffed_bias_gain``
+  (removes the self-fed z bias but raises the MAE 0.59 -> 0.59-0.64 mm).
+
 IMU stream rules
 ----------------
 ``seq`` (uint32, wrapping) decides: the same ``seq`` as the newest sample is
@@ -276,6 +321,139 @@ class _Fixes:
         return vs[i - 1] + alpha * (vs[i] - vs[i - 1])  # v(t) = v0 + (t - t0)/(t1 - t0) (v1 - v0)
 
 
+class DmpLagEstimator:
+    """Online estimate of the DMP's time lag behind the raw gyroscope, by matching rotations.
+
+    The DMP quaternion stamped ``t`` describes the orientation some 5-20 ms
+    earlier (its filtering and FIFO wait), a lag that differs per device and
+    that nothing in one session's messages states.  The raw gyroscope is
+    integrated per IMU tick, ``G(t) = sum g dt`` (rad, body frame); for every
+    ``baseline``-th DMP fix the body-frame rotation since the fix ``baseline``
+    fixes before, ``r = rotvec(q_0^-1 q_1)``, is compared with the gyro
+    rotation over the same interval moved back by each candidate lag ``L``,
+
+        S(L) <- forget * S(L) + |r - (G(t_1 - L) - G(t_0 - L))|^2
+
+    and the lag is the minimiser of ``S`` (parabolic refinement between the
+    1 ms candidates); the interval compared ends two DMP fixes back, so
+    the gyro is known past it for every candidate.  The mounting misalignment of the two chips rotates ``r``
+    by at most a few degrees and a gyro bias adds the same offset to every
+    candidate, so neither moves the minimum.  The lag is relative to the raw
+    gyro samples (which themselves lag the motion by their low-pass filter).
+
+    Parameters
+    ----------
+    lo_us, hi_us, step_us : int
+        Candidate lags, us.
+    baseline : int
+        DMP fixes per compared interval.
+    keep : int
+        Gyro integral samples kept (ticks).
+    forget : float
+        Exponential forgetting of ``S`` per compared interval.
+    min_updates : int
+        Intervals before the estimate is used (``lag_us`` is ``prior_us`` until then).
+    prior_us : float
+        Lag used before the estimate is ready, us.
+    """
+
+    __slots__ = ("cands", "S", "updates", "t", "G", "pos", "size", "count", "gx", "gy", "gz", "t_prev",
+                 "g_prev", "fixes", "baseline", "forget", "min_updates", "lag_us", "_since")
+
+    def __init__(self, lo_us: int = -5000, hi_us: int = 30000, step_us: int = 1000, baseline: int = 5,
+                 keep: int = 128, forget: float = 0.998, min_updates: int = 40, prior_us: float = 0.0) -> None:
+        self.cands = np.arange(lo_us, hi_us + 1, step_us, dtype=np.float64)
+        self.S = np.zeros(self.cands.size)
+        self.updates = 0
+        self.size = keep
+        self.t = np.zeros(2 * keep)
+        self.G = np.zeros((3, 2 * keep))
+        self.pos = 0
+        self.count = 0
+        self.gx = self.gy = self.gz = 0.0
+        self.t_prev: int | None = None
+        self.g_prev = (0.0, 0.0, 0.0)
+        self.fixes: list = []
+        self.baseline = baseline
+        self.forget = forget
+        self.min_updates = min_updates
+        self.lag_us = float(prior_us)
+        self._since = 0
+
+    @property
+    def ready(self) -> bool:
+        """True once ``min_updates`` intervals were compared."""
+        return self.updates >= self.min_updates
+
+    def gyro(self, t_us: int, g) -> None:
+        """One IMU tick: integrate the gyro (trapezoid), rad, and store ``G(t)``."""
+        if self.t_prev is not None:
+            dt = (t_us - self.t_prev) * 1e-6
+            if dt <= 0:
+                return
+            gp = self.g_prev
+            h = 0.5 * dt
+            self.gx += h * (gp[0] + g[0])  # G += (g_prev + g) dt / 2
+            self.gy += h * (gp[1] + g[1])
+            self.gz += h * (gp[2] + g[2])
+        self.t_prev = t_us
+        self.g_prev = (g[0], g[1], g[2])
+        p, k = self.pos, self.size
+        for i in (p, p + k):
+            self.t[i] = t_us
+            self.G[0, i] = self.gx
+            self.G[1, i] = self.gy
+            self.G[2, i] = self.gz
+        self.pos = p + 1 if p + 1 < k else 0
+        self.count += 1
+
+    def dmp(self, t_us: int, q) -> None:
+        """One DMP fix (sample instant ``t_us`` on the daemon clock, ``q`` wxyz); may update ``lag_us``."""
+        fx = self.fixes
+        if fx and t_us <= fx[-1][0]:
+            return  # out of order: ignored
+        fx.append((t_us, q))
+        if len(fx) > self.baseline + 3:
+            del fx[0]
+        self._since += 1
+        if len(fx) <= self.baseline + 2 or self._since < self.baseline or self.count < self.size:
+            return
+        self._since = 0
+        # the interval ends two fixes back: the gyro has then been seen up past t1 - lo_us
+        (t0, q0), (t1, q1) = fx[0], fx[-3]
+        w0, x0, y0, z0 = q0
+        w1, x1, y1, z1 = q1
+        # q_rel = conj(q0) q1
+        w = w0 * w1 + x0 * x1 + y0 * y1 + z0 * z1
+        x = w0 * x1 - x0 * w1 - y0 * z1 + z0 * y1
+        y = w0 * y1 + x0 * z1 - y0 * w1 - z0 * x1
+        z = w0 * z1 - x0 * y1 + y0 * x1 - z0 * w1
+        if w < 0:
+            w, x, y, z = -w, -x, -y, -z
+        sn = math.sqrt(x * x + y * y + z * z)
+        f = 2.0 * math.atan2(sn, w) / sn if sn > 1e-12 else 2.0  # rotvec = 2 atan2(|v|, w) v / |v|
+        r = np.array((f * x, f * y, f * z))
+        tw = self.t[self.pos : self.pos + self.size]
+        a, b = t0 - self.cands, t1 - self.cands
+        if a[-1] < tw[0] or b[0] > tw[-1]:
+            return  # the gyro history does not cover the interval
+        d = np.empty((3, self.cands.size))
+        for c in range(3):
+            gw = self.G[c, self.pos : self.pos + self.size]
+            d[c] = np.interp(b, tw, gw) - np.interp(a, tw, gw)  # G(t1 - L) - G(t0 - L)
+        self.S = self.forget * self.S + ((r[:, None] - d) ** 2).sum(axis=0)
+        self.updates += 1
+        if self.updates >= self.min_updates:
+            j = int(np.argmin(self.S))
+            lag = self.cands[j]
+            if 0 < j < self.cands.size - 1:
+                s0, s1, s2 = self.S[j - 1], self.S[j], self.S[j + 1]
+                den = s0 - 2.0 * s1 + s2
+                if den > 0:
+                    lag += 0.5 * (s0 - s2) / den * (self.cands[1] - self.cands[0])  # parabola vertex
+            self.lag_us = float(lag)
+
+
 class Tracker:
     """Tracker of one stylus (see the module docstring for the rules).
 
@@ -343,7 +521,12 @@ class Tracker:
         self._reinit_fix = bool(config.reinit_on_fix)
         self._smooth_us = float(config.gamma_smooth_s) * 1e6
         self._bgain = float(config.velocity_bias_gain)
+        self.lag = DmpLagEstimator(prior_us=config.dmp_lag_prior_ms * 1e3) if config.dmp_lag_estimate else None
+        self._gdelay_us = float(config.gyro_delay_ms) * 1e3
         self._vcorr = np.zeros(3)  # mm per IMU step added to the refreshed increments
+        self._sgain = float(config.selffed_bias_gain) if self._reinit_fix else 0.0
+        self._vself = np.zeros(3, dtype=np.float32)  # mm per IMU step added to the self-fed increments
+        self._since_refresh = 0
         self._t_fix_p: int | None = None  # sample instant of the previous position fix applied
         self._yprev = np.zeros((1, 2, 3), dtype=np.float32)
 
@@ -449,6 +632,10 @@ class Tracker:
             c["dmp_duplicate"] += 1
             return
         t = clk.to_local(msg.ts)
+        lag = self.lag
+        if lag is not None:
+            lag.dmp(t, msg.q)
+            t = int(t - lag.lag_us - self._gdelay_us)  # the DMP content describes the motion this long before its stamp
         y, pi, r = quat_to_ypr_deg(msg.q)
         v = np.array((y, pi, r))
         self.ori_fixes.add(t, v)
@@ -523,10 +710,15 @@ class Tracker:
         if k > 0:
             new = out[-k:].astype(np.float64)
             d = new - h.step[0, nh - k : nh]
+            ov = min(self._since_refresh, k)
+            if self._sgain and ov > 0:
+                # v_s <- v_s + g mean(dy_cascade - dy_selffed) over the self-fed ticks the cascade re-estimated
+                self._vself += self._sgain * d[k - ov :].mean(axis=0)
             h.val[0, nh - k : nh] += np.cumsum(d, axis=0)  # y_i <- y_i + sum_{l <= i} (dy_new_l - dy_old_l)
             h.step[0, nh - k : nh] = new
             self.p += d.sum(axis=0)
         self.aux.fill(out.astype(np.float32))
+        self._since_refresh = 0
 
     def _place(self, kind: int, t: int, v: np.ndarray) -> None:
         """Place a fix (0 position mm, 1 orientation ypr deg) by its sample time."""
@@ -653,6 +845,8 @@ class Tracker:
         self._a_last, self._g_last = a, g
         self._t_last = t
         self.last_t["imu"] = t
+        if self.lag is not None:
+            self.lag.gyro(t, g)
         if self.state == INITIALIZING:
             self._push_raw(t, a, g)
             self._try_init(seq, arrival_us, out)
@@ -763,6 +957,9 @@ class Tracker:
         aux = self.aux
         t = self._t_cur
         if take_p is None:
+            if self._sgain:
+                dp = dp + self._vself  # the self-fed cell's bias relative to the cascade, removed
+                self._since_refresh += 1
             aux.push(dp)
             p += aux.last()  # p_t = p_{t-1} + [dx, dy, dz]
             lp = self.last_t["pos"]
@@ -938,4 +1135,5 @@ class Tracker:
             "initializations": c["initializations"],
             "reinitializations": c["reinitializations"],
             "refreshes": c["refreshes"],
+            "dmp_lag_ms": None if self.lag is None else round(self.lag.lag_us / 1000.0, 2),
         }

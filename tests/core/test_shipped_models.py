@@ -2,9 +2,9 @@
 
 Seed 2100 (tools/train_shipped.py trains on 1000-1005, bench/accuracy.py scores 2000-2004), 15 s, one
 stylus, stereo latency 35 ms, occlusions on.  Bounds from the measurement (2026-12-13, shipped models of
-that day): default fusion position MAE 0.48 mm (hold-newest-fix 0.46), the paper's fusion 3.18 mm;
-orientation 0.92 deg (hold 1.00, mostly the DMP's own mounting misalignment and latency, see
-docs/LEARNING.md).  The bounds leave ~30 % margin, so a regression of the cells or the tracker fails.
+that day): default fusion position MAE 0.49 mm (hold-newest-fix 0.46), the paper's fusion 2.58 mm;
+orientation 0.88 deg (hold 1.00; the DMP's own floor: its mounting misalignment and yaw wander, see
+docs/LEARNING.md).  The bounds leave 20-30 % margin, so a regression of the cells or the tracker fails.
 """
 
 from __future__ import annotations
@@ -76,10 +76,10 @@ def test_every_imu_sample_after_initialization_gets_a_pose(session, scored):
 def test_shipped_cells_track_an_unseen_session_within_the_measured_bounds(scored):
     _, acc = scored
     fused, hold = acc["fused"], acc["hold_newest_fix"]
-    assert fused["pos_mae_mm"] < 0.65, fused  # measured 0.48
+    assert fused["pos_mae_mm"] < 0.65, fused  # measured 0.49
     assert fused["pos_p99_mm"] < 8.0, fused
     assert fused["pos_mae_mm"] < 1.4 * hold["pos_mae_mm"]
-    assert fused["ori_mae_deg"] < 1.2, fused  # measured 0.92
+    assert fused["ori_mae_deg"] < 1.05, fused  # measured 0.88
     assert fused["ori_mae_deg"] < hold["ori_mae_deg"]
 
 
@@ -87,4 +87,12 @@ def test_measured_defaults_beat_the_papers_fusion_on_position(session, scored):
     _, path = session
     _, acc = scored
     paper = accuracy_against_truth(path, replay(path, None, fusion_config=FusionConfig.paper()).poses)[0]["fused"]
-    assert acc["fused"]["pos_mae_mm"] < 0.4 * paper["pos_mae_mm"]  # measured 0.48 vs 3.18 mm
+    assert acc["fused"]["pos_mae_mm"] < 0.4 * paper["pos_mae_mm"]  # measured 0.49 vs 2.58 mm
+
+
+def test_daemon_finds_the_dmp_lag_of_an_unseen_device(session, scored):
+    sess, _ = session
+    res, _ = scored
+    true_ms = sess.params[0]["dmp"]["latency_ms"]
+    est_ms = res.status["styluses"]["0"]["dmp_lag_ms"] + FusionConfig().gyro_delay_ms  # relative to the gyro
+    assert abs(est_ms - true_ms) < 1.5, (est_ms, true_ms)

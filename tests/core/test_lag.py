@@ -1,0 +1,61 @@
+"""DmpLagEstimator: the DMP's lag behind the gyro, recovered from rotations alone."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fusiond.core.tracker import DmpLagEstimator
+
+
+def _rotation_session(lag_us: float, seconds: float = 4.0, seed: int = 0):
+    """Body rate w(t) (rad/s, a few sines per axis), 200 Hz gyro ticks and 100 Hz DMP quaternions lagging by lag_us."""
+    rng = np.random.default_rng(seed)
+    f = rng.uniform(0.3, 3.0, (3, 3))
+    a = rng.uniform(0.1, 0.6, (3, 3))
+    ph = rng.uniform(0, 2 * math.pi, (3, 3))
+
+    def w(t):
+        return np.array([np.sum(a[i] * np.sin(2 * math.pi * f[i] * t + ph[i])) for i in range(3)])
+
+    dt = 2.5e-4  # fine integration of the true orientation
+    ts = np.arange(0.0, seconds, dt)
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    qs = np.empty((ts.size, 4))
+    for k, t in enumerate(ts):
+        qs[k] = q
+        wx, wy, wz = w(t) * dt * 0.5
+        dq = np.array([1.0, wx, wy, wz])
+        q = np.array([q[0] * dq[0] - q[1] * dq[1] - q[2] * dq[2] - q[3] * dq[3],
+                      q[0] * dq[1] + q[1] * dq[0] + q[2] * dq[3] - q[3] * dq[2],
+                      q[0] * dq[2] - q[1] * dq[3] + q[2] * dq[0] + q[3] * dq[1],
+                      q[0] * dq[3] + q[1] * dq[2] - q[2] * dq[1] + q[3] * dq[0]])
+        q /= np.linalg.norm(q)
+    gyro_t = np.arange(0.0, seconds, 0.005)
+    dmp_t = np.arange(0.1, seconds, 0.010)
+    events = [(int(t * 1e6), 0, w(t)) for t in gyro_t]
+    for t in dmp_t:
+        k = int(round((t - lag_us * 1e-6) / dt))  # nearest fine step (0.25 ms)
+        events.append((int(t * 1e6) + 1, 1, tuple(qs[k])))
+    return sorted(events, key=lambda e: (e[0], e[1]))
+
+
+@pytest.mark.parametrize("lag_ms", [2.0, 7.5, 14.0])
+def test_lag_estimator_recovers_a_known_dmp_lag(lag_ms):
+    est = DmpLagEstimator(prior_us=0.0)
+    for t, kind, v in _rotation_session(lag_ms * 1e3):
+        if kind == 0:
+            est.gyro(t, v)
+        else:
+            est.dmp(t, v)
+    assert est.ready
+    assert est.lag_us == pytest.approx(lag_ms * 1e3, abs=700)
+
+
+def test_lag_estimator_keeps_its_prior_until_ready():
+    est = DmpLagEstimator(prior_us=5000.0, min_updates=10_000)
+    for t, kind, v in _rotation_session(9000.0, seconds=2.0):
+        (est.gyro if kind == 0 else est.dmp)(t, v)
+    assert not est.ready and est.lag_us == 5000.0
