@@ -81,6 +81,15 @@ class FusionConfig:
         Share (0..1] of a stereo fix's innovation applied to the position:
         1 is the paper (the fix is the position); below 1 blends noisy fixes
         with the track (a fixed-gain filter), see the tracker docstring.
+    adaptive_fix_gain : bool
+        With ``gamma_smooth_s``: blend each late stereo fix with the track by
+        a per-axis gain ``K = 1 - R / S`` from the measured noise (``R``: the
+        residual variance of the quadratic through the recent fixes; ``S``:
+        the mean square innovation), i.e. the Kalman gain ``P / (P + R)``.
+    fix_gain_min : float
+        Lower clip of the adaptive gain.
+    fix_noise_fixes : int
+        Fixes in the running means ``R`` and ``S`` (EMA weight 1 / this).
     coast_tau_s : float
         While no stereo fix has been sampled for ``coast_after_s``, the
         auxiliary (velocity-like) window decays with this time constant, s,
@@ -143,6 +152,9 @@ class FusionConfig:
     max_future_s: float = 1.0
     velocity_feedback: float = 0.0
     pos_fix_gain: float = 1.0
+    adaptive_fix_gain: bool = True
+    fix_gain_min: float = 0.2
+    fix_noise_fixes: int = 40
     coast_tau_s: float = 0.01
     coast_after_s: float = 0.08
     reinit_on_fix: bool = True
@@ -178,6 +190,14 @@ class FusionConfig:
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
                 bad(key, "must be a number >= 0")
+        if not isinstance(self.adaptive_fix_gain, bool):
+            bad("adaptive_fix_gain", "must be true or false")
+        if isinstance(self.fix_gain_min, bool) or not isinstance(self.fix_gain_min, (int, float)) \
+                or not 0.0 < self.fix_gain_min <= 1.0:
+            bad("fix_gain_min", "must be a number in (0, 1]")
+        if isinstance(self.fix_noise_fixes, bool) or not isinstance(self.fix_noise_fixes, int) \
+                or self.fix_noise_fixes < 1:
+            bad("fix_noise_fixes", "must be an integer >= 1")
         if not isinstance(self.dmp_lag_estimate, bool):
             bad("dmp_lag_estimate", "must be true or false")
         if isinstance(self.dmp_lag_prior_ms, bool) or not isinstance(self.dmp_lag_prior_ms, (int, float)) \
@@ -203,7 +223,7 @@ class FusionConfig:
         """
         base = dict(pos_fix_gain=1.0, velocity_feedback=0.0, reinit_on_fix=False, coast_tau_s=0.0,
                     velocity_bias_gain=0.0, gamma_smooth_s=0.0, dmp_lag_estimate=False,
-                    selffed_bias_gain=0.0)
+                    selffed_bias_gain=0.0, adaptive_fix_gain=False)
         base.update(kw)
         return cls(**base)
 

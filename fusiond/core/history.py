@@ -162,7 +162,7 @@ class TickHistory:
         stop = n
         if later.any():
             stop = j + 1 + int(np.argmax(later))
-        if gain == 1.0 and rate_gain == 0.0:
+        if rate_gain == 0.0 and np.all(gain == 1.0):
             val[j:stop] += c
             shift = c
         else:

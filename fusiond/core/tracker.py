@@ -286,10 +286,11 @@ class _Fixes:
         if len(self.t) > _FIX_KEEP:
             del self.t[0], self.v[0]
 
-    def smooth_at(self, ts, span_us: float, deg: int = 2) -> np.ndarray | None:
+    def smooth_at(self, ts, span_us: float, deg: int = 2, resid: np.ndarray | None = None) -> np.ndarray | None:
         """Least-squares polynomial (degree ``deg``) through the fixes of the last ``span_us``, at ``ts`` [K, 3].
 
-        None when fewer than ``deg + 2`` fixes lie in the span (fall back to :meth:`at`).
+        None when fewer than ``deg + 2`` fixes lie in the span (fall back to :meth:`at`).  With ``resid``
+        ([3], written in place), also the residual variance of the fit per axis (NaN without spare points).
         """
         t = self.t
         if len(t) < deg + 2:
@@ -302,6 +303,13 @@ class _Fixes:
         y = np.stack(self.v[i:])
         coef = np.polyfit(x, y, deg)  # min sum |p(x_i) - y_i|^2
         xs = (np.asarray(ts, dtype=np.float64) - t_new) * 1e-6
+        if resid is not None:
+            fit = np.stack([np.polyval(coef[:, c], x) for c in range(y.shape[1])], axis=1)
+            dof = len(x) - deg - 1
+            if dof > 0:
+                resid[:] = ((y - fit) ** 2).sum(axis=0) / dof  # unbiased residual variance per axis
+            else:
+                resid[:] = np.nan
         return np.stack([np.polyval(coef[:, c], xs) for c in range(y.shape[1])], axis=1)
 
     def newest_t(self) -> int | None:
@@ -514,6 +522,13 @@ class Tracker:
         self._rewind = bool(config.rewind)
         self._vgain = float(config.velocity_feedback)
         self._alpha = float(config.pos_fix_gain)
+        self._adaptive = bool(config.adaptive_fix_gain)
+        self._kmin = float(config.fix_gain_min)
+        self._ema = 1.0 / float(config.fix_noise_fixes)
+        self._R = np.zeros(3)  # mm^2, stereo fix noise variance per axis (running)
+        self._S = np.zeros(3)  # mm^2, innovation variance per axis (running)
+        self._n_innov = 0
+        self._resid = np.zeros(3)
         tau = float(config.coast_tau_s)
         # aux rows decay by exp(-D / tau) per tick while vision is absent (D the nominal IMU period)
         self._coast_k = math.exp(-1.0 / (tau * float(config.nominal_imu_rate_hz))) if tau > 0 else 1.0
@@ -675,6 +690,21 @@ class Tracker:
         if k >= 1.0:
             self.aux.buf += (self._vgain / k) * c  # d_j <- d_j + gain c / K (both halves of the ring)
 
+    def _fix_gain(self):
+        """Gain of the next stereo fix: ``pos_fix_gain``, or per axis ``K = 1 - R / S`` from the measured noise.
+
+        ``S`` is the running mean square of the fix innovations (track minus
+        fix at the fix instant, ``S = P + R``), ``R`` that of the residuals of
+        the quadratic through the recent fixes (the fixes' own noise), so
+        ``K = P / (P + R)`` is the Kalman gain of a fix with variance ``R``
+        against a prediction with variance ``P``; clipped to
+        ``[fix_gain_min, 1]``, and 1 until 20 innovations were seen.
+        """
+        if not self._adaptive or self._n_innov < 20:
+            return self._alpha
+        k = 1.0 - self._R / np.maximum(self._S, 1e-12)  # K = 1 - R / S = P / (P + R)
+        return np.clip(k, self._kmin, 1.0)
+
     def _refresh(self, t_f: int) -> None:
         """Re-run the whole PCasLSTM after a position fix at ``t_f``: fresh aux window, re-estimated recent steps.
 
@@ -692,7 +722,11 @@ class Tracker:
         t_end = float(h.t[nh - 1])
         span = self.n_p * self._period
         pf = self.pos_fixes
-        sm = pf.smooth_at((t_end - 3 * span, t_end - 2 * span, t_end - span), self._smooth_us) if self._smooth_us else None
+        res = self._resid
+        sm = pf.smooth_at((t_end - 3 * span, t_end - 2 * span, t_end - span), self._smooth_us,
+                          resid=res) if self._smooth_us else None
+        if sm is not None and self._adaptive and np.isfinite(res[0]):
+            self._R += self._ema * (res - self._R)  # R <- R + a (resid^2 - R): the fixes' noise variance
         if sm is None:
             p3, p2, p1 = pf.at(t_end - 3 * span), pf.at(t_end - 2 * span), pf.at(t_end - span)
         else:
@@ -754,7 +788,11 @@ class Tracker:
             t0 = self._t_fix_p
             # the velocity correction's ramp over the ticks since the fix: gain c / (t_f - t_prev_fix) per us
             rg = self._vgain / (t - t0) if self._vgain and t0 is not None and t - t0 >= self._period else 0.0
-            code, c, shift = self.history.reanchor(0, t, v, tol, False, self._alpha, rg, True)
+            gain = self._fix_gain()
+            code, c, shift = self.history.reanchor(0, t, v, tol, False, gain, rg, True)
+            if self._adaptive and code != TOO_OLD:
+                self._S += self._ema * (c * c - self._S)  # S <- S + a (c^2 - S): innovation variance
+                self._n_innov += 1
         if code == TOO_OLD:
             self.counts["fix_too_old"] += 1
             return
