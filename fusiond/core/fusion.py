@@ -121,6 +121,9 @@ class FusionConfig:
         cascade's re-estimates and the self-fed increments of the ticks it
         re-estimated (``v_s += gain * mean(dy_cascade - dy_selffed)``); 0
         disables.
+    refresh_every : int
+        With ``reinit_on_fix``: also re-run the cascade after this many
+        self-fed ticks without a fix (0: only on fixes).
     dmp_lag_estimate : bool
         Estimate the DMP's lag behind the raw gyroscope online
         (:class:`~fusiond.core.tracker.DmpLagEstimator`) and place every DMP
@@ -161,6 +164,7 @@ class FusionConfig:
     gamma_smooth_s: float = 0.4
     velocity_bias_gain: float = 0.1
     selffed_bias_gain: float = 0.0
+    refresh_every: int = 0
     dmp_lag_estimate: bool = True
     dmp_lag_prior_ms: float = 5.0
     gyro_delay_ms: float = 4.8
@@ -190,6 +194,8 @@ class FusionConfig:
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
                 bad(key, "must be a number >= 0")
+        if isinstance(self.refresh_every, bool) or not isinstance(self.refresh_every, int) or self.refresh_every < 0:
+            bad("refresh_every", "must be an integer >= 0")
         if not isinstance(self.adaptive_fix_gain, bool):
             bad("adaptive_fix_gain", "must be true or false")
         if isinstance(self.fix_gain_min, bool) or not isinstance(self.fix_gain_min, (int, float)) \

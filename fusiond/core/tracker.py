@@ -542,6 +542,9 @@ class Tracker:
         self._sgain = float(config.selffed_bias_gain) if self._reinit_fix else 0.0
         self._vself = np.zeros(3, dtype=np.float32)  # mm per IMU step added to the self-fed increments
         self._since_refresh = 0
+        self._ticks_selffed = 0
+        self._t_refresh: int | None = None
+        self._every = int(config.refresh_every) if self._reinit_fix else 0
         self._t_fix_p: int | None = None  # sample instant of the previous position fix applied
         self._yprev = np.zeros((1, 2, 3), dtype=np.float32)
 
@@ -753,6 +756,8 @@ class Tracker:
             self.p += d.sum(axis=0)
         self.aux.fill(out.astype(np.float32))
         self._since_refresh = 0
+        self._ticks_selffed = 0
+        self._t_refresh = int(t_end)
 
     def _place(self, kind: int, t: int, v: np.ndarray) -> None:
         """Place a fix (0 position mm, 1 orientation ypr deg) by its sample time."""
@@ -1000,6 +1005,7 @@ class Tracker:
                 self._since_refresh += 1
             aux.push(dp)
             p += aux.last()  # p_t = p_{t-1} + [dx, dy, dz]
+            self._ticks_selffed += 1
             lp = self.last_t["pos"]
             if self._coast_k < 1.0 and (lp is None or t - lp > self._coast_after_us):
                 aux.buf *= self._coast_k  # coasting without vision: d_j <- d_j exp(-D / tau)
@@ -1034,6 +1040,9 @@ class Tracker:
         else:
             cs["pos_fix" if take_o is None else "both"] += 1
         self.counts["ticks"] += 1
+        if self._every and self._ticks_selffed >= self._every and self._t_refresh is not None \
+                and (self.last_t["pos"] is not None and t - self.last_t["pos"] <= self._coast_after_us):
+            self._refresh(self._t_refresh)  # mid-interval: re-estimate the self-fed ticks with the whole cascade
         self._update_state(t)
         if not self._publish:
             self._flag |= m  # an internal tick owes its fixes to the next published pose
