@@ -301,16 +301,17 @@ class _Fixes:
             return None
         x = (np.asarray(t[i:], dtype=np.float64) - t_new) * 1e-6  # s, newest fix at 0
         y = np.stack(self.v[i:])
-        coef = np.polyfit(x, y, deg)  # min sum |p(x_i) - y_i|^2
+        X = np.vander(x, deg + 1)
+        coef = np.linalg.solve(X.T @ X, X.T @ y)  # normal equations of min sum |p(x_i) - y_i|^2, [deg+1, 3]
         xs = (np.asarray(ts, dtype=np.float64) - t_new) * 1e-6
         if resid is not None:
-            fit = np.stack([np.polyval(coef[:, c], x) for c in range(y.shape[1])], axis=1)
+            fit = X @ coef
             dof = len(x) - deg - 1
             if dof > 0:
                 resid[:] = ((y - fit) ** 2).sum(axis=0) / dof  # unbiased residual variance per axis
             else:
                 resid[:] = np.nan
-        return np.stack([np.polyval(coef[:, c], xs) for c in range(y.shape[1])], axis=1)
+        return np.vander(xs, deg + 1) @ coef
 
     def newest_t(self) -> int | None:
         return self.t[-1] if self.t else None
@@ -424,7 +425,9 @@ class DmpLagEstimator:
         if len(fx) > self.baseline + 3:
             del fx[0]
         self._since += 1
-        if len(fx) <= self.baseline + 2 or self._since < self.baseline or self.count < self.size:
+        # once settled (500 intervals, ~25 s), compare every 4th interval only: a quarter of the cost
+        every = self.baseline if self.updates < 500 else 4 * self.baseline
+        if len(fx) <= self.baseline + 2 or self._since < every or self.count < self.size:
             return
         self._since = 0
         # the interval ends two fixes back: the gyro has then been seen up past t1 - lo_us
