@@ -82,8 +82,8 @@ re-estimated.
 
 * ``reinit_on_fix`` (position): the paper initialises PCasLSTM once and lets
   the last unit run on its own outputs.  Self-fed for a whole session its
-  velocity-like auxiliary state wanders: position MAE 3.97 mm against 0.54 mm
-  for holding the newest fix.  Every stereo fix placed by sample time now
+  velocity-like auxiliary state wanders: position MAE 5.35 mm against 0.60 mm
+  for holding the newest fix (0.56 mm with all the defaults below).  Every stereo fix placed by sample time now
   re-runs the whole cascade (``initialize``, ~0.3 ms, 20 times a second) on
   the last N feature rows with Gamma from the fixes, replaces the auxiliary
   window and the increments of the ticks since the fix
@@ -110,11 +110,16 @@ re-estimated.
   The shipped orientation cell is trained on labels moved the same way
   (tools/train_shipped.py), so it predicts the increment at the motion's
   instant: its test MAE against the truth per 10 ms went 0.022 -> 0.005 deg.
-* Tried and left off (measured worse): ``pos_fix_gain`` < 1 (blending
-  fixes; 0.6: 0.545 mm, 0.8: 0.529 mm against 0.52 taken outright, because the
-  re-initialisation already averages the fixes through Gamma), the
+* ``adaptive_fix_gain`` (position): late stereo fixes are blended per axis
+  with ``K = 1 - R / S`` (:meth:`Tracker._fix_gain`), the Kalman gain of a fix
+  of measured noise ``R`` against the track; median 0.561 -> 0.557 mm, seed
+  2003 (0.56 mm stereo noise) 1.127 -> 1.057 mm.
+* Tried and left off (measured no better): a fixed ``pos_fix_gain`` (seeds
+  2000-2004, adaptive off: 1.0 0.561 mm, 0.8 0.551, 0.6 0.568; the adaptive
+  gain, 0.557, is within that spread and follows each device's noise), the
   ``velocity_feedback`` ramp alone (1.16-1.44 mm), ``selffed_bias_gain``
-  (removes the self-fed z bias but raises the MAE 0.59 -> 0.59-0.64 mm).
+  (removes the self-fed z bias but raises the MAE 0.59 -> 0.59-0.64 mm),
+  ``refresh_every`` 3 or 5 (0.558 / 0.553 mm against 0.557, 1.2-1.6x the CPU).
 
 IMU stream rules
 ----------------
