@@ -96,3 +96,36 @@ def test_history_compacts_and_stays_time_ordered():
     assert 4 <= h.n <= 8
     t = h.t[: h.n]
     assert np.all(np.diff(t) == 1) and t[-1] == 29
+
+
+def test_smoothed_fixes_follow_a_quadratic_and_measure_the_fix_noise():
+    rng = np.random.default_rng(3)
+    f = _Fixes()
+    for k in range(12):  # 20 Hz fixes on p(t) = 1 + 2 t + 3 t^2 (mm, t in s), no noise
+        t = k * 50_000
+        x = t * 1e-6
+        f.add(t, np.array([1 + 2 * x + 3 * x * x, 0.0, -x]))
+    res = np.zeros(3)
+    out = f.smooth_at([400_000, 500_000], 1e6, resid=res)
+    assert out[0, 0] == pytest.approx(1 + 0.8 + 0.48, abs=1e-9)
+    assert out[1, 2] == pytest.approx(-0.5, abs=1e-9)
+    assert np.all(res < 1e-18)
+    g = _Fixes()
+    for k in range(12):
+        g.add(k * 50_000, rng.normal(0.0, 0.3, 3))
+    g.smooth_at([0], 1e6, resid=res)
+    assert np.all((res > 0.02) & (res < 0.3))  # sigma^2 = 0.09 mm^2, 9 degrees of freedom
+    assert _Fixes().smooth_at([0], 1e6) is None  # too few fixes: the caller falls back to lines
+
+
+def test_fusion_config_names_bad_deviation_settings():
+    from fusiond.core.fusion import FusionConfig
+
+    for key, bad in (("pos_fix_gain", 0.0), ("fix_gain_min", 1.5), ("fix_noise_fixes", 0), ("coast_tau_s", -1.0),
+                     ("gamma_smooth_s", -0.1), ("refresh_every", -1), ("reinit_on_fix", 1), ("gyro_delay_ms", 80.0),
+                     ("dmp_lag_prior_ms", 500.0), ("dmp_lag_estimate", "yes")):
+        with pytest.raises(ValueError, match=key):
+            FusionConfig(**{key: bad})
+    paper = FusionConfig.paper()
+    assert not paper.reinit_on_fix and not paper.dmp_lag_estimate and paper.pos_fix_gain == 1.0
+    assert FusionConfig.paper(seed=3).seed == 3
