@@ -98,7 +98,8 @@ class TrainConfig:
     seed : int
         Seed of torch, numpy and the batch order.
     threads : int
-        ``torch.set_num_threads`` (2 cores on the project machine).
+        ``torch.set_num_threads``. 1 by default: on the shared 2-core project machine two
+        threads measured 35-70x slower per batch than one (oversubscription).
     stride : int
         Use every ``stride``-th training window (consecutive windows overlap in
         all but one sample, so a stride of 2 costs little accuracy and halves the epoch).
@@ -115,7 +116,7 @@ class TrainConfig:
     batch: int = 256
     patience: int = 5
     seed: int = 0
-    threads: int = 2
+    threads: int = 1
     stride: int = 1
     loss_weighting: str = "sum"
     max_minutes: float = 10.0

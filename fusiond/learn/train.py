@@ -307,7 +307,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", type=int, default=None)
     parser.add_argument("--lr", type=float, default=None)
     parser.add_argument("--stride", type=int, default=None, help="use every s-th training window")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1; see TrainConfig)")
     parser.add_argument("--quick", action="store_true", help="a small, fast run (smoke test): 6000 samples, 3 epochs")
     parser.add_argument("--no-progress", action="store_true")
 

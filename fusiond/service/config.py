@@ -311,10 +311,10 @@ def default_status_socket(env: typing.Mapping[str, str]) -> str:
 
 
 def default_model_dir() -> Path:
-    """The repository's ``models/`` directory (next to the ``fusiond`` package)."""
-    import fusiond
+    """The shipped models' directory (one definition: :func:`fusiond.core.cells.default_model_dir`)."""
+    from fusiond.core.cells import default_model_dir as shipped  # lazy: onnxruntime only when needed
 
-    return Path(fusiond.__file__).resolve().parent.parent / "models"
+    return shipped()
 
 
 # ----------------------------------------------------------------------------
