@@ -31,28 +31,9 @@ STYLUSES = 2
 
 
 @pytest.fixture(scope="module")
-def model_dir(tmp_path_factory):
-    """Small, untrained cells exported through the learning engineer's export API (torch only here)."""
-    torch = pytest.importorskip("torch")
-    from fusiond.learn.checkpoint import Checkpoint
-    from fusiond.learn.config import ModelConfig, TrainConfig
-    from fusiond.learn.export import export_checkpoint
-    from fusiond.learn.models import build_model
-
-    d = tmp_path_factory.mktemp("models")
-    rng = np.random.default_rng(7)
-    for name, cfg in {
-        "orientation": ModelConfig("orientation", m=6, n=2, hidden=8, features="ag_up"),
-        "position": ModelConfig("position", m=6, n=3, k=2, hidden=8, features="enu", gamma="uniform_velocity"),
-    }.items():
-        torch.manual_seed(0)
-        model = build_model(cfg).eval()
-        f = model.feat_mean.numel()
-        # small outputs: y_std 0.01 keeps the untrained cells' increments tiny
-        model.set_stats(np.zeros(f), np.ones(f), np.zeros(3), np.full(3, 0.01))
-        ck = Checkpoint(name=name, model=cfg, train=TrainConfig(), state_dict=model.state_dict(), metrics={})
-        export_checkpoint(ck, d / f"{name}.onnx")
-    return d
+def model_dir(small_model_dir):
+    """Small, untrained cells (the shared ``small_model_dir`` fixture of tests/conftest.py)."""
+    return small_model_dir
 
 
 def simulated_session():
