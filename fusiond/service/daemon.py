@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import errno
+import gc
 import json
 import logging
 import os
@@ -662,6 +663,11 @@ class Daemon:
             loop.add_signal_handler(sig, self.request_stop, sig)
         loop.add_signal_handler(signal.SIGHUP, self.reload)
         self._housekeeping = loop.call_later(HOUSEKEEPING_S, self._housekeep)
+        # Everything built so far (modules, ONNX sessions, buffers) lives as long as the daemon:
+        # move it out of the collector's reach, so a full collection scans only what the tick
+        # path allocates instead of ~10^5 start-up objects (a multi-ms pause in the tick path).
+        gc.collect()
+        gc.freeze()
         self.notifier.ready(self._status_line())
         log.info("ready: status on %s, watchdog %s", self.status_path,
                  f"every {self.notifier.ping_every_us / 1e6:g} s" if self.notifier.ping_every_us else "off")
