@@ -192,6 +192,9 @@ def run_once(styluses: int, imu_rate: int, duration: float, seed: int, model: st
     after_init = [(dev, s) for dev, s in sent_imu if dev in first and s >= first[dev]]
     lost = sum(1 for k in after_init if k not in got)
     lat = np.array([p.lat for p in decoded]) if decoded else np.zeros(1)
+    flags = np.array([p.m for p in decoded]) if decoded else np.zeros(1, dtype=int)
+    # lat by the tick's m flags, to see whether ticks that take a fix cost more than plain ones
+    lat_by_m = {int(f): float(np.percentile(lat[flags == f], 50)) for f in np.unique(flags)}
     keyed = [(p, truth[(p.dev, p.imu_seq)]) for p in decoded if (p.dev, p.imu_seq) in truth]
     pe = np.linalg.norm(np.array([p.p for p, _ in keyed]) - np.array([t[0] for _, t in keyed]), axis=1)
     oe = orientation_error_deg(np.array([p.q for p, _ in keyed]), np.array([t[1] for _, t in keyed]))
@@ -213,6 +216,7 @@ def run_once(styluses: int, imu_rate: int, duration: float, seed: int, model: st
         "ori_mae_deg": float(np.mean(oe)) if len(oe) else float("nan"),
         "daemon_rejected": sum((status.get("rejected") or {}).values()),
         "daemon_published": status.get("published", -1),
+        "lat_p50_by_m": lat_by_m,
         "daemon_ticks": status.get("ticks", -1),
     }
 
@@ -240,7 +244,9 @@ def main() -> int:
                   "|dp| {pos_err_norm_mean_mm:.3f} mm  dq {ori_mae_deg:.4f} deg  (sender late {sender_late}, "
                   "daemon published {daemon_published}, ticks {daemon_ticks})"
                   .format(i + 1, **r), flush=True)
-        med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
+        for i, r in enumerate(rows):
+            print(f"  run {i + 1}: lat p50 by pose flags m: " + ", ".join(f"m={k} {v:.0f} us" for k, v in r["lat_p50_by_m"].items()))
+        med = {k: statistics.median(r[k] for r in rows) for k in rows[0] if k != "lat_p50_by_m"}
         checks = [("lost ticks == 0", max(r["lost_ticks"] for r in rows) == 0),
                   (f"p99 <= {c['p99_us']} us (median {med['lat_p99_us']:.0f})", med["lat_p99_us"] <= c["p99_us"])]
         if c["cpu_pct"] is not None:
