@@ -91,56 +91,26 @@ def drawn_parameters(paths) -> list[dict]:
     return out
 
 
-def estimate_dmp_lag_us(rec, dev: int) -> float:
-    """The DMP's lag behind the raw gyro in one recorded stylus series, us, estimated as the daemon does.
-
-    Feeds :class:`fusiond.core.tracker.DmpLagEstimator` the IMU and DMP streams in
-    time order (their stamps mapped onto the daemon clock like the dataset does).
-    """
-    from fusiond.core.clock import fit_clock
-    from fusiond.core.tracker import DmpLagEstimator
-
-    def mapped(s):
-        return fit_clock(s["tx"], s["arrival"]).to_local(s["ts"], index=np.arange(s["ts"].size))
-
-    imu, dmp = rec.imu[dev], rec.dmp[dev]
-    ti, td = mapped(imu), mapped(dmp)
-    ev = sorted([(int(t), 0, k) for k, t in enumerate(ti)] + [(int(t), 1, k) for k, t in enumerate(td)])
-    est = DmpLagEstimator(forget=1.0)  # the whole session counts
-    g, q = imu["g"], dmp["q"]
-    last = None
-    for t, kind, k in ev:
-        if kind == 0:
-            if last is None or t > last:
-                est.gyro(t, g[k])
-                last = t
-        else:
-            est.dmp(t, tuple(q[k]))
-    return est.lag_us
-
-
-def lag_corrected_dataset(paths, wcfg, gyro_delay_ms: float = None, log=print):
+def lag_corrected_dataset(paths, wcfg, gyro_delay_ms: float | None = None, log=print):
     """:func:`fusiond.learn.data.build_dataset`, with every stylus's DMP stamps moved back by its estimated lag.
 
     The daemon places each DMP fix at its stamp minus the online lag estimate
-    minus the gyro's filter delay (``FusionConfig.dmp_lag_estimate``); the labels
-    (and the orientation the features are rotated with) are moved the same way
-    here, so the orientation cell learns increments at the instants it is used at.
+    minus the gyro's filter delay (``FusionConfig.dmp_lag_estimate``); the
+    offline estimate (:func:`fusiond.learn.lag.shift_dmp_stamps`, the same
+    estimator over the whole session) moves the labels (and the orientation the
+    features are rotated with) the same way here, so the orientation cell
+    learns increments at the instants it is used at.  The windows are those of
+    ``WindowConfig(dmp_lag="estimate")``; the statistics are left to training.
     """
-    from fusiond.core.fusion import FusionConfig
     from fusiond.learn.data import DatasetSplits, Windows, file_sha256, recording_windows
+    from fusiond.learn.lag import shift_dmp_stamps
     from fusiond.recording import load_recording
 
-    gd = FusionConfig().gyro_delay_ms if gyro_delay_ms is None else gyro_delay_ms
     parts = {k: [] for k in ("train", "val", "test")}
     sources = []
     for i, p in enumerate(paths):
         rec = load_recording(p)
-        lags = {}
-        for dev in sorted(rec.dmp):
-            lag = estimate_dmp_lag_us(rec, dev) + gd * 1e3
-            lags[dev] = round(lag / 1e3, 2)
-            rec.dmp[dev]["ts"] = rec.dmp[dev]["ts"] - int(round(lag))  # the DMP sample shows the motion at ts - lag
+        lags = shift_dmp_stamps(rec, gyro_delay_ms)  # ts <- ts - (L_gyro + gyro delay), per stylus
         per_split, used = recording_windows(rec, wcfg, recording=i)
         for k in parts:
             parts[k].append(per_split[k])

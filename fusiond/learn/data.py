@@ -12,8 +12,10 @@ recording and stylus:
    and ``ts``) dropped, the first ``samples`` kept.  A *gap* sits before sample ``j``
    when ``seq`` does not step by one (a dropped datagram) or when the time
    step exceeds ``gap_factor`` nominal periods; no window spans a gap.
-3. **Labels at the IMU instants.**  Orientation: the DMP quaternions are
-   interpolated with :class:`scipy.spatial.transform.RotationSpline` (C2
+3. **Labels at the IMU instants.**  With ``dmp_lag="estimate"`` each
+   stylus' DMP stamps are first moved back by its estimated lag behind the
+   motion (:mod:`fusiond.learn.lag`); by default they are used as stamped.
+   Orientation: the DMP quaternions are interpolated with :class:`scipy.spatial.transform.RotationSpline` (C2
    cubic in the rotation vector, per run of DMP samples without a gap) and
    converted to ``[yaw, pitch, roll]`` degrees, intrinsic Z-Y'-X''; yaw and
    roll are unwrapped along each run, and increments are wrapped to
@@ -111,6 +113,15 @@ class WindowConfig:
         fixes (as the paper), or a cubic smoothing spline per axis with its
         smoothing chosen by generalised cross-validation, which averages out
         part of the stereo noise (and, like any 20 Hz label, cannot see tremor).
+    dmp_lag : {None, "estimate"}
+        None: the DMP samples sit at their own time stamps (as the paper).
+        ``"estimate"``: each stylus' DMP stamps are first moved back by its
+        lag estimated over the whole recording
+        (:func:`fusiond.learn.lag.shift_dmp_stamps`: gyro-vs-DMP rotation
+        matching plus the gyro's filter delay), so the orientation labels and
+        the window's ``q`` describe the motion at the IMU instants they are
+        paired with.  Applied by :func:`build_dataset`; the labels are still
+        the DMP's quaternions.
     """
 
     target: str
@@ -123,6 +134,7 @@ class WindowConfig:
     min_run: int = 4
     devs: tuple | None = None
     pos_spline: str = "cubic"
+    dmp_lag: str | None = None
 
     def __post_init__(self) -> None:
         def bad(key: str, why: str) -> None:
@@ -149,6 +161,8 @@ class WindowConfig:
             bad("min_run", "must be an integer >= 2")
         if self.pos_spline not in ("cubic", "smoothing"):
             bad("pos_spline", 'must be "cubic" or "smoothing"')
+        if self.dmp_lag not in (None, "estimate"):
+            bad("dmp_lag", 'must be None (the DMP stamps as they are) or "estimate"')
 
     @property
     def N(self) -> int:
@@ -243,7 +257,9 @@ class DatasetSplits:
         below 1e-6 is raised to 1e-6).
     sources : list of dict
         Per recording: ``path``, ``sha256``, ``samples`` (IMU samples used,
-        all styluses), ``windows`` (per split).
+        all styluses), ``windows`` (per split) and, with
+        ``WindowConfig.dmp_lag="estimate"``, ``dmp_shift_ms`` (stylus id ->
+        how far its DMP stamps were moved back, ms).
     config : WindowConfig
     """
 
@@ -551,7 +567,11 @@ def series_windows(series: StylusSeries, cfg: WindowConfig, recording: int = 0, 
 
 
 def recording_windows(rec: Any, cfg: WindowConfig, recording: int = 0) -> tuple[dict[str, Windows], int]:
-    """Windows of every (selected) stylus of a loaded recording, per split, and the IMU samples used."""
+    """Windows of every (selected) stylus of a loaded recording, per split, and the IMU samples used.
+
+    The recording's DMP stamps are taken as they are (``cfg.dmp_lag`` is applied
+    by :func:`build_dataset`, which loads the recording).
+    """
     parts: dict[str, list[Windows]] = {name: [] for name in _SPLITS}
     used = 0
     devs = sorted(rec.imu) if cfg.devs is None else [d for d in cfg.devs if d in rec.imu]
@@ -617,12 +637,19 @@ def build_dataset(paths: list[str], cfg: WindowConfig, progress: bool | None = N
     sources = []
     for i, p in enumerate(it):
         rec = load_recording(p)
+        shifts = None
+        if cfg.dmp_lag == "estimate":
+            from fusiond.learn.lag import shift_dmp_stamps
+
+            shifts = shift_dmp_stamps(rec)  # ts <- ts - L per stylus, L = L_gyro + gyro filter delay
         per_split, used = recording_windows(rec, cfg, recording=i)
         for name in _SPLITS:
             parts[name].append(per_split[name])
-        sources.append(
-            {"path": p, "sha256": file_sha256(p), "samples": used, "windows": {k: len(v) for k, v in per_split.items()}}
-        )
+        src = {"path": p, "sha256": file_sha256(p), "samples": used,
+               "windows": {k: len(v) for k, v in per_split.items()}}
+        if shifts is not None:
+            src["dmp_shift_ms"] = shifts
+        sources.append(src)
     splits = {name: Windows.concat(parts[name], cfg.N) for name in _SPLITS}
     if len(splits["train"]) == 0:
         raise ValueError(

@@ -116,6 +116,12 @@ class ProtocolConfig:
         earlier data are no leak); its scores use the test windows only.
     fig4_seconds : float
         Length of the Fig. 4 stretch, s.
+    dmp_lag : {None, "estimate"}
+        Orientation labels at the DMP's own time stamps (None, as the paper) or with each
+        stylus' stamps moved back by its estimated lag (``WindowConfig.dmp_lag``).
+    pos_spline : {"cubic", "smoothing"}
+        Position labels: interpolating cubic spline through the stereo fixes (as the paper)
+        or the GCV smoothing spline (``WindowConfig.pos_spline``).
     """
 
     seeds: tuple = (101, 102, 103)
@@ -141,6 +147,8 @@ class ProtocolConfig:
     seed: int = 0
     kalman_warmup_s: float = 2.0
     fig4_seconds: float = 8.0
+    dmp_lag: str | None = None
+    pos_spline: str = "cubic"
 
     def __post_init__(self) -> None:
         def bad(key: str, why: str) -> None:
@@ -157,6 +165,10 @@ class ProtocolConfig:
             bad("m", "must be >= 2 (strapdown starts at window sample m-2)")
         if self.duration_s <= 0:
             bad("duration_s", "must be > 0")
+        if self.dmp_lag not in (None, "estimate"):
+            bad("dmp_lag", 'must be None or "estimate"')
+        if self.pos_spline not in ("cubic", "smoothing"):
+            bad("pos_spline", 'must be "cubic" or "smoothing"')
 
 
 def quick_config(**kw) -> ProtocolConfig:
@@ -246,8 +258,9 @@ def kalman_tracks(paths: list[str], test_windows, cfg: ProtocolConfig, wcfg, kcf
         (minus ``cfg.kalman_warmup_s``) to the end of each series.
     cfg : ProtocolConfig
     wcfg : WindowConfig
-        Any window config of the evaluation (only ``samples`` and the gap rule matter: the IMU
-        series does not depend on the target).
+        Any window config of the evaluation (only ``samples``, the gap rule and ``dmp_lag`` matter:
+        the IMU series does not depend on the target; with ``dmp_lag="estimate"`` the filter's DMP
+        updates sit at the lag-corrected instants, as the labels do).
     kcfg : KalmanConfig, optional
 
     Returns
@@ -270,6 +283,10 @@ def kalman_tracks(paths: list[str], test_windows, cfg: ProtocolConfig, wcfg, kcf
     for rec_i, dev in it:
         t0 = time.monotonic()
         rec = load_recording(paths[rec_i])
+        if getattr(wcfg, "dmp_lag", None) == "estimate":  # the filter gets the DMP at the labels' instants too
+            from fusiond.learn.lag import shift_dmp_stamps
+
+            shift_dmp_stamps(rec)
         series = stylus_series(rec, dev, replace(wcfg, target="orientation"))
         first = min(int(w.t_end[(w.recording == rec_i) & (w.dev == dev)].min())
                     for w in test_windows if np.any((w.recording == rec_i) & (w.dev == dev)))
@@ -411,7 +428,8 @@ def run_protocol(cfg: ProtocolConfig, data: list[str] | None = None, workdir: st
 
     def dataset(target: str, n: int):
         t0 = time.monotonic()
-        wcfg = WindowConfig(target=target, m=cfg.m, n=n, samples=cfg.samples)
+        wcfg = WindowConfig(target=target, m=cfg.m, n=n, samples=cfg.samples, dmp_lag=cfg.dmp_lag,
+                            pos_spline=cfg.pos_spline)
         splits = build_dataset(paths, wcfg, progress=False)
         timings[f"windows {target} n={n}"] = time.monotonic() - t0
         return wcfg, splits
@@ -495,6 +513,7 @@ def run_protocol(cfg: ProtocolConfig, data: list[str] | None = None, workdir: st
         "orientation_sources": {str(k[1]): v[1].sources for k, v in datasets.items() if k[0] == "orientation"},
         "samples_per_series": cfg.samples,
         "split": list(datasets[("position", n)][0].split),
+        "dmp_shift_ms": [s.get("dmp_shift_ms") for s in datasets[("position", n)][1].sources],
     }
     timings["total"] = time.monotonic() - t_all
     if tmp is not None:
@@ -675,6 +694,33 @@ def kalman_comparison(res: dict) -> list[str]:
     return lines
 
 
+def label_description(res: dict) -> list[str]:
+    """Plain sentences: which labels the run used, each departure from the paper named as one."""
+    cfg = res["config"]
+    lag, spline = cfg.get("dmp_lag"), cfg.get("pos_spline", "cubic")
+    out = []
+    if lag == "estimate":
+        shifts = [v for s in res.get("data", {}).get("dmp_shift_ms", []) or [] if s for v in s.values()]
+        span = f" (here {min(shifts):.1f} to {max(shifts):.1f} ms)" if shifts else ""
+        out.append("**Orientation labels: a deviation from the paper.** The labels are still the DMP's "
+                   "quaternions, but each device's DMP time stamps were first moved back by that device's lag "
+                   f"estimated over the whole recording{span}: the lag of the DMP behind the raw gyro, found by "
+                   "matching the DMP's rotations with the integrated gyro's (`fusiond/learn/lag.py`), plus the "
+                   "gyro's own low-pass filter delay. The simulated DMP reports the orientation of 5-20 ms "
+                   "earlier, so uncorrected labels are shifted against the IMU windows they are paired with. "
+                   "The Kalman filter's DMP updates sit at the same corrected instants. The targets are unchanged.")
+    else:
+        out.append("Orientation labels: the DMP's quaternions at the DMP's own time stamps, as the paper.")
+    if spline == "smoothing":
+        out.append("**Position labels: a deviation from the paper.** The labels are still the stereo fixes, but "
+                   "interpolated with a cubic smoothing spline per axis (its smoothing chosen by generalised "
+                   "cross-validation) instead of the interpolating cubic spline, which averages out part of the "
+                   "stereo noise. The targets are unchanged.")
+    else:
+        out.append("Position labels: the stereo fixes through an interpolating cubic spline, as the paper.")
+    return [" ".join(out[:1]), "", " ".join(out[1:])]
+
+
 def write_report(res: dict, out: str | Path, figures: dict[str, str], command: str) -> Path:
     """Write the Markdown report (tables, figures, baselines, data, timings, the command) to ``out``."""
     out = Path(out)
@@ -695,6 +741,9 @@ def write_report(res: dict, out: str | Path, figures: dict[str, str], command: s
     a("MAE is the mean absolute error of the n-step increment per axis, over the test windows, "
       "against the labels (DMP orientation, stereo position, spline-interpolated at the IMU instants: "
       "as the paper scores) and against the simulator's ground truth.")
+    a("")
+    for line in label_description(res):
+        a(line)
     a("")
     # targets
     a("## Targets")
@@ -892,6 +941,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, help="seconds per simulated session")
     parser.add_argument("--ratios", type=int, nargs="+", default=None, help="OCasLSTM ratios (Table 1)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1: see ProtocolConfig.threads)")
+    parser.add_argument("--dmp-lag", choices=("none", "estimate"), default="none",
+                        help="orientation labels at the DMP's stamps (none, the paper's) or with each device's "
+                             "estimated lag taken off them (estimate)")
+    parser.add_argument("--pos-spline", choices=("cubic", "smoothing"), default="cubic",
+                        help="position labels: interpolating cubic spline (the paper's) or GCV smoothing spline")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--report-only", default=None, metavar="RESULTS.json",
                         help="rewrite the Markdown from a saved results.json (figures already in --figures)")
@@ -929,7 +983,8 @@ def main(args) -> int:
     if args.report_only:
         return _report_only(args)
     t0 = time.monotonic()
-    kw = {"threads": args.threads}
+    kw = {"threads": args.threads, "dmp_lag": None if args.dmp_lag == "none" else args.dmp_lag,
+          "pos_spline": args.pos_spline}
     if args.seeds:
         kw["seeds"] = tuple(args.seeds)
     if args.duration:

@@ -1,5 +1,6 @@
 """``fusiond evaluate``: metrics core on known answers, and the whole protocol in a small quick variant."""
 
+import argparse
 from types import SimpleNamespace
 
 import numpy as np
@@ -7,7 +8,9 @@ import pytest
 
 from fusiond.learn.evaluate import (
     ProtocolConfig,
+    add_arguments,
     kalman_increments,
+    label_description,
     mae,
     make_figures,
     quick_config,
@@ -56,8 +59,9 @@ def test_protocol_config_names_a_bad_key():
 def test_quick_protocol_yields_finite_table1_and_fig5_and_a_report(tmp_path):
     # the --quick protocol shrunk further for the test (same code paths: sim, windows, training, baselines,
     # Kalman filter, figures, report)
+    # with the label options that deviate from the paper (the defaults' windows are tested in test_data)
     cfg = quick_config(duration_s=24.0, ratios=(2,), pos_k=2, hidden=8, ori_stride=8, pos_stride=16,
-                       val_stride=2, fig4_seconds=2.0)
+                       val_stride=2, fig4_seconds=2.0, dmp_lag="estimate", pos_spline="smoothing")
     res = run_protocol(cfg, workdir=tmp_path / "sim", progress=False, log=lambda *_: None)
     r2 = res["orientation"]["2"]
     assert np.all(np.isfinite(r2["ocaslstm"]["label"])) and np.all(np.isfinite(r2["ocaslstm"]["truth"]))
@@ -72,6 +76,8 @@ def test_quick_protocol_yields_finite_table1_and_fig5_and_a_report(tmp_path):
     # zero-order hold scores exactly the mean |increment|
     np.testing.assert_allclose(r2["baselines"]["zero_order_hold"]["label"], r2["mean_abs_increment"])
     assert res["data"]["sessions"][0]["seed"] == 101
+    (shift,) = res["data"]["dmp_shift_ms"]
+    assert 4.0 < shift[0] < 25.0  # one stylus, its DMP lag in the simulator's 5-20 ms range (+- the estimate)
     figs = make_figures(res, tmp_path / "figures")
     for key in ("table1", "fig4_n2", "fig5"):
         assert (tmp_path / "figures").joinpath(figs[key].split("/")[-1]).stat().st_size > 5000, key
@@ -79,4 +85,31 @@ def test_quick_protocol_yields_finite_table1_and_fig5_and_a_report(tmp_path):
     text = out.read_text()
     assert "## Table 1" in text and "## Fig. 5" in text and "fusiond evaluate --quick" in text
     assert "figures/fig5_position_units.png" in text
+    assert "each device's DMP time stamps were first moved back" in text and "smoothing spline" in text
     assert len(target_checks(res)) >= 4
+
+
+def _res(dmp_lag, pos_spline, shifts=None):
+    return {"config": {"dmp_lag": dmp_lag, "pos_spline": pos_spline}, "data": {"dmp_shift_ms": shifts or []}}
+
+
+def test_report_names_lag_corrected_and_smoothed_labels_as_deviations_from_the_paper():
+    text = " ".join(label_description(_res("estimate", "smoothing", [{0: 7.25}, {0: 18.5}])))
+    assert "Orientation labels: a deviation from the paper" in text and "7.2 to 18.5 ms" in text
+    assert "still the DMP's" in text and "Position labels: a deviation from the paper" in text
+    assert "targets are unchanged" in text
+    plain = " ".join(label_description(_res(None, "cubic")))
+    assert "deviation" not in plain and "as the paper" in plain
+
+
+def test_cli_label_options_reach_the_protocol_config():
+    ap = argparse.ArgumentParser()
+    add_arguments(ap)
+    args = ap.parse_args([])
+    assert (args.dmp_lag, args.pos_spline) == ("none", "cubic")  # the paper's labels by default
+    args = ap.parse_args(["--dmp-lag", "estimate", "--pos-spline", "smoothing"])
+    assert (args.dmp_lag, args.pos_spline) == ("estimate", "smoothing")
+    with pytest.raises(SystemExit):
+        ap.parse_args(["--dmp-lag", "guess"])
+    with pytest.raises(ValueError, match="ProtocolConfig.dmp_lag"):
+        ProtocolConfig(dmp_lag="none")
