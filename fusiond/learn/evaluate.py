@@ -16,6 +16,11 @@ the validation parts and are scored on the test parts only, which no model
 (and no normalisation statistic) saw.  Every score is an MAE per axis over
 the test windows' n-step increments, against the labels (DMP orientation,
 stereo position: as the paper scores) and against the simulator's truth.
+Two label options depart from the paper and the report says so when used:
+``dmp_lag="estimate"`` (``--dmp-lag estimate``) moves each device's DMP stamps
+back by its estimated lag (:mod:`fusiond.learn.lag`) before the orientation
+labels are interpolated, and ``pos_spline="smoothing"`` (``--pos-spline
+smoothing``) interpolates the stereo fixes with a GCV smoothing spline.
 
 Models: OCasLSTM at every ratio of ``ratios`` (Table 1), PCasLSTM at
 ``pos_ratio`` with ``pos_k`` units for each initialization (Fig. 5: every
