@@ -84,10 +84,15 @@ def _counts(d: dict | None) -> str:
 
 
 def _stylus_rows(styluses) -> list[str]:
-    """One line per stylus: state, ticks, the four cases, fix ages, drops, re-initialisations."""
+    """One line per stylus: state, ticks, the four cases, late fixes placed by rewind, fix ages, drops, re-inits.
+
+    Stereo fixes arrive 20-60 ms after their exposure, so they are almost never "at this tick": they are
+    placed in the past by the history rewind and counted there, which the ``late pos/ori`` column shows.
+    """
     if not isinstance(styluses, dict) or not styluses:
         return ["styluses: none yet"]
-    rows = [f"{'dev':<5}{'state':<18}{'ticks':>8}  {'cases imu/pos/ori/both':<24}{'fix age ms imu/dmp/pos':<24}"
+    rows = [f"{'dev':<5}{'state':<18}{'ticks':>8}  {'cases imu/pos/ori/both':<24}{'late pos/ori':<14}"
+            f"{'fix age ms imu/dmp/pos':<24}"
             f"{'drops':>6}{'reinit':>7}"]
     for dev, st in sorted(styluses.items(), key=lambda kv: str(kv[0])):
         if not isinstance(st, dict):
@@ -98,10 +103,12 @@ def _stylus_rows(styluses) -> list[str]:
             state += "(" + ",".join(map(str, st["degraded"])) + ")"
         cases = st.get("cases") or {}
         case_txt = "/".join(_fmt(cases.get(k)) for k in ("imu_only", "pos_fix", "ori_fix", "both"))
+        rw = st.get("rewinds") or {}
+        late_txt = "/".join(_fmt(rw.get(k)) for k in ("pos", "ori"))
         ages = st.get("last_fix_age_ms") or {}
         age_txt = "/".join(_fmt(None if ages.get(k) is None else round(ages[k])) for k in ("imu", "dmp", "pos"))
         drops = sum(v for v in (st.get("drops") or {}).values() if isinstance(v, (int, float)))
-        rows.append(f"{dev:<5}{state:<18}{_fmt(st.get('ticks')):>8}  {case_txt:<24}{age_txt:<24}"
+        rows.append(f"{dev:<5}{state:<18}{_fmt(st.get('ticks')):>8}  {case_txt:<24}{late_txt:<14}{age_txt:<24}"
                     f"{drops:>6}{_fmt(st.get('reinitializations')):>7}")
     return rows
 

@@ -72,3 +72,14 @@ def test_garbage_answer_is_an_error_not_a_traceback(tmp_path, capsys):
     assert status_cli.main(_args(tmp_path / "s.sock")) == 1
     t.join(2)
     assert "not a JSON status document" in capsys.readouterr().err
+
+
+def test_table_shows_late_fixes_placed_by_rewind_beside_the_four_cases():
+    from fusiond.service.status_cli import render
+
+    doc = {"state": "tracking", "styluses": {"0": {
+        "state": "tracking", "ticks": 574, "cases": {"imu_only": 573, "pos_fix": 0, "ori_fix": 0, "both": 0},
+        "rewinds": {"pos": 58, "ori": 286}, "last_fix_age_ms": {"imu": 1.0, "dmp": 2.0, "pos": 3.0}}}}
+    text = render(doc)
+    assert "late pos/ori" in text
+    assert "573/0/0/0" in text and "58/286" in text
