@@ -26,7 +26,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 
@@ -37,8 +36,9 @@ import pytest
 import fusiond.core.cells  # noqa: F401
 import fusiond.core.fusion  # noqa: F401
 from fusiond import protocol
-from fusiond.protocol import M_ORI, M_POS, Sub, decode, encode
-from fusiond.protocol import Pose as PoseMsg
+from fusiond.protocol import M_ORI, M_POS, decode
+from helpers.live import PoseReceiver
+from helpers.live import wait_for as _wait
 from fusiond.service.status_cli import StatusUnavailable, query
 
 pytestmark = pytest.mark.integration
@@ -76,48 +76,6 @@ RATIO_TO_HOLD = {
 # a live run
 
 
-class PoseReceiver(threading.Thread):
-    """Subscribes to all styluses (renewing every second) and collects poses until stopped."""
-
-    def __init__(self, publish_addr) -> None:
-        super().__init__(daemon=True)
-        self.addr = publish_addr
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.1)
-        self.poses: list[PoseMsg] = []
-        self.acks = 0
-        self.stop = threading.Event()
-
-    def run(self) -> None:
-        last_sub = 0.0
-        while not self.stop.is_set():
-            if time.monotonic() - last_sub > 1.0:
-                self.sock.sendto(encode(Sub(None)), self.addr)
-                last_sub = time.monotonic()
-            try:
-                data = self.sock.recv(2048)
-            except socket.timeout:
-                continue
-            msg = decode(data)
-            if type(msg) is PoseMsg:
-                self.poses.append(msg)
-            else:
-                self.acks += 1
-        self.sock.close()
-
-
-def _wait(pred, timeout_s: float, what: str):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 def _status(path: str):
     try:
         return query(path)
@@ -129,7 +87,7 @@ def _status(path: str):
 class LiveRun:
     """What one live run produced."""
 
-    poses: list  # PoseMsg in receive order
+    poses: list  # protocol Pose messages in receive order
     status: dict  # status document once every datagram was handled
     status_before: dict  # status document right after start (nothing sent yet)
     sent: dict  # valid datagrams sent per stream

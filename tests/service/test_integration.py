@@ -13,14 +13,14 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
 import pytest
 
-from fusiond.protocol import Sub, decode, encode
-from fusiond.protocol import Pose as PoseMsg
+from fusiond.protocol import decode
+from helpers.live import PoseReceiver
+from helpers.live import wait_for as _wait
 from fusiond.service.status_cli import query, render
 
 pytestmark = pytest.mark.integration
@@ -48,51 +48,6 @@ def simulated_session():
 
     sess = simulate(seed=11, duration_s=DURATION_S, styluses=STYLUSES)
     return sess.datagrams, sess.t0_us
-
-
-class PoseReceiver(threading.Thread):
-    """Subscribes (renewing every second), collects poses until stopped."""
-
-    def __init__(self, publish_addr) -> None:
-        super().__init__(daemon=True)
-        self.addr = publish_addr
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.1)
-        self.poses: list[PoseMsg] = []
-        self.acks = 0
-        self.stop = threading.Event()
-
-    def subscribe(self) -> None:
-        self.sock.sendto(encode(Sub(None)), self.addr)
-
-    def run(self) -> None:
-        last_sub = 0.0
-        while not self.stop.is_set():
-            if time.monotonic() - last_sub > 1.0:
-                self.subscribe()
-                last_sub = time.monotonic()
-            try:
-                data = self.sock.recv(2048)
-            except socket.timeout:
-                continue
-            msg = decode(data)
-            if type(msg) is PoseMsg:
-                self.poses.append(msg)
-            else:
-                self.acks += 1
-        self.sock.close()
-
-
-def _wait(pred, timeout_s: float, what: str):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.01)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path, model_dir):
