@@ -27,7 +27,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import socket
 import statistics
@@ -46,6 +45,7 @@ sys.path.insert(0, str(ROOT))
 
 from fusiond import protocol  # noqa: E402
 from fusiond.metrics import orientation_error_deg  # noqa: E402
+from fusiond.service.status_cli import StatusUnavailable, query  # noqa: E402
 from fusiond.sim import SimConfig, simulate  # noqa: E402
 
 CONFIGS = {
@@ -89,15 +89,10 @@ def _udp_drops(port: int) -> int:
 
 
 def _status(path: str) -> dict | None:
+    """The daemon's status document (fusiond.service.status_cli.query), None while it does not answer."""
     try:
-        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-            s.settimeout(0.5)
-            s.connect(path)
-            buf = b""
-            while chunk := s.recv(65536):
-                buf += chunk
-        return json.loads(buf)
-    except (OSError, ValueError):
+        return query(path, timeout_s=0.5)
+    except StatusUnavailable:
         return None
 
 

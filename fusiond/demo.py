@@ -18,7 +18,6 @@ reference: no fusion of these sensors can observe them; see
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import socket
 import subprocess
@@ -49,19 +48,13 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def _read_status(path: str, timeout: float = 0.5) -> dict | None:
+def _read_status(path: str) -> dict | None:
+    """The daemon's status document, or None while it does not answer (one client: fusiond status)."""
+    from fusiond.service.status_cli import StatusUnavailable, query
+
     try:
-        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-            s.settimeout(timeout)
-            s.connect(path)
-            chunks = []
-            while True:
-                b = s.recv(65536)
-                if not b:
-                    break
-                chunks.append(b)
-        return json.loads(b"".join(chunks))
-    except (OSError, ValueError):
+        return query(path, timeout_s=0.5)
+    except StatusUnavailable:
         return None
 
 
