@@ -96,7 +96,8 @@ def _status(path: str) -> dict | None:
         return None
 
 
-def run_once(styluses: int, imu_rate: int, duration: float, seed: int, model: str | None) -> dict:
+def run_once(styluses: int, imu_rate: int, duration: float, seed: int, model: str | None,
+             config: str | None = None) -> dict:
     cfg = SimConfig(imu_rate_hz=imu_rate)
     t0_us = time.time_ns() // 1000 + 3_000_000  # generation and start-up happen before t0
     session = simulate(seed, duration, styluses, cfg, t0_us=t0_us)
@@ -111,6 +112,8 @@ def run_once(styluses: int, imu_rate: int, duration: float, seed: int, model: st
            f"127.0.0.1:{publish}", "--status-socket", sock_path, "--log-level", "warning"]
     if model:
         cmd += ["--model", model]
+    if config:
+        cmd += ["--config", config]
     daemon = subprocess.Popen(cmd, cwd=ROOT)
     try:
         deadline = time.monotonic() + 15
@@ -222,6 +225,8 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--duration", type=float, default=None, help="override the session length (s)")
     ap.add_argument("--model", default=None, help="model directory (default: shipped models/)")
+    ap.add_argument("--config", default=None,
+                    help="daemon TOML config (e.g. [ingest] batch_max, [fusion] keys); the bench's flags override it")
     ap.add_argument("--seed", type=int, default=101, help="first simulator seed (run i uses seed + i)")
     args = ap.parse_args()
     all_ok = True
@@ -232,7 +237,7 @@ def main() -> int:
         print(f"== {name}: {c['styluses']} stylus(es) x {c['imu_rate']} Hz IMU, {duration:.0f} s, {args.runs} run(s)")
         rows = []
         for i in range(args.runs):
-            r = run_once(c["styluses"], c["imu_rate"], duration, args.seed + i, args.model)
+            r = run_once(c["styluses"], c["imu_rate"], duration, args.seed + i, args.model, args.config)
             rows.append(r)
             print("  run {}: poses {poses}/{imu_sent} lost {lost_ticks} drops {kernel_drops} lat p50 {lat_p50_us:.0f} "
                   "p99 {lat_p99_us:.0f} max {lat_max_us:.0f} us  cpu {cpu_pct:.1f} %  rss {rss_peak_mb:.0f} MB  "

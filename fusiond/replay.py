@@ -104,7 +104,9 @@ def fusion_config_from_metadata(metadata: dict):
         return FusionConfig()
     values = json.loads(raw)
     known = set(FusionConfig.__dataclass_fields__)
-    return FusionConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items() if k in known})
+    values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items() if k in known}
+    values.setdefault("defer_fix_work", False)  # recorded before the key existed: fix work ran on ingest
+    return FusionConfig(**values)
 
 
 def limits_from_metadata(metadata: dict) -> protocol.Limits:
@@ -202,6 +204,7 @@ def replay_datagrams(datagrams, cells, fusion_config=None, limits: protocol.Limi
     sleep = time.sleep if sleep is None else sleep
     fusion = Fusion(FusionConfig() if fusion_config is None else fusion_config, cells)
     ingest = fusion.ingest
+    settle = fusion.settle
     decode = protocol.decode
     rejected = {r: 0 for r in protocol.REASONS}
     rejected["wrong_port"] = 0
@@ -242,6 +245,7 @@ def replay_datagrams(datagrams, cells, fusion_config=None, limits: protocol.Limi
             if on_pose is not None:
                 for pose in out:
                     on_pose(pose)
+        settle()  # deferred fix work runs after the poses are out, as the daemon does after publishing
     if progress is not None:
         progress.update(n_read % _PROGRESS_EVERY)
     result = ReplayResult(poses=poses, rejected=rejected, datagrams=n_sensor, wall_s=clock() - t_start,

@@ -13,6 +13,11 @@ The per-stylus rules (states, the paper's four cases per IMU tick, fixes
 placed by sample time, gap / duplicate handling) are in
 :mod:`fusiond.core.tracker`; the rewind in :mod:`fusiond.core.history`.
 
+Fix work off the tick path (``FusionConfig.defer_fix_work``, the default):
+a DMP datagram, and the whole-cascade refresh a stereo fix triggers, are
+done after the pose of the stylus's next IMU tick, in :meth:`Fusion.settle`,
+which the daemon calls after publishing and replay after every ingest.
+
 Batching: :meth:`Fusion.ingest_many` takes several datagrams at once and
 runs the cells once per stage for all styluses that tick together (one ORT
 call of batch B instead of B calls); per stylus, datagrams are processed in
@@ -137,6 +142,17 @@ class FusionConfig:
         filter's (DLPF_CFG 3: 4.8 ms, datasheet register 26).  With
         ``dmp_lag_estimate``, a DMP fix is placed at its stamp minus the
         estimated lag minus this, i.e. at the instant of the motion it shows.
+    defer_fix_work : bool
+        Keep fix handling off the path from an IMU datagram's arrival to its
+        pose: a DMP datagram is applied, and the whole-cascade refresh a
+        stereo fix triggers with ``reinit_on_fix`` (0.3-0.9 ms) is run, after
+        the pose of the stylus's next IMU tick, in :meth:`Fusion.settle`
+        (which the daemon calls after publishing).  A stereo fix still
+        re-anchors the track at once.  Measured: the refresh no longer delays
+        IMU datagrams that arrive meanwhile (live lat p99 1.4 ms -> 0.6 ms),
+        and DMP work runs with warm caches right after a tick; cost about
+        0.005 mm of position MAE.  Recordings made before this key existed
+        replay with False.
     seed : int
         Seed of the Gamma ``random`` initialisation (per stylus: seed + dev).
     """
@@ -168,6 +184,7 @@ class FusionConfig:
     dmp_lag_estimate: bool = True
     dmp_lag_prior_ms: float = 5.0
     gyro_delay_ms: float = 4.8
+    defer_fix_work: bool = True
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -216,6 +233,8 @@ class FusionConfig:
             bad("reinit_on_fix", "must be true or false")
         if not isinstance(self.rewind, bool):
             bad("rewind", "must be true or false")
+        if not isinstance(self.defer_fix_work, bool):
+            bad("defer_fix_work", "must be true or false")
         if self.nominal_imu_rate_hz > self.max_imu_rate_hz:
             bad("nominal_imu_rate_hz", "must not exceed max_imu_rate_hz")
 
@@ -224,12 +243,13 @@ class FusionConfig:
         """The paper's fusion, every measured deviation off (fixes taken outright, one initialisation).
 
         ``pos_fix_gain=1``, ``velocity_feedback=0``, ``reinit_on_fix=False``,
-        ``coast_tau_s=0``, ``velocity_bias_gain=0``, ``gamma_smooth_s=0``;
-        other fields as given in ``kw`` or their defaults.
+        ``coast_tau_s=0``, ``velocity_bias_gain=0``, ``gamma_smooth_s=0``,
+        ``defer_fix_work=False`` (every fix handled on arrival); other fields
+        as given in ``kw`` or their defaults.
         """
         base = dict(pos_fix_gain=1.0, velocity_feedback=0.0, reinit_on_fix=False, coast_tau_s=0.0,
                     velocity_bias_gain=0.0, gamma_smooth_s=0.0, dmp_lag_estimate=False,
-                    selffed_bias_gain=0.0, adaptive_fix_gain=False)
+                    selffed_bias_gain=0.0, adaptive_fix_gain=False, defer_fix_work=False)
         base.update(kw)
         return cls(**base)
 
@@ -313,6 +333,18 @@ class Fusion:
         else:
             tr.on_dmp(msg, arrival_us)
         return out
+
+    def settle(self) -> None:
+        """Run the deferred fix work (``defer_fix_work``) that is due; call after publishing.
+
+        The daemon calls this after sending the poses of each datagram (or
+        batch), and replay after each ingest, so both do every piece of work at
+        the same point of the datagram sequence (work not done here is done at
+        the start of the stylus's next IMU datagram).  Produces no poses.
+        """
+        for tr in self._trackers.values():
+            if tr.work:
+                tr.settle()
 
     def ingest_many(self, items) -> list[PoseEstimate]:
         """Process several messages, batching the cell calls across styluses.

@@ -553,6 +553,10 @@ class Tracker:
         self._ticks_selffed = 0
         self._t_refresh: int | None = None
         self._every = int(config.refresh_every) if self._reinit_fix else 0
+        self._defer = bool(config.defer_fix_work)
+        # deferred fix work (defer_fix_work): [due_after, kind, a, b], kind 0 a cascade refresh for
+        # the fix at a (us), kind 1 a DMP datagram a arrived at b; due once imu_packets > due_after
+        self.work: list[list] = []
         self._t_fix_p: int | None = None  # sample instant of the previous position fix applied
         self._yprev = np.zeros((1, 2, 3), dtype=np.float32)
 
@@ -649,7 +653,13 @@ class Tracker:
         return False
 
     def on_dmp(self, msg, arrival_us: int) -> None:
-        """Ingest one DMP orientation (an orientation fix)."""
+        """Ingest one DMP orientation (an orientation fix); with ``defer_fix_work``, after the next pose."""
+        if self._defer:
+            self._defer_work(1, msg, arrival_us)
+        else:
+            self._on_dmp(msg, arrival_us)
+
+    def _on_dmp(self, msg, arrival_us: int) -> None:
         c = self.counts
         c["dmp_packets"] += 1
         clk = self.clk_dmp
@@ -767,6 +777,35 @@ class Tracker:
         self._ticks_selffed = 0
         self._t_refresh = int(t_end)
 
+    _WORK_MAX = 64  # deferred items at most (IMU stream stopped): beyond, the oldest runs at once
+
+    def _defer_work(self, kind: int, a, b) -> None:
+        w = self.work
+        w.append([self.counts["imu_packets"], kind, a, b])
+        if len(w) > self._WORK_MAX:
+            self._run_work(w.pop(0))
+
+    def _run_work(self, item) -> None:
+        _, kind, a, b = item
+        if kind == 1:
+            self._on_dmp(a, b)
+        elif self.state != INITIALIZING:
+            self._refresh(a)
+
+    def settle(self) -> None:
+        """Run the deferred fix work (``defer_fix_work``) whose next IMU datagram has come.
+
+        Rule: work deferred after the stylus's c-th IMU datagram runs once the
+        (c+1)-th has been ingested: here, right after that tick's pose, or at
+        the start of the next IMU datagram.  It depends only on the order of
+        the datagrams, so one-by-one ingest + settle and batched ingest +
+        settle give the same poses.
+        """
+        w = self.work
+        n = self.counts["imu_packets"]
+        while w and w[0][0] < n:
+            self._run_work(w.pop(0))
+
     def _place(self, kind: int, t: int, v: np.ndarray) -> None:
         """Place a fix (0 position mm, 1 orientation ypr deg) by its sample time."""
         cur = self.p if kind == 0 else self.ypr
@@ -820,7 +859,15 @@ class Tracker:
                     # v_b <- v_b + g c / K: integral action on a persistent velocity error (accelerometer bias)
                     self._vcorr += (self._bgain * self._period / (t - t0)) * c
                 self._t_fix_p = t if t0 is None or t > t0 else t0
-                self._refresh(t)
+                if self._defer:
+                    # run after the next tick's pose (settle), off the path from IMU arrival to pose
+                    w, n = self.work, self.counts["imu_packets"]
+                    if w and w[-1][0] == n and w[-1][1] == 0:
+                        w[-1][2] = max(w[-1][2], t)  # one refresh covers both fixes (the newer one's, as on arrival)
+                    else:
+                        self._defer_work(0, t, None)
+                else:
+                    self._refresh(t)
             else:
                 self._feedback(t, c)
             self._flag |= M_POS if kind == 0 else M_ORI
@@ -837,6 +884,7 @@ class Tracker:
         self.pN_ring.count = 0
         self.aux.count = 0
         self.history.clear()
+        self.work = [it for it in self.work if it[1] == 1]  # refreshes of the old track go; DMP data stays
         self._pend[0].clear()
         self._pend[1].clear()
         self._late.clear()
@@ -853,6 +901,8 @@ class Tracker:
         initial pose) are appended to ``out``.
         """
         c = self.counts
+        if self.work and self.work[0][0] < c["imu_packets"]:
+            self.settle()  # not settled after the previous datagram (batched): run it now, before this tick
         c["imu_packets"] += 1
         clk = self.clk_imu
         clk.update(msg.ts if msg.tx is None else msg.tx, arrival_us)

@@ -183,14 +183,16 @@ class IngestConfig:
     batch_max : int
         Most datagrams handled in one core call: when datagrams are already waiting in
         the socket, up to this many are taken at once and their cell calls batched
-        across styluses (1: one datagram per call).
+        across styluses (1: one datagram per call).  The first datagram's pose waits
+        for the whole batch, so this bounds the added latency: at 4 styluses x 1 kHz,
+        32 gave lat p99 4.9 ms, 8 gave 1.2 ms, 4 gave 1.0 ms (bench/daemon.py).
     allow : AllowConfig
         Per-stream sender allowlists.
     """
 
     listen: str = field(default=DEFAULT_INGEST, metadata=_check(_hostport))
     rcvbuf_bytes: int = field(default=4 * MiB, metadata=_check(_positive))
-    batch_max: int = field(default=32, metadata=_check(_positive))
+    batch_max: int = field(default=8, metadata=_check(_positive))
     allow: AllowConfig = AllowConfig()
 
 

@@ -434,19 +434,27 @@ class Daemon:
                     poses += self._ingest_one(m, t)
         if poses:
             self.publish(poses)
+        try:
+            self.fusion.settle()  # deferred fix work (FusionConfig.defer_fix_work): after the poses are out
+        except Exception as exc:
+            self._core_failed(exc, None)
         self.notifier.watchdog(now)
 
     def _ingest_one(self, msg, now: int) -> list:
         try:
             return self.fusion.ingest(msg, now)
         except Exception as exc:  # a core bug must not stop the daemon or the other styluses
-            self.rejected["core_error"] += 1
-            kind = type(exc).__name__
-            if kind not in self._core_errors_seen:
-                self._core_errors_seen.add(kind)
-                log.exception("fusion core raised %s on a %s datagram (dev %s); counting further ones "
-                              "under rejected.core_error", kind, type(msg).__name__.lower(), msg.dev)
+            self._core_failed(exc, msg)
             return []
+
+    def _core_failed(self, exc: Exception, msg) -> None:
+        self.rejected["core_error"] += 1
+        kind = type(exc).__name__
+        if kind not in self._core_errors_seen:
+            self._core_errors_seen.add(kind)
+            what = "deferred fix work" if msg is None else f"a {type(msg).__name__.lower()} datagram (dev {msg.dev})"
+            log.exception("fusion core raised %s on %s; counting further ones under rejected.core_error",
+                          kind, what)
 
     def publish(self, poses) -> None:
         """Send each ``PoseEstimate`` to its stylus's subscribers and static destinations."""

@@ -457,3 +457,90 @@ def test_simulated_session_is_tracked_with_a_pose_per_imu_sample():
     # pose times are the true sampling instants up to the clock estimate
     dt = np.array([p.ts_us - truth[p.imu_seq]["ts"] for p in poses])
     assert np.percentile(np.abs(dt), 95) < 3000
+
+
+# ----------------------------------------------------------------------------
+# deferred fix work (FusionConfig.defer_fix_work, the default)
+
+
+def run_settled(fusion, items):
+    """One by one, settling after each datagram as the daemon (after publishing) and replay do."""
+    poses = []
+    for msg, arrival in items:
+        poses += fusion.ingest(msg, arrival)
+        fusion.settle()
+    return poses
+
+
+def test_stereo_refresh_runs_after_the_next_pose_not_inside_the_fix():
+    sess = synth_session(2.0)
+    cells = fake_cells(M, M)
+    fusion = Fusion(FusionConfig(), cells)
+    head, tail = split_at(sess.items, sess.items[len(sess.items) // 2][1])
+    run_settled(fusion, head)
+    tr = fusion.tracker(0)
+    assert tr.state == "tracking"
+    i = next(k for k, (m, _) in enumerate(tail) if type(m) is Pos and m.p is not None)
+    run_settled(fusion, tail[:i])
+    calls = cells.position.init_calls
+    refreshes = tr.counts["refreshes"]
+    assert fusion.ingest(*tail[i]) == []
+    fusion.settle()
+    assert tr.counts["rewinds_pos"] > 0 and tr.work  # the fix re-anchored the track; its refresh waits
+    assert cells.position.init_calls == calls  # no cascade run inside the fix's ingest
+    j = next(k for k in range(i + 1, len(tail)) if type(tail[k][0]) is Imu)
+    for msg, arr in tail[i + 1:j]:
+        fusion.ingest(msg, arr)
+    (pose,) = fusion.ingest(*tail[j])  # the next tick's pose comes before the refresh
+    assert cells.position.init_calls == calls
+    fusion.settle()
+    assert cells.position.init_calls == calls + 1 and tr.counts["refreshes"] == refreshes + 1
+    assert not any(it[1] == 0 for it in tr.work)
+
+
+def test_dmp_fix_is_applied_after_the_next_pose():
+    sess, fusion, _ = tracking_fusion(1.0, config=FusionConfig())
+    tr = fusion.tracker(0)
+    fusion.settle()
+    last_dmp = last_ts(sess.items, Dmp)
+    before = tr.counts["dmp_packets"]
+    fusion.ingest(Dmp(0, last_dmp.seq + 1, last_dmp.ts + 10_000, last_dmp.q, None), sess.items[-1][1] + 100)
+    assert tr.counts["dmp_packets"] == before  # held
+    fusion.settle()
+    assert tr.counts["dmp_packets"] == before  # still held: no IMU datagram since
+    last = last_ts(sess.items, Imu)
+    fusion.ingest(Imu(0, last.seq + 1, last.ts + 5000, last.a, last.g, None), sess.items[-1][1] + 5000)
+    assert tr.counts["dmp_packets"] == before
+    fusion.settle()
+    assert tr.counts["dmp_packets"] == before + 1
+
+
+@pytest.mark.parametrize("chunk", [3, 16])
+def test_deferred_fix_work_gives_the_same_poses_batched_and_one_by_one(chunk):
+    a = synth_session(1.5, dev=0)
+    b = synth_session(1.5, dev=1, seed=3, motion=Motion(c=(5.0, 5.0, 20.0)))
+    items = merge(a, b)
+    ref = run_settled(Fusion(FusionConfig(), fake_cells(M, M)), items)
+    fusion = Fusion(FusionConfig(), fake_cells(M, M))
+    got = []
+    for k in range(0, len(items), chunk):
+        got += fusion.ingest_many(items[k:k + chunk])
+        fusion.settle()
+    assert sum(fusion.tracker(d).counts["refreshes"] for d in (0, 1)) > 10
+    for dev in (0, 1):
+        mine = [p for p in got if p.dev == dev]
+        theirs = [p for p in ref if p.dev == dev]
+        assert [p.imu_seq for p in mine] == [p.imu_seq for p in theirs]
+        assert [p.m for p in mine] == [p.m for p in theirs]
+        assert np.allclose([p.p for p in mine], [p.p for p in theirs], atol=1e-4)
+        assert np.allclose([p.ypr for p in mine], [p.ypr for p in theirs], atol=1e-6)
+
+
+def test_recordings_without_the_defer_key_replay_with_fix_work_on_arrival():
+    import json
+
+    from fusiond.replay import fusion_config_from_metadata
+
+    old = {k: v for k, v in FusionConfig().to_dict().items() if k != "defer_fix_work"}
+    assert fusion_config_from_metadata({"fusion_config": json.dumps(old)}).defer_fix_work is False
+    assert fusion_config_from_metadata({"fusion_config": json.dumps(FusionConfig().to_dict())}).defer_fix_work is True

@@ -49,6 +49,9 @@ class FakeFusion:
         self.batches.append(len(items))
         return [pe for msg, t in items for pe in self.ingest(msg, t)]
 
+    def settle(self) -> None:
+        self.settles = getattr(self, "settles", 0) + 1
+
     def status(self, now_us: int) -> dict:
         devs = sorted({m.dev for m, _ in self.seen})
         return {"state": "tracking", "styluses": {str(d): {"state": "tracking", "ticks": 1} for d in devs}}

@@ -359,6 +359,7 @@ def test_m_flags_are_set_exactly_on_poses_whose_tick_took_a_fix(clean, model_set
             delta = [a - b for a, b in zip(now, prev[pose.dev])]
             prev[pose.dev] = now
             out.append((pose, delta))
+        fusion.settle()  # deferred fix work runs after the poses, as the daemon does after publishing
     for dev in range(STYLUSES):
         mine = [(p, dl) for p, dl in out if p.dev == dev]
         assert_same_fields([p for p, _ in mine], per_dev(clean.poses, dev), f"stylus {dev} core vs live")

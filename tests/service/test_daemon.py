@@ -102,6 +102,7 @@ def test_bad_and_unlisted_datagrams_are_counted_and_never_reach_the_core(tmp_pat
             assert r["bad_msgpack"] == 1 and r["missing_key"] == 1 and r["out_of_range"] == 1
             assert r["not_allowed"] == 1 and r["wrong_port"] == 1
             assert [type(m) for m, _ in fusion.seen] == [Imu]
+            assert fusion.settles == 1  # deferred fix work is run after the one datagram the core took
         finally:
             sensor.close()
             await d.shutdown()
