@@ -9,6 +9,7 @@ Usage::
     .venv/bin/python tools/train_shipped.py                 # both models into models/
     .venv/bin/python tools/train_shipped.py --only position
     .venv/bin/python tools/train_shipped.py --out /tmp/m    # somewhere else
+    .venv/bin/python tools/train_shipped.py --imu-rate 1000 --out /tmp/m1k   # for a 1 kHz IMU
 
 Data: ``TRAIN_SEEDS`` sessions of ``DURATION_S`` seconds with ``STYLUSES``
 styluses each, every stylus drawing its own sensor, clock, latency and
@@ -59,18 +60,20 @@ RECIPES = {
 
 
 def simulate_training_data(workdir: Path, seeds=TRAIN_SEEDS, duration_s: float = DURATION_S,
-                           styluses: int = STYLUSES, log=print) -> list[Path]:
+                           styluses: int = STYLUSES, log=print, imu_rate_hz: int = 200) -> list[Path]:
     """Write one MCAP recording per seed into ``workdir`` (kept when already there); returns the paths."""
     from fusiond.recording import write_session
-    from fusiond.sim import simulate
+    from fusiond.sim import SimConfig, simulate
 
     workdir.mkdir(parents=True, exist_ok=True)
     paths = []
+    rate = "" if imu_rate_hz == 200 else f"-{imu_rate_hz}Hz"
     for seed in seeds:
-        p = workdir / f"train-seed{seed}-{duration_s:g}s-{styluses}st.mcap"
+        p = workdir / f"train-seed{seed}-{duration_s:g}s-{styluses}st{rate}.mcap"
         if not p.exists():
             t0 = time.monotonic()
-            write_session(p, simulate(seed=seed, duration_s=duration_s, styluses=styluses))
+            write_session(p, simulate(seed=seed, duration_s=duration_s, styluses=styluses,
+                                      config=SimConfig(imu_rate_hz=imu_rate_hz)))
             log(f"simulated seed {seed}: {p.name} ({time.monotonic() - t0:.1f} s)")
         paths.append(p)
     return paths
@@ -102,7 +105,7 @@ def lag_corrected_dataset(paths, wcfg, gyro_delay_ms: float | None = None, log=p
     learns increments at the instants it is used at.  The windows are those of
     ``WindowConfig(dmp_lag="estimate")``; the statistics are left to training.
     """
-    from fusiond.learn.data import DatasetSplits, Windows, file_sha256, recording_windows
+    from fusiond.learn.data import DatasetSplits, Windows, file_sha256, imu_rate_hz, recording_windows
     from fusiond.learn.lag import shift_dmp_stamps
     from fusiond.recording import load_recording
 
@@ -115,7 +118,8 @@ def lag_corrected_dataset(paths, wcfg, gyro_delay_ms: float | None = None, log=p
         for k in parts:
             parts[k].append(per_split[k])
         sources.append({"path": str(p), "sha256": file_sha256(p), "samples": used,
-                        "windows": {k: len(v) for k, v in per_split.items()}, "dmp_shift_ms": lags})
+                        "windows": {k: len(v) for k, v in per_split.items()}, "dmp_shift_ms": lags,
+                        "imu_rate_hz": imu_rate_hz(rec)})
         log(f"{Path(p).name}: DMP stamps moved back by {lags} ms")
     sp = {k: Windows.concat(v, wcfg.N) for k, v in parts.items()}
     return DatasetSplits(train=sp["train"], val=sp["val"], test=sp["test"], stats={}, sources=sources, config=wcfg)
@@ -198,13 +202,16 @@ def main(argv=None) -> int:
     ap.add_argument("--only", choices=sorted(RECIPES), help="train one model only")
     ap.add_argument("--data-dir", default=None, help="where to keep the simulated training recordings "
                     "(default: a temporary directory)")
+    ap.add_argument("--imu-rate", type=int, default=200,
+                    help="IMU rate of the simulated training sessions, Hz (default 200, the shipped models'); "
+                    "the models only fit the rate they were trained at")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory() as tmp:
         data_dir = Path(args.data_dir) if args.data_dir else Path(tmp)
-        paths = simulate_training_data(data_dir)
+        paths = simulate_training_data(data_dir, imu_rate_hz=args.imu_rate)
         params = drawn_parameters(paths)
         for kind in ([args.only] if args.only else ["orientation", "position"]):
             summary = train_one(kind, paths, out)

@@ -212,6 +212,7 @@ class OrientationCell:
         self.layout: str = meta["features"]["layout"]
         self.n_features: int = feature_size(self.layout)
         self.metrics: dict = meta.get("metrics", {})
+        self.imu_rate_hz: float | None = _rate(meta)
         path = sc.graph("cell")
         self.sha256: str = meta["sha256"]["cell"]
         self._sess = _session(path)
@@ -255,6 +256,7 @@ class PositionModel:
         self.layout: str = meta["features"]["layout"]
         self.n_features: int = feature_size(self.layout)
         self.metrics: dict = meta.get("metrics", {})
+        self.imu_rate_hz: float | None = _rate(meta)
         self.sha256: str = meta["sha256"]["cell"]
         self.init_sha256: str = meta["sha256"]["init"]
         self._sess = _session(sc.graph("cell"))
@@ -317,6 +319,29 @@ class CellSet:
 
     orientation: OrientationCell
     position: PositionModel
+
+
+RATE_TOLERANCE = 0.2  # relative difference of IMU rates beyond which the cells' increments are wrong
+
+
+def _rate(meta: dict) -> float | None:
+    """The IMU rate (Hz) the model was trained at: the sidecar's ``imu_rate_hz``, else None (older exports)."""
+    r = meta.get("imu_rate_hz")
+    return None if r is None else float(r)
+
+
+def imu_rate_mismatch(model_rate_hz: float | None, period_us: float | None,
+                      tolerance: float = RATE_TOLERANCE) -> float | None:
+    """The stream's IMU rate (Hz) when it differs from the model's training rate by more than ``tolerance``.
+
+    The cells predict the increment over one IMU step, so a model trained at
+    200 Hz predicts five times too far per step at 1 kHz.  None when the rates
+    agree (``|f / f_model - 1| <= tolerance``) or either is unknown.
+    """
+    if model_rate_hz is None or period_us is None or period_us <= 0:
+        return None
+    f = 1e6 / period_us  # f = 1 / period
+    return f if abs(f / model_rate_hz - 1.0) > tolerance else None
 
 
 def _load_sidecar(path: Path, kind: str) -> _Sidecar:

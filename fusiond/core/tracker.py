@@ -624,6 +624,11 @@ class Tracker:
     # properties used by Fusion
 
     @property
+    def imu_period_us(self) -> float | None:
+        """The IMU period measured from the stream, us (None until 20 steps were seen)."""
+        return self._period if self._period_n >= 20 else None
+
+    @property
     def tol_us(self) -> float:
         """Fix-to-tick matching tolerance: half the measured IMU period, us."""
         return 0.5 * self._period

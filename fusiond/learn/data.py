@@ -330,6 +330,16 @@ def _sorted_unique(t_local: np.ndarray, seq: np.ndarray, ts: np.ndarray) -> np.n
     return order
 
 
+def imu_rate_hz(rec) -> float | None:
+    """The recording's IMU rate, Hz: 1e6 / the median sender-clock step (us) over its styluses; None without IMU."""
+    steps = [np.diff(np.asarray(s["ts"], dtype=np.float64)) for s in rec.imu.values() if len(s["ts"]) > 1]
+    steps = np.concatenate(steps) if steps else np.zeros(0)
+    steps = steps[steps > 0]
+    if steps.size == 0:
+        return None
+    return round(1e6 / float(np.median(steps)), 2)  # f = 1 / median(dt)
+
+
 def _nominal_period(t: np.ndarray) -> float:
     d = np.diff(t)
     d = d[d > 0]
@@ -646,7 +656,7 @@ def build_dataset(paths: list[str], cfg: WindowConfig, progress: bool | None = N
         for name in _SPLITS:
             parts[name].append(per_split[name])
         src = {"path": p, "sha256": file_sha256(p), "samples": used,
-               "windows": {k: len(v) for k, v in per_split.items()}}
+               "windows": {k: len(v) for k, v in per_split.items()}, "imu_rate_hz": imu_rate_hz(rec)}
         if shifts is not None:
             src["dmp_shift_ms"] = shifts
         sources.append(src)

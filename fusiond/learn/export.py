@@ -80,6 +80,7 @@ def export_checkpoint(ckpt: Checkpoint | str | os.PathLike, out: str | os.PathLi
         "features": {"layout": cfg.features, "size": f, "names": list(feature_names(cfg.features))},
         "output": "deg [dyaw, dpitch, droll] per IMU step" if cfg.target == "orientation"
         else "mm [dx, dy, dz] ENU per IMU step",
+        "imu_rate_hz": training_imu_rate(ckpt.sources),
         "files": files,
         "sha256": {k: sha256_file(out.parent / v) for k, v in files.items()},
         "metrics": ckpt.metrics,
@@ -88,6 +89,14 @@ def export_checkpoint(ckpt: Checkpoint | str | os.PathLike, out: str | os.PathLi
     }
     out.with_suffix(".json").write_text(json.dumps(meta, indent=2, default=_json_default) + "\n")
     return meta
+
+
+def training_imu_rate(sources) -> float | None:
+    """Median IMU rate (Hz) of the training recordings, or None when a source does not say."""
+    rates = [s.get("imu_rate_hz") for s in sources or []]
+    if not rates or any(r is None for r in rates):
+        return None
+    return float(np.median(rates))
 
 
 def _json_default(x):

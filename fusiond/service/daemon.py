@@ -79,7 +79,8 @@ def model_info(cells) -> dict:
     for role in ("orientation", "position"):
         cell = getattr(cells, role, None)
         if cell is not None:
-            parts[role] = {"name": getattr(cell, "name", None), "sha256": getattr(cell, "sha256", None)}
+            parts[role] = {"name": getattr(cell, "name", None), "sha256": getattr(cell, "sha256", None),
+                           "imu_rate_hz": getattr(cell, "imu_rate_hz", None)}
     names = [p["name"] for p in parts.values() if p["name"]]
     info: dict[str, Any] = {"name": getattr(cells, "name", None) or "+".join(dict.fromkeys(names)) or None,
                             "sha256": getattr(cells, "sha256", None)}
@@ -309,6 +310,8 @@ class Daemon:
         self._core_errors_seen: set[str] = set()
         self._pose_seq: dict[int, int] = {}
         self._last_status_line = 0.0
+        self._last_rate_check = 0.0
+        self.warnings: dict[str, str] = {}  # key -> message, in the status document and logged once
         self.leases = LeaseTable(cfg.publish.max_subscribers, LEASE_S * 1_000_000)
         self._apply_live(cfg)
 
@@ -554,6 +557,7 @@ class Daemon:
             "rejected": dict(self.rejected),
             "tick_latency_us": self.latency.summary(),
             "model": self.model,
+            "warnings": list(self.warnings.values()),
             "styluses": _jsonable(styluses),
             "core": _jsonable({k: v for k, v in core.items() if k != "styluses"}),
             "datagrams_sent": self.datagrams_sent,
@@ -722,11 +726,39 @@ class Daemon:
             self.recorder.handoff()
         self.notifier.watchdog(now)  # proves the loop runs when no sensor data arrives
         mono = time.monotonic()
+        if mono - self._last_rate_check >= 1.0:
+            self._last_rate_check = mono
+            self._check_imu_rates()
         if self.notifier.enabled and mono - self._last_status_line >= STATUS_LINE_S:
             self._last_status_line = mono
             self.notifier.status(self._status_line())
         if self._stop is not None and not self._stop.is_set():
             self._housekeeping = asyncio.get_running_loop().call_later(HOUSEKEEPING_S, self._housekeep)
+
+    def _check_imu_rates(self) -> None:
+        """Warn (once per stylus, and in the status document) when a stylus's IMU rate is not the models'."""
+        from fusiond.core.cells import imu_rate_mismatch
+
+        fusion = self.fusion
+        devs = getattr(fusion, "devs", None)
+        if not devs:
+            return
+        for dev in devs:
+            key = f"imu_rate.{dev}"
+            if key in self.warnings:
+                continue
+            period = getattr(fusion.tracker(dev), "imu_period_us", None)
+            for role in ("orientation", "position"):
+                want = (self.model.get(role) or {}).get("imu_rate_hz")
+                got = imu_rate_mismatch(want, period)
+                if got is not None:
+                    msg = (f"stylus {dev} sends IMU samples at {got:.0f} Hz but the {role} model was trained at "
+                           f"{want:.0f} Hz: its per-step increments are wrong at this rate. Train and export "
+                           f"models on recordings at {got:.0f} Hz (docs/LEARNING.md) or set the controller "
+                           f"to {want:.0f} Hz")
+                    self.warnings[key] = msg
+                    log.warning("%s", msg)
+                    break
 
     def _status_line(self) -> str:
         doc_state = "initializing" if self.ticks == 0 else self.status_document()["state"]

@@ -130,6 +130,8 @@ def render(doc: dict) -> str:
                      f"{_fmt(src.get('last_age_ms')):>10}")
     lines += _stylus_rows(doc.get("styluses"))
     lines.append(f"rejected: {_counts(doc.get('rejected'))}")
+    for w in doc.get("warnings") or ():
+        lines.append(f"WARNING: {w}")
     if any((doc.get("send_errors") or {}).values()):
         lines.append(f"send errors: {_counts(doc.get('send_errors'))}")
     rec = doc.get("record")

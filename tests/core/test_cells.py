@@ -14,6 +14,7 @@ from fusiond.core.cells import (
     PositionModel,
     RollingWindow,
     gamma_steps,
+    imu_rate_mismatch,
     load_cells,
 )
 from fusiond.core.features import LAYOUTS, feature_row, feature_rows, feature_size
@@ -209,3 +210,11 @@ def test_rolling_window_drops_the_oldest_row():
     for i in range(5):
         w.push([i, -i])
     np.testing.assert_array_equal(w.array, [[2, -2], [3, -3], [4, -4]])
+
+
+def test_imu_rate_far_from_the_models_training_rate_is_flagged():
+    assert imu_rate_mismatch(200.0, 1000.0) == pytest.approx(1000.0)  # a 1 kHz stream, 200 Hz models
+    assert imu_rate_mismatch(200.0, 5000.0) is None
+    assert imu_rate_mismatch(200.0, 5000.0 / 1.15) is None  # within 20 %
+    assert imu_rate_mismatch(200.0, 5000.0 / 1.25) == pytest.approx(250.0)
+    assert imu_rate_mismatch(None, 1000.0) is None and imu_rate_mismatch(200.0, None) is None

@@ -351,3 +351,8 @@ def test_smoothing_spline_position_labels_are_closer_to_truth_on_noisy_fixes(tmp
     assert np.all(e_smooth < 0.6 * e_raw), (e_raw, e_smooth)
     with pytest.raises(ValueError, match="pos_spline"):
         WindowConfig("position", pos_spline="linear")
+
+
+def test_sources_record_the_recordings_imu_rate(rec_path):
+    ds = build_dataset([rec_path], WindowConfig(target="orientation", m=4, n=2), progress=False)
+    assert ds.sources[0]["imu_rate_hz"] == pytest.approx(IMU_HZ, rel=1e-3)

@@ -390,3 +390,31 @@ def test_waiting_datagrams_are_taken_as_one_core_batch_and_all_published(tmp_pat
             await d.shutdown()
 
     run(body())
+
+
+def test_stylus_streaming_at_another_rate_than_the_models_is_warned_once(tmp_path, svc, caplog):
+    import logging
+    import types
+
+    from fusiond.service.daemon import Daemon
+
+    class RateFusion(svc.FakeFusion):
+        devs = [0, 1]
+
+        def tracker(self, dev):
+            return types.SimpleNamespace(imu_period_us=1000.0 if dev == 1 else 5000.0)  # stylus 1 at 1 kHz
+
+    model = dict(svc.MODEL, orientation={"name": "o", "sha256": "1", "imu_rate_hz": 200.0},
+                 position={"name": "p", "sha256": "2", "imu_rate_hz": 200.0})
+    d = Daemon(svc.loopback_config(tmp_path), engine_factory=lambda c: (RateFusion(), model), env={})
+    d.fusion, d.model = RateFusion(), model
+    with caplog.at_level(logging.WARNING, logger="fusiond"):
+        d._check_imu_rates()
+        d._check_imu_rates()
+    warned = [r for r in caplog.records if "1000 Hz" in r.getMessage()]
+    assert len(warned) == 1 and "stylus 1" in warned[0].getMessage() and "200 Hz" in warned[0].getMessage()
+    doc = d.status_document()
+    assert len(doc["warnings"]) == 1 and "stylus 1" in doc["warnings"][0]
+    from fusiond.service.status_cli import render
+
+    assert "WARNING: stylus 1 sends IMU samples at 1000 Hz" in render(doc)

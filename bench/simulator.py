@@ -1,4 +1,5 @@
-"""Generation speed of the simulator: ``python -m fusiond.sim.bench [--repeat N]``.
+#!/usr/bin/env python3
+"""Generation speed of the simulator: ``python bench/simulator.py [--repeat N]``.
 
 Prints the median wall time of :func:`fusiond.sim.simulate` for 60 s of one stylus at
 200 Hz and for 4 styluses x 1 kHz x 30 s (real time is 60 s and 30 s respectively).
@@ -8,9 +9,13 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
+from pathlib import Path
 
-from fusiond.sim import SimConfig, simulate
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from fusiond.sim import SimConfig, simulate  # noqa: E402
 
 CASES = (("1 stylus x 200 Hz x 60 s", 1, 200.0, 60.0), ("4 styluses x 1 kHz x 30 s", 4, 1000.0, 30.0))
 
