@@ -96,3 +96,12 @@ def test_daemon_finds_the_dmp_lag_of_an_unseen_device(session, scored):
     true_ms = sess.params[0]["dmp"]["latency_ms"]
     est_ms = res.status["styluses"]["0"]["dmp_lag_ms"] + FusionConfig().gyro_delay_ms  # relative to the gyro
     assert abs(est_ms - true_ms) < 1.5, (est_ms, true_ms)
+
+
+def test_shipped_sidecars_record_the_200_hz_imu_rate_they_were_trained_at():
+    import json
+
+    for kind in ("orientation", "position"):
+        meta = json.loads((default_model_dir() / f"{kind}.json").read_text())
+        assert meta["imu_rate_hz"] == pytest.approx(200.0, rel=1e-3)
+        assert all(s["imu_rate_hz"] == pytest.approx(200.0, rel=1e-3) for s in meta["checkpoint"]["sources"])
