@@ -7,6 +7,7 @@ has to train in under 20 minutes together (see ``fusiond/learn/train.py``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields
 
 GAMMA_KINDS = ("uniform_velocity", "uniform_acceleration", "random")
@@ -108,7 +109,17 @@ class TrainConfig:
         (unit i of k weighted i / sum(1..k), favouring the last unit, the one
         that runs in the daemon).
     max_minutes : float
-        Wall-clock budget; training stops (best weights restored) when it is spent.
+        Wall-clock safety cap, min; training stops (best weights restored) after the epoch that
+        passes it.  Set it well above the expected time: a run that hits it stopped at an epoch
+        chosen by the machine's load, so it is not reproducible (:func:`fusiond.learn.train.fit`
+        records ``"stop": "time_cap"`` in the last history entry).
+    lr_schedule : str
+        ``"constant"`` (Adam at ``lr`` throughout) or ``"cosine"`` (the learning rate of epoch e of
+        E falls from ``lr`` to ``lr * lr_final`` as ``lr_final + (1 - lr_final) (1 + cos(pi (e - 1) /
+        (E - 1))) / 2``, times ``lr``; a function of the epoch number only, so as reproducible as
+        the constant rate).
+    lr_final : float
+        Cosine schedule: last epoch's learning rate as a fraction of ``lr`` (0 < lr_final <= 1).
     """
 
     lr: float = 3e-3
@@ -120,6 +131,8 @@ class TrainConfig:
     stride: int = 1
     loss_weighting: str = "sum"
     max_minutes: float = 10.0
+    lr_schedule: str = "constant"
+    lr_final: float = 0.1
 
     def __post_init__(self) -> None:
         _check(self.lr > 0, "lr", f"must be > 0, got {self.lr}")
@@ -130,6 +143,15 @@ class TrainConfig:
         _check(self.stride >= 1, "stride", f"must be >= 1, got {self.stride}")
         _check(self.loss_weighting in ("sum", "linear"), "loss_weighting", "'sum' or 'linear'")
         _check(self.max_minutes > 0, "max_minutes", "must be > 0")
+        _check(self.lr_schedule in ("constant", "cosine"), "lr_schedule", "'constant' or 'cosine'")
+        _check(0 < self.lr_final <= 1, "lr_final", f"must be in (0, 1], got {self.lr_final}")
+
+    def lr_at(self, epoch: int) -> float:
+        """Learning rate of ``epoch`` (1-based) under ``lr_schedule``, same unit as ``lr``."""
+        if self.lr_schedule == "constant" or self.epochs == 1:
+            return self.lr
+        frac = (epoch - 1) / (self.epochs - 1)  # 0 at the first epoch, 1 at the last
+        return self.lr * (self.lr_final + (1.0 - self.lr_final) * 0.5 * (1.0 + math.cos(math.pi * frac)))
 
     def to_dict(self) -> dict:
         return asdict(self)

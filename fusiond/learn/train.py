@@ -200,7 +200,10 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress: bool = True, log
         With the best validation weights, in eval mode.
     history : list of dict
         ``epoch``, ``train_loss`` (weighted sum over units), ``val_loss``
-        (last unit, normalised MSE), ``seconds``.
+        (last unit, normalised MSE), ``lr`` (that epoch's learning rate), ``seconds`` (s).  The
+        last entry also has ``stop``: why training ended, ``"epochs"`` (all ``tcfg.epochs`` run),
+        ``"early_stop"`` (``tcfg.patience`` epochs without a validation gain) or ``"time_cap"``
+        (``tcfg.max_minutes`` passed: the only outcome that depends on wall-clock time).
     stats : dict
         Normalisation ``feat_mean``, ``feat_std``, ``y_mean``, ``y_std``.
     prepared : dict
@@ -235,8 +238,11 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress: bool = True, log
         from tqdm import tqdm
 
         bar = tqdm(total=tcfg.epochs, desc=f"{mcfg.target} n={mcfg.n}", unit="epoch", leave=True)
+    stop = "epochs"
     for epoch in range(1, tcfg.epochs + 1):
         t0 = time.monotonic()
+        for group in opt.param_groups:
+            group["lr"] = tcfg.lr_at(epoch)  # a function of the epoch number only (reproducible)
         model.train()
         if mcfg.target == "position" and mcfg.gamma == "random":
             tr.gamma = torch.from_numpy(gamma_steps("random", tr.y_prev, mcfg.n, mcfg.window, rng))  # fresh draw
@@ -251,7 +257,8 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress: bool = True, log
             tot += float(loss.detach()) * len(idx)
             cnt += len(idx)
         val = _val_loss(model, va)
-        h = {"epoch": epoch, "train_loss": tot / cnt, "val_loss": val, "seconds": time.monotonic() - t0}
+        h = {"epoch": epoch, "train_loss": tot / cnt, "val_loss": val, "lr": tcfg.lr_at(epoch),
+             "seconds": time.monotonic() - t0}
         history.append(h)
         if val < best[0]:
             best = (val, {k: v.detach().clone() for k, v in model.state_dict().items()}, epoch)
@@ -260,12 +267,16 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress: bool = True, log
             bar.update(1)
         if epoch - best[2] >= tcfg.patience:
             log(f"early stop at epoch {epoch}: no validation gain for {tcfg.patience} epochs")
+            stop = "early_stop"
             break
-        if time.monotonic() - t_start > tcfg.max_minutes * 60:
-            log(f"time budget of {tcfg.max_minutes} min spent at epoch {epoch}")
+        if epoch < tcfg.epochs and time.monotonic() - t_start > tcfg.max_minutes * 60:
+            log(f"WARNING: wall-clock safety cap of {tcfg.max_minutes:g} min hit at epoch {epoch} of {tcfg.epochs}: "
+                f"the epochs reached depend on the machine's load, this run is not reproducible")
+            stop = "time_cap"
             break
     if bar is not None:
         bar.close()
+    history[-1]["stop"] = stop
     model.load_state_dict(best[1])
     model.eval()
     return model, history, stats, {"train": tr, "val": va, "test": te}

@@ -113,3 +113,53 @@ def test_cli_label_options_reach_the_protocol_config():
         ap.parse_args(["--dmp-lag", "guess"])
     with pytest.raises(ValueError, match="ProtocolConfig.dmp_lag"):
         ProtocolConfig(dmp_lag="none")
+
+
+def test_ori_epochs_rule_gives_each_ratio_the_count_of_the_largest_listed_ratio_at_or_below_it():
+    cfg = ProtocolConfig(ori_epochs=((2, 30), (8, 45), (10, 50)))
+    assert [cfg.ori_epochs_for(n) for n in (1, 2, 4, 8, 9, 10, 12)] == [30, 30, 30, 45, 45, 50, 50]
+    assert ProtocolConfig(ori_epochs=7).ori_epochs_for(10) == 7
+    with pytest.raises(ValueError, match="ProtocolConfig.ori_epochs"):
+        ProtocolConfig(ori_epochs=((2, 0),))
+
+
+def test_default_protocol_trains_fixed_epochs_with_a_cap_far_above_the_training_time():
+    cfg = ProtocolConfig()
+    assert cfg.ori_epochs_for(10) > cfg.ori_epochs_for(2)  # the larger ratios train longer
+    assert cfg.ori_minutes >= 5.0 and cfg.pos_minutes >= 5.0  # a safety cap, not a budget
+
+
+def test_protocol_training_does_not_depend_on_wall_clock_time_below_the_cap(tmp_path, monkeypatch):
+    import fusiond.learn.train as train_mod
+
+    class SlowClock:  # every reading 20 s after the previous one: a heavily loaded machine
+        now = 0.0
+
+        def monotonic(self):
+            self.now += 20.0
+            return self.now
+
+    # quick_config's own caps: generous enough that even this clock does not cut its training short
+    cfg = quick_config(duration_s=16.0, ratios=(2,), pos_k=1, hidden=4, ori_epochs=2, pos_epochs=1,
+                       ori_stride=16, pos_stride=32, patience=2, inits=("uniform_velocity",), fig4_seconds=1.0)
+    quiet = dict(progress=False, log=lambda *_: None)
+    a = run_protocol(cfg, workdir=tmp_path / "a", **quiet)
+    monkeypatch.setattr(train_mod, "time", SlowClock())
+    b = run_protocol(cfg, workdir=tmp_path / "b", **quiet)
+    for res in (a, b):
+        assert res["orientation"]["2"]["epochs"] == 2 and res["orientation"]["2"]["stop"] == "epochs"
+    assert a["orientation"]["2"]["ocaslstm"] == b["orientation"]["2"]["ocaslstm"]
+    assert a["orientation"]["2"]["val_loss"] == b["orientation"]["2"]["val_loss"]
+    assert a["position"]["uniform_velocity"]["units"] == b["position"]["uniform_velocity"]["units"]
+
+
+def test_report_flags_a_model_cut_short_by_the_wall_clock_cap():
+    from fusiond.learn.evaluate import capped_models, training_rule
+
+    res = {"orientation": {"2": {"stop": "epochs"}, "10": {"stop": "time_cap"}},
+           "position": {"random": {"stop": "early_stop"}}}
+    assert capped_models(res) == ["OCasLSTM n=10"]
+    rule = training_rule({"ori_epochs": [[2, 30], [10, 50]], "pos_epochs": 8, "lr": 3e-3, "ori_lr_schedule": "cosine",
+                          "lr_final": 0.03, "patience": 4, "ori_minutes": 6.0, "pos_minutes": 8.0})
+    assert "n=2: 30, n=10: 50 epochs" in rule and "safety cap" in rule and "not reproducible" in rule
+    assert "wall-clock budget" not in rule

@@ -167,3 +167,54 @@ def test_train_command_runs_end_to_end_on_a_simulated_recording(tmp_path):
     assert ckpt.sources and len(ckpt.sources[0]["sha256"]) == 64
     assert ckpt.metrics["windows"] > 0 and len(ckpt.metrics["mae_truth"]) == 3
     assert (tmp_path / "pos.md").exists()
+
+
+class _SlowClock:
+    """A stand-in for the ``time`` module whose clock jumps ``step_s`` seconds at every reading."""
+
+    def __init__(self, step_s: float):
+        self.now, self.step_s = 0.0, step_s
+
+    def monotonic(self) -> float:
+        self.now += self.step_s
+        return self.now
+
+
+def test_training_below_the_cap_does_not_depend_on_wall_clock_time(monkeypatch):
+    import fusiond.learn.train as train_mod
+
+    cfg = ModelConfig("orientation", m=4, n=2, hidden=8, features="ag")
+    splits = toy_splits("orientation", cfg.m, cfg.n, samples=800)
+    tcfg = TrainConfig(epochs=3, batch=64, threads=1, seed=5, patience=3, max_minutes=600.0,
+                       lr_schedule="cosine", lr_final=0.1)
+    fast = fit(splits, cfg, tcfg, progress=False, log=lambda *_: None)
+    monkeypatch.setattr(train_mod, "time", _SlowClock(30.0))  # a machine where every reading is 30 s later
+    slow = fit(splits, cfg, tcfg, progress=False, log=lambda *_: None)
+    assert [h["val_loss"] for h in slow[1]] == [h["val_loss"] for h in fast[1]]
+    assert slow[1][-1]["stop"] == fast[1][-1]["stop"] == "epochs"
+    for a, b in zip(slow[0].state_dict().values(), fast[0].state_dict().values()):
+        assert torch.equal(a, b)
+
+
+def test_wall_clock_cap_stops_training_and_says_so(monkeypatch):
+    import fusiond.learn.train as train_mod
+
+    cfg = ModelConfig("orientation", m=4, n=2, hidden=8, features="ag")
+    splits = toy_splits("orientation", cfg.m, cfg.n, samples=800)
+    monkeypatch.setattr(train_mod, "time", _SlowClock(100.0))  # 100 s per reading: past 1 min after epoch 1
+    logged = []
+    _, history, _, _ = fit(splits, cfg, TrainConfig(epochs=5, batch=64, threads=1, max_minutes=1.0),
+                           progress=False, log=logged.append)
+    assert len(history) == 1 and history[-1]["stop"] == "time_cap"
+    assert any("not reproducible" in line for line in logged)
+
+
+def test_cosine_learning_rate_falls_from_lr_to_its_final_fraction():
+    tcfg = TrainConfig(lr=1e-2, epochs=11, lr_schedule="cosine", lr_final=0.1)
+    lrs = [tcfg.lr_at(e) for e in range(1, 12)]
+    assert lrs[0] == pytest.approx(1e-2) and lrs[-1] == pytest.approx(1e-3)
+    assert lrs[5] == pytest.approx(0.5 * (1e-2 + 1e-3))  # halfway down at the middle epoch
+    assert all(a > b for a, b in zip(lrs, lrs[1:]))
+    assert TrainConfig(lr=1e-2, epochs=11).lr_at(11) == 1e-2  # constant by default
+    with pytest.raises(ValueError, match="lr_schedule"):
+        TrainConfig(lr_schedule="step")
