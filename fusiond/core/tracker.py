@@ -114,6 +114,13 @@ re-estimated.
   with ``K = 1 - R / S`` (:meth:`Tracker._fix_gain`), the Kalman gain of a fix
   of measured noise ``R`` against the track; median 0.561 -> 0.557 mm, seed
   2003 (0.56 mm stereo noise) 1.127 -> 1.057 mm.
+* ``defer_fix_work`` (timing, both): a DMP datagram, and the cascade refresh
+  a stereo fix triggers, are queued in :attr:`Tracker.work` and run in
+  :meth:`Tracker.settle` once the next IMU datagram has been ingested (the
+  daemon settles after publishing; a batch settles at the start of the next
+  IMU datagram), so they never sit between an IMU arrival and its pose.  The
+  stereo fix itself re-anchors the track at once.  Live lat p99 1.4 ->
+  0.64 ms; position MAE +0.005 mm.
 * Tried and left off (measured no better): a fixed ``pos_fix_gain`` (seeds
   2000-2004, adaptive off: 1.0 0.561 mm, 0.8 0.551, 0.6 0.568; the adaptive
   gain, 0.557, is within that spread and follows each device's noise), the
