@@ -22,7 +22,8 @@ It prints, per session and as medians: the filter's position MAE against the
 truth, holding the newest fix (the same baseline as ``bench/accuracy.py``), and
 their ratio, over all poses and over the poses in vision (newest fix at most
 100 ms old: the filter has no coasting rule, so occlusions let it drift); run ``bench/accuracy.py`` for the daemon's own figures on the
-same seeds.  The filter is tuned once (``KalmanConfig()``), not per session.
+same seeds; the daemon's own poses (shipped models, default ``FusionConfig``,
+replayed) are scored on the same poses beside it.  The filter is tuned once (``KalmanConfig()``), not per session.
 
 Usage::
 
@@ -50,7 +51,7 @@ from accuracy import EVAL_SEEDS, TARGET_POS_MM, TARGET_RATIO, make_session  # no
 VISION_STEPS = 20  # poses at most this many IMU steps past the newest fix count as "in vision"
 
 
-def latency_aware_kalman(path: Path, dev: int = 0) -> dict:
+def latency_aware_kalman(path: Path, dev: int = 0, daemon: bool = True) -> dict:
     """Position MAE (mm) of the latency-aware Kalman estimate and of holding the newest fix, against the truth."""
     from fusiond.learn.data import WindowConfig, _map_stream, stylus_series
     from fusiond.learn.kalman import open_loop_increments, run_kalman
@@ -98,10 +99,24 @@ def latency_aware_kalman(path: Path, dev: int = 0) -> dict:
     hp, vp = hold_newest(a_imu[good], pos["arrival"], pos["p"])
     e_hold = np.abs(hp - tp).mean(axis=1)
     vis = (i[good] - j[good]) <= VISION_STEPS  # the newest fix at most 100 ms (200 Hz) old: no occlusion
-    return {"kalman_mm": float(e_kf.mean()), "hold_mm": float(e_hold[vp].mean()), "poses": int(good.sum()),
-            "kalman_vis_mm": float(e_kf[vis].mean()), "hold_vis_mm": float(e_hold[vis & vp].mean()),
-            "vision_share": float(vis.mean()),
-            "steps_ahead_median": float(np.median(i[good] - j[good])), "lever_mm": track.lever[-1].tolist()}
+    out = {"kalman_mm": float(e_kf.mean()), "hold_mm": float(e_hold[vp].mean()), "poses": int(good.sum()),
+           "kalman_vis_mm": float(e_kf[vis].mean()), "hold_vis_mm": float(e_hold[vis & vp].mean()),
+           "vision_share": float(vis.mean())}
+    if daemon:
+        # the daemon's poses (shipped models, default FusionConfig) on the same poses
+        from fusiond.replay import replay
+
+        res = replay(path)
+        mine = {pe.imu_seq: pe.p for pe in res.poses if pe.dev == dev}
+        seqs = series.imu_seq[good]
+        has = np.array([int(q) in mine for q in seqs])
+        dp = np.array([mine[int(q)] for q in seqs[has]])
+        e_d = np.abs(dp - tp[has]).mean(axis=1)
+        out["daemon_mm"] = float(e_d.mean())
+        out["daemon_vis_mm"] = float(e_d[vis[has]].mean())
+    out["steps_ahead_median"] = float(np.median(i[good] - j[good]))
+    out["lever_mm"] = track.lever[-1].tolist()
+    return out
 
 
 def main(argv=None) -> int:
@@ -120,14 +135,17 @@ def main(argv=None) -> int:
             print(f"seed {seed}: Kalman through the latency {r['kalman_mm']:.3f} mm, hold newest fix "
                   f"{r['hold_mm']:.3f} mm ({r['hold_mm'] / r['kalman_mm']:.1f}x), {r['poses']} poses, "
                   f"{r['steps_ahead_median']:.0f} IMU steps past the newest fix (median); in vision "
-                  f"({100 * r['vision_share']:.0f} % of poses) {r['kalman_vis_mm']:.3f} vs hold {r['hold_vis_mm']:.3f} mm",
+                  f"({100 * r['vision_share']:.0f} % of poses) {r['kalman_vis_mm']:.3f} vs hold {r['hold_vis_mm']:.3f} mm"
+                  + (f"; the daemon {r['daemon_mm']:.3f} mm, in vision {r['daemon_vis_mm']:.3f}" if "daemon_mm" in r else ""),
                   flush=True)
     kf = statistics.median(r["kalman_mm"] for r in rows)
     hold = statistics.median(r["hold_mm"] for r in rows)
     ratio = statistics.median(r["hold_mm"] / r["kalman_mm"] for r in rows)
     print(f"\nmedian over {len(rows)} sessions: Kalman {kf:.3f} mm, hold {hold:.3f} mm, ratio {ratio:.1f}x; "
           f"in vision Kalman {statistics.median(r['kalman_vis_mm'] for r in rows):.3f} mm, hold "
-          f"{statistics.median(r['hold_vis_mm'] for r in rows):.3f} mm")
+          f"{statistics.median(r['hold_vis_mm'] for r in rows):.3f} mm"
+          + (f"; the daemon {statistics.median(r['daemon_mm'] for r in rows):.3f} mm, in vision "
+             f"{statistics.median(r['daemon_vis_mm'] for r in rows):.3f} mm" if "daemon_mm" in rows[0] else ""))
     print(f"  {'MET    ' if kf <= TARGET_POS_MM else 'NOT MET'}  a classical filter reaches <= {TARGET_POS_MM} mm")
     print(f"  {'MET    ' if ratio >= TARGET_RATIO else 'NOT MET'}  a classical filter is >= {TARGET_RATIO:g}x better "
           "than holding the newest fix")
