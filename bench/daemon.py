@@ -214,6 +214,7 @@ def run_once(styluses: int, imu_rate: int, duration: float, seed: int, model: st
         "ori_mae_deg": float(np.mean(oe)) if len(oe) else float("nan"),
         "daemon_rejected": sum((status.get("rejected") or {}).values()),
         "daemon_published": status.get("published", -1),
+        "warnings": status.get("warnings", []),
         "lat_p50_by_m": lat_by_m,
         "daemon_ticks": status.get("ticks", -1),
     }
@@ -246,7 +247,9 @@ def main() -> int:
                   .format(i + 1, **r), flush=True)
         for i, r in enumerate(rows):
             print(f"  run {i + 1}: lat p50 by pose flags m: " + ", ".join(f"m={k} {v:.0f} us" for k, v in r["lat_p50_by_m"].items()))
-        med = {k: statistics.median(r[k] for r in rows) for k in rows[0] if k != "lat_p50_by_m"}
+        for w in dict.fromkeys(w for r in rows for w in r["warnings"]):
+            print(f"  daemon warning: {w}  (so |dp| / dq above do not measure accuracy)")
+        med = {k: statistics.median(r[k] for r in rows) for k in rows[0] if k not in ("lat_p50_by_m", "warnings")}
         checks = [("lost ticks == 0", max(r["lost_ticks"] for r in rows) == 0),
                   (f"p99 <= {c['p99_us']} us (median {med['lat_p99_us']:.0f})", med["lat_p99_us"] <= c["p99_us"])]
         if c["cpu_pct"] is not None:

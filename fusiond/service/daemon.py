@@ -753,9 +753,9 @@ class Daemon:
                 got = imu_rate_mismatch(want, period)
                 if got is not None:
                     msg = (f"stylus {dev} sends IMU samples at {got:.0f} Hz but the {role} model was trained at "
-                           f"{want:.0f} Hz: its per-step increments are wrong at this rate. Train and export "
-                           f"models on recordings at {got:.0f} Hz (docs/LEARNING.md) or set the controller "
-                           f"to {want:.0f} Hz")
+                           f"{want:.0f} Hz: its per-step increments are wrong at this rate. Train models for "
+                           f"it (tools/train_shipped.py --imu-rate {got:.0f} --out DIR, then --model DIR) "
+                           f"or set the controller to {want:.0f} Hz")
                     self.warnings[key] = msg
                     log.warning("%s", msg)
                     break
