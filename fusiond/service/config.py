@@ -185,14 +185,15 @@ class IngestConfig:
         the socket, up to this many are taken at once and their cell calls batched
         across styluses (1: one datagram per call).  The first datagram's pose waits
         for the whole batch, so this bounds the added latency: at 4 styluses x 1 kHz,
-        32 gave lat p99 4.9 ms, 8 gave 1.2 ms, 4 gave 1.0 ms (bench/daemon.py).
+        32 gave lat p99 4.9 ms, 8 gave 1.4 ms, 4 gave 0.94 ms at the same CPU
+        (bench/daemon.py, medians of 3 runs).
     allow : AllowConfig
         Per-stream sender allowlists.
     """
 
     listen: str = field(default=DEFAULT_INGEST, metadata=_check(_hostport))
     rcvbuf_bytes: int = field(default=4 * MiB, metadata=_check(_positive))
-    batch_max: int = field(default=8, metadata=_check(_positive))
+    batch_max: int = field(default=4, metadata=_check(_positive))
     allow: AllowConfig = AllowConfig()
 
 
