@@ -576,6 +576,7 @@ class Tracker:
         self._flag = 0  # fix flags owed to the next pose (late fixes re-anchored)
 
         self._seq: int | None = None
+        self._ts_last: int | None = None  # sender ts of the previous IMU sample, us
         self._t_last: int | None = None  # newest processed IMU sample instant (daemon clock, us)
         self._arr_last: int | None = None
         self._period = 1e6 / float(config.nominal_imu_rate_hz)  # us, measured EMA
@@ -948,8 +949,9 @@ class Tracker:
                 t = self._t_last + 1
             self._fixups_run = 0
         else:
-            t = self._tick_time(t_map, step)
+            t = self._tick_time(t_map, step, (msg.ts - self._ts_last) / step)
         self._seq = seq
+        self._ts_last = msg.ts
         self._arr_last = arrival_us
         a, g = msg.a, msg.g
         if step > 1:
@@ -967,8 +969,15 @@ class Tracker:
         self._start_tick(t, seq, arrival_us, a, g, True)
         return TICK
 
-    def _tick_time(self, t_map: int, step: int) -> int:
-        """The tick's daemon-clock instant from the mapped ``ts`` (see 'IMU stream rules')."""
+    def _tick_time(self, t_map: int, step: int, dts: float) -> int:
+        """The tick's daemon-clock instant from the mapped ``ts`` (see 'IMU stream rules').
+
+        The IMU period is measured on the sender's own clock (``dts``: ts step
+        per sample, us): the mapped instants move while the clock aligner
+        converges (at start they gave 250-700 us for a 1 kHz stream for the
+        first ~1000 samples), the sender's sample clock does not (its drift
+        against the daemon clock is ~1e-4).
+        """
         t_prev = self._t_last
         expected = t_prev + step * self._period
         if abs(t_map - expected) > self._jump_us and self._fixups_run < self._max_fixups:
@@ -976,8 +985,8 @@ class Tracker:
             self.counts["imu_time_fixups"] += 1
             return int(expected)
         self._fixups_run = 0
-        dt = (t_map - t_prev) / step
-        if dt > 0:
+        dt = dts
+        if 0 < dt < 1e6:
             k = self._period_n
             if k < 20:  # running mean over the first samples, then an EMA
                 self._period = dt if k == 0 else self._period + (dt - self._period) / (k + 1)

@@ -544,3 +544,18 @@ def test_recordings_without_the_defer_key_replay_with_fix_work_on_arrival():
     old = {k: v for k, v in FusionConfig().to_dict().items() if k != "defer_fix_work"}
     assert fusion_config_from_metadata({"fusion_config": json.dumps(old)}).defer_fix_work is False
     assert fusion_config_from_metadata({"fusion_config": json.dumps(FusionConfig().to_dict())}).defer_fix_work is True
+
+
+def test_imu_period_is_measured_on_the_sender_clock_while_the_clock_aligner_converges():
+    """A 1 kHz stream whose first 15 datagrams waited in the socket while the daemon started
+    and were read in one burst (seen live: the estimate said 250-700 us for ~1000 samples):
+    the aligner's offset moves during the burst, the sender's sample clock does not, and
+    the period must come from the latter."""
+    fusion = Fusion(FusionConfig.paper(), fake_cells(M, M))
+    t0, ts0 = 1_700_000_000_000_000, 5_000_000
+    for k in range(60):
+        arrival = t0 + 15_000 + 50 * k if k < 15 else t0 + 1000 * k + 200
+        ts = ts0 + 1000 * k
+        fusion.ingest(Imu(0, k, ts, (0.0, 0.0, 9.81), (0.0, 0.0, 0.0), ts + 50), arrival)
+    period = fusion.tracker(0).imu_period_us
+    assert period == pytest.approx(1000.0, rel=0.01)
