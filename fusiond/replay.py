@@ -91,6 +91,23 @@ class ReplayResult:
 # what the live run recorded
 
 
+def missing_config_keys(metadata: dict) -> list[str]:
+    """FusionConfig keys a live run's recorded ``fusion_config`` lacks (recorded by an older version).
+
+    Replay fills them with today's defaults (``defer_fix_work`` with False, the
+    behaviour before it existed), so its poses can differ from the recorded
+    ones; ``fusiond replay`` says so.  ``[]`` for a recording without a
+    ``fusion_config`` (a simulated session) or with every key.
+    """
+    from fusiond.core.fusion import FusionConfig
+
+    raw = metadata.get("fusion_config") if metadata else None
+    if not raw:
+        return []
+    have = set(json.loads(raw))
+    return sorted(k for k in FusionConfig.__dataclass_fields__ if k not in have)
+
+
 def fusion_config_from_metadata(metadata: dict):
     """The FusionConfig a live run recorded (metadata ``fusion_config`` as JSON), else the default.
 
@@ -544,6 +561,11 @@ def main(args: argparse.Namespace) -> int:
     rec = load_recording(path)
     acc = accuracy_against_truth(path, res.poses, rec)
     same = compare_with_recorded(rec, res.poses)
+    missing = missing_config_keys(rec.metadata)
+    if missing:
+        print(f"fusiond replay: {path} was recorded by an older fusiond without the fusion keys "
+              f"{', '.join(missing)}; they take today's defaults (defer_fix_work: false), so the poses may "
+              "differ from the recorded ones", file=sys.stderr)
     summary = {
         "recording": str(path),
         "datagrams": res.datagrams,
@@ -557,6 +579,7 @@ def main(args: argparse.Namespace) -> int:
         "speed": args.speed,
         "accuracy": acc,
         "recorded_poses": same,
+        "config_keys_not_recorded": missing,
         "out": None if out is None else str(out),
     }
     if args.json:

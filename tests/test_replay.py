@@ -297,3 +297,14 @@ def test_cli_names_a_model_directory_it_cannot_load(one_stylus_file, tmp_path, c
     rc = cli(["replay", str(one_stylus_file), "--model", str(bad)])
     err = capsys.readouterr().err
     assert rc == 2 and "cannot load the model" in err and "orientation.json" in err
+
+
+def test_replay_names_the_fusion_keys_an_older_recording_lacks():
+    from fusiond.core.fusion import FusionConfig
+    from fusiond.replay import missing_config_keys
+
+    full = FusionConfig().to_dict()
+    assert missing_config_keys({"fusion_config": json.dumps(full)}) == []
+    old = {k: v for k, v in full.items() if k not in ("defer_fix_work", "coast_tau_s")}
+    assert missing_config_keys({"fusion_config": json.dumps(old)}) == ["coast_tau_s", "defer_fix_work"]
+    assert missing_config_keys({}) == []  # a simulated session records no fusion_config
