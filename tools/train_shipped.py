@@ -125,7 +125,7 @@ def lag_corrected_dataset(paths, wcfg, gyro_delay_ms: float | None = None, log=p
     return DatasetSplits(train=sp["train"], val=sp["val"], test=sp["test"], stats={}, sources=sources, config=wcfg)
 
 
-def train_one(kind: str, paths, out_dir: Path, log=print) -> dict:
+def train_one(kind: str, paths, out_dir: Path, log=print, features: str | None = None) -> dict:
     """Train, save, export one shipped model; returns a summary (seconds, metrics)."""
     import torch
 
@@ -137,6 +137,8 @@ def train_one(kind: str, paths, out_dir: Path, log=print) -> dict:
     torch.set_num_threads(1)  # two threads were 35-70x slower on the shared 2-core machine
     r = RECIPES[kind]
     mk = dict(r["model"])
+    if features:
+        mk["features"] = features
     n = mk.pop("n")
     mcfg = default_model_config(kind, n, **mk)
     tcfg = TrainConfig(seed=0, threads=1, max_minutes=60.0, **r["train"])
@@ -205,6 +207,8 @@ def main(argv=None) -> int:
     ap.add_argument("--imu-rate", type=int, default=200,
                     help="IMU rate of the simulated training sessions, Hz (default 200, the shipped models'); "
                     "the models only fit the rate they were trained at")
+    ap.add_argument("--position-features", default=None,
+                    help="feature layout of the position model (default: the recipe's; see fusiond.core.features)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -214,7 +218,7 @@ def main(argv=None) -> int:
         paths = simulate_training_data(data_dir, imu_rate_hz=args.imu_rate)
         params = drawn_parameters(paths)
         for kind in ([args.only] if args.only else ["orientation", "position"]):
-            summary = train_one(kind, paths, out)
+            summary = train_one(kind, paths, out, features=args.position_features if kind == "position" else None)
             write_card(kind, out, summary, params)
     print(f"done in {time.monotonic() - t0:.0f} s")
     return 0
