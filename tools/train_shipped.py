@@ -105,7 +105,7 @@ def lag_corrected_dataset(paths, wcfg, gyro_delay_ms: float | None = None, log=p
     learns increments at the instants it is used at.  The windows are those of
     ``WindowConfig(dmp_lag="estimate")``; the statistics are left to training.
     """
-    from fusiond.learn.data import DatasetSplits, Windows, file_sha256, imu_rate_hz, recording_windows
+    from fusiond.learn.data import DatasetSplits, Windows, recording_windows, source_entry
     from fusiond.learn.lag import shift_dmp_stamps
     from fusiond.recording import load_recording
 
@@ -117,9 +117,7 @@ def lag_corrected_dataset(paths, wcfg, gyro_delay_ms: float | None = None, log=p
         per_split, used = recording_windows(rec, wcfg, recording=i)
         for k in parts:
             parts[k].append(per_split[k])
-        sources.append({"path": str(p), "sha256": file_sha256(p), "samples": used,
-                        "windows": {k: len(v) for k, v in per_split.items()}, "dmp_shift_ms": lags,
-                        "imu_rate_hz": imu_rate_hz(rec)})
+        sources.append(source_entry(str(p), rec, per_split, used, lags))
         log(f"{Path(p).name}: DMP stamps moved back by {lags} ms")
     sp = {k: Windows.concat(v, wcfg.N) for k, v in parts.items()}
     return DatasetSplits(train=sp["train"], val=sp["val"], test=sp["test"], stats={}, sources=sources, config=wcfg)

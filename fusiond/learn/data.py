@@ -337,7 +337,16 @@ def imu_rate_hz(rec) -> float | None:
     steps = steps[steps > 0]
     if steps.size == 0:
         return None
-    return round(1e6 / float(np.median(steps)), 2)  # f = 1 / median(dt)
+    return round(1e6 / float(np.median(steps)), 2)  # f = 1 / median(dt), all styluses' steps pooled
+
+
+def source_entry(path: str, rec, per_split: dict, used: int, dmp_shift_ms: dict | None = None) -> dict:
+    """What a checkpoint records of one training recording: path, sha256, samples, windows per split, IMU rate."""
+    src = {"path": path, "sha256": file_sha256(path), "samples": used,
+           "windows": {k: len(v) for k, v in per_split.items()}, "imu_rate_hz": imu_rate_hz(rec)}
+    if dmp_shift_ms is not None:
+        src["dmp_shift_ms"] = dmp_shift_ms
+    return src
 
 
 def _nominal_period(t: np.ndarray) -> float:
@@ -655,11 +664,7 @@ def build_dataset(paths: list[str], cfg: WindowConfig, progress: bool | None = N
         per_split, used = recording_windows(rec, cfg, recording=i)
         for name in _SPLITS:
             parts[name].append(per_split[name])
-        src = {"path": p, "sha256": file_sha256(p), "samples": used,
-               "windows": {k: len(v) for k, v in per_split.items()}, "imu_rate_hz": imu_rate_hz(rec)}
-        if shifts is not None:
-            src["dmp_shift_ms"] = shifts
-        sources.append(src)
+        sources.append(source_entry(p, rec, per_split, used, shifts))
     splits = {name: Windows.concat(parts[name], cfg.N) for name in _SPLITS}
     if len(splits["train"]) == 0:
         raise ValueError(
