@@ -91,12 +91,16 @@ class ReplayResult:
 # what the live run recorded
 
 
+# FusionConfig keys added since recordings began, with the value that reproduces the behaviour
+# before they existed; other missing keys take today's defaults.
+PRE_KEY_VALUES = {"defer_fix_work": False}
+
+
 def missing_config_keys(metadata: dict) -> list[str]:
     """FusionConfig keys a live run's recorded ``fusion_config`` lacks (recorded by an older version).
 
-    Replay fills them with today's defaults (``defer_fix_work`` with False, the
-    behaviour before it existed), so its poses can differ from the recorded
-    ones; ``fusiond replay`` says so.  ``[]`` for a recording without a
+    Replay fills them from :data:`PRE_KEY_VALUES`, else with today's defaults,
+    so its poses can differ from the recorded ones; ``fusiond replay`` says so.  ``[]`` for a recording without a
     ``fusion_config`` (a simulated session) or with every key.
     """
     from fusiond.core.fusion import FusionConfig
@@ -122,7 +126,8 @@ def fusion_config_from_metadata(metadata: dict):
     values = json.loads(raw)
     known = set(FusionConfig.__dataclass_fields__)
     values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items() if k in known}
-    values.setdefault("defer_fix_work", False)  # recorded before the key existed: fix work ran on ingest
+    for k, v in PRE_KEY_VALUES.items():
+        values.setdefault(k, v)  # recorded before the key existed: the behaviour of then
     return FusionConfig(**values)
 
 
@@ -563,9 +568,12 @@ def main(args: argparse.Namespace) -> int:
     same = compare_with_recorded(rec, res.poses)
     missing = missing_config_keys(rec.metadata)
     if missing:
-        print(f"fusiond replay: {path} was recorded by an older fusiond without the fusion keys "
-              f"{', '.join(missing)}; they take today's defaults (defer_fix_work: false), so the poses may "
-              "differ from the recorded ones", file=sys.stderr)
+        from fusiond.core.fusion import FusionConfig
+
+        used = ", ".join(f"{k}={PRE_KEY_VALUES.get(k, FusionConfig.__dataclass_fields__[k].default)!r}"
+                         for k in missing)
+        print(f"fusiond replay: {path} was recorded by an older fusiond without the fusion keys {used} "
+              "(the values replay uses), so the poses may differ from the recorded ones", file=sys.stderr)
     summary = {
         "recording": str(path),
         "datagrams": res.datagrams,

@@ -174,6 +174,7 @@ _DEG = 180.0 / math.pi
 _RAD = math.pi / 180.0
 _U32 = 0xFFFFFFFF
 _HALF_U32 = 1 << 31
+_PERIOD_MEAN_N = 20  # IMU steps averaged for the first period estimate; an EMA follows
 _FIX_KEEP = 12  # recent valid fixes kept per kind (for Gamma and initialisation)
 _SEQ_KEEP = 16  # recent fix seqs kept per source (duplicate detection)
 
@@ -633,8 +634,8 @@ class Tracker:
 
     @property
     def imu_period_us(self) -> float | None:
-        """The IMU period measured from the stream, us (None until 20 steps were seen)."""
-        return self._period if self._period_n >= 20 else None
+        """The IMU period measured from the stream, us (None until its first running mean is complete)."""
+        return self._period if self._period_n >= _PERIOD_MEAN_N else None
 
     @property
     def tol_us(self) -> float:
@@ -969,10 +970,10 @@ class Tracker:
         self._start_tick(t, seq, arrival_us, a, g, True)
         return TICK
 
-    def _tick_time(self, t_map: int, step: int, dts: float) -> int:
+    def _tick_time(self, t_map: int, step: int, dt: float) -> int:
         """The tick's daemon-clock instant from the mapped ``ts`` (see 'IMU stream rules').
 
-        The IMU period is measured on the sender's own clock (``dts``: ts step
+        The IMU period is measured on the sender's own clock (``dt``: ts step
         per sample, us): the mapped instants move while the clock aligner
         converges (at start they gave 250-700 us for a 1 kHz stream for the
         first ~1000 samples), the sender's sample clock does not (its drift
@@ -985,10 +986,9 @@ class Tracker:
             self.counts["imu_time_fixups"] += 1
             return int(expected)
         self._fixups_run = 0
-        dt = dts
         if 0 < dt < 1e6:
             k = self._period_n
-            if k < 20:  # running mean over the first samples, then an EMA
+            if k < _PERIOD_MEAN_N:  # running mean over the first samples, then an EMA
                 self._period = dt if k == 0 else self._period + (dt - self._period) / (k + 1)
                 self._period_n = k + 1
             else:
