@@ -149,61 +149,6 @@ def _as_input(x, shape_tail: tuple[int, ...], name: str) -> np.ndarray:
     return x
 
 
-class _BoundRun:
-    """One ORT graph run through pre-bound buffers (IOBinding), per batch size.
-
-    ``run(*inputs)`` copies the inputs into fixed float32 buffers that ORT
-    reads in place and returns a copy of the fixed output buffer: no feed
-    dict and no OrtValue per call.  Measured on the two per-tick cells
-    (batch 1, ORT 1.32): 48 -> 29 us per tick warm, 155 -> 60-115 us after
-    5 ms idle; the values are those of ``InferenceSession.run``.
-    """
-
-    __slots__ = ("_sess", "_inputs", "_out", "_bound")
-
-    def __init__(self, sess, inputs: tuple) -> None:
-        self._sess = sess
-        self._inputs = inputs  # ((graph input name, name in messages, shape tail), ...)
-        self._out = sess.get_outputs()[0].name
-        self._bound: dict[int, tuple] = {}
-
-    def _check(self, inputs) -> int:
-        for x, (_, label, tail) in zip(inputs, self._inputs):
-            _as_input(x, tail, label)  # raises ValueError naming the bad input
-        b = inputs[0].shape[0]
-        if any(x.shape[0] != b for x in inputs):
-            raise ValueError(f"{' and '.join(i[1] for i in self._inputs)} must have the same batch size")
-        return b
-
-    def _bind(self, b: int) -> tuple:
-        import onnxruntime as ort
-
-        binding = self._sess.io_binding()
-        bufs = []
-        for name, _, tail in self._inputs:
-            buf = np.zeros((b, *tail), dtype=np.float32)
-            binding.bind_ortvalue_input(name, ort.OrtValue.ortvalue_from_numpy(buf))  # ORT reads buf in place
-            bufs.append(buf)
-        out = np.zeros((b, 3), dtype=np.float32)
-        binding.bind_ortvalue_output(self._out, ort.OrtValue.ortvalue_from_numpy(out))
-        entry = (binding, bufs, out)
-        self._bound[b] = entry
-        return entry
-
-    def run(self, *inputs) -> np.ndarray:
-        x0 = inputs[0]
-        entry = self._bound.get(x0.shape[0]) if getattr(x0, "ndim", 0) >= 1 else None
-        if entry is None or any(getattr(x, "shape", None) != buf.shape for x, buf in zip(inputs, entry[1])):
-            inputs = [np.asarray(x) for x in inputs]
-            b = self._check(inputs)
-            entry = self._bound.get(b) or self._bind(b)
-        binding, bufs, out = entry
-        for buf, x in zip(bufs, inputs):
-            np.copyto(buf, x)  # cast to float32 in place when needed
-        self._sess.run_with_iobinding(binding)
-        return out.copy()
-
-
 class RollingWindow:
     """A fixed-size window of the last ``size`` rows, updated in place (no allocation per push).
 
@@ -271,7 +216,9 @@ class OrientationCell:
         path = sc.graph("cell")
         self.sha256: str = meta["sha256"]["cell"]
         self._sess = _session(path)
-        self._run = _BoundRun(self._sess, (("x", "windows", (self.m, self.n_features)),))
+        self._out = [self._sess.get_outputs()[0].name]
+        self._feeds: dict[str, np.ndarray] = {}
+        self._tail = (self.m, self.n_features)
 
     def features(self, a, g, q, out: np.ndarray | None = None) -> np.ndarray:
         """One IMU sample's input row ``float32 [F_o]`` (a m/s^2, g rad/s body; q wxyz body -> ENU)."""
@@ -279,7 +226,8 @@ class OrientationCell:
 
     def predict(self, windows: np.ndarray) -> np.ndarray:
         """``[dyaw, dpitch, droll]`` deg over one IMU step, ``float32 [B, 3]``, from raw windows ``[B, m, F_o]``."""
-        return self._run.run(windows)
+        self._feeds["x"] = _as_input(windows, self._tail, "windows")
+        return self._sess.run(self._out, self._feeds)[0]
 
 
 class PositionModel:
@@ -313,8 +261,9 @@ class PositionModel:
         self.init_sha256: str = meta["sha256"]["init"]
         self._sess = _session(sc.graph("cell"))
         self._init = _session(sc.graph("init"))
-        self._run = _BoundRun(self._sess, (("x", "windows", (self.m, self.n_features)), ("aux", "aux", (self.m, 3))))
+        self._out = [self._sess.get_outputs()[0].name]
         self._init_out = [self._init.get_outputs()[0].name]
+        self._feeds: dict[str, np.ndarray] = {}
         self._init_feeds: dict[str, np.ndarray] = {}
         self.N = self.m + self.n - 1
 
@@ -356,7 +305,12 @@ class PositionModel:
             Increment estimates of the m steps before each of those samples
             (the previous tick's aux window, rolled by its prediction).
         """
-        return self._run.run(windows, aux)
+        f = self._feeds
+        f["x"] = _as_input(windows, (self.m, self.n_features), "windows")
+        f["aux"] = _as_input(aux, (self.m, 3), "aux")
+        if f["x"].shape[0] != f["aux"].shape[0]:
+            raise ValueError("windows and aux must have the same batch size")
+        return self._sess.run(self._out, f)[0]
 
 
 @dataclass(frozen=True)
