@@ -1,0 +1,88 @@
+#!/usr/bin/env python3
+"""Cost of the fusion core per datagram, back to back and paced as the live daemon sees it.
+
+The live daemon sleeps between datagrams (5 ms between IMU samples at 200 Hz)
+and wakes to cold caches; a replay loop runs the same code back to back.  This
+script runs one simulated session (shipped models, default ``FusionConfig``)
+through ``Fusion.ingest`` + ``Fusion.settle`` twice: as fast as possible, and
+paced at the datagrams' arrival times (sleeping in between, as the daemon
+does), and prints the median and p99 of ``ingest`` per stream and of the
+``settle`` calls that had deferred work to do.
+
+Usage::
+
+    .venv/bin/python bench/core_pacing.py                  # 20 s, seed 7
+    .venv/bin/python bench/core_pacing.py --duration 10 --seed 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from fusiond import protocol  # noqa: E402
+from fusiond.core.cells import load_cells  # noqa: E402
+from fusiond.core.fusion import Fusion, FusionConfig  # noqa: E402
+from fusiond.sim import simulate  # noqa: E402
+
+STREAMS = ("imu", "dmp", "pos")
+
+
+def run(items, cells, paced: bool) -> dict:
+    """Per-stream ingest times and settle-with-work times (us) of one pass."""
+    fusion = Fusion(FusionConfig(), cells)
+    times = {s: [] for s in STREAMS}
+    times["settle (with work)"] = []
+    clock = time.perf_counter_ns
+    t_start = time.perf_counter()
+    first = items[0][2]
+    for stream, msg, arrival in items:
+        if paced:
+            lag = (arrival - first) / 1e6 - (time.perf_counter() - t_start)
+            if lag > 0:
+                time.sleep(lag)
+        t0 = clock()
+        fusion.ingest(msg, arrival)
+        t1 = clock()
+        work = any(tr.work for tr in (fusion.tracker(d) for d in fusion.devs))
+        fusion.settle()
+        t2 = clock()
+        times[stream].append((t1 - t0) / 1e3)
+        if work:
+            times["settle (with work)"].append((t2 - t1) / 1e3)
+    return times
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--duration", type=float, default=20.0, help="session length, s")
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--model", default=None, help="model directory (default: the shipped models)")
+    args = ap.parse_args(argv)
+    sess = simulate(seed=args.seed, duration_s=args.duration)
+    items = [(d.stream, protocol.decode(d.data), d.arrival_us) for d in session_datagrams(sess)]
+    cells = load_cells(args.model)
+    run(items[:2000], cells, paced=False)  # warm-up
+    for paced in (False, True):
+        times = run(items, cells, paced)
+        print("paced at arrival times (sleeping between datagrams):" if paced else "back to back:")
+        for k, v in times.items():
+            if v:
+                v = np.asarray(v)
+                print(f"  {k:<20} {v.size:6d} calls  median {np.median(v):6.0f} us  p99 {np.percentile(v, 99):6.0f} us")
+    return 0
+
+
+def session_datagrams(sess):
+    """The sensor datagrams of a simulated session, in arrival order."""
+    return sorted((d for d in sess.datagrams if d.stream in STREAMS), key=lambda d: d.arrival_us)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
