@@ -205,9 +205,16 @@ def main(argv=None) -> int:
     ap.add_argument("--imu-rate", type=int, default=200,
                     help="IMU rate of the simulated training sessions, Hz (default 200, the shipped models'); "
                     "the models only fit the rate they were trained at")
-    ap.add_argument("--position-features", default=None,
+    from fusiond.core.features import LAYOUTS
+    from fusiond.sim import SimConfig
+
+    ap.add_argument("--position-features", default=None, choices=sorted(LAYOUTS),
                     help="feature layout of the position model (default: the recipe's; see fusiond.core.features)")
     args = ap.parse_args(argv)
+    try:
+        SimConfig(imu_rate_hz=args.imu_rate)  # checked before minutes of simulation and training
+    except ValueError as exc:
+        ap.error(f"--imu-rate: {exc}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
