@@ -123,7 +123,8 @@ def lag_corrected_dataset(paths, wcfg, gyro_delay_ms: float | None = None, log=p
     return DatasetSplits(train=sp["train"], val=sp["val"], test=sp["test"], stats={}, sources=sources, config=wcfg)
 
 
-def train_one(kind: str, paths, out_dir: Path, log=print, features: str | None = None) -> dict:
+def train_one(kind: str, paths, out_dir: Path, log=print, features: str | None = None,
+              labels: str | None = None) -> dict:
     """Train, save, export one shipped model; returns a summary (seconds, metrics)."""
     import torch
 
@@ -140,7 +141,11 @@ def train_one(kind: str, paths, out_dir: Path, log=print, features: str | None =
     n = mk.pop("n")
     mcfg = default_model_config(kind, n, **mk)
     tcfg = TrainConfig(seed=0, threads=1, max_minutes=60.0, **r["train"])
-    wcfg = WindowConfig(target=kind, m=mcfg.m, n=mcfg.n, samples=None, **r["window"])
+    wk = dict(r["window"])
+    if labels:
+        wk["pos_spline"] = labels
+    # dmp_lag="estimate": lag_corrected_dataset shifts the DMP stamps, as build_dataset does for it
+    wcfg = WindowConfig(target=kind, m=mcfg.m, n=mcfg.n, samples=None, dmp_lag="estimate", **wk)
     t0 = time.monotonic()
     splits = lag_corrected_dataset(paths, wcfg)
     t_data = time.monotonic() - t0
@@ -210,6 +215,11 @@ def main(argv=None) -> int:
 
     ap.add_argument("--position-features", default=None, choices=sorted(LAYOUTS),
                     help="feature layout of the position model (default: the recipe's; see fusiond.core.features)")
+    from fusiond.learn.data import POS_LABELS
+
+    ap.add_argument("--position-labels", default=None, choices=POS_LABELS,
+                    help="how the stereo fixes become the position model's labels (WindowConfig.pos_spline; "
+                    "default: the recipe's)")
     args = ap.parse_args(argv)
     try:
         SimConfig(imu_rate_hz=args.imu_rate)  # checked before minutes of simulation and training
@@ -223,7 +233,9 @@ def main(argv=None) -> int:
         paths = simulate_training_data(data_dir, imu_rate_hz=args.imu_rate)
         params = drawn_parameters(paths)
         for kind in ([args.only] if args.only else ["orientation", "position"]):
-            summary = train_one(kind, paths, out, features=args.position_features if kind == "position" else None)
+            pos = kind == "position"
+            summary = train_one(kind, paths, out, features=args.position_features if pos else None,
+                                labels=args.position_labels if pos else None)
             write_card(kind, out, summary, params)
     print(f"done in {time.monotonic() - t0:.0f} s")
     return 0

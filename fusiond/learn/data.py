@@ -79,6 +79,7 @@ __all__ = [
 ]
 
 TARGETS = ("orientation", "position")
+POS_LABELS = ("cubic", "smoothing", "kalman")  # WindowConfig.pos_spline: how the stereo fixes become labels
 _SPLITS = ("train", "val", "test")
 
 
@@ -108,11 +109,17 @@ class WindowConfig:
         Fewest label samples in a run between gaps for it to be interpolated.
     devs : tuple of int or None
         Styluses to use; None uses every stylus with IMU data.
-    pos_spline : {"cubic", "smoothing"}
+    pos_spline : {"cubic", "smoothing", "kalman"}
         Position labels: the interpolating cubic spline through the stereo
         fixes (as the paper), or a cubic smoothing spline per axis with its
         smoothing chosen by generalised cross-validation, which averages out
-        part of the stereo noise (and, like any 20 Hz label, cannot see tremor).
+        part of the stereo noise (and, like any 20 Hz label, cannot see tremor),
+        or ``"kalman"``: the Rauch-Tung-Striebel smoothed tip of the
+        loosely-coupled filter (:func:`fusiond.learn.kalman.run_kalman`) over
+        the stylus' own IMU, DMP and stereo streams, with the DMP stamps at
+        their estimated lag.  It uses no truth; the IMU fills in the motion
+        between the fixes (tremor), the fixes on both sides of an instant bound
+        its drift.  Defined over the same runs of fixes as the splines.
     dmp_lag : {None, "estimate"}
         None: the DMP samples sit at their own time stamps (as the paper).
         ``"estimate"``: each stylus' DMP stamps are first moved back by its
@@ -159,8 +166,8 @@ class WindowConfig:
             bad("gap_factor", "must be > 1")
         if not (isinstance(self.min_run, int) and self.min_run >= 2):
             bad("min_run", "must be an integer >= 2")
-        if self.pos_spline not in ("cubic", "smoothing"):
-            bad("pos_spline", 'must be "cubic" or "smoothing"')
+        if self.pos_spline not in POS_LABELS:
+            bad("pos_spline", f"must be one of {POS_LABELS}")
         if self.dmp_lag not in (None, "estimate"):
             bad("dmp_lag", 'must be None (the DMP stamps as they are) or "estimate"')
 
@@ -432,8 +439,13 @@ def _orientation_at(t_imu: np.ndarray, dmp: dict[str, np.ndarray], cfg: WindowCo
     return q_out, _unwrap_runs(ypr, run_of)
 
 
-def _position_at(t_imu: np.ndarray, pos: dict[str, np.ndarray] | None, cfg: WindowConfig, origin: int):
-    """Stereo tip position (mm) at the IMU instants by cubic spline per run of fixes; NaN elsewhere."""
+def _position_at(t_imu: np.ndarray, pos: dict[str, np.ndarray] | None, cfg: WindowConfig, origin: int,
+                 smoothed: np.ndarray | None = None):
+    """Stereo tip position (mm) at the IMU instants per run of fixes; NaN elsewhere.
+
+    By cubic spline through the run's fixes, or (``smoothed`` given, ``[K, 3]``
+    at the IMU instants) that track inside each run.
+    """
     K = t_imu.size
     out = np.full((K, 3), np.nan)
     if pos is None or pos["ts"].size < cfg.min_run:
@@ -455,7 +467,9 @@ def _position_at(t_imu: np.ndarray, pos: dict[str, np.ndarray] | None, cfg: Wind
         if hi <= lo:
             continue
         x = (t_imu[lo:hi] - origin) / 1e6
-        if smooth:
+        if smoothed is not None:
+            out[lo:hi] = smoothed[lo:hi]
+        elif smooth:
             # argmin_f sum (p_i - f(t_i))^2 + lam * int f''^2, lam by GCV, per axis
             out[lo:hi] = np.stack([make_smoothing_spline(ts, pp[i:j, c])(x) for c in range(3)], axis=1)
         else:
@@ -484,6 +498,26 @@ def _truth_at(imu_seq: np.ndarray, truth: dict[str, np.ndarray] | None, target: 
         full[hit] = _unwrap_runs(ypr, run)
         out = full
     return out
+
+
+def _kalman_tip(rec: Any, dev: int, t: np.ndarray, imu: np.ndarray, cfg: WindowConfig) -> np.ndarray | None:
+    """RTS-smoothed tip (mm, [K, 3] at the IMU instants ``t``) of the loosely-coupled filter; None without DMP/stereo.
+
+    The DMP samples sit at their lag-corrected instants: as they are when the
+    recording's stamps were already shifted (``cfg.dmp_lag == "estimate"``),
+    else moved back by :func:`fusiond.learn.lag.dmp_shift_us` here.
+    """
+    from fusiond.learn.kalman import run_kalman  # numpy only; imported when these labels are asked for
+
+    dmp, pos = rec.dmp.get(dev), rec.pos.get(dev)
+    if dmp is None or pos is None or dmp["ts"].size == 0 or pos["ts"].size < cfg.min_run:
+        return None
+    t_dmp = _map_stream(dmp)
+    if cfg.dmp_lag != "estimate":
+        from fusiond.learn.lag import dmp_shift_us
+
+        t_dmp = t_dmp - int(round(dmp_shift_us(rec, dev)))  # the sample shows the motion at ts - L
+    return run_kalman(t, imu, t_dmp, dmp["q"], _map_stream(pos), pos["p"], smooth=True).p_smooth
 
 
 def stylus_series(rec: Any, dev: int, cfg: WindowConfig) -> StylusSeries | None:
@@ -521,7 +555,8 @@ def stylus_series(rec: Any, dev: int, cfg: WindowConfig) -> StylusSeries | None:
     if cfg.target == "orientation":
         label = ypr
     else:
-        label = _position_at(t, rec.pos.get(dev), cfg, origin)
+        smoothed = _kalman_tip(rec, dev, t, x, cfg) if cfg.pos_spline == "kalman" else None
+        label = _position_at(t, rec.pos.get(dev), cfg, origin, smoothed)
     truth = _truth_at(seq, rec.truth.get(dev), cfg.target)
     return StylusSeries(t=t, imu=x, gap_before=gap_before, q=q, label=label, truth=truth, imu_seq=seq)
 

@@ -113,6 +113,10 @@ class KalmanTrack:
         Position-filter state ``[p_imu, v, b_a, phi, r]`` after each sample (NaN before the first fix).
     gyro_bias : float64 [K, 3]
         rad/s, body frame.
+    p_smooth : float64 [K, 3] or None
+        With ``run_kalman(..., smooth=True)``: the tip position from the
+        Rauch-Tung-Striebel smoothed position state (every measurement of the
+        run, before and after each instant), mm ENU; NaN before the first fix.
     """
 
     p: np.ndarray
@@ -122,6 +126,7 @@ class KalmanTrack:
     accel_bias: np.ndarray
     x: np.ndarray | None = None
     gyro_bias: np.ndarray | None = None
+    p_smooth: np.ndarray | None = None
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -166,8 +171,8 @@ def _events(t_imu: np.ndarray, t_meas: np.ndarray) -> np.ndarray:
 
 
 def run_kalman(t_imu: np.ndarray, imu: np.ndarray, dmp_t: np.ndarray, dmp_q: np.ndarray, pos_t: np.ndarray,
-               pos_p: np.ndarray, cfg: KalmanConfig = KalmanConfig()) -> KalmanTrack:
-    """Run both filters causally over one stylus' stream.
+               pos_p: np.ndarray, cfg: KalmanConfig = KalmanConfig(), smooth: bool = False) -> KalmanTrack:
+    """Run both filters causally over one stylus' stream (and optionally smooth the position).
 
     Parameters
     ----------
@@ -184,6 +189,10 @@ def run_kalman(t_imu: np.ndarray, imu: np.ndarray, dmp_t: np.ndarray, dmp_q: np.
     pos_p : array [P, 3]
         Tip fixes, mm ENU; NaN rows (occlusion) are skipped.
     cfg : KalmanConfig
+    smooth : bool
+        Also run the Rauch-Tung-Striebel backward pass over the position
+        filter (:func:`_rts`) and return the smoothed tip in
+        ``KalmanTrack.p_smooth``.  Offline only (labels): it uses the future.
 
     Returns
     -------
@@ -233,6 +242,11 @@ def run_kalman(t_imu: np.ndarray, imu: np.ndarray, dmp_t: np.ndarray, dmp_q: np.
     out_b = np.empty((K, 3))
     out_x = np.full((K, 15), np.nan)
     out_bg = np.empty((K, 3))
+    if smooth:  # per sample: predicted and filtered state and covariance, transition from the sample before
+        rec_xp = np.full((K, 15), np.nan)
+        rec_Pp = np.zeros((K, 15, 15))
+        rec_F = np.zeros((K, 15, 15))
+        rec_Pf = np.zeros((K, 15, 15))
     jd = jp = 0
     eye3 = np.eye(3)
     for k in range(K):
@@ -271,6 +285,8 @@ def run_kalman(t_imu: np.ndarray, imu: np.ndarray, dmp_t: np.ndarray, dmp_q: np.
                 Qp[3:6, 3:6] = eye3 * qa * dt * dt
                 Qp[6:9, 6:9] = eye3 * cfg.accel_bias_rw ** 2 * dt
                 Pp = Fp @ Pp @ Fp.T + Qp
+                if smooth:
+                    rec_xp[k], rec_Pp[k], rec_F[k] = x, Pp, Fp
         # --- DMP updates due by this instant: r = Log(q^-1 q_m), H = [I 0]
         while jd < dmp_t.size and dmp_at[jd] <= k:
             qm = dmp_q[jd] / np.linalg.norm(dmp_q[jd])
@@ -307,11 +323,45 @@ def run_kalman(t_imu: np.ndarray, imu: np.ndarray, dmp_t: np.ndarray, dmp_q: np.
         out_bg[k] = bg
         if started:
             out_x[k] = x
+            if smooth:
+                rec_Pf[k] = Pp
             out_p[k] = x[0:3] + rotation_matrices(q) @ x[12:15]  # tip = p_imu + R r
     ypr = Rotation.from_quat(out_q[:, [1, 2, 3, 0]]).as_euler("ZYX", degrees=True)
     for c in (0, 2):
         ypr[:, c] = np.unwrap(ypr[:, c], period=360.0)
-    return KalmanTrack(p=out_p, q=out_q, ypr=ypr, lever=out_r, accel_bias=out_b, x=out_x, gyro_bias=out_bg)
+    p_s = None
+    if smooth:
+        xs = _rts(out_x, rec_Pf, rec_xp, rec_Pp, rec_F)
+        p_s = xs[:, 0:3] + np.einsum("kij,kj->ki", rotation_matrices(out_q), xs[:, 12:15])  # tip = p_imu + R r
+    return KalmanTrack(p=out_p, q=out_q, ypr=ypr, lever=out_r, accel_bias=out_b, x=out_x, gyro_bias=out_bg,
+                       p_smooth=p_s)
+
+
+def _rts(xf: np.ndarray, Pf: np.ndarray, xp: np.ndarray, Pp: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Rauch-Tung-Striebel backward pass over the position filter's record.
+
+    With filtered ``x_k|k, P_k|k``, predicted ``x_k+1|k, P_k+1|k`` and the
+    transition ``F_k+1`` (sample k -> k+1)::
+
+        C_k    = P_k|k F_k+1^T P_k+1|k^-1
+        x_k|K  = x_k|k + C_k (x_k+1|K - x_k+1|k)
+
+    Samples where the filter had not started (NaN in ``xf``) stay NaN; the
+    pass starts at the last sample (``x_K|K = x_K|K`` filtered).
+
+    Returns
+    -------
+    float64 [K, 15]
+    """
+    xs = xf.copy()
+    K = xf.shape[0]
+    for k in range(K - 2, -1, -1):
+        if not np.isfinite(xf[k, 0]) or not np.isfinite(xp[k + 1, 0]):
+            continue
+        # C^T = P_k+1|k^-1 F P_k|k (P symmetric)
+        Ct = np.linalg.solve(Pp[k + 1], F[k + 1] @ Pf[k])
+        xs[k] = xf[k] + Ct.T @ (xs[k + 1] - xp[k + 1])
+    return xs
 
 
 def open_loop_increments(track: KalmanTrack, t_imu: np.ndarray, imu: np.ndarray, ends: np.ndarray, n: int,

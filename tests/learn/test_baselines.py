@@ -168,3 +168,35 @@ def test_kalman_open_loop_increment_follows_the_imu_on_a_constant_velocity_track
     np.testing.assert_allclose(inc.mean(axis=0), v_true * n * 0.005, atol=0.02)  # mm over 50 ms
     ori = open_loop_increments(tr, t_us, imu, ends, n, "orientation")
     assert np.abs(ori).max() < 0.01  # deg: level and still
+
+
+def test_rts_smoother_tracks_tremor_between_the_fixes_better_than_the_filter():
+    """Accelerated motion + 10 Hz tremor, noisy 20 Hz fixes: the smoothed tip is nearer the truth."""
+    rng = np.random.default_rng(11)
+    K = 3000
+    t, rot, q, imu, pos_imu, _ = _rigid_body(K, seed=5, accel=True)
+    tt = t[:, None]
+    trem = 0.15 * np.sin(2 * np.pi * 10.0 * tt + np.array([0.0, 1.0, 2.0]))  # mm, 10 Hz
+    pos_imu = pos_imu + trem
+    acc_trem = -0.15 * (2 * np.pi * 10.0) ** 2 * np.sin(2 * np.pi * 10.0 * tt + np.array([0.0, 1.0, 2.0])) / 1000
+    imu = imu.copy()
+    imu[:, :3] += rot.inv().apply(acc_trem)
+    imu[:, :3] += rng.normal(0, 0.02, (K, 3))
+    lever = np.array([0.0, 0.0, -90.0])
+    tip = pos_imu + rot.apply(lever)
+    t_us = (t * 1e6).astype(np.int64)
+    pos_t = t_us[::10]
+    pos_p = tip[::10] + rng.normal(0, 0.2, (pos_t.size, 3))
+    tr = run_kalman(t_us, imu, t_us[::2], q[::2], pos_t, pos_p, KalmanConfig(lever_mm=tuple(lever)), smooth=True)
+    assert tr.p_smooth is not None and tr.p_smooth.shape == (K, 3)
+    np.testing.assert_allclose(tr.p_smooth[-1], tr.p[-1])  # x_K|K: the last sample is the filter's
+    sl = slice(K // 3, K - 50)
+    n = 10
+    d_true = tip[sl][n:] - tip[sl][:-n]
+    e_f = np.abs((tr.p[sl][n:] - tr.p[sl][:-n]) - d_true).mean()
+    e_s = np.abs((tr.p_smooth[sl][n:] - tr.p_smooth[sl][:-n]) - d_true).mean()
+    assert e_s < 0.6 * e_f, (e_s, e_f)
+    assert np.abs(tr.p_smooth[sl] - tip[sl]).mean() < np.abs(tr.p[sl] - tip[sl]).mean()
+    plain = run_kalman(t_us, imu, t_us[::2], q[::2], pos_t, pos_p, KalmanConfig(lever_mm=tuple(lever)))
+    assert plain.p_smooth is None
+    np.testing.assert_array_equal(plain.p, tr.p)  # smoothing does not change the causal estimate
