@@ -53,7 +53,7 @@ RECIPES = {
     ),
     "position": dict(
         model=dict(n=10, m=10, k=3, hidden=32, features="enu", gamma="uniform_velocity"),
-        window=dict(pos_spline="smoothing"),
+        window=dict(pos_spline="kalman"),
         train=dict(epochs=10, patience=4, stride=6, batch=256, lr=3e-3, loss_weighting="linear"),
     ),
 }

@@ -56,7 +56,7 @@ from __future__ import annotations
 import hashlib
 import os
 import sys
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -393,6 +393,11 @@ class StylusSeries:
     truth : float64 [K, 3]
         The same quantity from the truth channel (NaN where absent).
     imu_seq : int64 [K]
+    gamma_label : float64 [K, 3] or None
+        Where ``y_prev`` (the initialization's input) comes from, when not
+        ``label``: with ``pos_spline="kalman"`` the smoothing-spline labels, as
+        the daemon's Gamma comes from smoothed fixes (a velocity the smoother's
+        labels know better than anything the daemon has at run time).
     """
 
     t: np.ndarray
@@ -402,6 +407,7 @@ class StylusSeries:
     label: np.ndarray
     truth: np.ndarray
     imu_seq: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    gamma_label: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.t.size)
@@ -552,13 +558,17 @@ def stylus_series(rec: Any, dev: int, cfg: WindowConfig) -> StylusSeries | None:
     gap_before[1:] = (np.mod(np.diff(seq), 2**32) != 1) | (np.diff(t) > cfg.gap_factor * period)
     origin = int(t[0])
     q, ypr = _orientation_at(t, rec.dmp.get(dev), cfg, origin)
+    gamma_label = None
     if cfg.target == "orientation":
         label = ypr
     else:
         smoothed = _kalman_tip(rec, dev, t, x, cfg) if cfg.pos_spline == "kalman" else None
         label = _position_at(t, rec.pos.get(dev), cfg, origin, smoothed)
+        if cfg.pos_spline == "kalman":
+            gamma_label = _position_at(t, rec.pos.get(dev), replace(cfg, pos_spline="smoothing"), origin)
     truth = _truth_at(seq, rec.truth.get(dev), cfg.target)
-    return StylusSeries(t=t, imu=x, gap_before=gap_before, q=q, label=label, truth=truth, imu_seq=seq)
+    return StylusSeries(t=t, imu=x, gap_before=gap_before, q=q, label=label, truth=truth, imu_seq=seq,
+                        gamma_label=gamma_label)
 
 
 def _split_bounds(K: int, split: tuple) -> list[tuple[int, int]]:
@@ -593,11 +603,14 @@ def series_windows(series: StylusSeries, cfg: WindowConfig, recording: int = 0, 
 
     ok &= none_in(series.gap_before, e - L + 1, e)  # no gap inside the extent
     ok &= none_in(~np.all(np.isfinite(series.label), axis=1), e - 3 * n, e)  # labels defined
+    glab = series.label if series.gamma_label is None else series.gamma_label
+    if series.gamma_label is not None:
+        ok &= none_in(~np.all(np.isfinite(glab), axis=1), e - 3 * n, e - n)
     ok &= none_in(~np.all(np.isfinite(series.q), axis=1), e - N + 1, e)  # q defined
     e = e[ok]
     lab = series.label
     y = lab[e] - lab[e - n]  # y = L(e) - L(e - n)
-    y_prev = np.stack([lab[e - 2 * n] - lab[e - 3 * n], lab[e - n] - lab[e - 2 * n]], axis=1)
+    y_prev = np.stack([glab[e - 2 * n] - glab[e - 3 * n], glab[e - n] - glab[e - 2 * n]], axis=1)
     y0 = lab[e - n]
     y_truth = series.truth[e] - series.truth[e - n]
     if cfg.target == "orientation":
