@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from fusiond.learn import baselines as bl
+from fusiond.learn.data import POS_LABELS
 
 GAMMA_KINDS = ("uniform_velocity", "uniform_acceleration", "random")
 AXES = {"orientation": ("yaw", "pitch", "roll"), "position": ("x", "y", "z")}
@@ -142,9 +143,9 @@ class ProtocolConfig:
     dmp_lag : {None, "estimate"}
         Orientation labels at the DMP's own time stamps (None, as the paper) or with each
         stylus' stamps moved back by its estimated lag (``WindowConfig.dmp_lag``).
-    pos_spline : {"cubic", "smoothing"}
-        Position labels: interpolating cubic spline through the stereo fixes (as the paper)
-        or the GCV smoothing spline (``WindowConfig.pos_spline``).
+    pos_spline : {"cubic", "smoothing", "kalman"}
+        Position labels: interpolating cubic spline through the stereo fixes (as the paper),
+        the GCV smoothing spline, or the Kalman smoother (``WindowConfig.pos_spline``).
     """
 
     seeds: tuple = (101, 102, 103)
@@ -193,8 +194,8 @@ class ProtocolConfig:
             bad("duration_s", "must be > 0")
         if self.dmp_lag not in (None, "estimate"):
             bad("dmp_lag", 'must be None or "estimate"')
-        if self.pos_spline not in ("cubic", "smoothing"):
-            bad("pos_spline", 'must be "cubic" or "smoothing"')
+        if self.pos_spline not in POS_LABELS:
+            bad("pos_spline", f"must be one of {POS_LABELS}")
         if isinstance(self.ori_epochs, int):
             if self.ori_epochs < 1:
                 bad("ori_epochs", "must be >= 1")
@@ -806,6 +807,12 @@ def label_description(res: dict) -> list[str]:
                    "interpolated with a cubic smoothing spline per axis (its smoothing chosen by generalised "
                    "cross-validation) instead of the interpolating cubic spline, which averages out part of the "
                    "stereo noise. The targets are unchanged.")
+    elif spline == "kalman":
+        out.append("**Position labels: a deviation from the paper.** The labels are the tip track of a "
+                   "Rauch-Tung-Striebel smoother over the loosely-coupled Kalman filter (`fusiond/learn/kalman.py`: "
+                   "the stylus' own IMU, DMP and stereo fixes, forward and backward; no truth), over the same runs "
+                   "of fixes as the splines; the initialization's previous increments come from the GCV smoothing "
+                   "spline, as the daemon's come from smoothed fixes. The targets are unchanged.")
     else:
         out.append("Position labels: the stereo fixes through an interpolating cubic spline, as the paper.")
     return [" ".join(out[:1]), "", " ".join(out[1:])]
@@ -1053,8 +1060,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dmp-lag", choices=("none", "estimate"), default="none",
                         help="orientation labels at the DMP's stamps (none, the paper's) or with each device's "
                              "estimated lag taken off them (estimate)")
-    parser.add_argument("--pos-spline", choices=("cubic", "smoothing"), default="cubic",
-                        help="position labels: interpolating cubic spline (the paper's) or GCV smoothing spline")
+    parser.add_argument("--pos-spline", choices=POS_LABELS, default="cubic",
+                        help="position labels: interpolating cubic spline (the paper's), GCV smoothing spline, "
+                             "or the Kalman smoother over the IMU, DMP and fixes (kalman)")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--report-only", default=None, metavar="RESULTS.json",
                         help="rewrite the Markdown from a saved results.json (figures already in --figures)")
