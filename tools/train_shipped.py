@@ -94,42 +94,13 @@ def drawn_parameters(paths) -> list[dict]:
     return out
 
 
-def lag_corrected_dataset(paths, wcfg, gyro_delay_ms: float | None = None, log=print):
-    """:func:`fusiond.learn.data.build_dataset`, with every stylus's DMP stamps moved back by its estimated lag.
-
-    The daemon places each DMP fix at its stamp minus the online lag estimate
-    minus the gyro's filter delay (``FusionConfig.dmp_lag_estimate``); the
-    offline estimate (:func:`fusiond.learn.lag.shift_dmp_stamps`, the same
-    estimator over the whole session) moves the labels (and the orientation the
-    features are rotated with) the same way here, so the orientation cell
-    learns increments at the instants it is used at.  The windows are those of
-    ``WindowConfig(dmp_lag="estimate")``; the statistics are left to training.
-    """
-    from fusiond.learn.data import DatasetSplits, Windows, recording_windows, source_entry
-    from fusiond.learn.lag import shift_dmp_stamps
-    from fusiond.recording import load_recording
-
-    parts = {k: [] for k in ("train", "val", "test")}
-    sources = []
-    for i, p in enumerate(paths):
-        rec = load_recording(p)
-        lags = shift_dmp_stamps(rec, gyro_delay_ms)  # ts <- ts - (L_gyro + gyro delay), per stylus
-        per_split, used = recording_windows(rec, wcfg, recording=i)
-        for k in parts:
-            parts[k].append(per_split[k])
-        sources.append(source_entry(str(p), rec, per_split, used, lags))
-        log(f"{Path(p).name}: DMP stamps moved back by {lags} ms")
-    sp = {k: Windows.concat(v, wcfg.N) for k, v in parts.items()}
-    return DatasetSplits(train=sp["train"], val=sp["val"], test=sp["test"], stats={}, sources=sources, config=wcfg)
-
-
 def train_one(kind: str, paths, out_dir: Path, log=print, features: str | None = None,
               labels: str | None = None) -> dict:
     """Train, save, export one shipped model; returns a summary (seconds, metrics)."""
     import torch
 
     from fusiond.learn.config import TrainConfig, default_model_config
-    from fusiond.learn.data import WindowConfig
+    from fusiond.learn.data import WindowConfig, build_dataset
     from fusiond.learn.export import export_checkpoint
     from fusiond.learn.train import train
 
@@ -144,11 +115,15 @@ def train_one(kind: str, paths, out_dir: Path, log=print, features: str | None =
     wk = dict(r["window"])
     if labels:
         wk["pos_spline"] = labels
-    # dmp_lag="estimate": lag_corrected_dataset shifts the DMP stamps, as build_dataset does for it
+    # dmp_lag="estimate": every stylus's DMP stamps move back by its estimated lag (fusiond.learn.lag), as the
+    # daemon places each DMP fix at its stamp minus the online estimate, so the orientation cell learns
+    # increments at the instants it is used at (and the position features are rotated by the same q)
     wcfg = WindowConfig(target=kind, m=mcfg.m, n=mcfg.n, samples=None, dmp_lag="estimate", **wk)
     t0 = time.monotonic()
-    splits = lag_corrected_dataset(paths, wcfg)
+    splits = build_dataset(paths, wcfg, progress=False)
     t_data = time.monotonic() - t0
+    for s in splits.sources:
+        log(f"{Path(s['path']).name}: DMP stamps moved back by {s['dmp_shift_ms']} ms")
     log(f"{kind}: {len(splits.train)} train / {len(splits.val)} val / {len(splits.test)} test windows "
         f"(N={mcfg.window}) in {t_data:.1f} s")
     sources = [dict(s, path=Path(s["path"]).name) for s in splits.sources]
