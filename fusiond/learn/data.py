@@ -506,8 +506,8 @@ def _truth_at(imu_seq: np.ndarray, truth: dict[str, np.ndarray] | None, target: 
     return out
 
 
-def _kalman_tip(rec: Any, dev: int, t: np.ndarray, imu: np.ndarray, cfg: WindowConfig) -> np.ndarray | None:
-    """RTS-smoothed tip (mm, [K, 3] at the IMU instants ``t``) of the loosely-coupled filter; None without DMP/stereo.
+def _kalman_tip(rec: Any, dev: int, t: np.ndarray, imu: np.ndarray, cfg: WindowConfig) -> np.ndarray:
+    """RTS-smoothed tip (mm, [K, 3] at the IMU instants ``t``) of the loosely-coupled filter; NaN without DMP/stereo.
 
     The DMP samples sit at their lag-corrected instants: as they are when the
     recording's stamps were already shifted (``cfg.dmp_lag == "estimate"``),
@@ -517,7 +517,7 @@ def _kalman_tip(rec: Any, dev: int, t: np.ndarray, imu: np.ndarray, cfg: WindowC
 
     dmp, pos = rec.dmp.get(dev), rec.pos.get(dev)
     if dmp is None or pos is None or dmp["ts"].size == 0 or pos["ts"].size < cfg.min_run:
-        return None
+        return np.full((t.size, 3), np.nan)  # no filter, no label (never a silent fall-back to a spline)
     t_dmp = _map_stream(dmp)
     if cfg.dmp_lag != "estimate":
         from fusiond.learn.lag import dmp_shift_us
@@ -561,11 +561,11 @@ def stylus_series(rec: Any, dev: int, cfg: WindowConfig) -> StylusSeries | None:
     gamma_label = None
     if cfg.target == "orientation":
         label = ypr
+    elif cfg.pos_spline == "kalman":
+        label = _position_at(t, rec.pos.get(dev), cfg, origin, _kalman_tip(rec, dev, t, x, cfg))
+        gamma_label = _position_at(t, rec.pos.get(dev), replace(cfg, pos_spline="smoothing"), origin)
     else:
-        smoothed = _kalman_tip(rec, dev, t, x, cfg) if cfg.pos_spline == "kalman" else None
-        label = _position_at(t, rec.pos.get(dev), cfg, origin, smoothed)
-        if cfg.pos_spline == "kalman":
-            gamma_label = _position_at(t, rec.pos.get(dev), replace(cfg, pos_spline="smoothing"), origin)
+        label = _position_at(t, rec.pos.get(dev), cfg, origin)
     truth = _truth_at(seq, rec.truth.get(dev), cfg.target)
     return StylusSeries(t=t, imu=x, gap_before=gap_before, q=q, label=label, truth=truth, imu_seq=seq,
                         gamma_label=gamma_label)

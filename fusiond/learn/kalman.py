@@ -347,7 +347,7 @@ def _rts(xf: np.ndarray, Pf: np.ndarray, xp: np.ndarray, Pp: np.ndarray, F: np.n
         x_k|K  = x_k|k + C_k (x_k+1|K - x_k+1|k)
 
     Samples where the filter had not started (NaN in ``xf``) stay NaN; the
-    pass starts at the last sample (``x_K|K = x_K|K`` filtered).
+    pass starts from the last sample, where the smoothed state is the filtered one.
 
     Returns
     -------

@@ -45,3 +45,10 @@ def test_kalman_labels_are_undefined_where_the_splines_are(session):
 def test_unknown_position_label_kind_names_the_choices():
     with pytest.raises(ValueError, match="pos_spline.*kalman"):
         WindowConfig(target="position", pos_spline="rts")
+
+
+def test_kalman_labels_without_a_dmp_stream_are_undefined_not_a_spline(session):
+    rec = load_recording(session)
+    rec.dmp.pop(0)
+    kal = stylus_series(rec, 0, WindowConfig(target="position", n=10, pos_spline="kalman"))
+    assert not np.isfinite(kal.label).any()
