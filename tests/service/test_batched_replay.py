@@ -64,6 +64,8 @@ def test_replay_of_a_batched_four_stylus_run_gives_the_published_stream_in_order
         assert daemon.wait(timeout=5) == 0
     published = [protocol.decode(d.data) for d in read_datagrams(rec, streams=["pose"])]
     res = replay(rec, shipped_model_dir)
-    assert len(published) > 4 * 2000
+    # How much of the session a loaded machine keeps up with is not the point (no test may depend on the
+    # machine's speed): every stylus published, and the replay gives back exactly what was published.
+    assert {p.dev for p in published} == {0, 1, 2, 3}
     assert [(p.dev, p.imu_seq, p.p, p.q, p.m) for p in published] == \
         [(p.dev, p.imu_seq, tuple(p.p), tuple(p.q), p.m) for p in res.poses]
