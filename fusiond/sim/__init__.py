@@ -6,11 +6,13 @@ Public API (the agreed interface)::
 
 ``simulate(seed, duration_s, styluses=1, config=SimConfig(), t0_us=...)`` returns a
 :class:`SimSession`; :func:`iter_datagrams` streams the same datagrams in arrival
-order, endlessly when ``duration_s`` is None.  ``docs/SIMULATOR.md`` describes the
-models and every parameter.
+order, endlessly when ``duration_s`` is None.  ``family_config(name)`` gives the
+configuration of a motion family (``FAMILIES``: general, palpation, reach, tilt).
+``docs/SIMULATOR.md`` describes the models and every parameter.
 """
 
 from fusiond.sim.config import (
+    FAMILIES,
     ClockConfig,
     ConfigError,
     DmpConfig,
@@ -21,6 +23,7 @@ from fusiond.sim.config import (
     SimConfig,
     StereoConfig,
     Workspace,
+    family_config,
 )
 from fusiond.sim.session import (
     DEFAULT_T0_US,
@@ -33,6 +36,7 @@ from fusiond.sim.session import (
 )
 
 __all__ = [
+    "FAMILIES", "family_config",
     "ClockConfig", "ConfigError", "DmpConfig", "ImuConfig", "MotionConfig", "NetworkConfig", "Range",
     "SimConfig", "StereoConfig", "Workspace", "DEFAULT_T0_US", "STREAMS", "SimDatagram", "SimSession",
     "encode_truth", "iter_datagrams", "simulate",

@@ -16,7 +16,7 @@ import threading
 import time
 from dataclasses import replace
 
-from fusiond.sim.config import ConfigError, SimConfig
+from fusiond.sim.config import FAMILIES, ConfigError, SimConfig, family_config
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,13 +32,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="raw IMU rate, 1000/(1+div) Hz (default 200)")
     parser.add_argument("--warmup", type=float, default=None, metavar="S",
                         help="DMP running time before the session (default 20; 0 = cold start with yaw wander)")
+    parser.add_argument("--family", default="general", metavar="NAME",
+                        help=f"motion family, one of: {', '.join(FAMILIES)} (default general; docs/SIMULATOR.md)")
     parser.add_argument("--still", action="store_true", help="hold the stylus still and level")
     parser.add_argument("--noise-free", action="store_true", help="switch every sensor imperfection off")
     parser.add_argument("--nominal", action="store_true", help="use nominal parameters instead of random draws")
 
 
 def _config(args: argparse.Namespace) -> SimConfig:
-    cfg = SimConfig(imu_rate_hz=args.imu_rate, randomize=not args.nominal)
+    cfg = family_config(args.family, SimConfig(imu_rate_hz=args.imu_rate, randomize=not args.nominal))
     if args.warmup is not None:
         cfg = replace(cfg, dmp=replace(cfg.dmp, warmup_s=args.warmup))
     if args.still:
@@ -64,7 +66,8 @@ def _stream(args: argparse.Namespace, cfg: SimConfig) -> int:
     t0_us = time.time_ns() // 1000 + 500_000  # 0.5 s lead: the first chunk is generated before it is due
     counts = {"imu": 0, "dmp": 0, "pos": 0}
     late = 0
-    print(f"simulate: {args.styluses} stylus(es), seed {args.seed}, IMU {cfg.imu_rate_hz:g} Hz -> udp://{host}:{port}"
+    print(f"simulate: {args.styluses} stylus(es), {cfg.motion.family} motion, seed {args.seed}, "
+          f"IMU {cfg.imu_rate_hz:g} Hz -> udp://{host}:{port}"
           + ("" if args.duration is None else f" for {args.duration:g} s") + " (Ctrl-C stops)", file=sys.stderr)
     # A producer thread generates ahead (a chunk takes milliseconds), so sending never waits for it.
     sys.setswitchinterval(0.0005)
@@ -122,7 +125,8 @@ def _write(args: argparse.Namespace, cfg: SimConfig) -> int:
     n = write_session(args.out, session)
     c = session.counts
     print(f"simulate: wrote {args.out}: {n} messages (imu={c['imu']} dmp={c['dmp']} pos={c['pos']} "
-          f"truth={c['truth']}), {duration:g} s x {args.styluses} stylus(es), {time.perf_counter() - t:.1f} s")
+          f"truth={c['truth']}), {duration:g} s x {args.styluses} stylus(es), {cfg.motion.family} motion, "
+          f"{time.perf_counter() - t:.1f} s")
     return 0
 
 

@@ -4,8 +4,13 @@ A session draws each :class:`Range` once per stylus (uniformly in ``[lo, hi]``)
 when :attr:`SimConfig.randomize` is true, else takes its ``nominal`` value.
 Ranges written ``+-x`` are drawn per axis in ``[-x, x]``.  Sources: "DS" is
 the MPU-6000/6050 product specification rev 3.4 (register map rev 4.2),
-"SENSORS" the project's sensor fact sheet, "(est.)" an engineering estimate.
-``docs/SIMULATOR.md`` lists them all in one table.
+"SENSORS" the project's sensor fact sheet, "brief" the figures of the task that
+asked for them, "(est.)" an engineering estimate.  ``docs/SIMULATOR.md`` lists them
+all in one table.
+
+Motion families (:data:`FAMILIES`, :func:`family_config`) are named sets of motion and
+lever-arm values covering what a hand does with the stylus: ``general`` (the
+defaults), ``palpation``, ``reach`` and ``tilt``.
 """
 
 from __future__ import annotations
@@ -88,12 +93,22 @@ class MotionConfig:
     heart-palpation pressing strokes (down then up, each half a quintic), each
     followed by a pause.  Orientation: quintic moves in Euler angles
     (yaw, pitch, roll) on their own schedule.  Tremor on both.
+
+    The defaults are the ``general`` family; :func:`family_config` gives the others.
+    A reach's duration is drawn from ``reach_T_s``, or, with ``reach_speed_mm_s``, set
+    from a drawn peak speed (``T = 1.875 D / v``, kept within ``reach_T_s``); likewise
+    an orientation move's duration from ``turn_rate_dps`` (``T = peak |w| / rate``).
     """
 
+    family: str = "general"  # label of the family these values are (one of FAMILIES; set by family_config)
     still: bool = False  # hold the tip at the workspace centre, level (q = identity), no tremor
     reach_T_s: tuple[float, float] = (0.3, 1.5)  # SENSORS: segment duration T
     pause_s: tuple[float, float] = (0.0, 0.5)  # SENSORS: pauses between segments
     max_reach_mm: float = 40.0  # (est.) longest single reach; keeps peak accel ~ 5.77 D / T^2 below ~2.6 m/s^2
+    min_reach_mm: float = 0.0  # (est.) shortest reach (length uniform in [min, max]); general: 0
+    reach_directions: int = 1  # (est.) candidate directions per reach: 1 = one random direction, target
+    #   clipped to the workspace (general); n > 1 = the first of n whose whole length fits, else the longest fit
+    reach_speed_mm_s: tuple[float, float] | None = None  # peak reach speed range, mm/s; None: T from reach_T_s
     palpation_prob: float = 0.35  # (est.) share of position segments that are palpation bursts
     palpation_strokes: tuple[int, int] = (2, 6)  # (est.) strokes per burst
     palpation_depth_mm: tuple[float, float] = (1.0, 5.0)  # SENSORS: "a few mm"
@@ -101,6 +116,7 @@ class MotionConfig:
     tilt_deg: tuple[float, float] = (2.0, 20.0)  # brief: a few degrees to ~20 deg of tilt from vertical
     yaw_step_deg: float = 45.0  # (est.) largest yaw turn of one orientation segment
     yaw_span_deg: float = 60.0  # (est.) yaw stays within +-span of the session's start heading
+    turn_rate_dps: tuple[float, float] | None = None  # peak body rate range of a turn, deg/s; None: T from reach_T_s
     tremor_hz: tuple[float, float] = (6.0, 12.0)  # SENSORS: physiological tremor band
     tremor_components: int = 4  # sinusoids per axis (their beating gives the tremor's amplitude modulation)
     tremor_rms_um: Range = Range(100.0, 50.0, 200.0)  # SENSORS: 50-200 um rms, per axis
@@ -252,7 +268,16 @@ class SimConfig:
         need(self.imu.gyro_fs_dps in GYRO_FS_DPS, "imu.gyro_fs_dps", f"must be one of {GYRO_FS_DPS}")
         need(self.dmp.warmup_s >= 0, "dmp.warmup_s", "must be >= 0")
         need(self.motion.tremor_components >= 1, "motion.tremor_components", "must be >= 1")
-        need(self.motion.reach_T_s[0] > 0, "motion.reach_T_s", "durations must be > 0")
+        need(0 < self.motion.reach_T_s[0] <= self.motion.reach_T_s[1], "motion.reach_T_s",
+             "durations must be > 0 with lo <= hi")
+        need(self.motion.family in FAMILIES, "motion.family",
+             f"unknown family {self.motion.family!r}; valid: {', '.join(FAMILIES)}")
+        need(0 <= self.motion.min_reach_mm <= self.motion.max_reach_mm, "motion.min_reach_mm",
+             "must be in [0, max_reach_mm]")
+        need(self.motion.reach_directions >= 1, "motion.reach_directions", "must be >= 1")
+        for key in ("reach_speed_mm_s", "turn_rate_dps"):
+            r = getattr(self.motion, key)
+            need(r is None or 0 < r[0] <= r[1], f"motion.{key}", "must be None or (lo, hi) with 0 < lo <= hi")
         for name in ("motion", "imu", "dmp", "stereo", "inertial_clock", "visual_clock", "inertial_net", "visual_net"):
             sub = getattr(self, name)
             for f in fields(sub):
@@ -283,6 +308,81 @@ class SimConfig:
         inet = replace(self.inertial_net, loss=z, duplicate=z)
         vnet = replace(self.visual_net, loss=z, duplicate=z)
         return replace(self, imu=imu, dmp=dmp, stereo=stereo, inertial_net=inet, visual_net=vnet)
+
+
+FAMILIES = ("general", "palpation", "reach", "tilt")  # motion families, in a fixed order
+
+_LEVER_50_150 = Range(100.0, 50.0, 150.0)  # brief: tip -> IMU 50-150 mm for every non-general family
+# Each family: the MotionConfig values it sets (the rest stay the base's) and its lever arm.
+# Sources as in the class comments; docs/SIMULATOR.md "Motion families" has the table.
+_FAMILY_MOTION: dict[str, dict[str, Any]] = {
+    "general": {},
+    "palpation": {
+        "palpation_prob": 0.8,  # (est.) mostly pressing-stroke bursts
+        "palpation_strokes": (3, 8),  # (est.)
+        "min_reach_mm": 3.0,  # brief: short reaches, a few mm ...
+        "max_reach_mm": 15.0,  # brief: ... to ~15 mm
+        "reach_directions": 16,  # (est.)
+        "reach_speed_mm_s": (10.0, 40.0),  # (est.) slow
+        "tilt_deg": (2.0, 10.0),  # brief: small tilts
+        "yaw_step_deg": 15.0,  # (est.) small yaw turns
+        "yaw_span_deg": 30.0,  # (est.)
+        "turn_rate_dps": (5.0, 30.0),  # (est.) slow turns
+    },
+    "reach": {
+        "palpation_prob": 0.0,  # (est.) reaches only
+        "min_reach_mm": 40.0,  # brief: reaches of 40 ...
+        "max_reach_mm": 120.0,  # brief: ... up to 120 mm
+        "reach_directions": 64,  # (est.) so long reaches fit the workspace instead of being clipped
+        "reach_speed_mm_s": (150.0, 380.0),  # brief 150-400 mm/s, top less ~20 mm/s for tremor (est.)
+    },
+    "tilt": {
+        "tilt_deg": (5.0, 44.5),  # brief: up to 45 deg, less 0.5 deg for angular tremor (est.)
+        "yaw_step_deg": 90.0,  # (est.) large turns
+        "yaw_span_deg": 150.0,  # (est.)
+        "turn_rate_dps": (60.0, 285.0),  # brief: up to 300 deg/s, top less ~15 deg/s for tremor (est.)
+    },
+}
+_FAMILY_KNOBS = sorted({k for v in _FAMILY_MOTION.values() for k in v})
+
+
+def family_config(name: str, base: SimConfig | None = None) -> SimConfig:
+    """The configuration of motion family ``name``.
+
+    Parameters
+    ----------
+    name : str
+        One of :data:`FAMILIES`: ``"general"`` (today's motion: reaches up to 40 mm,
+        tilts 2-20 deg, lever arm 60-120 mm), ``"palpation"`` (gentle palpation: mostly
+        pressing-stroke bursts, short slow reaches of 3-15 mm, tilts 2-10 deg, slow small
+        turns), ``"reach"`` (long fast reaches of 40-120 mm at peak speeds 150-380 mm/s)
+        or ``"tilt"`` (tilts up to 44.5 deg and turns at peak rates of 60-285 deg/s).
+        Every family but ``general`` draws its lever arm in 50-150 mm.
+    base : SimConfig, optional
+        Configuration to start from (default ``SimConfig()``); everything a family does
+        not set is kept (rates, sensors, ``still``, ...).
+
+    Returns
+    -------
+    SimConfig
+        ``base`` with the family's motion values (the others at their ``general``
+        defaults), lever arm and ``motion.family = name``.  ``family_config("general")``
+        equals ``SimConfig()``.
+
+    Raises
+    ------
+    ConfigError
+        ``name`` is not a family (the message names the valid ones).
+    """
+    if name not in _FAMILY_MOTION:
+        raise ConfigError(f"motion family {name!r} unknown; valid: {', '.join(FAMILIES)}")
+    base = SimConfig() if base is None else base
+    general = MotionConfig()
+    values = {k: getattr(general, k) for k in _FAMILY_KNOBS}
+    values.update(_FAMILY_MOTION[name])
+    lever = ImuConfig().lever_arm_mm if name == "general" else _LEVER_50_150
+    return replace(base, motion=replace(base.motion, family=name, **values),
+                   imu=replace(base.imu, lever_arm_mm=lever))
 
 
 def config_to_dict(obj: Any) -> Any:

@@ -4,7 +4,8 @@ The tip position and the Euler angles ``(yaw, pitch, roll)`` (intrinsic Z-Y'-X''
 body -> ENU) are each a chain of quintic (minimum-jerk) segments planned
 lazily, plus a tremor made of a few sinusoids per axis.  Everything is
 analytic, so velocity, acceleration, angular rate and angular acceleration
-are exact at any instant.
+are exact at any instant.  Which kind of motion (the motion family: general,
+palpation, reach, tilt) is a matter of :class:`~fusiond.sim.config.MotionConfig` values.
 
 Body frame: the raw IMU's axes; body +z runs along the stylus from the tip
 towards its back end, so ``q = identity`` is the stylus held vertical ("level":
@@ -76,6 +77,10 @@ class PiecewiseQuintic:
         self.end += float(T)
         self.last = x1.copy()
         self._cache = None
+
+    def segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The planned segments still held: start (s), duration (s), start and end values [N, D]."""
+        return np.asarray(self._t), np.asarray(self._T), np.asarray(self._x0), np.asarray(self._x1)
 
     def trim(self, t_min: float) -> None:
         """Forget segments that end before ``t_min`` (bounded memory for endless runs)."""
@@ -179,6 +184,24 @@ def body_rates(ypr: np.ndarray, d1: np.ndarray, d2: np.ndarray) -> tuple[np.ndar
     return w, alpha
 
 
+_TAU = np.linspace(0.0, 1.0, 41)
+_S = _TAU**3 * (10.0 - 15.0 * _TAU + 6.0 * _TAU**2)  # s(tau) of a quintic
+_SD = 30.0 * _TAU**2 * (1.0 - _TAU) ** 2  # T ds/dt = 30 tau^2 (1 - tau)^2, peak 1.875 at tau = 1/2
+
+
+def _peak_rate_times_T(ypr0_deg: np.ndarray, ypr1_deg: np.ndarray) -> float:
+    """Peak body angular rate (rad/s) times the duration T (s) of a quintic move in Euler angles.
+
+    ``w(tau) = E(angles(tau)) (x1 - x0) (ds/dt)`` with ``ds/dt = s'(tau) / T``, so
+    ``max |w| = max_tau |E (x1 - x0)| s'(tau) / T``; evaluated on 41 values of tau.
+    """
+    x0, x1 = ypr0_deg * DEG, ypr1_deg * DEG
+    d = x1 - x0
+    ang = x0 + d * _S[:, None]
+    w, _ = body_rates(ang, np.broadcast_to(d, ang.shape) * _SD[:, None], np.zeros_like(ang))
+    return float(np.linalg.norm(w, axis=1).max())
+
+
 class StylusMotion:
     """One stylus' trajectory, planned lazily from its own random generator.
 
@@ -203,7 +226,7 @@ class StylusMotion:
         self._rng_ori = np.random.default_rng(rng.integers(2**63))
         center = np.asarray(workspace.center, dtype=float)
         if self.still:
-            self.params = {"still": True, "p0_mm": center.tolist(), "ypr0_deg": [0.0, 0.0, 0.0]}
+            self.params = {"family": cfg.family, "still": True, "p0_mm": center.tolist(), "ypr0_deg": [0.0, 0.0, 0.0]}
             self._p0, self._ypr0 = center, np.zeros(3)
             return
         margin = np.minimum(2.0, 0.25 * (self.hi - self.lo))
@@ -217,7 +240,7 @@ class StylusMotion:
         rms_deg = cfg.tremor_rms_deg.draw(rng, randomize)
         self.tremor_p = Tremor(rng, 3, cfg.tremor_components, cfg.tremor_hz, rms_mm)
         self.tremor_o = Tremor(rng, 3, cfg.tremor_components, cfg.tremor_hz, rms_deg)
-        self.params = {"still": False, "p0_mm": p0.tolist(), "ypr0_deg": ypr0.tolist(),
+        self.params = {"family": cfg.family, "still": False, "p0_mm": p0.tolist(), "ypr0_deg": ypr0.tolist(),
                        "tremor_rms_um": rms_mm * 1e3, "tremor_rms_deg": rms_deg}
 
     # -- planning --------------------------------------------------------------
@@ -239,19 +262,47 @@ class StylusMotion:
             for _ in range(strokes):
                 seg.append(half, bottom)
                 seg.append(half, top)
-        else:
+        elif c.reach_directions == 1 and c.reach_speed_mm_s is None:  # general: today's draws, in today's order
             d = rng.normal(size=3)
-            d *= rng.uniform(0.0, c.max_reach_mm) / np.linalg.norm(d)
+            d *= rng.uniform(c.min_reach_mm, c.max_reach_mm) / np.linalg.norm(d)
             seg.append(rng.uniform(*c.reach_T_s), np.clip(seg.last + d, self._plo, self._phi))
+        else:
+            u = rng.normal(size=(c.reach_directions, 3))
+            u /= np.linalg.norm(u, axis=1, keepdims=True)
+            length = rng.uniform(c.min_reach_mm, c.max_reach_mm)
+            room = self._room(seg.last, u)  # how far each direction can go inside the box, mm
+            fits = np.flatnonzero(room >= length)
+            k = int(fits[0]) if len(fits) else int(np.argmax(room))
+            length = min(length, float(room[k]))
+            target = np.clip(seg.last + length * u[k], self._plo, self._phi)
+            if c.reach_speed_mm_s is None:
+                T = rng.uniform(*c.reach_T_s)
+            else:
+                v = rng.uniform(*c.reach_speed_mm_s)
+                T = float(np.clip(1.875 * length / v, *c.reach_T_s))  # peak speed v = 1.875 D / T
+            seg.append(T, target)
         pause = rng.uniform(*c.pause_s)
         if pause > 0:
             seg.append(pause, seg.last)
+
+    def _room(self, p: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Distance (mm) from ``p`` along each unit direction ``u`` [N, 3] to the planning box's wall."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            wall = np.where(u > 0, (self._phi - p) / u, np.where(u < 0, (self._plo - p) / u, np.inf))
+        return np.maximum(wall.min(axis=1), 0.0)
 
     def _plan_orientation(self) -> None:
         rng, c, seg = self._rng_ori, self.cfg, self.ori
         yaw = seg.last[0] + rng.uniform(-c.yaw_step_deg, c.yaw_step_deg)
         yaw = float(np.clip(yaw, self.yaw0 - c.yaw_span_deg, self.yaw0 + c.yaw_span_deg))
-        seg.append(rng.uniform(*c.reach_T_s), [yaw, *self._tilt(rng)])
+        if c.turn_rate_dps is None:  # general: today's draws, in today's order (T before the tilt)
+            T = rng.uniform(*c.reach_T_s)
+            target = np.array([yaw, *self._tilt(rng)])
+        else:
+            target = np.array([yaw, *self._tilt(rng)])
+            rate = rng.uniform(*c.turn_rate_dps) * DEG
+            T = float(np.clip(_peak_rate_times_T(seg.last, target) / rate, *c.reach_T_s))  # peak |w| = rate
+        seg.append(T, target)
         pause = rng.uniform(*c.pause_s)
         if pause > 0:
             seg.append(pause, seg.last)

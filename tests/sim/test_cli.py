@@ -50,3 +50,21 @@ def test_simulate_rejects_bad_arguments(capsys):
     assert "HOST:PORT" in capsys.readouterr().err
     assert main(["simulate", "--out", "/tmp/never.mcap", "--imu-rate", "300"]) == 2
     assert "imu_rate_hz" in capsys.readouterr().err
+
+
+def test_simulate_family_option_writes_that_family_and_rejects_unknown_names(tmp_path, capsys):
+    import json
+
+    from fusiond.recording import read_metadata
+
+    path = tmp_path / "reach.mcap"
+    assert main(["simulate", "--out", str(path), "--duration", "1", "--family", "reach"]) == 0
+    assert json.loads(read_metadata(str(path))["sim_config"])["motion"]["family"] == "reach"
+    assert "reach motion" in capsys.readouterr().out
+    assert main(["simulate", "--out", str(tmp_path / "never.mcap"), "--family", "nope"]) == 2
+    err = capsys.readouterr().err
+    assert "'nope'" in err and "general, palpation, reach, tilt" in err
+    assert not (tmp_path / "never.mcap").exists()
+    with pytest.raises(SystemExit):
+        main(["simulate", "--help"])
+    assert "general, palpation, reach, tilt" in " ".join(capsys.readouterr().out.split())
