@@ -68,26 +68,17 @@ def make_session(seed: int, duration_s: float, path: Path, sim_config=None) -> d
     return {"dmp_latency_ms": p["dmp"].get("latency_ms"), "dmp_misalignment_deg": p["dmp"].get("misalignment_deg")}
 
 
-def ori_mae_two_sided(ts, q_est, ref_ts, ref_p, ref_q, iters: int = 5) -> float:
+def ori_mae_two_sided(ts, q_est, ref_ts, ref_p, ref_q) -> float:
     """Orientation MAE (deg) after removing a constant world-frame *and* a constant body-frame rotation.
 
-    ``R_est ~= C_w R_ref C_b``: the DMP reports its own frame, offset from the
-    truth both in heading (world side) and by its mounting misalignment to the
-    raw IMU (body side); both are constant.  Fitted by alternating chordal
-    means.  An informative second reading: the targets are judged on
-    :func:`fusiond.metrics.pose_errors` (world side only).
+    ``R_est ~= C_w R_ref C_b`` (:func:`fusiond.metrics.two_sided_offsets`): the DMP reports its
+    own frame, offset from the truth in heading (world side) and by its mounting misalignment
+    to the raw IMU (body side); both are constant.
     """
-    from scipy.spatial.transform import Rotation
-
-    from fusiond.metrics import interpolate_reference, rotations
+    from fusiond.metrics import interpolate_reference, orientation_error_deg
 
     _, rq, valid = interpolate_reference(ref_ts, ref_p, ref_q, ts)
-    re, rr = rotations(np.asarray(q_est)[valid]), rotations(rq[valid])
-    cb = Rotation.identity()
-    for _ in range(iters):
-        cw = (re * (rr * cb).inv()).mean()  # C_w = mean(R_est (R_ref C_b)^T)
-        cb = ((cw * rr).inv() * re).mean()  # C_b = mean((C_w R_ref)^T R_est)
-    return float(np.degrees(((cw * rr * cb).inv() * re).magnitude()).mean())
+    return float(orientation_error_deg(np.asarray(q_est)[valid], rq[valid], align="both").mean())
 
 
 def score(path: Path, model_dir, config: FusionConfig, two_sided: bool = True) -> dict:

@@ -83,11 +83,47 @@ def rotation_offset(est_q: np.ndarray, ref_q: np.ndarray) -> Rotation:
     return (rotations(est_q) * rotations(ref_q).inv()).mean()
 
 
-def orientation_error_deg(est_q: np.ndarray, ref_q: np.ndarray, align: bool = True) -> np.ndarray:
-    """Angle (deg) of ``dR = (C R_ref)^T R_est`` per sample; ``C = I`` unless ``align``."""
+def two_sided_offsets(est_q: np.ndarray, ref_q: np.ndarray, max_samples: int = 3000) -> tuple[Rotation, Rotation]:
+    """The constant rotations ``C_w``, ``C_b`` that best map the reference onto the estimate, ``R_est ~= C_w R_ref C_b``.
+
+    An orientation sensor reports its own frame: offset from the reference in
+    heading (a world-side rotation ``C_w``) and by its mounting (a body-side
+    rotation ``C_b``), both constant.  Least squares on the rotation angles,
+    ``min sum_i |Log((C_w R_ref,i C_b)^T R_est,i)|^2`` over the six rotation-vector
+    components (scipy ``least_squares``), started from the world-side chordal mean
+    and fitted on at most ``max_samples`` evenly spaced samples.  (Alternating
+    chordal means converge slowly here: five rounds left 0.3 deg of a 2 deg mount.)
+    """
+    from scipy.optimize import least_squares
+
+    r_est, r_ref = rotations(est_q), rotations(ref_q)
+    step = max(1, len(r_est) // max_samples)
+    re, rr = r_est[::step], r_ref[::step]
+    cw0 = (re * rr.inv()).mean()
+
+    def resid(x):
+        cw = Rotation.from_rotvec(x[:3]) * cw0
+        cb = Rotation.from_rotvec(x[3:])
+        return ((cw * rr * cb).inv() * re).as_rotvec().ravel()
+
+    x = least_squares(resid, np.zeros(6), method="lm").x
+    return Rotation.from_rotvec(x[:3]) * cw0, Rotation.from_rotvec(x[3:])
+
+
+def orientation_error_deg(est_q: np.ndarray, ref_q: np.ndarray, align: bool | str = True) -> np.ndarray:
+    """Angle (deg) of the relative rotation per sample, after removing constant offsets.
+
+    ``align=False``: ``dR = R_ref^T R_est``; ``True``: ``(C R_ref)^T R_est`` with the
+    world-side offset ``C`` (:func:`rotation_offset`); ``"both"``: ``(C_w R_ref C_b)^T R_est``
+    with world- and body-side offsets (:func:`two_sided_offsets`), the error of an
+    orientation sensor in its own frame.
+    """
     r_est = rotations(est_q)
     r_ref = rotations(ref_q)
-    if align:
+    if align == "both":
+        cw, cb = two_sided_offsets(est_q, ref_q)
+        r_ref = cw * r_ref * cb
+    elif align:
         r_ref = rotation_offset(est_q, ref_q) * r_ref
     return np.degrees((r_ref.inv() * r_est).magnitude())
 

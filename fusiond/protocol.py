@@ -146,6 +146,10 @@ class Pose:
     ``ts`` is the IMU sample's instant on the daemon's wall clock (UNIX epoch,
     microseconds); ``m`` holds flags :data:`M_POS` and :data:`M_ORI`; ``lat``
     is microseconds from the IMU datagram's arrival to this pose's send.
+    Optional (wire keys ``ps``, ``qs``): ``p_sigma`` the position's 1-sigma per axis, mm,
+    and ``q_sigma`` the orientation's 1-sigma per rotation axis, deg, from the
+    estimator's covariance (each coordinate's error lies within 2 sigma about 95 % of
+    the time); None when the estimator gives none.
     """
 
     dev: int
@@ -158,6 +162,8 @@ class Pose:
     m: int
     lat: int
     tx: int | None = None
+    p_sigma: float | None = None
+    q_sigma: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -242,6 +248,10 @@ def to_dict(msg: Message) -> dict:
         d["ypr"] = _floats(msg.ypr)
         d["m"] = msg.m
         d["lat"] = msg.lat
+        if msg.p_sigma is not None:
+            d["ps"] = float(msg.p_sigma)
+        if msg.q_sigma is not None:
+            d["qs"] = float(msg.q_sigma)
     elif tm is Sub or tm is Unsub or tm is Ack:
         d = {"v": PROTOCOL_VERSION, "t": TYPE_NAMES[tm], "dev": msg.dev}
         if tm is Ack:
@@ -390,7 +400,18 @@ def _pose(d: dict, limits: Limits) -> Pose:
     ypr = _vec(d, "ypr", 3)
     m = _int(d, "m", 0, 3)
     lat = _int(d, "lat", -(2**63), 2**63 - 1)
-    return Pose(dev, seq, ts, imu_seq, p, q, ypr, m, lat, tx)
+    return Pose(dev, seq, ts, imu_seq, p, q, ypr, m, lat, tx, _opt_sigma(d, "ps"), _opt_sigma(d, "qs"))
+
+
+def _opt_sigma(d: dict, key: str) -> float | None:
+    """An optional non-negative uncertainty (``ps`` mm, ``qs`` deg)."""
+    x = d.get(key)
+    if x is None:
+        return None
+    x = _num(x, key)
+    if x < 0.0:
+        raise ProtocolError("out_of_range", f"{key} < 0")
+    return x
 
 
 def _client_dev(d: dict) -> int | None:

@@ -93,7 +93,7 @@ class ReplayResult:
 
 # FusionConfig keys added since recordings began, with the value that reproduces the behaviour
 # before they existed; other missing keys take today's defaults.
-PRE_KEY_VALUES = {"defer_fix_work": False}
+PRE_KEY_VALUES = {"defer_fix_work": False, "estimator": "cascade"}
 
 
 def missing_config_keys(metadata: dict) -> list[str]:

@@ -35,6 +35,17 @@ def test_constant_rotation_offset_is_removed_only_when_aligning():
     assert np.mean(orientation_error_deg(q_off, q, align=False)) > 4.0
 
 
+def test_world_and_body_offsets_are_both_removed_when_aligning_both():
+    ts, p, q = _track(k=400)
+    rv = np.cumsum(np.random.default_rng(3).normal(0, 0.05, (400, 3)), axis=0)  # turns of several degrees
+    q = xyzw_to_wxyz(Rotation.from_rotvec(rv).as_quat())
+    cw = Rotation.from_euler("ZYX", [30.0, 0.0, 0.0], degrees=True)
+    cb = Rotation.from_euler("ZYX", [0.5, 2.0, -1.5], degrees=True)
+    q_off = xyzw_to_wxyz((cw * Rotation.from_quat(q[:, [1, 2, 3, 0]]) * cb).as_quat())
+    assert np.mean(orientation_error_deg(q_off, q, align="both")) < 1e-5
+    assert np.mean(orientation_error_deg(q_off, q, align=True)) > 0.5  # a body-side offset is not world-side
+
+
 def test_reference_outside_its_span_is_not_scored():
     ts, p, q = _track()
     e = pose_errors(ts + 500_000, p, q, ts, p, q)

@@ -27,15 +27,16 @@ grouped per round, so the order across styluses may differ).
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
-import numpy as np
-
 from fusiond.core.clock import ClockConfig
-from fusiond.core.tracker import DEGRADED, INITIALIZING, TICK, TRACKING, PoseEstimate, Tracker
+from fusiond.core.tracker import DEGRADED, INITIALIZING, TICK, TRACKING, PoseEstimate, Tracker, run_ticks
 from fusiond.protocol import Dmp, Imu, Pos
 
-__all__ = ["FusionConfig", "Fusion", "PoseEstimate"]
+__all__ = ["FusionConfig", "Fusion", "PoseEstimate", "ESTIMATORS"]
+
+ESTIMATORS = ("filter", "cascade")
 
 
 @dataclass(frozen=True)
@@ -61,9 +62,15 @@ class FusionConfig:
     restart_seq_back : int
         An IMU ``seq`` more than this far behind the newest means a sender
         restart (re-initialise); closer behind, a late packet (dropped).
+    estimator : str
+        ``"filter"``: the physics-first strapdown Kalman filter
+        (:mod:`fusiond.core.estimator`, :mod:`fusiond.core.filter_engine`), no cells;
+        ``"cascade"``: the paper's learned cascade cells (:mod:`fusiond.core.cascade`).
+        Measured side by side in docs/LEARNING.md (``bench/accuracy.py``).
     rewind : bool
-        True: late fixes re-anchor the track at their sample time.  False:
-        every fix is applied on arrival (for measuring the gain).
+        True: late fixes are applied at their sample time (the cascade re-anchors the
+        track; the filter runs the ticks since again).  False: every fix is applied on
+        arrival, at the newest tick (for measuring the gain).
     init_max_fix_age_s : float
         Fixes used for initialisation must be at most this old at the tick, s.
     init_min_pos_fixes : int
@@ -74,18 +81,6 @@ class FusionConfig:
         seq step * period is replaced by the expected time, us.
     max_future_s : float
         Fixes sampled further than this ahead of the newest tick are dropped, s.
-    velocity_feedback : float
-        Gain (0..1) of an optional correction of the position cell's
-        velocity-like auxiliary window by each stereo fix: an innovation ``c``
-        of the track at a fix ``K`` IMU steps after the previous one adds
-        ``gain * c / K`` to every auxiliary row (a complementary filter on
-        the step increments), and the ticks between the fix's instant and
-        now get the matching ramp (``gain * c * (t - t_f) / (K D)``).  0 is
-        the paper: fixes reset the position only.
-    pos_fix_gain : float
-        Share (0..1] of a stereo fix's innovation applied to the position:
-        1 is the paper (the fix is the position); below 1 blends noisy fixes
-        with the track (a fixed-gain filter), see the tracker docstring.
     adaptive_fix_gain : bool
         With ``gamma_smooth_s``: blend each late stereo fix with the track by
         a per-axis gain ``K = 1 - R / S`` from the measured noise (``R``: the
@@ -119,16 +114,6 @@ class FusionConfig:
         (``v_b += gain c / K``).  A per-device accelerometer bias the cells
         cannot know integrates into a steady velocity error over the
         cascade's window; 0 disables.
-    selffed_bias_gain : float
-        With ``reinit_on_fix``: gain of an integral correction ``v_s`` (mm
-        per IMU step) added to the per-tick cell's self-fed increments, fed
-        at each re-initialisation by the mean difference between the
-        cascade's re-estimates and the self-fed increments of the ticks it
-        re-estimated (``v_s += gain * mean(dy_cascade - dy_selffed)``); 0
-        disables.
-    refresh_every : int
-        With ``reinit_on_fix``: also re-run the cascade after this many
-        self-fed ticks without a fix (0: only on fixes).
     dmp_lag_estimate : bool
         Estimate the DMP's lag behind the raw gyroscope online
         (:class:`~fusiond.core.tracker.DmpLagEstimator`) and place every DMP
@@ -142,6 +127,21 @@ class FusionConfig:
         filter's (DLPF_CFG 3: 4.8 ms, datasheet register 26).  With
         ``dmp_lag_estimate``, a DMP fix is placed at its stamp minus the
         estimated lag minus this, i.e. at the instant of the motion it shows.
+    imu_link_latency_ms : float
+        The inertial controller's one-way latency to the daemon that the clock mapping
+        cannot see (it maps a sample to its instant plus the minimum transport delay), ms;
+        the filter publishes each pose that much (plus the gyro delay) ahead of its state.
+        (est.) 0.5 ms, the middle of a switched LAN's 0.1-1 ms; a lab may measure it (half a ping).
+    lever_arm_mm : tuple of 3 float
+        The filter's prior for the tip relative to the accelerometer, mm, body axes (body
+        +z from the tip to the back end: about (0, 0, -length)); it is refined online
+        with a 40 mm prior sigma along the stylus.
+    stereo_sigma_mm : float
+        The filter's prior stereo fix noise per axis, mm, until it has learned the rig's
+        (anisotropic) noise from the fixes themselves.
+    gate_chi2 : float
+        Mahalanobis gate of the filter's innovations (chi-square, 3 degrees of freedom):
+        a fix further out is rejected and counted (16.27: p = 0.001); 0 disables.
     defer_fix_work : bool
         Keep fix handling off the path from an IMU datagram's arrival to its
         pose: a DMP datagram is applied, and the whole-cascade refresh a
@@ -169,8 +169,6 @@ class FusionConfig:
     init_min_pos_fixes: int = 2
     time_jump_us: int = 20_000
     max_future_s: float = 1.0
-    velocity_feedback: float = 0.0
-    pos_fix_gain: float = 1.0
     adaptive_fix_gain: bool = True
     fix_gain_min: float = 0.2
     fix_noise_fixes: int = 40
@@ -179,13 +177,16 @@ class FusionConfig:
     reinit_on_fix: bool = True
     gamma_smooth_s: float = 0.4
     velocity_bias_gain: float = 0.1
-    selffed_bias_gain: float = 0.0
-    refresh_every: int = 0
     dmp_lag_estimate: bool = True
     dmp_lag_prior_ms: float = 5.0
     gyro_delay_ms: float = 4.8
     defer_fix_work: bool = True
     seed: int = 0
+    estimator: str = "filter"
+    imu_link_latency_ms: float = 0.5
+    lever_arm_mm: tuple = (0.0, 0.0, -90.0)
+    stereo_sigma_mm: float = 0.3
+    gate_chi2: float = 16.27
 
     def __post_init__(self) -> None:
         def bad(key: str, why: str) -> None:
@@ -200,19 +201,22 @@ class FusionConfig:
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 bad(key, f"must be an integer >= {lo}")
-        if isinstance(self.velocity_feedback, bool) or not isinstance(self.velocity_feedback, (int, float)) \
-                or not 0.0 <= self.velocity_feedback <= 1.0:
-            bad("velocity_feedback", "must be a number in [0, 1]")
-        if isinstance(self.pos_fix_gain, bool) or not isinstance(self.pos_fix_gain, (int, float)) \
-                or not 0.0 < self.pos_fix_gain <= 1.0:
-            bad("pos_fix_gain", "must be a number in (0, 1]")
-        for key in ("coast_tau_s", "coast_after_s", "gamma_smooth_s", "velocity_bias_gain",
-                    "selffed_bias_gain"):
+        for key in ("coast_tau_s", "coast_after_s", "gamma_smooth_s", "velocity_bias_gain", "gate_chi2"):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
                 bad(key, "must be a number >= 0")
-        if isinstance(self.refresh_every, bool) or not isinstance(self.refresh_every, int) or self.refresh_every < 0:
-            bad("refresh_every", "must be an integer >= 0")
+        if self.estimator not in ESTIMATORS:
+            bad("estimator", f"must be one of {', '.join(ESTIMATORS)}")
+        if isinstance(self.stereo_sigma_mm, bool) or not isinstance(self.stereo_sigma_mm, (int, float)) \
+                or not 0.0 < self.stereo_sigma_mm <= 50.0:
+            bad("stereo_sigma_mm", "must be a number in (0, 50] mm")
+        if isinstance(self.imu_link_latency_ms, bool) or not isinstance(self.imu_link_latency_ms, (int, float)) \
+                or not 0.0 <= self.imu_link_latency_ms <= 50.0:
+            bad("imu_link_latency_ms", "must be a number in [0, 50] ms")
+        lev = self.lever_arm_mm
+        if not isinstance(lev, (tuple, list)) or len(lev) != 3 or any(
+                isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) or abs(x) > 500 for x in lev):
+            bad("lever_arm_mm", "must be three numbers, mm, each within +-500")
         if not isinstance(self.adaptive_fix_gain, bool):
             bad("adaptive_fix_gain", "must be true or false")
         if isinstance(self.fix_gain_min, bool) or not isinstance(self.fix_gain_min, (int, float)) \
@@ -242,14 +246,13 @@ class FusionConfig:
     def paper(cls, **kw) -> "FusionConfig":
         """The paper's fusion, every measured deviation off (fixes taken outright, one initialisation).
 
-        ``pos_fix_gain=1``, ``velocity_feedback=0``, ``reinit_on_fix=False``,
-        ``coast_tau_s=0``, ``velocity_bias_gain=0``, ``gamma_smooth_s=0``,
-        ``defer_fix_work=False`` (every fix handled on arrival); other fields
-        as given in ``kw`` or their defaults.
+        ``estimator="cascade"``, ``reinit_on_fix=False``, ``coast_tau_s=0``,
+        ``velocity_bias_gain=0``, ``gamma_smooth_s=0``, ``dmp_lag_estimate=False``,
+        ``adaptive_fix_gain=False``, ``defer_fix_work=False`` (every fix handled on
+        arrival); other fields as given in ``kw`` or their defaults.
         """
-        base = dict(pos_fix_gain=1.0, velocity_feedback=0.0, reinit_on_fix=False, coast_tau_s=0.0,
-                    velocity_bias_gain=0.0, gamma_smooth_s=0.0, dmp_lag_estimate=False,
-                    selffed_bias_gain=0.0, adaptive_fix_gain=False, defer_fix_work=False)
+        base = dict(estimator="cascade", reinit_on_fix=False, coast_tau_s=0.0, velocity_bias_gain=0.0,
+                    gamma_smooth_s=0.0, dmp_lag_estimate=False, adaptive_fix_gain=False, defer_fix_work=False)
         base.update(kw)
         return cls(**base)
 
@@ -283,8 +286,6 @@ class Fusion:
         self._gamma_fn = gamma_fn
         self._clock_config = clock_config or ClockConfig()
         self._trackers: dict[int, Tracker] = {}
-        self._ocell = cells.orientation
-        self._pcell = cells.position
 
     def tracker(self, dev: int) -> Tracker:
         """The tracker of ``dev``, created on first use."""
@@ -324,10 +325,7 @@ class Fusion:
         out: list[PoseEstimate] = []
         if tm is Imu:
             if tr.begin(msg, arrival_us, out) == TICK:
-                d = self._ocell.predict(tr.o_window()[None])[0] if tr.need_o else None
-                tr.orient(d)
-                d = self._pcell.predict(tr.p_window()[None], tr.aux_window()[None])[0] if tr.need_p else None
-                out.append(tr.finish(d))
+                out.extend(run_ticks([tr]))
         elif tm is Pos:
             tr.on_pos(msg, arrival_us)
         else:
@@ -369,7 +367,6 @@ class Fusion:
         out: list[PoseEstimate] = []
         pos = dict.fromkeys(queues, 0)
         active = list(queues)
-        ocell, pcell = self._ocell, self._pcell
         while active:
             ticking: list[Tracker] = []
             for dev in active:
@@ -390,18 +387,7 @@ class Fusion:
                         tr.on_dmp(msg, arrival)
                 pos[dev] = i
             if ticking:
-                need = [tr for tr in ticking if tr.need_o]
-                res = ocell.predict(np.stack([tr.o_window() for tr in need])) if need else ()
-                it = iter(res)
-                for tr in ticking:
-                    tr.orient(next(it) if tr.need_o else None)
-                need = [tr for tr in ticking if tr.need_p]
-                if need:
-                    res = pcell.predict(np.stack([tr.p_window() for tr in need]),
-                                        np.stack([tr.aux_window() for tr in need]))
-                it = iter(res if need else ())
-                for tr in ticking:
-                    out.append(tr.finish(next(it) if tr.need_p else None))
+                out.extend(run_ticks(ticking))
             active = [d for d in active if pos[d] < len(queues[d])]
         return out
 

@@ -102,8 +102,7 @@ class TickHistory:
             self.val[kind, self.n - 1] = value
             self.anch[kind, self.n - 1] = True
 
-    def reanchor(self, kind: int, t_f: int, fix: np.ndarray, tol_us: float, wrap_yaw: bool, gain: float = 1.0,
-                 rate_gain: float = 0.0, innovation: bool = False):
+    def reanchor(self, kind: int, t_f: int, fix: np.ndarray, tol_us: float, *, wrap_yaw: bool, gain=1.0):
         """Place a fix for a past instant and shift the track after it.
 
         Parameters
@@ -120,30 +119,23 @@ class TickHistory:
         wrap_yaw : bool
             Wrap the yaw component of the correction into [-180, 180) deg (the
             fix's yaw is in that range, the track's is unwrapped).
-        gain : float
+        gain : float or ndarray [3]
             Share of the innovation ``c`` applied as a constant shift (1: the
             fix is taken outright; < 1 blends a noisy fix with the track).
-        rate_gain : float
-            Share of ``c`` per microsecond added as a ramp from ``t_f`` on
-            (a rate correction: the track after the fix also gets
-            ``rate_gain c (t_i - t_f)``); 0 for none.
-        innovation : bool
-            Return ``(code, c, shift)``: the innovation and the shift applied
-            at the newest tick (``gain c + rate_gain c (t_newest - t_f)``).
 
         Returns
         -------
-        (code, c)
+        (code, c, shift)
             ``code`` is :data:`TOO_OLD` (nothing changed), :data:`STOPPED`
             (history shifted up to a newer anchored tick; the current state is
             unaffected) or :data:`APPLIED` (the newest tick was shifted too:
-            add ``c`` to the current state); ``c`` the correction [3]
-            (with ``innovation``, ``(code, c, shift)``: add ``shift``).
+            add ``shift`` to the current state); ``c`` the innovation [3],
+            ``shift = gain c`` the correction applied.
         """
         n = self.n
         t = self.t
         if n == 0 or t_f < t[0] - tol_us:
-            return (TOO_OLD, _ZERO, _ZERO) if innovation else (TOO_OLD, _ZERO)
+            return TOO_OLD, _ZERO, _ZERO
         val = self.val[kind]
         step = self.step[kind]
         j = int(np.searchsorted(t[:n], t_f, side="left"))  # first tick at or after t_f
@@ -162,18 +154,10 @@ class TickHistory:
         stop = n
         if later.any():
             stop = j + 1 + int(np.argmax(later))
-        if rate_gain == 0.0 and np.all(gain == 1.0):
-            val[j:stop] += c
-            shift = c
-        else:
-            # shift_i = gain c + rate_gain c (t_i - t_f): a position correction and a rate correction from t_f on
-            dt = (t[j:stop] - t_f).astype(np.float64)[:, None]
-            val[j:stop] += gain * c + rate_gain * dt * c
-            shift = gain * c + rate_gain * float(t[n - 1] - t_f) * c
+        shift = c if np.all(gain == 1.0) else gain * c  # y_i <- y_i + gain c for the ticks from the fix on
+        val[j:stop] += shift
         self.anch[kind, j] = True
-        if innovation:
-            return (APPLIED if stop == n else STOPPED), c, shift
-        return (APPLIED if stop == n else STOPPED), c
+        return (APPLIED if stop == n else STOPPED), c, shift
 
 
 _ZERO = np.zeros(3)

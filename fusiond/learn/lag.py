@@ -6,7 +6,7 @@ device to device and no message states it).  Labels interpolated at the DMP
 stamps are therefore shifted against the IMU windows they are paired with.
 
 Estimate, per stylus series (the same estimator the daemon runs online,
-:class:`fusiond.core.tracker.DmpLagEstimator`, here fed the whole session in
+:class:`fusiond.core.dmplag.DmpLagEstimator`, here fed the whole session in
 time order with no forgetting):
 
 1. Both streams' ``ts`` are mapped onto the daemon clock (the dataset's clock
@@ -76,7 +76,7 @@ def estimate_dmp_lag_us(imu: dict[str, np.ndarray], dmp: dict[str, np.ndarray]) 
         ``argmin_L S(L)`` (module docstring), us; the estimator's prior (0) when
         the series is too short for it to compare any interval.
     """
-    from fusiond.core.tracker import DmpLagEstimator
+    from fusiond.core.dmplag import DmpLagEstimator
 
     ti, td = _mapped(imu), _mapped(dmp)
     # both streams in time order; at equal instants the gyro tick first

@@ -1,4 +1,5 @@
-"""Behaviours of the fusion core, driven with explicit times by analytic sessions and fake physics cells."""
+"""Behaviours of the fusion core with the cascade engine, driven with explicit times by analytic sessions and fake
+physics cells (the filter engine's own behaviours are in test_filter_engine.py)."""
 
 from __future__ import annotations
 
@@ -91,7 +92,7 @@ def test_only_imu_predicts_both_increments():
     sess, fusion, _ = tracking_fusion(1.0)
     tr = fusion.tracker(0)
     oc, pc = fusion.cells.orientation, fusion.cells.position
-    p0, y0 = tr.p.copy(), tr.ypr.copy()
+    p0, y0 = tr.engine.p.copy(), tr.engine.ypr.copy()
     o_calls, p_calls = oc.calls, pc.calls
     before = dict(tr.cases)
     last = last_ts(sess.items, Imu)
@@ -103,8 +104,8 @@ def test_only_imu_predicts_both_increments():
     assert pose.m == 0
     assert tr.cases["imu_only"] == before["imu_only"] + 1
     dp = np.array(pose.p) - p0
-    assert np.allclose(dp, tr.aux.last(), atol=1e-5)  # pose = previous pose + position increment
-    assert np.allclose(tr.ypr - y0, tr._dypr_last, atol=1e-9)  # and + orientation increment
+    assert np.allclose(dp, tr.engine.aux.last(), atol=1e-5)  # pose = previous pose + position increment
+    assert np.allclose(tr.engine.ypr - y0, tr.engine._dypr_last, atol=1e-9)  # and + orientation increment
     assert np.linalg.norm(dp) > 1e-4
 
 
@@ -122,7 +123,7 @@ def test_fix_for_this_tick_is_taken_and_the_other_increment_predicted(kinds):
     head, (imu, imu_arr) = _fix_before_next_tick(sess, kinds)
     run(fusion, head)
     tr = fusion.tracker(0)
-    t_next = tr._t_last + int(round(tr._period))
+    t_next = tr.t_last + int(round(tr.period))
     fix_p, fix_ypr = (1.0, 2.0, 30.0), (15.0, 3.0, -2.0)
     if "pos" in kinds:
         ref = last_ts(head, Pos).ts
@@ -131,7 +132,7 @@ def test_fix_for_this_tick_is_taken_and_the_other_increment_predicted(kinds):
     if "dmp" in kinds:
         ref = last_ts(head, Dmp).ts
         ts = sender_ts(fusion, 0, "dmp", t_next, ref)
-        from fusiond.core.tracker import ypr_to_quat
+        from fusiond.core.poses import ypr_to_quat
 
         fusion.ingest(Dmp(0, 10_000, ts, ypr_to_quat(*fix_ypr), None), imu_arr - 5)
     oc, pc = fusion.cells.orientation, fusion.cells.position
@@ -156,21 +157,21 @@ def test_late_vision_fix_reanchors_track():
     head, (imu, imu_arr) = _fix_before_next_tick(sess, ("pos",))
     run(fusion, head)
     tr = fusion.tracker(0)
-    h = tr.history
+    h = tr.engine.history
     # a fix for an instant 40 ms before the newest tick, 5 mm east of the track there
-    t_f = tr._t_last - 40_000 + 1_234
+    t_f = tr.t_last - 40_000 + 1_234
     j = int(np.searchsorted(h.t[: h.n], t_f))
     alpha = (t_f - h.t[j - 1]) / (h.t[j] - h.t[j - 1])
     track = h.val[0, j - 1] + alpha * h.step[0, j]
     fix = track + np.array([5.0, 0.0, 0.0])
     later_before = h.val[0, j : h.n].copy()
-    p_before = tr.p.copy()
+    p_before = tr.engine.p.copy()
     ts = sender_ts(fusion, 0, "pos", t_f, last_ts(head, Pos).ts)
     rewinds = tr.counts["rewinds_pos"]
     assert fusion.ingest(Pos(0, 20_000, ts, tuple(fix), None), imu_arr - 10) == []
     assert tr.counts["rewinds_pos"] == rewinds + 1
     assert np.allclose(h.val[0, j : h.n] - later_before, [5.0, 0.0, 0.0], atol=0.05)  # increments re-applied
-    assert np.allclose(tr.p - p_before, [5.0, 0.0, 0.0], atol=0.05)
+    assert np.allclose(tr.engine.p - p_before, [5.0, 0.0, 0.0], atol=0.05)
     (pose,) = fusion.ingest(imu, imu_arr)
     assert pose.m & M_POS  # the first pose after the rewind carries the fix
     (nxt,) = fusion.ingest(Imu(0, imu.seq + 1, imu.ts + 5000, imu.a, imu.g, imu.tx + 5000), imu_arr + 5000)
@@ -235,9 +236,9 @@ def test_out_of_order_fix_is_placed_by_sample_time():
     head, (imu, imu_arr) = _fix_before_next_tick(sess, ("pos",))
     run(fusion, head)
     tr = fusion.tracker(0)
-    h = tr.history
+    h = tr.engine.history
     ref = last_ts(head, Pos).ts
-    t_new, t_old = tr._t_last - 20_000, tr._t_last - 70_000
+    t_new, t_old = tr.t_last - 20_000, tr.t_last - 70_000
 
     def track_at(t):
         j = int(np.searchsorted(h.t[: h.n], t))
@@ -245,13 +246,13 @@ def test_out_of_order_fix_is_placed_by_sample_time():
 
     new_fix = track_at(t_new)[0] + [2.0, 0, 0]
     fusion.ingest(Pos(0, 30_001, sender_ts(fusion, 0, "pos", t_new, ref), tuple(new_fix), None), imu_arr - 20)
-    p_after_new = tr.p.copy()
+    p_after_new = tr.engine.p.copy()
     old_track, j_old = track_at(t_old)
     j_new = track_at(t_new)[1]
     mid_before = h.val[0, j_old:j_new].copy()
     old_fix = old_track + [0, -3.0, 0]
     fusion.ingest(Pos(0, 30_000, sender_ts(fusion, 0, "pos", t_old, ref), tuple(old_fix), None), imu_arr - 10)
-    assert np.allclose(tr.p, p_after_new)  # the newer fix still rules the present
+    assert np.allclose(tr.engine.p, p_after_new)  # the newer fix still rules the present
     assert np.allclose(h.val[0, j_old:j_new] - mid_before, [0, -3.0, 0], atol=0.05)  # placed at its own time
     assert tr.counts["rewinds_pos"] >= 2
 
@@ -260,10 +261,10 @@ def test_fix_older_than_history_is_dropped_and_counted():
     sess, fusion, poses = tracking_fusion(1.5)
     tr = fusion.tracker(0)
     ref = last_ts(sess.items, Pos).ts
-    ts = sender_ts(fusion, 0, "pos", tr._t_last - 2_000_000, ref)
-    p0 = tr.p.copy()
+    ts = sender_ts(fusion, 0, "pos", tr.t_last - 2_000_000, ref)
+    p0 = tr.engine.p.copy()
     fusion.ingest(Pos(0, 40_000, ts, (0.0, 0.0, 0.0), None), sess.items[-1][1] + 1)
-    assert tr.counts["fix_too_old"] == 1 and np.allclose(tr.p, p0)
+    assert tr.counts["fix_too_old"] == 1 and np.allclose(tr.engine.p, p0)
 
 
 def test_vision_loss_turns_degraded_and_keeps_predicting():
@@ -409,23 +410,6 @@ def test_ingest_rejects_non_sensor_messages():
         Fusion(FusionConfig.paper(), fake_cells(M, M)).ingest(Sub(None), 0)
 
 
-def test_velocity_feedback_bounds_drift_of_a_biased_position_cell():
-    class Biased(type(fake_cells().position)):
-        def predict(self, windows, aux):
-            return super().predict(windows, aux) + np.float32(0.002)  # 0.4 mm/s per step of velocity bias
-
-    err = {}
-    for gain in (0.0, 0.3):
-        sess = synth_session(4.0)
-        cells = fake_cells(M, M)
-        cells = type(cells)(cells.orientation, Biased(M, M))
-        poses = run(Fusion(FusionConfig.paper(velocity_feedback=gain), cells), sess.items)
-        err[gain] = float(np.mean(errors(sess, poses)[0][-200:]))
-    assert err[0.3] < 0.5 * err[0.0], err
-    with pytest.raises(ValueError, match="velocity_feedback"):
-        FusionConfig(velocity_feedback=2.0)
-
-
 def test_simulated_session_is_tracked_with_a_pose_per_imu_sample():
     import msgpack
 
@@ -475,7 +459,7 @@ def run_settled(fusion, items):
 def test_stereo_refresh_runs_after_the_next_pose_not_inside_the_fix():
     sess = synth_session(2.0)
     cells = fake_cells(M, M)
-    fusion = Fusion(FusionConfig(), cells)
+    fusion = Fusion(FusionConfig(estimator="cascade"), cells)
     head, tail = split_at(sess.items, sess.items[len(sess.items) // 2][1])
     run_settled(fusion, head)
     tr = fusion.tracker(0)
@@ -495,11 +479,11 @@ def test_stereo_refresh_runs_after_the_next_pose_not_inside_the_fix():
     assert cells.position.init_calls == calls
     fusion.settle()
     assert cells.position.init_calls == calls + 1 and tr.counts["refreshes"] == refreshes + 1
-    assert not any(it[1] == 0 for it in tr.work)
+    assert not any(it.kind == "refresh" for it in tr.work)
 
 
 def test_dmp_fix_is_applied_after_the_next_pose():
-    sess, fusion, _ = tracking_fusion(1.0, config=FusionConfig())
+    sess, fusion, _ = tracking_fusion(1.0, config=FusionConfig(estimator="cascade"))
     tr = fusion.tracker(0)
     fusion.settle()
     last_dmp = last_ts(sess.items, Dmp)
@@ -520,8 +504,8 @@ def test_deferred_fix_work_gives_the_same_poses_batched_and_one_by_one(chunk):
     a = synth_session(1.5, dev=0)
     b = synth_session(1.5, dev=1, seed=3, motion=Motion(c=(5.0, 5.0, 20.0)))
     items = merge(a, b)
-    ref = run_settled(Fusion(FusionConfig(), fake_cells(M, M)), items)
-    fusion = Fusion(FusionConfig(), fake_cells(M, M))
+    ref = run_settled(Fusion(FusionConfig(estimator="cascade"), fake_cells(M, M)), items)
+    fusion = Fusion(FusionConfig(estimator="cascade"), fake_cells(M, M))
     got = []
     for k in range(0, len(items), chunk):
         got += fusion.ingest_many(items[k:k + chunk])

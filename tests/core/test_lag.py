@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from fusiond.core.tracker import DmpLagEstimator
+from fusiond.core.dmplag import DmpLagEstimator
 
 
 def _rotation_session(lag_us: float, seconds: float = 4.0, seed: int = 0):

@@ -1,4 +1,5 @@
-"""The shipped models (models/*.onnx) through the whole fusion core on a short session they never saw.
+"""The shipped models (models/*.onnx) through the whole fusion core (the cascade engine) on a short session they
+never saw.
 
 Seed 2100 (tools/train_shipped.py trains on 1000-1005, bench/accuracy.py scores 2000-2004), 15 s, one
 stylus, stereo latency 35 ms, occlusions on.  Bounds from the measurement (2026-12-13, shipped models of
@@ -22,6 +23,7 @@ from fusiond.replay import accuracy_against_truth, replay
 
 SEED = 2100
 DURATION_S = 15.0
+CASCADE = FusionConfig(estimator="cascade")  # the cells' engine, with the measured deviations
 
 pytestmark = pytest.mark.skipif(not (default_model_dir() / "position.json").exists(),
                                 reason="no shipped models (run tools/train_shipped.py)")
@@ -45,7 +47,7 @@ def session(tmp_path_factory):
 @pytest.fixture(scope="module")
 def scored(session):
     _, path = session
-    res = replay(path, None, fusion_config=FusionConfig())
+    res = replay(path, None, fusion_config=CASCADE)
     return res, accuracy_against_truth(path, res.poses)[0]
 
 

@@ -1,4 +1,4 @@
-"""Unit behaviours of the tracker's pieces: Euler/quaternion helper, rolling window, tick history."""
+"""Unit behaviours of the tracker's pieces: Euler/quaternion helper, rolling window, recent fixes, tick history."""
 
 from __future__ import annotations
 
@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from fusiond.core.history import APPLIED, STOPPED, TOO_OLD, TickHistory
-from fusiond.core.tracker import _Fixes, _Ring, ypr_to_quat
+from fusiond.core.buffers import RecentFixes, Ring
+from fusiond.core.poses import ypr_to_quat
 from fusiond.protocol import quat_to_ypr_deg
 
 
@@ -21,7 +22,7 @@ def test_ypr_to_quat_inverts_quat_to_ypr(ypr):
 
 
 def test_ring_window_is_contiguous_and_oldest_first():
-    r = _Ring(3, 2)
+    r = Ring(3, 2)
     for k in range(7):
         r.push((k, -k))
         w = r.window()
@@ -35,7 +36,7 @@ def test_ring_window_is_contiguous_and_oldest_first():
 
 
 def test_fixes_interpolate_and_extrapolate_linearly():
-    f = _Fixes()
+    f = RecentFixes()
     f.add(2000, np.array([2.0, 0, 0]))
     f.add(0, np.array([0.0, 0, 0]))  # out of order: kept sorted
     assert f.t == [0, 2000]
@@ -54,7 +55,7 @@ def _history_line(n=10, dt=5000):
 def test_reanchor_interpolates_between_ticks_and_shifts_the_rest():
     h = _history_line()
     # track at t = 22500 (between ticks 4 and 5) is x = 4.5; the fix says 6.5 -> c = +2
-    code, c = h.reanchor(0, 22_500, np.array([6.5, 0, 0]), 2500, False)
+    code, c, _ = h.reanchor(0, 22_500, np.array([6.5, 0, 0]), 2500, wrap_yaw=False)
     assert code == APPLIED
     assert c[0] == pytest.approx(2.0)
     x = h.val[0, : h.n, 0]
@@ -65,9 +66,9 @@ def test_reanchor_interpolates_between_ticks_and_shifts_the_rest():
 
 def test_reanchor_stops_at_a_newer_anchored_tick():
     h = _history_line()
-    code, _ = h.reanchor(0, 40_000, np.array([8.0, 0, 0]), 2500, False)  # newer fix first, at tick 8
+    code, _, _ = h.reanchor(0, 40_000, np.array([8.0, 0, 0]), 2500, wrap_yaw=False)  # newer fix first, at tick 8
     assert code == APPLIED
-    code, c = h.reanchor(0, 10_000, np.array([3.0, 0, 0]), 2500, False)  # then an older one, at tick 2
+    code, c, _ = h.reanchor(0, 10_000, np.array([3.0, 0, 0]), 2500, wrap_yaw=False)  # then an older one, at tick 2
     assert code == STOPPED
     x = h.val[0, : h.n, 0]
     assert np.allclose(x[2:8], np.arange(2, 8) + 1.0)  # shifted by c = 1 up to the anchored tick
@@ -76,7 +77,7 @@ def test_reanchor_stops_at_a_newer_anchored_tick():
 
 def test_reanchor_refuses_fixes_older_than_history():
     h = _history_line()
-    code, _ = h.reanchor(0, -10_000, np.array([0.0, 0, 0]), 2500, False)
+    code, _, _ = h.reanchor(0, -10_000, np.array([0.0, 0, 0]), 2500, wrap_yaw=False)
     assert code == TOO_OLD
 
 
@@ -85,7 +86,7 @@ def test_reanchor_wraps_the_yaw_correction():
     for k in range(4):
         h.push(k * 5000, (0, 0, 0), (179.0 + k, 0, 0), (0, 0, 0), (1.0, 0, 0), False, False)
     # track yaw at tick 2 is 181 (unwrapped); a fix of -178 is 182: correction +1, not -359
-    code, c = h.reanchor(1, 10_000, np.array([-178.0, 0, 0]), 2500, True)
+    code, c, _ = h.reanchor(1, 10_000, np.array([-178.0, 0, 0]), 2500, wrap_yaw=True)
     assert code == APPLIED and c[0] == pytest.approx(1.0)
 
 
@@ -100,7 +101,7 @@ def test_history_compacts_and_stays_time_ordered():
 
 def test_smoothed_fixes_follow_a_quadratic_and_measure_the_fix_noise():
     rng = np.random.default_rng(3)
-    f = _Fixes()
+    f = RecentFixes()
     for k in range(12):  # 20 Hz fixes on p(t) = 1 + 2 t + 3 t^2 (mm, t in s), no noise
         t = k * 50_000
         x = t * 1e-6
@@ -110,22 +111,24 @@ def test_smoothed_fixes_follow_a_quadratic_and_measure_the_fix_noise():
     assert out[0, 0] == pytest.approx(1 + 0.8 + 0.48, abs=1e-9)
     assert out[1, 2] == pytest.approx(-0.5, abs=1e-9)
     assert np.all(res < 1e-18)
-    g = _Fixes()
+    g = RecentFixes()
     for k in range(12):
         g.add(k * 50_000, rng.normal(0.0, 0.3, 3))
     g.smooth_at([0], 1e6, resid=res)
     assert np.all((res > 0.02) & (res < 0.3))  # sigma^2 = 0.09 mm^2, 9 degrees of freedom
-    assert _Fixes().smooth_at([0], 1e6) is None  # too few fixes: the caller falls back to lines
+    assert RecentFixes().smooth_at([0], 1e6) is None  # too few fixes: the caller falls back to lines
 
 
 def test_fusion_config_names_bad_deviation_settings():
     from fusiond.core.fusion import FusionConfig
 
-    for key, bad in (("pos_fix_gain", 0.0), ("fix_gain_min", 1.5), ("fix_noise_fixes", 0), ("coast_tau_s", -1.0),
-                     ("gamma_smooth_s", -0.1), ("refresh_every", -1), ("reinit_on_fix", 1), ("gyro_delay_ms", 80.0),
-                     ("dmp_lag_prior_ms", 500.0), ("dmp_lag_estimate", "yes")):
+    for key, bad in (("fix_gain_min", 1.5), ("fix_noise_fixes", 0), ("coast_tau_s", -1.0),
+                     ("gamma_smooth_s", -0.1), ("reinit_on_fix", 1), ("gyro_delay_ms", 80.0),
+                     ("dmp_lag_prior_ms", 500.0), ("dmp_lag_estimate", "yes"), ("estimator", "kalman"),
+                     ("lever_arm_mm", (0.0, 90.0)), ("stereo_sigma_mm", 0.0), ("gate_chi2", -1.0),
+                     ("imu_link_latency_ms", -0.1)):
         with pytest.raises(ValueError, match=key):
             FusionConfig(**{key: bad})
     paper = FusionConfig.paper()
-    assert not paper.reinit_on_fix and not paper.dmp_lag_estimate and paper.pos_fix_gain == 1.0
+    assert not paper.reinit_on_fix and not paper.dmp_lag_estimate and paper.estimator == "cascade"
     assert FusionConfig.paper(seed=3).seed == 3

@@ -1,0 +1,637 @@
+"""The physics-first estimator: strapdown propagation, Kalman updates, gating, honest covariance.
+
+One :class:`Estimator` per stylus.  It is an error-state extended Kalman
+filter (the formulation of Sola, *Quaternion kinematics for the error-state
+Kalman filter*, 2017) whose nominal state is propagated by strapdown from the
+raw IMU on every tick, and whose 38-dimensional error covariance is
+propagated over short intervals and updated by every DMP and stereo fix.
+
+Frames and symbols
+------------------
+``W`` the fusion frame (ENU, the cameras' calibration); ``D`` the DMP's own
+world (gravity-aligned, heading set at start, drifting in yaw); ``B`` the raw
+IMU's axes; ``C`` the DMP chip's axes (mounted a few degrees off ``B``).
+
+Nominal state (the mean)
+~~~~~~~~~~~~~~~~~~~~~~~~
+=========  =====  =================================================================
+``q``       4     orientation of ``C`` in ``W`` (w, x, y, z); published orientation
+``b_g``     3     gyro bias, rad/s, ``B``
+``E_g``     9     gyro correction: ``w_C = (I + E_g)(g - b_g)`` absorbs the gyro's
+                  scale factors, cross-axis terms and the ``B -> C`` mounting
+``p``       3     position of the accelerometer, mm, ``W``
+``v``       3     its velocity, mm/s, ``W``
+``b_a``     3     accelerometer bias, m/s^2, ``B``
+``E_a``     9     accelerometer correction: ``f_C = (I + E_a)(f - b_a)`` (scale,
+                  cross-axis, mounting)
+``r``       3     the tip relative to the accelerometer, mm, ``C`` (lever arm)
+``psi``     1     yaw of ``D`` relative to ``W``, rad (the DMP's heading drift)
+``dts``     1     stereo time offset, ms (camera stamp and clock-mapping bias)
+=========  =====  =================================================================
+
+Strapdown per IMU tick (``dt`` s, gyro ``g`` rad/s, specific force ``f`` m/s^2)::
+
+    u     = (g_prev + g) / 2 - b_g                      trapezoid over the step
+    w     = (I + E_g) u                                 rad/s, C
+    q    <- q Exp(w dt)                                 right-multiplied increment
+    a     = 1000 (R(q) (I + E_a)(f - b_a) - G e_z)     mm/s^2, W: gravity removed
+    p    <- p + v dt + (a_prev + a) dt^2 / 4           trapezoid
+    v    <- v + (a_prev + a) dt / 2
+    tip   = p + R(q) r                                  the lever arm, rotated
+
+The tip's kinematics follow without differentiating the gyro: its
+acceleration ``a + R (alpha x r + w x (w x r))`` (the angular rate and its
+derivative acting on the lever arm) is exactly the second derivative of
+``p + R r``.  Tracking the accelerometer's point and rotating the lever arm
+avoids the noisy angular acceleration.
+
+Error state (38): ``[dtheta, db_g, dE_g, dp, dv, db_a, dE_a, dr, dpsi, ddts]``
+with ``R_true = R Exp(dtheta)``.  Its dynamics, linearised at the nominal
+state (``U(x)`` is the 3x9 matrix with ``U(x) vec(M) = M x``)::
+
+    dtheta' = -[w]x dtheta - (I + E_g) db_g + U(u) dE_g
+    dp'     = dv
+    dv'     = 1000 (-R [f_C]x dtheta - R (I + E_a) db_a + R U(f - b_a) dE_a)
+
+and every other block is a random walk (biases) or constant (corrections,
+lever arm, yaw offset, time offset) with a small process noise.  Over an
+interval ``T`` (at most ``cov_step_s``, or up to a measurement) the
+covariance is propagated once, with the Jacobian ``A`` at the interval's end::
+
+    F  = I + A T + (A T)^2 / 2
+    Qd = Qc T + (A Qc + Qc A^T) T^2 / 2 + A Qc A^T T^3 / 3    (Van Loan, second order)
+    P <- F P F^T + Qd
+
+so the mean is exact strapdown per tick while the covariance costs one
+39 x 39 step per interval (about 100 per second).
+
+Measurements
+~~~~~~~~~~~~
+A measurement for instant ``t_m`` is applied at the IMU tick ``k`` nearest
+to it (:mod:`fusiond.core.timeline` does the placement and the rewind),
+with ``dt = t_m - t_k`` (s, |dt| <= half a period) bridged in the model:
+
+* DMP quaternion ``q_m`` (orientation of ``C`` in ``D``)::
+
+      h = Rz(-psi) R Exp(w dt)          r = Log(h^T R_m)
+      H: dtheta I,  dpsi -h^T e_z       noise sigma_dmp^2 + (|w| sigma_lag)^2
+
+* stereo tip ``z`` (mm, ``W``), sampled ``dts`` ms before its stamp says::
+
+      h = p + v dt' + R Exp(w dt') r,   dt' = dt + dts / 1000
+      H: dp I, dv dt' I, dtheta -R [r]x, dr R, ddts v_tip / 1000
+
+Each innovation is gated: ``d^2 = y^T S^-1 y`` above ``gate_chi2`` (the
+chi-square quantile for 3 degrees of freedom) is rejected and counted.  The
+update is the Joseph form ``P = (I - K H) P (I - K H)^T + K R K^T``.
+
+Everything here is pure: time and data come in as arguments; no clock, no
+socket, no torch.  Units: mm, mm/s, m/s^2, rad, rad/s, s, ms for ``dts``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["NoiseModel", "Estimator", "N_ERR", "GRAVITY", "qmul", "qexp", "qrot_matrix", "qlog"]
+
+GRAVITY = 9.80665  # m/s^2, standard gravity
+
+# error-state layout
+XTH, XBG, XEG, XP, XV, XBA, XEA, XLR, XPSI, XDTS = (slice(0, 3), slice(3, 6), slice(6, 15), slice(15, 18), slice(18, 21),
+                                          slice(21, 24), slice(24, 33), slice(33, 36), 36, 37)
+N_ERR = 38
+_DEG = math.pi / 180.0
+
+
+# ----------------------------------------------------------------------------
+# quaternion helpers, plain floats (hot path)
+
+
+def qmul(a, b):
+    """Hamilton product ``a b`` of (w, x, y, z) quaternions (tuples of floats)."""
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return (w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2)
+
+
+def qexp(x: float, y: float, z: float):
+    """Quaternion ``Exp(v)`` of the rotation vector ``v = (x, y, z)`` rad: ``(cos |v|/2, sin(|v|/2) v/|v|)``."""
+    a2 = x * x + y * y + z * z
+    if a2 < 1e-16:
+        return (1.0 - a2 / 8.0, 0.5 * x, 0.5 * y, 0.5 * z)  # second-order series
+    a = math.sqrt(a2)
+    s = math.sin(0.5 * a) / a
+    return (math.cos(0.5 * a), s * x, s * y, s * z)
+
+
+def qlog(q) -> tuple[float, float, float]:
+    """Rotation vector (rad) of a unit quaternion, the shorter way round."""
+    w, x, y, z = q
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    s = math.sqrt(x * x + y * y + z * z)
+    if s < 1e-12:
+        return (2.0 * x, 2.0 * y, 2.0 * z)
+    f = 2.0 * math.atan2(s, w) / s  # Log(q) = 2 atan2(|v|, w) v / |v|
+    return (f * x, f * y, f * z)
+
+
+def qrot_matrix(q) -> tuple:
+    """Row-major rotation matrix (9 floats) of a unit quaternion (body -> world)."""
+    w, x, y, z = q
+    return (1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y),
+            2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x),
+            2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y))
+
+
+def _skew(v) -> np.ndarray:
+    return np.array(((0.0, -v[2], v[1]), (v[2], 0.0, -v[0]), (-v[1], v[0], 0.0)))
+
+
+def _U(x) -> np.ndarray:
+    """The 3x9 matrix with ``U(x) vec(M) = M x`` (``vec`` row-major)."""
+    u = np.zeros((3, 9))
+    u[0, 0:3] = x
+    u[1, 3:6] = x
+    u[2, 6:9] = x
+    return u
+
+
+# ----------------------------------------------------------------------------
+# configuration
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """Sensor noise, priors and process noise of the estimator (1 sigma).
+
+    Sources: "DS" the MPU-6000/6050 product specification rev 3.4; "(est.)"
+    an engineering estimate, set once for every session, never per session.
+
+    Parameters
+    ----------
+    gyro_arw : float
+        Gyro angle random walk used as process noise, rad/sqrt(s).  DS white noise is
+        0.005 deg/s/sqrt(Hz) (8.7e-5); raised (est.) for what the model leaves out
+        (the DLPF's dynamics, quantisation, g-sensitivity).
+    gyro_bias_rw : float
+        Gyro bias random walk, rad/s/sqrt(s) ((est.) 1e-5, the simulator's range 0.5-2e-5).
+    gyro_bias0 : float
+        Initial gyro bias sigma, rad/s (residual after calibration +-0.2 deg/s).
+    gyro_corr0 : float
+        Initial sigma of each ``E_g`` entry (DS scale +-3 %, cross-axis +-2 %; mounting 0-3 deg).
+    accel_vrw : float
+        Velocity random walk (accelerometer white noise, inflated (est.) for the model's
+        leftovers), m/s^2/sqrt(s).  DS density 400 ug/sqrt(Hz) = 3.9e-3.
+    accel_bias_rw : float
+        Accelerometer bias random walk, m/s^2/sqrt(s).
+    accel_bias0 : float
+        Initial accelerometer bias sigma, m/s^2 (+-10 mg residual, plus gravity through
+        the cross-axis terms until ``E_a`` is learned).
+    accel_corr0 : float
+        Initial sigma of each ``E_a`` entry.
+    corr_rw : float
+        Random walk of the correction matrices, 1/sqrt(s) (they drift with temperature).
+    lever0_mm : tuple of 3 float
+        Initial sigma of the lever arm per ``C`` axis, mm (lateral offsets are small; the
+        length along the stylus is 50-150 mm).
+    lever_rw : float
+        Lever-arm random walk, mm/sqrt(s) (a rigid stylus: tiny).
+    psi0_deg : float
+        Initial sigma of the DMP's heading offset, deg (aligned at the session start).
+    psi_rw : float
+        Its random walk, rad/sqrt(s) (DMP yaw drift 0.1-0.5 deg/min).
+    dts0_ms : float
+        Initial sigma of the stereo time offset, ms.
+    dts_rw : float
+        Its random walk, ms/sqrt(s).
+    vel0_mm_s : float
+        Initial velocity sigma, mm/s.
+    pos0_mm : float
+        Initial position sigma, mm (one stereo fix).
+    att0_deg : float
+        Initial orientation sigma, deg (one DMP fix).
+    dmp_sigma_deg : float
+        DMP orientation noise per axis, deg (noise 0.001-0.005, Q30 -> 16-bit quantisation ~0.004).
+    dmp_lag_sigma_ms : float
+        Uncertainty of the DMP fix's placement in time, ms (the lag estimate); enters as
+        ``|w| sigma`` of rotation.
+    cov_step_s : float
+        Longest interval between covariance propagations, s.
+    pos_floor_um : float
+        The learned stereo noise never drops below this per axis, um.
+    """
+
+    gyro_arw: float = 3e-4
+    gyro_bias_rw: float = 2e-5
+    gyro_bias0: float = 0.3 * _DEG
+    gyro_corr0: float = 0.04
+    accel_vrw: float = 0.004
+    accel_bias_rw: float = 5e-4
+    accel_bias0: float = 0.3
+    accel_corr0: float = 0.04
+    corr_rw: float = 1e-5
+    lever0_mm: tuple = (5.0, 5.0, 40.0)
+    lever_rw: float = 1e-3
+    psi0_deg: float = 0.1
+    psi_rw: float = 5e-5
+    dts0_ms: float = 2.0
+    dts_rw: float = 0.01
+    vel0_mm_s: float = 100.0
+    pos0_mm: float = 1.0
+    att0_deg: float = 0.5
+    dmp_sigma_deg: float = 0.008
+    dmp_lag_sigma_ms: float = 0.3
+    cov_step_s: float = 0.01
+    pos_floor_um: float = 20.0
+
+
+# ----------------------------------------------------------------------------
+# the filter
+
+
+# mean layout (plain floats in a list; hot path)
+_Q, _BG, _EG, _P, _V, _BA, _EA, _LR, _PSI, _DTS = 0, 4, 7, 16, 19, 22, 25, 34, 37, 38
+_NM = 39
+_CAL = slice(_BG, _DTS + 1)  # the calibration part of the mean (kept across re-initialisations)
+_CAL_ERR = slice(3, N_ERR)  # its error-state rows: everything but attitude, position and velocity
+_KIN_ERR = np.r_[0:3, 15:21]  # attitude, position, velocity rows (reset on re-initialisation)
+
+
+class Estimator:
+    """The strapdown error-state Kalman filter of one stylus (see the module docstring).
+
+    Parameters
+    ----------
+    noise : NoiseModel
+    lever_mm : sequence of 3 float
+        Prior tip position relative to the accelerometer, mm, body axes (the stylus
+        design value; body +z runs from the tip to the back end, so about (0, 0, -90)).
+    pos_sigma_mm : float
+        Stereo fix noise per axis, mm.
+    gate_chi2 : float
+        Innovations with ``d^2`` above this are rejected (0: no gate).
+
+    Attributes
+    ----------
+    m : list of float
+        The mean (layout in the module docstring).
+    P : ndarray [N_ERR, N_ERR]
+        Error covariance.
+    """
+
+    __slots__ = ("noise", "m", "P", "R", "w", "u", "fc", "fb", "a_prev", "g_prev", "gate", "Rpos",
+                 "qc", "_A", "_I", "started", "lever0", "f", "r_alpha", "_r_floor", "w_end", "alpha")
+
+    def __init__(self, noise: NoiseModel, lever_mm, pos_sigma_mm: float, gate_chi2: float,
+                 pos_noise_fixes: int = 40) -> None:
+        self.noise = noise
+        self.gate = float(gate_chi2)
+        self.Rpos = np.eye(3) * float(pos_sigma_mm) ** 2
+        self.r_alpha = 1.0 / pos_noise_fixes if pos_noise_fixes else 0.0
+        self._r_floor = np.eye(3) * (1e-3 * noise.pos_floor_um) ** 2 * self.r_alpha
+        self.lever0 = tuple(float(x) for x in lever_mm)
+        self.m = [0.0] * _NM
+        self.m[_Q] = 1.0
+        self.m[_LR:_LR + 3] = self.lever0
+        self.P = np.zeros((N_ERR, N_ERR))
+        n = noise
+        cal = np.zeros(N_ERR)
+        cal[XBG] = n.gyro_bias0 ** 2
+        cal[XEG] = n.gyro_corr0 ** 2
+        cal[XBA] = n.accel_bias0 ** 2
+        cal[XEA] = n.accel_corr0 ** 2
+        cal[XLR] = np.square(n.lever0_mm)
+        cal[XPSI] = (n.psi0_deg * _DEG) ** 2
+        cal[XDTS] = n.dts0_ms ** 2
+        self.P[_CAL_ERR, _CAL_ERR] = np.diag(cal[_CAL_ERR])
+        # continuous process noise PSD per error state
+        qc = np.zeros(N_ERR)
+        qc[XTH] = n.gyro_arw ** 2
+        qc[XBG] = n.gyro_bias_rw ** 2
+        qc[XEG] = n.corr_rw ** 2
+        qc[XV] = (1000.0 * n.accel_vrw) ** 2
+        qc[XBA] = n.accel_bias_rw ** 2
+        qc[XEA] = n.corr_rw ** 2
+        qc[XLR] = n.lever_rw ** 2
+        qc[XPSI] = n.psi_rw ** 2
+        qc[XDTS] = n.dts_rw ** 2
+        self.qc = qc
+        self._A = np.zeros((N_ERR, N_ERR))
+        self._A[XP, XV] = np.eye(3)
+        self._I = np.eye(N_ERR)
+        self.R = qrot_matrix((1.0, 0.0, 0.0, 0.0))
+        self.w = (0.0, 0.0, 0.0)
+        self.u = (0.0, 0.0, 0.0)
+        self.fc = (0.0, 0.0, GRAVITY)
+        self.fb = (0.0, 0.0, GRAVITY)
+        self.a_prev = (0.0, 0.0, 0.0)
+        self.g_prev = (0.0, 0.0, 0.0)
+        self.f = (0.0, 0.0, GRAVITY)
+        self.w_end = (0.0, 0.0, 0.0)
+        self.alpha = (0.0, 0.0, 0.0)
+        self.started = False
+
+    # ------------------------------------------------------------------
+    # start, snapshots
+
+    def start(self, q, tip_mm, v_mm_s, f, g) -> None:
+        """Begin a track: orientation ``q`` (C in W), tip position (mm), velocity (mm/s); last IMU sample ``f, g``.
+
+        The calibration part of the state (biases, corrections, lever arm, offsets)
+        and its covariance are kept from an earlier track of this stylus; attitude,
+        position and velocity restart from their priors.
+        """
+        m, n = self.m, self.noise
+        m[_Q:_Q + 4] = q
+        self.R = qrot_matrix(q)
+        lr = m[_LR:_LR + 3]
+        R = self.R
+        m[_P:_P + 3] = [tip_mm[i] - (R[3 * i] * lr[0] + R[3 * i + 1] * lr[1] + R[3 * i + 2] * lr[2]) for i in range(3)]
+        m[_V:_V + 3] = v_mm_s
+        P = self.P
+        P[_KIN_ERR, :] = 0.0
+        P[:, _KIN_ERR] = 0.0
+        d = np.zeros(N_ERR)
+        d[XTH] = (n.att0_deg * _DEG) ** 2
+        d[XP] = n.pos0_mm ** 2
+        d[XV] = n.vel0_mm_s ** 2
+        P[_KIN_ERR, _KIN_ERR] = d[_KIN_ERR]
+        # p = tip - R r: the accelerometer's position is as uncertain as the lever arm makes it,
+        # P_pp = s^2 I + R P_rr R^T, P_pr = -R P_rr (else one fix would "measure" the lever arm)
+        Rm = np.array(self.R).reshape(3, 3)
+        Prr = P[XLR, XLR]
+        P[XP, XP] += Rm @ Prr @ Rm.T
+        P[XP, XLR] = -Rm @ Prr
+        P[XLR, XP] = P[XP, XLR].T
+        self.g_prev = (float(g[0]), float(g[1]), float(g[2]))
+        self.w_end = tuple(self.g_prev[i] - m[_BG + i] for i in range(3))
+        self.alpha = (0.0, 0.0, 0.0)
+        self.f = (float(f[0]), float(f[1]), float(f[2]))
+        self._forces(self.f)
+        self.a_prev = self._accel()
+        self.started = True
+
+    def snapshot(self) -> tuple:
+        """Everything a rewind must restore (a copy)."""
+        return (self.m.copy(), self.P.copy(), self.R, self.w, self.u, self.fc, self.fb, self.a_prev, self.g_prev,
+                self.f, self.Rpos, self.w_end, self.alpha)
+
+    def restore(self, snap: tuple) -> None:
+        """Return to a :meth:`snapshot` (its arrays are copied, so the snapshot stays valid)."""
+        (m, P, self.R, self.w, self.u, self.fc, self.fb, self.a_prev, self.g_prev, self.f, self.Rpos, self.w_end,
+         self.alpha) = snap
+        self.m[:] = m
+        self.P[:] = P
+
+    # ------------------------------------------------------------------
+    # strapdown (mean, per tick)
+
+    def _forces(self, f) -> None:
+        """``f_b = f - b_a`` and ``f_C = (I + E_a) f_b`` from the specific force (m/s^2)."""
+        m = self.m
+        b0, b1, b2 = f[0] - m[_BA], f[1] - m[_BA + 1], f[2] - m[_BA + 2]
+        e = m[_EA:_EA + 9]
+        self.fb = (b0, b1, b2)
+        self.fc = (b0 + e[0] * b0 + e[1] * b1 + e[2] * b2,
+                   b1 + e[3] * b0 + e[4] * b1 + e[5] * b2,
+                   b2 + e[6] * b0 + e[7] * b1 + e[8] * b2)
+
+    def _accel(self):
+        """``a = 1000 (R f_C - G e_z)``, mm/s^2, W."""
+        R, c = self.R, self.fc
+        return (1000.0 * (R[0] * c[0] + R[1] * c[1] + R[2] * c[2]),
+                1000.0 * (R[3] * c[0] + R[4] * c[1] + R[5] * c[2]),
+                1000.0 * (R[6] * c[0] + R[7] * c[1] + R[8] * c[2] - GRAVITY))
+
+    def propagate(self, dt: float, f, g) -> None:
+        """One IMU step of ``dt`` s with specific force ``f`` (m/s^2) and angular rate ``g`` (rad/s), body B."""
+        m = self.m
+        gp = self.g_prev
+        u0 = 0.5 * (gp[0] + g[0]) - m[_BG]  # u = (g_prev + g) / 2 - b_g
+        u1 = 0.5 * (gp[1] + g[1]) - m[_BG + 1]
+        u2 = 0.5 * (gp[2] + g[2]) - m[_BG + 2]
+        e = m[_EG:_EG + 9]
+        w0 = u0 + e[0] * u0 + e[1] * u1 + e[2] * u2  # w = (I + E_g) u
+        w1 = u1 + e[3] * u0 + e[4] * u1 + e[5] * u2
+        w2 = u2 + e[6] * u0 + e[7] * u1 + e[8] * u2
+        g0, g1, g2 = g[0] - m[_BG], g[1] - m[_BG + 1], g[2] - m[_BG + 2]
+        we = (g0 + e[0] * g0 + e[1] * g1 + e[2] * g2,  # the rate at this sample, (I + E_g)(g - b_g)
+              g1 + e[3] * g0 + e[4] * g1 + e[5] * g2,
+              g2 + e[6] * g0 + e[7] * g1 + e[8] * g2)
+        wp = self.w_end
+        self.alpha = ((we[0] - wp[0]) / dt, (we[1] - wp[1]) / dt, (we[2] - wp[2]) / dt)  # rad/s^2
+        self.w_end = we
+        q = qmul((m[0], m[1], m[2], m[3]), qexp(w0 * dt, w1 * dt, w2 * dt))  # q <- q Exp(w dt)
+        s = 1.0 / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+        q = (q[0] * s, q[1] * s, q[2] * s, q[3] * s)
+        m[0], m[1], m[2], m[3] = q
+        self.R = qrot_matrix(q)
+        self.u = (u0, u1, u2)
+        self.w = (w0, w1, w2)
+        self.g_prev = (g[0], g[1], g[2])
+        self.f = f
+        self._forces(f)
+        a = self._accel()
+        ap = self.a_prev
+        h = 0.5 * dt
+        m0, m1, m2 = h * (ap[0] + a[0]), h * (ap[1] + a[1]), h * (ap[2] + a[2])  # dv = (a_prev + a) dt / 2
+        m[_P] += (m[_V] + 0.5 * m0) * dt  # p += v dt + (a_prev + a) dt^2 / 4
+        m[_P + 1] += (m[_V + 1] + 0.5 * m1) * dt
+        m[_P + 2] += (m[_V + 2] + 0.5 * m2) * dt
+        m[_V] += m0
+        m[_V + 1] += m1
+        m[_V + 2] += m2
+        self.a_prev = a
+
+    # ------------------------------------------------------------------
+    # covariance (per interval)
+
+    def propagate_cov(self, T: float) -> None:
+        """Propagate ``P`` over the last ``T`` s with the Jacobian at the current state (module docstring)."""
+        if T <= 0.0:
+            return
+        A = self._A
+        m = self.m
+        R = np.array(self.R).reshape(3, 3)
+        Eg = np.array(m[_EG:_EG + 9]).reshape(3, 3)
+        Ea = np.array(m[_EA:_EA + 9]).reshape(3, 3)
+        A[XTH, XTH] = -_skew(self.w)  # dtheta' = -[w]x dtheta - (I + E_g) db_g + U(u) dE_g
+        A[XTH, XBG] = -(np.eye(3) + Eg)
+        A[XTH, XEG] = _U(self.u)
+        A[XV, XTH] = -1000.0 * (R @ _skew(self.fc))  # dv' = 1000 (-R [f_C]x dtheta - R (I+E_a) db_a + R U(f_b) dE_a)
+        A[XV, XBA] = -1000.0 * (R @ (np.eye(3) + Ea))
+        A[XV, XEA] = 1000.0 * (R @ _U(self.fb))
+        AT = A * T
+        F = self._I + AT + 0.5 * (AT @ AT)  # F = I + A T + (A T)^2 / 2
+        AQ = A * self.qc  # A Qc (Qc diagonal)
+        Qd = np.diag(self.qc * T) + (0.5 * T * T) * (AQ + AQ.T) + (T ** 3 / 3.0) * (AQ @ A.T)
+        self.P = F @ self.P @ F.T + Qd
+
+    # ------------------------------------------------------------------
+    # measurements
+
+    def _update(self, H: np.ndarray, y: np.ndarray, Rm: np.ndarray) -> float | None:
+        """Kalman update with innovation ``y``; returns its ``d^2``, or None when gated out (nothing changed)."""
+        P = self.P
+        PHt = P @ H.T
+        S = H @ PHt + Rm
+        Si = np.linalg.inv(S)
+        d2 = float(y @ Si @ y)  # Mahalanobis distance of the innovation
+        if self.gate > 0.0 and d2 > self.gate:
+            return None
+        K = PHt @ Si
+        dx = K @ y
+        IKH = self._I - K @ H
+        self.P = IKH @ P @ IKH.T + K @ Rm @ K.T  # Joseph form
+        self._inject(dx)
+        return d2
+
+    def _inject(self, dx: np.ndarray) -> None:
+        """Add the error estimate to the mean (attitude through ``q <- q Exp(dtheta)``)."""
+        m = self.m
+        q = qmul((m[0], m[1], m[2], m[3]), qexp(float(dx[0]), float(dx[1]), float(dx[2])))
+        s = 1.0 / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+        m[0], m[1], m[2], m[3] = q[0] * s, q[1] * s, q[2] * s, q[3] * s
+        d = dx[3:].tolist()
+        for i, k in enumerate(range(_BG, _NM)):
+            m[k] += d[i]
+        self.R = qrot_matrix((m[0], m[1], m[2], m[3]))
+        self._forces(self.f)  # the state changed: the sample's derived quantities follow it
+        self.a_prev = self._accel()
+
+    def update_orientation(self, q_m, dt: float, lag_sigma_s: float | None = None) -> float | None:
+        """A DMP quaternion ``q_m`` (C in D) for the instant ``dt`` s after the current tick.
+
+        Returns the innovation's ``d^2``, or None when the gate rejected it.
+        """
+        m = self.m
+        w = self.w
+        q = qmul((m[0], m[1], m[2], m[3]), qexp(w[0] * dt, w[1] * dt, w[2] * dt))  # R Exp(w dt)
+        half = -0.5 * m[_PSI]
+        h = qmul((math.cos(half), 0.0, 0.0, math.sin(half)), q)  # h = Rz(-psi) R Exp(w dt)
+        hinv = (h[0], -h[1], -h[2], -h[3])
+        y = np.array(qlog(qmul(hinv, tuple(q_m))))  # r = Log(h^T R_m)
+        Rh = qrot_matrix(h)
+        H = np.zeros((3, N_ERR))
+        H[:, XTH] = np.eye(3)
+        H[:, XPSI] = (-Rh[6], -Rh[7], -Rh[8])  # -h^T e_z: the world up axis in C
+        n = self.noise
+        lag = n.dmp_lag_sigma_ms * 1e-3 if lag_sigma_s is None else lag_sigma_s
+        var = (n.dmp_sigma_deg * _DEG) ** 2 + (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]) * lag * lag
+        return self._update(H, y, np.eye(3) * var)
+
+    def tip(self, dt: float = 0.0):
+        """Tip position (mm, W) ``dt`` s after the current tick: ``p + v dt + R Exp(w dt) r``."""
+        m = self.m
+        w = self.w
+        R = qrot_matrix(qmul((m[0], m[1], m[2], m[3]), qexp(w[0] * dt, w[1] * dt, w[2] * dt))) if dt else self.R
+        r0, r1, r2 = m[_LR], m[_LR + 1], m[_LR + 2]
+        return (m[_P] + m[_V] * dt + R[0] * r0 + R[1] * r1 + R[2] * r2,
+                m[_P + 1] + m[_V + 1] * dt + R[3] * r0 + R[4] * r1 + R[5] * r2,
+                m[_P + 2] + m[_V + 2] * dt + R[6] * r0 + R[7] * r1 + R[8] * r2)
+
+    def tip_velocity(self):
+        """Tip velocity (mm/s, W): ``v + R (w x r)``."""
+        m = self.m
+        w = self.w
+        r0, r1, r2 = m[_LR], m[_LR + 1], m[_LR + 2]
+        c0, c1, c2 = w[1] * r2 - w[2] * r1, w[2] * r0 - w[0] * r2, w[0] * r1 - w[1] * r0  # w x r
+        R = self.R
+        return (m[_V] + R[0] * c0 + R[1] * c1 + R[2] * c2,
+                m[_V + 1] + R[3] * c0 + R[4] * c1 + R[5] * c2,
+                m[_V + 2] + R[6] * c0 + R[7] * c1 + R[8] * c2)
+
+    def update_position(self, z, dt: float) -> tuple[float | None, np.ndarray]:
+        """A stereo tip fix ``z`` (mm, W) for the instant ``dt`` s after the current tick.
+
+        The fix noise ``R`` (3x3, mm^2) is learned from the post-fit residuals
+        ``e = z - h(x+)``, whose covariance is ``R - H P+ H^T``::
+
+            R <- (1 - a) R + a (e e^T + H P+ H^T),   a = 1 / pos_noise_fixes
+
+        (residual-based adaptive estimation), which follows a rig's anisotropic noise
+        (depth several times the lateral) without configuration.
+
+        Returns ``(d2, y)``: the innovation's ``d^2`` (None when gated out) and the innovation (mm).
+        """
+        m = self.m
+        dtp = dt + m[_DTS] * 1e-3  # the sample instant, corrected by the stereo time offset
+        h = self.tip(dtp)
+        y = np.array((z[0] - h[0], z[1] - h[1], z[2] - h[2]))
+        R = np.array(self.R).reshape(3, 3)
+        r = np.array(m[_LR:_LR + 3])
+        vt = self.tip_velocity()
+        H = np.zeros((3, N_ERR))
+        H[:, XP] = np.eye(3)
+        H[:, XV] = np.eye(3) * dtp
+        H[:, XTH] = -(R @ _skew(r))  # d(R Exp(dtheta) r) = -R [r]x dtheta
+        H[:, XLR] = R
+        H[:, XDTS] = (vt[0] * 1e-3, vt[1] * 1e-3, vt[2] * 1e-3)  # mm per ms of time offset
+        d2 = self._update(H, y, self.Rpos)
+        if d2 is not None and self.r_alpha > 0.0:
+            h = self.tip(dt + m[_DTS] * 1e-3)
+            e = np.array((z[0] - h[0], z[1] - h[1], z[2] - h[2]))  # post-fit residual
+            Rn = (1.0 - self.r_alpha) * self.Rpos + self.r_alpha * (np.outer(e, e) + H @ self.P @ H.T)
+            self.Rpos = 0.5 * (Rn + Rn.T) + self._r_floor
+        return d2, y
+
+    # ------------------------------------------------------------------
+    # outputs
+
+    def orientation(self):
+        """Orientation of C in W (w, x, y, z) at the current tick, w >= 0."""
+        m = self.m
+        return (m[0], m[1], m[2], m[3]) if m[0] >= 0.0 else (-m[0], -m[1], -m[2], -m[3])
+
+    def ahead(self, d: float):
+        """Tip position (mm) and orientation ``d`` s after the current tick, extrapolated to second order.
+
+        ``phi = w d + alpha d^2 / 2`` from the rate at the sample and its change per step,
+        ``q(d) = q Exp(phi)``, ``tip(d) = p + v d + a d^2 / 2 + R(q(d)) r``.  Used to
+        publish the pose at the IMU sample's instant from a state that lags it by the
+        sensors' filter delay.
+        """
+        m = self.m
+        w, al = self.w_end, self.alpha
+        h = 0.5 * d * d
+        q = qmul((m[0], m[1], m[2], m[3]), qexp(w[0] * d + al[0] * h, w[1] * d + al[1] * h, w[2] * d + al[2] * h))
+        if q[0] < 0.0:
+            q = (-q[0], -q[1], -q[2], -q[3])
+        R = qrot_matrix(q)
+        a = self.a_prev
+        r0, r1, r2 = m[_LR], m[_LR + 1], m[_LR + 2]
+        tip = (m[_P] + m[_V] * d + a[0] * h + R[0] * r0 + R[1] * r1 + R[2] * r2,
+               m[_P + 1] + m[_V + 1] * d + a[1] * h + R[3] * r0 + R[4] * r1 + R[5] * r2,
+               m[_P + 2] + m[_V + 2] * d + a[2] * h + R[6] * r0 + R[7] * r1 + R[8] * r2)
+        return tip, q
+
+    def tip_cov(self) -> np.ndarray:
+        """Covariance of the tip position (mm^2, 3x3) at the last covariance step."""
+        R = np.array(self.R).reshape(3, 3)
+        r = np.array(self.m[_LR:_LR + 3])
+        J = np.zeros((3, N_ERR))
+        J[:, XP] = np.eye(3)
+        J[:, XTH] = -(R @ _skew(r))
+        J[:, XLR] = R
+        return J @ self.P @ J.T
+
+    def inflate_attitude(self, deg: float) -> None:
+        """Widen the attitude covariance (a track that lost its DMP fixes: re-acquire)."""
+        for i in range(3):
+            self.P[i, i] += (deg * _DEG) ** 2
+
+    def inflate_kinematics(self, pos_mm: float, vel_mm_s: float) -> None:
+        """Widen the position and velocity covariance (a track that lost its fixes: re-acquire)."""
+        P = self.P
+        for i in range(15, 18):
+            P[i, i] += pos_mm ** 2
+        for i in range(18, 21):
+            P[i, i] += vel_mm_s ** 2

@@ -1,0 +1,187 @@
+"""The physics-first estimator as a tracker's pose engine (``FusionConfig(estimator="filter")``, the default).
+
+Per stylus, an :class:`~fusiond.core.estimator.Estimator` (strapdown error-state Kalman
+filter) inside a :class:`~fusiond.core.timeline.Timeline` (every fix applied at its own
+instant, late ones by rewind).  The tracker hands it ticks and fixes; it hands back the pose
+of each tick with its 1-sigma.
+
+Time
+----
+The raw gyro and accelerometer lag the motion by their low-pass filter (DLPF_CFG 3:
+4.8 / 4.9 ms, ``gyro_delay_ms``), so the state at tick ``t_k`` is the motion at
+``t_k - d``.  Fixes arrive from the tracker at their *motion* instants (a stereo exposure;
+a DMP stamp minus its estimated lag and the gyro delay) and are filed at ``t + d``.  The
+published pose is extrapolated (:meth:`Estimator.ahead`) by ``d`` plus the inertial link's
+one-way latency (``imu_link_latency_ms``), which the clock mapping cannot see and which
+makes the mapped sample instant that much late: the pose is then the stylus at its
+stamped instant.
+
+Initialisation needs one DMP fix and one stereo fix at most ``init_max_fix_age_s`` old;
+the calibration the estimator learned (biases, correction matrices, lever arm, offsets)
+is kept across re-initialisations of the same stylus.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from fusiond.core.estimator import XLR, XP, XTH, XV, Estimator, NoiseModel, _skew
+from fusiond.core.timeline import APPLIED, ORI, POS, REJECTED, TOO_OLD, Timeline
+from fusiond.protocol import M_ORI, M_POS, quat_to_ypr_deg
+from fusiond.core.poses import wrap180
+
+__all__ = ["FilterEngine"]
+
+_LAG_UNSETTLED_S = 10e-3  # placement sigma of a DMP fix while the lag estimate is not ready, s
+_LAG_SETTLED_S = 0.3e-3  # and once it is (the estimator is within ~0.3 ms of the simulator's lag)
+_DEG = 180.0 / math.pi
+
+
+class FilterEngine:
+    """The estimator's pose state of one stylus, driven by its :class:`~fusiond.core.tracker.Tracker`.
+
+    Parameters
+    ----------
+    host : Tracker
+        Read for ``period`` (us), ``pos_fixes``, ``dmp_newest``, ``lag``, ``counts``.
+    config : FusionConfig
+    """
+
+    need_o = False
+    need_p = False
+
+    def __init__(self, host, config) -> None:
+        self.host = host
+        self.est = Estimator(NoiseModel(), tuple(config.lever_arm_mm), float(config.stereo_sigma_mm),
+                             float(config.gate_chi2))
+        rate = float(config.max_imu_rate_hz)
+        self.tl = Timeline(self.est, int(math.ceil(config.history_s * rate)) + 2, int(self.est.noise.cov_step_s * 1e6))
+        self._delay_us = int(round(float(config.gyro_delay_ms) * 1e3))
+        self._rewind = bool(config.rewind)
+        # a pose is for its IMU sample's instant: the state lags it by the filter delay and the link latency
+        self._ahead_s = (float(config.gyro_delay_ms) + float(config.imu_link_latency_ms)) * 1e-3
+        self._a = (0.0, 0.0, 9.80665)
+        self._g = (0.0, 0.0, 0.0)
+        self._t = 0
+        self._cov_t = -1  # tick of the cached pose covariance
+        self._sig = (None, None)
+
+    # ------------------------------------------------------------------
+    # initialisation
+
+    def reset(self) -> None:
+        """Forget the track (its calibration stays in the estimator)."""
+        self._cov_t = -1
+
+    def raw(self, t: int, a, g) -> None:
+        """One IMU sample while initializing (the newest is the start's)."""
+        self._t, self._a, self._g = t, a, g
+
+    def ready(self, t: int) -> bool:
+        """A DMP fix and a stereo fix are at hand (the tracker checked their ages)."""
+        return self.host.dmp_newest is not None and self.host.pos_fixes.t != []
+
+    def start(self, t: int) -> None:
+        """Begin the track at tick ``t``: the newest DMP orientation, the newest fix moved to ``t``."""
+        pf = self.host.pos_fixes
+        p_new = pf.v[-1].copy()
+        vel = np.zeros(3)
+        if len(pf.t) >= 2 and 0 < pf.t[-1] - pf.t[-2] <= 200_000:
+            vel = (pf.v[-1] - pf.v[-2]) / ((pf.t[-1] - pf.t[-2]) * 1e-6)  # mm/s between the two newest fixes
+            p_new += vel * (t - self._delay_us - pf.t[-1]) * 1e-6  # p = p_f + v (t - t_f)
+        self.est.start(tuple(self.host.dmp_newest[1]), p_new, vel, self._a, self._g)
+        self.tl.start(t)
+        self._t = t
+        self._cov_t = -1
+
+    # ------------------------------------------------------------------
+    # the tick (one stage: no cells)
+
+    def begin(self, t: int, a, g) -> None:
+        """Propagate through one IMU tick (fixes filed for it are applied there)."""
+        self._t = t
+        period = self.host.period
+        self.tl.tick(t, period * 1e-6, a, g, 0.5 * period)
+
+    def orient(self, dypr) -> None:
+        pass
+
+    def finish(self, dp) -> int:
+        """The fix flags the tick's pose carries: fixes accepted since the previous pose."""
+        fl = self.tl.applied_since
+        m = (M_POS if fl[0] else 0) | (M_ORI if fl[1] else 0)
+        fl[0] = fl[1] = 0
+        return m
+
+    def pose(self) -> tuple:
+        """``(p, q, ypr, p_sigma, q_sigma)`` at the tick's stamped instant (mm, wxyz, deg, mm, deg)."""
+        p, q = self.est.ahead(self._ahead_s)
+        y, pi, r = quat_to_ypr_deg(q)
+        ps, qs = self._sigma()
+        return ((float(p[0]), float(p[1]), float(p[2])), q, (wrap180(y), pi, r), ps, qs)
+
+    def _sigma(self) -> tuple[float, float]:
+        """Per-axis 1-sigma of the published tip (mm) and orientation (deg).
+
+        ``J P J^T`` of the tip ``d`` s ahead, ``J = [dp I, dv d I, dtheta -R[r]x, dr R]``, with
+        ``P`` from the last covariance step and ``d`` the time since it plus the look-ahead;
+        the orientation's from the attitude block plus the gyro's angle random walk over ``d``.
+        Computed once per covariance step and then reused with the same ``d``: a pose between
+        steps is at most ``cov_step_s`` staler.
+        """
+        tl = self.tl
+        if tl.t_cov == self._cov_t:
+            return self._sig
+        est = self.est
+        d = self._ahead_s
+        P = est.P
+        R = np.array(est.R).reshape(3, 3)
+        r = np.array(est.m[34:37])
+        J = np.zeros((3, P.shape[0]))
+        J[:, XP] = np.eye(3)
+        J[:, XV] = np.eye(3) * d
+        J[:, XTH] = -(R @ _skew(r))
+        J[:, XLR] = R
+        cp = J @ P @ J.T
+        ps = math.sqrt(max(np.trace(cp), 0.0) / 3.0)
+        qv = np.trace(P[XTH, XTH]) / 3.0 + est.noise.gyro_arw ** 2 * d
+        self._sig = (ps, math.sqrt(max(qv, 0.0)) * _DEG)
+        self._cov_t = tl.t_cov
+        return self._sig
+
+    # ------------------------------------------------------------------
+    # fixes
+
+    def place(self, kind: int, t: int, v, seq: int) -> None:
+        """File a fix for motion instant ``t`` us (0 position mm, 1 DMP quaternion wxyz)."""
+        host = self.host
+        if kind == 0:
+            value, k = tuple(v), POS
+        else:
+            lag = host.lag
+            value, k = (tuple(v), _LAG_SETTLED_S if lag is None or lag.ready else _LAG_UNSETTLED_S), ORI
+        t_tick = t + self._delay_us if self._rewind else host.t_last  # rewind off: applied on arrival
+        r = self.tl.file(k, t_tick, seq, value, 0.5 * host.period)
+        if r == TOO_OLD:
+            host.counts["fix_too_old"] += 1
+        elif r in (APPLIED, REJECTED):  # filed at a past tick: the ticks since were run again
+            host.counts["rewinds_pos" if kind == 0 else "rewinds_ori"] += 1
+
+    def status(self) -> dict:
+        """Engine-specific status keys: the gate's and the rewind's counters, what the filter learned."""
+        c = self.tl.counts
+        est = self.est
+        m = est.m
+        sd = np.sqrt(np.clip(np.diag(est.P), 0.0, None))
+        return {
+            "estimator": "filter",
+            "gated": {"pos": c["gated_pos"], "ori": c["gated_ori"], "resets": c["gate_resets"]},
+            "applied": {"pos": c["applied_pos"], "ori": c["applied_ori"]},
+            "rewound_ticks": c["rewound_ticks"],
+            "lever_arm_mm": [round(x, 2) for x in m[34:37]],
+            "stereo_offset_ms": round(m[38], 3),
+            "stereo_noise_mm": [round(math.sqrt(max(x, 0.0)), 3) for x in np.diag(est.Rpos)],
+            "sigma_lever_mm": [round(float(x), 2) for x in sd[33:36]],
+        }

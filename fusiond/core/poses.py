@@ -1,0 +1,98 @@
+"""Pose and angle maths shared by the fusion core: the pose record, Euler angles, the angle wrap.
+
+Conventions (docs/DEVELOPING.md): quaternions ``(w, x, y, z)`` rotate body vectors into the
+ENU fusion frame; Euler angles are ``[yaw, pitch, roll]`` in degrees, intrinsic Z-Y'-X''; an
+angle is wrapped into ``[-180, 180)`` (:func:`wrap180`, the one wrap of the project).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["PoseEstimate", "ypr_to_quat", "wrap180", "wrap180_array", "CASES", "cases_of"]
+
+_RAD = math.pi / 180.0
+
+CASES = ("imu_only", "pos_fix", "ori_fix", "both")
+"""The paper's four cases of a tick, named by the fixes a pose carries (``m`` 0, 1, 2, 3)."""
+
+
+def cases_of(m: int) -> str:
+    """The case a pose with flags ``m`` counts under (:data:`CASES`)."""
+    return CASES[m & 3]
+
+
+@dataclass(frozen=True, slots=True)
+class PoseEstimate:
+    """One fused pose, produced per processed IMU tick (re-exported by :mod:`fusiond.core.fusion`).
+
+    Attributes
+    ----------
+    dev : int
+        Stylus id.
+    imu_seq : int
+        ``seq`` of the IMU datagram of this tick.
+    ts_us : int
+        The IMU sample instant on the daemon clock (UNIX epoch), us.
+    p : tuple of 3 float
+        Tip position, mm, ENU fusion frame.
+    q : tuple of 4 float
+        Orientation (w, x, y, z), body -> ENU.
+    ypr : tuple of 3 float
+        ``[yaw, pitch, roll]`` deg, intrinsic Z-Y'-X'', yaw in [-180, 180).
+    m : int
+        Flags: :data:`~fusiond.protocol.M_POS` (1) position from a stereo fix
+        at this tick, :data:`~fusiond.protocol.M_ORI` (2) orientation from a
+        DMP fix (see the module docstring for late fixes).
+    arrival_us : int
+        Arrival of the IMU datagram on the daemon clock, us.
+    p_sigma_mm : float or None
+        1-sigma of the position, mm (the root of the mean of the three axes' variances),
+        from the estimator's covariance; None when the estimator gives none.
+    q_sigma_deg : float or None
+        1-sigma of the orientation, deg (the same mean over the three rotation axes).
+    """
+
+    dev: int
+    imu_seq: int
+    ts_us: int
+    p: tuple[float, float, float]
+    q: tuple[float, float, float, float]
+    ypr: tuple[float, float, float]
+    m: int
+    arrival_us: int
+    p_sigma_mm: float | None = None
+    q_sigma_deg: float | None = None
+
+
+def ypr_to_quat(yaw: float, pitch: float, roll: float) -> tuple[float, float, float, float]:
+    """Unit quaternion (w, x, y, z) of intrinsic Z-Y'-X'' Euler angles in degrees.
+
+    q = q_z(yaw) * q_y(pitch) * q_x(roll), the inverse of
+    :func:`fusiond.protocol.quat_to_ypr_deg`.
+    """
+    hy, hp, hr = 0.5 * yaw * _RAD, 0.5 * pitch * _RAD, 0.5 * roll * _RAD
+    cy, sy = math.cos(hy), math.sin(hy)
+    cp, sp = math.cos(hp), math.sin(hp)
+    cr, sr = math.cos(hr), math.sin(hr)
+    return (
+        cr * cp * cy + sr * sp * sy,  # w
+        sr * cp * cy - cr * sp * sy,  # x
+        cr * sp * cy + sr * cp * sy,  # y
+        cr * cp * sy - sr * sp * cy,  # z
+    )
+
+
+def wrap180(x: float) -> float:
+    """Angle in degrees wrapped into [-180, 180)."""
+    return (x + 180.0) % 360.0 - 180.0
+
+
+
+
+def wrap180_array(x):
+    """:func:`wrap180` for arrays (degrees into ``[-180, 180)``)."""
+    return (np.asarray(x, dtype=np.float64) + 180.0) % 360.0 - 180.0

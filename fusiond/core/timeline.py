@@ -1,0 +1,239 @@
+"""Every fix applied at its own instant: the estimator's history and rewind.
+
+Stereo fixes arrive 20-60 ms after their exposure, DMP quaternions describe
+the motion 5-20 ms before their stamp: by the time a fix is known, the
+stylus's IMU ticks have moved past its instant.  :class:`Timeline` keeps, for
+the last ``capacity`` ticks, each tick's IMU input and, at every covariance
+step, a snapshot of the :class:`~fusiond.core.estimator.Estimator`.  A fix
+for a past instant is filed with its tick (the first tick at or after
+``t - tol``, ``tol`` half an IMU period), the estimator returns to the newest
+snapshot before that tick, and the ticks since are run again with every fix
+in its place (the approach of robot_localization's history rewind).  A fix
+for an instant after the newest tick waits for its tick.
+
+What a tick does is a function of the ticks and fixes in time order only::
+
+    propagate the mean (strapdown)
+    if a fix is filed at this tick, or cov_step has passed since the last step:
+        propagate the covariance over the interval since the last step
+        apply this tick's fixes in the order (instant, kind, seq)
+        snapshot
+
+so a late fix placed by rewind gives exactly the state the same fix gives
+when it arrives on time.  Only the mean is propagated per tick; a rewind of
+35 ms at 200 Hz re-runs about 7 mean steps and 4 covariance steps.
+
+Pure: times are integer microseconds given by the caller.
+"""
+
+from __future__ import annotations
+
+import bisect
+
+from fusiond.core.estimator import Estimator
+
+__all__ = ["Timeline", "POS", "ORI", "APPLIED", "PENDING", "TOO_OLD", "REJECTED", "REFILED"]
+
+POS = 0  # a stereo tip fix (mm, W)
+ORI = 1  # a DMP quaternion (C in D) and the sigma of its placement in time, s
+
+# results of filing a fix
+APPLIED = 1  # applied (on its tick, now or by a rewind)
+PENDING = 2  # for an instant after the newest tick: waits
+TOO_OLD = 3  # older than the history: dropped
+REJECTED = 4  # applied to its tick but outside the innovation gate
+REFILED = 5  # the same (kind, seq) was already filed: ignored
+
+_NEW, _TAKEN, _GATED = 0, 1, 2
+
+RESET_AFTER = (4, 20)  # consecutive gated-out fixes (pos, ori) after which the track re-acquires
+
+
+class Timeline:
+    """History of one stylus's ticks and fixes around an :class:`Estimator`.
+
+    Parameters
+    ----------
+    est : Estimator
+        Started by the caller (:meth:`Estimator.start`) before the first :meth:`tick`.
+    capacity : int
+        Ticks kept (history span times the highest IMU rate).
+    cov_step_us : int
+        Longest interval between covariance steps, us.
+
+    Attributes
+    ----------
+    counts : dict
+        ``applied_pos``, ``applied_ori``, ``gated_pos``, ``gated_ori`` (fixes whose first
+        application was outside the gate), ``too_old``, ``rewinds``, ``rewound_ticks``,
+        ``gate_resets``.
+    """
+
+    __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "base", "snaps", "fixes", "pending",
+                 "t_cov", "counts", "_state", "applied_since", "rejects")
+
+    def __init__(self, est: Estimator, capacity: int, cov_step_us: int) -> None:
+        self.est = est
+        self.capacity = max(4, int(capacity))
+        self.cov_step_us = int(cov_step_us)
+        self.t: list[int] = []  # tick instants, us (tracker time)
+        self.dt: list[float] = []  # step lengths, s
+        self.f: list = []
+        self.g: list = []
+        self.base = 0  # absolute index of self.t[0]
+        self.snaps: dict[int, tuple] = {}  # absolute tick -> (estimator snapshot, t_cov, rejects) after that tick
+        self.fixes: dict[int, list] = {}  # absolute tick -> [(t_us, kind, seq, value), ...] sorted
+        self.pending: list = []  # fixes after the newest tick, sorted by instant
+        self.t_cov = 0  # instant of the last covariance step, us
+        self.rejects = [0, 0]  # consecutive gated-out fixes per kind
+        self.applied_since = [0, 0]  # fixes applied since the caller last took the flags (pos, ori)
+        self.counts = dict.fromkeys(("applied_pos", "applied_ori", "gated_pos", "gated_ori", "too_old",
+                                     "rewinds", "rewound_ticks", "gate_resets"), 0)
+        # (kind, seq) filed and still in the history -> _NEW (not applied yet), _TAKEN (accepted once:
+        # counted and flagged), _GATED (its latest application was gated out)
+        self._state: dict = {}
+
+    # ------------------------------------------------------------------
+
+    @property
+    def newest(self) -> int:
+        """Absolute index of the newest tick (-1 before the first)."""
+        return self.base + len(self.t) - 1
+
+    def start(self, t_us: int) -> None:
+        """Begin at instant ``t_us`` (the tick the estimator was started on)."""
+        self.t, self.dt, self.f, self.g = [t_us], [0.0], [self.est.f], [self.est.g_prev]
+        self.base = 0
+        self.fixes.clear()
+        self.pending.clear()
+        self._state.clear()
+        self.t_cov = t_us
+        self.rejects = [0, 0]
+        self.snaps = {0: (self.est.snapshot(), t_us, (0, 0))}
+
+    def tick(self, t_us: int, dt_s: float, f, g, tol_us: float) -> None:
+        """Append and run one IMU tick (``dt_s`` s after the previous, inputs in body axes)."""
+        self.t.append(t_us)
+        self.dt.append(dt_s)
+        self.f.append(f)
+        self.g.append(g)
+        i = self.newest
+        pend = self.pending
+        while pend and pend[0][0] <= t_us + tol_us:  # waiting fixes whose tick this is
+            self.fixes.setdefault(i, []).append(pend.pop(0))
+        if i in self.fixes:
+            self.fixes[i].sort(key=_order)
+        self._run(i)
+        if len(self.t) > self.capacity:
+            self._trim()
+
+    def file(self, kind: int, t_us: int, seq: int, value, tol_us: float) -> int:
+        """File a fix for instant ``t_us``; returns APPLIED, REJECTED, PENDING, TOO_OLD or REFILED."""
+        key = (kind, seq)
+        if key in self._state:
+            return REFILED
+        item = (t_us, kind, seq, value)
+        ts = self.t
+        if t_us > ts[-1] + tol_us:
+            bisect.insort(self.pending, item, key=_order)
+            self._state[key] = _NEW
+            return PENDING
+        k = bisect.bisect_left(ts, t_us - tol_us)  # first tick at or after t - tol
+        s = self._snapshot_before(self.base + k)
+        if s is None:
+            self.counts["too_old"] += 1
+            return TOO_OLD
+        self._state[key] = _NEW
+        lst = self.fixes.setdefault(self.base + k, [])
+        lst.append(item)
+        lst.sort(key=_order)
+        self._rewind(s)
+        return REJECTED if self._state[key] == _GATED else APPLIED
+
+    # ------------------------------------------------------------------
+
+    def _snapshot_before(self, k: int) -> int | None:
+        """The newest snapshot index strictly before tick ``k`` (None when the history does not reach)."""
+        best = None
+        for s in self.snaps:
+            if s < k and (best is None or s > best):
+                best = s
+        return best
+
+    def _rewind(self, s: int) -> None:
+        """Return to the snapshot after tick ``s`` and run the ticks after it again."""
+        snap, self.t_cov, rej = self.snaps[s]
+        self.est.restore(snap)
+        self.rejects = list(rej)
+        for k in [k for k in self.snaps if k > s]:
+            del self.snaps[k]
+        self.counts["rewinds"] += 1
+        n = self.newest
+        self.counts["rewound_ticks"] += n - s
+        for i in range(s + 1, n + 1):
+            self._run(i)
+
+    def _run(self, i: int) -> None:
+        est = self.est
+        j = i - self.base
+        est.propagate(self.dt[j], self.f[j], self.g[j])
+        t = self.t[j]
+        fx = self.fixes.get(i)
+        if fx is None and t - self.t_cov < self.cov_step_us:
+            return
+        est.propagate_cov((t - self.t_cov) * 1e-6)
+        self.t_cov = t
+        if fx:
+            for item in fx:
+                self._apply(item, t)
+        self.snaps[i] = (est.snapshot(), t, (self.rejects[0], self.rejects[1]))
+
+    def _apply(self, item, t_tick: int) -> None:
+        t_f, kind, seq, value = item
+        est = self.est
+        dt = (t_f - t_tick) * 1e-6
+        if kind == ORI:
+            d2 = est.update_orientation(value[0], dt, value[1])
+        else:
+            d2 = est.update_position(value, dt)[0]
+        key = (kind, seq)
+        before = self._state.get(key, _NEW)
+        if d2 is None:
+            self.rejects[kind] += 1
+            if self.rejects[kind] >= RESET_AFTER[kind]:
+                # the track lost its fixes (a jump, a divergence): widen it and take this fix
+                self.counts["gate_resets"] += 1
+                if kind == POS:
+                    est.inflate_kinematics(5.0, 200.0)
+                    d2 = est.update_position(value, dt)[0]
+                else:
+                    est.inflate_attitude(2.0)
+                    d2 = est.update_orientation(value[0], dt, value[1])
+                self.rejects[kind] = 0
+        else:
+            self.rejects[kind] = 0
+        if d2 is None:
+            if before == _NEW:
+                self.counts["gated_pos" if kind == POS else "gated_ori"] += 1
+            if before != _TAKEN:
+                self._state[key] = _GATED
+        elif before != _TAKEN:
+            # accepted for the first time: counted once, and owed to the next pose's flags
+            self.counts["applied_pos" if kind == POS else "applied_ori"] += 1
+            self.applied_since[kind] += 1
+            self._state[key] = _TAKEN
+
+    def _trim(self) -> None:
+        drop = len(self.t) - self.capacity
+        self.base += drop
+        del self.t[:drop], self.dt[:drop], self.f[:drop], self.g[:drop]
+        for k in [k for k in self.snaps if k < self.base]:
+            del self.snaps[k]
+        for k in [k for k in self.fixes if k < self.base]:
+            for _, kind, seq, _v in self.fixes.pop(k):
+                self._state.pop((kind, seq), None)
+
+
+def _order(item):
+    return (item[0], item[1], item[2])
+
