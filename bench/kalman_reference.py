@@ -51,28 +51,30 @@ from accuracy import EVAL_SEEDS, TARGET_POS_MM, TARGET_RATIO, make_session  # no
 VISION_STEPS = 20  # poses at most this many IMU steps past the newest fix count as "in vision"
 
 
-def latency_aware_kalman(path: Path, dev: int = 0, daemon: bool = True) -> dict:
-    """Position MAE (mm) of the latency-aware Kalman estimate and of holding the newest fix, against the truth."""
+def kalman_estimates(rec, dev: int = 0) -> dict:
+    """The latency-aware Kalman reference's tip estimate at every IMU sample of a recording.
+
+    Returns
+    -------
+    dict
+        ``imu_seq`` (K,) and ``p`` (K, 3) mm (NaN where it has no estimate yet), ``steps`` (K,)
+        IMU steps past the newest fix that had arrived (-1 where none had), ``lever_mm`` the
+        filter's final lever-arm estimate.
+    """
     from fusiond.learn.data import WindowConfig, _map_stream, stylus_series
     from fusiond.learn.kalman import open_loop_increments, run_kalman
     from fusiond.learn.lag import shift_dmp_stamps
-    from fusiond.metrics import hold_newest
-    from fusiond.recording import load_recording
 
-    rec = load_recording(path)
     shift_dmp_stamps(rec)
     series = stylus_series(rec, dev, WindowConfig(target="orientation", m=10, n=2))
     dmp, pos = rec.dmp[dev], rec.pos[dev]
     t_pos = _map_stream(pos)
     track = run_kalman(series.t, series.imu, _map_stream(dmp), dmp["q"], t_pos, pos["p"])
 
-    # arrival of each IMU sample of the series (the pose's instant) and its truth
+    # arrival of each IMU sample of the series (the pose's instant)
     imu = rec.imu[dev]
     arrival_by_seq = dict(zip(imu["seq"].tolist(), imu["arrival"].tolist()))
     a_imu = np.array([arrival_by_seq[int(s)] for s in series.imu_seq], dtype=np.int64)
-    truth = rec.truth[dev]
-    truth_by_seq = {int(s): k for k, s in enumerate(truth["imu_seq"])}
-    k_truth = np.array([truth_by_seq.get(int(s), -1) for s in series.imu_seq])
 
     # newest valid stereo fix arrived by each pose: its sample instant -> IMU index j
     ok = np.all(np.isfinite(pos["p"]), axis=1)
@@ -84,7 +86,7 @@ def latency_aware_kalman(path: Path, dev: int = 0, daemon: bool = True) -> dict:
     j = np.full(series.t.size, -1)
     j[have] = np.searchsorted(series.t, newest_t[idx[have]], side="left")
     i = np.arange(series.t.size)
-    use = have & (j >= 0) & (j <= i) & (k_truth >= 0) & np.isfinite(track.x[np.maximum(j, 0), 0])
+    use = have & (j >= 0) & (j <= i) & np.isfinite(track.x[np.maximum(j, 0), 0])
     est = np.full((series.t.size, 3), np.nan)
     est[use & (j == i)] = track.p[i[use & (j == i)]]
     for n in np.unique(i[use] - j[use]):
@@ -93,12 +95,30 @@ def latency_aware_kalman(path: Path, dev: int = 0, daemon: bool = True) -> dict:
         sel = use & (i - j == n)
         ends = i[sel]
         est[sel] = track.p[ends - n] + open_loop_increments(track, series.t, series.imu, ends, int(n), "position")
-    good = use & np.all(np.isfinite(est), axis=1)
+    steps = np.where(use, i - j, -1)
+    return {"imu_seq": np.asarray(series.imu_seq, dtype=np.int64), "p": est, "steps": steps,
+            "lever_mm": track.lever[-1].tolist()}
+
+
+def latency_aware_kalman(path: Path, dev: int = 0, daemon: bool = True) -> dict:
+    """Position MAE (mm) of the latency-aware Kalman estimate and of holding the newest fix, against the truth."""
+    from fusiond.metrics import hold_newest
+    from fusiond.recording import load_recording
+
+    rec = load_recording(path)
+    k = kalman_estimates(rec, dev)
+    truth = rec.truth[dev]
+    truth_by_seq = {int(s): n for n, s in enumerate(truth["imu_seq"])}
+    k_truth = np.array([truth_by_seq.get(int(s), -1) for s in k["imu_seq"]])
+    imu = rec.imu[dev]
+    arrival_by_seq = dict(zip(imu["seq"].tolist(), imu["arrival"].tolist()))
+    a_imu = np.array([arrival_by_seq[int(s)] for s in k["imu_seq"]], dtype=np.int64)
+    good = (k_truth >= 0) & np.all(np.isfinite(k["p"]), axis=1)
     tp = truth["p"][k_truth[good]]
-    e_kf = np.abs(est[good] - tp).mean(axis=1)
-    hp, vp = hold_newest(a_imu[good], pos["arrival"], pos["p"])
+    e_kf = np.abs(k["p"][good] - tp).mean(axis=1)
+    hp, vp = hold_newest(a_imu[good], rec.pos[dev]["arrival"], rec.pos[dev]["p"])
     e_hold = np.abs(hp - tp).mean(axis=1)
-    vis = (i[good] - j[good]) <= VISION_STEPS  # the newest fix at most 100 ms (200 Hz) old: no occlusion
+    vis = k["steps"][good] <= VISION_STEPS  # the newest fix at most 100 ms (200 Hz) old: no occlusion
     out = {"kalman_mm": float(e_kf.mean()), "hold_mm": float(e_hold[vp].mean()), "poses": int(good.sum()),
            "kalman_vis_mm": float(e_kf[vis].mean()), "hold_vis_mm": float(e_hold[vis & vp].mean()),
            "vision_share": float(vis.mean())}
@@ -108,14 +128,14 @@ def latency_aware_kalman(path: Path, dev: int = 0, daemon: bool = True) -> dict:
 
         res = replay(path)
         mine = {pe.imu_seq: pe.p for pe in res.poses if pe.dev == dev}
-        seqs = series.imu_seq[good]
+        seqs = k["imu_seq"][good]
         has = np.array([int(q) in mine for q in seqs])
         dp = np.array([mine[int(q)] for q in seqs[has]])
         e_d = np.abs(dp - tp[has]).mean(axis=1)
         out["daemon_mm"] = float(e_d.mean())
         out["daemon_vis_mm"] = float(e_d[vis[has]].mean())
-    out["steps_ahead_median"] = float(np.median(i[good] - j[good]))
-    out["lever_mm"] = track.lever[-1].tolist()
+    out["steps_ahead_median"] = float(np.median(k["steps"][good]))
+    out["lever_mm"] = k["lever_mm"]
     return out
 
 

@@ -207,3 +207,60 @@ def hold_newest(
     held = np.full((len(idx), values.shape[1]), np.nan)
     held[valid] = vals[idx[valid]]
     return held, valid
+
+
+def newest_before(query_us: np.ndarray, avail_us: np.ndarray, ok: np.ndarray | None = None) -> np.ndarray:
+    """Index of the newest entry available (``avail_us <= query``) at each query instant, -1 when none.
+
+    ``avail_us`` must be non-decreasing (arrival order); entries with ``ok`` False are skipped.
+    """
+    avail = np.asarray(avail_us, dtype=np.int64)
+    idx_all = np.arange(len(avail))
+    if ok is not None:
+        avail, idx_all = avail[ok], idx_all[ok]
+    j = np.searchsorted(avail, np.asarray(query_us, dtype=np.int64), side="right") - 1
+    return np.where(j >= 0, idx_all[np.maximum(j, 0)], -1)
+
+
+def constant_velocity(query_us: np.ndarray, at_us: np.ndarray, avail_us: np.ndarray, fix_t_us: np.ndarray,
+                      fix_p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The "constant velocity from the last two fixes" baseline.
+
+    At each query (a pose's IMU arrival, ``query_us``) take the two newest valid fixes
+    that had arrived, ``(t0, p0)`` and ``(t1, p1)`` at their sample instants, and
+    extrapolate to the pose's instant ``at_us``: ``p = p1 + (p1 - p0) (t - t1) / (t1 - t0)``.
+
+    Returns
+    -------
+    p : (M, 3) mm (NaN where fewer than two fixes had arrived)
+    valid : (M,) bool
+    """
+    fix_p = np.asarray(fix_p, dtype=float)
+    ok = ~np.isnan(fix_p).any(axis=1)
+    avail = np.asarray(avail_us, dtype=np.int64)[ok]
+    t = np.asarray(fix_t_us, dtype=np.int64)[ok].astype(float)
+    p = fix_p[ok]
+    j = np.searchsorted(avail, np.asarray(query_us, dtype=np.int64), side="right") - 1
+    valid = j >= 1
+    out = np.full((len(j), 3), np.nan)
+    jj = j[valid]
+    t1, t0 = t[jj], t[jj - 1]
+    dt = np.where(t1 > t0, t1 - t0, np.nan)
+    v = (p[jj] - p[jj - 1]) / dt[:, None]  # mm/us
+    out[valid] = p[jj] + v * (np.asarray(at_us, dtype=float)[valid] - t1)[:, None]
+    valid &= ~np.isnan(out).any(axis=1)
+    return out, valid
+
+
+def sigma_coverage(err: np.ndarray, sigma: np.ndarray, k: float = 2.0) -> float:
+    """Share of error components within ``k`` sigma: ``|e_ij| <= k s_i`` over every sample i and axis j.
+
+    ``err`` (M, 3), ``sigma`` (M,) the per-axis 1-sigma each sample states.  For an honest
+    Gaussian sigma the share is 95.4 % at ``k = 2``.
+    """
+    err = np.abs(np.asarray(err, dtype=float))
+    s = np.asarray(sigma, dtype=float)[:, None]
+    ok = np.isfinite(s[:, 0])
+    if not ok.any():
+        return float("nan")
+    return float(np.mean(err[ok] <= k * s[ok]))

@@ -468,6 +468,7 @@ def write_poses(path: str | Path, poses, metadata: dict | None = None) -> None:
                 w.writerow([p.dev, p.imu_seq, p.ts_us, p.arrival_us, *map(repr, p.p), *map(repr, p.q),
                             *map(repr, p.ypr), p.m])
         return
+    from fusiond.core.poses import pose_message
     from fusiond.recording import RecordingWriter
 
     seqs: dict[int, int] = {}
@@ -476,7 +477,7 @@ def write_poses(path: str | Path, poses, metadata: dict | None = None) -> None:
         for p in poses:
             seq = seqs.get(p.dev, 0)
             seqs[p.dev] = (seq + 1) & protocol.UINT32_MAX
-            msg = protocol.Pose(p.dev, seq, p.ts_us, p.imu_seq, tuple(p.p), tuple(p.q), tuple(p.ypr), p.m, 0)
+            msg = pose_message(p, seq, 0)
             rw.write("pose", protocol.encode(msg), p.arrival_us, p.ts_us)
 
 

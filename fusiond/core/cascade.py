@@ -310,10 +310,13 @@ class CascadeEngine:
                 self.place(kind, tf, v)
         m = self.flag
         self.flag = 0
+        counts = self.host.counts
         if take_p is not None:
             m |= M_POS
+            counts["applied_pos"] += 1
         if take_o is not None:
             m |= M_ORI
+            counts["applied_ori"] += 1
         return m
 
     def pose(self) -> tuple:
@@ -404,6 +407,7 @@ class CascadeEngine:
                 self._note_fix(t)
             self.history.set_last(kind, cur)
             self.flag |= M_POS if kind == 0 else M_ORI
+            counts["applied_pos" if kind == 0 else "applied_ori"] += 1
             return
         t_last = self.host.t_last
         tol = 0.5 * self.host.period
@@ -442,6 +446,7 @@ class CascadeEngine:
             else:
                 self._note_fix(t)
             self.flag |= M_POS if kind == 0 else M_ORI
+            counts["applied_pos" if kind == 0 else "applied_ori"] += 1
 
     def status(self) -> dict:
         """Engine-specific status keys."""

@@ -56,14 +56,10 @@ state (``U(x)`` is the 3x9 matrix with ``U(x) vec(M) = M x``)::
 and every other block is a random walk (biases) or constant (corrections,
 lever arm, yaw offset, time offset) with a small process noise.  Over an
 interval ``T`` (at most ``cov_step_s``, or up to a measurement) the
-covariance is propagated once, with the Jacobian ``A`` at the interval's end::
-
-    F  = I + A T + (A T)^2 / 2
-    Qd = Qc T + (A Qc + Qc A^T) T^2 / 2 + A Qc A^T T^3 / 3    (Van Loan, second order)
-    P <- F P F^T + Qd
-
-so the mean is exact strapdown per tick while the covariance costs one
-39 x 39 step per interval (about 100 per second).
+covariance is propagated once, with the Jacobian ``A`` at the interval's end,
+``F = I + A T``, ``P <- F P F^T + Qd`` (:meth:`Estimator.propagate_cov` uses that
+only 9 rows of ``A`` are not zero), so the mean is exact strapdown per tick while
+the covariance costs one step per interval (about 100 per second).
 
 Measurements
 ~~~~~~~~~~~~
@@ -83,7 +79,7 @@ with ``dt = t_m - t_k`` (s, |dt| <= half a period) bridged in the model:
 
 Each innovation is gated: ``d^2 = y^T S^-1 y`` above ``gate_chi2`` (the
 chi-square quantile for 3 degrees of freedom) is rejected and counted.  The
-update is the Joseph form ``P = (I - K H) P (I - K H)^T + K R K^T``.
+update is ``P = P - K S K^T``, symmetrised.
 
 Everything here is pure: time and data come in as arguments; no clock, no
 socket, no torch.  Units: mm, mm/s, m/s^2, rad, rad/s, s, ms for ``dts``.
@@ -263,6 +259,9 @@ _NM = 39
 _CAL = slice(_BG, _DTS + 1)  # the calibration part of the mean (kept across re-initialisations)
 _CAL_ERR = slice(3, N_ERR)  # its error-state rows: everything but attitude, position and velocity
 _KIN_ERR = np.r_[0:3, 15:21]  # attitude, position, velocity rows (reset on re-initialisation)
+_DYN = _KIN_ERR  # the error states whose dynamics are not a random walk (the rows of A that are not zero)
+_DYN_BLOCK = np.ix_(_DYN, _DYN)
+_DIAG = (np.arange(N_ERR), np.arange(N_ERR))
 
 
 class Estimator:
@@ -288,7 +287,7 @@ class Estimator:
     """
 
     __slots__ = ("noise", "m", "P", "R", "w", "u", "fc", "fb", "a_prev", "g_prev", "gate", "Rpos",
-                 "qc", "_A", "_I", "started", "lever0", "f", "r_alpha", "_r_floor", "w_end", "alpha")
+                 "qc", "_B", "_I", "started", "lever0", "f", "r_alpha", "_r_floor", "w_end", "alpha")
 
     def __init__(self, noise: NoiseModel, lever_mm, pos_sigma_mm: float, gate_chi2: float,
                  pos_noise_fixes: int = 40) -> None:
@@ -324,8 +323,7 @@ class Estimator:
         qc[XPSI] = n.psi_rw ** 2
         qc[XDTS] = n.dts_rw ** 2
         self.qc = qc
-        self._A = np.zeros((N_ERR, N_ERR))
-        self._A[XP, XV] = np.eye(3)
+        self._B = np.zeros((9, N_ERR))  # A T, the attitude, position and velocity rows
         self._I = np.eye(N_ERR)
         self.R = qrot_matrix((1.0, 0.0, 0.0, 0.0))
         self.w = (0.0, 0.0, 0.0)
@@ -455,25 +453,46 @@ class Estimator:
     # covariance (per interval)
 
     def propagate_cov(self, T: float) -> None:
-        """Propagate ``P`` over the last ``T`` s with the Jacobian at the current state (module docstring)."""
+        """Propagate ``P`` over the last ``T`` s with the Jacobian at the current state (module docstring).
+
+        Only the attitude, position and velocity rows of ``A`` are not zero, so with
+        ``B = A T`` (those 9 rows) the first-order step ``F = I + B`` costs 9 x 38 products::
+
+            P <- P + B P + (B P)^T + B P B^T + Qd
+
+        with ``Qd`` the white-noise integrals: ``Qc T`` on the diagonal, and for the
+        velocity random walk ``q`` the double integrator's ``q T^3 / 3`` (position) and
+        ``q T^2 / 2`` (position-velocity).  The second-order and cross terms left out are
+        below 1e-3 of those kept for ``T`` <= 10 ms and rates of a few rad/s.
+        """
         if T <= 0.0:
             return
-        A = self._A
+        B = self._B
         m = self.m
         R = np.array(self.R).reshape(3, 3)
         Eg = np.array(m[_EG:_EG + 9]).reshape(3, 3)
         Ea = np.array(m[_EA:_EA + 9]).reshape(3, 3)
-        A[XTH, XTH] = -_skew(self.w)  # dtheta' = -[w]x dtheta - (I + E_g) db_g + U(u) dE_g
-        A[XTH, XBG] = -(np.eye(3) + Eg)
-        A[XTH, XEG] = _U(self.u)
-        A[XV, XTH] = -1000.0 * (R @ _skew(self.fc))  # dv' = 1000 (-R [f_C]x dtheta - R (I+E_a) db_a + R U(f_b) dE_a)
-        A[XV, XBA] = -1000.0 * (R @ (np.eye(3) + Ea))
-        A[XV, XEA] = 1000.0 * (R @ _U(self.fb))
-        AT = A * T
-        F = self._I + AT + 0.5 * (AT @ AT)  # F = I + A T + (A T)^2 / 2
-        AQ = A * self.qc  # A Qc (Qc diagonal)
-        Qd = np.diag(self.qc * T) + (0.5 * T * T) * (AQ + AQ.T) + (T ** 3 / 3.0) * (AQ @ A.T)
-        self.P = F @ self.P @ F.T + Qd
+        B[0:3, XTH] = -_skew(self.w) * T  # dtheta' = -[w]x dtheta - (I + E_g) db_g + U(u) dE_g
+        B[0:3, XBG] = -(np.eye(3) + Eg) * T
+        B[0:3, XEG] = _U(self.u) * T
+        B[3:6, XV] = np.eye(3) * T  # dp' = dv
+        RT = R * (1000.0 * T)  # dv' = 1000 (-R [f_C]x dtheta - R (I + E_a) db_a + R U(f_b) dE_a)
+        B[6:9, XTH] = -(RT @ _skew(self.fc))
+        B[6:9, XBA] = -(RT @ (np.eye(3) + Ea))
+        B[6:9, XEA] = RT @ _U(self.fb)
+        P = self.P
+        X = B @ P  # B P, rows of the dynamic states
+        rows = _DYN
+        P[rows, :] += X
+        P[:, rows] += X.T
+        P[_DYN_BLOCK] += X @ B.T
+        qc = self.qc
+        P[_DIAG] += qc * T
+        qv = qc[18]
+        for i in range(3):  # the double integrator's process noise
+            P[15 + i, 15 + i] += qv * T ** 3 / 3.0
+            P[15 + i, 18 + i] += qv * T * T / 2.0
+            P[18 + i, 15 + i] += qv * T * T / 2.0
 
     # ------------------------------------------------------------------
     # measurements
@@ -489,8 +508,8 @@ class Estimator:
             return None
         K = PHt @ Si
         dx = K @ y
-        IKH = self._I - K @ H
-        self.P = IKH @ P @ IKH.T + K @ Rm @ K.T  # Joseph form
+        Pn = P - K @ PHt.T  # P <- P - K S K^T = (I - K H) P
+        self.P = 0.5 * (Pn + Pn.T)
         self._inject(dx)
         return d2
 

@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-from fusiond.core.estimator import XLR, XP, XTH, XV, Estimator, NoiseModel, _skew
+from fusiond.core.estimator import XTH, Estimator, NoiseModel, _skew
 from fusiond.core.timeline import APPLIED, ORI, POS, REJECTED, TOO_OLD, Timeline
 from fusiond.protocol import M_ORI, M_POS, quat_to_ypr_deg
 from fusiond.core.poses import wrap180
@@ -37,6 +37,7 @@ __all__ = ["FilterEngine"]
 _LAG_UNSETTLED_S = 10e-3  # placement sigma of a DMP fix while the lag estimate is not ready, s
 _LAG_SETTLED_S = 0.3e-3  # and once it is (the estimator is within ~0.3 ms of the simulator's lag)
 _DEG = 180.0 / math.pi
+_SIG_IDX = np.ix_(np.r_[0:3, 15:21, 33:36], np.r_[0:3, 15:21, 33:36])  # the error states a pose depends on
 
 
 class FilterEngine:
@@ -112,6 +113,9 @@ class FilterEngine:
         """The fix flags the tick's pose carries: fixes accepted since the previous pose."""
         fl = self.tl.applied_since
         m = (M_POS if fl[0] else 0) | (M_ORI if fl[1] else 0)
+        c = self.host.counts
+        c["applied_pos"] += fl[0]
+        c["applied_ori"] += fl[1]
         fl[0] = fl[1] = 0
         return m
 
@@ -136,17 +140,17 @@ class FilterEngine:
             return self._sig
         est = self.est
         d = self._ahead_s
-        P = est.P
+        P = est.P[_SIG_IDX]  # attitude, position, velocity, lever arm
         R = np.array(est.R).reshape(3, 3)
         r = np.array(est.m[34:37])
-        J = np.zeros((3, P.shape[0]))
-        J[:, XP] = np.eye(3)
-        J[:, XV] = np.eye(3) * d
-        J[:, XTH] = -(R @ _skew(r))
-        J[:, XLR] = R
+        J = np.zeros((3, 12))
+        J[:, 0:3] = -(R @ _skew(r))  # dtheta
+        J[:, 3:6] = np.eye(3)  # dp
+        J[:, 6:9] = np.eye(3) * d  # dv
+        J[:, 9:12] = R  # dr
         cp = J @ P @ J.T
         ps = math.sqrt(max(np.trace(cp), 0.0) / 3.0)
-        qv = np.trace(P[XTH, XTH]) / 3.0 + est.noise.gyro_arw ** 2 * d
+        qv = np.trace(est.P[XTH, XTH]) / 3.0 + est.noise.gyro_arw ** 2 * d
         self._sig = (ps, math.sqrt(max(qv, 0.0)) * _DEG)
         self._cov_t = tl.t_cov
         return self._sig
@@ -178,7 +182,6 @@ class FilterEngine:
         return {
             "estimator": "filter",
             "gated": {"pos": c["gated_pos"], "ori": c["gated_ori"], "resets": c["gate_resets"]},
-            "applied": {"pos": c["applied_pos"], "ori": c["applied_ori"]},
             "rewound_ticks": c["rewound_ticks"],
             "lever_arm_mm": [round(x, 2) for x in m[34:37]],
             "stereo_offset_ms": round(m[38], 3),

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PoseEstimate", "ypr_to_quat", "wrap180", "wrap180_array", "CASES", "cases_of"]
+__all__ = ["PoseEstimate", "pose_message", "ypr_to_quat", "wrap180", "wrap180_array", "CASES", "cases_of"]
 
 _RAD = math.pi / 180.0
 
@@ -96,3 +96,16 @@ def wrap180(x: float) -> float:
 def wrap180_array(x):
     """:func:`wrap180` for arrays (degrees into ``[-180, 180)``)."""
     return (np.asarray(x, dtype=np.float64) + 180.0) % 360.0 - 180.0
+
+
+def pose_message(pe: "PoseEstimate", seq: int, lat_us: int):
+    """The protocol ``pose`` message of a pose (the one conversion: daemon, replay, recordings).
+
+    ``seq`` counts the stylus's published poses; ``lat_us`` is arrival -> send, us (0 in replay).
+    """
+    from fusiond.protocol import Pose
+
+    p, q, y = pe.p, pe.q, pe.ypr
+    return Pose(pe.dev, seq, pe.ts_us, pe.imu_seq, (float(p[0]), float(p[1]), float(p[2])),
+                (float(q[0]), float(q[1]), float(q[2]), float(q[3])), (float(y[0]), float(y[1]), float(y[2])),
+                int(pe.m), int(lat_us), None, pe.p_sigma_mm, pe.q_sigma_deg)

@@ -46,7 +46,8 @@ REFILED = 5  # the same (kind, seq) was already filed: ignored
 
 _NEW, _TAKEN, _GATED = 0, 1, 2
 
-RESET_AFTER = (4, 20)  # consecutive gated-out fixes (pos, ori) after which the track re-acquires
+RESET_AFTER = (4, 20)
+_TRIM_EVERY = 64  # ticks beyond the capacity before the oldest are dropped (in one go)  # consecutive gated-out fixes (pos, ori) after which the track re-acquires
 
 
 class Timeline:
@@ -69,7 +70,7 @@ class Timeline:
         ``gate_resets``.
     """
 
-    __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "base", "snaps", "fixes", "pending",
+    __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "base", "snap_k", "snap_v", "fixes", "pending",
                  "t_cov", "counts", "_state", "applied_since", "rejects")
 
     def __init__(self, est: Estimator, capacity: int, cov_step_us: int) -> None:
@@ -81,7 +82,9 @@ class Timeline:
         self.f: list = []
         self.g: list = []
         self.base = 0  # absolute index of self.t[0]
-        self.snaps: dict[int, tuple] = {}  # absolute tick -> (estimator snapshot, t_cov, rejects) after that tick
+        # snapshots after covariance-step ticks: the ticks (absolute, increasing) and (estimator, t_cov, rejects)
+        self.snap_k: list[int] = []
+        self.snap_v: list[tuple] = []
         self.fixes: dict[int, list] = {}  # absolute tick -> [(t_us, kind, seq, value), ...] sorted
         self.pending: list = []  # fixes after the newest tick, sorted by instant
         self.t_cov = 0  # instant of the last covariance step, us
@@ -109,7 +112,8 @@ class Timeline:
         self._state.clear()
         self.t_cov = t_us
         self.rejects = [0, 0]
-        self.snaps = {0: (self.est.snapshot(), t_us, (0, 0))}
+        self.snap_k = [0]
+        self.snap_v = [(self.est.snapshot(), t_us, (0, 0))]
 
     def tick(self, t_us: int, dt_s: float, f, g, tol_us: float) -> None:
         """Append and run one IMU tick (``dt_s`` s after the previous, inputs in body axes)."""
@@ -124,7 +128,7 @@ class Timeline:
         if i in self.fixes:
             self.fixes[i].sort(key=_order)
         self._run(i)
-        if len(self.t) > self.capacity:
+        if len(self.t) > self.capacity + _TRIM_EVERY:
             self._trim()
 
     def file(self, kind: int, t_us: int, seq: int, value, tol_us: float) -> int:
@@ -139,8 +143,8 @@ class Timeline:
             self._state[key] = _NEW
             return PENDING
         k = bisect.bisect_left(ts, t_us - tol_us)  # first tick at or after t - tol
-        s = self._snapshot_before(self.base + k)
-        if s is None:
+        s = bisect.bisect_left(self.snap_k, self.base + k) - 1  # the newest snapshot before that tick
+        if s < 0:
             self.counts["too_old"] += 1
             return TOO_OLD
         self._state[key] = _NEW
@@ -152,25 +156,17 @@ class Timeline:
 
     # ------------------------------------------------------------------
 
-    def _snapshot_before(self, k: int) -> int | None:
-        """The newest snapshot index strictly before tick ``k`` (None when the history does not reach)."""
-        best = None
-        for s in self.snaps:
-            if s < k and (best is None or s > best):
-                best = s
-        return best
-
     def _rewind(self, s: int) -> None:
-        """Return to the snapshot after tick ``s`` and run the ticks after it again."""
-        snap, self.t_cov, rej = self.snaps[s]
+        """Return to the ``s``-th snapshot and run the ticks after its tick again."""
+        k = self.snap_k[s]
+        snap, self.t_cov, rej = self.snap_v[s]
         self.est.restore(snap)
         self.rejects = list(rej)
-        for k in [k for k in self.snaps if k > s]:
-            del self.snaps[k]
+        del self.snap_k[s + 1:], self.snap_v[s + 1:]
         self.counts["rewinds"] += 1
         n = self.newest
-        self.counts["rewound_ticks"] += n - s
-        for i in range(s + 1, n + 1):
+        self.counts["rewound_ticks"] += n - k
+        for i in range(k + 1, n + 1):
             self._run(i)
 
     def _run(self, i: int) -> None:
@@ -186,7 +182,8 @@ class Timeline:
         if fx:
             for item in fx:
                 self._apply(item, t)
-        self.snaps[i] = (est.snapshot(), t, (self.rejects[0], self.rejects[1]))
+        self.snap_k.append(i)
+        self.snap_v.append((est.snapshot(), t, (self.rejects[0], self.rejects[1])))
 
     def _apply(self, item, t_tick: int) -> None:
         t_f, kind, seq, value = item
@@ -227,8 +224,8 @@ class Timeline:
         drop = len(self.t) - self.capacity
         self.base += drop
         del self.t[:drop], self.dt[:drop], self.f[:drop], self.g[:drop]
-        for k in [k for k in self.snaps if k < self.base]:
-            del self.snaps[k]
+        n = bisect.bisect_left(self.snap_k, self.base)
+        del self.snap_k[:n], self.snap_v[:n]
         for k in [k for k in self.fixes if k < self.base]:
             for _, kind, seq, _v in self.fixes.pop(k):
                 self._state.pop((kind, seq), None)

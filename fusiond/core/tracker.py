@@ -39,9 +39,10 @@ each fix at that instant, whether it lies before the newest tick (late: the usua
 vision, by rewind) or after it (pending).
 
 Pose flags ``m`` (:data:`~fusiond.protocol.M_POS`, :data:`~fusiond.protocol.M_ORI`): a fix
-that took effect since the previous pose of this stylus, at this tick or by a rewind; an
-internal (bridged) tick owes its flags to the next published pose.  ``cases`` in the status
-counts the published poses by these flags (:data:`~fusiond.core.poses.CASES`).
+that took effect since the previous pose of this stylus, at this tick or by a rewind (counted
+in the status as ``applied``); an internal (bridged) tick owes its flags to the next published
+pose.  ``cases`` in the status counts the published poses by these flags
+(:data:`~fusiond.core.poses.CASES`), so late fixes count where they took effect.
 
 With ``defer_fix_work`` a DMP datagram (and, for the filter, a stereo datagram; for the
 cascade, the refresh a stereo fix triggers) is handled after the pose of the stylus's next
@@ -195,7 +196,7 @@ class Tracker:
             "ticks", "poses", "imu_packets", "dmp_packets", "pos_packets", "imu_duplicate", "imu_out_of_order",
             "imu_missing", "imu_bridged", "imu_time_fixups", "dmp_duplicate", "pos_duplicate", "pos_nil",
             "fix_too_old", "fix_too_far_ahead", "rewinds_pos", "rewinds_ori", "reinitializations",
-            "initializations", "refreshes")}
+            "initializations", "refreshes", "applied_pos", "applied_ori")}
         self.cases = dict.fromkeys(CASES, 0)
         if config.estimator == "cascade":
             from fusiond.core.cascade import CascadeEngine
@@ -533,6 +534,7 @@ class Tracker:
                 )
             },
             "rewinds": {"pos": c["rewinds_pos"], "ori": c["rewinds_ori"]},
+            "applied": {"pos": c["applied_pos"], "ori": c["applied_ori"]},
             "initializations": c["initializations"],
             "reinitializations": c["reinitializations"],
             "refreshes": c["refreshes"],

@@ -39,7 +39,8 @@ from typing import Any
 import msgpack
 
 import fusiond
-from fusiond.protocol import LEASE_S, MAX_DATAGRAM, SENSOR_TYPES, Ack, Dmp, Imu, Pos, Pose, ProtocolError, Sub, Unsub, decode, encode
+from fusiond.core.poses import pose_message
+from fusiond.protocol import LEASE_S, MAX_DATAGRAM, SENSOR_TYPES, Ack, Dmp, Imu, Pos, ProtocolError, Sub, Unsub, decode, encode
 from fusiond.service.access import AllowList, LeaseTable, SenderPolicy
 from fusiond.service.config import ConfigError, DaemonConfig, parse_hostport
 from fusiond.service.sdnotify import Notifier
@@ -477,8 +478,7 @@ class Daemon:
                 self.latency.add(_time_ns() // 1000 - pe.arrival_us)
                 continue
             sent_us = _time_ns() // 1000
-            data = encode(Pose(dev, seq, pe.ts_us, pe.imu_seq, _seq3(pe.p), _seq3(pe.q), _seq3(pe.ypr),
-                               int(pe.m), sent_us - pe.arrival_us))  # lat = send time - arrival, us
+            data = encode(pose_message(pe, seq, sent_us - pe.arrival_us))  # lat = send time - arrival, us
             ok = 0
             for addr in targets:
                 ok += self._sendto(sock, data, addr)
@@ -900,10 +900,6 @@ def _sockname(sock: socket.socket | None) -> str | None:
         return None
     host, port = sock.getsockname()[:2]
     return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
-
-
-def _seq3(x) -> list:
-    return x.tolist() if hasattr(x, "tolist") else [float(c) for c in x]
 
 
 def _jsonable(x):

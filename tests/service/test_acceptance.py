@@ -48,28 +48,18 @@ STYLUSES = 2
 SEED = 21
 IMU_HZ, DMP_HZ, POS_HZ = 200.0, 100.0, 20.0
 
-# Accuracy bounds per model set, over both styluses of the SEED session, live (pos mm, ori deg).
-# Measured values (stylus 0 / stylus 1) in the comments; the margin (~1.5x) covers pacing jitter on a
-# loaded machine (two live runs of the same session differ by ~0.001 mm / 0.001 deg).
-BOUNDS = {
-    # small untrained cells (tests/conftest.py): the track is about the newest fix carried forward
-    "small": {"pos_mae_mm": 1.2,  # 0.504 / 0.727
-              "pos_p99_mm": 16.0,  # 3.24 / 9.84
-              "ori_mae_deg": 1.6,  # 0.390 / 1.060
-              "ori_p99_deg": 4.0},  # 1.09 / 2.53
-    # shipped models of commit 3fba987 (orientation.onnx sha256 28ef851ad93a..., position.onnx 515b0af23bc6...)
-    "shipped": {"pos_mae_mm": 5.0,  # 3.34 / 2.23
-                "pos_p99_mm": 16.0,  # 10.9 / 9.5
-                "ori_mae_deg": 1.3,  # 0.335 / 0.875
-                "ori_p99_deg": 2.3},  # 0.80 / 1.49
-}
+# Accuracy bounds of the daemon's default engine (the physics-first filter, which uses no cells, so the
+# model set does not matter), over both styluses of the SEED session, live (pos mm, ori deg). Measured
+# values (stylus 0 / stylus 1) in the comments (2026-12-16); the margin (~1.5x) covers pacing jitter on
+# a loaded machine. Orientation is scored with the world-side offset removed only, so the DMP's body-side
+# mounting (2 deg on stylus 1) stays in it.
+BOUNDS = {"pos_mae_mm": 0.65,  # 0.283 / 0.420
+          "pos_p99_mm": 5.0,  # 1.53 / 3.31
+          "ori_mae_deg": 1.1,  # 0.177 / 0.720
+          "ori_p99_deg": 1.7}  # 0.395 / 1.12
 # Fused MAE / hold-newest-fix MAE, both against the truth (measured stylus 0 / stylus 1).
-RATIO_TO_HOLD = {
-    "small": {"pos": 1.1, "ori": 1.1},  # 1.00 / 1.00 and 1.00 / 1.00: tiny increments, about the baseline
-    # shipped (3fba987): orientation beats holding the DMP (0.86 / 0.83); position does NOT beat holding the
-    # stereo fix (6.7 / 3.1, the models' own target is < 1/3): this bound only guards against worse
-    "shipped": {"pos": 9.0, "ori": 0.95},
-}
+RATIO_TO_HOLD = {"pos": 0.85,  # 0.568 / 0.583
+                 "ori": 0.95}  # 0.454 / 0.677
 
 
 # ----------------------------------------------------------------------------
@@ -242,8 +232,11 @@ def per_dev(poses, dev):
 
 def fields(p) -> tuple:
     """Every pose field a replay must reproduce (``lat`` and ``seq`` are the live run's own)."""
-    ts = p.ts_us if hasattr(p, "ts_us") else p.ts
-    return (p.dev, p.imu_seq, ts, tuple(p.p), tuple(p.q), tuple(p.ypr), int(p.m))
+    if hasattr(p, "ts_us"):  # a PoseEstimate
+        ts, ps, qs = p.ts_us, p.p_sigma_mm, p.q_sigma_deg
+    else:  # a protocol Pose
+        ts, ps, qs = p.ts, p.p_sigma, p.q_sigma
+    return (p.dev, p.imu_seq, ts, tuple(p.p), tuple(p.q), tuple(p.ypr), int(p.m), ps, qs)
 
 
 # ----------------------------------------------------------------------------
@@ -264,7 +257,7 @@ def test_each_stylus_gets_a_pose_for_every_imu_sample_after_initialization(clean
 
 def test_live_accuracy_against_the_simulator_truth_within_bounds(clean, session, model_set):
     sess, _ = session
-    bounds = BOUNDS[model_set[0]]
+    bounds = BOUNDS  # the filter engine: no cells, whatever the model set
     for dev in range(STYLUSES):
         e = live_errors(clean, sess, dev)
         print(f"{model_set[0]} models, stylus {dev}: pos MAE {e['pos_mae_mm']:.3f} mm p99 {e['pos_p99_mm']:.3f} mm, "
@@ -287,7 +280,7 @@ def test_live_fused_poses_against_holding_the_newest_fix(clean, session, model_s
     sess, _ = session
     rec = load_recording(clean.record)
     res = replay(clean.record, model_set[1])  # the live poses with their arrival times
-    max_ratio = RATIO_TO_HOLD[model_set[0]]
+    max_ratio = RATIO_TO_HOLD
     for dev in range(STYLUSES):
         mine = per_dev(res.poses, dev)
         arr = np.array([p.arrival_us for p in mine])
@@ -310,19 +303,18 @@ def test_m_flags_mark_fix_ticks_as_the_cases_count_them_at_the_fix_rates(clean):
     for dev in range(STYLUSES):
         mine = per_dev(clean.poses, dev)
         st = clean.status["styluses"][str(dev)]
-        cases, rewinds = st["cases"], st["rewinds"]
+        cases, applied = st["cases"], st["applied"]
         n_pos = sum(1 for p in mine if p.m & M_POS)
         n_ori = sum(1 for p in mine if p.m & M_ORI)
-        taken_pos = cases["pos_fix"] + cases["both"]  # ticks that took a pending fix
-        taken_ori = cases["ori_fix"] + cases["both"]
         span_s = (mine[-1].ts - mine[0].ts) / 1e6
-        print(f"stylus {dev}: M_POS on {n_pos} poses ({n_pos / span_s:.1f} Hz), cases {cases}, rewinds {rewinds}; "
+        print(f"stylus {dev}: M_POS on {n_pos} poses ({n_pos / span_s:.1f} Hz), cases {cases}, applied {applied}; "
               f"M_ORI on {n_ori} ({n_ori / span_s:.1f} Hz)")
-        # the core's definition: a fix taken at this tick, or a late fix re-anchored since the previous
-        # pose (+1: the initial pose is set from measurements, m = 3)
-        assert taken_pos + 1 <= n_pos <= taken_pos + rewinds["pos"] + 1
-        assert taken_ori + 1 <= n_ori <= taken_ori + rewinds["ori"] + 1
-        assert mine[0].m == M_POS | M_ORI
+        # the status counts the published poses by the flags they carry (late fixes where they took effect)
+        assert sum(cases.values()) == len(mine)
+        assert cases["pos_fix"] + cases["both"] == n_pos and cases["ori_fix"] + cases["both"] == n_ori
+        assert mine[0].m == M_POS | M_ORI  # the initial pose is set from measurements
+        # a flag per pose that follows one or more fixes taking effect (+1: the initial pose)
+        assert n_pos <= applied["pos"] + 1 and n_ori <= applied["ori"] + 1
         drops = st["drops"]
         # about one flag per fix that arrived (fixes lost on the link, occluded or duplicated carry none)
         assert n_pos == pytest.approx(POS_HZ * span_s, rel=0.3)
@@ -333,10 +325,9 @@ def test_m_flags_mark_fix_ticks_as_the_cases_count_them_at_the_fix_rates(clean):
 def test_m_flags_are_set_exactly_on_poses_whose_tick_took_a_fix(clean, model_set):
     """Per pose, against the core's own counters: drive the core over the live recording datagram by datagram.
 
-    The core's definition: bit 1 (2) is set on a pose when a stereo (DMP) fix was taken at its
-    tick (status cases ``pos_fix``/``both`` (``ori_fix``/``both``)), or a late fix re-anchored
-    the track since the previous pose (status ``rewinds``; a rewind stopped by a newer fix
-    changes nothing and sets no flag).
+    The core's definition: bit 1 (2) is set on a pose when a stereo (DMP) fix took effect since
+    the previous pose (status ``applied``: taken at its tick, or placed at its instant by a rewind
+    that reached the present).
     """
     from fusiond.core.cells import load_cells
     from fusiond.core.fusion import Fusion
@@ -347,10 +338,9 @@ def test_m_flags_are_set_exactly_on_poses_whose_tick_took_a_fix(clean, model_set
 
     def counters(dev):
         st = fusion.tracker(dev).status(0)
-        c = st["cases"]
-        return (c["pos_fix"] + c["both"], st["rewinds"]["pos"], c["ori_fix"] + c["both"], st["rewinds"]["ori"])
+        return (st["applied"]["pos"], st["applied"]["ori"])
 
-    prev = {dev: (0, 0, 0, 0) for dev in range(STYLUSES)}
+    prev = {dev: (0, 0) for dev in range(STYLUSES)}
     out = []
     for d in read_datagrams(clean.record, ("imu", "dmp", "pos")):
         msg = decode(d.data)
@@ -365,15 +355,12 @@ def test_m_flags_are_set_exactly_on_poses_whose_tick_took_a_fix(clean, model_set
         assert_same_fields([p for p, _ in mine], per_dev(clean.poses, dev), f"stylus {dev} core vs live")
         first, rest = mine[0], mine[1:]
         assert first[0].m == M_POS | M_ORI  # the initial pose is set from measurements
-        for bit, took, rewound in ((M_POS, 0, 1), (M_ORI, 2, 3)):
+        for bit, k in ((M_POS, 0), (M_ORI, 1)):
             for p, dl in rest:
-                if dl[took]:
-                    assert p.m & bit, f"stylus {dev} seq {p.imu_seq}: took a fix but m={p.m}"
-                if p.m & bit:
-                    assert dl[took] or dl[rewound], f"stylus {dev} seq {p.imu_seq}: m={p.m} without a fix"
+                assert bool(p.m & bit) == (dl[k] > 0), f"stylus {dev} seq {p.imu_seq}: m={p.m}, applied {dl}"
         st = clean.status["styluses"][str(dev)]
         assert fusion.tracker(dev).status(0)["cases"] == st["cases"]  # the live status counted the same ticks
-        assert fusion.tracker(dev).status(0)["rewinds"] == st["rewinds"]
+        assert fusion.tracker(dev).status(0)["applied"] == st["applied"]
 
 
 def test_status_document_has_the_required_keys(clean):
