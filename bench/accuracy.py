@@ -1,28 +1,41 @@
-"""Accuracy of the whole daemon core on simulated sessions the shipped models never saw.
+#!/usr/bin/env python3
+"""Accuracy of the whole daemon core on sessions no model trained on, per motion family, beside the baselines.
 
-Each session (60 s, one stylus, stereo latency fixed at 35 ms, occlusions on
-at the simulator's nominal 3 per minute, every other parameter drawn from its
-randomisation range) is written to an MCAP recording and replayed through
-:func:`fusiond.replay.replay`: the same ``Fusion`` the live daemon drives,
-fed the same datagrams with the same arrival times, so the poses are the
-daemon's (deterministic).  Scored against the truth channel
-(:func:`fusiond.replay.accuracy_against_truth`):
+Every session (60 s, one stylus, "lab timing": stereo 35 ms late, occlusions 3 per minute
+of 0.1-2 s, each controller on its own clock, every other parameter drawn from its range)
+is simulated in one of the motion families (``fusiond.sim.FAMILIES``), written to MCAP and
+replayed through :func:`fusiond.replay.replay`: the daemon's own ``Fusion``, fed the same
+datagrams at the same arrival times, so the poses are the daemon's.  Fusion variants:
 
-* position MAE (mm, mean |e| over x, y, z) and orientation MAE (deg, angle of
-  the relative rotation after removing the constant offset between the DMP
-  frame and the truth frame), for the fused poses and for holding the newest
-  fix that had arrived;
-* the same with ``rewind=False`` (fixes applied on arrival), for the gain of
-  placing fixes by sample time.
+``paper``     ``FusionConfig.paper()``: the paper's cascade fusion;
+``cascade``   ``FusionConfig(estimator="cascade")``: the cells with the measured deviations (the
+              default until this change);
+``filter``    ``FusionConfig()``: the physics-first strapdown Kalman filter (the default).
 
-Targets (medians over sessions): position <= 0.3 mm, orientation <= 0.05 deg,
-each at least 3x better than holding the newest fix.
+Baselines, on the same poses: ``hold`` (the newest fix that had arrived), ``cv`` (constant
+velocity from the last two fixes that had arrived), ``kalman`` (``bench/kalman_reference.py``:
+the offline loosely-coupled filter of ``fusiond.learn.kalman``, its state after the newest
+fix that had arrived propagated open-loop to the pose).  Scored against the truth channel at
+each pose's instant:
+
+* position MAE (mm, mean |e| over x, y, z), overall and "in vision" (the newest fix that had
+  arrived sampled at most 100 ms before the pose);
+* drift inside occlusions: the median error norm (mm) of the poses 1.0-1.1 s after the newest fix;
+* orientation MAE (deg) against the truth in the DMP chip's frame: both constant rotations
+  (world-side heading, body-side mounting) fitted out (:func:`fusiond.metrics.two_sided_offsets`);
+* the 2-sigma coverage of the poses' own ``ps`` / ``qs`` (share of error components within
+  2 sigma, in vision and in occlusions);
+* CPU per pose of each variant's replay (``time.process_time``, the same run, side by side).
+
+The families the shipped cells were trained on come from their sidecar (``training_families``,
+else ``general``); ``tilt`` is never trained on.  The generalization table puts each variant's
+never-trained family beside its trained ones.
 
 Usage::
 
-    .venv/bin/python bench/accuracy.py                     # shipped models, seeds 2000-2004
-    .venv/bin/python bench/accuracy.py --model /tmp/m --set velocity_feedback=0.5
-    .venv/bin/python bench/accuracy.py --seeds 2000 2001 --no-arrival
+    .venv/bin/python bench/accuracy.py                           # 4 families x seeds 2000-2002, ~10 min
+    .venv/bin/python bench/accuracy.py --families general tilt --seeds 2000 --duration 30
+    .venv/bin/python bench/accuracy.py --variants filter --set gate_chi2=25 --json out/acc.json
 """
 
 from __future__ import annotations
@@ -30,6 +43,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import platform
+import statistics
 import sys
 import tempfile
 import time
@@ -37,24 +52,44 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from fusiond.core.fusion import FusionConfig  # noqa: E402
 
-EVAL_SEEDS = (2000, 2001, 2002, 2003, 2004)  # disjoint from tools/train_shipped.py TRAIN_SEEDS (1000-1005)
+EVAL_SEEDS = (2000, 2001, 2002)  # disjoint from every training seed (tools/train_shipped.py: 1000-1005)
+FAMILIES = ("general", "palpation", "reach", "tilt")
+NEVER_TRAINED = "tilt"
+VISION_MS = 100.0  # a pose whose newest arrived fix was sampled at most this long before it is "in vision"
+DRIFT_S = (1.0, 1.1)  # poses this long after the newest fix: "1 s into an occlusion"
+
+# targets (issue 9), judged on the default variant
+TARGET_VIS_MM = 0.25
+TARGET_ALL_MM = 0.4
+TARGET_CV_RATIO = 1.5
+TARGET_GENERALIZE = 1.3
+TARGET_ORI_DEG = 0.03
+TARGET_DRIFT_MM = 3.0
+TARGET_COVERAGE = (0.90, 0.98)
+# kept for the other benches
 TARGET_POS_MM = 0.3
-TARGET_ORI_DEG = 0.05
 TARGET_RATIO = 3.0
 
 
-def eval_sim_config(stereo_latency_ms: float = 35.0, occlusions_per_min: float = 3.0):
+def variants() -> dict:
+    """The fusion variants compared, by name."""
+    return {"paper": FusionConfig.paper(), "cascade": FusionConfig(estimator="cascade"), "filter": FusionConfig()}
+
+
+def eval_sim_config(stereo_latency_ms: float = 35.0, occlusions_per_min: float = 3.0, family: str = "general"):
     """The simulator configuration of the accuracy sessions (fixed stereo latency, occlusions on)."""
-    from fusiond.sim.config import SimConfig, fixed
+    from fusiond.sim.config import SimConfig, family_config, fixed
 
     base = SimConfig()
     stereo = dataclasses.replace(base.stereo, latency_ms=fixed(stereo_latency_ms),
                                  occlusions_per_min=fixed(occlusions_per_min))
-    return dataclasses.replace(base, stereo=stereo)
+    return family_config(family, dataclasses.replace(base, stereo=stereo))
 
 
 def make_session(seed: int, duration_s: float, path: Path, sim_config=None) -> dict:
@@ -65,38 +100,16 @@ def make_session(seed: int, duration_s: float, path: Path, sim_config=None) -> d
     sess = simulate(seed=seed, duration_s=duration_s, styluses=1, config=sim_config or eval_sim_config())
     write_session(path, sess)
     p = sess.params[0]
-    return {"dmp_latency_ms": p["dmp"].get("latency_ms"), "dmp_misalignment_deg": p["dmp"].get("misalignment_deg")}
+    return {"dmp_latency_ms": p["dmp"].get("latency_ms"), "dmp_misalignment_deg": p["dmp"].get("misalignment_deg"),
+            "lever_mm": float(np.linalg.norm(p["imu"]["lever_arm_mm"])), "stereo_px": p["stereo"]["centroid_px"]}
 
 
 def ori_mae_two_sided(ts, q_est, ref_ts, ref_p, ref_q) -> float:
-    """Orientation MAE (deg) after removing a constant world-frame *and* a constant body-frame rotation.
-
-    ``R_est ~= C_w R_ref C_b`` (:func:`fusiond.metrics.two_sided_offsets`): the DMP reports its
-    own frame, offset from the truth in heading (world side) and by its mounting misalignment
-    to the raw IMU (body side); both are constant.
-    """
+    """Orientation MAE (deg) after removing a constant world-frame *and* a constant body-frame rotation."""
     from fusiond.metrics import interpolate_reference, orientation_error_deg
 
     _, rq, valid = interpolate_reference(ref_ts, ref_p, ref_q, ts)
     return float(orientation_error_deg(np.asarray(q_est)[valid], rq[valid], align="both").mean())
-
-
-def score(path: Path, model_dir, config: FusionConfig, two_sided: bool = True) -> dict:
-    """Replay ``path`` through the core with ``config``; fused and hold-newest errors, cases, wall time."""
-    from fusiond.recording import load_recording
-    from fusiond.replay import accuracy_against_truth, poses_to_arrays, replay
-
-    res = replay(path, model_dir, fusion_config=config)
-    acc = accuracy_against_truth(path, res.poses)[0]
-    st = res.status["styluses"]["0"]
-    out = {"fused": acc["fused"], "hold": acc.get("hold_newest_fix", {}), "poses": len(res.poses),
-           "cases": st["cases"], "wall_s": res.wall_s, "us_per_pose": 1e6 * res.wall_s / max(len(res.poses), 1),
-           "dmp_lag_est_ms": st.get("dmp_lag_ms")}
-    if two_sided:
-        tr = load_recording(path).truth[0]
-        c = poses_to_arrays(res.poses)
-        out["fused"]["ori_mae2_deg"] = ori_mae_two_sided(c["ts"], c["q"], tr["ts"], tr["p"], tr["q"])
-    return out
 
 
 def parse_set(items) -> dict:
@@ -108,74 +121,247 @@ def parse_set(items) -> dict:
             out[k] = json.loads(v)
         except json.JSONDecodeError:
             out[k] = v
+        if isinstance(out[k], list):
+            out[k] = tuple(out[k])
     return out
 
 
-def run(seeds, duration_s: float, model_dir, config: FusionConfig, arrival: bool = True, log=print) -> dict:
-    """Score every session (rewind, and optionally apply-on-arrival); returns rows and medians."""
+# ----------------------------------------------------------------------------
+# one session
+
+
+def _scores(e: np.ndarray, vis: np.ndarray, drift: np.ndarray) -> dict:
+    ae = np.abs(e).mean(axis=1)
+    norm = np.linalg.norm(e, axis=1)
+    return {"all": float(ae.mean()), "vis": float(ae[vis].mean()) if vis.any() else float("nan"),
+            "occ": float(ae[~vis].mean()) if (~vis).any() else float("nan"),
+            "drift": float(np.median(norm[drift])) if drift.any() else float("nan"), "n_drift": int(drift.sum())}
+
+
+def score_session(path: Path, configs: dict, cells, with_kalman: bool = True) -> dict:
+    """Replay ``path`` with every variant and score it and the baselines on the poses they share."""
+    from fusiond.learn.data import _map_stream
+    from fusiond.metrics import (constant_velocity, heading_detrended_error_deg, hold_newest, interpolate_reference,
+                                 newest_before, rotations, sigma_coverage, two_sided_offsets)
+    from fusiond.recording import load_recording
+    from fusiond.replay import replay
+
+    rec = load_recording(path)
+    truth = rec.truth[0]
+    out = {"variants": {}}
+    per = {}
+    for name, cfg in configs.items():
+        t0 = time.process_time()
+        res = replay(path, cells=cells, fusion_config=cfg)
+        cpu = time.process_time() - t0
+        per[name] = {p.imu_seq: p for p in res.poses if p.dev == 0}
+        out["variants"][name] = {"cpu_us_per_pose": 1e6 * cpu / max(len(res.poses), 1)}
+    ref_name = "filter" if "filter" in per else next(iter(per))
+    seqs = set(per[ref_name])
+    for d in per.values():
+        seqs &= set(d)
+    kal = None
+    if with_kalman:
+        from kalman_reference import kalman_estimates
+
+        kal = kalman_estimates(load_recording(path))
+        kp = {int(s): p for s, p in zip(kal["imu_seq"], kal["p"]) if np.all(np.isfinite(p))}
+        seqs &= set(kp)
+    seqs = np.array(sorted(seqs), dtype=np.int64)
+    ref = per[ref_name]
+    ts = np.array([ref[s].ts_us for s in seqs], dtype=np.int64)
+    arr = np.array([ref[s].arrival_us for s in seqs], dtype=np.int64)
+    tp, tq, valid = interpolate_reference(truth["ts"], truth["p"], truth["q"], ts)
+    seqs, ts, arr, tp, tq = seqs[valid], ts[valid], arr[valid], tp[valid], tq[valid]
+    # the newest valid fix that had arrived at each pose, and how long before the pose it was sampled
+    pos = rec.pos[0]
+    t_fix = _map_stream(pos)
+    ok = np.all(np.isfinite(pos["p"]), axis=1)
+    order = np.argsort(pos["arrival"], kind="stable")
+    j = newest_before(arr, pos["arrival"][order], ok[order])
+    age_ms = np.where(j >= 0, (ts - t_fix[order][np.maximum(j, 0)]) / 1000.0, np.inf)
+    vis = age_ms <= VISION_MS
+    drift = (age_ms >= DRIFT_S[0] * 1000) & (age_ms < DRIFT_S[1] * 1000)
+    out.update(n=int(len(seqs)), vision_share=float(vis.mean()))
+    for name, poses in per.items():
+        P = np.array([poses[s].p for s in seqs])
+        Q = np.array([poses[s].q for s in seqs])
+        e = P - tp
+        sc = _scores(e, vis, drift)
+        cw, cb = two_sided_offsets(Q, tq)
+        oerr = (cw * rotations(tq) * cb).inv() * rotations(Q)
+        sc["ori"] = float(np.degrees(oerr.magnitude()).mean())
+        sc["ori_detrended"] = float(heading_detrended_error_deg(ts, Q, tq).mean())
+        ps = np.array([np.nan if poses[s].p_sigma_mm is None else poses[s].p_sigma_mm for s in seqs])
+        qs = np.array([np.nan if poses[s].q_sigma_deg is None else poses[s].q_sigma_deg for s in seqs])
+        if np.isfinite(ps).any():
+            rv = np.degrees(oerr.as_rotvec())
+            sc["cov_pos_vis"] = sigma_coverage(e[vis], ps[vis])
+            sc["cov_pos_occ"] = sigma_coverage(e[~vis], ps[~vis]) if (~vis).any() else float("nan")
+            sc["cov_ori"] = sigma_coverage(rv, qs)
+            sc["sigma_pos_vis_mm"] = float(np.median(ps[vis]))
+        out["variants"][name].update(sc)
+    hp, vh = hold_newest(arr, pos["arrival"][order], pos["p"][order])
+    cp, vc = constant_velocity(arr, ts, pos["arrival"][order], t_fix[order], pos["p"][order])
+    base = {"hold": (hp, vh), "cv": (cp, vc)}
+    if kal is not None:
+        kp_arr = np.array([kp[int(s)] for s in seqs])
+        base["kalman"] = (kp_arr, np.ones(len(seqs), bool))
+    out["baselines"] = {}
+    for name, (p, v) in base.items():
+        e = np.where(v[:, None], p - tp, np.nan)
+        good = v & np.all(np.isfinite(e), axis=1)
+        out["baselines"][name] = _scores(e[good], vis[good], drift[good])
+    dm = rec.dmp[0]
+    hq, vq = hold_newest(arr, dm["arrival"], dm["q"])
+    cw, cb = two_sided_offsets(hq[vq], tq[vq])
+    out["baselines"]["hold"]["ori"] = float(np.degrees(((cw * rotations(tq[vq]) * cb).inv()
+                                                         * rotations(hq[vq])).magnitude()).mean())
+    return out
+
+
+# ----------------------------------------------------------------------------
+# the run
+
+
+def trained_families(model_dir=None) -> tuple[str, ...]:
+    """The motion families the shipped cells were trained on (their sidecar's ``training_families``)."""
+    from fusiond.core.cells import default_model_dir
+
+    d = Path(model_dir) if model_dir else default_model_dir()
+    fam = set()
+    for kind in ("orientation", "position"):
+        try:
+            meta = json.loads((d / f"{kind}.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        fam |= set(meta.get("training_families", ["general"]))
+    return tuple(sorted(fam)) or ("general",)
+
+
+def run(families, seeds, duration_s: float, configs: dict, model_dir=None, with_kalman=True, log=print) -> dict:
+    """Score every (family, seed) session; returns the rows."""
+    from fusiond.core.cells import load_cells
+
+    cells = load_cells(model_dir)
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for seed in seeds:
-            path = Path(tmp) / f"acc-{seed}.mcap"
-            drawn = make_session(seed, duration_s, path)
-            r = score(path, model_dir, config)
-            row = {"seed": seed, **drawn, **r}
-            if arrival:
-                row["arrival"] = score(path, model_dir, dataclasses.replace(config, rewind=False), False)["fused"]
-            rows.append(row)
-            f, h = r["fused"], r["hold"]
-            log(f"seed {seed}: pos {f['pos_mae_mm']:.3f} mm (hold {h.get('pos_mae_mm', float('nan')):.3f})  "
-                f"ori {f['ori_mae_deg']:.4f} deg (hold {h.get('ori_mae_deg', float('nan')):.4f})  "
-                + (f"on arrival pos {row['arrival']['pos_mae_mm']:.3f} ori {row['arrival']['ori_mae_deg']:.4f}  "
-                   if arrival else "")
-                + f"ori(world+mount offsets) {f['ori_mae2_deg']:.4f}  "
-                + f"[DMP lag {drawn['dmp_latency_ms']:.1f} ms, est {r['dmp_lag_est_ms']} + gyro delay, "
-                  f"mount {drawn['dmp_misalignment_deg']:.1f} deg]  {r['us_per_pose']:.0f} us/pose")
-
-    def med(get):
-        return float(np.median([get(r) for r in rows]))
-
-    summary = {
-        "pos_mm": med(lambda r: r["fused"]["pos_mae_mm"]),
-        "ori_deg": med(lambda r: r["fused"]["ori_mae_deg"]),
-        "hold_pos_mm": med(lambda r: r["hold"]["pos_mae_mm"]),
-        "hold_ori_deg": med(lambda r: r["hold"]["ori_mae_deg"]),
-        "ori2_deg": med(lambda r: r["fused"]["ori_mae2_deg"]),
-        "pos_p99_mm": med(lambda r: r["fused"]["pos_p99_mm"]),
-        "ori_p99_deg": med(lambda r: r["fused"]["ori_p99_deg"]),
-        "us_per_pose": med(lambda r: r["us_per_pose"]),
-    }
-    if arrival:
-        summary["arrival_pos_mm"] = med(lambda r: r["arrival"]["pos_mae_mm"])
-        summary["arrival_ori_deg"] = med(lambda r: r["arrival"]["ori_mae_deg"])
-    return {"rows": rows, "median": summary}
+    with tempfile.TemporaryDirectory(prefix="fusiond-acc-") as tmp:
+        for fam in families:
+            for seed in seeds:
+                path = Path(tmp) / f"acc-{fam}-{seed}.mcap"
+                drawn = make_session(seed, duration_s, path, eval_sim_config(family=fam))
+                r = score_session(path, configs, cells, with_kalman)
+                row = {"family": fam, "seed": seed, **drawn, **r}
+                rows.append(row)
+                log(_row_line(row), flush=True)
+    return {"rows": rows}
 
 
-def report(result: dict, log=print) -> bool:
-    """Print the table and MET / NOT MET per target; True when all are met."""
-    s = result["median"]
+def _f(x, nd=3):
+    return "  -  " if x is None or not np.isfinite(x) else f"{x:.{nd}f}"
+
+
+def _row_line(row: dict) -> str:
+    v, b = row["variants"], row["baselines"]
+    parts = [f"{row['family']:<9} {row['seed']}"]
+    for name, s in v.items():
+        parts.append(f"{name} {_f(s['vis'])}/{_f(s['all'])} ori {_f(s['ori'], 4)}")
+    for name, s in b.items():
+        parts.append(f"{name} {_f(s['vis'])}/{_f(s['all'])}")
+    return "  ".join(parts) + f"  [{100 * row['vision_share']:.0f} % in vision, lever {row['lever_mm']:.0f} mm]"
+
+
+def _med(values):
+    vals = [x for x in values if x is not None and np.isfinite(x)]
+    return statistics.median(vals) if vals else float("nan")
+
+
+def report(result: dict, default: str = "filter", trained=("general",), log=print) -> bool:
+    """Print the tables and MET / NOT MET per target; True when every target is met."""
+    rows = result["rows"]
+    names = list(rows[0]["variants"])
+    bases = list(rows[0]["baselines"])
+    fams = list(dict.fromkeys(r["family"] for r in rows))
     log("")
-    log(f"{'median over ' + str(len(result['rows'])) + ' sessions':<34}{'fused':>10}{'hold fix':>10}{'ratio':>8}"
-        + (f"{'on arrival':>12}" if "arrival_pos_mm" in s else ""))
-    for key, name, unit in (("pos", "position MAE", "mm"), ("ori", "orientation MAE (offset removed)", "deg")):
-        f, h = s[f"{key}_{unit}"], s[f"hold_{key}_{unit}"]
-        line = f"{name + ' ' + unit:<34}{f:>10.4f}{h:>10.4f}{h / f:>7.1f}x"
-        if f"arrival_{key}_{unit}" in s:
-            line += f"{s[f'arrival_{key}_{unit}']:>12.4f}"
-        log(line)
-    log(f"orientation MAE with the mounting offset removed too (informative): {s['ori2_deg']:.4f} deg")
-    log(f"p99 error: position {s['pos_p99_mm']:.3f} mm, orientation {s['ori_p99_deg']:.4f} deg; "
-        f"replay {s['us_per_pose']:.0f} us per pose")
-    checks = [
-        (f"position MAE <= {TARGET_POS_MM} mm", s["pos_mm"] <= TARGET_POS_MM),
-        (f"orientation MAE <= {TARGET_ORI_DEG} deg", s["ori_deg"] <= TARGET_ORI_DEG),
-        (f"position >= {TARGET_RATIO:g}x better than holding the newest fix", s["hold_pos_mm"] >= TARGET_RATIO * s["pos_mm"]),
-        (f"orientation >= {TARGET_RATIO:g}x better than holding the newest fix",
-         s["hold_ori_deg"] >= TARGET_RATIO * s["ori_deg"]),
-    ]
-    if "arrival_pos_mm" in s:
-        log(f"rewind gain over applying fixes on arrival: position {s['arrival_pos_mm'] / s['pos_mm']:.2f}x, "
-            f"orientation {s['arrival_ori_deg'] / s['ori_deg']:.2f}x")
+    log("Position MAE in vision / overall, mm, and drift 1 s into an occlusion (median |e|, mm); medians per family")
+    hdr = f"{'':<11}" + "".join(f"{n:>22}" for n in names + bases)
+    log(hdr)
+    for fam in fams:
+        rs = [r for r in rows if r["family"] == fam]
+        cells = []
+        for n in names:
+            cells.append(f"{_f(_med(r['variants'][n]['vis'] for r in rs))}/{_f(_med(r['variants'][n]['all'] for r in rs))}"
+                         f" {_f(_med(r['variants'][n]['drift'] for r in rs), 1)}")
+        for n in bases:
+            cells.append(f"{_f(_med(r['baselines'][n]['vis'] for r in rs))}/{_f(_med(r['baselines'][n]['all'] for r in rs))}"
+                         f" {_f(_med(r['baselines'][n]['drift'] for r in rs), 1)}")
+        log(f"{fam:<11}" + "".join(f"{c:>22}" for c in cells))
+    log("")
+    log("Orientation MAE, both constant rotations fitted out, deg (and, informative, with the DMP's linear heading "
+        "drift fitted out too); medians per family")
+    log(f"{'':<11}" + "".join(f"{n:>20}" for n in names) + f"{'hold':>12}")
+    for fam in fams:
+        rs = [r for r in rows if r["family"] == fam]
+        vals = [f"{_f(_med(r['variants'][n]['ori'] for r in rs), 4)} ({_f(_med(r['variants'][n]['ori_detrended'] for r in rs), 4)})"
+                for n in names]
+        log(f"{fam:<11}" + "".join(f"{v:>20}" for v in vals) + f"{_f(_med(r['baselines']['hold']['ori'] for r in rs), 4):>12}")
+    tr = [r for r in rows if r["family"] in trained]
+    nt = [r for r in rows if r["family"] == NEVER_TRAINED]
+    log("")
+    log(f"Generalization: trained families {', '.join(trained)} vs never trained ({NEVER_TRAINED}); medians, "
+        "position overall mm / orientation deg")
+    for n in names:
+        a, b = _med(r["variants"][n]["all"] for r in tr), _med(r["variants"][n]["all"] for r in nt)
+        oa, ob = _med(r["variants"][n]["ori"] for r in tr), _med(r["variants"][n]["ori"] for r in nt)
+        log(f"  {n:<9} trained {_f(a)} / {_f(oa, 4)}   never trained {_f(b)} / {_f(ob, 4)}   ratio "
+            f"{_f(b / a if a else float('nan'), 2)}x / {_f(ob / oa if oa else float('nan'), 2)}x")
+    d = default
+    cov = [r["variants"][d] for r in rows if "cov_pos_vis" in r["variants"][d]]
+    log("")
+    log(f"CPU per pose (replay, same run; medians): " + ", ".join(
+        f"{n} {_med(r['variants'][n]['cpu_us_per_pose'] for r in rows):.0f} us" for n in names)
+        + f" on {platform.processor() or platform.machine()}")
+    if cov:
+        log(f"2-sigma coverage ({d}): position in vision {100 * _med(c['cov_pos_vis'] for c in cov):.1f} %, in occlusions "
+            f"{100 * _med(c['cov_pos_occ'] for c in cov):.1f} %, orientation {100 * _med(c['cov_ori'] for c in cov):.1f} %"
+            f" (median sigma in vision {_med(c['sigma_pos_vis_mm'] for c in cov):.3f} mm)")
+    # targets
+    v = [r["variants"][d] for r in rows]
+    checks = []
+    for grp, rs in (("trained", tr), ("never trained", nt)):
+        if not rs:
+            continue
+        checks.append((f"{grp}: position in vision <= {TARGET_VIS_MM} mm ({_f(_med(r['variants'][d]['vis'] for r in rs))})",
+                       _med(r["variants"][d]["vis"] for r in rs) <= TARGET_VIS_MM))
+        checks.append((f"{grp}: position overall <= {TARGET_ALL_MM} mm ({_f(_med(r['variants'][d]['all'] for r in rs))})",
+                       _med(r["variants"][d]["all"] for r in rs) <= TARGET_ALL_MM))
+        checks.append((f"{grp}: orientation <= {TARGET_ORI_DEG} deg ({_f(_med(r['variants'][d]['ori'] for r in rs), 4)})",
+                       _med(r["variants"][d]["ori"] for r in rs) <= TARGET_ORI_DEG))
+    if "kalman" in bases:
+        worse = [f"{r['family']}/{r['seed']}" for r in rows if not r["variants"][d]["all"] < r["baselines"]["kalman"]["all"]]
+        checks.append((f"every session better than the Kalman reference overall ({len(rows) - len(worse)}/{len(rows)}"
+                       + (f"; not: {', '.join(worse)}" if worse else "") + ")", not worse))
+    worse = [f"{r['family']}/{r['seed']}" for r in rows
+             if not r["baselines"]["cv"]["all"] >= TARGET_CV_RATIO * r["variants"][d]["all"]]
+    checks.append((f"every session >= {TARGET_CV_RATIO}x better than constant velocity ({len(rows) - len(worse)}/{len(rows)}"
+                   + (f"; not: {', '.join(worse)}" if worse else "") + ")", not worse))
+    if tr and nt:
+        a, b = _med(r["variants"][d]["all"] for r in tr), _med(r["variants"][d]["all"] for r in nt)
+        checks.append((f"never-trained family within {TARGET_GENERALIZE}x of the trained ({b / a:.2f}x)",
+                       b <= TARGET_GENERALIZE * a))
+    dr = _med(x["drift"] for x in v)
+    checks.append((f"drift 1 s into an occlusion <= {TARGET_DRIFT_MM} mm (median {_f(dr, 2)} mm over "
+                   f"{sum(x['n_drift'] for x in v)} poses)", dr <= TARGET_DRIFT_MM))
+    if cov:
+        lo, hi = TARGET_COVERAGE
+        cv_ = [_med(c["cov_pos_vis"] for c in cov), _med(c["cov_pos_occ"] for c in cov), _med(c["cov_ori"] for c in cov)]
+        checks.append((f"2-sigma coverage in {100 * lo:.0f}-{100 * hi:.0f} % (position in vision / occlusions, "
+                       f"orientation: {' / '.join(f'{100 * c:.1f}' for c in cv_)} %)", all(lo <= c <= hi for c in cv_)))
+    if "cascade" in names:
+        cf, cc = _med(r["variants"][d]["cpu_us_per_pose"] for r in rows), _med(r["variants"]["cascade"]["cpu_us_per_pose"] for r in rows)
+        checks.append((f"CPU per pose no higher than the cascade's, side by side ({cf:.0f} vs {cc:.0f} us)", cf <= cc))
+    log("")
+    log(f"Targets ({d}):")
     for name, ok in checks:
         log(f"  {'MET    ' if ok else 'NOT MET'}  {name}")
     return all(ok for _, ok in checks)
@@ -184,20 +370,37 @@ def report(result: dict, log=print) -> bool:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", default=None, help="model directory (default: the shipped models/)")
+    ap.add_argument("--families", nargs="+", default=list(FAMILIES), help=f"motion families (default: {' '.join(FAMILIES)})")
     ap.add_argument("--seeds", type=int, nargs="+", default=list(EVAL_SEEDS))
     ap.add_argument("--duration", type=float, default=60.0, help="session length, s")
-    ap.add_argument("--set", nargs="*", metavar="KEY=VALUE", help="FusionConfig overrides, e.g. velocity_feedback=0.5")
-    ap.add_argument("--no-arrival", action="store_true", help="skip the apply-on-arrival comparison")
+    ap.add_argument("--variants", nargs="+", default=None, help="fusion variants (default: all of paper cascade filter)")
+    ap.add_argument("--set", nargs="*", metavar="KEY=VALUE", help="FusionConfig overrides of the filter variant")
+    ap.add_argument("--no-kalman", action="store_true", help="skip the Kalman reference baseline")
     ap.add_argument("--json", help="also write the result as JSON to this file")
     args = ap.parse_args(argv)
-    config = FusionConfig(**parse_set(args.set))
+    from fusiond.sim.config import FAMILIES as KNOWN
+
+    bad = [f for f in args.families if f not in KNOWN]
+    if bad:
+        ap.error(f"unknown family {', '.join(bad)}; choose from {', '.join(KNOWN)}")
+    configs = variants()
+    if args.set:
+        configs["filter"] = dataclasses.replace(configs["filter"], **parse_set(args.set))
+    if args.variants:
+        unknown = [v for v in args.variants if v not in configs]
+        if unknown:
+            ap.error(f"unknown variant {', '.join(unknown)}; choose from {', '.join(configs)}")
+        configs = {k: configs[k] for k in args.variants}
     t0 = time.monotonic()
-    print(f"FusionConfig overrides: {parse_set(args.set) or 'none'}")
-    result = run(args.seeds, args.duration, args.model, config, arrival=not args.no_arrival)
-    report(result)
+    print(f"families {' '.join(args.families)}, seeds {' '.join(map(str, args.seeds))}, {args.duration:g} s each; "
+          f"variants {', '.join(configs)}; filter overrides: {parse_set(args.set) or 'none'}")
+    result = run(args.families, args.seeds, args.duration, configs, args.model, not args.no_kalman)
+    default = "filter" if "filter" in configs else next(iter(configs))
+    report(result, default, trained_families(args.model))
     print(f"({time.monotonic() - t0:.0f} s)")
     if args.json:
-        Path(args.json).write_text(json.dumps({"config": config.to_dict(), **result}, indent=2, default=float))
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"args": vars(args), **result}, indent=2, default=float))
     return 0
 
 

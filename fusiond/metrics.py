@@ -110,6 +110,25 @@ def two_sided_offsets(est_q: np.ndarray, ref_q: np.ndarray, max_samples: int = 3
     return Rotation.from_rotvec(x[:3]) * cw0, Rotation.from_rotvec(x[3:])
 
 
+def heading_detrended_error_deg(ts_us: np.ndarray, est_q: np.ndarray, ref_q: np.ndarray) -> np.ndarray:
+    """Orientation error (deg) with both constant offsets *and* a linear heading drift removed.
+
+    After :func:`two_sided_offsets`, the residual rotation in the world frame,
+    ``E = R_est (C_w R_ref C_b)^T``, has its heading (rotation-vector z) fitted by a line in
+    time, ``psi(t) = a + b t``, and removed: ``E' = Rz(-psi(t)) E``.  A magnetometer-less DMP's
+    yaw drifts by 0.1-0.5 deg/min (SENSORS), which no fusion of these sensors observes well;
+    this reading shows what is left when the drift is set aside (informative, not a target).
+    """
+    cw, cb = two_sided_offsets(est_q, ref_q)
+    r_est, r_ref = rotations(est_q), rotations(ref_q)
+    e = r_est * (cw * r_ref * cb).inv()
+    z = e.as_rotvec()[:, 2]
+    t = (np.asarray(ts_us, dtype=np.int64) - int(ts_us[0])) * 1e-6
+    b, a = np.polyfit(t, z, 1)  # psi(t) = a + b t
+    e2 = Rotation.from_rotvec(np.c_[np.zeros((len(t), 2)), -(a + b * t)]) * e
+    return np.degrees(e2.magnitude())
+
+
 def orientation_error_deg(est_q: np.ndarray, ref_q: np.ndarray, align: bool | str = True) -> np.ndarray:
     """Angle (deg) of the relative rotation per sample, after removing constant offsets.
 

@@ -223,6 +223,8 @@ class NoiseModel:
         Longest interval between covariance propagations, s.
     pos_floor_um : float
         The learned stereo noise never drops below this per axis, um.
+    pos_noise_fixes : int
+        Fixes in the running estimate of the stereo noise (0: keep the prior).
     """
 
     gyro_arw: float = 3e-4
@@ -247,6 +249,7 @@ class NoiseModel:
     dmp_lag_sigma_ms: float = 0.3
     cov_step_s: float = 0.01
     pos_floor_um: float = 20.0
+    pos_noise_fixes: int = 20
 
 
 # ----------------------------------------------------------------------------
@@ -289,12 +292,11 @@ class Estimator:
     __slots__ = ("noise", "m", "P", "R", "w", "u", "fc", "fb", "a_prev", "g_prev", "gate", "Rpos",
                  "qc", "_B", "_I", "started", "lever0", "f", "r_alpha", "_r_floor", "w_end", "alpha")
 
-    def __init__(self, noise: NoiseModel, lever_mm, pos_sigma_mm: float, gate_chi2: float,
-                 pos_noise_fixes: int = 40) -> None:
+    def __init__(self, noise: NoiseModel, lever_mm, pos_sigma_mm: float, gate_chi2: float) -> None:
         self.noise = noise
         self.gate = float(gate_chi2)
         self.Rpos = np.eye(3) * float(pos_sigma_mm) ** 2
-        self.r_alpha = 1.0 / pos_noise_fixes if pos_noise_fixes else 0.0
+        self.r_alpha = 1.0 / noise.pos_noise_fixes if noise.pos_noise_fixes else 0.0
         self._r_floor = np.eye(3) * (1e-3 * noise.pos_floor_um) ** 2 * self.r_alpha
         self.lever0 = tuple(float(x) for x in lever_mm)
         self.m = [0.0] * _NM
@@ -348,6 +350,8 @@ class Estimator:
         position and velocity restart from their priors.
         """
         m, n = self.m, self.noise
+        k = 1.0 / math.sqrt(sum(float(c) * float(c) for c in q))  # a DMP quaternion is unit to ~1e-4 only
+        q = tuple(float(c) * k for c in q)
         m[_Q:_Q + 4] = q
         self.R = qrot_matrix(q)
         lr = m[_LR:_LR + 3]

@@ -185,7 +185,7 @@ class FusionConfig:
     estimator: str = "filter"
     imu_link_latency_ms: float = 0.5
     lever_arm_mm: tuple = (0.0, 0.0, -90.0)
-    stereo_sigma_mm: float = 0.3
+    stereo_sigma_mm: float = 0.6
     gate_chi2: float = 16.27
 
     def __post_init__(self) -> None:
