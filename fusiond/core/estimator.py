@@ -45,7 +45,7 @@ derivative acting on the lever arm) is exactly the second derivative of
 ``p + R r``.  Tracking the accelerometer's point and rotating the lever arm
 avoids the noisy angular acceleration.
 
-Error state (38): ``[dtheta, db_g, dE_g, dp, dv, db_a, dE_a, dr, dpsi, ddts]``
+Error state (38): ``[dtheta, dp, dv, dpsi, dr, ddts, db_g, db_a, dE_g, dE_a]``
 with ``R_true = R Exp(dtheta)``.  Its dynamics, linearised at the nominal
 state (``U(x)`` is the 3x9 matrix with ``U(x) vec(M) = M x``)::
 
@@ -92,13 +92,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["NoiseModel", "Estimator", "N_ERR", "GRAVITY", "qmul", "qexp", "qrot_matrix", "qlog"]
+__all__ = ["NoiseModel", "Estimator", "N_ERR", "GRAVITY", "qmul", "qexp", "qrot_matrix", "qlog", "M_LEVER", "M_DTS"]
 
 GRAVITY = 9.80665  # m/s^2, standard gravity
 
-# error-state layout
-XTH, XBG, XEG, XP, XV, XBA, XEA, XLR, XPSI, XDTS = (slice(0, 3), slice(3, 6), slice(6, 15), slice(15, 18), slice(18, 21),
-                                          slice(21, 24), slice(24, 33), slice(33, 36), 36, 37)
+# error-state layout: the states with dynamics first (attitude, position, velocity), then those the
+# measurements see (yaw offset, lever arm, stereo time offset), then the calibration random walks
+XTH, XP, XV, XPSI, XLR, XDTS, XBG, XBA, XEG, XEA = (
+    slice(0, 3), slice(3, 6), slice(6, 9), 9, slice(10, 13), 13, slice(14, 17), slice(17, 20), slice(20, 29),
+    slice(29, 38))
 N_ERR = 38
 _DEG = math.pi / 180.0
 
@@ -149,6 +151,16 @@ def qrot_matrix(q) -> tuple:
 
 def _skew(v) -> np.ndarray:
     return np.array(((0.0, -v[2], v[1]), (v[2], 0.0, -v[0]), (-v[1], v[0], 0.0)))
+
+
+def _inv3(S: np.ndarray) -> np.ndarray:
+    """Inverse of a 3x3 matrix by cofactors (hot path: ~5x numpy.linalg.inv at this size)."""
+    (a, b, c), (d, e, f), (g, h, i) = S.tolist()
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+    k = 1.0 / (a * A + b * B + c * C)  # 1 / det
+    return np.array(((A * k, (c * h - b * i) * k, (b * f - c * e) * k),
+                     (B * k, (a * i - c * g) * k, (c * d - a * f) * k),
+                     (C * k, (b * g - a * h) * k, (a * e - b * d) * k)))
 
 
 def _U(x) -> np.ndarray:
@@ -256,15 +268,17 @@ class NoiseModel:
 # the filter
 
 
-# mean layout (plain floats in a list; hot path)
-_Q, _BG, _EG, _P, _V, _BA, _EA, _LR, _PSI, _DTS = 0, 4, 7, 16, 19, 22, 25, 34, 37, 38
+# mean layout (plain floats in a list; hot path): the error state's order, the quaternion in place of
+# dtheta, so mean index = error index + 1 past the attitude
+_Q, _P, _V, _PSI, _LR, _DTS, _BG, _BA, _EG, _EA = 0, 4, 7, 10, 11, 14, 15, 18, 21, 30
 _NM = 39
-_CAL = slice(_BG, _DTS + 1)  # the calibration part of the mean (kept across re-initialisations)
-_CAL_ERR = slice(3, N_ERR)  # its error-state rows: everything but attitude, position and velocity
-_KIN_ERR = np.r_[0:3, 15:21]  # attitude, position, velocity rows (reset on re-initialisation)
-_DYN = _KIN_ERR  # the error states whose dynamics are not a random walk (the rows of A that are not zero)
-_DYN_BLOCK = np.ix_(_DYN, _DYN)
-_DIAG = (np.arange(N_ERR), np.arange(N_ERR))
+M_LEVER = slice(_LR, _LR + 3)  # the lever arm's place in :attr:`Estimator.m`
+M_DTS = _DTS  # the stereo time offset's
+_CAL_ERR = slice(9, N_ERR)  # the calibration's error rows: kept across re-initialisations
+_KIN = 9  # attitude, position, velocity: the first 9 error rows (reset on re-initialisation)
+_NDYN = 9  # the rows of A that are not zero: attitude, position, velocity
+_I3 = np.eye(3)
+_UG_IDX = np.array([i * N_ERR + 20 + 3 * i + k for i in range(3) for k in range(3)])  # U(u) in B's rows 0-2, flat
 
 
 class Estimator:
@@ -325,7 +339,8 @@ class Estimator:
         qc[XPSI] = n.psi_rw ** 2
         qc[XDTS] = n.dts_rw ** 2
         self.qc = qc
-        self._B = np.zeros((9, N_ERR))  # A T, the attitude, position and velocity rows
+        self._B = np.zeros((_NDYN, N_ERR))  # A T, the attitude, position and velocity rows
+        self._B[3:6, XV] = _I3  # dp' = dv (scaled by T at each step)
         self._I = np.eye(N_ERR)
         self.R = qrot_matrix((1.0, 0.0, 0.0, 0.0))
         self.w = (0.0, 0.0, 0.0)
@@ -359,13 +374,13 @@ class Estimator:
         m[_P:_P + 3] = [tip_mm[i] - (R[3 * i] * lr[0] + R[3 * i + 1] * lr[1] + R[3 * i + 2] * lr[2]) for i in range(3)]
         m[_V:_V + 3] = v_mm_s
         P = self.P
-        P[_KIN_ERR, :] = 0.0
-        P[:, _KIN_ERR] = 0.0
-        d = np.zeros(N_ERR)
+        P[:_KIN, :] = 0.0
+        P[:, :_KIN] = 0.0
+        d = np.zeros(_KIN)
         d[XTH] = (n.att0_deg * _DEG) ** 2
         d[XP] = n.pos0_mm ** 2
         d[XV] = n.vel0_mm_s ** 2
-        P[_KIN_ERR, _KIN_ERR] = d[_KIN_ERR]
+        P[:_KIN, :_KIN] = np.diag(d)
         # p = tip - R r: the accelerometer's position is as uncertain as the lever arm makes it,
         # P_pp = s^2 I + R P_rr R^T, P_pr = -R P_rr (else one fix would "measure" the lever arm)
         Rm = np.array(self.R).reshape(3, 3)
@@ -474,47 +489,52 @@ class Estimator:
         B = self._B
         m = self.m
         R = np.array(self.R).reshape(3, 3)
-        Eg = np.array(m[_EG:_EG + 9]).reshape(3, 3)
-        Ea = np.array(m[_EA:_EA + 9]).reshape(3, 3)
-        B[0:3, XTH] = -_skew(self.w) * T  # dtheta' = -[w]x dtheta - (I + E_g) db_g + U(u) dE_g
-        B[0:3, XBG] = -(np.eye(3) + Eg) * T
-        B[0:3, XEG] = _U(self.u) * T
-        B[3:6, XV] = np.eye(3) * T  # dp' = dv
-        RT = R * (1000.0 * T)  # dv' = 1000 (-R [f_C]x dtheta - R (I + E_a) db_a + R U(f_b) dE_a)
-        B[6:9, XTH] = -(RT @ _skew(self.fc))
-        B[6:9, XBA] = -(RT @ (np.eye(3) + Ea))
-        B[6:9, XEA] = RT @ _U(self.fb)
+        w, fc, u = self.w, self.fc, self.u
+        # dtheta' = -[w]x dtheta - (I + E_g) db_g + U(u) dE_g
+        B[0:3, XTH] = ((0.0, w[2] * T, -w[1] * T), (-w[2] * T, 0.0, w[0] * T), (w[1] * T, -w[0] * T, 0.0))
+        B[0:3, XBG] = -T * (_I3 + np.array(m[_EG:_EG + 9]).reshape(3, 3))
+        B.ravel()[_UG_IDX] = (u[0] * T, u[1] * T, u[2] * T) * 3  # U(u) T: row i holds u at columns 3i..3i+2
+        B[3:6, XV] = _I3 * T  # dp' = dv
+        # dv' = 1000 (-R [f_C]x dtheta - R (I + E_a) db_a + R U(f_b) dE_a)
+        RT = R * (1000.0 * T)
+        B[6:9, XTH] = -(RT @ ((0.0, -fc[2], fc[1]), (fc[2], 0.0, -fc[0]), (-fc[1], fc[0], 0.0)))
+        B[6:9, XBA] = -(RT @ (_I3 + np.array(m[_EA:_EA + 9]).reshape(3, 3)))
+        B[6:9, XEA] = (RT[:, :, None] * np.array(self.fb)).reshape(3, 9)  # R U(f_b): R[r, j] f_b[k] at column 3j + k
         P = self.P
-        X = B @ P  # B P, rows of the dynamic states
-        rows = _DYN
-        P[rows, :] += X
-        P[:, rows] += X.T
-        P[_DYN_BLOCK] += X @ B.T
+        X = B @ P  # B P: the rows of the dynamic states
+        P[:_NDYN, :] += X
+        P[:, :_NDYN] += X.T
+        P[:_NDYN, :_NDYN] += X @ B.T
         qc = self.qc
-        P[_DIAG] += qc * T
-        qv = qc[18]
+        P.ravel()[:: N_ERR + 1] += qc * T  # the diagonal
+        qv = qc[6]
+        t2, t3 = qv * T * T / 2.0, qv * T ** 3 / 3.0
         for i in range(3):  # the double integrator's process noise
-            P[15 + i, 15 + i] += qv * T ** 3 / 3.0
-            P[15 + i, 18 + i] += qv * T * T / 2.0
-            P[18 + i, 15 + i] += qv * T * T / 2.0
+            P[3 + i, 3 + i] += t3
+            P[3 + i, 6 + i] += t2
+            P[6 + i, 3 + i] += t2
 
     # ------------------------------------------------------------------
     # measurements
 
     def _update(self, H: np.ndarray, y: np.ndarray, Rm: np.ndarray) -> float | None:
-        """Kalman update with innovation ``y``; returns its ``d^2``, or None when gated out (nothing changed)."""
+        """Kalman update with innovation ``y``; returns its ``d^2``, or None when gated out (nothing changed).
+
+        ``H`` (3 x k) covers the first ``k`` error states only (the layout puts every state a
+        measurement sees first), so ``P H^T`` is ``P[:, :k] H^T``.
+        """
+        k = H.shape[1]
         P = self.P
-        PHt = P @ H.T
-        S = H @ PHt + Rm
-        Si = np.linalg.inv(S)
+        PHt = P[:, :k] @ H.T
+        Si = _inv3(H @ PHt[:k] + Rm)
         d2 = float(y @ Si @ y)  # Mahalanobis distance of the innovation
         if self.gate > 0.0 and d2 > self.gate:
             return None
         K = PHt @ Si
-        dx = K @ y
-        Pn = P - K @ PHt.T  # P <- P - K S K^T = (I - K H) P
-        self.P = 0.5 * (Pn + Pn.T)
-        self._inject(dx)
+        P -= K @ PHt.T  # P <- P - K S K^T = (I - K H) P
+        P += P.T  # symmetrised: P <- (P + P^T) / 2
+        P *= 0.5
+        self._inject(K @ y)
         return d2
 
     def _inject(self, dx: np.ndarray) -> None:
@@ -523,9 +543,9 @@ class Estimator:
         q = qmul((m[0], m[1], m[2], m[3]), qexp(float(dx[0]), float(dx[1]), float(dx[2])))
         s = 1.0 / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
         m[0], m[1], m[2], m[3] = q[0] * s, q[1] * s, q[2] * s, q[3] * s
-        d = dx[3:].tolist()
-        for i, k in enumerate(range(_BG, _NM)):
-            m[k] += d[i]
+        d = dx.tolist()
+        for k in range(3, N_ERR):  # mean index = error index + 1
+            m[k + 1] += d[k]
         self.R = qrot_matrix((m[0], m[1], m[2], m[3]))
         self._forces(self.f)  # the state changed: the sample's derived quantities follow it
         self.a_prev = self._accel()
@@ -543,8 +563,8 @@ class Estimator:
         hinv = (h[0], -h[1], -h[2], -h[3])
         y = np.array(qlog(qmul(hinv, tuple(q_m))))  # r = Log(h^T R_m)
         Rh = qrot_matrix(h)
-        H = np.zeros((3, N_ERR))
-        H[:, XTH] = np.eye(3)
+        H = np.zeros((3, XPSI + 1))
+        H[:, XTH] = _I3
         H[:, XPSI] = (-Rh[6], -Rh[7], -Rh[8])  # -h^T e_z: the world up axis in C
         n = self.noise
         lag = n.dmp_lag_sigma_ms * 1e-3 if lag_sigma_s is None else lag_sigma_s
@@ -592,9 +612,9 @@ class Estimator:
         R = np.array(self.R).reshape(3, 3)
         r = np.array(m[_LR:_LR + 3])
         vt = self.tip_velocity()
-        H = np.zeros((3, N_ERR))
-        H[:, XP] = np.eye(3)
-        H[:, XV] = np.eye(3) * dtp
+        H = np.zeros((3, XDTS + 1))
+        H[:, XP] = _I3
+        H[:, XV] = _I3 * dtp
         H[:, XTH] = -(R @ _skew(r))  # d(R Exp(dtheta) r) = -R [r]x dtheta
         H[:, XLR] = R
         H[:, XDTS] = (vt[0] * 1e-3, vt[1] * 1e-3, vt[2] * 1e-3)  # mm per ms of time offset
@@ -602,7 +622,8 @@ class Estimator:
         if d2 is not None and self.r_alpha > 0.0:
             h = self.tip(dt + m[_DTS] * 1e-3)
             e = np.array((z[0] - h[0], z[1] - h[1], z[2] - h[2]))  # post-fit residual
-            Rn = (1.0 - self.r_alpha) * self.Rpos + self.r_alpha * (np.outer(e, e) + H @ self.P @ H.T)
+            k = H.shape[1]
+            Rn = (1.0 - self.r_alpha) * self.Rpos + self.r_alpha * (np.outer(e, e) + H @ self.P[:k, :k] @ H.T)
             self.Rpos = 0.5 * (Rn + Rn.T) + self._r_floor
         return d2, y
 
@@ -636,16 +657,6 @@ class Estimator:
                m[_P + 2] + m[_V + 2] * d + a[2] * h + R[6] * r0 + R[7] * r1 + R[8] * r2)
         return tip, q
 
-    def tip_cov(self) -> np.ndarray:
-        """Covariance of the tip position (mm^2, 3x3) at the last covariance step."""
-        R = np.array(self.R).reshape(3, 3)
-        r = np.array(self.m[_LR:_LR + 3])
-        J = np.zeros((3, N_ERR))
-        J[:, XP] = np.eye(3)
-        J[:, XTH] = -(R @ _skew(r))
-        J[:, XLR] = R
-        return J @ self.P @ J.T
-
     def inflate_attitude(self, deg: float) -> None:
         """Widen the attitude covariance (a track that lost its DMP fixes: re-acquire)."""
         for i in range(3):
@@ -654,7 +665,6 @@ class Estimator:
     def inflate_kinematics(self, pos_mm: float, vel_mm_s: float) -> None:
         """Widen the position and velocity covariance (a track that lost its fixes: re-acquire)."""
         P = self.P
-        for i in range(15, 18):
-            P[i, i] += pos_mm ** 2
-        for i in range(18, 21):
-            P[i, i] += vel_mm_s ** 2
+        for i in range(3):
+            P[3 + i, 3 + i] += pos_mm ** 2
+            P[6 + i, 6 + i] += vel_mm_s ** 2

@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-from fusiond.core.estimator import XTH, Estimator, NoiseModel, _skew
+from fusiond.core.estimator import M_DTS, M_LEVER, XLR, XTH, Estimator, NoiseModel, _skew
 from fusiond.core.timeline import APPLIED, ORI, POS, REJECTED, TOO_OLD, Timeline
 from fusiond.protocol import M_ORI, M_POS, quat_to_ypr_deg
 from fusiond.core.poses import wrap180
@@ -37,7 +37,7 @@ __all__ = ["FilterEngine"]
 _LAG_UNSETTLED_S = 10e-3  # placement sigma of a DMP fix while the lag estimate is not ready, s
 _LAG_SETTLED_S = 0.3e-3  # and once it is (the estimator is within ~0.3 ms of the simulator's lag)
 _DEG = 180.0 / math.pi
-_SIG_IDX = np.ix_(np.r_[0:3, 15:21, 33:36], np.r_[0:3, 15:21, 33:36])  # the error states a pose depends on
+_SIG_IDX = np.ix_(np.r_[0:9, 10:13], np.r_[0:9, 10:13])  # the error states a pose depends on: attitude, p, v, lever
 
 
 class FilterEngine:
@@ -142,7 +142,7 @@ class FilterEngine:
         d = self._ahead_s
         P = est.P[_SIG_IDX]  # attitude, position, velocity, lever arm
         R = np.array(est.R).reshape(3, 3)
-        r = np.array(est.m[34:37])
+        r = np.array(est.m[M_LEVER])
         J = np.zeros((3, 12))
         J[:, 0:3] = -(R @ _skew(r))  # dtheta
         J[:, 3:6] = np.eye(3)  # dp
@@ -183,8 +183,8 @@ class FilterEngine:
             "estimator": "filter",
             "gated": {"pos": c["gated_pos"], "ori": c["gated_ori"], "resets": c["gate_resets"]},
             "rewound_ticks": c["rewound_ticks"],
-            "lever_arm_mm": [round(x, 2) for x in m[34:37]],
-            "stereo_offset_ms": round(m[38], 3),
+            "lever_arm_mm": [round(x, 2) for x in m[M_LEVER]],
+            "stereo_offset_ms": round(m[M_DTS], 3),
             "stereo_noise_mm": [round(math.sqrt(max(x, 0.0)), 3) for x in np.diag(est.Rpos)],
-            "sigma_lever_mm": [round(float(x), 2) for x in sd[33:36]],
+            "sigma_lever_mm": [round(float(x), 2) for x in sd[XLR]],
         }

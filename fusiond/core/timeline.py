@@ -177,6 +177,8 @@ class Timeline:
         fx = self.fixes.get(i)
         if fx is None and t - self.t_cov < self.cov_step_us:
             return
+        # a fix gets the covariance of its own tick: updating a covariance that lags the mean by a
+        # step (tried for the DMP's 100 fixes a second) lost the filter on every session at 20 ms steps
         est.propagate_cov((t - self.t_cov) * 1e-6)
         self.t_cov = t
         if fx:
