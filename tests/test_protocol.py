@@ -5,6 +5,7 @@ Hypothesis runs derandomized (fixed seed) with about 10,900 examples in all (7 x
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import random
 
@@ -392,3 +393,21 @@ def test_quat_to_ypr_matches_scipy_intrinsic_zyx(q):
     r1 = Rotation.from_euler("ZYX", [yaw, pitch, roll], degrees=True)
     r2 = Rotation.from_quat([x, y, z, w])
     assert (r1.inv() * r2).magnitude() < 1e-6
+
+
+def test_pose_sigma_keys_are_optional_and_round_trip():
+    from fusiond.protocol import Pose, ProtocolError, decode, encode
+
+    p = Pose(1, 7, 1_700_000_000_000_000, 42, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1, 250,
+             None, 0.21, 0.012)
+    back = decode(encode(p))
+    assert back.p_sigma == pytest.approx(0.21) and back.q_sigma == pytest.approx(0.012)
+    bare = decode(encode(dataclasses.replace(p, p_sigma=None, q_sigma=None)))
+    assert bare.p_sigma is None and bare.q_sigma is None  # a v1 pose without them is still a pose
+    import msgpack
+
+    d = msgpack.unpackb(encode(p))
+    d["ps"] = -0.1
+    with pytest.raises(ProtocolError) as exc:
+        decode(msgpack.packb(d))
+    assert exc.value.reason == "out_of_range"

@@ -75,7 +75,7 @@ with ``dt = t_m - t_k`` (s, |dt| <= half a period) bridged in the model:
 * stereo tip ``z`` (mm, ``W``), sampled ``dts`` ms before its stamp says::
 
       h = p + v dt' + R Exp(w dt') r,   dt' = dt + dts / 1000
-      H: dp I, dv dt' I, dtheta -R [r]x, dr R, ddts v_tip / 1000
+      H: dp I, dv dt' I, dtheta -[R' r]x R, dr R',  ddts v_tip / 1000   (R' = R Exp(w dt'))
 
 Each innovation is gated: ``d^2 = y^T S^-1 y`` above ``gate_chi2`` (the
 chi-square quantile for 3 degrees of freedom) is rejected and counted.  The
@@ -610,13 +610,15 @@ class Estimator:
         h = self.tip(dtp)
         y = np.array((z[0] - h[0], z[1] - h[1], z[2] - h[2]))
         R = np.array(self.R).reshape(3, 3)
-        r = np.array(m[_LR:_LR + 3])
+        w = self.w
+        Rp = np.array(qrot_matrix(qmul((m[0], m[1], m[2], m[3]), qexp(w[0] * dtp, w[1] * dtp, w[2] * dtp)))).reshape(3, 3)
+        rw = Rp @ np.array(m[_LR:_LR + 3])  # the lever arm in W at the fix's instant
         vt = self.tip_velocity()
         H = np.zeros((3, XDTS + 1))
         H[:, XP] = _I3
         H[:, XV] = _I3 * dtp
-        H[:, XTH] = -(R @ _skew(r))  # d(R Exp(dtheta) r) = -R [r]x dtheta
-        H[:, XLR] = R
+        H[:, XTH] = -(_skew(rw) @ R)  # d(R Exp(dtheta) Exp(w dt) r) = -[R' r]x R dtheta
+        H[:, XLR] = Rp
         H[:, XDTS] = (vt[0] * 1e-3, vt[1] * 1e-3, vt[2] * 1e-3)  # mm per ms of time offset
         d2 = self._update(H, y, self.Rpos)
         if d2 is not None and self.r_alpha > 0.0:

@@ -1,0 +1,135 @@
+"""Behaviours of the default engine, the physics-first filter, through the fusion core on simulated sessions.
+
+Seeds 2200+ (never trained on, not used by the benches).  The sessions are short; every bound is a
+behaviour (converges, is rejected, grows, shrinks), with the measured values in the comments.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from fusiond import protocol
+from fusiond.core.fusion import Fusion, FusionConfig
+from fusiond.metrics import interpolate_reference
+from fusiond.protocol import M_POS, Pos
+from fusiond.sim import SimConfig, simulate
+
+
+class _NoCells:
+    """The filter engine needs no cells; the core is built with none."""
+
+    orientation = None
+    position = None
+
+
+def _items(sess):
+    return [(protocol.decode(d.data), d.arrival_us) for d in sess.datagrams]
+
+
+def _run(items, config=FusionConfig()):
+    fusion = Fusion(config, _NoCells())
+    poses = []
+    for msg, arr in items:
+        poses += fusion.ingest(msg, arr)
+        fusion.settle()
+    return fusion, poses
+
+
+def _truth(sess):
+    import msgpack
+
+    rows = [msgpack.unpackb(d.data) for d in sess.truth]
+    return (np.array([r["ts"] for r in rows], dtype=np.int64), np.array([r["p"] for r in rows]),
+            np.array([r["q"] for r in rows]))
+
+
+def test_gyro_bias_converges_on_a_still_period():
+    cfg = SimConfig().at_rest()
+    sess = simulate(2200, 20.0, config=cfg)
+    fusion, poses = _run(_items(sess))
+    est = fusion.tracker(0).engine.est
+    imu = sess.params[0]["imu"]
+    # at rest the gyro reads its bias plus its g-sensitivity to the 1 g it feels: that is what it learns
+    G = np.array(imu["gyro_G_rps_per_mps2"])
+    f_rest = np.array(imu["accel_M"]) @ np.array([0.0, 0.0, 9.80665])
+    want = np.array(imu["gyro_bias_rps"]) + G @ f_rest
+    got = np.array(est.m[15:18])
+    sd = np.sqrt(np.diag(est.P)[14:17])
+    assert np.all(np.abs(got - want) < 4 * sd + np.radians(0.005)), (np.degrees(got), np.degrees(want))
+    assert np.all(np.degrees(sd) < 0.01)  # started at 0.3 deg/s; measured ~0.002 deg/s after 20 s
+    assert np.all(np.abs(np.degrees(got - want)) < 0.02)
+    # and the accelerometer's error at this attitude is learned too: the still tip does not drift, and the
+    # track is closer to it than the stereo fixes are (this rig's fixes: 0.17 / 0.44 / 0.72 mm sd)
+    ts, tp, _ = _truth(sess)
+    late = [p for p in poses if p.ts_us > ts[0] + 10_000_000]
+    e = np.array([p.p for p in late]) - tp[0]
+    fixes = np.array([m.p for m in (protocol.decode(d.data) for d in sess.datagrams if d.stream == "pos")
+                      if m.p is not None])
+    assert np.abs(e).mean() < 0.8 * np.abs(fixes - tp[0]).mean(), (np.abs(e).mean(), np.abs(fixes - tp[0]).mean())
+    assert np.abs(e.mean(axis=0)).max() < 0.1  # no drift: measured 0.02 mm
+
+
+@pytest.fixture(scope="module")
+def moving():
+    sess = simulate(2201, 12.0)
+    return sess, _items(sess)
+
+
+def test_outlier_fix_is_gated_counted_and_changes_no_pose(moving):
+    sess, items = moving
+    _, ref = _run(items)
+    # a fix 25 mm off the track, claiming to be the visual controller's next frame, 6 s in
+    k = next(i for i, (m, a) in enumerate(items) if type(m) is Pos and m.p is not None and a > items[0][1] + 6_000_000)
+    good = items[k][0]
+    bad = Pos(good.dev, (good.seq + 100_000) & 0xFFFFFFFF, good.ts + 1000, (good.p[0] + 25.0, good.p[1], good.p[2]), good.tx)
+    fusion, poses = _run(items[:k + 1] + [(bad, items[k][1] + 10)] + items[k + 1:])
+    st = fusion.status(poses[-1].ts_us)["styluses"]["0"]
+    assert st["gated"]["pos"] == 1 and st["gated"]["resets"] == 0
+    assert [(p.imu_seq, p.p, p.q, p.m, p.p_sigma_mm) for p in poses] == \
+        [(p.imu_seq, p.p, p.q, p.m, p.p_sigma_mm) for p in ref]
+
+
+def test_every_pose_carries_its_sigma_and_it_is_honest_in_vision(moving):
+    sess, items = moving
+    _, poses = _run(items)
+    assert all(p.p_sigma_mm is not None and p.q_sigma_deg is not None for p in poses)
+    ts, tp, tq = _truth(sess)
+    late = [p for p in poses if p.ts_us > ts[0] + 3_000_000]
+    P = np.array([p.p for p in late])
+    rp, _, ok = interpolate_reference(ts, tp, tq, np.array([p.ts_us for p in late]))
+    s = np.array([p.p_sigma_mm for p in late])
+    inside = np.abs(P - rp)[ok] <= 2 * s[ok, None]
+    assert 0.85 < inside.mean() < 0.995, inside.mean()  # measured 0.95
+
+
+def _occluded(items, start_us, end_us):
+    """The session with every stereo fix sampled in [start, end) sent as an occlusion (p nil)."""
+    out = []
+    t0 = None
+    for msg, arr in items:
+        if type(msg) is Pos:
+            t0 = msg.ts if t0 is None else t0
+            if start_us <= msg.ts - t0 < end_us and msg.p is not None:
+                msg = dataclasses.replace(msg, p=None, e=None, n=0)
+        out.append((msg, arr))
+    return out
+
+
+def test_sigma_grows_during_an_occlusion_and_shrinks_after_it(moving):
+    sess, items = moving
+    _, poses = _run(_occluded(items, 6_000_000, 7_500_000))
+    t0 = poses[0].ts_us
+
+    def sig(a_s, b_s):
+        return float(np.median([p.p_sigma_mm for p in poses if a_s * 1e6 <= p.ts_us - t0 < b_s * 1e6]))
+
+    before, into, after = sig(5.0, 5.9), sig(7.0, 7.3), sig(8.5, 9.5)
+    assert into > 4 * before, (before, into)  # measured 0.2 -> 1.5 mm
+    assert after < 2 * before and after < into / 3, (before, into, after)
+    # and a pose flags the first fix after it
+    first = next(p for p in poses if p.ts_us - t0 > 7.6e6 and p.m & M_POS)
+    assert first.p_sigma_mm < into
