@@ -315,10 +315,11 @@ class PositionModel:
 
 @dataclass(frozen=True)
 class CellSet:
-    """The two runtime models the fusion core needs."""
+    """The runtime models the fusion core needs: the cascade's two, and the filter's residual pair when present."""
 
     orientation: OrientationCell
     position: PositionModel
+    residual: tuple | None = None  # (orientation, position) ResidualCell, fusiond.core.residual
 
 
 RATE_TOLERANCE = 0.2  # relative difference of IMU rates beyond which the cells' increments are wrong
@@ -413,4 +414,10 @@ def load_cells(model_dir: str | os.PathLike | None = None, orientation: str | No
         A model is missing; the message says how to train and export one.
     """
     d = default_model_dir() if model_dir is None else Path(model_dir)
-    return CellSet(OrientationCell(_find(d, "orientation", orientation)), PositionModel(_find(d, "position", position)))
+    residual = None
+    from fusiond.core.residual import RESIDUAL_FILES, load_residual_cells
+
+    if all((d / f).exists() for f in RESIDUAL_FILES.values()):
+        residual = load_residual_cells(d)
+    return CellSet(OrientationCell(_find(d, "orientation", orientation)), PositionModel(_find(d, "position", position)),
+                   residual)

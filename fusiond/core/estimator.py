@@ -304,7 +304,8 @@ class Estimator:
     """
 
     __slots__ = ("noise", "m", "P", "R", "w", "u", "fc", "fb", "a_prev", "g_prev", "gate", "Rpos",
-                 "qc", "_B", "_I", "started", "lever0", "f", "r_alpha", "_r_floor", "w_end", "alpha")
+                 "qc", "_B", "_I", "started", "lever0", "f", "r_alpha", "_r_floor", "w_end", "alpha", "step_rot",
+                 "step_dp")
 
     def __init__(self, noise: NoiseModel, lever_mm, pos_sigma_mm: float, gate_chi2: float) -> None:
         self.noise = noise
@@ -352,6 +353,8 @@ class Estimator:
         self.f = (0.0, 0.0, GRAVITY)
         self.w_end = (0.0, 0.0, 0.0)
         self.alpha = (0.0, 0.0, 0.0)
+        self.step_rot = (0.0, 0.0, 0.0)  # the last step's rotation vector w dt, rad, C
+        self.step_dp = (0.0, 0.0, 0.0)  # and the accelerometer's displacement, mm, W
         self.started = False
 
     # ------------------------------------------------------------------
@@ -460,13 +463,34 @@ class Estimator:
         ap = self.a_prev
         h = 0.5 * dt
         m0, m1, m2 = h * (ap[0] + a[0]), h * (ap[1] + a[1]), h * (ap[2] + a[2])  # dv = (a_prev + a) dt / 2
-        m[_P] += (m[_V] + 0.5 * m0) * dt  # p += v dt + (a_prev + a) dt^2 / 4
-        m[_P + 1] += (m[_V + 1] + 0.5 * m1) * dt
-        m[_P + 2] += (m[_V + 2] + 0.5 * m2) * dt
+        d0, d1, d2 = (m[_V] + 0.5 * m0) * dt, (m[_V + 1] + 0.5 * m1) * dt, (m[_V + 2] + 0.5 * m2) * dt
+        m[_P] += d0  # p += v dt + (a_prev + a) dt^2 / 4
+        m[_P + 1] += d1
+        m[_P + 2] += d2
+        self.step_rot = (w0 * dt, w1 * dt, w2 * dt)
+        self.step_dp = (d0, d1, d2)
         m[_V] += m0
         m[_V + 1] += m1
         m[_V + 2] += m2
         self.a_prev = a
+
+    def apply_correction(self, dtheta, dp) -> None:
+        """Add a learned correction to the tick just propagated: ``q <- q Exp(dtheta)`` (rad, C), ``p <- p + dp`` (mm, W).
+
+        The residual cells' output (:mod:`fusiond.core.residual`): what the strapdown increment
+        of this tick missed, by their training.
+        """
+        m = self.m
+        if dtheta is not None:
+            q = qmul((m[0], m[1], m[2], m[3]), qexp(float(dtheta[0]), float(dtheta[1]), float(dtheta[2])))
+            s = 1.0 / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+            m[0], m[1], m[2], m[3] = q[0] * s, q[1] * s, q[2] * s, q[3] * s
+            self.R = qrot_matrix((m[0], m[1], m[2], m[3]))
+            self.a_prev = self._accel()
+        if dp is not None:
+            m[_P] += float(dp[0])
+            m[_P + 1] += float(dp[1])
+            m[_P + 2] += float(dp[2])
 
     # ------------------------------------------------------------------
     # covariance (per interval)

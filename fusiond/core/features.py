@@ -27,6 +27,12 @@ Layouts (the name is stored in checkpoints and ONNX sidecars):
     double integration (yaw is not observable from ``a`` alone).
 ``"enu_ag"`` (12)
     ``"enu"`` followed by ``"ag"``: lets a network undo errors of ``q``.
+``"residual"`` (9)
+    The residual cells' input (:mod:`fusiond.core.residual`): the filter's own
+    gravity-free ENU acceleration and ENU rate (after its bias and correction
+    estimates), then the strapdown increment of the tick (orientation: body
+    rotation vector, deg; position: tip displacement, mm).  Built by the filter
+    from its state, not from ``(a, g, q)``: :func:`feature_row` refuses it.
 
 Rotation of a body vector ``v`` by a unit quaternion ``q = (w, x, y, z)``::
 
@@ -46,6 +52,7 @@ LAYOUTS: dict[str, tuple[str, ...]] = {
     "ag_up": ("a_x", "a_y", "a_z", "g_x", "g_y", "g_z", "up_x", "up_y", "up_z"),
     "enu": ("lin_e", "lin_n", "lin_u", "w_e", "w_n", "w_u"),
     "enu_ag": ("lin_e", "lin_n", "lin_u", "w_e", "w_n", "w_u", "a_x", "a_y", "a_z", "g_x", "g_y", "g_z"),
+    "residual": ("lin_e", "lin_n", "lin_u", "w_e", "w_n", "w_u", "sd_0", "sd_1", "sd_2"),
 }
 
 
@@ -100,6 +107,8 @@ def feature_rows(layout: str, imu: np.ndarray, q: np.ndarray) -> np.ndarray:
     ndarray float32 [..., F]
     """
     _names(layout)
+    if layout == "residual":
+        raise ValueError("layout 'residual' is built by the filter from its state (fusiond.learn.residual), not from (a, g, q)")
     imu = np.asarray(imu, dtype=np.float64)
     if imu.shape[-1] != 6:
         raise ValueError(f"imu must have 6 columns [a, g], got shape {imu.shape}")
@@ -161,6 +170,7 @@ def feature_row(layout: str, a, g, q, out: np.ndarray | None = None) -> np.ndarr
         return out
     if layout not in ("enu", "enu_ag"):
         _names(layout)
+        raise ValueError(f"layout {layout!r} is built by the filter from its state, not from (a, g, q)")
     r00 = 1.0 - 2.0 * (y * y + z * z)
     r01 = 2.0 * (x * y - w * z)
     r02 = 2.0 * (x * z + w * y)

@@ -31,6 +31,7 @@ from fusiond.core.estimator import M_DTS, M_LEVER, XLR, XTH, Estimator, NoiseMod
 from fusiond.core.timeline import APPLIED, ORI, POS, REJECTED, TOO_OLD, Timeline
 from fusiond.protocol import M_ORI, M_POS, quat_to_ypr_deg
 from fusiond.core.poses import wrap180
+from fusiond.core.residual import residual_row
 
 __all__ = ["FilterEngine"]
 
@@ -53,7 +54,7 @@ class FilterEngine:
     need_o = False
     need_p = False
 
-    def __init__(self, host, config) -> None:
+    def __init__(self, host, config, cells=None) -> None:
         self.host = host
         self.est = Estimator(NoiseModel(), tuple(config.lever_arm_mm), float(config.stereo_sigma_mm),
                              float(config.gate_chi2))
@@ -68,6 +69,22 @@ class FilterEngine:
         self._t = 0
         self._cov_t = -1  # tick of the cached pose covariance
         self._sig = (None, None)
+        self._res = None
+        if config.residual_cells:
+            res = getattr(cells, "residual", None)
+            if res is None:
+                from fusiond.core.cells import ModelNotFoundError
+
+                raise ModelNotFoundError("FusionConfig.residual_cells is on but the model set has no residual cells; "
+                                         "train them with `python tools/train_residual.py`")
+            from fusiond.core.buffers import Ring
+
+            self._res = res
+            self._ring_o = Ring(res[0].m, 9)
+            self._ring_p = Ring(res[1].m, 9)
+            self._ro = np.zeros(9, dtype=np.float32)
+            self._rp = np.zeros(9, dtype=np.float32)
+        self.capture: list | None = None  # training: (t, orientation row, position row) per forward tick
 
     # ------------------------------------------------------------------
     # initialisation
@@ -75,6 +92,8 @@ class FilterEngine:
     def reset(self) -> None:
         """Forget the track (its calibration stays in the estimator)."""
         self._cov_t = -1
+        if self._res is not None:
+            self._ring_o.count = self._ring_p.count = 0
 
     def raw(self, t: int, a, g) -> None:
         """One IMU sample while initializing (the newest is the start's)."""
@@ -104,7 +123,25 @@ class FilterEngine:
         """Propagate through one IMU tick (fixes filed for it are applied there)."""
         self._t = t
         period = self.host.period
-        self.tl.tick(t, period * 1e-6, a, g, 0.5 * period)
+        self.tl.tick(t, period * 1e-6, a, g, 0.5 * period,
+                     self._correct if (self._res is not None or self.capture is not None) else None)
+
+    def _correct(self):
+        """The tick's residual correction from the cells (called once the tick's mean is propagated)."""
+        ro, rp = (self._ro, self._rp) if self._res is not None else (np.zeros(9, np.float32), np.zeros(9, np.float32))
+        residual_row(self.est, ro, rp)
+        if self.capture is not None:
+            self.capture.append((self._t, ro.copy(), rp.copy()))
+        if self._res is None:
+            return None
+        self._ring_o.push(ro)
+        self._ring_p.push(rp)
+        if self._ring_o.count < self._ring_o.size or self._ring_p.count < self._ring_p.size:
+            return None  # not m rows yet since the start
+        do = self._res[0].predict(self._ring_o.window()[None])[0]
+        dp = self._res[1].predict(self._ring_p.window()[None])[0]
+        k = math.pi / 180.0
+        return (float(do[0]) * k, float(do[1]) * k, float(do[2]) * k), (float(dp[0]), float(dp[1]), float(dp[2]))
 
     def orient(self, dypr) -> None:
         pass

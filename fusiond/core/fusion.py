@@ -142,6 +142,11 @@ class FusionConfig:
     gate_chi2 : float
         Mahalanobis gate of the filter's innovations (chi-square, 3 degrees of freedom):
         a fix further out is rejected and counted (16.27: p = 0.001); 0 disables.
+    residual_cells : bool
+        With the filter: add the learned residual cells' correction to each tick's strapdown
+        increment (:mod:`fusiond.core.residual`; the model set must hold
+        ``residual-*.json``, ``tools/train_residual.py``).  Measured against the filter alone
+        in docs/LEARNING.md.
     defer_fix_work : bool
         Keep fix handling off the path from an IMU datagram's arrival to its
         pose: a DMP datagram is applied, and the whole-cascade refresh a
@@ -187,6 +192,7 @@ class FusionConfig:
     lever_arm_mm: tuple = (0.0, 0.0, -90.0)
     stereo_sigma_mm: float = 0.6
     gate_chi2: float = 16.27
+    residual_cells: bool = False
 
     def __post_init__(self) -> None:
         def bad(key: str, why: str) -> None:
@@ -237,6 +243,8 @@ class FusionConfig:
             bad("reinit_on_fix", "must be true or false")
         if not isinstance(self.rewind, bool):
             bad("rewind", "must be true or false")
+        if not isinstance(self.residual_cells, bool):
+            bad("residual_cells", "must be true or false")
         if not isinstance(self.defer_fix_work, bool):
             bad("defer_fix_work", "must be true or false")
         if self.nominal_imu_rate_hz > self.max_imu_rate_hz:

@@ -70,7 +70,7 @@ class Timeline:
         ``gate_resets``.
     """
 
-    __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "base", "snap_k", "snap_v", "fixes", "pending",
+    __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "res", "base", "snap_k", "snap_v", "fixes", "pending",
                  "t_cov", "counts", "_state", "applied_since", "rejects")
 
     def __init__(self, est: Estimator, capacity: int, cov_step_us: int) -> None:
@@ -81,6 +81,7 @@ class Timeline:
         self.dt: list[float] = []  # step lengths, s
         self.f: list = []
         self.g: list = []
+        self.res: list = []  # per tick: the correction the residual cells gave it, or None
         self.base = 0  # absolute index of self.t[0]
         # snapshots after covariance-step ticks: the ticks (absolute, increasing) and (estimator, t_cov, rejects)
         self.snap_k: list[int] = []
@@ -105,7 +106,7 @@ class Timeline:
 
     def start(self, t_us: int) -> None:
         """Begin at instant ``t_us`` (the tick the estimator was started on)."""
-        self.t, self.dt, self.f, self.g = [t_us], [0.0], [self.est.f], [self.est.g_prev]
+        self.t, self.dt, self.f, self.g, self.res = [t_us], [0.0], [self.est.f], [self.est.g_prev], [None]
         self.base = 0
         self.fixes.clear()
         self.pending.clear()
@@ -115,19 +116,26 @@ class Timeline:
         self.snap_k = [0]
         self.snap_v = [(self.est.snapshot(), t_us, (0, 0))]
 
-    def tick(self, t_us: int, dt_s: float, f, g, tol_us: float) -> None:
-        """Append and run one IMU tick (``dt_s`` s after the previous, inputs in body axes)."""
+    def tick(self, t_us: int, dt_s: float, f, g, tol_us: float, correct=None) -> None:
+        """Append and run one IMU tick (``dt_s`` s after the previous, inputs in body axes).
+
+        ``correct``, when given, is called once the tick's mean is propagated (before its
+        fixes) and returns a correction ``(dtheta rad body, dp mm)`` for the tick (the residual
+        cells' output) or None; it is stored with the tick, so a rewind applies the same
+        correction at the same point without calling it again.
+        """
         self.t.append(t_us)
         self.dt.append(dt_s)
         self.f.append(f)
         self.g.append(g)
+        self.res.append(None)
         i = self.newest
         pend = self.pending
         while pend and pend[0][0] <= t_us + tol_us:  # waiting fixes whose tick this is
             self.fixes.setdefault(i, []).append(pend.pop(0))
         if i in self.fixes:
             self.fixes[i].sort(key=_order)
-        self._run(i)
+        self._run(i, correct)
         if len(self.t) > self.capacity + _TRIM_EVERY:
             self._trim()
 
@@ -169,10 +177,14 @@ class Timeline:
         for i in range(k + 1, n + 1):
             self._run(i)
 
-    def _run(self, i: int) -> None:
+    def _run(self, i: int, correct=None) -> None:
         est = self.est
         j = i - self.base
         est.propagate(self.dt[j], self.f[j], self.g[j])
+        r = self.res[j] if correct is None else correct()
+        if r is not None:
+            self.res[j] = r
+            est.apply_correction(r[0], r[1])
         t = self.t[j]
         fx = self.fixes.get(i)
         if fx is None and t - self.t_cov < self.cov_step_us:
@@ -225,7 +237,7 @@ class Timeline:
     def _trim(self) -> None:
         drop = len(self.t) - self.capacity
         self.base += drop
-        del self.t[:drop], self.dt[:drop], self.f[:drop], self.g[:drop]
+        del self.t[:drop], self.dt[:drop], self.f[:drop], self.g[:drop], self.res[:drop]
         n = bisect.bisect_left(self.snap_k, self.base)
         del self.snap_k[:n], self.snap_v[:n]
         for k in [k for k in self.fixes if k < self.base]:

@@ -205,7 +205,7 @@ class Tracker:
         else:
             from fusiond.core.filter_engine import FilterEngine
 
-            self.engine = FilterEngine(self, config)
+            self.engine = FilterEngine(self, config, cells)
 
     # ------------------------------------------------------------------
 

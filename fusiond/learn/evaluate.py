@@ -146,6 +146,12 @@ class ProtocolConfig:
     pos_spline : {"cubic", "smoothing", "kalman"}
         Position labels: interpolating cubic spline through the stereo fixes (as the paper),
         the GCV smoothing spline, or the Kalman smoother (``WindowConfig.pos_spline``).
+    generalize_family : str or None
+        A motion family (``fusiond.sim.FAMILIES``) the models never train on (they train on
+        the default ``general`` motion): every trained model is also scored on whole sessions
+        of it, beside its test split (the report's generalization table); None skips it.
+    generalize_seeds : tuple of int
+        Simulator seeds of those sessions (``duration_s`` each).
     """
 
     seeds: tuple = (101, 102, 103)
@@ -176,6 +182,8 @@ class ProtocolConfig:
     fig4_seconds: float = 8.0
     dmp_lag: str | None = None
     pos_spline: str = "cubic"
+    generalize_family: str | None = "tilt"
+    generalize_seeds: tuple = (104,)
 
     def __post_init__(self) -> None:
         def bad(key: str, why: str) -> None:
@@ -206,6 +214,10 @@ class ProtocolConfig:
         for key in ("ori_lr_schedule", "pos_lr_schedule"):
             if getattr(self, key) not in ("constant", "cosine"):
                 bad(key, 'must be "constant" or "cosine"')
+        from fusiond.sim.config import FAMILIES
+
+        if self.generalize_family is not None and self.generalize_family not in FAMILIES:
+            bad("generalize_family", f"must be None or one of {', '.join(FAMILIES)}")
 
     def ori_epochs_for(self, n: int) -> int:
         """OCasLSTM epoch count at ratio ``n`` (see ``ori_epochs``)."""
@@ -222,6 +234,7 @@ def quick_config(**kw) -> ProtocolConfig:
     The wall-clock caps stay generous (5 min per model) so that a quick run is reproducible too.
     """
     base = dict(seeds=(101,), duration_s=50.0, samples=None, ratios=(2, 10), pos_k=3, hidden=16, ori_epochs=1,
+                generalize_seeds=(104,),
                 pos_epochs=1, ori_stride=4, pos_stride=8, patience=1, ori_minutes=5.0, pos_minutes=5.0,
                 kalman_warmup_s=1.0, fig4_seconds=3.0)
     base.update(kw)
@@ -385,10 +398,15 @@ def kalman_increments(tracks: dict, windows, target: str, n: int, open_loop: boo
 # protocol
 
 
-def simulate_sessions(seeds, duration_s: float, workdir: str | Path, progress: bool = False) -> list[dict]:
-    """Simulate one single-stylus session per seed into ``workdir``; returns ``path``, ``seed``, ``seconds``."""
+def simulate_sessions(seeds, duration_s: float, workdir: str | Path, progress: bool = False,
+                      family: str = "general") -> list[dict]:
+    """Simulate one single-stylus session per seed into ``workdir``; returns ``path``, ``seed``, ``seconds``.
+
+    ``family`` is the motion family (``fusiond.sim.family_config``); the default is the
+    simulator's default motion.
+    """
     from fusiond.recording import write_session
-    from fusiond.sim import simulate
+    from fusiond.sim import family_config, simulate
 
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -400,9 +418,10 @@ def simulate_sessions(seeds, duration_s: float, workdir: str | Path, progress: b
     out = []
     for seed in it:
         t0 = time.monotonic()
-        path = workdir / f"sim-seed{seed}-{duration_s:g}s.mcap"
-        write_session(path, simulate(seed=int(seed), duration_s=float(duration_s)))
-        out.append({"path": str(path), "seed": int(seed), "duration_s": float(duration_s),
+        tag = "" if family == "general" else f"-{family}"
+        path = workdir / f"sim{tag}-seed{seed}-{duration_s:g}s.mcap"
+        write_session(path, simulate(seed=int(seed), duration_s=float(duration_s), config=family_config(family)))
+        out.append({"path": str(path), "seed": int(seed), "duration_s": float(duration_s), "family": family,
                     "seconds": time.monotonic() - t0})
     return out
 
@@ -425,7 +444,19 @@ def _train_model(splits, mcfg, tcfg, progress: bool, log, val_stride: int = 1):
     model, history, _, prep = fit(view, mcfg, tcfg, progress=progress, log=log)
     seconds = time.monotonic() - t0
     units = predict_units(model, prep["test"])
-    return units, history, seconds, prep
+    return units, history, seconds, prep, model
+
+
+def _generalization(model, mcfg, windows, target: str, trained: dict, seed: int) -> dict:
+    """The model's (last unit's) MAE on windows of a never-trained family, and its ratio to the trained test split."""
+    from fusiond.learn.train import predict_units, prepare
+
+    if windows is None or len(windows) == 0:
+        return {}
+    units = predict_units(model, prepare(windows, mcfg, np.random.default_rng(seed)))
+    sc = score(units[-1], windows, target)
+    ratio = [u / t if t else float("nan") for u, t in zip(sc["label"], trained["label"])]
+    return {"windows": int(len(windows)), "score": sc, "trained": trained, "ratio_label": ratio}
 
 
 def run_protocol(cfg: ProtocolConfig, data: list[str] | None = None, workdir: str | Path | None = None,
@@ -483,6 +514,31 @@ def run_protocol(cfg: ProtocolConfig, data: list[str] | None = None, workdir: st
         timings[f"windows {target} n={n}"] = time.monotonic() - t0
         return wcfg, splits
 
+    # sessions of a motion family no model trains on: every window of them is scored (none is trained on)
+    gen_paths = []
+    if cfg.generalize_family and not data:
+        t0 = time.monotonic()
+        gen_sessions = simulate_sessions(cfg.generalize_seeds, cfg.duration_s, workdir, progress,
+                                         family=cfg.generalize_family)
+        gen_paths = [s["path"] for s in gen_sessions]
+        timings["simulate never-trained"] = time.monotonic() - t0
+        res["generalize"] = {"family": cfg.generalize_family, "seeds": list(cfg.generalize_seeds)}
+
+    gen_cache: dict = {}
+
+    def gen_windows(target: str, n: int):
+        if not gen_paths:
+            return None
+        if (target, n) in gen_cache:
+            return gen_cache[(target, n)]
+        wcfg = WindowConfig(target=target, m=cfg.m, n=n, samples=cfg.samples, dmp_lag=cfg.dmp_lag,
+                            pos_spline=cfg.pos_spline)
+        sp = build_dataset(gen_paths, wcfg, progress=False)
+        from fusiond.learn.data import Windows
+
+        gen_cache[(target, n)] = Windows.concat([sp.train, sp.val, sp.test], wcfg.N)
+        return gen_cache[(target, n)]
+
     # ---- orientation: Table 1
     for n in cfg.ratios:
         wcfg, splits = dataset("orientation", int(n))
@@ -491,7 +547,7 @@ def run_protocol(cfg: ProtocolConfig, data: list[str] | None = None, workdir: st
         tcfg = TrainConfig(epochs=cfg.ori_epochs_for(int(n)), stride=cfg.ori_stride, max_minutes=cfg.ori_minutes,
                            lr_schedule=cfg.ori_lr_schedule, **tkw)
         log(f"OCasLSTM n={n}: {len(splits.train)} train / {len(splits.val)} val / {len(splits.test)} test windows")
-        units, history, secs, _ = _train_model(splits, mcfg, tcfg, progress, log, cfg.val_stride)
+        units, history, secs, _, model = _train_model(splits, mcfg, tcfg, progress, log, cfg.val_stride)
         te = splits.test
         dt = _dt_of(te)
         pred = units[-1]
@@ -511,6 +567,8 @@ def run_protocol(cfg: ProtocolConfig, data: list[str] | None = None, workdir: st
             f"MAE (yaw/pitch/roll deg) "
             f"{_fmt(res['orientation'][str(n)]['ocaslstm']['label'])}")
         res["_fig4"][n] = _fig4_arrays(te, pred, cfg.fig4_seconds)
+        res["orientation"][str(n)]["generalization"] = _generalization(
+            model, mcfg, gen_windows("orientation", int(n)), "orientation", res["orientation"][str(n)]["ocaslstm"], cfg.seed)
         all_test.append(te)
 
     # ---- position: Fig. 5
@@ -526,7 +584,7 @@ def run_protocol(cfg: ProtocolConfig, data: list[str] | None = None, workdir: st
         tcfg = TrainConfig(epochs=cfg.pos_epochs, stride=cfg.pos_stride, max_minutes=cfg.pos_minutes,
                            lr_schedule=cfg.pos_lr_schedule, **tkw)
         log(f"PCasLSTM {init} n={n} k={cfg.pos_k}: {len(splits.train)} train / {len(te)} test windows")
-        units, history, secs, _ = _train_model(splits, mcfg, tcfg, progress, log, cfg.val_stride)
+        units, history, secs, _, model = _train_model(splits, mcfg, tcfg, progress, log, cfg.val_stride)
         base = baseline_predictions(te, "position", cfg.m, n, dt, init=init, seed=cfg.seed)
         res["position"][init] = {
             "model": mcfg.to_dict(), "train": tcfg.to_dict(), "train_seconds": secs, "epochs": len(history),
@@ -538,6 +596,8 @@ def run_protocol(cfg: ProtocolConfig, data: list[str] | None = None, workdir: st
             "mean_abs_increment": mae(np.zeros_like(te.y), te.y),
             "label_vs_truth": mae(te.y, te.y_truth),
         }
+        res["position"][init]["generalization"] = _generalization(
+            model, mcfg, gen_windows("position", n), "position", res["position"][init]["units"][-1], cfg.seed)
         timings[f"PCasLSTM {init}"] = secs
         log(f"  trained {len(history)} of {tcfg.epochs} epochs ({_STOP[history[-1]['stop']]}) in {secs:.0f} s; "
             f"last unit MAE (x/y/z mm) "
@@ -906,6 +966,31 @@ def write_report(res: dict, out: str | Path, figures: dict[str, str], command: s
     a("")
     if "table1" in rel:
         a(f"![Table 1 as a plot]({rel['table1']})")
+        a("")
+    # generalization
+    gen = res.get("generalize")
+    if gen:
+        a(f"## Generalization: scored on a motion family no model trained on ({gen['family']})")
+        a("")
+        a(f"Every model trained on the default motion (`general`) is also scored on every window of "
+          f"{len(gen['seeds'])} session(s) of the `{gen['family']}` family (seeds "
+          f"{', '.join(map(str, gen['seeds']))}), against its labels; the ratio is that MAE over the model's "
+          "own test-split MAE, per axis (1.0: generalizes fully).")
+        a("")
+        a("| model | test split (trained family) | never-trained family | ratio |")
+        a("|---|---|---|---|")
+        for n in sorted(res["orientation"], key=int):
+            g = res["orientation"][n].get("generalization") or {}
+            if g:
+                a(f"| OCasLSTM n={n} (p / r / y deg) | {_row(_pry(g['trained']['label']), '{:.4f}').replace(' | ', ' / ')} | "
+                  f"{_row(_pry(g['score']['label']), '{:.4f}').replace(' | ', ' / ')} | "
+                  f"{_row(_pry(g['ratio_label']), '{:.2f}').replace(' | ', ' / ')} |")
+        for init, r in res["position"].items():
+            g = r.get("generalization") or {}
+            if g:
+                a(f"| PCasLSTM {init}, last unit (x / y / z mm) | {_row(g['trained']['label'], '{:.3f}').replace(' | ', ' / ')} | "
+                  f"{_row(g['score']['label'], '{:.3f}').replace(' | ', ' / ')} | "
+                  f"{_row(g['ratio_label'], '{:.2f}').replace(' | ', ' / ')} |")
         a("")
     # fig 4
     a("## Fig. 4: predicted against actual orientation on the test split")

@@ -225,8 +225,31 @@ class PCasLSTM(_Scaled):
         return torch.cat([gamma[:, big_n - m + 1 : m], est], dim=1)
 
 
-def build_model(cfg: ModelConfig) -> OCasLSTM | PCasLSTM:
-    """OCasLSTM or PCasLSTM for ``cfg.target``."""
+class ResidualCasLSTM(_Scaled):
+    """A residual cell's cascade: one CasLSTM unit on the ``"residual"`` features, either target.
+
+    It learns what the filter's strapdown increment misses (:mod:`fusiond.learn.residual`):
+    ``forward(x [B, N, 9]) -> [d]`` like :class:`OCasLSTM`, no Gamma (a residual carries no
+    velocity-like state of its own).
+    """
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        if cfg.features != "residual":
+            raise ValueError("ResidualCasLSTM needs a ModelConfig with features='residual'")
+        super().__init__(cfg)
+        self.unit = CasLSTM(feature_size(cfg.features), cfg.m, cfg.n, cfg.hidden, cfg.layers)
+
+    def forward(self, x: torch.Tensor, gamma: torch.Tensor | None = None) -> list[torch.Tensor]:
+        return [self.unit(self.norm_x(x))]
+
+    def last_cell(self) -> SharedCell:
+        return self.unit.cell
+
+
+def build_model(cfg: ModelConfig) -> OCasLSTM | PCasLSTM | ResidualCasLSTM:
+    """OCasLSTM or PCasLSTM for ``cfg.target`` (a :class:`ResidualCasLSTM` for the residual features)."""
+    if cfg.features == "residual":
+        return ResidualCasLSTM(cfg)
     return OCasLSTM(cfg) if cfg.target == "orientation" else PCasLSTM(cfg)
 
 

@@ -87,6 +87,12 @@ def test_quick_protocol_yields_finite_table1_and_fig5_and_a_report(tmp_path):
     assert "figures/fig5_position_units.png" in text
     assert "each device's DMP time stamps were first moved back" in text and "smoothing spline" in text
     assert len(target_checks(res)) >= 4
+    # the generalization table: every model scored on a motion family it never trained on too
+    assert res["generalize"]["family"] == "tilt"
+    g = r2["generalization"]
+    assert g["windows"] > 100 and np.all(np.isfinite(g["score"]["label"])) and len(g["ratio_label"]) == 3
+    assert all(np.isfinite(r["generalization"]["score"]["label"]).all() for r in res["position"].values())
+    assert "## Generalization: scored on a motion family no model trained on (tilt)" in text
 
 
 def _res(dmp_lag, pos_spline, shifts=None):
