@@ -61,7 +61,7 @@ def simulate(workdir: Path, log=print) -> list[Path]:
     return paths
 
 
-def train_one(target: str, paths, out_dir: Path, log=print) -> dict:
+def train_one(target: str, paths, out_dir: Path, log=print, cache: dict | None = None) -> dict:
     from fusiond.core.fusion import FusionConfig
     from fusiond.learn.checkpoint import Checkpoint, git_revision, save_checkpoint
     from fusiond.learn.config import ModelConfig, TrainConfig
@@ -73,7 +73,7 @@ def train_one(target: str, paths, out_dir: Path, log=print) -> dict:
     mcfg, tcfg = ModelConfig(**r["model"]), TrainConfig(**r["train"])
     delay_us = int(round(FusionConfig().gyro_delay_ms * 1e3))
     t0 = time.monotonic()
-    data = residual_windows(paths, target, mcfg.m, mcfg.n, delay_us, stride=STRIDE[target], log=log)
+    data = residual_windows(paths, target, mcfg.m, mcfg.n, delay_us, stride=STRIDE[target], log=log, cache=cache)
     log(f"{target}: windows {', '.join(f'{k} {len(v)}' for k, v in data.y.items())} ({time.monotonic() - t0:.0f} s)")
     model, history, stats, metrics = fit_residual(data, mcfg, tcfg, log=log)
     metrics["train_seconds"] = time.monotonic() - t0
@@ -104,8 +104,9 @@ def main(argv=None) -> int:
     paths = simulate(Path(args.data))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    cache: dict = {}  # the core runs once per recording for both cells
     for target in ([args.only] if args.only else RECIPES):
-        train_one(target, paths, out)
+        train_one(target, paths, out, cache=cache)
     print(f"done in {(time.monotonic() - t0) / 60:.1f} min; cells in {out}")
     return 0
 

@@ -104,8 +104,11 @@ def _labels(rec, dev: int, t_state: np.ndarray, target: str) -> np.ndarray:
 
 
 def residual_windows(paths, target: str, m: int, n: int, delay_us: int, split=(8, 1, 1), stride: int = 1,
-                     progress: bool = True, log=print) -> ResidualSet:
-    """Windows and n-step residual labels of ``target`` from recordings (see the module docstring)."""
+                     progress: bool = True, log=print, cache: dict | None = None) -> ResidualSet:
+    """Windows and n-step residual labels of ``target`` from recordings (see the module docstring).
+
+    ``cache`` (a dict) keeps each recording's :func:`capture` for the next target.
+    """
     from fusiond.learn.lag import shift_dmp_stamps
     from fusiond.recording import load_recording
 
@@ -118,7 +121,11 @@ def residual_windows(paths, target: str, m: int, n: int, delay_us: int, split=(8
         it = tqdm(paths, desc=f"residual {target}", unit="rec")
     for path in it:
         t0 = time.monotonic()
-        cap = capture(path)
+        cap = cache.get(str(path)) if cache is not None else None
+        if cap is None:
+            cap = capture(path)
+            if cache is not None:
+                cache[str(path)] = cap
         rec = load_recording(path)
         shift_dmp_stamps(rec)  # once per recording: the DMP stamps at the instants of the motion they show
         for dev, c in cap.items():

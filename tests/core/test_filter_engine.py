@@ -133,3 +133,57 @@ def test_sigma_grows_during_an_occlusion_and_shrinks_after_it(moving):
     # and a pose flags the first fix after it
     first = next(p for p in poses if p.ts_us - t0 > 7.6e6 and p.m & M_POS)
     assert first.p_sigma_mm < into
+
+
+class _ConstantResidual:
+    """A residual cell that always predicts the same step (deg or mm)."""
+
+    def __init__(self, value, m=4):
+        self.m, self.n = m, 2
+        self.value = np.asarray(value, dtype=np.float32)
+        self.calls = 0
+
+    def predict(self, windows):
+        assert windows.shape[1:] == (self.m, 9)
+        self.calls += 1
+        return np.broadcast_to(self.value, (windows.shape[0], 3)).copy()
+
+
+class _WithResidual:
+    orientation = position = None
+
+    def __init__(self, o, p):
+        self.residual = (o, p)
+
+
+def test_residual_cells_correct_every_tick_and_rewinds_reuse_the_stored_correction(moving):
+    sess, items = moving
+    items = items[: len(items) // 3]
+    _, plain = _run(items)
+    cells = _WithResidual(_ConstantResidual((0.0, 0.0, 0.0)), _ConstantResidual((0.001, 0.0, 0.0)))
+    fusion = Fusion(FusionConfig(residual_cells=True), cells)
+    poses = []
+    for msg, arr in items:
+        poses += fusion.ingest(msg, arr)
+        fusion.settle()
+    tr = fusion.tracker(0)
+    ticks = tr.counts["ticks"]
+    # one call of each cell per forward tick once the windows are full, none for the ticks a rewind re-ran
+    assert ticks - 5 <= cells.residual[1].calls <= ticks
+    assert tr.engine.tl.counts["rewound_ticks"] > cells.residual[1].calls  # the rewinds did not call them
+    # every recent tick carries the cells' correction (radians, mm), stored for the rewinds to re-apply
+    stored = [r for r in tr.engine.tl.res if r is not None]
+    assert len(stored) > 100 and all(r == ((0.0, 0.0, 0.0), (pytest.approx(0.001), 0.0, 0.0)) for r in stored)
+    # and it acts: a steady 1 um per tick east is a velocity the filter's state learns to cancel against the
+    # fixes, so the track departs from the plain filter's, by no more than a fraction of a millimetre
+    d = np.abs(np.array([p.p for p in poses]) - np.array([p.p for p in plain])).max()
+    assert 1e-4 < d < 0.5, d
+
+
+def test_residual_cells_missing_from_the_model_set_say_how_to_train_them():
+    from fusiond.core.cells import ModelNotFoundError
+
+    fusion = Fusion(FusionConfig(residual_cells=True), _NoCells())
+    msg, arr = _items(simulate(2202, 0.5))[0]
+    with pytest.raises(ModelNotFoundError, match="tools/train_residual.py"):
+        fusion.ingest(msg, arr)
