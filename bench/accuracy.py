@@ -149,6 +149,20 @@ def _scores(e: np.ndarray, vis: np.ndarray, drift: np.ndarray) -> dict:
             "drift_norm": float(np.median(norm[drift])) if drift.any() else float("nan"), "n_drift": int(drift.sum())}
 
 
+def _cov_counts(err: np.ndarray, sigma: np.ndarray) -> list[int]:
+    """Error components within 2 sigma and all components (to pool the share over sessions)."""
+    from fusiond.metrics import sigma_coverage
+
+    n = int(np.size(err))
+    return [int(round(sigma_coverage(err, sigma) * n)) if n else 0, n]
+
+
+def _pooled(counts) -> float:
+    inside = sum(c[0] for c in counts)
+    total = sum(c[1] for c in counts)
+    return inside / total if total else float("nan")
+
+
 def score_session(path: Path, configs: dict, cells, with_kalman: bool = True) -> dict:
     """Replay ``path`` with every variant and score it and the baselines on the poses they share."""
     from fusiond.learn.data import _map_stream
@@ -207,9 +221,10 @@ def score_session(path: Path, configs: dict, cells, with_kalman: bool = True) ->
         qs = np.array([np.nan if poses[s].q_sigma_deg is None else poses[s].q_sigma_deg for s in seqs])
         if np.isfinite(ps).any():
             rv = np.degrees(oerr.as_rotvec())
-            sc["cov_pos_vis"] = sigma_coverage(e[vis], ps[vis])
-            sc["cov_pos_occ"] = sigma_coverage(e[~vis], ps[~vis]) if (~vis).any() else float("nan")
-            sc["cov_ori"] = sigma_coverage(rv, qs)
+            # counts (error components within 2 sigma, components), pooled over the sessions in the report
+            sc["cov_pos_vis"] = _cov_counts(e[vis], ps[vis])
+            sc["cov_pos_occ"] = _cov_counts(e[~vis], ps[~vis])
+            sc["cov_ori"] = _cov_counts(rv, qs)
             sc["sigma_pos_vis_mm"] = float(np.median(ps[vis]))
         out["variants"][name].update(sc)
     hp, vh = hold_newest(arr, pos["arrival"][order], pos["p"][order])
@@ -235,19 +250,32 @@ def score_session(path: Path, configs: dict, cells, with_kalman: bool = True) ->
 # the run
 
 
-def trained_families(model_dir=None) -> tuple[str, ...]:
-    """The motion families the shipped cells were trained on (their sidecar's ``training_families``)."""
+def trained_families(model_dir=None) -> dict:
+    """Per variant, the motion families its cells were trained on (their sidecars' ``training_families``).
+
+    The cascade's cells without the key were trained on the default motion (``general``); the
+    filter trains nothing, so every family but the never-trained one counts as "trained" for it,
+    as for the residual cells' own training set.
+    """
     from fusiond.core.cells import default_model_dir
+    from fusiond.core.residual import RESIDUAL_FILES
+    from fusiond.sim.config import FAMILIES as ALL
 
     d = Path(model_dir) if model_dir else default_model_dir()
-    fam = set()
-    for kind in ("orientation", "position"):
-        try:
-            meta = json.loads((d / f"{kind}.json").read_text())
-        except (OSError, json.JSONDecodeError):
-            continue
-        fam |= set(meta.get("training_families", ["general"]))
-    return tuple(sorted(fam)) or ("general",)
+
+    def fams(files, default):
+        out = set()
+        for f in files:
+            try:
+                out |= set(json.loads((d / f).read_text()).get("training_families", default))
+            except (OSError, json.JSONDecodeError):
+                continue
+        return tuple(sorted(out)) or tuple(default)
+
+    cascade = fams(("orientation.json", "position.json"), ["general"])
+    rest = tuple(f for f in ALL if f != NEVER_TRAINED)
+    return {"paper": cascade, "cascade": cascade, "filter": rest,
+            "filter+cells": fams(RESIDUAL_FILES.values(), list(rest))}
 
 
 def run(families, seeds, duration_s: float, configs: dict, model_dir=None, with_kalman=True, log=print) -> dict:
@@ -287,7 +315,7 @@ def _med(values):
     return statistics.median(vals) if vals else float("nan")
 
 
-def report(result: dict, default: str = "filter", trained=("general",), log=print) -> bool:
+def report(result: dict, default: str = "filter", trained: dict | None = None, log=print) -> bool:
     """Print the tables and MET / NOT MET per target; True when every target is met."""
     rows = result["rows"]
     names = list(rows[0]["variants"])
@@ -317,26 +345,31 @@ def report(result: dict, default: str = "filter", trained=("general",), log=prin
         vals = [f"{_f(_med(r['variants'][n]['ori'] for r in rs), 4)} ({_f(_med(r['variants'][n]['ori_detrended'] for r in rs), 4)})"
                 for n in names]
         log(f"{fam:<11}" + "".join(f"{v:>20}" for v in vals) + f"{_f(_med(r['baselines']['hold']['ori'] for r in rs), 4):>12}")
-    tr = [r for r in rows if r["family"] in trained]
+    trained = trained or {}
     nt = [r for r in rows if r["family"] == NEVER_TRAINED]
     log("")
-    log(f"Generalization: trained families {', '.join(trained)} vs never trained ({NEVER_TRAINED}); medians, "
+    log(f"Generalization: each variant's trained families vs the never-trained one ({NEVER_TRAINED}); medians, "
         "position overall mm / orientation deg")
     for n in names:
+        fam_n = trained.get(n, ("general",))
+        tr = [r for r in rows if r["family"] in fam_n]
         a, b = _med(r["variants"][n]["all"] for r in tr), _med(r["variants"][n]["all"] for r in nt)
         oa, ob = _med(r["variants"][n]["ori"] for r in tr), _med(r["variants"][n]["ori"] for r in nt)
-        log(f"  {n:<9} trained {_f(a)} / {_f(oa, 4)}   never trained {_f(b)} / {_f(ob, 4)}   ratio "
-            f"{_f(b / a if a else float('nan'), 2)}x / {_f(ob / oa if oa else float('nan'), 2)}x")
+        log(f"  {n:<13} trained ({', '.join(fam_n)}) {_f(a)} / {_f(oa, 4)}   never trained {_f(b)} / {_f(ob, 4)}   "
+            f"ratio {_f(b / a if a else float('nan'), 2)}x / {_f(ob / oa if oa else float('nan'), 2)}x")
     d = default
+    tr = [r for r in rows if r["family"] in trained.get(d, ("general",))]
     cov = [r["variants"][d] for r in rows if "cov_pos_vis" in r["variants"][d]]
     log("")
     log(f"CPU per pose (replay, same run; medians): " + ", ".join(
         f"{n} {_med(r['variants'][n]['cpu_us_per_pose'] for r in rows):.0f} us" for n in names)
         + f" on {platform.processor() or platform.machine()}")
     if cov:
-        log(f"2-sigma coverage ({d}): position in vision {100 * _med(c['cov_pos_vis'] for c in cov):.1f} %, in occlusions "
-            f"{100 * _med(c['cov_pos_occ'] for c in cov):.1f} %, orientation {100 * _med(c['cov_ori'] for c in cov):.1f} %"
-            f" (median sigma in vision {_med(c['sigma_pos_vis_mm'] for c in cov):.3f} mm)")
+        occ_n = sum(c["cov_pos_occ"][1] for c in cov) // 3
+        log(f"2-sigma coverage ({d}, every pose's error components pooled over the sessions): position in vision "
+            f"{100 * _pooled(c['cov_pos_vis'] for c in cov):.1f} %, in occlusions {100 * _pooled(c['cov_pos_occ'] for c in cov):.1f} % "
+            f"({occ_n} poses), orientation {100 * _pooled(c['cov_ori'] for c in cov):.1f} % "
+            f"(median sigma in vision {_med(c['sigma_pos_vis_mm'] for c in cov):.3f} mm)")
     # targets
     v = [r["variants"][d] for r in rows]
     checks = []
@@ -367,7 +400,7 @@ def report(result: dict, default: str = "filter", trained=("general",), log=prin
                    dr <= TARGET_DRIFT_MM))
     if cov:
         lo, hi = TARGET_COVERAGE
-        cv_ = [_med(c["cov_pos_vis"] for c in cov), _med(c["cov_pos_occ"] for c in cov), _med(c["cov_ori"] for c in cov)]
+        cv_ = [_pooled(c["cov_pos_vis"] for c in cov), _pooled(c["cov_pos_occ"] for c in cov), _pooled(c["cov_ori"] for c in cov)]
         checks.append((f"2-sigma coverage in {100 * lo:.0f}-{100 * hi:.0f} % (position in vision / occlusions, "
                        f"orientation: {' / '.join(f'{100 * c:.1f}' for c in cv_)} %)", all(lo <= c <= hi for c in cv_)))
     if "cascade" in names:

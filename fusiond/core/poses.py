@@ -12,7 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PoseEstimate", "pose_message", "ypr_to_quat", "wrap180", "wrap180_array", "CASES", "cases_of"]
+__all__ = ["PoseEstimate", "pose_message", "ypr_to_quat", "wrap180", "wrap180_array", "CASES", "cases_of", "qmul",
+           "qexp", "qlog", "qrot_matrix"]
 
 _RAD = math.pi / 180.0
 
@@ -109,3 +110,47 @@ def pose_message(pe: "PoseEstimate", seq: int, lat_us: int):
     return Pose(pe.dev, seq, pe.ts_us, pe.imu_seq, (float(p[0]), float(p[1]), float(p[2])),
                 (float(q[0]), float(q[1]), float(q[2]), float(q[3])), (float(y[0]), float(y[1]), float(y[2])),
                 int(pe.m), int(lat_us), None, pe.p_sigma_mm, pe.q_sigma_deg)
+
+
+# ----------------------------------------------------------------------------
+# quaternions as tuples of floats (the estimator's hot path; scipy Rotation elsewhere)
+
+
+def qmul(a, b):
+    """Hamilton product ``a b`` of (w, x, y, z) quaternions (tuples of floats)."""
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return (w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2)
+
+
+def qexp(x: float, y: float, z: float):
+    """Quaternion ``Exp(v)`` of the rotation vector ``v = (x, y, z)`` rad: ``(cos |v|/2, sin(|v|/2) v/|v|)``."""
+    a2 = x * x + y * y + z * z
+    if a2 < 1e-16:
+        return (1.0 - a2 / 8.0, 0.5 * x, 0.5 * y, 0.5 * z)  # second-order series
+    a = math.sqrt(a2)
+    s = math.sin(0.5 * a) / a
+    return (math.cos(0.5 * a), s * x, s * y, s * z)
+
+
+def qlog(q) -> tuple[float, float, float]:
+    """Rotation vector (rad) of a unit quaternion, the shorter way round."""
+    w, x, y, z = q
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    s = math.sqrt(x * x + y * y + z * z)
+    if s < 1e-12:
+        return (2.0 * x, 2.0 * y, 2.0 * z)
+    f = 2.0 * math.atan2(s, w) / s  # Log(q) = 2 atan2(|v|, w) v / |v|
+    return (f * x, f * y, f * z)
+
+
+def qrot_matrix(q) -> tuple:
+    """Row-major rotation matrix (9 floats) of a unit quaternion (body -> world)."""
+    w, x, y, z = q
+    return (1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y),
+            2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x),
+            2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y))

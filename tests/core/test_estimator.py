@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from fusiond.core import estimator as E
+from fusiond.core import poses as Q
 from fusiond.core.timeline import APPLIED, ORI, PENDING, POS, REJECTED, TOO_OLD, Timeline
 
 F_B = (0.8, -1.2, 9.5)  # m/s^2, body
@@ -18,7 +19,7 @@ G_B = (1.0, -2.0, 3.0)  # rad/s, body
 def _estimator(gate: float = 0.0) -> E.Estimator:
     rng = np.random.default_rng(1)
     est = E.Estimator(E.NoiseModel(), (1.0, -2.0, -90.0), 0.3, gate)
-    est.start(E.qexp(0.2, -0.3, 0.5), (1.0, 2.0, 20.0), (50.0, -30.0, 10.0), (0.5, -1.0, 9.6), (0.3, -0.2, 0.5))
+    est.start(Q.qexp(0.2, -0.3, 0.5), (1.0, 2.0, 20.0), (50.0, -30.0, 10.0), (0.5, -1.0, 9.6), (0.3, -0.2, 0.5))
     for k in range(E.N_ERR - 3):  # a calibration that is not zero, so every Jacobian block is exercised
         est.m[4 + k] += rng.normal() * 0.01
     est.m[E.M_LEVER] = [1.0, -2.0, -90.0]
@@ -43,7 +44,7 @@ def _err_between(e1: E.Estimator, e0: E.Estimator) -> np.ndarray:
     """The error state that takes ``e0``'s mean to ``e1``'s."""
     d = np.zeros(E.N_ERR)
     q0, q1 = tuple(e0.m[0:4]), tuple(e1.m[0:4])
-    d[0:3] = E.qlog(E.qmul((q0[0], -q0[1], -q0[2], -q0[3]), q1))
+    d[0:3] = Q.qlog(Q.qmul((q0[0], -q0[1], -q0[2], -q0[3]), q1))
     d[3:] = np.array(e1.m[4:]) - np.array(e0.m[4:])
     return d
 
@@ -55,7 +56,7 @@ def test_stereo_jacobian_matches_finite_differences():
     dtp = dt + est.m[E.M_DTS] * 1e-3
     R = np.array(est.R).reshape(3, 3)
     w = est.w
-    Rp = np.array(E.qrot_matrix(E.qmul(tuple(est.m[0:4]), E.qexp(w[0] * dtp, w[1] * dtp, w[2] * dtp)))).reshape(3, 3)
+    Rp = np.array(Q.qrot_matrix(Q.qmul(tuple(est.m[0:4]), Q.qexp(w[0] * dtp, w[1] * dtp, w[2] * dtp)))).reshape(3, 3)
     rw = Rp @ np.array(est.m[E.M_LEVER])
     vt = est.tip_velocity()
     H = np.zeros((3, E.N_ERR))
@@ -76,18 +77,18 @@ def test_stereo_jacobian_matches_finite_differences():
 def test_dmp_jacobian_matches_finite_differences():
     est = _estimator()
     est.m[9 + 1] = 0.01  # psi, rad
-    q_m = E.qmul(E.qexp(0.001, 0.002, -0.003), tuple(est.m[0:4]))
+    q_m = Q.qmul(Q.qexp(0.001, 0.002, -0.003), tuple(est.m[0:4]))
     dt = 0.002
 
     def resid(e):
         w = e.w
-        q = E.qmul(tuple(e.m[0:4]), E.qexp(w[0] * dt, w[1] * dt, w[2] * dt))
+        q = Q.qmul(tuple(e.m[0:4]), Q.qexp(w[0] * dt, w[1] * dt, w[2] * dt))
         half = -0.5 * e.m[10]
-        h = E.qmul((math.cos(half), 0.0, 0.0, math.sin(half)), q)
-        return np.array(E.qlog(E.qmul((h[0], -h[1], -h[2], -h[3]), q_m))), h
+        h = Q.qmul((math.cos(half), 0.0, 0.0, math.sin(half)), q)
+        return np.array(Q.qlog(Q.qmul((h[0], -h[1], -h[2], -h[3]), q_m))), h
 
     y0, h = resid(est)
-    Rh = E.qrot_matrix(h)
+    Rh = Q.qrot_matrix(h)
     want = np.zeros((3, E.N_ERR))  # y = z - h(x): dy/dx = -H
     want[:, E.XTH] = -np.eye(3)
     want[:, E.XPSI] = (Rh[6], Rh[7], Rh[8])
@@ -203,7 +204,7 @@ def test_late_fix_placed_by_rewind_equals_the_same_fix_on_time():
 
 def test_out_of_order_fixes_end_in_the_same_state_whatever_their_arrival_order():
     fixes = [(POS, 30 * 5000 + 100, 1, (0.5, 0.0, 20.1)), (POS, 40 * 5000 - 200, 2, (0.9, 0.1, 20.2)),
-             (ORI, 35 * 5000, 3, (E.qexp(0.0, 0.001, 0.0), 3e-4))]
+             (ORI, 35 * 5000, 3, (Q.qexp(0.0, 0.001, 0.0), 3e-4))]
     ends = []
     for order in ((0, 1, 2), (2, 1, 0), (1, 2, 0)):
         est, tl = _timeline()
