@@ -182,7 +182,7 @@ def test_unknown_gamma_kind_is_rejected():
 # ---------------------------------------------------------------- features
 
 
-@pytest.mark.parametrize("layout", sorted(LAYOUTS))
+@pytest.mark.parametrize("layout", sorted(k for k in LAYOUTS if k != "residual"))
 def test_scalar_feature_row_equals_vectorised_rows(layout):
     rng = np.random.default_rng(0)
     imu = rng.normal(size=(20, 6)) * [5, 5, 5, 1, 1, 1]
@@ -192,6 +192,15 @@ def test_scalar_feature_row_equals_vectorised_rows(layout):
     assert rows.shape == (20, feature_size(layout))
     for i in range(20):
         np.testing.assert_allclose(feature_row(layout, imu[i, :3], imu[i, 3:], q[i]), rows[i], atol=1e-5)
+
+
+def test_the_residual_layout_is_refused_from_raw_samples():
+    # the residual cells' rows come from the filter's state (fusiond.core.residual.residual_row)
+    with pytest.raises(ValueError, match="from its state"):
+        feature_rows("residual", np.zeros((2, 6)), np.tile([1.0, 0, 0, 0], (2, 1)))
+    with pytest.raises(ValueError, match="from its state"):
+        feature_row("residual", (0.0, 0.0, 9.8), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))
+    assert feature_size("residual") == 9
 
 
 def test_enu_features_remove_gravity_whatever_the_tilt():
