@@ -158,6 +158,7 @@ def _cov_counts(err: np.ndarray, sigma: np.ndarray) -> list[int]:
 
 
 def _pooled(counts) -> float:
+    counts = list(counts)
     inside = sum(c[0] for c in counts)
     total = sum(c[1] for c in counts)
     return inside / total if total else float("nan")
@@ -391,9 +392,10 @@ def report(result: dict, default: str = "filter", trained: dict | None = None, l
     checks.append((f"every session >= {TARGET_CV_RATIO}x better than constant velocity ({len(rows) - len(worse)}/{len(rows)}"
                    + (f"; not: {', '.join(worse)}" if worse else "") + ")", not worse))
     if tr and nt:
-        a, b = _med(r["variants"][d]["all"] for r in tr), _med(r["variants"][d]["all"] for r in nt)
-        checks.append((f"never-trained family within {TARGET_GENERALIZE}x of the trained ({b / a:.2f}x)",
-                       b <= TARGET_GENERALIZE * a))
+        for key, what in (("all", "position"), ("ori", "orientation")):
+            a, b = _med(r["variants"][d][key] for r in tr), _med(r["variants"][d][key] for r in nt)
+            checks.append((f"never-trained family within {TARGET_GENERALIZE}x of the trained, {what} ({b / a:.2f}x)",
+                           b <= TARGET_GENERALIZE * a))
     dr = _med(x["drift"] for x in v)
     checks.append((f"drift 1 s into an occlusion <= {TARGET_DRIFT_MM} mm (median {_f(dr, 2)} mm, error norm "
                    f"{_f(_med(x['drift_norm'] for x in v), 2)} mm, over {sum(x['n_drift'] for x in v)} poses)",
@@ -424,7 +426,13 @@ def main(argv=None) -> int:
     ap.add_argument("--set", nargs="*", metavar="KEY=VALUE", help="FusionConfig overrides of the filter variant")
     ap.add_argument("--no-kalman", action="store_true", help="skip the Kalman reference baseline")
     ap.add_argument("--json", help="also write the result as JSON to this file")
+    ap.add_argument("--report", metavar="JSON", help="print the tables of an earlier --json result (no run)")
     args = ap.parse_args(argv)
+    if args.report:
+        saved = json.loads(Path(args.report).read_text())
+        names = list(saved["rows"][0]["variants"])
+        report(saved, "filter" if "filter" in names else names[0], trained_families(saved["args"].get("model")))
+        return 0
     from fusiond.sim.config import FAMILIES as KNOWN
 
     bad = [f for f in args.families if f not in KNOWN]
