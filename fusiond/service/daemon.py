@@ -736,26 +736,36 @@ class Daemon:
             self._housekeeping = asyncio.get_running_loop().call_later(HOUSEKEEPING_S, self._housekeep)
 
     def _check_imu_rates(self) -> None:
-        """Warn (once per stylus, and in the status document) when a stylus's IMU rate is not the models'."""
+        """Warn (once per stylus, and in the status document) when a stylus's IMU rate is not its cells'.
+
+        Only an engine that runs cells cares: the cascade (its two cells), or the filter with
+        its residual cells; the filter alone integrates whatever period the stream has.
+        """
         from fusiond.core.cells import imu_rate_mismatch
 
         fusion = self.fusion
         devs = getattr(fusion, "devs", None)
         if not devs:
             return
+        cfg = getattr(fusion, "config", None)
+        rates = {}
+        if cfg is None or cfg.estimator == "cascade":
+            rates = {role: (self.model.get(role) or {}).get("imu_rate_hz") for role in ("orientation", "position")}
+        elif cfg.residual_cells and getattr(fusion.cells, "residual", None):
+            rates = {f"residual {c.target}": c.imu_rate_hz for c in fusion.cells.residual}
         for dev in devs:
             key = f"imu_rate.{dev}"
             if key in self.warnings:
                 continue
             period = getattr(fusion.tracker(dev), "imu_period_us", None)
-            for role in ("orientation", "position"):
-                want = (self.model.get(role) or {}).get("imu_rate_hz")
+            for role, want in rates.items():
                 got = imu_rate_mismatch(want, period)
                 if got is not None:
+                    tool = ("tools/train_residual.py" if role.startswith("residual")
+                            else f"tools/train_shipped.py --imu-rate {got:.0f}")
                     msg = (f"stylus {dev} sends IMU samples at {got:.0f} Hz but the {role} model was trained at "
                            f"{want:.0f} Hz: its per-step increments are wrong at this rate. Train models for "
-                           f"it (tools/train_shipped.py --imu-rate {got:.0f} --out DIR, then --model DIR) "
-                           f"or set the controller to {want:.0f} Hz")
+                           f"it ({tool} --out DIR, then --model DIR) or set the controller to {want:.0f} Hz")
                     self.warnings[key] = msg
                     log.warning("%s", msg)
                     break

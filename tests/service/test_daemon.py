@@ -418,3 +418,28 @@ def test_stylus_streaming_at_another_rate_than_the_models_is_warned_once(tmp_pat
     from fusiond.service.status_cli import render
 
     assert "WARNING: stylus 1 sends IMU samples at 1000 Hz" in render(doc)
+
+
+def test_the_filter_engine_is_not_warned_about_the_cells_rate(tmp_path, svc, caplog):
+    """The filter integrates whatever period the stream has; only cells are trained for one rate."""
+    import logging
+    import types
+
+    from fusiond.core.fusion import FusionConfig
+    from fusiond.service.daemon import Daemon
+
+    class RateFusion(svc.FakeFusion):
+        devs = [0]
+        config = FusionConfig()  # the default engine: the filter, no residual cells
+
+        def tracker(self, dev):
+            return types.SimpleNamespace(imu_period_us=1000.0)  # 1 kHz
+
+    model = dict(svc.MODEL, orientation={"name": "o", "sha256": "1", "imu_rate_hz": 200.0},
+                 position={"name": "p", "sha256": "2", "imu_rate_hz": 200.0})
+    d = Daemon(svc.loopback_config(tmp_path), engine_factory=lambda c: (RateFusion(), model), env={})
+    d.fusion, d.model = RateFusion(), model
+    with caplog.at_level(logging.WARNING, logger="fusiond"):
+        d._check_imu_rates()
+    assert not [r for r in caplog.records if "Hz" in r.getMessage()]
+    assert not d.status_document().get("warnings")
