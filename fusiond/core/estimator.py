@@ -199,6 +199,10 @@ class NoiseModel:
         The learned stereo noise never drops below this per axis, um.
     pos_noise_fixes : int
         Fixes in the running estimate of the stereo noise (0: keep the prior).
+    dmp_heading_drift_dpm : float
+        The DMP's heading drift the filter does not observe (SENSORS: 0.1-0.5 deg/min, no
+        magnetometer), deg/min: reported in the orientation's sigma (a consider term), never
+        estimated.
     """
 
     gyro_arw: float = 3e-4
@@ -224,6 +228,7 @@ class NoiseModel:
     cov_step_s: float = 0.01
     pos_floor_um: float = 20.0
     pos_noise_fixes: int = 20
+    dmp_heading_drift_dpm: float = 0.3
 
 
 # ----------------------------------------------------------------------------

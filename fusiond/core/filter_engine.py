@@ -66,7 +66,7 @@ class FilterEngine:
         self._ahead_s = (float(config.gyro_delay_ms) + float(config.imu_link_latency_ms)) * 1e-3
         self._a = (0.0, 0.0, 9.80665)
         self._g = (0.0, 0.0, 0.0)
-        self._t = 0
+        self._t = self._t_start = 0
         self._cov_t = -1  # tick of the cached pose covariance
         self._sig = (None, None)
         self._res = None
@@ -113,7 +113,7 @@ class FilterEngine:
             p_new += vel * (t - self._delay_us - pf.t[-1]) * 1e-6  # p = p_f + v (t - t_f)
         self.est.start(tuple(self.host.dmp_newest[1]), p_new, vel, self._a, self._g)
         self.tl.start(t)
-        self._t = t
+        self._t = self._t_start = t
         self._cov_t = -1
 
     # ------------------------------------------------------------------
@@ -167,8 +167,9 @@ class FilterEngine:
         """Per-axis 1-sigma of the published tip (mm) and orientation (deg).
 
         ``J P J^T`` of the tip ``d`` s ahead, ``J = [dp I, dv d I, dtheta -R[r]x, dr R]``, with
-        ``P`` from the last covariance step and ``d`` the time since it plus the look-ahead;
-        the orientation's from the attitude block plus the gyro's angle random walk over ``d``.
+        ``P`` from the last covariance step and ``d`` the look-ahead; the orientation's from the
+        attitude block, the gyro's angle random walk over ``d`` and the DMP's unobserved heading
+        drift since the track began (``NoiseModel.dmp_heading_drift_dpm``).
         Computed once per covariance step and then reused with the same ``d``: a pose between
         steps is at most ``cov_step_s`` staler.
         """
@@ -187,7 +188,10 @@ class FilterEngine:
         J[:, 9:12] = R  # dr
         cp = J @ P @ J.T
         ps = math.sqrt(max(np.trace(cp), 0.0) / 3.0)
-        qv = np.trace(est.P[XTH, XTH]) / 3.0 + est.noise.gyro_arw ** 2 * d
+        # the DMP's heading drifts by ~0.3 deg/min unobserved: a consider term on the yaw axis, growing with the
+        # track's age (the filter does not estimate it: see docs/LEARNING.md, what limits orientation)
+        drift = est.noise.dmp_heading_drift_dpm / 60.0 * (self._t - self._t_start) * 1e-6 * (math.pi / 180.0)
+        qv = np.trace(est.P[XTH, XTH]) / 3.0 + est.noise.gyro_arw ** 2 * d + drift * drift / 3.0
         self._sig = (ps, math.sqrt(max(qv, 0.0)) * _DEG)
         self._cov_t = tl.t_cov
         return self._sig
