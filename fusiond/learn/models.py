@@ -159,16 +159,13 @@ class _Scaled(nn.Module):
         return self.step_to_phys(d).sum(dim=1)  # dY_hat = sum_j dy_j
 
 
-class OCasLSTM(_Scaled):
-    """Orientation: one CasLSTM unit on orientation features, no initialization.
+class _OneUnit(_Scaled):
+    """One CasLSTM unit on the model's features, no initialization: ``forward(x [B, N, F]) -> [d]``.
 
-    ``forward(x [B, N, F]) -> [d]`` (a one-element list of ``[B, n, 3]``
-    normalised step outputs, for a uniform interface with PCasLSTM).
+    ``d`` is a one-element list of ``[B, n, 3]`` normalised step outputs (a uniform interface with PCasLSTM).
     """
 
     def __init__(self, cfg: ModelConfig) -> None:
-        if cfg.target != "orientation":
-            raise ValueError("OCasLSTM needs a ModelConfig with target='orientation'")
         super().__init__(cfg)
         self.unit = CasLSTM(feature_size(cfg.features), cfg.m, cfg.n, cfg.hidden, cfg.layers)
 
@@ -177,6 +174,15 @@ class OCasLSTM(_Scaled):
 
     def last_cell(self) -> SharedCell:
         return self.unit.cell
+
+
+class OCasLSTM(_OneUnit):
+    """Orientation: one CasLSTM unit on orientation features (the input is the derivative of the target)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        if cfg.target != "orientation":
+            raise ValueError("OCasLSTM needs a ModelConfig with target='orientation'")
+        super().__init__(cfg)
 
 
 class PCasLSTM(_Scaled):
@@ -225,25 +231,17 @@ class PCasLSTM(_Scaled):
         return torch.cat([gamma[:, big_n - m + 1 : m], est], dim=1)
 
 
-class ResidualCasLSTM(_Scaled):
+class ResidualCasLSTM(_OneUnit):
     """A residual cell's cascade: one CasLSTM unit on the ``"residual"`` features, either target.
 
-    It learns what the filter's strapdown increment misses (:mod:`fusiond.learn.residual`):
-    ``forward(x [B, N, 9]) -> [d]`` like :class:`OCasLSTM`, no Gamma (a residual carries no
-    velocity-like state of its own).
+    It learns what the filter's strapdown increment misses (:mod:`fusiond.learn.residual`); no
+    Gamma (a residual carries no velocity-like state of its own).
     """
 
     def __init__(self, cfg: ModelConfig) -> None:
         if cfg.features != "residual":
             raise ValueError("ResidualCasLSTM needs a ModelConfig with features='residual'")
         super().__init__(cfg)
-        self.unit = CasLSTM(feature_size(cfg.features), cfg.m, cfg.n, cfg.hidden, cfg.layers)
-
-    def forward(self, x: torch.Tensor, gamma: torch.Tensor | None = None) -> list[torch.Tensor]:
-        return [self.unit(self.norm_x(x))]
-
-    def last_cell(self) -> SharedCell:
-        return self.unit.cell
 
 
 def build_model(cfg: ModelConfig) -> OCasLSTM | PCasLSTM | ResidualCasLSTM:

@@ -392,22 +392,31 @@ def test_waiting_datagrams_are_taken_as_one_core_batch_and_all_published(tmp_pat
     run(body())
 
 
-def test_stylus_streaming_at_another_rate_than_the_models_is_warned_once(tmp_path, svc, caplog):
-    import logging
+def _rate_daemon(tmp_path, svc, periods: dict, config=None):
+    """A daemon whose fake core reports the given IMU periods (us) per stylus, with 200 Hz cells."""
     import types
 
     from fusiond.service.daemon import Daemon
 
     class RateFusion(svc.FakeFusion):
-        devs = [0, 1]
+        devs = sorted(periods)
 
         def tracker(self, dev):
-            return types.SimpleNamespace(imu_period_us=1000.0 if dev == 1 else 5000.0)  # stylus 1 at 1 kHz
+            return types.SimpleNamespace(imu_period_us=periods[dev])
 
+    if config is not None:
+        RateFusion.config = config
     model = dict(svc.MODEL, orientation={"name": "o", "sha256": "1", "imu_rate_hz": 200.0},
                  position={"name": "p", "sha256": "2", "imu_rate_hz": 200.0})
     d = Daemon(svc.loopback_config(tmp_path), engine_factory=lambda c: (RateFusion(), model), env={})
     d.fusion, d.model = RateFusion(), model
+    return d
+
+
+def test_stylus_streaming_at_another_rate_than_the_models_is_warned_once(tmp_path, svc, caplog):
+    import logging
+
+    d = _rate_daemon(tmp_path, svc, {0: 5000.0, 1: 1000.0})  # stylus 1 at 1 kHz; a core with no config: cells
     with caplog.at_level(logging.WARNING, logger="fusiond"):
         d._check_imu_rates()
         d._check_imu_rates()
@@ -423,22 +432,10 @@ def test_stylus_streaming_at_another_rate_than_the_models_is_warned_once(tmp_pat
 def test_the_filter_engine_is_not_warned_about_the_cells_rate(tmp_path, svc, caplog):
     """The filter integrates whatever period the stream has; only cells are trained for one rate."""
     import logging
-    import types
 
     from fusiond.core.fusion import FusionConfig
-    from fusiond.service.daemon import Daemon
 
-    class RateFusion(svc.FakeFusion):
-        devs = [0]
-        config = FusionConfig()  # the default engine: the filter, no residual cells
-
-        def tracker(self, dev):
-            return types.SimpleNamespace(imu_period_us=1000.0)  # 1 kHz
-
-    model = dict(svc.MODEL, orientation={"name": "o", "sha256": "1", "imu_rate_hz": 200.0},
-                 position={"name": "p", "sha256": "2", "imu_rate_hz": 200.0})
-    d = Daemon(svc.loopback_config(tmp_path), engine_factory=lambda c: (RateFusion(), model), env={})
-    d.fusion, d.model = RateFusion(), model
+    d = _rate_daemon(tmp_path, svc, {0: 1000.0}, FusionConfig())  # the default engine, no residual cells
     with caplog.at_level(logging.WARNING, logger="fusiond"):
         d._check_imu_rates()
     assert not [r for r in caplog.records if "Hz" in r.getMessage()]
