@@ -108,6 +108,7 @@ class Imu:
     a: Vec3
     g: Vec3
     tx: int | None = None
+    n: int | None = None  # wire key n: consecutive samples this one stands for (means of a, g), seq the newest
 
 
 @dataclass(frozen=True, slots=True)
@@ -149,7 +150,9 @@ class Pose:
     Optional (wire keys ``ps``, ``qs``): ``p_sigma`` the position's 1-sigma per axis, mm,
     and ``q_sigma`` the orientation's 1-sigma per rotation axis, deg, from the
     estimator's covariance (each coordinate's error lies within 2 sigma about 95 % of
-    the time); None when the estimator gives none.
+    the time); None when the estimator gives none.  ``ov`` (wire key ``ov``): the daemon
+    was overloaded and merged this many stale IMU samples into the pose's tick
+    (:mod:`fusiond.core.overload`); None otherwise.
     """
 
     dev: int
@@ -164,6 +167,7 @@ class Pose:
     tx: int | None = None
     p_sigma: float | None = None
     q_sigma: float | None = None
+    ov: int | None = None  # wire key ov: the IMU samples merged into this pose's tick under overload (>= 2)
 
 
 @dataclass(frozen=True, slots=True)
@@ -232,6 +236,7 @@ def to_dict(msg: Message) -> dict:
         d = _header(msg, "imu")
         d["a"] = _floats(msg.a)
         d["g"] = _floats(msg.g)
+        _opt(d, "n", msg.n)
     elif tm is Dmp:
         d = _header(msg, "dmp")
         d["q"] = _floats(msg.q)
@@ -252,6 +257,7 @@ def to_dict(msg: Message) -> dict:
             d["ps"] = float(msg.p_sigma)
         if msg.q_sigma is not None:
             d["qs"] = float(msg.q_sigma)
+        _opt(d, "ov", msg.ov)
     elif tm is Sub or tm is Unsub or tm is Ack:
         d = {"v": PROTOCOL_VERSION, "t": TYPE_NAMES[tm], "dev": msg.dev}
         if tm is Ack:
@@ -370,7 +376,7 @@ def _imu(d: dict, limits: Limits) -> Imu:
     _bound(a, "a", limits.accel_max)
     g = _vec(d, "g", 3)
     _bound(g, "g", limits.gyro_max)
-    return Imu(dev, seq, ts, a, g, tx)
+    return Imu(dev, seq, ts, a, g, tx, _opt_int(d, "n", 1, 65535))
 
 
 def _dmp(d: dict, limits: Limits) -> Dmp:
@@ -400,7 +406,8 @@ def _pose(d: dict, limits: Limits) -> Pose:
     ypr = _vec(d, "ypr", 3)
     m = _int(d, "m", 0, 3)
     lat = _int(d, "lat", -(2**63), 2**63 - 1)
-    return Pose(dev, seq, ts, imu_seq, p, q, ypr, m, lat, tx, _opt_sigma(d, "ps"), _opt_sigma(d, "qs"))
+    return Pose(dev, seq, ts, imu_seq, p, q, ypr, m, lat, tx, _opt_sigma(d, "ps"), _opt_sigma(d, "qs"),
+                _opt_int(d, "ov", 1, 65535))
 
 
 def _opt_sigma(d: dict, key: str) -> float | None:

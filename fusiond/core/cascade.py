@@ -79,6 +79,8 @@ class CascadeEngine:
         For the ``random`` Gamma.
     """
 
+    merges = False  # its cells step one IMU period: a merged sample (overload) is bridged, saving nothing
+
     def __init__(self, host, config, cells, gamma_fn, rng) -> None:
         self.host = host
         self._ocell = cells.orientation

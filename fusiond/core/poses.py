@@ -55,6 +55,9 @@ class PoseEstimate:
         from the estimator's covariance; None when the estimator gives none.
     q_sigma_deg : float or None
         1-sigma of the orientation, deg (the same mean over the three rotation axes).
+    merged : int or None
+        The IMU samples this tick stands for when stale ones were merged under overload
+        (:mod:`fusiond.core.overload`; wire key ``ov``), None otherwise.
     """
 
     dev: int
@@ -67,6 +70,7 @@ class PoseEstimate:
     arrival_us: int
     p_sigma_mm: float | None = None
     q_sigma_deg: float | None = None
+    merged: int | None = None
 
 
 def ypr_to_quat(yaw: float, pitch: float, roll: float) -> tuple[float, float, float, float]:
@@ -109,7 +113,7 @@ def pose_message(pe: "PoseEstimate", seq: int, lat_us: int):
     p, q, y = pe.p, pe.q, pe.ypr
     return Pose(pe.dev, seq, pe.ts_us, pe.imu_seq, (float(p[0]), float(p[1]), float(p[2])),
                 (float(q[0]), float(q[1]), float(q[2]), float(q[3])), (float(y[0]), float(y[1]), float(y[2])),
-                int(pe.m), int(lat_us), None, pe.p_sigma_mm, pe.q_sigma_deg)
+                int(pe.m), int(lat_us), None, pe.p_sigma_mm, pe.q_sigma_deg, pe.merged)
 
 
 # ----------------------------------------------------------------------------

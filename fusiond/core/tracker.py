@@ -188,6 +188,7 @@ class Tracker:
         self.last_t = {"imu": None, "dmp": None, "pos": None}  # newest sample instant per source
 
         self._t_cur = 0
+        self.span = 1  # IMU samples the current tick stands for (> 1: merged under overload)
         self._seq_cur = 0
         self._arr_cur = 0
         self._publish = True
@@ -196,7 +197,7 @@ class Tracker:
             "ticks", "poses", "imu_packets", "dmp_packets", "pos_packets", "imu_duplicate", "imu_out_of_order",
             "imu_missing", "imu_bridged", "imu_time_fixups", "dmp_duplicate", "pos_duplicate", "pos_nil",
             "fix_too_old", "fix_too_far_ahead", "rewinds_pos", "rewinds_ori", "reinitializations",
-            "initializations", "refreshes", "applied_pos", "applied_ori")}
+            "initializations", "refreshes", "applied_pos", "applied_ori", "imu_merged", "merged_ticks")}
         self.cases = dict.fromkeys(CASES, 0)
         if config.estimator == "cascade":
             from fusiond.core.cascade import CascadeEngine
@@ -364,7 +365,7 @@ class Tracker:
                     return NONE
                 self._reinit()  # sender restart: far behind
                 prev = None
-            elif d - 1 > self.cfg.max_bridge_samples:
+            elif d - (msg.n or 1) > self.cfg.max_bridge_samples:  # a merged sample (overload) covers n steps
                 c["imu_missing"] += d - 1
                 self._reinit()
                 prev = None
@@ -384,9 +385,16 @@ class Tracker:
         self._ts_last = msg.ts
         self._arr_last = arrival_us
         a, g = msg.a, msg.g
-        if step > 1:
-            c["imu_missing"] += step - 1
-            self._bridge(step, t, a, g, out)
+        span = msg.n or 1
+        if span > 1 and step == span and self.engine.merges:
+            # samples merged under overload (fusiond.core.overload): one tick over the span, no bridge
+            c["imu_merged"] += span - 1
+            c["merged_ticks"] += 1
+        else:
+            span = 1
+            if step > 1:
+                c["imu_missing"] += step - 1
+                self._bridge(step, t, a, g, out)
         self._a_last, self._g_last = a, g
         self.t_last = t
         self.last_t["imu"] = t
@@ -396,6 +404,7 @@ class Tracker:
             self.engine.raw(t, a, g)
             self._try_init(seq, arrival_us, out)
             return NONE
+        self.span = span
         self._start_tick(t, seq, arrival_us, a, g, True)
         return TICK
 
@@ -438,6 +447,7 @@ class Tracker:
             if self.state == INITIALIZING:
                 self.engine.raw(tk, ak, gk)
                 continue
+            self.span = 1
             self._start_tick(tk, self._seq_cur, self._arr_cur, ak, gk, False)
             run_ticks([self])
 
@@ -470,7 +480,8 @@ class Tracker:
         p, q, ypr, ps, qs = self.engine.pose()
         self.counts["poses"] += 1
         self.cases[cases_of(m)] += 1
-        return PoseEstimate(self.dev, self._seq_cur, self._t_cur, p, q, ypr, m, self._arr_cur, ps, qs)
+        return PoseEstimate(self.dev, self._seq_cur, self._t_cur, p, q, ypr, m, self._arr_cur, ps, qs,
+                            self.span if self.span > 1 else None)
 
     def _update_state(self, t: int) -> None:
         lim = self._degraded_us
@@ -534,6 +545,7 @@ class Tracker:
                 )
             },
             "rewinds": {"pos": c["rewinds_pos"], "ori": c["rewinds_ori"]},
+            "merged": {"imu": c["imu_merged"], "ticks": c["merged_ticks"]},
             "applied": {"pos": c["applied_pos"], "ori": c["applied_ori"]},
             "initializations": c["initializations"],
             "reinitializations": c["reinitializations"],

@@ -37,11 +37,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", metavar="DIR", help="directory of the exported ONNX cells (default: models/)")
     parser.add_argument("--record", metavar="FILE.mcap", help="record every ingested datagram and published pose")
     parser.add_argument("--log-level", choices=LOG_LEVELS, help="log level (default info)")
+    parser.add_argument("--core", choices=("fusion", "hold"),
+                        help="fusion (default) or hold: the benchmark floor, the newest fixes per IMU datagram, no model")
 
 
 def _overrides(args: argparse.Namespace) -> dict:
     return {"ingest": args.ingest, "publish": args.publish, "status_socket": args.status_socket,
-            "model": args.model, "record": args.record, "log_level": args.log_level}
+            "model": args.model, "record": args.record, "log_level": args.log_level,
+            "core": getattr(args, "core", None)}
 
 
 def build_config(args: argparse.Namespace) -> tuple[DaemonConfig, str | None]:

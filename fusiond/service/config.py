@@ -133,6 +133,21 @@ def _positive(value: int) -> int:
     return value
 
 
+def _non_negative(value):
+    if isinstance(value, bool) or value < 0:
+        raise ValueError(f"must be >= 0, got {value!r}")
+    return value
+
+
+CORE_KINDS = ("fusion", "hold")
+
+
+def _core_kind(value: str) -> str:
+    if value not in CORE_KINDS:
+        raise ValueError(f"must be one of {', '.join(CORE_KINDS)}, got {value!r}")
+    return value
+
+
 def _dev(value: int | None) -> int | None:
     if value is not None and not 0 <= value <= 255:
         raise ValueError(f"dev must be in 0..255, got {value}")
@@ -187,6 +202,14 @@ class IngestConfig:
         for the whole batch, so this bounds the added latency: at 4 styluses x 1 kHz,
         32 gave lat p99 4.9 ms, 8 gave 1.4 ms, 4 gave 0.94 ms at the same CPU
         (bench/daemon.py, medians of 3 runs).
+    max_imu_age_ms : float
+        Graceful overload: when a batch fills up, everything waiting in the socket (up to
+        ``drain_max`` datagrams) is taken, and a stylus whose waiting IMU samples span more
+        than this (sender clock) has them merged into one tick (:mod:`fusiond.core.overload`;
+        the pose carries ``ov``), instead of queued into poses that grow ever older.  The
+        age of a pose under overload stays near twice this.  0 turns it off.
+    drain_max : int
+        Most datagrams taken in one go when overloaded.
     allow : AllowConfig
         Per-stream sender allowlists.
     """
@@ -194,6 +217,8 @@ class IngestConfig:
     listen: str = field(default=DEFAULT_INGEST, metadata=_check(_hostport))
     rcvbuf_bytes: int = field(default=4 * MiB, metadata=_check(_positive))
     batch_max: int = field(default=4, metadata=_check(_positive))
+    max_imu_age_ms: float = field(default=5.0, metadata=_check(_non_negative))
+    drain_max: int = field(default=1024, metadata=_check(_positive))
     allow: AllowConfig = AllowConfig()
 
 
@@ -250,6 +275,26 @@ class ModelConfig:
 
 
 @dataclass(frozen=True)
+class CoreConfig:
+    """Which core runs behind the shell.
+
+    Attributes
+    ----------
+    kind : str
+        ``"fusion"`` (the estimator, default) or ``"hold"``: the benchmark floor, which
+        publishes the newest stereo position and DMP orientation per IMU datagram and
+        needs no model (:mod:`fusiond.core.floor`; ``bench/daemon.py`` runs it beside the
+        real core).
+    slow_tick_us : int
+        Testing only: busy-wait this long per IMU tick on top of the core's own work, us
+        (overload tests and benchmarks); 0 in service.
+    """
+
+    kind: str = field(default="fusion", metadata=_check(_core_kind))
+    slow_tick_us: int = field(default=0, metadata=_check(_non_negative))
+
+
+@dataclass(frozen=True)
 class RecordConfig:
     """``path``: an MCAP file that receives every ingested datagram and published pose (None: off)."""
 
@@ -276,6 +321,7 @@ class DaemonConfig:
     publish: PublishConfig = PublishConfig()
     status: StatusConfig = StatusConfig()
     model: ModelConfig = ModelConfig()
+    core: CoreConfig = CoreConfig()
     record: RecordConfig = RecordConfig()
     log: LogConfig = LogConfig()
     fusion: tuple[tuple[str, Any], ...] = ()
@@ -479,7 +525,7 @@ def resolve_config_path(flag: str | None) -> str | None:
 
 def apply_overrides(cfg: DaemonConfig, *, ingest: str | None = None, publish: str | None = None,
                     status_socket: str | None = None, model: str | None = None, record: str | None = None,
-                    log_level: str | None = None) -> DaemonConfig:
+                    log_level: str | None = None, core: str | None = None) -> DaemonConfig:
     """Return ``cfg`` with the command-line flags that were given (not None) applied.
 
     Raises
@@ -505,6 +551,11 @@ def apply_overrides(cfg: DaemonConfig, *, ingest: str | None = None, publish: st
         cfg = r(cfg, status=r(cfg.status, socket=status_socket))
     if model is not None:
         cfg = r(cfg, model=r(cfg.model, dir=model))
+    try:
+        if core is not None:
+            cfg = r(cfg, core=r(cfg.core, kind=_core_kind(core)))
+    except ValueError as exc:
+        raise ConfigError(src, "--core", str(exc)) from None
     if record is not None:
         if not record.endswith(".mcap"):
             raise ConfigError(src, "--record", f"must name an .mcap file, got {record!r}")

@@ -39,6 +39,7 @@ from typing import Any
 import msgpack
 
 import fusiond
+from fusiond.core.overload import merge_stale
 from fusiond.core.poses import pose_message
 from fusiond.protocol import LEASE_S, MAX_DATAGRAM, SENSOR_TYPES, Ack, Dmp, Imu, Pos, ProtocolError, Sub, Unsub, decode, encode
 from fusiond.service.access import AllowList, LeaseTable, SenderPolicy
@@ -95,7 +96,8 @@ def model_info(cells) -> dict:
 
 
 def load_engine(cfg: DaemonConfig):
-    """Load the cells of ``cfg.model_dir()`` and build the core's ``Fusion``.
+    """Build the core ``[core] kind`` names: ``Fusion`` with the cells of ``cfg.model_dir()``,
+    or the benchmark floor (``hold``); wrapped in a ``SlowFusion`` when ``[core] slow_tick_us``.
 
     Returns
     -------
@@ -107,6 +109,22 @@ def load_engine(cfg: DaemonConfig):
     StartupError
         Exit 3 when there is no model (the message says how to train one), 1 otherwise.
     """
+    if cfg.core.kind == "hold":
+        from fusiond.core.floor import HoldFusion
+
+        fusion, info = HoldFusion(), {"name": "hold (benchmark floor: the newest fixes, no estimator)", "sha256": None}
+    else:
+        fusion, info = _load_fusion(cfg)
+    if cfg.core.slow_tick_us:
+        from fusiond.core.floor import SlowFusion
+
+        log.warning("core slowed on purpose by %d us per IMU tick ([core] slow_tick_us: testing only)",
+                    cfg.core.slow_tick_us)
+        fusion = SlowFusion(fusion, cfg.core.slow_tick_us)
+    return fusion, info
+
+
+def _load_fusion(cfg: DaemonConfig):
     try:
         from fusiond.core.cells import ModelNotFoundError, load_cells
         from fusiond.core.fusion import Fusion
@@ -308,6 +326,7 @@ class Daemon:
         self.subs_received = 0
         self.batches = 0  # core calls that took more than one datagram
         self.batched = 0  # datagrams in those calls
+        self.overload = {"events": 0, "merged_imu": 0, "backlog_max": 0}
         self._core_errors_seen: set[str] = set()
         self._pose_seq: dict[int, int] = {}
         self._last_status_line = 0.0
@@ -324,6 +343,8 @@ class Daemon:
         self.clients = AllowList(cfg.publish.clients)
         self.leases.max_subscribers = cfg.publish.max_subscribers
         self.batch_max = cfg.ingest.batch_max
+        self.drain_max = max(cfg.ingest.drain_max, cfg.ingest.batch_max)
+        self.max_age_us = int(round(cfg.ingest.max_imu_age_ms * 1000))
         self.limits = cfg.limits_config()
         self.static_cfg = cfg.publish.static
         self._static: dict[int | None, tuple] = {}  # resolved once the publish socket exists
@@ -356,7 +377,11 @@ class Daemon:
     # -- hot path -------------------------------------------------------------
 
     def _admit(self, data: bytes, addr, now: int):
-        """Check, decode, count and record one ingest datagram; the sensor message or None."""
+        """Check, decode and count one ingest datagram; the sensor message or None.
+
+        A rejected datagram is recorded here (with ``--record``); an accepted one is
+        recorded by :meth:`_record` once it is known what the core is given for it.
+        """
         host = addr[0]
         if not self.policy.may_send_any(host):
             self.rejected["not_allowed"] += 1
@@ -380,20 +405,33 @@ class Daemon:
             self.rejected["not_allowed"] += 1
             return None
         self.sources[stream].add(now)
-        if rec is not None:
-            rec.add((stream, data, now, msg.ts))
         return msg
+
+    def _record(self, items: list, raw: dict) -> None:
+        """Record what the core is given: each datagram as received, a merged IMU sample as encoded."""
+        rec = self.recorder
+        for msg, t in items:
+            data = raw.get(id(msg))
+            rec.add((_STREAM[type(msg)], encode(msg) if data is None else data, t, msg.ts))
 
     def _on_sensor_datagram(self, data: bytes, addr) -> None:
         now = _time_ns() // 1000  # arrival on the daemon clock, us: read once per datagram
         msg = self._admit(data, addr, now)
+        rec = self.recorder
+        raw = {}
+        if rec is not None and msg is not None:
+            raw[id(msg)] = data
         batch = None
         if self.batch_max > 1:
             # Datagrams already waiting in the kernel (the loop fell behind, or several
             # styluses ticked together) are taken now and run through the core as one
-            # batch (Fusion.ingest_many: one cell call per stage for all styluses).
+            # batch (Fusion.ingest_many: one cell call per stage for all styluses).  When
+            # the batch fills up, everything still waiting is taken too and stale IMU
+            # samples are merged (fusiond.core.overload) instead of queued.
             recvfrom = self.ingest_sock.recvfrom
-            for _ in range(self.batch_max - 1):
+            limit = self.batch_max - 1
+            taken = 0
+            while taken < limit:
                 try:
                     data, addr = recvfrom(_RECV_BYTES)
                 except (BlockingIOError, InterruptedError):
@@ -401,12 +439,23 @@ class Daemon:
                 except OSError as exc:
                     self.socket_errors[_errname(exc)] = self.socket_errors.get(_errname(exc), 0) + 1
                     break
+                taken += 1
+                if taken == limit and self.max_age_us:
+                    limit = self.drain_max - 1  # full: drain what waits (bounded), then shed
                 t = _time_ns() // 1000
                 m = self._admit(data, addr, t)
                 if m is not None:
+                    if rec is not None:
+                        raw[id(m)] = data
                     if batch is None:
                         batch = [] if msg is None else [(msg, now)]
                     batch.append((m, t))
+            if batch is not None and taken >= self.batch_max - 1 and self.max_age_us:
+                n_in = len(batch)
+                batch, merged = merge_stale(batch, self.max_age_us)
+                self.overload["backlog_max"] = max(self.overload["backlog_max"], n_in)
+                if merged:
+                    self._overloaded(merged)
             if batch is not None and len(batch) == 1:
                 (msg, now), batch = batch[0], None
             if batch is not None:
@@ -415,8 +464,12 @@ class Daemon:
         if batch is None:
             if msg is None:
                 return
+            if rec is not None:
+                self._record([(msg, now)], raw)
             poses = self._ingest_one(msg, now)
         else:
+            if rec is not None:
+                self._record(batch, raw)
             try:
                 poses = self.fusion.ingest_many(batch)
                 if len(poses) > 1:
@@ -443,6 +496,18 @@ class Daemon:
         except Exception as exc:
             self._core_failed(exc, None)
         self.notifier.watchdog(now)
+
+    def _overloaded(self, merged: int) -> None:
+        """Count one wakeup that merged ``merged`` stale IMU samples; warn once."""
+        ov = self.overload
+        ov["events"] += 1
+        ov["merged_imu"] += merged
+        if "overload" not in self.warnings:
+            msg = (f"overloaded: the core fell behind the sensors; a stylus's waiting IMU samples spanning more "
+                   f"than {self.max_age_us / 1000:g} ms were merged into one tick (poses flagged ov; "
+                   f"counts under overload)")
+            self.warnings["overload"] = msg
+            log.warning("%s", msg)
 
     def _ingest_one(self, msg, now: int) -> list:
         try:
@@ -562,6 +627,9 @@ class Daemon:
             "core": _jsonable({k: v for k, v in core.items() if k != "styluses"}),
             "datagrams_sent": self.datagrams_sent,
             "batches": {"count": self.batches, "datagrams": self.batched},
+            "overload": {**self.overload, "max_imu_age_ms": self.max_age_us / 1000,
+                         "reason": ("the core fell behind the sensors: stale IMU samples were merged"
+                                    if self.overload["merged_imu"] else None)},
             "send_errors": dict(self.send_errors),
             "socket_errors": dict(self.socket_errors),
             "static_destinations": len(self.static_cfg),

@@ -1,0 +1,136 @@
+"""Benchmark cores: the floor that holds the newest fixes, and a core made slow on purpose.
+
+Neither estimates anything.  They exist so that the daemon's cost can be measured against
+what its shell alone costs, and its overload handling against a core that cannot keep up:
+
+* :class:`HoldFusion` (``fusiond run --core hold``): the same ingest interface as
+  :class:`~fusiond.core.fusion.Fusion`, but a pose per IMU datagram is just the newest
+  stereo position and the newest DMP orientation of the stylus.  Run by
+  ``bench/daemon.py`` in the same invocation as the real core: the *floor* of the
+  service shell (sockets, decode, admission, publishing, status) on the same sessions.
+* :class:`SlowFusion` (``[core] slow_tick_us``): wraps a core and busy-waits a fixed time
+  per IMU tick it runs, so that a test or benchmark can overload the daemon on any machine.
+
+Pure: times are integers given by the caller; no clock is read except by the busy-wait
+of :class:`SlowFusion`, which is its purpose.
+"""
+
+from __future__ import annotations
+
+import time
+
+from fusiond.core.poses import PoseEstimate
+from fusiond.protocol import M_ORI, M_POS, Dmp, Imu, Pos, quat_to_ypr_deg
+
+__all__ = ["HoldFusion", "SlowFusion"]
+
+
+class _HeldStylus:
+    __slots__ = ("p", "q", "ypr", "m", "ticks", "imu_period_us", "_ts")
+
+    def __init__(self) -> None:
+        self.p = None
+        self.q = None
+        self.ypr = None
+        self.m = 0
+        self.ticks = 0
+        self.imu_period_us = None
+        self._ts = None
+
+
+class HoldFusion:
+    """Hold the newest fixes: one pose per IMU datagram once a stylus has a position and a DMP fix.
+
+    The pose's ``ts`` is the IMU datagram's arrival (no clock alignment), ``m`` the fixes
+    that arrived since the previous pose.  No history, no gaps, no duplicates: the floor.
+    """
+
+    cells = None
+
+    def __init__(self) -> None:
+        self._devs: dict[int, _HeldStylus] = {}
+
+    def tracker(self, dev: int) -> _HeldStylus:
+        s = self._devs.get(dev)
+        if s is None:
+            s = self._devs[dev] = _HeldStylus()
+        return s
+
+    @property
+    def devs(self) -> list[int]:
+        return sorted(self._devs)
+
+    def ingest(self, msg, arrival_us: int) -> list[PoseEstimate]:
+        s = self._devs.get(msg.dev) or self.tracker(msg.dev)
+        tm = type(msg)
+        if tm is Imu:
+            if s.p is None or s.q is None:
+                return []
+            s.ticks += 1
+            m, s.m = s.m, 0
+            return [PoseEstimate(msg.dev, msg.seq, arrival_us, s.p, s.q, s.ypr, m, arrival_us)]
+        if tm is Pos:
+            if msg.p is not None:
+                s.p = msg.p
+                s.m |= M_POS
+        elif tm is Dmp:
+            s.q = msg.q
+            s.ypr = quat_to_ypr_deg(msg.q)
+            s.m |= M_ORI
+        else:
+            raise TypeError(f"HoldFusion.ingest takes Imu, Dmp or Pos messages, not {tm.__name__}")
+        return []
+
+    def ingest_many(self, items) -> list[PoseEstimate]:
+        out: list[PoseEstimate] = []
+        for msg, arrival in items:
+            out += self.ingest(msg, arrival)
+        return out
+
+    def settle(self) -> None:
+        pass
+
+    def status(self, now_us: int) -> dict:
+        per = {str(d): {"state": "tracking" if s.p is not None and s.q is not None else "initializing",
+                        "ticks": s.ticks, "poses": s.ticks, "estimator": "hold"}
+               for d, s in sorted(self._devs.items())}
+        ticks = sum(s.ticks for s in self._devs.values())
+        states = {v["state"] for v in per.values()}
+        return {"state": "initializing" if not per or "initializing" in states else "tracking",
+                "ticks": ticks, "poses": ticks, "styluses": per}
+
+
+class SlowFusion:
+    """A core that costs ``extra_us`` more per IMU tick: the inner core, then a busy-wait.
+
+    Parameters
+    ----------
+    inner : Fusion or HoldFusion
+        The core that computes the poses (unchanged by the wait).
+    extra_us : int
+        Busy-wait per IMU message ingested, us (a merged message counts once).
+    """
+
+    def __init__(self, inner, extra_us: int) -> None:
+        self.inner = inner
+        self.extra_us = int(extra_us)
+        self.cells = getattr(inner, "cells", None)
+
+    def _wait(self, n: int) -> None:
+        end = time.perf_counter_ns() + n * self.extra_us * 1000
+        while time.perf_counter_ns() < end:
+            pass
+
+    def ingest(self, msg, arrival_us: int):
+        out = self.inner.ingest(msg, arrival_us)
+        if type(msg) is Imu:
+            self._wait(1)
+        return out
+
+    def ingest_many(self, items):
+        out = self.inner.ingest_many(items)
+        self._wait(sum(1 for m, _ in items if type(m) is Imu))
+        return out
+
+    def __getattr__(self, name):  # tracker, devs, settle, status: the inner core's
+        return getattr(self.inner, name)

@@ -1,0 +1,97 @@
+"""Graceful overload: a stylus's stale IMU samples are merged, not queued.
+
+When the daemon cannot keep up (a loaded machine, a slow core), datagrams wait in the
+socket; ticking through every one of them in turn would publish poses that are later and
+later.  The shell instead takes everything that is waiting, and a stylus whose waiting
+IMU samples span more than ``max_age_us`` (oldest to newest ``ts``, the sender's clock)
+has them merged into one sample, whose pose is for the newest:
+
+* the merged sample has the newest merged ``seq``, ``ts`` and ``tx``, and the means of
+  ``a`` and ``g``; ``n`` says how many consecutive samples it stands for (wire key ``n``,
+  docs/PROTOCOL.md).  The means keep the integrals: over the ``n`` steps the strapdown
+  rotation is ``mean(g) n dt`` and the velocity change ``mean(a) n dt`` (to first order);
+* the core runs it as one tick of ``n`` IMU periods
+  (:class:`~fusiond.core.tracker.Tracker`), publishing one pose, flagged with ``ov = n``;
+* only runs of consecutive ``seq`` merge; DMP and stereo datagrams are never merged (a
+  fix is applied at its own instant whatever the ticks are).
+
+So a wakeup costs at most one tick per stylus that is behind, and a sample waits at
+most about ``max_age_us`` plus the time of the ticks of that span: under a core twice as
+slow as the sensors' rate, the age of a pose stays near twice ``max_age_us``, however long
+the overload lasts.
+
+The rule depends only on the datagrams taken together, so a recording of the merged
+samples (the daemon records what the core was given) replays to the same poses.
+Pure: no clock, no socket.
+"""
+
+from __future__ import annotations
+
+from fusiond.protocol import Imu
+
+__all__ = ["merge_stale"]
+
+_U32 = 0xFFFFFFFF
+
+
+def merge_stale(items: list, max_age_us: int) -> tuple[list, int]:
+    """Merge the IMU samples of each stylus that is behind (see the module docstring).
+
+    Parameters
+    ----------
+    items : list of (msg, arrival_us)
+        Decoded sensor messages in arrival order: everything that was waiting.
+    max_age_us : int
+        A stylus is behind when its oldest IMU sample among ``items`` is more than this
+        older than its newest (``ts``, sender clock), us; its samples are then merged.
+
+    Returns
+    -------
+    (list, int)
+        The items with each run of consecutive samples of a stylus that is behind
+        replaced by one merged sample, at the place of the run's newest sample; and the
+        number of samples merged away (the input's IMU samples minus the output's).
+    """
+    lo: dict[int, int] = {}
+    hi: dict[int, int] = {}
+    for msg, _ in items:
+        if type(msg) is Imu:
+            d, t = msg.dev, msg.ts
+            if d not in hi:
+                lo[d] = hi[d] = t
+            elif t > hi[d]:
+                hi[d] = t
+            elif t < lo[d]:
+                lo[d] = t
+    behind = {d for d in hi if hi[d] - lo[d] > max_age_us}
+    if not behind:
+        return items, 0
+    run: dict[int, list] = {}  # dev -> the indices of its open run of consecutive samples
+    runs: list[list] = []
+    for i, (msg, _) in enumerate(items):
+        if type(msg) is not Imu or msg.dev not in behind:
+            continue
+        cur = run.get(msg.dev)
+        if cur and ((msg.seq - items[cur[-1]][0].seq) & _U32) == 1:
+            cur.append(i)
+        else:
+            cur = run[msg.dev] = [i]
+            runs.append(cur)
+    drop: set[int] = set()
+    replace: dict[int, tuple] = {}
+    merged = 0
+    for r in runs:
+        if len(r) < 2:
+            continue
+        msgs = [items[i][0] for i in r]
+        w = [m.n or 1 for m in msgs]  # an already merged sample counts for what it stands for
+        n = sum(w)
+        a = tuple(sum(m.a[j] * k for m, k in zip(msgs, w)) / n for j in range(3))  # mean specific force
+        g = tuple(sum(m.g[j] * k for m, k in zip(msgs, w)) / n for j in range(3))  # mean rate
+        last = msgs[-1]
+        replace[r[-1]] = (Imu(last.dev, last.seq, last.ts, a, g, last.tx, n), items[r[-1]][1])
+        drop.update(r[:-1])
+        merged += len(r) - 1
+    if not merged:
+        return items, 0
+    return [replace.get(i, it) for i, it in enumerate(items) if i not in drop], merged

@@ -1,0 +1,118 @@
+"""Graceful overload in the core: stale IMU samples merged into one tick, and batching that changes nothing.
+
+Seeds 2300+ (never trained on, not used by the benches).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fusiond import protocol
+from fusiond.core.fusion import Fusion, FusionConfig
+from fusiond.core.overload import merge_stale
+from fusiond.protocol import Dmp, Imu
+from fusiond.sim import SimConfig, simulate
+
+
+class _NoCells:
+    orientation = None
+    position = None
+
+
+def _items(sess):
+    return [(protocol.decode(d.data), d.arrival_us) for d in sess.datagrams]
+
+
+def _imu(dev, seq, period_us=1000):
+    return Imu(dev, seq, 10_000_000 + period_us * seq, (0.1 * seq, 0.0, 9.8), (0.0, 0.01 * seq, 0.0), 7 + seq)
+
+
+def test_a_stylus_whose_waiting_samples_span_less_than_the_age_is_left_alone():
+    items = [(_imu(0, k), k) for k in range(5)]  # 4 ms of samples, 5 ms allowed
+    out, merged = merge_stale(items, 5_000)
+    assert out is items and merged == 0
+
+
+def test_a_stylus_that_is_behind_gets_its_samples_merged_into_the_newest():
+    dmp = (Dmp(0, 3, 10_004_000, (1.0, 0.0, 0.0, 0.0)), 100)
+    items = [(_imu(0, k), k) for k in range(4)] + [dmp] + [(_imu(0, k), k) for k in range(4, 12)]
+    items += [(_imu(1, k), 50 + k) for k in range(3)]  # stylus 1 keeps up: untouched
+    out, merged = merge_stale(items, 5_000)
+    assert merged == 11
+    assert out[0] == dmp  # fixes keep their place before the merged tick
+    m, arrival = out[1]
+    assert (m.dev, m.seq, m.ts, m.tx, m.n, arrival) == (0, 11, 10_011_000, 18, 12, 11)
+    assert m.a == pytest.approx((0.1 * 5.5, 0.0, 9.8))  # the means over the span
+    assert m.g == pytest.approx((0.0, 0.01 * 5.5, 0.0))
+    assert [x for x, _ in out[2:]] == [_imu(1, k) for k in range(3)]
+    # the merged sample goes on the wire (recordings) and comes back the same
+    assert protocol.decode(protocol.encode(m)) == m
+
+
+def test_merging_stops_at_a_seq_gap_and_counts_merged_samples_at_their_weight():
+    first, merged = merge_stale([(_imu(0, k), k) for k in range(8)], 2_000)
+    items = first + [(_imu(0, k), k) for k in (10, 11, 12)]  # 8, 9 lost
+    out, merged = merge_stale(items, 2_000)
+    assert [(m.seq, m.n) for m, _ in out] == [(7, 8), (12, 3)]
+    assert merged == 2
+
+
+def _truth(sess):
+    import msgpack
+
+    rows = [msgpack.unpackb(d.data) for d in sess.truth]
+    return {r["imu_seq"]: np.array(r["p"]) for r in rows}
+
+
+def test_merged_samples_run_as_one_tick_whose_pose_is_flagged_and_stays_on_the_track():
+    sess = simulate(2300, 6.0, config=SimConfig(imu_rate_hz=1000))
+    items = _items(sess)
+    truth = _truth(sess)
+    # from 3 s on, every 10th wakeup the daemon found 10 ms of the stylus's samples waiting
+    t_over = items[0][1] + 3_000_000
+    fed, pending, wakeups = [], [], 0
+    for it in items:
+        if it[1] < t_over:
+            fed.append([it])
+            continue
+        pending.append(it)
+        if type(it[0]) is Imu and sum(type(m) is Imu for m, _ in pending) == 10:
+            fed.append(merge_stale(pending, 5_000)[0])
+            pending, wakeups = [], wakeups + 1
+    fusion = Fusion(FusionConfig(max_imu_rate_hz=1000.0, nominal_imu_rate_hz=1000.0), _NoCells())
+    poses = []
+    for group in fed:
+        poses += fusion.ingest_many(group)
+        fusion.settle()
+    merged = [p for p in poses if p.merged]
+    assert len(merged) >= wakeups - 5 and all(2 <= p.merged <= 10 for p in merged)  # a lost datagram splits a run
+    st = fusion.status(0)["styluses"]["0"]
+    assert st["merged"] == {"imu": sum(p.merged - 1 for p in merged), "ticks": len(merged)}
+    assert st["reinitializations"] == 0
+    err = np.array([np.linalg.norm(np.array(p.p) - truth[p.imu_seq]) for p in merged])
+    before = np.array([np.linalg.norm(np.array(p.p) - truth[p.imu_seq]) for p in poses
+                       if p.ts_us < t_over - 500_000 and p.ts_us > t_over - 2_500_000])
+    # measured: merged poses 0.82 mm mean error, the unmerged ones of the second before 0.71 mm
+    assert np.mean(err) < 2.0 * np.mean(before)
+
+
+def test_filter_gives_identical_poses_batched_and_one_by_one():
+    sess = simulate(2301, 4.0, styluses=2)
+    items = _items(sess)
+    ref = Fusion(FusionConfig(), _NoCells())
+    one = []
+    for msg, arr in items:
+        one += ref.ingest(msg, arr)
+        ref.settle()
+    for chunk in (3, 16):
+        fusion = Fusion(FusionConfig(), _NoCells())
+        got = []
+        for k in range(0, len(items), chunk):
+            got += fusion.ingest_many(items[k:k + chunk])
+            fusion.settle()
+        assert len(got) == len(one) > 500
+        for dev in (0, 1):
+            mine = [p for p in got if p.dev == dev]
+            theirs = [p for p in one if p.dev == dev]
+            assert mine == theirs  # every field, bit for bit
