@@ -1,33 +1,50 @@
 #!/usr/bin/env python3
-"""Live daemon benchmark on loopback: tick latency, CPU, memory, lost ticks, accuracy.
+"""Live daemon benchmark on loopback, beside its floor: latency, age, CPU, memory, lost ticks, start-up.
 
-Starts the real daemon (``fusiond run``, shipped models unless ``--model``) as a
-subprocess on ephemeral loopback ports, streams a simulated session at real-time
-pace from this process, subscribes as a client, and measures
+For each configuration and run, the same simulated session is streamed at real-time pace to
+two daemons in turn, each a real ``fusiond run`` subprocess on ephemeral loopback ports:
 
-- ``lat`` of the received poses (IMU datagram arrival -> pose send, us): p50 / p99 / max;
-- lost ticks: IMU datagrams sent after the stylus's first pose that got no pose;
-- kernel drops on the daemon's ingest socket (``/proc/net/udp``);
-- daemon CPU (% of one core, from ``/proc/PID/stat`` over the streaming span) and peak RSS;
-- position / orientation error of the received poses against the simulator's truth
-  (orientation after removing the constant DMP frame offset; see fusiond.metrics).
+* the **floor**, ``fusiond run --core hold``: the same service shell (sockets, decode,
+  admission, publishing, status), with the core replaced by "hold the newest fix";
+* **fusiond**, the real core (the shipped configuration).
 
-Each configuration runs ``--runs`` times; the script prints every run and the
-median, and checks the issue's targets:
+and fusiond's CPU and latency are printed beside the floor's, as ratios, with the CPU model.
 
-    1 stylus,  200 Hz: p99 <= 1 ms, CPU <= 10 %, RSS <= 150 MB, 0 lost ticks over 60 s
-    4 styluses, 1 kHz: 0 lost ticks over 30 s, p99 <= 2 ms
+What is measured, per run:
+
+- ``lat``: the poses' own ``lat`` key (IMU datagram arrival -> pose send, us): p50 / p99;
+- ``age``: the client's receive time minus the pose's ``ts`` (the IMU sample's instant on the
+  daemon clock, the same machine), ms: what a haptic client sees, kernel queueing included;
+- lost ticks: IMU datagrams sent after the stylus's first pose that got no pose and were not
+  merged into one (``ov``); kernel drops on the daemon's ingest socket;
+- CPU (% of one core, ``/proc/PID/stat`` over the streaming span), peak RSS, start-up (process
+  start to the status socket answering);
+- the sender: datagrams are encoded before the run and sent in time slices from a separate
+  process; a run whose sender was late by more than 1 ms at p99 is **invalid** and not used.
+
+Configurations (targets of issue 10; medians of the valid runs):
+
+    1x200     1 stylus at 200 Hz, 60 s: CPU <= 2x the floor's, lat p99 <= the floor's + 0.3 ms
+    4x1000    4 styluses at 1 kHz, 60 s: 0 lost ticks, CPU <= 50 %, lat p99 <= 1.5 ms
+    overload  4 x 1 kHz with the core slowed on purpose ([core] slow_tick_us = 500: twice the
+              250 us a tick may cost at 4 kHz), 20 s: every pose <= 20 ms old, the status says why
+    hog       1 x 200 Hz with a busy process on every core, the daemon at the shipped unit's
+              scheduling (SCHED_FIFO 10; ``--sched`` to change): lat p99 <= 2 ms
+    all: start-up <= 0.5 s, RSS <= 100 MB
 
 Usage::
 
-    python bench/daemon.py                      # both configurations, 3 runs each
+    python bench/daemon.py                                   # every configuration, 3 runs each
     python bench/daemon.py --only 1x200 --duration 20 --runs 1
+    python bench/daemon.py --only hog --sched none           # the hog without real-time scheduling
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import os
+import platform
 import socket
 import statistics
 import subprocess
@@ -44,15 +61,28 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from fusiond import protocol  # noqa: E402
-from fusiond.metrics import orientation_error_deg  # noqa: E402
 from fusiond.service.status_cli import StatusUnavailable, query  # noqa: E402
 from fusiond.sim import SimConfig, simulate  # noqa: E402
 
 CONFIGS = {
-    "1x200": dict(styluses=1, imu_rate=200, duration=60.0, p99_us=1000, cpu_pct=10.0, rss_mb=150.0),
-    "4x1000": dict(styluses=4, imu_rate=1000, duration=30.0, p99_us=2000, cpu_pct=None, rss_mb=None),
+    "1x200": dict(styluses=1, imu_rate=200, duration=60.0, floor=True),
+    "4x1000": dict(styluses=4, imu_rate=1000, duration=60.0, floor=True),
+    "overload": dict(styluses=4, imu_rate=1000, duration=20.0, floor=False, slow_tick_us=500),
+    "hog": dict(styluses=1, imu_rate=200, duration=30.0, floor=True, hog=True, sched="fifo:10"),
 }
 CLK_TCK = os.sysconf("SC_CLK_TCK")
+SENDER_LATE_P99_US = 1000.0
+SLICE_S = 0.0005  # the sender's time slice
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
 
 
 def _free_port() -> int:
@@ -89,79 +119,126 @@ def _udp_drops(port: int) -> int:
 
 
 def _status(path: str) -> dict | None:
-    """The daemon's status document (fusiond.service.status_cli.query), None while it does not answer."""
     try:
         return query(path, timeout_s=0.5)
     except StatusUnavailable:
         return None
 
 
-def run_once(styluses: int, imu_rate: int, duration: float, seed: int, model: str | None,
-             config: str | None = None) -> dict:
-    cfg = SimConfig(imu_rate_hz=imu_rate)
-    t0_us = time.time_ns() // 1000 + 3_000_000  # generation and start-up happen before t0
-    session = simulate(seed, duration, styluses, cfg, t0_us=t0_us)
-    truth = {}
-    for d in session.truth:
-        r = msgpack.unpackb(d.data)
-        truth[(r["dev"], r["imu_seq"])] = (r["p"], r["q"])
+# ----------------------------------------------------------------------------
+# load generator and CPU hog (child processes)
+
+
+def _send(datagrams: list, port: int, conn) -> None:
+    """Send pre-encoded ``(arrival_s, bytes)`` at their instants in time slices; report the lateness."""
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+    addr = ("127.0.0.1", port)
+    late = np.zeros(len(datagrams))
+    clock, sendto = time.time, tx.sendto
+    i, n = 0, len(datagrams)
+    while i < n:
+        now = clock()
+        due = datagrams[i][0]
+        if due > now:
+            time.sleep(min(due - now, SLICE_S))
+            continue
+        horizon = now + 1e-4  # this slice: everything due within 0.1 ms
+        while i < n and datagrams[i][0] <= horizon:
+            sendto(datagrams[i][1], addr)
+            late[i] = clock() - datagrams[i][0]
+            i += 1
+    conn.send((float(np.percentile(late, 50)) * 1e6, float(np.percentile(late, 99)) * 1e6, float(late.max()) * 1e6))
+    conn.close()
+
+
+def _hog(stop) -> None:
+    x = 0
+    while not stop.is_set():
+        for _ in range(100_000):
+            x += 1
+
+
+# ----------------------------------------------------------------------------
+# one run
+
+
+def _sched_prefix(sched: str | None) -> list[str]:
+    """``chrt`` / ``nice`` prefix of the daemon's command for ``fifo:P``, ``rr:P``, ``nice:N`` or ``none``."""
+    if not sched or sched == "none":
+        return []
+    kind, _, val = sched.partition(":")
+    if kind in ("fifo", "rr"):
+        return ["chrt", f"--{kind}", val or "10"]
+    if kind == "nice":
+        return ["nice", "-n", val or "-5"]
+    raise SystemExit(f"--sched: fifo:P, rr:P, nice:N or none, not {sched!r}")
+
+
+def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us: int = 0,
+             hog: bool = False, sched: str | None = None) -> dict:
+    """Stream ``session`` to one daemon (``core`` "fusion" or "hold"); what it did."""
     ingest, publish = _free_port(), _free_port()
     tmp = tempfile.mkdtemp(prefix="fusiond-bench-")
     sock_path = os.path.join(tmp, "status.sock")
-    cmd = [sys.executable, "-m", "fusiond", "run", "--ingest", f"127.0.0.1:{ingest}", "--publish",
-           f"127.0.0.1:{publish}", "--status-socket", sock_path, "--log-level", "warning"]
-    if model:
-        cmd += ["--model", model]
-    if config:
-        cmd += ["--config", config]
+    cfg_path = os.path.join(tmp, "bench.toml")
+    extra = Path(config).read_text() if config else ""
+    with open(cfg_path, "w") as fh:
+        fh.write(extra + (f"\n[core]\nslow_tick_us = {int(slow_tick_us)}\n" if slow_tick_us else ""))
+    cmd = _sched_prefix(sched) + [sys.executable, "-m", "fusiond", "run", "--ingest", f"127.0.0.1:{ingest}",
+                                  "--publish", f"127.0.0.1:{publish}", "--status-socket", sock_path,
+                                  "--log-level", "warning", "--core", core, "--config", cfg_path]
+    stop_hog = mp.Event()
+    hogs = [mp.Process(target=_hog, args=(stop_hog,), daemon=True) for _ in range(os.cpu_count() or 1)] if hog else []
+    for h in hogs:
+        h.start()
+    t_spawn = time.monotonic()
     daemon = subprocess.Popen(cmd, cwd=ROOT)
     try:
-        deadline = time.monotonic() + 15
+        deadline = t_spawn + 15
         while _status(sock_path) is None:
             if daemon.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"daemon did not start (exit {daemon.poll()})")
-            time.sleep(0.05)
+            time.sleep(0.005)
+        startup_s = time.monotonic() - t_spawn
         client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         client.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
         client.bind(("127.0.0.1", 0))
         client.settimeout(0.2)
         client.sendto(protocol.encode(protocol.Sub(None)), ("127.0.0.1", publish))
-        poses: list[bytes] = []
+        received: list = []
         stop = threading.Event()
 
         def receive() -> None:
             last_sub = time.monotonic()
+            recv, clock = client.recv, time.time_ns
             while not stop.is_set():
                 if time.monotonic() - last_sub > 1.0:
                     client.sendto(protocol.encode(protocol.Sub(None)), ("127.0.0.1", publish))
                     last_sub = time.monotonic()
                 try:
-                    data = client.recv(2048)
+                    data = recv(2048)
                 except OSError:
                     continue
-                poses.append(data)
+                received.append((clock() // 1000, data))
 
         rx = threading.Thread(target=receive, daemon=True)
         rx.start()
-        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        sent_imu: list[tuple[int, int]] = []
-        late = 0
-        time.sleep(max(0.0, t0_us / 1e6 - time.time()))
+        # the session is re-timed to start 1 s from now (same datagrams, same spacing)
+        base = session.datagrams[0].arrival_us
+        t0 = time.time() + 1.0
+        datagrams = [(t0 + (d.arrival_us - base) * 1e-6, d.data) for d in session.datagrams]
+        shift_us = int(round(t0 * 1e6)) - base
+        parent, child = mp.Pipe(duplex=False)
+        tx = mp.Process(target=_send, args=(datagrams, ingest, child), daemon=True)
+        tx.start()
+        time.sleep(max(0.0, t0 - time.time()))
         cpu0, wall0 = _cpu_ticks(daemon.pid), time.monotonic()
         rss_peak = _rss_mb(daemon.pid)
-        next_rss = time.monotonic() + 1.0
-        for d in session.datagrams:
-            lag = d.arrival_us / 1e6 - time.time()
-            if lag > 0.0005:
-                time.sleep(lag)
-            elif lag < -0.005:
-                late += 1
-            tx.sendto(d.data, ("127.0.0.1", ingest))
-            if d.stream == "imu":
-                sent_imu.append((d.dev, protocol.decode(d.data).seq))
-            if time.monotonic() > next_rss:
-                rss_peak = max(rss_peak, _rss_mb(daemon.pid))
-                next_rss += 1.0
+        while tx.is_alive():
+            tx.join(1.0)
+            rss_peak = max(rss_peak, _rss_mb(daemon.pid))
+        late = parent.recv()
         time.sleep(0.3)
         cpu1, wall1 = _cpu_ticks(daemon.pid), time.monotonic()
         rss_peak = max(rss_peak, _rss_mb(daemon.pid))
@@ -170,92 +247,145 @@ def run_once(styluses: int, imu_rate: int, duration: float, seed: int, model: st
         stop.set()
         rx.join()
     finally:
+        stop_hog.set()
+        for h in hogs:
+            h.join(2)
+            if h.is_alive():
+                h.terminate()
         daemon.terminate()
         try:
             daemon.wait(timeout=5)
         except subprocess.TimeoutExpired:
             daemon.kill()
-    decoded = []
-    for b in poses:
+    return _score(received, session, styluses, shift_us, late, startup_s, (cpu1 - cpu0) / CLK_TCK / (wall1 - wall0),
+                  rss_peak, drops, status)
+
+
+def _score(received, session, styluses, shift_us, late, startup_s, cpu, rss_peak, drops, status) -> dict:
+    poses = []
+    for t_rx, b in received:
         try:
             m = protocol.decode(b)
         except protocol.ProtocolError:
             continue
         if isinstance(m, protocol.Pose):
-            decoded.append(m)
-    got = {(p.dev, p.imu_seq) for p in decoded}
-    first = {}
-    for p in decoded:
+            poses.append((t_rx, m))
+    sent = [(d.dev, protocol.decode(d.data).seq) for d in session.datagrams if d.stream == "imu"]
+    covered = set()
+    first: dict = {}
+    for _, p in poses:
         first.setdefault(p.dev, p.imu_seq)
-    after_init = [(dev, s) for dev, s in sent_imu if dev in first and s >= first[dev]]
-    lost = sum(1 for k in after_init if k not in got)
-    lat = np.array([p.lat for p in decoded]) if decoded else np.zeros(1)
-    flags = np.array([p.m for p in decoded]) if decoded else np.zeros(1, dtype=int)
-    # lat by the tick's m flags, to see whether ticks that take a fix cost more than plain ones
-    lat_by_m = {int(f): float(np.percentile(lat[flags == f], 50)) for f in np.unique(flags)}
-    keyed = [(p, truth[(p.dev, p.imu_seq)]) for p in decoded if (p.dev, p.imu_seq) in truth]
-    pe = np.linalg.norm(np.array([p.p for p, _ in keyed]) - np.array([t[0] for _, t in keyed]), axis=1)
-    oe = orientation_error_deg(np.array([p.q for p, _ in keyed]), np.array([t[1] for _, t in keyed]))
+        for k in range(p.ov or 1):
+            covered.add((p.dev, (p.imu_seq - k) & 0xFFFFFFFF))
+    after_init = [(dev, s) for dev, s in sent if dev in first and s >= first[dev]]
+    lost = sum(1 for k in after_init if k not in covered)
+    lat = np.array([p.lat for _, p in poses], dtype=float) if poses else np.zeros(1)
+    age = np.array([(t_rx - p.ts) / 1000.0 for t_rx, p in poses]) if poses else np.zeros(1)
+    truth = {}
+    for d in session.truth:
+        r = msgpack.unpackb(d.data)
+        truth[(r["dev"], r["imu_seq"])] = r["p"]
+    err = [np.linalg.norm(np.array(p.p) - truth[(p.dev, p.imu_seq)]) for _, p in poses if (p.dev, p.imu_seq) in truth]
+    ov = status.get("overload") or {}
     return {
-        "poses": len(decoded),
-        "imu_sent": len(sent_imu),
-        "lost_ticks": lost,
-        "uninitialised_styluses": styluses - len(first),
-        "kernel_drops": drops,
-        "sender_late": late,
-        "lat_p50_us": float(np.percentile(lat, 50)),
-        "lat_p99_us": float(np.percentile(lat, 99)),
+        "poses": len(poses), "imu_sent": len(sent), "lost_ticks": lost, "uninitialised": styluses - len(first),
+        "kernel_drops": drops, "late_p50_us": late[0], "late_p99_us": late[1], "late_max_us": late[2],
+        "valid": late[1] <= SENDER_LATE_P99_US,
+        "lat_p50_us": float(np.percentile(lat, 50)), "lat_p99_us": float(np.percentile(lat, 99)),
         "lat_max_us": float(lat.max()),
-        "cpu_pct": 100.0 * (cpu1 - cpu0) / CLK_TCK / (wall1 - wall0),
-        "rss_peak_mb": rss_peak,
-        "pos_mae_mm": float(np.mean(np.abs(np.array([p.p for p, _ in keyed]) - np.array([t[0] for _, t in keyed]))))
-        if keyed else float("nan"),
-        "pos_err_norm_mean_mm": float(np.mean(pe)) if len(pe) else float("nan"),
-        "ori_mae_deg": float(np.mean(oe)) if len(oe) else float("nan"),
-        "daemon_rejected": sum((status.get("rejected") or {}).values()),
-        "daemon_published": status.get("published", -1),
-        "warnings": status.get("warnings", []),
-        "lat_p50_by_m": lat_by_m,
-        "daemon_ticks": status.get("ticks", -1),
+        "age_p50_ms": float(np.percentile(age, 50)), "age_p99_ms": float(np.percentile(age, 99)),
+        "age_max_ms": float(age.max()),
+        "cpu_pct": 100.0 * cpu, "rss_peak_mb": rss_peak, "startup_s": startup_s,
+        "pos_err_mm": float(np.mean(err)) if err else float("nan"),
+        "merged_poses": sum(1 for _, p in poses if p.ov), "merged_imu": ov.get("merged_imu", 0),
+        "overload_reason": ov.get("reason"), "warnings": status.get("warnings", []),
     }
+
+
+# ----------------------------------------------------------------------------
+
+
+def _fmt(r: dict) -> str:
+    return ("lat p50 {lat_p50_us:5.0f} p99 {lat_p99_us:5.0f} us  age p50 {age_p50_ms:5.2f} p99 {age_p99_ms:6.2f} "
+            "max {age_max_ms:7.2f} ms  cpu {cpu_pct:5.1f} %  rss {rss_peak_mb:3.0f} MB  start {startup_s:.2f} s  "
+            "poses {poses}/{imu_sent} lost {lost_ticks} drops {kernel_drops} merged {merged_imu}  "
+            "sender late p99 {late_p99_us:.0f} us{inv}").format(inv="" if r["valid"] else "  INVALID (sender behind)",
+                                                              **r)
+
+
+def _median(rows: list, key: str) -> float:
+    return statistics.median(r[key] for r in rows)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", choices=sorted(CONFIGS), help="run one configuration")
+    ap.add_argument("--only", choices=sorted(CONFIGS), action="append", help="run this configuration (repeatable)")
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--duration", type=float, default=None, help="override the session length (s)")
-    ap.add_argument("--model", default=None, help="model directory (default: shipped models/)")
-    ap.add_argument("--config", default=None,
-                    help="daemon TOML config (e.g. [ingest] batch_max, [fusion] keys); the bench's flags override it")
+    ap.add_argument("--config", default=None, help="daemon TOML config for fusiond (e.g. [fusion] keys)")
+    ap.add_argument("--sched", default=None,
+                    help="the daemon's scheduling in the hog configuration: fifo:P, rr:P, nice:N or none "
+                         "(default fifo:10, as the shipped unit)")
     ap.add_argument("--seed", type=int, default=101, help="first simulator seed (run i uses seed + i)")
     args = ap.parse_args()
+    print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; Python {platform.python_version()}; "
+          f"Linux {platform.release()}", flush=True)
     all_ok = True
     for name, c in CONFIGS.items():
-        if args.only and name != args.only:
+        if args.only and name not in args.only:
             continue
         duration = args.duration or c["duration"]
-        print(f"== {name}: {c['styluses']} stylus(es) x {c['imu_rate']} Hz IMU, {duration:.0f} s, {args.runs} run(s)")
-        rows = []
+        sched = args.sched if args.sched is not None else c.get("sched")
+        print(f"\n== {name}: {c['styluses']} stylus(es) x {c['imu_rate']} Hz IMU, {duration:.0f} s, {args.runs} run(s)"
+              + (f", core slowed by {c['slow_tick_us']} us per tick" if c.get("slow_tick_us") else "")
+              + (f", a busy process on each of {os.cpu_count()} cores, daemon scheduling {sched or 'none'}"
+                 if c.get("hog") else ""), flush=True)
+        rows: dict[str, list] = {"floor": [], "fusiond": []}
         for i in range(args.runs):
-            r = run_once(c["styluses"], c["imu_rate"], duration, args.seed + i, args.model, args.config)
-            rows.append(r)
-            print("  run {}: poses {poses}/{imu_sent} lost {lost_ticks} drops {kernel_drops} lat p50 {lat_p50_us:.0f} "
-                  "p99 {lat_p99_us:.0f} max {lat_max_us:.0f} us  cpu {cpu_pct:.1f} %  rss {rss_peak_mb:.0f} MB  "
-                  "|dp| {pos_err_norm_mean_mm:.3f} mm  dq {ori_mae_deg:.4f} deg  (sender late {sender_late}, "
-                  "daemon published {daemon_published}, ticks {daemon_ticks})"
-                  .format(i + 1, **r), flush=True)
-        for i, r in enumerate(rows):
-            print(f"  run {i + 1}: lat p50 by pose flags m: " + ", ".join(f"m={k} {v:.0f} us" for k, v in r["lat_p50_by_m"].items()))
-        for w in dict.fromkeys(w for r in rows for w in r["warnings"]):
-            print(f"  daemon warning: {w}  (so |dp| / dq above do not measure accuracy)")
-        med = {k: statistics.median(r[k] for r in rows) for k in rows[0] if k not in ("lat_p50_by_m", "warnings")}
-        checks = [("lost ticks == 0", max(r["lost_ticks"] for r in rows) == 0),
-                  (f"p99 <= {c['p99_us']} us (median {med['lat_p99_us']:.0f})", med["lat_p99_us"] <= c["p99_us"])]
-        if c["cpu_pct"] is not None:
-            checks.append((f"CPU <= {c['cpu_pct']} % (median {med['cpu_pct']:.1f})", med["cpu_pct"] <= c["cpu_pct"]))
-        if c["rss_mb"] is not None:
-            checks.append((f"RSS <= {c['rss_mb']} MB (median {med['rss_peak_mb']:.0f})", med["rss_peak_mb"] <= c["rss_mb"]))
+            session = simulate(args.seed + i, duration, c["styluses"], SimConfig(imu_rate_hz=c["imu_rate"]))
+            for core in (("hold", "floor"), ("fusion", "fusiond")) if c["floor"] else (("fusion", "fusiond"),):
+                r = run_once(core[0], session, c["styluses"], args.config if core[0] == "fusion" else None,
+                             c.get("slow_tick_us", 0), c.get("hog", False), sched)
+                rows[core[1]].append(r)
+                print(f"  run {i + 1} {core[1]:<8} {_fmt(r)}", flush=True)
+        valid = {k: [r for r in v if r["valid"]] for k, v in rows.items()}
+        fz, fl = valid["fusiond"], valid["floor"]
+        if not fz or (c["floor"] and not fl):
+            print("  INVALID: the sender fell behind by more than 1 ms at p99 in every run; nothing is reported")
+            all_ok = False
+            continue
+        for w in dict.fromkeys(w for r in fz for w in r["warnings"]):
+            print(f"  fusiond warning: {w}")
+        med = {k: _median(fz, k) for k in ("lat_p50_us", "lat_p99_us", "age_p99_ms", "age_max_ms", "cpu_pct",
+                                          "rss_peak_mb", "startup_s", "pos_err_mm")}
+        print(f"  median of {len(fz)} valid run(s): fusiond lat p50 {med['lat_p50_us']:.0f} us, p99 "
+              f"{med['lat_p99_us']:.0f} us, age p99 {med['age_p99_ms']:.2f} ms, CPU {med['cpu_pct']:.1f} %, "
+              f"RSS {med['rss_peak_mb']:.0f} MB, start-up {med['startup_s']:.2f} s, |dp| {med['pos_err_mm']:.3f} mm")
+        checks = [(f"start-up <= 0.5 s (median {med['startup_s']:.2f})", med["startup_s"] <= 0.5),
+                  (f"RSS <= 100 MB (median {med['rss_peak_mb']:.0f})", med["rss_peak_mb"] <= 100)]
+        if fl:
+            fm = {k: _median(fl, k) for k in ("lat_p50_us", "lat_p99_us", "cpu_pct")}
+            print(f"  median of {len(fl)} valid run(s): floor   lat p50 {fm['lat_p50_us']:.0f} us, p99 "
+                  f"{fm['lat_p99_us']:.0f} us, CPU {fm['cpu_pct']:.1f} %")
+            print(f"  fusiond / floor: CPU {med['cpu_pct'] / fm['cpu_pct']:.2f}x, lat p50 "
+                  f"{med['lat_p50_us'] / fm['lat_p50_us']:.2f}x, lat p99 {med['lat_p99_us'] / fm['lat_p99_us']:.2f}x "
+                  f"(+{(med['lat_p99_us'] - fm['lat_p99_us']) / 1000:.2f} ms)")
+        if name == "1x200" and fl:
+            checks += [(f"CPU <= 2x the floor ({med['cpu_pct'] / fm['cpu_pct']:.2f}x)", med["cpu_pct"] <= 2 * fm["cpu_pct"]),
+                       (f"lat p99 <= the floor's + 0.3 ms (+{(med['lat_p99_us'] - fm['lat_p99_us']) / 1000:.2f} ms)",
+                        med["lat_p99_us"] <= fm["lat_p99_us"] + 300)]
+        elif name == "4x1000":
+            checks += [("0 lost ticks (max {})".format(max(r["lost_ticks"] for r in fz)),
+                        max(r["lost_ticks"] for r in fz) == 0),
+                       (f"CPU <= 50 % (median {med['cpu_pct']:.1f})", med["cpu_pct"] <= 50),
+                       (f"lat p99 <= 1.5 ms (median {med['lat_p99_us'] / 1000:.2f})", med["lat_p99_us"] <= 1500)]
+        elif name == "overload":
+            checks += [(f"every pose <= 20 ms old (median of the runs' max {med['age_max_ms']:.1f} ms)",
+                        med["age_max_ms"] <= 20),
+                       ("the status says why ticks were merged", all(r["overload_reason"] for r in fz))]
+        elif name == "hog":
+            checks += [(f"lat p99 <= 2 ms with a hog on every core (median {med['lat_p99_us'] / 1000:.2f})",
+                        med["lat_p99_us"] <= 2000)]
         for label, ok in checks:
             print(f"  {'MET    ' if ok else 'NOT MET'} {label}")
             all_ok &= ok
@@ -263,4 +393,5 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    mp.set_start_method("fork")
     raise SystemExit(main())

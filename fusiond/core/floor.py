@@ -68,7 +68,9 @@ class HoldFusion:
                 return []
             s.ticks += 1
             m, s.m = s.m, 0
-            return [PoseEstimate(msg.dev, msg.seq, arrival_us, s.p, s.q, s.ypr, m, arrival_us)]
+            n = msg.n
+            return [PoseEstimate(msg.dev, msg.seq, arrival_us, s.p, s.q, s.ypr, m, arrival_us, None, None,
+                                 n if n and n > 1 else None)]
         if tm is Pos:
             if msg.p is not None:
                 s.p = msg.p

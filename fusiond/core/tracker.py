@@ -386,10 +386,14 @@ class Tracker:
         self._arr_last = arrival_us
         a, g = msg.a, msg.g
         span = msg.n or 1
-        if span > 1 and step == span and self.engine.merges:
-            # samples merged under overload (fusiond.core.overload): one tick over the span, no bridge
+        if span > 1 and self.engine.merges:
+            # samples merged under overload (fusiond.core.overload): one tick over the whole step, no
+            # bridge; samples lost just before the merged ones are absorbed into it, and samples it
+            # repeats (a duplicate datagram at the run's start) are not ticked twice
             c["imu_merged"] += span - 1
+            c["imu_missing"] += max(step - span, 0)
             c["merged_ticks"] += 1
+            span = step
         else:
             span = 1
             if step > 1:
@@ -418,19 +422,21 @@ class Tracker:
         against the daemon clock is ~1e-4).
         """
         t_prev = self.t_last
-        expected = t_prev + step * self.period
-        if abs(t_map - expected) > self._jump_us and self._fixups_run < self._max_fixups:
-            self._fixups_run += 1
-            self.counts["imu_time_fixups"] += 1
-            return int(expected)
-        self._fixups_run = 0
         if 0 < dt < 1e6:
+            # the sender's sample clock is right even while the mapping is not: measured first, so a
+            # fix-up below (which returns the expected time) never leaves the period at its prior
             k = self._period_n
             if k < _PERIOD_MEAN_N:  # running mean over the first samples, then an EMA
                 self.period = dt if k == 0 else self.period + (dt - self.period) / (k + 1)
                 self._period_n = k + 1
             else:
                 self.period += 0.01 * (dt - self.period)  # period <- period + 0.01 (dt - period)
+        expected = t_prev + step * self.period
+        if abs(t_map - expected) > self._jump_us and self._fixups_run < self._max_fixups:
+            self._fixups_run += 1
+            self.counts["imu_time_fixups"] += 1
+            return int(expected)
+        self._fixups_run = 0
         return t_map if t_map > t_prev else t_prev + 1
 
     def _bridge(self, step: int, t: int, a, g, out: list) -> None:

@@ -131,16 +131,35 @@ def _load_fusion(cfg: DaemonConfig):
     except ImportError as exc:
         raise StartupError(EXIT_FAILURE, f"the fusion core is not installed: {exc}") from None
     try:
+        fcfg = cfg.fusion_config()
+    except (TypeError, ValueError) as exc:
+        raise StartupError(EXIT_CONFIG, f"{cfg.source}: fusion: {exc}") from None
+    if fcfg.estimator == "filter" and not fcfg.residual_cells:
+        # the physics-first filter learns nothing offline: no cells to load (no ONNX Runtime, ~35 MB
+        # and ~0.1 s less at start); the model it runs is its noise model, named by a digest
+        return Fusion(fcfg, None), filter_model_info(fcfg)
+    try:
         cells = load_cells(cfg.model_dir())
     except ModelNotFoundError as exc:
         raise StartupError(EXIT_NO_MODEL, str(exc)) from None
     except (OSError, ValueError) as exc:
         raise StartupError(EXIT_FAILURE, f"cannot load the model in {cfg.model_dir()}: {exc}") from None
     try:
-        fusion = Fusion(cfg.fusion_config(), cells)
+        fusion = Fusion(fcfg, cells)
     except (TypeError, ValueError) as exc:
         raise StartupError(EXIT_CONFIG, f"{cfg.source}: fusion: {exc}") from None
     return fusion, model_info(cells)
+
+
+def filter_model_info(fcfg) -> dict:
+    """``{"name": "filter", "sha256", "estimator"}``: the filter's model is its noise model and fusion config."""
+    import dataclasses
+    import hashlib
+
+    from fusiond.core.estimator import NoiseModel
+
+    blob = json.dumps({"fusion": fcfg.to_dict(), "noise": dataclasses.asdict(NoiseModel())}, sort_keys=True)
+    return {"name": "filter", "sha256": hashlib.sha256(blob.encode()).hexdigest(), "estimator": "filter"}
 
 
 # ----------------------------------------------------------------------------
@@ -809,8 +828,6 @@ class Daemon:
         Only an engine that runs cells cares: the cascade (its two cells), or the filter with
         its residual cells; the filter alone integrates whatever period the stream has.
         """
-        from fusiond.core.cells import imu_rate_mismatch
-
         fusion = self.fusion
         devs = getattr(fusion, "devs", None)
         if not devs:
@@ -821,6 +838,10 @@ class Daemon:
             rates = {role: (self.model.get(role) or {}).get("imu_rate_hz") for role in ("orientation", "position")}
         elif cfg.residual_cells and getattr(fusion.cells, "residual", None):
             rates = {f"residual {c.target}": c.imu_rate_hz for c in fusion.cells.residual}
+        if not rates:
+            return
+        from fusiond.core.cells import imu_rate_mismatch
+
         for dev in devs:
             key = f"imu_rate.{dev}"
             if key in self.warnings:

@@ -20,6 +20,7 @@ class PoseReceiver(threading.Thread):
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(0.1)
         self.poses: list[Pose] = []
+        self.rx_us: list[int] = []  # receive instant of each pose, us (wall clock)
         self.acks = 0
         self.stop = threading.Event()
 
@@ -36,9 +37,11 @@ class PoseReceiver(threading.Thread):
                 data = self.sock.recv(2048)
             except socket.timeout:
                 continue
+            t = time.time_ns() // 1000
             msg = decode(data)
             if type(msg) is Pose:
                 self.poses.append(msg)
+                self.rx_us.append(t)
             else:
                 self.acks += 1
         self.sock.close()

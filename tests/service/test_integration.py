@@ -83,7 +83,8 @@ def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path,
         doc = query(status_path)
         print(f"ready after {time.monotonic() - t_start:.2f} s (incl. interpreter start)")
         assert doc["state"] == "initializing" and doc["ticks"] == 0
-        assert doc["model"]["orientation"]["name"] == "orientation"
+        # the default engine, the filter, loads no cells: its model is named by its noise model's digest
+        assert doc["model"]["name"] == "filter" and len(doc["model"]["sha256"]) == 64
 
         def addr(text):
             h, p = text.rsplit(":", 1)
@@ -192,8 +193,10 @@ def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path,
 def test_missing_model_exits_3_saying_how_to_train_one(tmp_path):
     empty = tmp_path / "models"
     empty.mkdir()
+    conf = tmp_path / "cascade.toml"  # an engine that runs learned cells (the filter needs none)
+    conf.write_text('[fusion]\nestimator = "cascade"\n')
     r = subprocess.run([sys.executable, "-m", "fusiond", "run", "--ingest", "127.0.0.1:0", "--publish", "127.0.0.1:0",
-                        "--status-socket", str(tmp_path / "s.sock"), "--model", str(empty)],
+                        "--status-socket", str(tmp_path / "s.sock"), "--model", str(empty), "--config", str(conf)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 3, r.stderr
     assert "fusiond train" in r.stderr and str(empty) in r.stderr
