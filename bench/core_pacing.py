@@ -32,11 +32,12 @@ from fusiond.core.fusion import Fusion, FusionConfig  # noqa: E402
 from fusiond.sim import simulate  # noqa: E402
 
 STREAMS = ("imu", "dmp", "pos")
+CONFIG = FusionConfig()  # main() applies --set
 
 
 def run(items, cells, paced: bool) -> dict:
     """Per-stream ingest times and settle-with-work times (us) of one pass."""
-    fusion = Fusion(FusionConfig(), cells)
+    fusion = Fusion(CONFIG, cells)
     times = {s: [] for s in STREAMS}
     times["settle (with work)"] = []
     clock = time.perf_counter_ns
@@ -64,10 +65,19 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=20.0, help="session length, s")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--model", default=None, help="model directory (default: the shipped models)")
+    ap.add_argument("--rate", type=int, default=200, help="IMU rate, Hz")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="FusionConfig overrides (JSON values)")
     args = ap.parse_args(argv)
-    sess = simulate(seed=args.seed, duration_s=args.duration)
+    import dataclasses
+    import json
+
+    global CONFIG
+    CONFIG = dataclasses.replace(FusionConfig(), **{k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.set)})
+    from fusiond.sim import SimConfig
+
+    sess = simulate(seed=args.seed, duration_s=args.duration, config=SimConfig(imu_rate_hz=args.rate))
     items = [(d.stream, protocol.decode(d.data), d.arrival_us) for d in session_datagrams(sess)]
-    cells = load_cells(args.model)
+    cells = load_cells(args.model) if CONFIG.estimator != "filter" or CONFIG.residual_cells else None
     run(items[:2000], cells, paced=False)  # warm-up
     for paced in (False, True):
         times = run(items, cells, paced)

@@ -245,7 +245,18 @@ _CAL_ERR = slice(9, N_ERR)  # the calibration's error rows: kept across re-initi
 _KIN = 9  # attitude, position, velocity: the first 9 error rows (reset on re-initialisation)
 _NDYN = 9  # the rows of A that are not zero: attitude, position, velocity
 _I3 = np.eye(3)
-_UG_IDX = np.array([i * N_ERR + 20 + 3 * i + k for i in range(3) for k in range(3)])  # U(u) in B's rows 0-2, flat
+# the flat indices in B (9 x N_ERR) of A T's non-zero entries, in the order propagate_cov computes them
+_B_IDX = np.array([r * N_ERR + c for r, c in (
+    [(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)]  # dtheta: -[w]x
+    + [(i, 14 + j) for i in range(3) for j in range(3)]  # db_g
+    + [(i, 20 + 3 * i + k) for i in range(3) for k in range(3)]  # dE_g: U(u)
+    + [(3 + i, 6 + i) for i in range(3)]  # dp: dv
+    + [(6 + i, j) for i in range(3) for j in range(3)]  # dv: dtheta
+    + [(6 + i, 17 + j) for i in range(3) for j in range(3)]  # dv: db_a
+    + [(6 + r, 29 + 3 * j + k) for r in range(3) for j in range(3) for k in range(3)])])  # dv: dE_a
+# the flat indices in P of the process noise: the diagonal, then position-velocity and velocity-position
+_Q_IDX = np.array([i * (N_ERR + 1) for i in range(N_ERR)] + [(3 + i) * N_ERR + 6 + i for i in range(3)]
+                  + [(6 + i) * N_ERR + 3 + i for i in range(3)])
 
 
 class Estimator:
@@ -271,7 +282,7 @@ class Estimator:
     """
 
     __slots__ = ("noise", "m", "P", "R", "w", "u", "fc", "fb", "a_prev", "g_prev", "gate", "Rpos",
-                 "qc", "_B", "_I", "started", "lever0", "f", "r_alpha", "_r_floor", "w_end", "alpha", "step_rot",
+                 "qc", "_q1", "_q2", "_q3", "_B", "_I", "started", "lever0", "f", "r_alpha", "_r_floor", "w_end", "alpha", "step_rot",
                  "step_dp")
 
     def __init__(self, noise: NoiseModel, lever_mm, pos_sigma_mm: float, gate_chi2: float) -> None:
@@ -307,8 +318,12 @@ class Estimator:
         qc[XPSI] = n.psi_rw ** 2
         qc[XDTS] = n.dts_rw ** 2
         self.qc = qc
+        # Qd = q1 T + q2 T^2 / 2 + q3 T^3 / 3 at _Q_IDX (the velocity random walk integrated twice)
+        self._q1 = np.concatenate([qc, np.zeros(6)])
+        self._q2 = np.concatenate([np.zeros(N_ERR), np.full(6, qc[6])])
+        self._q3 = np.zeros(N_ERR + 6)
+        self._q3[3:6] = qc[6]
         self._B = np.zeros((_NDYN, N_ERR))  # A T, the attitude, position and velocity rows
-        self._B[3:6, XV] = _I3  # dp' = dv (scaled by T at each step)
         self._I = np.eye(N_ERR)
         self.R = qrot_matrix((1.0, 0.0, 0.0, 0.0))
         self.w = (0.0, 0.0, 0.0)
@@ -477,33 +492,39 @@ class Estimator:
         """
         if T <= 0.0:
             return
-        B = self._B
         m = self.m
-        R = np.array(self.R).reshape(3, 3)
-        w, fc, u = self.w, self.fc, self.u
-        # dtheta' = -[w]x dtheta - (I + E_g) db_g + U(u) dE_g
-        B[0:3, XTH] = ((0.0, w[2] * T, -w[1] * T), (-w[2] * T, 0.0, w[0] * T), (w[1] * T, -w[0] * T, 0.0))
-        B[0:3, XBG] = -T * (_I3 + np.array(m[_EG:_EG + 9]).reshape(3, 3))
-        B.ravel()[_UG_IDX] = (u[0] * T, u[1] * T, u[2] * T) * 3  # U(u) T: row i holds u at columns 3i..3i+2
-        B[3:6, XV] = _I3 * T  # dp' = dv
-        # dv' = 1000 (-R [f_C]x dtheta - R (I + E_a) db_a + R U(f_b) dE_a)
-        RT = R * (1000.0 * T)
-        B[6:9, XTH] = -(RT @ ((0.0, -fc[2], fc[1]), (fc[2], 0.0, -fc[0]), (-fc[1], fc[0], 0.0)))
-        B[6:9, XBA] = -(RT @ (_I3 + np.array(m[_EA:_EA + 9]).reshape(3, 3)))
-        B[6:9, XEA] = (RT[:, :, None] * np.array(self.fb)).reshape(3, 9)  # R U(f_b): R[r, j] f_b[k] at column 3j + k
+        w0, w1, w2 = self.w
+        c0, c1, c2 = self.fc
+        u0, u1, u2 = self.u
+        f0, f1, f2 = self.fb
+        e = m[_EG:_EG + 9]
+        a = m[_EA:_EA + 9]
+        k = 1000.0 * T
+        R = self.R
+        rows = ((R[0], R[1], R[2]), (R[3], R[4], R[5]), (R[6], R[7], R[8]))
+        # the non-zero entries of B = A T in the order of _B_IDX (plain floats: one array write, hot path)
+        v = [w2 * T, -w1 * T, -w2 * T, w0 * T, w1 * T, -w0 * T,  # dtheta' = -[w]x dtheta
+             -T * (1.0 + e[0]), -T * e[1], -T * e[2], -T * e[3], -T * (1.0 + e[4]), -T * e[5],  # - (I + E_g) db_g
+             -T * e[6], -T * e[7], -T * (1.0 + e[8]),
+             u0 * T, u1 * T, u2 * T, u0 * T, u1 * T, u2 * T, u0 * T, u1 * T, u2 * T,  # + U(u) dE_g
+             T, T, T]  # dp' = dv
+        for r0, r1, r2 in rows:  # dv' = 1000 (-R [f_C]x dtheta ...
+            v += (-k * (r1 * c2 - r2 * c1), -k * (r2 * c0 - r0 * c2), -k * (r0 * c1 - r1 * c0))
+        for r0, r1, r2 in rows:  # ... - R (I + E_a) db_a ...
+            v += (-k * (r0 * (1.0 + a[0]) + r1 * a[3] + r2 * a[6]), -k * (r0 * a[1] + r1 * (1.0 + a[4]) + r2 * a[7]),
+                  -k * (r0 * a[2] + r1 * a[5] + r2 * (1.0 + a[8])))
+        for r0, r1, r2 in rows:  # ... + R U(f_b) dE_a): R[r, j] f_b[k] at column 3j + k
+            k0, k1, k2 = k * r0, k * r1, k * r2
+            v += (k0 * f0, k0 * f1, k0 * f2, k1 * f0, k1 * f1, k1 * f2, k2 * f0, k2 * f1, k2 * f2)
+        B = self._B
+        B.ravel()[_B_IDX] = v
         P = self.P
         X = B @ P  # B P: the rows of the dynamic states
         P[:_NDYN, :] += X
         P[:, :_NDYN] += X.T
         P[:_NDYN, :_NDYN] += X @ B.T
-        qc = self.qc
-        P.ravel()[:: N_ERR + 1] += qc * T  # the diagonal
-        qv = qc[6]
-        t2, t3 = qv * T * T / 2.0, qv * T ** 3 / 3.0
-        for i in range(3):  # the double integrator's process noise
-            P[3 + i, 3 + i] += t3
-            P[3 + i, 6 + i] += t2
-            P[6 + i, 3 + i] += t2
+        # Qd: Qc T on the diagonal, and the double integrator's q T^3 / 3 (position), q T^2 / 2 (position-velocity)
+        P.ravel()[_Q_IDX] += self._q1 * T + self._q2 * (T * T / 2.0) + self._q3 * (T ** 3 / 3.0)
 
     # ------------------------------------------------------------------
     # measurements
@@ -541,21 +562,40 @@ class Estimator:
         self._forces(self.f)  # the state changed: the sample's derived quantities follow it
         self.a_prev = self._accel()
 
-    def update_orientation(self, q_m, dt: float, lag_sigma_s: float | None = None) -> float | None:
+    def update_orientation(self, q_m, dt: float, lag_sigma_s: float | None = None, D=None,
+                           back: float = 0.0) -> float | None:
         """A DMP quaternion ``q_m`` (C in D) for the instant ``dt`` s after the current tick.
+
+        With ``D`` (wxyz) the fix is for an instant ``back`` s before the current tick: ``D`` is
+        the strapdown rotation from the tick nearest that instant to the current one, and
+        ``dt`` the instant minus that earlier tick.  Then (``C = D^-1 Exp(w dt)``)::
+
+            h = Rz(-psi) R C          H: dtheta R(C)^T,  db_g R(C)^T (I + E_g) back
+
+        (``R_true C = R C Exp(R(C)^T dtheta)``; the attitude error back then differs from
+        today's by what the gyro bias error turned since, ``dtheta' = -(I + E_g) db_g``).
 
         Returns the innovation's ``d^2``, or None when the gate rejected it.
         """
         m = self.m
         w = self.w
-        q = qmul((m[0], m[1], m[2], m[3]), qexp(w[0] * dt, w[1] * dt, w[2] * dt))  # R Exp(w dt)
+        c = qexp(w[0] * dt, w[1] * dt, w[2] * dt)
+        if D is not None:
+            c = qmul((D[0], -D[1], -D[2], -D[3]), c)  # C = D^-1 Exp(w dt)
+        q = qmul((m[0], m[1], m[2], m[3]), c)  # R Exp(w dt), or R C
         half = -0.5 * m[_PSI]
         h = qmul((math.cos(half), 0.0, 0.0, math.sin(half)), q)  # h = Rz(-psi) R Exp(w dt)
         hinv = (h[0], -h[1], -h[2], -h[3])
         y = np.array(qlog(qmul(hinv, tuple(q_m))))  # r = Log(h^T R_m)
         Rh = qrot_matrix(h)
-        H = np.zeros((3, XPSI + 1))
-        H[:, XTH] = _I3
+        if D is None:
+            H = np.zeros((3, XPSI + 1))
+            H[:, XTH] = _I3
+        else:
+            H = np.zeros((3, XBG.stop))
+            Ct = np.array(qrot_matrix(c)).reshape(3, 3).T
+            H[:, XTH] = Ct
+            H[:, XBG] = (Ct @ (_I3 + np.array(m[_EG:_EG + 9]).reshape(3, 3))) * back
         H[:, XPSI] = (-Rh[6], -Rh[7], -Rh[8])  # -h^T e_z: the world up axis in C
         n = self.noise
         lag = n.dmp_lag_sigma_ms * 1e-3 if lag_sigma_s is None else lag_sigma_s

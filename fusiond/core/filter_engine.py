@@ -60,7 +60,8 @@ class FilterEngine:
         self.est = Estimator(NoiseModel(), tuple(config.lever_arm_mm), float(config.stereo_sigma_mm),
                              float(config.gate_chi2))
         rate = float(config.max_imu_rate_hz)
-        self.tl = Timeline(self.est, int(math.ceil(config.history_s * rate)) + 2, int(self.est.noise.cov_step_s * 1e6))
+        self.tl = Timeline(self.est, int(math.ceil(config.history_s * rate)) + 2, int(self.est.noise.cov_step_s * 1e6),
+                           ori_at_newest=not config.rewind_dmp)
         self._delay_us = int(round(float(config.gyro_delay_ms) * 1e3))
         self._rewind = bool(config.rewind)
         # a pose is for its IMU sample's instant: the state lags it by the filter delay and the link latency
@@ -68,8 +69,12 @@ class FilterEngine:
         self._a = (0.0, 0.0, 9.80665)
         self._g = (0.0, 0.0, 0.0)
         self._t = self._t_start = 0
-        self._cov_t = -1  # tick of the cached pose covariance
+        self._cov_t = -(1 << 62)  # covariance step of the cached pose sigma
         self._sig = (None, None)
+        self._sig_every_us = int(self.est.noise.cov_step_s * 1e6)
+        self._J = np.zeros((3, 12))  # the published tip's Jacobian: [dtheta, dp, dv, dr]
+        self._J[:, 3:6] = np.eye(3)
+        self._J[:, 6:9] = np.eye(3) * self._ahead_s
         self._res = None
         if config.residual_cells:
             res = getattr(cells, "residual", None)
@@ -92,7 +97,7 @@ class FilterEngine:
 
     def reset(self) -> None:
         """Forget the track (its calibration stays in the estimator)."""
-        self._cov_t = -1
+        self._cov_t = -(1 << 62)
         if self._res is not None:
             self._ring_o.count = self._ring_p.count = 0
 
@@ -115,7 +120,7 @@ class FilterEngine:
         self.est.start(tuple(self.host.dmp_newest[1]), p_new, vel, self._a, self._g)
         self.tl.start(t)
         self._t = self._t_start = t
-        self._cov_t = -1
+        self._cov_t = -(1 << 62)
 
     # ------------------------------------------------------------------
     # the tick (one stage: no cells)
@@ -171,28 +176,27 @@ class FilterEngine:
         ``P`` from the last covariance step and ``d`` the look-ahead; the orientation's from the
         attitude block, the gyro's angle random walk over ``d`` and the DMP's unobserved heading
         drift since the track began (``NoiseModel.dmp_heading_drift_dpm``).
-        Computed once per covariance step and then reused with the same ``d``: a pose between
-        steps is at most ``cov_step_s`` staler.
+        Computed at most once per ``cov_step_s`` of covariance steps and reused in between
+        (a DMP fix makes a step at its tick; the sigma changes slowly): a pose's sigma is at
+        most about ``2 cov_step_s`` staler than its covariance.
         """
         tl = self.tl
-        if tl.t_cov == self._cov_t:
+        if 0 <= tl.t_cov - self._cov_t < self._sig_every_us:
             return self._sig
         est = self.est
         d = self._ahead_s
         P = est.P[_SIG_IDX]  # attitude, position, velocity, lever arm
         R = np.array(est.R).reshape(3, 3)
-        r = np.array(est.m[M_LEVER])
-        J = np.zeros((3, 12))
+        r = est.m[M_LEVER]
+        J = self._J
         J[:, 0:3] = -(R @ _skew(r))  # dtheta
-        J[:, 3:6] = np.eye(3)  # dp
-        J[:, 6:9] = np.eye(3) * d  # dv
         J[:, 9:12] = R  # dr
-        cp = J @ P @ J.T
-        ps = math.sqrt(max(np.trace(cp), 0.0) / 3.0)
+        ps = math.sqrt(max(float(np.sum((J @ P) * J)), 0.0) / 3.0)  # trace(J P J^T) / 3
         # the DMP's heading drifts by ~0.3 deg/min unobserved: a consider term on the yaw axis, growing with the
         # track's age (the filter does not estimate it: see docs/LEARNING.md, what limits orientation)
         drift = est.noise.dmp_heading_drift_dpm / 60.0 * (self._t - self._t_start) * 1e-6 * (math.pi / 180.0)
-        qv = np.trace(est.P[XTH, XTH]) / 3.0 + est.noise.gyro_arw ** 2 * d + drift * drift / 3.0
+        Pd = est.P
+        qv = (Pd[0, 0] + Pd[1, 1] + Pd[2, 2]) / 3.0 + est.noise.gyro_arw ** 2 * d + drift * drift / 3.0
         self._sig = (ps, math.sqrt(max(qv, 0.0)) * _DEG)
         self._cov_t = tl.t_cov
         return self._sig

@@ -71,6 +71,16 @@ class FusionConfig:
         True: late fixes are applied at their sample time (the cascade re-anchors the
         track; the filter runs the ticks since again).  False: every fix is applied on
         arrival, at the newest tick (for measuring the gain).
+    rewind_dmp : bool
+        The filter only.  True (default): a late DMP fix is placed at its own tick by a
+        rewind, like a stereo fix (re-running every tick since, with their covariance
+        steps and fixes).  False: it is applied at the newest tick, bridged back to its
+        instant by the strapdown rotation of the ticks since (the gyro increments the
+        history holds), re-running at most the ticks since the last covariance step.
+        Measured (docs/LEARNING.md, *Cost*): False costs 27 % less core CPU at 200 Hz and
+        15 % less at 1 kHz, with the same accuracy in motion but a worse accelerometer-bias
+        estimate at rest (one still session of four drifted 5.2 instead of 3.0 mm in an
+        occlusion), so it is not the default.
     init_max_fix_age_s : float
         Fixes used for initialisation must be at most this old at the tick, s.
     init_min_pos_fixes : int
@@ -170,6 +180,7 @@ class FusionConfig:
     imu_timeout_s: float = 0.5
     restart_seq_back: int = 256
     rewind: bool = True
+    rewind_dmp: bool = True
     init_max_fix_age_s: float = 0.5
     init_min_pos_fixes: int = 2
     time_jump_us: int = 20_000
@@ -243,6 +254,8 @@ class FusionConfig:
             bad("reinit_on_fix", "must be true or false")
         if not isinstance(self.rewind, bool):
             bad("rewind", "must be true or false")
+        if not isinstance(self.rewind_dmp, bool):
+            bad("rewind_dmp", "must be true or false")
         if not isinstance(self.residual_cells, bool):
             bad("residual_cells", "must be true or false")
         if not isinstance(self.defer_fix_work, bool):

@@ -23,6 +23,15 @@ so a late fix placed by rewind gives exactly the state the same fix gives
 when it arrives on time.  Only the mean is propagated per tick; a rewind of
 35 ms at 200 Hz re-runs about 7 mean steps and 4 covariance steps.
 
+With ``ori_at_newest`` a late DMP fix (5-20 ms late, 100 a second) is instead
+filed at the newest tick and bridged back to its instant by the strapdown
+rotation of the ticks since (``D``, the product of their stored step
+rotations, see :meth:`Estimator.update_orientation`): a rewind then re-runs
+only the ticks since the newest snapshot before the newest tick, not every
+tick since the fix with their covariance steps and fixes.  Stereo fixes
+(20-60 ms late, where the motion in between matters) are always placed by
+rewind.
+
 Pure: times are integer microseconds given by the caller.
 """
 
@@ -31,6 +40,7 @@ from __future__ import annotations
 import bisect
 
 from fusiond.core.estimator import Estimator
+from fusiond.core.poses import qexp, qmul
 
 __all__ = ["Timeline", "POS", "ORI", "APPLIED", "PENDING", "TOO_OLD", "REJECTED", "REFILED"]
 
@@ -61,6 +71,8 @@ class Timeline:
         Ticks kept (history span times the highest IMU rate).
     cov_step_us : int
         Longest interval between covariance steps, us.
+    ori_at_newest : bool
+        File a late DMP fix at the newest tick, bridged back by the gyro (module docstring).
 
     Attributes
     ----------
@@ -70,10 +82,10 @@ class Timeline:
         ``gate_resets``.
     """
 
-    __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "res", "base", "snap_k", "snap_v", "fixes", "pending",
-                 "t_cov", "counts", "_state", "applied_since", "rejects")
+    __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "res", "rot", "base", "snap_k", "snap_v", "fixes",
+                 "pending", "t_cov", "counts", "_state", "applied_since", "rejects", "ori_at_newest")
 
-    def __init__(self, est: Estimator, capacity: int, cov_step_us: int) -> None:
+    def __init__(self, est: Estimator, capacity: int, cov_step_us: int, ori_at_newest: bool = False) -> None:
         self.est = est
         self.capacity = max(4, int(capacity))
         self.cov_step_us = int(cov_step_us)
@@ -82,6 +94,8 @@ class Timeline:
         self.f: list = []
         self.g: list = []
         self.res: list = []  # per tick: the correction the residual cells gave it, or None
+        self.rot: list = []  # per tick: the strapdown rotation of its step (rad, C), for bridging a DMP fix back
+        self.ori_at_newest = bool(ori_at_newest)
         self.base = 0  # absolute index of self.t[0]
         # snapshots after covariance-step ticks: the ticks (absolute, increasing) and (estimator, t_cov, rejects)
         self.snap_k: list[int] = []
@@ -107,6 +121,7 @@ class Timeline:
     def start(self, t_us: int) -> None:
         """Begin at instant ``t_us`` (the tick the estimator was started on)."""
         self.t, self.dt, self.f, self.g, self.res = [t_us], [0.0], [self.est.f], [self.est.g_prev], [None]
+        self.rot = [(0.0, 0.0, 0.0)]
         self.base = 0
         self.fixes.clear()
         self.pending.clear()
@@ -129,6 +144,7 @@ class Timeline:
         self.f.append(f)
         self.g.append(g)
         self.res.append(None)
+        self.rot.append(None)
         i = self.newest
         pend = self.pending
         while pend and pend[0][0] <= t_us + tol_us:  # waiting fixes whose tick this is
@@ -151,6 +167,11 @@ class Timeline:
             self._state[key] = _NEW
             return PENDING
         k = bisect.bisect_left(ts, t_us - tol_us)  # first tick at or after t - tol
+        if kind == ORI and self.ori_at_newest:
+            if k == 0 and ts[0] > t_us + tol_us:  # before the history: no rotation to bridge it back with
+                self.counts["too_old"] += 1
+                return TOO_OLD
+            k = len(ts) - 1  # filed at the newest tick, bridged back to its instant (_apply)
         s = bisect.bisect_left(self.snap_k, self.base + k) - 1  # the newest snapshot before that tick
         if s < 0:
             self.counts["too_old"] += 1
@@ -181,6 +202,7 @@ class Timeline:
         est = self.est
         j = i - self.base
         est.propagate(self.dt[j], self.f[j], self.g[j])
+        self.rot[j] = est.step_rot
         r = self.res[j] if correct is None else correct()
         if r is not None:
             self.res[j] = r
@@ -195,16 +217,20 @@ class Timeline:
         self.t_cov = t
         if fx:
             for item in fx:
-                self._apply(item, t)
+                self._apply(item, t, j)
         self.snap_k.append(i)
         self.snap_v.append((est.snapshot(), t, (self.rejects[0], self.rejects[1])))
 
-    def _apply(self, item, t_tick: int) -> None:
+    def _apply(self, item, t_tick: int, j: int) -> None:
         t_f, kind, seq, value = item
         est = self.est
         dt = (t_f - t_tick) * 1e-6
+        D, back = None, 0.0
         if kind == ORI:
-            d2 = est.update_orientation(value[0], dt, value[1])
+            if self.ori_at_newest and dt < -0.5 * self.dt[j]:  # before its tick: bridged back by the gyro
+                back = -dt
+                D, dt = self._bridge_back(t_f, j)
+            d2 = est.update_orientation(value[0], dt, value[1], D, back)
         else:
             d2 = est.update_position(value, dt)[0]
         key = (kind, seq)
@@ -219,7 +245,7 @@ class Timeline:
                     d2 = est.update_position(value, dt)[0]
                 else:
                     est.inflate_attitude(2.0)
-                    d2 = est.update_orientation(value[0], dt, value[1])
+                    d2 = est.update_orientation(value[0], dt, value[1], D, back)
                 self.rejects[kind] = 0
         else:
             self.rejects[kind] = 0
@@ -234,10 +260,27 @@ class Timeline:
             self.applied_since[kind] += 1
             self._state[key] = _TAKEN
 
+    def _bridge_back(self, t_f: int, n: int):
+        """``(D, dt)``: the strapdown rotation from the tick ``k`` nearest ``t_f`` to tick ``n``, and ``t_f - t_k``, s.
+
+        ``D = Exp(rot_{k+1}) ... Exp(rot_n)`` (wxyz), the product of the stored step rotations
+        (indices relative to the history's first tick).
+        """
+        ts = self.t
+        k = bisect.bisect_left(ts, t_f, 0, n)
+        if k > 0 and t_f - ts[k - 1] < ts[k] - t_f:
+            k -= 1  # the nearest tick
+        D = (1.0, 0.0, 0.0, 0.0)
+        rot = self.rot
+        for i in range(k + 1, n + 1):
+            r = rot[i]
+            D = qmul(D, qexp(r[0], r[1], r[2]))
+        return D, (t_f - ts[k]) * 1e-6
+
     def _trim(self) -> None:
         drop = len(self.t) - self.capacity
         self.base += drop
-        del self.t[:drop], self.dt[:drop], self.f[:drop], self.g[:drop], self.res[:drop]
+        del self.t[:drop], self.dt[:drop], self.f[:drop], self.g[:drop], self.res[:drop], self.rot[:drop]
         n = bisect.bisect_left(self.snap_k, self.base)
         del self.snap_k[:n], self.snap_v[:n]
         for k in [k for k in self.fixes if k < self.base]:

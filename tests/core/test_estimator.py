@@ -164,10 +164,10 @@ def test_outlier_outside_the_gate_is_rejected_and_changes_nothing():
 # the timeline
 
 
-def _timeline():
+def _timeline(ori_at_newest=False):
     est = E.Estimator(E.NoiseModel(), (0.0, 0.0, -90.0), 0.3, 16.27)
     est.start((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 20.0), (0.0, 0.0, 0.0), (0.0, 0.0, 9.80665), (0.0, 0.0, 0.0))
-    tl = Timeline(est, 200, 10_000)
+    tl = Timeline(est, 200, 10_000, ori_at_newest=ori_at_newest)
     tl.start(0)
     return est, tl
 
@@ -200,6 +200,26 @@ def test_late_fix_placed_by_rewind_equals_the_same_fix_on_time():
     assert late[1].counts["rewinds"] == 1 and late[1].counts["rewound_ticks"] >= 11
     assert late[0].m == on_time[0].m  # bit for bit
     assert np.array_equal(late[0].P, on_time[0].P)
+
+
+def test_late_dmp_fix_bridged_back_by_the_gyro_matches_the_rewound_one_with_less_rework():
+    # the motion turns ~0.3 rad/s: the fix describes the attitude 4 ticks (20 ms) before the newest
+    fix_t = 45 * 5000 + 300
+    ends = {}
+    for newest in (False, True):
+        est, tl = _timeline(newest)
+        for k in range(1, 50):
+            _tick(tl, k)
+        truth = Q.qmul(tuple(est.m[0:4]), Q.qexp(0.002, -0.001, 0.0015))  # the tracked attitude, off by ~0.15 deg
+        for k in range(50, 60):
+            _tick(tl, k)
+        before = tl.counts["rewound_ticks"]
+        assert tl.file(ORI, fix_t, 1, (truth, 3e-4), 2500) == APPLIED
+        ends[newest] = (np.array(est.m[0:4]), tl.counts["rewound_ticks"] - before)
+    (q_rw, n_rw), (q_nw, n_nw) = ends[False], ends[True]
+    angle = 2 * np.degrees(np.arccos(min(1.0, abs(float(q_rw @ q_nw)))))
+    assert angle < 0.005  # the two placements agree to 0.005 deg (measured: below 0.001)
+    assert n_nw < n_rw  # and the bridged one re-ran fewer ticks (measured 1-2 against 14)
 
 
 def test_out_of_order_fixes_end_in_the_same_state_whatever_their_arrival_order():
