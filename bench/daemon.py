@@ -21,6 +21,8 @@ What is measured, per run:
   start to the status socket answering);
 - the sender: datagrams are encoded before the run and sent in time slices from a separate
   process; a run whose sender was late by more than 1 ms at p99 is **invalid** and not used.
+  The sender and the receiving client run at SCHED_FIFO 30 / 20 when the bench may (root or
+  CAP_SYS_NICE), so that neither the daemon nor the hog delays the measuring apparatus.
 
 Configurations (targets of issue 10; medians of the valid runs):
 
@@ -129,8 +131,19 @@ def _status(path: str) -> dict | None:
 # load generator and CPU hog (child processes)
 
 
+def _realtime(priority: int) -> bool:
+    """Run this process at SCHED_FIFO ``priority`` when allowed (the load generator and the receiver must not
+    be what falls behind); False when not permitted."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
 def _send(datagrams: list, port: int, conn) -> None:
     """Send pre-encoded ``(arrival_s, bytes)`` at their instants in time slices; report the lateness."""
+    _realtime(30)
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     tx.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
     addr = ("127.0.0.1", port)
@@ -328,8 +341,10 @@ def main() -> int:
                          "(default fifo:10, as the shipped unit)")
     ap.add_argument("--seed", type=int, default=101, help="first simulator seed (run i uses seed + i)")
     args = ap.parse_args()
+    rt = _realtime(20)  # the receiver thread (and the sender child, at 30) outrank the daemon and the hogs
     print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; Python {platform.python_version()}; "
-          f"Linux {platform.release()}", flush=True)
+          f"Linux {platform.release()}; load generator and receiver "
+          f"{'at SCHED_FIFO 30 / 20' if rt else 'at normal priority (SCHED_FIFO not permitted)'}", flush=True)
     all_ok = True
     for name, c in CONFIGS.items():
         if args.only and name not in args.only:

@@ -132,6 +132,10 @@ def render(doc: dict) -> str:
     lines.append(f"rejected: {_counts(doc.get('rejected'))}")
     for w in doc.get("warnings") or ():
         lines.append(f"WARNING: {w}")
+    ov = doc.get("overload") or {}
+    if ov.get("merged_imu"):
+        lines.append(f"overload: {ov.get('merged_imu')} IMU samples merged in {ov.get('events')} wakeups "
+                     f"(largest backlog {ov.get('backlog_max')} datagrams): {ov.get('reason')}")
     if any((doc.get("send_errors") or {}).values()):
         lines.append(f"send errors: {_counts(doc.get('send_errors'))}")
     rec = doc.get("record")

@@ -83,3 +83,14 @@ def test_table_shows_late_fixes_placed_by_rewind_beside_the_four_cases():
     text = render(doc)
     assert "late pos/ori" in text
     assert "573/0/0/0" in text and "58/286" in text
+
+
+def test_table_says_when_and_why_the_daemon_merged_ticks_under_overload():
+    from fusiond.service.status_cli import render
+
+    quiet = {"state": "tracking", "overload": {"events": 0, "merged_imu": 0, "backlog_max": 3, "reason": None}}
+    assert "overload" not in render(quiet)
+    busy = {"state": "tracking", "overload": {"events": 12, "merged_imu": 340, "backlog_max": 96,
+                                              "reason": "the core fell behind the sensors: stale IMU samples were merged"}}
+    text = render(busy)
+    assert "overload: 340 IMU samples merged in 12 wakeups" in text and "fell behind" in text

@@ -37,6 +37,13 @@ def test_unit_is_a_hardened_notify_service_with_watchdog():
     assert "2" in s["RestartPreventExitStatus"][0].split()  # a bad config is not restarted in a loop
 
 
+def test_unit_asks_for_a_modest_real_time_priority_that_children_do_not_inherit():
+    s = _service_section()
+    assert s["CPUSchedulingPolicy"] == ["fifo"] and 1 <= int(s["CPUSchedulingPriority"][0]) <= 20
+    assert s["CPUSchedulingResetOnFork"] == ["yes"]
+    assert s["RestrictRealtime"] == ["yes"] and s["CapabilityBoundingSet"] == [""]  # the daemon cannot raise it
+
+
 def test_systemd_analyze_verify_accepts_the_unit(tmp_path):
     tool = shutil.which("systemd-analyze")
     if tool is None:
