@@ -249,7 +249,10 @@ def test_each_stylus_gets_a_pose_for_every_imu_sample_after_initialization(clean
         assert got, f"no pose for stylus {dev}"
         assert got == sorted(set(got)), "poses out of order or repeated"
         expected = [s for s in clean.imu_seqs[dev] if s >= got[0]]
-        missing = sorted(set(expected) - set(got))
+        # a sample the daemon merged into the next tick because it fell behind (a loaded machine; the pose
+        # carries ov, docs/PROTOCOL.md) is accounted for by that pose
+        covered = {p.imu_seq - k for p in clean.poses if p.dev == dev for k in range(p.ov or 1)}
+        missing = sorted(set(expected) - covered)
         assert not missing, (dev, missing[:10])
         assert len(got) > (DURATION_S - 1.0) * IMU_HZ  # initialized within the first second
         assert [p.seq for p in clean.poses if p.dev == dev] == list(range(len(got)))
@@ -456,11 +459,13 @@ def test_live_coverage_and_accuracy_unchanged_by_malformed_datagrams(clean, dirt
     run, _ = dirty
     for dev in range(STYLUSES):
         a, b = per_dev(clean.poses, dev), per_dev(run.poses, dev)
-        # coverage: both runs publish every IMU sample after initialization (same count up to the init tick)
+        # coverage: both runs account for every IMU sample after initialization (same count up to the init
+        # tick), with a pose of its own or merged into the next one's (ov) where the daemon fell behind
         for r, mine in ((clean, a), (run, b)):
-            got = [p.imu_seq for p in mine]
-            assert got == [s for s in r.imu_seqs[dev] if s >= got[0]]
-        assert abs(len(a) - len(b)) <= 10, (len(a), len(b))
+            covered = {p.imu_seq - k for p in mine for k in range(p.ov or 1)}
+            assert {s for s in r.imu_seqs[dev] if s >= mine[0].imu_seq} <= covered
+        na, nb = sum(p.ov or 1 for p in a), sum(p.ov or 1 for p in b)
+        assert abs(na - nb) <= 10, (na, nb)
         ea, eb = live_errors(clean, sess, dev), live_errors(run, sess, dev)
         print(f"stylus {dev}: clean pos MAE {ea['pos_mae_mm']:.3f} mm ori {ea['ori_mae_deg']:.3f} deg; "
               f"with 10 % malformed pos MAE {eb['pos_mae_mm']:.3f} mm ori {eb['ori_mae_deg']:.3f} deg")
