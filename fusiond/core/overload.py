@@ -2,9 +2,10 @@
 
 When the daemon cannot keep up (a loaded machine, a slow core), datagrams wait in the
 socket; ticking through every one of them in turn would publish poses that are later and
-later.  The shell instead takes everything that is waiting, and a stylus whose waiting
-IMU samples span more than ``max_age_us`` (oldest to newest ``ts``, the sender's clock)
-has them merged into one sample, whose pose is for the newest:
+later.  The shell instead takes everything that is waiting, and a stylus whose oldest
+waiting IMU sample arrived more than ``max_age_us`` ago (the kernel's receive time, so a
+burst the link delivered at once is not "waiting") has its waiting samples merged into
+one sample, whose pose is for the newest:
 
 * the merged sample has the newest merged ``seq``, ``ts`` and ``tx``, and the means of
   ``a`` and ``g``; ``n`` says how many consecutive samples it stands for (wire key ``n``,
@@ -16,13 +17,13 @@ has them merged into one sample, whose pose is for the newest:
   fix is applied at its own instant whatever the ticks are).
 
 So a wakeup costs at most one tick per stylus that is behind, and a sample waits at
-most about ``max_age_us`` plus the time of the ticks of that span: under a core twice as
-slow as the sensors' rate, the age of a pose stays near twice ``max_age_us``, however long
-the overload lasts.
+most about ``max_age_us`` plus the time of the ticks that arrived within it: under a core
+twice as slow as the sensors' rate, the age of a pose stays near twice ``max_age_us``,
+however long the overload lasts.
 
-The rule depends only on the datagrams taken together, so a recording of the merged
-samples (the daemon records what the core was given) replays to the same poses.
-Pure: no clock, no socket.
+The rule depends only on the datagrams taken together and the instant they were taken,
+and the daemon records the merged samples (what the core was given), so a recording
+replays to the same poses.  Pure: times are arguments; no clock, no socket.
 """
 
 from __future__ import annotations
@@ -34,16 +35,19 @@ __all__ = ["merge_stale"]
 _U32 = 0xFFFFFFFF
 
 
-def merge_stale(items: list, max_age_us: int) -> tuple[list, int]:
+def merge_stale(items: list, max_age_us: int, now_us: int) -> tuple[list, int]:
     """Merge the IMU samples of each stylus that is behind (see the module docstring).
 
     Parameters
     ----------
     items : list of (msg, arrival_us)
-        Decoded sensor messages in arrival order: everything that was waiting.
+        Decoded sensor messages in arrival order (everything that was waiting), each with
+        its arrival on the daemon clock, us.
     max_age_us : int
-        A stylus is behind when its oldest IMU sample among ``items`` is more than this
-        older than its newest (``ts``, sender clock), us; its samples are then merged.
+        A stylus is behind when its oldest IMU sample among ``items`` arrived more than this
+        before ``now_us``, us; its samples are then merged.
+    now_us : int
+        When the items were taken, us.
 
     Returns
     -------
@@ -52,18 +56,11 @@ def merge_stale(items: list, max_age_us: int) -> tuple[list, int]:
         replaced by one merged sample, at the place of the run's newest sample; and the
         number of samples merged away (the input's IMU samples minus the output's).
     """
-    lo: dict[int, int] = {}
-    hi: dict[int, int] = {}
-    for msg, _ in items:
-        if type(msg) is Imu:
-            d, t = msg.dev, msg.ts
-            if d not in hi:
-                lo[d] = hi[d] = t
-            elif t > hi[d]:
-                hi[d] = t
-            elif t < lo[d]:
-                lo[d] = t
-    behind = {d for d in hi if hi[d] - lo[d] > max_age_us}
+    oldest: dict[int, int] = {}
+    for msg, t in items:
+        if type(msg) is Imu and t < oldest.get(msg.dev, now_us + 1):
+            oldest[msg.dev] = t
+    behind = {d for d, t in oldest.items() if now_us - t > max_age_us}
     if not behind:
         return items, 0
     run: dict[int, list] = {}  # dev -> the indices of its open run of consecutive samples

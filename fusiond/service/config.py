@@ -204,10 +204,11 @@ class IngestConfig:
         (bench/daemon.py, medians of 3 runs).
     max_imu_age_ms : float
         Graceful overload: when a batch fills up, everything waiting in the socket (up to
-        ``drain_max`` datagrams) is taken, and a stylus whose waiting IMU samples span more
-        than this (sender clock) has them merged into one tick (:mod:`fusiond.core.overload`;
-        the pose carries ``ov``), instead of queued into poses that grow ever older.  The
-        age of a pose under overload stays near twice this.  0 turns it off.
+        ``drain_max`` datagrams) is taken, and a stylus whose oldest waiting IMU sample
+        arrived (kernel receive time) more than this long ago has its waiting samples merged
+        into one tick (:mod:`fusiond.core.overload`; the pose carries ``ov``), instead of
+        queued into poses that grow ever older.  The age of a pose under overload stays
+        near twice this.  0 turns it off.
     drain_max : int
         Most datagrams taken in one go when overloaded.
     allow : AllowConfig

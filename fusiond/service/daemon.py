@@ -30,6 +30,7 @@ import queue
 import signal
 import socket
 import stat
+import struct
 import sys
 import threading
 import time
@@ -239,6 +240,19 @@ def _peek(data: bytes) -> tuple[str, int | None]:
 # sockets
 
 
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux: the kernel's receive time with each datagram
+_ANC_BYTES = socket.CMSG_SPACE(16)
+
+
+def _kernel_us(anc) -> int:
+    """The SO_TIMESTAMPNS receive time in ``recvmsg`` ancillary data, us (now when absent)."""
+    for level, kind, cdata in anc:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(cdata) >= 16:
+            sec, nsec = struct.unpack_from("qq", cdata)
+            return sec * 1_000_000 + nsec // 1000
+    return _time_ns() // 1000
+
+
 def _bind_udp(listen: str, rcvbuf: int | None = None) -> tuple[socket.socket, int | None]:
     host, port = parse_hostport(listen)
     infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM, flags=socket.AI_PASSIVE)
@@ -251,6 +265,10 @@ def _bind_udp(listen: str, rcvbuf: int | None = None) -> tuple[socket.socket, in
         if rcvbuf:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
             granted = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+            try:  # the ingest socket: the kernel's receive time with each datagram (overload detection)
+                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            except OSError:
+                pass  # not Linux: datagrams taken in a batch are timed when read
         sock.setblocking(False)
         sock.bind(addr)
     except OSError:
@@ -447,12 +465,12 @@ class Daemon:
             # batch (Fusion.ingest_many: one cell call per stage for all styluses).  When
             # the batch fills up, everything still waiting is taken too and stale IMU
             # samples are merged (fusiond.core.overload) instead of queued.
-            recvfrom = self.ingest_sock.recvfrom
+            recvmsg = self.ingest_sock.recvmsg
             limit = self.batch_max - 1
             taken = 0
             while taken < limit:
                 try:
-                    data, addr = recvfrom(_RECV_BYTES)
+                    data, anc, _flags, addr = recvmsg(_RECV_BYTES, _ANC_BYTES)
                 except (BlockingIOError, InterruptedError):
                     break
                 except OSError as exc:
@@ -461,7 +479,8 @@ class Daemon:
                 taken += 1
                 if taken == limit and self.max_age_us:
                     limit = self.drain_max - 1  # full: drain what waits (bounded), then shed
-                t = _time_ns() // 1000
+                # arrival: when the kernel received it (SO_TIMESTAMPNS), so the time it waited counts
+                t = _kernel_us(anc) if anc else _time_ns() // 1000
                 m = self._admit(data, addr, t)
                 if m is not None:
                     if rec is not None:
@@ -471,7 +490,7 @@ class Daemon:
                     batch.append((m, t))
             if batch is not None and taken >= self.batch_max - 1 and self.max_age_us:
                 n_in = len(batch)
-                batch, merged = merge_stale(batch, self.max_age_us)
+                batch, merged = merge_stale(batch, self.max_age_us, _time_ns() // 1000)
                 self.overload["backlog_max"] = max(self.overload["backlog_max"], n_in)
                 if merged:
                     self._overloaded(merged)
@@ -522,8 +541,8 @@ class Daemon:
         ov["events"] += 1
         ov["merged_imu"] += merged
         if "overload" not in self.warnings:
-            msg = (f"overloaded: the core fell behind the sensors; a stylus's waiting IMU samples spanning more "
-                   f"than {self.max_age_us / 1000:g} ms were merged into one tick (poses flagged ov; "
+            msg = (f"overloaded: the core fell behind the sensors; a stylus's IMU samples that waited more "
+                   f"than {self.max_age_us / 1000:g} ms in the socket were merged into one tick (poses flagged ov; "
                    f"counts under overload)")
             self.warnings["overload"] = msg
             log.warning("%s", msg)

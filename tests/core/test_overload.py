@@ -28,17 +28,17 @@ def _imu(dev, seq, period_us=1000):
     return Imu(dev, seq, 10_000_000 + period_us * seq, (0.1 * seq, 0.0, 9.8), (0.0, 0.01 * seq, 0.0), 7 + seq)
 
 
-def test_a_stylus_whose_waiting_samples_span_less_than_the_age_is_left_alone():
-    items = [(_imu(0, k), k) for k in range(5)]  # 4 ms of samples, 5 ms allowed
-    out, merged = merge_stale(items, 5_000)
+def test_a_burst_that_has_not_waited_is_left_alone_however_long_it_spans():
+    items = [(_imu(0, k), 100_000 + k) for k in range(20)]  # 20 ms of samples, delivered at once by the link
+    out, merged = merge_stale(items, 5_000, 101_000)  # taken 1 ms after they arrived; 5 ms allowed
     assert out is items and merged == 0
 
 
 def test_a_stylus_that_is_behind_gets_its_samples_merged_into_the_newest():
     dmp = (Dmp(0, 3, 10_004_000, (1.0, 0.0, 0.0, 0.0)), 100)
     items = [(_imu(0, k), k) for k in range(4)] + [dmp] + [(_imu(0, k), k) for k in range(4, 12)]
-    items += [(_imu(1, k), 50 + k) for k in range(3)]  # stylus 1 keeps up: untouched
-    out, merged = merge_stale(items, 5_000)
+    items += [(_imu(1, k), 9_000 + k) for k in range(3)]  # stylus 1 arrived 1 ms ago: untouched
+    out, merged = merge_stale(items, 5_000, 10_000)  # stylus 0's oldest waited 10 ms
     assert merged == 11
     assert out[0] == dmp  # fixes keep their place before the merged tick
     m, arrival = out[1]
@@ -51,9 +51,9 @@ def test_a_stylus_that_is_behind_gets_its_samples_merged_into_the_newest():
 
 
 def test_merging_stops_at_a_seq_gap_and_counts_merged_samples_at_their_weight():
-    first, merged = merge_stale([(_imu(0, k), k) for k in range(8)], 2_000)
+    first, merged = merge_stale([(_imu(0, k), k) for k in range(8)], 2_000, 5_000)
     items = first + [(_imu(0, k), k) for k in (10, 11, 12)]  # 8, 9 lost
-    out, merged = merge_stale(items, 2_000)
+    out, merged = merge_stale(items, 2_000, 5_000)
     assert [(m.seq, m.n) for m, _ in out] == [(7, 8), (12, 3)]
     assert merged == 2
 
@@ -78,7 +78,7 @@ def test_merged_samples_run_as_one_tick_whose_pose_is_flagged_and_stays_on_the_t
             continue
         pending.append(it)
         if type(it[0]) is Imu and sum(type(m) is Imu for m, _ in pending) == 10:
-            fed.append(merge_stale(pending, 5_000)[0])
+            fed.append(merge_stale(pending, 5_000, it[1] + 1_000)[0])  # taken 1 ms after the newest arrived
             pending, wakeups = [], wakeups + 1
     fusion = Fusion(FusionConfig(max_imu_rate_hz=1000.0, nominal_imu_rate_hz=1000.0), _NoCells())
     poses = []

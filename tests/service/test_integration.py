@@ -121,7 +121,9 @@ def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path,
             assert got, f"no pose for stylus {dev}"
             assert got == sorted(set(got)), "poses out of order or repeated"
             expected = [q for q in imu_seqs[dev] if q >= got[0]]
-            missing = sorted(set(expected) - set(got))
+            # or merged into the next pose (ov) where the daemon fell behind (docs/PROTOCOL.md)
+            covered = {p.imu_seq - k for p in receiver.poses if p.dev == dev for k in range(p.ov or 1)}
+            missing = sorted(set(expected) - covered)
             assert not missing, (dev, missing[:10])
             assert [p.seq for p in receiver.poses if p.dev == dev] == list(range(len(got)))
         seqs = [p.imu_seq for p in receiver.poses]
@@ -177,7 +179,17 @@ def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path,
 
     recorded = list(read_datagrams(rec_path))
     topics = [d.stream for d in recorded]
-    assert topics.count("imu") == sent["imu"] + 1  # + the rejected datagram
+    # every IMU datagram, + the rejected one; samples the daemon merged because it fell behind (a loaded
+    # machine) are recorded as the one merged sample the core was given, which says how many it stands for
+    from fusiond import protocol as _proto
+
+    def n_of(d):
+        try:
+            return _proto.decode(d.data).n or 1
+        except _proto.ProtocolError:
+            return 1
+
+    assert sum(n_of(d) for d in recorded if d.stream == "imu") == sent["imu"] + 1
     assert topics.count("dmp") == sent["dmp"] and topics.count("pos") == sent["pos"]
     assert topics.count("pose") == len(seqs)
     # replay of the recording with the same models reproduces the published poses exactly
