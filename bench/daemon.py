@@ -20,9 +20,11 @@ What is measured, per run:
 - CPU (% of one core, ``/proc/PID/stat`` over the streaming span), peak RSS, start-up (process
   start to the status socket answering);
 - the sender: datagrams are encoded before the run and sent in time slices from a separate
-  process; a run whose sender was late by more than 1 ms at p99 is **invalid** and not used.
-  The sender and the receiving client run at SCHED_FIFO 30 / 20 when the bench may (root or
-  CAP_SYS_NICE), so that neither the daemon nor the hog delays the measuring apparatus.
+  process, spinning (not sleeping) in the last 4 ms before each is due, because a sleep on
+  these virtual machines overshoots by up to ~3 ms at p99 even at real-time priority; a run
+  whose sender was late by more than 1 ms at p99 is **invalid** and not used.
+  The sender runs at nice -20 and the receiving client at SCHED_FIFO 20 when the bench may (root
+  or CAP_SYS_NICE), so that neither the daemon nor the hog delays the measuring apparatus.
 
 Configurations (targets of issue 10; medians of the valid runs):
 
@@ -74,7 +76,8 @@ CONFIGS = {
 }
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 SENDER_LATE_P99_US = 1000.0
-SLICE_S = 0.0005  # the sender's time slice
+SLICE_S = 1e-4  # the sender's time slice: datagrams due within it go out together
+SPIN_S = 0.004  # the sender spins this long before a datagram is due: sleeping overshoots by up to ~3 ms at p99 here
 
 
 def cpu_model() -> str:
@@ -142,8 +145,16 @@ def _realtime(priority: int) -> bool:
 
 
 def _send(datagrams: list, port: int, conn) -> None:
-    """Send pre-encoded ``(arrival_s, bytes)`` at their instants in time slices; report the lateness."""
-    _realtime(30)
+    """Send pre-encoded ``(arrival_s, bytes)`` at their instants in time slices; report the lateness.
+
+    It spins before each datagram, so it runs at nice -20 rather than a real-time policy (the kernel
+    throttles a spinning real-time task for ~50 ms a second: sched_rt_runtime_us).
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # not the parent's SCHED_FIFO
+        os.setpriority(os.PRIO_PROCESS, 0, -20)
+    except (OSError, AttributeError):
+        pass
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     tx.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
     addr = ("127.0.0.1", port)
@@ -153,10 +164,12 @@ def _send(datagrams: list, port: int, conn) -> None:
     while i < n:
         now = clock()
         due = datagrams[i][0]
-        if due > now:
-            time.sleep(min(due - now, SLICE_S))
+        if due - now > SPIN_S:
+            time.sleep(due - now - SPIN_S)  # a sleep here may overshoot by ~3 ms: wake early, then spin
             continue
-        horizon = now + 1e-4  # this slice: everything due within 0.1 ms
+        while now < due:
+            now = clock()
+        horizon = now + SLICE_S  # this slice: everything due within it
         while i < n and datagrams[i][0] <= horizon:
             sendto(datagrams[i][1], addr)
             late[i] = clock() - datagrams[i][0]
@@ -341,10 +354,10 @@ def main() -> int:
                          "(default fifo:10, as the shipped unit)")
     ap.add_argument("--seed", type=int, default=101, help="first simulator seed (run i uses seed + i)")
     args = ap.parse_args()
-    rt = _realtime(20)  # the receiver thread (and the sender child, at 30) outrank the daemon and the hogs
+    rt = _realtime(20)  # the receiver thread outranks the daemon and the hogs (the sender child: nice -20)
     print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; Python {platform.python_version()}; "
           f"Linux {platform.release()}; load generator and receiver "
-          f"{'at SCHED_FIFO 30 / 20' if rt else 'at normal priority (SCHED_FIFO not permitted)'}", flush=True)
+          f"{'at nice -20 / SCHED_FIFO 20' if rt else 'at normal priority (not permitted to raise it)'}", flush=True)
     all_ok = True
     for name, c in CONFIGS.items():
         if args.only and name not in args.only:
