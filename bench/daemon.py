@@ -33,7 +33,7 @@ Configurations (targets of issue 10; medians of the valid runs):
     overload  4 x 1 kHz with the core slowed on purpose ([core] slow_tick_us = 500: twice the
               250 us a tick may cost at 4 kHz), 20 s: every pose <= 20 ms old, the status says why
     hog       1 x 200 Hz with a busy process on every core, the daemon at the shipped unit's
-              scheduling (SCHED_FIFO 10; ``--sched`` to change): lat p99 <= 2 ms
+              scheduling (nice -10; ``--sched`` to change): lat p99 <= 2 ms
     all: start-up <= 0.5 s, RSS <= 100 MB
 
 Usage::
@@ -72,7 +72,7 @@ CONFIGS = {
     "1x200": dict(styluses=1, imu_rate=200, duration=60.0, floor=True),
     "4x1000": dict(styluses=4, imu_rate=1000, duration=60.0, floor=True),
     "overload": dict(styluses=4, imu_rate=1000, duration=20.0, floor=False, slow_tick_us=500),
-    "hog": dict(styluses=1, imu_rate=200, duration=30.0, floor=True, hog=True, sched="fifo:10"),
+    "hog": dict(styluses=1, imu_rate=200, duration=30.0, floor=True, hog=True, sched="nice:-10"),
 }
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 SENDER_LATE_P99_US = 1000.0
@@ -179,6 +179,11 @@ def _send(datagrams: list, port: int, conn) -> None:
 
 
 def _hog(stop) -> None:
+    """A busy loop at normal priority (not the bench's inherited SCHED_FIFO): the lab PC's other work."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
     x = 0
     while not stop.is_set():
         for _ in range(100_000):
@@ -335,7 +340,7 @@ def _fmt(r: dict) -> str:
     return ("lat p50 {lat_p50_us:5.0f} p99 {lat_p99_us:5.0f} us  age p50 {age_p50_ms:5.2f} p99 {age_p99_ms:6.2f} "
             "max {age_max_ms:7.2f} ms  cpu {cpu_pct:5.1f} %  rss {rss_peak_mb:3.0f} MB  start {startup_s:.2f} s  "
             "poses {poses}/{imu_sent} lost {lost_ticks} drops {kernel_drops} merged {merged_imu}  "
-            "sender late p99 {late_p99_us:.0f} us{inv}").format(inv="" if r["valid"] else "  INVALID (sender behind)",
+            "|dp| {pos_err_mm:.3f} mm  sender late p99 {late_p99_us:.0f} us{inv}").format(inv="" if r["valid"] else "  INVALID (sender behind)",
                                                               **r)
 
 
@@ -351,7 +356,7 @@ def main() -> int:
     ap.add_argument("--config", default=None, help="daemon TOML config for fusiond (e.g. [fusion] keys)")
     ap.add_argument("--sched", default=None,
                     help="the daemon's scheduling in the hog configuration: fifo:P, rr:P, nice:N or none "
-                         "(default fifo:10, as the shipped unit)")
+                         "(default nice:-10, as the shipped unit)")
     ap.add_argument("--seed", type=int, default=101, help="first simulator seed (run i uses seed + i)")
     args = ap.parse_args()
     rt = _realtime(20)  # the receiver thread outranks the daemon and the hogs (the sender child: nice -20)

@@ -13,8 +13,9 @@ one sample, whose pose is for the newest:
   rotation is ``mean(g) n dt`` and the velocity change ``mean(a) n dt`` (to first order);
 * the core runs it as one tick of ``n`` IMU periods
   (:class:`~fusiond.core.tracker.Tracker`), publishing one pose, flagged with ``ov = n``;
-* only runs of consecutive ``seq`` merge; DMP and stereo datagrams are never merged (a
-  fix is applied at its own instant whatever the ticks are).
+* only runs of consecutive ``seq`` merge.  Of a behind stylus's waiting DMP orientations
+  only the newest is kept (each costs a rewind; the newest supersedes the others); stereo
+  fixes (20 Hz) are all kept, each applied at its own instant whatever the ticks are.
 
 So a wakeup costs at most one tick per stylus that is behind, and a sample waits at
 most about ``max_age_us`` plus the time of the ticks that arrived within it: under a core
@@ -28,14 +29,14 @@ replays to the same poses.  Pure: times are arguments; no clock, no socket.
 
 from __future__ import annotations
 
-from fusiond.protocol import Imu
+from fusiond.protocol import Dmp, Imu
 
 __all__ = ["merge_stale"]
 
 _U32 = 0xFFFFFFFF
 
 
-def merge_stale(items: list, max_age_us: int, now_us: int) -> tuple[list, int]:
+def merge_stale(items: list, max_age_us: int, now_us: int, received: list | None = None) -> tuple[list, int, int]:
     """Merge the IMU samples of each stylus that is behind (see the module docstring).
 
     Parameters
@@ -48,21 +49,28 @@ def merge_stale(items: list, max_age_us: int, now_us: int) -> tuple[list, int]:
         before ``now_us``, us; its samples are then merged.
     now_us : int
         When the items were taken, us.
+    received : list of int, optional
+        When each item reached the host (the kernel's receive time), us; default their
+        arrivals.  The shell hands the core the time it read each datagram (what the
+        clock alignment was tuned on) and decides on the kernel's.
 
     Returns
     -------
-    (list, int)
+    (list, int, int)
         The items with each run of consecutive samples of a stylus that is behind
-        replaced by one merged sample, at the place of the run's newest sample; and the
-        number of samples merged away (the input's IMU samples minus the output's).
+        replaced by one merged sample, at the place of the run's newest sample, and its
+        older DMP orientations left out; the number of IMU samples merged away (the
+        input's IMU samples minus the output's); the number of DMP datagrams left out.
     """
     oldest: dict[int, int] = {}
-    for msg, t in items:
+    for i, (msg, t) in enumerate(items):
+        if received is not None:
+            t = received[i]
         if type(msg) is Imu and t < oldest.get(msg.dev, now_us + 1):
             oldest[msg.dev] = t
     behind = {d for d, t in oldest.items() if now_us - t > max_age_us}
     if not behind:
-        return items, 0
+        return items, 0, 0
     run: dict[int, list] = {}  # dev -> the indices of its open run of consecutive samples
     runs: list[list] = []
     for i, (msg, _) in enumerate(items):
@@ -75,6 +83,15 @@ def merge_stale(items: list, max_age_us: int, now_us: int) -> tuple[list, int]:
             cur = run[msg.dev] = [i]
             runs.append(cur)
     drop: set[int] = set()
+    newest_dmp: dict[int, int] = {}
+    for i, (msg, _) in enumerate(items):
+        if type(msg) is Dmp and msg.dev in behind:
+            j = newest_dmp.get(msg.dev)
+            if j is not None:
+                drop.add(j if msg.ts >= items[j][0].ts else i)
+            if j is None or msg.ts >= items[j][0].ts:
+                newest_dmp[msg.dev] = i
+    dropped_dmp = len(drop)
     replace: dict[int, tuple] = {}
     merged = 0
     for r in runs:
@@ -89,6 +106,6 @@ def merge_stale(items: list, max_age_us: int, now_us: int) -> tuple[list, int]:
         replace[r[-1]] = (Imu(last.dev, last.seq, last.ts, a, g, last.tx, n), items[r[-1]][1])
         drop.update(r[:-1])
         merged += len(r) - 1
-    if not merged:
-        return items, 0
-    return [replace.get(i, it) for i, it in enumerate(items) if i not in drop], merged
+    if not drop:
+        return items, 0, 0
+    return [replace.get(i, it) for i, it in enumerate(items) if i not in drop], merged, dropped_dmp

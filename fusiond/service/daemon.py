@@ -7,7 +7,7 @@ Staged start (each stage fails with a clear message and an exit status):
 3. bind the ingest and publish UDP sockets (exit 1 when a port is taken);
 4. bind the status socket, install the signal handlers, send ``READY=1``.
 
-Then every ingest datagram is handled to the end inside ``datagram_received``:
+Then every ingest datagram is handled to the end inside the ingest socket's reader:
 read the clock once, check the sender, decode, count, hand the message to
 ``Fusion.ingest`` and send the poses it returns at once.  Nothing is queued between
 arrival and publication, so a stop between two datagrams leaves nothing half-done.
@@ -294,13 +294,18 @@ def _errname(exc: OSError) -> str:
     return errno.errorcode.get(exc.errno or 0, type(exc).__name__).lower()
 
 
-class _IngestProtocol(asyncio.DatagramProtocol):
-    def __init__(self, daemon: "Daemon") -> None:
-        self.datagram_received = daemon._on_sensor_datagram  # type: ignore[method-assign]
-        self._daemon = daemon
+class _Reader:
+    """The ingest socket's reader registration, closed like a transport at shutdown."""
 
-    def error_received(self, exc: Exception) -> None:  # ICMP errors: count, never stop
-        self._daemon.socket_errors[_errname(exc)] = self._daemon.socket_errors.get(_errname(exc), 0) + 1
+    def __init__(self, loop, sock: socket.socket) -> None:
+        self._loop, self._sock = loop, sock
+
+    def close(self) -> None:
+        try:
+            self._loop.remove_reader(self._sock.fileno())
+        except (ValueError, OSError):
+            pass
+        self._sock.close()
 
 
 class _PublishProtocol(asyncio.DatagramProtocol):
@@ -363,7 +368,7 @@ class Daemon:
         self.subs_received = 0
         self.batches = 0  # core calls that took more than one datagram
         self.batched = 0  # datagrams in those calls
-        self.overload = {"events": 0, "merged_imu": 0, "backlog_max": 0}
+        self.overload = {"events": 0, "merged_imu": 0, "dropped_dmp": 0, "backlog_max": 0}
         self._core_errors_seen: set[str] = set()
         self._pose_seq: dict[int, int] = {}
         self._last_status_line = 0.0
@@ -451,7 +456,24 @@ class Daemon:
             data = raw.get(id(msg))
             rec.add((_STREAM[type(msg)], encode(msg) if data is None else data, t, msg.ts))
 
-    def _on_sensor_datagram(self, data: bytes, addr) -> None:
+    def _on_ingest_readable(self) -> None:
+        """The ingest socket is readable: take one datagram (and what waits behind it) through the core."""
+        try:
+            data, anc, _flags, addr = self.ingest_sock.recvmsg(_RECV_BYTES, _ANC_BYTES)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as exc:  # ICMP errors and the like: count, never stop
+            self.socket_errors[_errname(exc)] = self.socket_errors.get(_errname(exc), 0) + 1
+            return
+        self._on_sensor_datagram(data, addr, _kernel_us(anc) if anc else None)
+
+    def _on_sensor_datagram(self, data: bytes, addr, received: int | None = None) -> None:
+        """One ingest datagram (that reached the host at ``received``, us), with those waiting behind it.
+
+        The core gets each datagram's arrival as the time it is read (one clock read per
+        datagram: what the clock alignment is tuned on); the kernel's receive time only
+        decides whether a stylus is behind (graceful overload).
+        """
         now = _time_ns() // 1000  # arrival on the daemon clock, us: read once per datagram
         msg = self._admit(data, addr, now)
         rec = self.recorder
@@ -459,6 +481,7 @@ class Daemon:
         if rec is not None and msg is not None:
             raw[id(msg)] = data
         batch = None
+        kernel = [now if received is None else received] if msg is not None else []
         if self.batch_max > 1:
             # Datagrams already waiting in the kernel (the loop fell behind, or several
             # styluses ticked together) are taken now and run through the core as one
@@ -479,8 +502,7 @@ class Daemon:
                 taken += 1
                 if taken == limit and self.max_age_us:
                     limit = self.drain_max - 1  # full: drain what waits (bounded), then shed
-                # arrival: when the kernel received it (SO_TIMESTAMPNS), so the time it waited counts
-                t = _kernel_us(anc) if anc else _time_ns() // 1000
+                t = _time_ns() // 1000
                 m = self._admit(data, addr, t)
                 if m is not None:
                     if rec is not None:
@@ -488,12 +510,13 @@ class Daemon:
                     if batch is None:
                         batch = [] if msg is None else [(msg, now)]
                     batch.append((m, t))
+                    kernel.append(_kernel_us(anc) if anc else t)  # when it reached the host (SO_TIMESTAMPNS)
             if batch is not None and taken >= self.batch_max - 1 and self.max_age_us:
                 n_in = len(batch)
-                batch, merged = merge_stale(batch, self.max_age_us, _time_ns() // 1000)
+                batch, merged, dropped = merge_stale(batch, self.max_age_us, _time_ns() // 1000, kernel)
                 self.overload["backlog_max"] = max(self.overload["backlog_max"], n_in)
-                if merged:
-                    self._overloaded(merged)
+                if merged or dropped:
+                    self._overloaded(merged, dropped)
             if batch is not None and len(batch) == 1:
                 (msg, now), batch = batch[0], None
             if batch is not None:
@@ -535,11 +558,12 @@ class Daemon:
             self._core_failed(exc, None)
         self.notifier.watchdog(now)
 
-    def _overloaded(self, merged: int) -> None:
-        """Count one wakeup that merged ``merged`` stale IMU samples; warn once."""
+    def _overloaded(self, merged: int, dropped_dmp: int) -> None:
+        """Count one wakeup that merged ``merged`` stale IMU samples and left out ``dropped_dmp`` DMP ones; warn once."""
         ov = self.overload
         ov["events"] += 1
         ov["merged_imu"] += merged
+        ov["dropped_dmp"] += dropped_dmp
         if "overload" not in self.warnings:
             msg = (f"overloaded: the core fell behind the sensors; a stylus's IMU samples that waited more "
                    f"than {self.max_age_us / 1000:g} ms in the socket were merged into one tick (poses flagged ov; "
@@ -667,7 +691,7 @@ class Daemon:
             "batches": {"count": self.batches, "datagrams": self.batched},
             "overload": {**self.overload, "max_imu_age_ms": self.max_age_us / 1000,
                          "reason": ("the core fell behind the sensors: stale IMU samples were merged"
-                                    if self.overload["merged_imu"] else None)},
+                                    if self.overload["events"] else None)},
             "send_errors": dict(self.send_errors),
             "socket_errors": dict(self.socket_errors),
             "static_destinations": len(self.static_cfg),
@@ -756,12 +780,13 @@ class Daemon:
                          cfg.ingest.rcvbuf_bytes, granted,
                          "" if granted is None or granted >= cfg.ingest.rcvbuf_bytes
                          else " (raise net.core.rmem_max to get more)")
-                proto = _IngestProtocol(self)
-            else:
-                self.publish_sock = sock
-                log.info("publishing from %s (udp)", _sockname(sock))
-                proto = _PublishProtocol(self)
-            transport, _ = await loop.create_datagram_endpoint(lambda p=proto: p, sock=sock)
+                # read with recvmsg, for the kernel's receive time of every datagram (SO_TIMESTAMPNS)
+                loop.add_reader(sock.fileno(), self._on_ingest_readable)
+                self._transports.append(_Reader(loop, sock))
+                continue
+            self.publish_sock = sock
+            log.info("publishing from %s (udp)", _sockname(sock))
+            transport, _ = await loop.create_datagram_endpoint(lambda p=_PublishProtocol(self): p, sock=sock)
             self._transports.append(transport)
         try:
             self._resolve_static()

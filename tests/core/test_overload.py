@@ -30,16 +30,18 @@ def _imu(dev, seq, period_us=1000):
 
 def test_a_burst_that_has_not_waited_is_left_alone_however_long_it_spans():
     items = [(_imu(0, k), 100_000 + k) for k in range(20)]  # 20 ms of samples, delivered at once by the link
-    out, merged = merge_stale(items, 5_000, 101_000)  # taken 1 ms after they arrived; 5 ms allowed
-    assert out is items and merged == 0
+    out, merged, dropped = merge_stale(items, 5_000, 101_000)  # taken 1 ms after they arrived; 5 ms allowed
+    assert out is items and merged == dropped == 0
 
 
 def test_a_stylus_that_is_behind_gets_its_samples_merged_into_the_newest():
+    old_dmp = (Dmp(0, 2, 10_002_000, (1.0, 0.0, 0.0, 0.0)), 50)
     dmp = (Dmp(0, 3, 10_004_000, (1.0, 0.0, 0.0, 0.0)), 100)
-    items = [(_imu(0, k), k) for k in range(4)] + [dmp] + [(_imu(0, k), k) for k in range(4, 12)]
+    items = [(_imu(0, k), k) for k in range(2)] + [old_dmp] + [(_imu(0, k), k) for k in range(2, 4)] + [dmp]
+    items += [(_imu(0, k), k) for k in range(4, 12)]
     items += [(_imu(1, k), 9_000 + k) for k in range(3)]  # stylus 1 arrived 1 ms ago: untouched
-    out, merged = merge_stale(items, 5_000, 10_000)  # stylus 0's oldest waited 10 ms
-    assert merged == 11
+    out, merged, dropped = merge_stale(items, 5_000, 10_000)  # stylus 0's oldest waited 10 ms
+    assert merged == 11 and dropped == 1  # and only its newest DMP orientation is kept
     assert out[0] == dmp  # fixes keep their place before the merged tick
     m, arrival = out[1]
     assert (m.dev, m.seq, m.ts, m.tx, m.n, arrival) == (0, 11, 10_011_000, 18, 12, 11)
@@ -51,9 +53,9 @@ def test_a_stylus_that_is_behind_gets_its_samples_merged_into_the_newest():
 
 
 def test_merging_stops_at_a_seq_gap_and_counts_merged_samples_at_their_weight():
-    first, merged = merge_stale([(_imu(0, k), k) for k in range(8)], 2_000, 5_000)
+    first, merged, _ = merge_stale([(_imu(0, k), k) for k in range(8)], 2_000, 5_000)
     items = first + [(_imu(0, k), k) for k in (10, 11, 12)]  # 8, 9 lost
-    out, merged = merge_stale(items, 2_000, 5_000)
+    out, merged, _ = merge_stale(items, 2_000, 5_000)
     assert [(m.seq, m.n) for m, _ in out] == [(7, 8), (12, 3)]
     assert merged == 2
 

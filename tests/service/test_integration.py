@@ -190,7 +190,8 @@ def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path,
             return 1
 
     assert sum(n_of(d) for d in recorded if d.stream == "imu") == sent["imu"] + 1
-    assert topics.count("dmp") == sent["dmp"] and topics.count("pos") == sent["pos"]
+    # (older DMP orientations of a stylus that was behind are left out, and counted)
+    assert topics.count("dmp") + doc["overload"]["dropped_dmp"] == sent["dmp"] and topics.count("pos") == sent["pos"]
     assert topics.count("pose") == len(seqs)
     # replay of the recording with the same models reproduces the published poses exactly
     res = replay(rec_path, model_dir)

@@ -37,10 +37,10 @@ def test_unit_is_a_hardened_notify_service_with_watchdog():
     assert "2" in s["RestartPreventExitStatus"][0].split()  # a bad config is not restarted in a loop
 
 
-def test_unit_asks_for_a_modest_real_time_priority_that_children_do_not_inherit():
+def test_unit_raises_the_daemons_priority_without_giving_it_real_time_or_capabilities():
     s = _service_section()
-    assert s["CPUSchedulingPolicy"] == ["fifo"] and 1 <= int(s["CPUSchedulingPriority"][0]) <= 20
-    assert s["CPUSchedulingResetOnFork"] == ["yes"]
+    assert -20 <= int(s["Nice"][0]) < 0
+    assert "CPUSchedulingPolicy" not in s  # measured no better than Nice here (docs/DEPLOY.md, Scheduling)
     assert s["RestrictRealtime"] == ["yes"] and s["CapabilityBoundingSet"] == [""]  # the daemon cannot raise it
 
 
