@@ -53,7 +53,7 @@ class FilterEngine:
 
     need_o = False
     need_p = False
-    merges = True  # runs a merged IMU sample (overload) as one tick of its span
+    merges = True  # a merged IMU sample (overload): internal ticks of its mean, then its pose (Tracker._substeps)
 
     def __init__(self, host, config, cells=None) -> None:
         self.host = host
@@ -129,7 +129,7 @@ class FilterEngine:
         """Propagate through one IMU tick (fixes filed for it are applied there)."""
         self._t = t
         period = self.host.period
-        self.tl.tick(t, period * self.host.span * 1e-6, a, g, 0.5 * period,
+        self.tl.tick(t, period * 1e-6, a, g, 0.5 * period,
                      self._correct if (self._res is not None or self.capture is not None) else None)
 
     def _correct(self):

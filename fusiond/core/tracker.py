@@ -387,13 +387,17 @@ class Tracker:
         a, g = msg.a, msg.g
         span = msg.n or 1
         if span > 1 and self.engine.merges:
-            # samples merged under overload (fusiond.core.overload): one tick over the whole step, no
-            # bridge; samples lost just before the merged ones are absorbed into it, and samples it
-            # repeats (a duplicate datagram at the run's start) are not ticked twice
+            # samples merged under overload (fusiond.core.overload): the step runs as internal ticks of one
+            # period with the merged means (no pose, no cells) and then this one; samples lost just before
+            # the merged ones are absorbed, and samples it repeats are not ticked twice.  One tick over the
+            # whole step was tried: rotating the mean specific force by the step's end attitude leaves a
+            # first-order gravity residual (0.74 -> 1.69 mm over 20 s with 40 merges and an occlusion)
             c["imu_merged"] += span - 1
             c["imu_missing"] += max(step - span, 0)
             c["merged_ticks"] += 1
             span = step
+            if self.state != INITIALIZING:
+                self._substeps(step, t, a, g)
         else:
             span = 1
             if step > 1:
@@ -455,6 +459,16 @@ class Tracker:
                 continue
             self.span = 1
             self._start_tick(tk, self._seq_cur, self._arr_cur, ak, gk, False)
+            run_ticks([self])
+
+    def _substeps(self, step: int, t: int, a, g) -> None:
+        """The ``step - 1`` samples a merged one stands for: internal ticks with its mean inputs."""
+        t0 = self.t_last
+        for k in range(1, step):
+            tk = int(round(t0 + k / step * (t - t0)))
+            self.t_last = tk
+            self.span = 1
+            self._start_tick(tk, self._seq_cur, self._arr_cur, a, g, False)
             run_ticks([self])
 
     def _start_tick(self, t: int, seq: int, arrival_us: int, a, g, publish: bool) -> None:

@@ -96,7 +96,7 @@ def test_merged_samples_run_as_one_tick_whose_pose_is_flagged_and_stays_on_the_t
     err = np.array([np.linalg.norm(np.array(p.p) - truth[p.imu_seq]) for p in merged])
     before = np.array([np.linalg.norm(np.array(p.p) - truth[p.imu_seq]) for p in poses
                        if p.ts_us < t_over - 500_000 and p.ts_us > t_over - 2_500_000])
-    # measured: merged poses 0.82 mm mean error, the unmerged ones of the second before 0.71 mm
+    # merged poses stay within a few tenths of a mm of the unmerged ones before (internal ticks of the means)
     assert np.mean(err) < 2.0 * np.mean(before)
 
 
