@@ -129,7 +129,7 @@ class FilterEngine:
         """Propagate through one IMU tick (fixes filed for it are applied there)."""
         self._t = t
         period = self.host.period
-        self.tl.tick(t, period * 1e-6, a, g, 0.5 * period,
+        self.tl.tick(t, period * self.host.span * 1e-6, a, g, 0.5 * period,
                      self._correct if (self._res is not None or self.capture is not None) else None)
 
     def _correct(self):

@@ -90,6 +90,7 @@ _U32 = 0xFFFFFFFF
 _HALF_U32 = 1 << 31
 _PERIOD_MEAN_N = 20  # IMU steps averaged for the first period estimate; an EMA follows
 _SEQ_KEEP = 16  # recent fix seqs kept per source (duplicate detection)
+_SUBSTEP_US = 5000  # a merged sample's internal ticks integrate at most this much (the 200 Hz step)
 _WORK_MAX = 64  # deferred items at most (IMU stream stopped): beyond, the oldest runs at once
 
 
@@ -188,7 +189,8 @@ class Tracker:
         self.last_t = {"imu": None, "dmp": None, "pos": None}  # newest sample instant per source
 
         self._t_cur = 0
-        self.span = 1  # IMU samples the current tick stands for (> 1: merged under overload)
+        self.span = 1  # IMU samples the current tick integrates (> 1: part of a merged sample, overload)
+        self.merged = 1  # IMU samples the current pose stands for (> 1: merged under overload)
         self._seq_cur = 0
         self._arr_cur = 0
         self._publish = True
@@ -397,7 +399,7 @@ class Tracker:
             c["merged_ticks"] += 1
             span = step
             if self.state != INITIALIZING:
-                self._substeps(step, t, a, g)
+                span = self._substeps(step, t, a, g)
         else:
             span = 1
             if step > 1:
@@ -412,7 +414,8 @@ class Tracker:
             self.engine.raw(t, a, g)
             self._try_init(seq, arrival_us, out)
             return NONE
-        self.span = span
+        self.span = span  # samples this tick integrates
+        self.merged = step if (msg.n or 1) > 1 and self.engine.merges else 1  # samples its pose stands for
         self._start_tick(t, seq, arrival_us, a, g, True)
         return TICK
 
@@ -461,15 +464,23 @@ class Tracker:
             self._start_tick(tk, self._seq_cur, self._arr_cur, ak, gk, False)
             run_ticks([self])
 
-    def _substeps(self, step: int, t: int, a, g) -> None:
-        """The ``step - 1`` samples a merged one stands for: internal ticks with its mean inputs."""
+    def _substeps(self, step: int, t: int, a, g) -> int:
+        """Run the ``step`` samples a merged one stands for but the last chunk as internal ticks of its means.
+
+        Each internal tick integrates at most ``_SUBSTEP_US`` of samples (one period at 200 Hz, five at
+        1 kHz), so the attitude moves on between them; returns the samples left to the published tick.
+        """
         t0 = self.t_last
-        for k in range(1, step):
-            tk = int(round(t0 + k / step * (t - t0)))
+        chunk = max(1, int(_SUBSTEP_US / self.period))
+        done = 0
+        while step - done > chunk:
+            done += chunk
+            tk = int(round(t0 + done / step * (t - t0)))
             self.t_last = tk
-            self.span = 1
+            self.span = chunk
             self._start_tick(tk, self._seq_cur, self._arr_cur, a, g, False)
             run_ticks([self])
+        return step - done
 
     def _start_tick(self, t: int, seq: int, arrival_us: int, a, g, publish: bool) -> None:
         self._t_cur = t
@@ -501,7 +512,7 @@ class Tracker:
         self.counts["poses"] += 1
         self.cases[cases_of(m)] += 1
         return PoseEstimate(self.dev, self._seq_cur, self._t_cur, p, q, ypr, m, self._arr_cur, ps, qs,
-                            self.span if self.span > 1 else None)
+                            self.merged if self.merged > 1 else None)
 
     def _update_state(self, t: int) -> None:
         lim = self._degraded_us
@@ -532,6 +543,7 @@ class Tracker:
         self._update_state(t)
         self._seq_cur, self._t_cur, self._arr_cur = seq, t, arrival_us
         self._flag = 0
+        self.merged = 1
         out.append(self._pose(M_POS | M_ORI))
 
     # ------------------------------------------------------------------
