@@ -3,7 +3,8 @@
 
 The live daemon sleeps between datagrams (5 ms between IMU samples at 200 Hz)
 and wakes to cold caches; a replay loop runs the same code back to back.  This
-script runs one simulated session (shipped models, default ``FusionConfig``)
+script runs one simulated session (default ``FusionConfig``, or ``--set`` overrides; the
+filter needs no models, the cascade the shipped ones)
 through ``Fusion.ingest`` + ``Fusion.settle`` twice: as fast as possible, and
 paced at the datagrams' arrival times (sleeping in between, as the daemon
 does), and prints the median and p99 of ``ingest`` per stream and of the
@@ -13,6 +14,7 @@ Usage::
 
     .venv/bin/python bench/core_pacing.py                  # 20 s, seed 7
     .venv/bin/python bench/core_pacing.py --duration 10 --seed 3
+    .venv/bin/python bench/core_pacing.py --rate 1000 --set rewind_dmp=false   # a 1 kHz IMU, a FusionConfig override
 """
 
 from __future__ import annotations

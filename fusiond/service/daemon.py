@@ -127,7 +127,6 @@ def load_engine(cfg: DaemonConfig):
 
 def _load_fusion(cfg: DaemonConfig):
     try:
-        from fusiond.core.cells import ModelNotFoundError, load_cells
         from fusiond.core.fusion import Fusion
     except ImportError as exc:
         raise StartupError(EXIT_FAILURE, f"the fusion core is not installed: {exc}") from None
@@ -139,6 +138,8 @@ def _load_fusion(cfg: DaemonConfig):
         # the physics-first filter learns nothing offline: no cells to load (no ONNX Runtime, ~35 MB
         # and ~0.1 s less at start); the model it runs is its noise model, named by a digest
         return Fusion(fcfg, None), filter_model_info(fcfg)
+    from fusiond.core.cells import ModelNotFoundError, load_cells
+
     try:
         cells = load_cells(cfg.model_dir())
     except ModelNotFoundError as exc:
