@@ -26,7 +26,7 @@ __all__ = ["HoldFusion", "SlowFusion"]
 
 
 class _HeldStylus:
-    __slots__ = ("p", "q", "ypr", "m", "ticks", "imu_period_us", "_ts")
+    __slots__ = ("p", "q", "ypr", "m", "ticks", "imu_period_us")
 
     def __init__(self) -> None:
         self.p = None
@@ -34,8 +34,7 @@ class _HeldStylus:
         self.ypr = None
         self.m = 0
         self.ticks = 0
-        self.imu_period_us = None
-        self._ts = None
+        self.imu_period_us = None  # read by the daemon's IMU-rate check: unknown
 
 
 class HoldFusion:

@@ -387,21 +387,21 @@ class Tracker:
         self._ts_last = msg.ts
         self._arr_last = arrival_us
         a, g = msg.a, msg.g
-        span = msg.n or 1
-        if span > 1 and self.engine.merges:
-            # samples merged under overload (fusiond.core.overload): the step runs as internal ticks of one
-            # period with the merged means (no pose, no cells) and then this one; samples lost just before
-            # the merged ones are absorbed, and samples it repeats are not ticked twice.  One tick over the
-            # whole step was tried: rotating the mean specific force by the step's end attitude leaves a
+        n = msg.n or 1
+        span = merged = 1  # samples the published tick integrates, and that its pose stands for
+        if n > 1 and self.engine.merges:
+            # samples merged under overload (fusiond.core.overload): the step runs as internal ticks of at
+            # most _SUBSTEP_US with the merged means (no pose, no cells) and then this one; samples lost just
+            # before the merged ones are absorbed, and samples it repeats are not ticked twice.  One tick over
+            # the whole step was tried: rotating the mean specific force by the step's end attitude leaves a
             # first-order gravity residual (0.74 -> 1.69 mm over 20 s with 40 merges and an occlusion)
-            c["imu_merged"] += span - 1
-            c["imu_missing"] += max(step - span, 0)
+            c["imu_merged"] += n - 1
+            c["imu_missing"] += max(step - n, 0)
             c["merged_ticks"] += 1
-            span = step
+            merged = span = step
             if self.state != INITIALIZING:
                 span = self._substeps(step, t, a, g)
         else:
-            span = 1
             if step > 1:
                 c["imu_missing"] += step - 1
                 self._bridge(step, t, a, g, out)
@@ -414,8 +414,7 @@ class Tracker:
             self.engine.raw(t, a, g)
             self._try_init(seq, arrival_us, out)
             return NONE
-        self.span = span  # samples this tick integrates
-        self.merged = step if (msg.n or 1) > 1 and self.engine.merges else 1  # samples its pose stands for
+        self.span, self.merged = span, merged
         self._start_tick(t, seq, arrival_us, a, g, True)
         return TICK
 
@@ -460,9 +459,7 @@ class Tracker:
             if self.state == INITIALIZING:
                 self.engine.raw(tk, ak, gk)
                 continue
-            self.span = 1
-            self._start_tick(tk, self._seq_cur, self._arr_cur, ak, gk, False)
-            run_ticks([self])
+            self._internal_tick(tk, ak, gk, 1)
 
     def _substeps(self, step: int, t: int, a, g) -> int:
         """Run the ``step`` samples a merged one stands for but the last chunk as internal ticks of its means.
@@ -477,10 +474,14 @@ class Tracker:
             done += chunk
             tk = int(round(t0 + done / step * (t - t0)))
             self.t_last = tk
-            self.span = chunk
-            self._start_tick(tk, self._seq_cur, self._arr_cur, a, g, False)
-            run_ticks([self])
+            self._internal_tick(tk, a, g, chunk)
         return step - done
+
+    def _internal_tick(self, t: int, a, g, span: int) -> None:
+        """A tick that publishes nothing (a bridged or merged sample), integrating ``span`` IMU periods."""
+        self.span = span
+        self._start_tick(t, self._seq_cur, self._arr_cur, a, g, False)
+        run_ticks([self])
 
     def _start_tick(self, t: int, seq: int, arrival_us: int, a, g, publish: bool) -> None:
         self._t_cur = t

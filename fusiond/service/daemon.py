@@ -245,13 +245,13 @@ _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux: the kernel's r
 _ANC_BYTES = socket.CMSG_SPACE(16)
 
 
-def _kernel_us(anc) -> int:
-    """The SO_TIMESTAMPNS receive time in ``recvmsg`` ancillary data, us (now when absent)."""
+def _kernel_us(anc, default):
+    """The SO_TIMESTAMPNS receive time in ``recvmsg`` ancillary data, us; ``default`` when absent."""
     for level, kind, cdata in anc:
         if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(cdata) >= 16:
             sec, nsec = struct.unpack_from("qq", cdata)
             return sec * 1_000_000 + nsec // 1000
-    return _time_ns() // 1000
+    return default
 
 
 def _bind_udp(listen: str, rcvbuf: int | None = None) -> tuple[socket.socket, int | None]:
@@ -466,7 +466,7 @@ class Daemon:
         except OSError as exc:  # ICMP errors and the like: count, never stop
             self.socket_errors[_errname(exc)] = self.socket_errors.get(_errname(exc), 0) + 1
             return
-        self._on_sensor_datagram(data, addr, _kernel_us(anc) if anc else None)
+        self._on_sensor_datagram(data, addr, _kernel_us(anc, None))
 
     def _on_sensor_datagram(self, data: bytes, addr, received: int | None = None) -> None:
         """One ingest datagram (that reached the host at ``received``, us), with those waiting behind it.
@@ -511,7 +511,7 @@ class Daemon:
                     if batch is None:
                         batch = [] if msg is None else [(msg, now)]
                     batch.append((m, t))
-                    kernel.append(_kernel_us(anc) if anc else t)  # when it reached the host (SO_TIMESTAMPNS)
+                    kernel.append(_kernel_us(anc, t))  # when it reached the host (SO_TIMESTAMPNS)
             if batch is not None and taken >= self.batch_max - 1 and self.max_age_us:
                 n_in = len(batch)
                 batch, merged, dropped = merge_stale(batch, self.max_age_us, _time_ns() // 1000, kernel)

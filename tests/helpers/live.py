@@ -1,12 +1,56 @@
-"""Live-daemon test helpers: a subscribing pose receiver and a polling wait."""
+"""Live-daemon test helpers: starting and stopping ``fusiond run``, a subscribing pose receiver, a polling wait."""
 
 from __future__ import annotations
 
+import os
 import socket
+import subprocess
+import sys
 import threading
 import time
 
 from fusiond.protocol import Pose, Sub, decode, encode
+from fusiond.service.status_cli import StatusUnavailable, query
+
+SYSTEMD_VARS = ("RUNTIME_DIRECTORY", "NOTIFY_SOCKET", "WATCHDOG_USEC")
+
+
+def addr_of(text: str) -> tuple[str, int]:
+    """``"HOST:PORT"`` (as the status document gives it) -> ``(host, port)``."""
+    host, port = text.rsplit(":", 1)
+    return host, int(port)
+
+
+def status_or_none(path: str):
+    """The daemon's status document, or None while it does not answer."""
+    try:
+        return query(path)
+    except StatusUnavailable:
+        return None
+
+
+def start_daemon(args: list, status_path: str, cwd, **popen_kw):
+    """Start ``fusiond run ARGS --status-socket STATUS_PATH`` (no systemd variables) and wait for its status.
+
+    Returns ``(proc, status document)``; fails the test with the daemon's stderr if it exits first.
+    """
+    env = {k: v for k, v in os.environ.items() if k not in SYSTEMD_VARS}
+    env["PYTHONUNBUFFERED"] = "1"
+    cmd = [sys.executable, "-m", "fusiond", "run", "--ingest", "127.0.0.1:0", "--publish", "127.0.0.1:0",
+           "--status-socket", status_path, *args]
+    proc = subprocess.Popen(cmd, env=env, text=True, cwd=str(cwd), **popen_kw)
+    before = wait_for(lambda: status_or_none(status_path) or proc.poll() is not None, 60, "the status socket")
+    assert proc.poll() is None, proc.communicate()[1]
+    return proc, before
+
+
+def stop_all(proc, receiver=None) -> None:
+    """Clean-up for a ``finally``: stop the receiver, kill the daemon if it still runs."""
+    if receiver is not None:
+        receiver.stop.set()
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
 
 
 class PoseReceiver(threading.Thread):

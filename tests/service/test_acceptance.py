@@ -25,7 +25,6 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 
@@ -37,9 +36,8 @@ import fusiond.core.cells  # noqa: F401
 import fusiond.core.fusion  # noqa: F401
 from fusiond import protocol
 from fusiond.protocol import M_ORI, M_POS, decode
-from helpers.live import PoseReceiver
+from helpers.live import PoseReceiver, addr_of, start_daemon, status_or_none, stop_all
 from helpers.live import wait_for as _wait
-from fusiond.service.status_cli import StatusUnavailable, query
 
 pytestmark = pytest.mark.integration
 
@@ -66,13 +64,6 @@ RATIO_TO_HOLD = {"pos": 0.85,  # 0.568 / 0.583
 # a live run
 
 
-def _status(path: str):
-    try:
-        return query(path)
-    except StatusUnavailable:
-        return None
-
-
 @dataclass
 class LiveRun:
     """What one live run produced."""
@@ -93,22 +84,11 @@ def live_run(tmp_path, model_dir, items, n_bad: int) -> LiveRun:
     """Start ``fusiond run --record``, send ``items`` at their arrival instants, collect, stop with SIGTERM."""
     status_path = str(tmp_path / "status.sock")
     rec_path = tmp_path / "live.mcap"
-    env = {k: v for k, v in os.environ.items() if k not in ("RUNTIME_DIRECTORY", "NOTIFY_SOCKET", "WATCHDOG_USEC")}
-    env["PYTHONUNBUFFERED"] = "1"
-    cmd = [sys.executable, "-m", "fusiond", "run", "--ingest", "127.0.0.1:0", "--publish", "127.0.0.1:0",
-           "--status-socket", status_path, "--model", str(model_dir), "--record", str(rec_path)]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=str(tmp_path))
+    proc, before = start_daemon(["--model", str(model_dir), "--record", str(rec_path)], status_path, tmp_path,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     receiver = None
     try:
-        before = _wait(lambda: _status(status_path) or proc.poll() is not None, 60, "the status socket")
-        assert proc.poll() is None, proc.communicate()[1]
-
-        def addr(text):
-            h, p = text.rsplit(":", 1)
-            return h, int(p)
-
-        ingest, publish = addr(before["ingest"]), addr(before["publish"])
+        ingest, publish = addr_of(before["ingest"]), addr_of(before["publish"])
         receiver = PoseReceiver(publish)
         receiver.start()
         _wait(lambda: receiver.acks >= 1, 10, "the subscription's ack")
@@ -134,7 +114,7 @@ def live_run(tmp_path, model_dir, items, n_bad: int) -> LiveRun:
                 imu_seqs.setdefault(m.dev, set()).add(m.seq)
 
         def handled():
-            d = _status(status_path)
+            d = status_or_none(status_path)
             if d and all(d["sources"][k]["packets"] == sent[k] for k in sent) \
                     and sum(d["rejected"].values()) >= n_bad:
                 return d
@@ -150,11 +130,7 @@ def live_run(tmp_path, model_dir, items, n_bad: int) -> LiveRun:
         term_s = time.monotonic() - t_term
         err = proc.stderr.read()
     finally:
-        if receiver is not None:
-            receiver.stop.set()
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        stop_all(proc, receiver)
     return LiveRun(poses=list(receiver.poses), status=doc, status_before=before, sent=sent,
                    shift_us=start_us - t0, rc=rc, term_s=term_s, stderr=err, record=rec_path,
                    imu_seqs={d: sorted(s) for d, s in imu_seqs.items()})

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from fusiond.protocol import decode
-from helpers.live import PoseReceiver
+from helpers.live import PoseReceiver, addr_of, stop_all
 from helpers.live import wait_for as _wait
 from fusiond.service.status_cli import query, render
 
@@ -85,12 +85,7 @@ def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path,
         assert doc["state"] == "initializing" and doc["ticks"] == 0
         # the default engine, the filter, loads no cells: its model is named by its noise model's digest
         assert doc["model"]["name"] == "filter" and len(doc["model"]["sha256"]) == 64
-
-        def addr(text):
-            h, p = text.rsplit(":", 1)
-            return h, int(p)
-
-        ingest, publish = addr(doc["ingest"]), addr(doc["publish"])
+        ingest, publish = addr_of(doc["ingest"]), addr_of(doc["publish"])
         receiver = PoseReceiver(publish)
         receiver.start()
         _wait(lambda: receiver.acks >= 1, 5, "ack")
@@ -167,11 +162,7 @@ def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path,
         assert "STOPPING=1" in drain_notes()
         assert not os.path.exists(status_path)
     finally:
-        if receiver is not None:
-            receiver.stop.set()
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        stop_all(proc, receiver)
         notify.close()
 
     from fusiond.recording import read_datagrams

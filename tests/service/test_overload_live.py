@@ -10,19 +10,16 @@ the published poses field for field (the merged samples included).
 
 from __future__ import annotations
 
-import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 
 import numpy as np
 import pytest
 
 from fusiond import protocol
-from fusiond.service.status_cli import StatusUnavailable, query
-from helpers.live import PoseReceiver
+from helpers.live import PoseReceiver, addr_of, start_daemon, status_or_none, stop_all
 from helpers.live import wait_for as _wait
 
 pytestmark = pytest.mark.integration
@@ -30,13 +27,6 @@ pytestmark = pytest.mark.integration
 SEED = 2310
 DURATION_S = 3.0
 STYLUSES = 2
-
-
-def _status(path):
-    try:
-        return query(path)
-    except StatusUnavailable:
-        return None
 
 
 @pytest.fixture(scope="module")
@@ -49,21 +39,12 @@ def overloaded(tmp_path_factory):
     conf.write_text("[core]\nslow_tick_us = 1000\n")
     status_path = str(tmp / "status.sock")
     rec = tmp / "live.mcap"
-    env = {k: v for k, v in os.environ.items() if k not in ("RUNTIME_DIRECTORY", "NOTIFY_SOCKET", "WATCHDOG_USEC")}
-    cmd = [sys.executable, "-m", "fusiond", "run", "--ingest", "127.0.0.1:0", "--publish", "127.0.0.1:0",
-           "--status-socket", status_path, "--config", str(conf), "--record", str(rec), "--log-level", "warning"]
-    proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True, cwd=str(tmp))
+    proc, before = start_daemon(["--config", str(conf), "--record", str(rec), "--log-level", "warning"],
+                                status_path, tmp, stderr=subprocess.PIPE)
     receiver = None
     try:
-        before = _wait(lambda: _status(status_path) or proc.poll() is not None, 60, "the status socket")
-        assert proc.poll() is None, proc.communicate()[1]
-
-        def addr(text):
-            h, p = text.rsplit(":", 1)
-            return h, int(p)
-
-        ingest = addr(before["ingest"])
-        receiver = PoseReceiver(addr(before["publish"]))
+        ingest = addr_of(before["ingest"])
+        receiver = PoseReceiver(addr_of(before["publish"]))
         receiver.start()
         _wait(lambda: receiver.acks >= 1, 10, "the subscription's ack")
         sensor = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -77,19 +58,15 @@ def overloaded(tmp_path_factory):
         sensor.close()
         n_imu = sum(1 for d in sess.datagrams if d.stream == "imu")
         doc = _wait(lambda: (lambda s: s if s and s["sources"]["imu"]["packets"] == n_imu else None)(
-            _status(status_path)), 30, "every IMU datagram handled")
+            status_or_none(status_path)), 30, "every IMU datagram handled")
         time.sleep(0.5)
-        doc = _status(status_path)
+        doc = status_or_none(status_path)
         receiver.stop.set()
         receiver.join(2)
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=15)
     finally:
-        if receiver is not None:
-            receiver.stop.set()
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        stop_all(proc, receiver)
     sent = [(d.dev, protocol.decode(d.data).seq) for d in sess.datagrams if d.stream == "imu"]
     return dict(poses=list(receiver.poses), rx_us=list(receiver.rx_us), status=doc, rc=rc, record=rec, sent=sent,
                 stderr=proc.stderr.read(), t_end_us=start + (sess.datagrams[-1].arrival_us - t0))
