@@ -130,7 +130,8 @@ any_values = st.recursive(
 # ----------------------------------------------------------------------------
 # round trips
 
-KNOWN_KEYS = {"v", "t", "dev", "seq", "ts", "tx", "a", "g", "q", "p", "e", "n", "imu_seq", "ypr", "m", "lat", "lease_s"}
+KNOWN_KEYS = {"v", "t", "dev", "seq", "ts", "tx", "a", "g", "q", "p", "e", "n", "imu_seq", "ypr", "m", "lat", "lease_s",
+              "ps", "qs", "ov"}
 
 
 @pytest.mark.parametrize(
@@ -411,3 +412,22 @@ def test_pose_sigma_keys_are_optional_and_round_trip():
     with pytest.raises(ProtocolError) as exc:
         decode(msgpack.packb(d))
     assert exc.value.reason == "out_of_range"
+
+
+@pytest.mark.parametrize("value, reason", [(0, "out_of_range"), (65536, "out_of_range"), (2.5, "bad_type"),
+                                           ("3", "bad_type")])
+def test_merged_sample_keys_round_trip_and_a_bad_one_is_rejected_by_name(value, reason):
+    """``n`` on imu (samples a merged one stands for) and ``ov`` on pose (the overload flag) are optional keys."""
+    from fusiond.protocol import Imu, Pose, ProtocolError, decode, encode
+
+    imu = Imu(1, 9, 1_000_000, (0.0, 0.0, 9.8), (0.0, 0.1, 0.0), None, 7)
+    pose = Pose(1, 7, 1_700_000_000_000_000, 9, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, 250,
+                None, None, None, 7)
+    assert decode(encode(imu)).n == 7 and decode(encode(pose)).ov == 7
+    assert decode(encode(dataclasses.replace(imu, n=None))).n is None  # absent: one sample
+    for msg, key in ((imu, "n"), (pose, "ov")):
+        d = msgpack.unpackb(encode(msg))
+        d[key] = value
+        with pytest.raises(ProtocolError) as exc:
+            decode(msgpack.packb(d))
+        assert exc.value.reason == reason

@@ -161,6 +161,7 @@ class Tracker:
         self._degraded_us = int(config.degraded_after_s * 1e6)
         self._init_age_us = int(config.init_max_fix_age_s * 1e6)
         self._timeout_us = int(config.imu_timeout_s * 1e6)
+        self._max_step = max(int(config.imu_timeout_s * rate), config.max_bridge_samples + 1)  # samples
         self._jump_us = int(config.time_jump_us)
         self._defer = bool(config.defer_fix_work)
         self.lag = DmpLagEstimator(prior_us=config.dmp_lag_prior_ms * 1e3) if config.dmp_lag_estimate else None
@@ -367,7 +368,8 @@ class Tracker:
                     return NONE
                 self._reinit()  # sender restart: far behind
                 prev = None
-            elif d - (msg.n or 1) > self.cfg.max_bridge_samples:  # a merged sample (overload) covers n steps
+            elif d - (msg.n or 1) > self.cfg.max_bridge_samples or d > self._max_step:
+                # a merged sample (overload) covers n steps; none covers more than the IMU timeout
                 c["imu_missing"] += d - 1
                 self._reinit()
                 prev = None
@@ -395,7 +397,7 @@ class Tracker:
             # before the merged ones are absorbed, and samples it repeats are not ticked twice.  One tick over
             # the whole step was tried: rotating the mean specific force by the step's end attitude leaves a
             # first-order gravity residual (0.74 -> 1.69 mm over 20 s with 40 merges and an occlusion)
-            c["imu_merged"] += n - 1
+            c["imu_merged"] += min(n, step) - 1  # a sample claiming more than the step counts for the step
             c["imu_missing"] += max(step - n, 0)
             c["merged_ticks"] += 1
             merged = span = step

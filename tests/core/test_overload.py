@@ -119,3 +119,25 @@ def test_filter_gives_identical_poses_batched_and_one_by_one():
             mine = [p for p in got if p.dev == dev]
             theirs = [p for p in one if p.dev == dev]
             assert mine == theirs  # every field, bit for bit
+
+
+def test_a_merged_sample_cannot_stand_for_more_than_its_step_or_span_past_the_imu_timeout():
+    sess = simulate(2302, 3.0)
+    items = _items(sess)
+    fusion = Fusion(FusionConfig(), _NoCells())
+    for msg, arr in items:
+        fusion.ingest(msg, arr)
+        fusion.settle()
+    last = max((m for m, _ in items if type(m) is Imu), key=lambda m: m.seq)
+    t_arr = items[-1][1]
+    tr = fusion.tracker(0)
+    assert tr.state != "initializing"
+    # claims 65535 samples but follows the previous one directly: a plain tick, counted as nothing merged
+    nxt = Imu(0, last.seq + 1, last.ts + 5000, last.a, last.g, None, 65535)
+    assert [p.merged for p in fusion.ingest(nxt, t_arr + 5000)] == [None]
+    assert tr.counts["imu_merged"] == 0
+    # a step past the IMU timeout (0.5 s at up to 1 kHz) re-initialises, whatever n says
+    far = Imu(0, nxt.seq + 2000, nxt.ts + 2000 * 5000, last.a, last.g, None, 65535)
+    before = tr.counts["reinitializations"]
+    fusion.ingest(far, t_arr + 10_000)
+    assert tr.counts["reinitializations"] == before + 1
