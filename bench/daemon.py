@@ -17,7 +17,7 @@ What is measured, per run:
   daemon clock, the same machine), ms: what a haptic client sees, kernel queueing included;
 - lost ticks: IMU datagrams sent after the stylus's first pose that got no pose and were not
   merged into one (``ov``); kernel drops on the daemon's ingest socket;
-- CPU (% of one core, ``/proc/PID/stat`` over the streaming span), peak RSS, start-up (process
+- CPU (% of one core, ``/proc/PID/stat`` over the streaming span; the kernel share apart), peak RSS, start-up (process
   start to the status socket answering);
 - the sender: datagrams are encoded before the run and sent in time slices from a separate
   process, spinning (not sleeping) in the last 4 ms before each is due, because a sleep on
@@ -96,9 +96,10 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _cpu_ticks(pid: int) -> int:
+def _cpu_ticks(pid: int) -> tuple[int, int]:
+    """(utime, stime) of ``pid``, clock ticks: user and kernel time apart."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return int(fields[11]) + int(fields[12])  # utime + stime
+    return int(fields[11]), int(fields[12])
 
 
 def _rss_mb(pid: int) -> float:
@@ -288,8 +289,9 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
             daemon.wait(timeout=5)
         except subprocess.TimeoutExpired:
             daemon.kill()
-    return _score(received, session, styluses, shift_us, late, startup_s, (cpu1 - cpu0) / CLK_TCK / (wall1 - wall0),
-                  rss_peak, drops, status)
+    span = CLK_TCK * (wall1 - wall0)
+    cpu = ((cpu1[0] - cpu0[0]) / span, (cpu1[1] - cpu0[1]) / span)  # user, kernel: shares of one core
+    return _score(received, session, styluses, shift_us, late, startup_s, cpu, rss_peak, drops, status)
 
 
 def _score(received, session, styluses, shift_us, late, startup_s, cpu, rss_peak, drops, status) -> dict:
@@ -326,7 +328,7 @@ def _score(received, session, styluses, shift_us, late, startup_s, cpu, rss_peak
         "lat_max_us": float(lat.max()),
         "age_p50_ms": float(np.percentile(age, 50)), "age_p99_ms": float(np.percentile(age, 99)),
         "age_max_ms": float(age.max()),
-        "cpu_pct": 100.0 * cpu, "rss_peak_mb": rss_peak, "startup_s": startup_s,
+        "cpu_pct": 100.0 * (cpu[0] + cpu[1]), "cpu_sys_pct": 100.0 * cpu[1], "rss_peak_mb": rss_peak, "startup_s": startup_s,
         "pos_err_mm": float(np.mean(err)) if err else float("nan"),
         "merged_poses": sum(1 for _, p in poses if p.ov), "merged_imu": ov.get("merged_imu", 0),
         "overload_reason": ov.get("reason"), "warnings": status.get("warnings", []),
@@ -338,7 +340,7 @@ def _score(received, session, styluses, shift_us, late, startup_s, cpu, rss_peak
 
 def _fmt(r: dict) -> str:
     return ("lat p50 {lat_p50_us:5.0f} p99 {lat_p99_us:5.0f} us  age p50 {age_p50_ms:5.2f} p99 {age_p99_ms:6.2f} "
-            "max {age_max_ms:7.2f} ms  cpu {cpu_pct:5.1f} %  rss {rss_peak_mb:3.0f} MB  start {startup_s:.2f} s  "
+            "max {age_max_ms:7.2f} ms  cpu {cpu_pct:5.1f} % (kernel {cpu_sys_pct:4.1f})  rss {rss_peak_mb:3.0f} MB  start {startup_s:.2f} s  "
             "poses {poses}/{imu_sent} lost {lost_ticks} drops {kernel_drops} merged {merged_imu}  "
             "|dp| {pos_err_mm:.3f} mm  sender late p99 {late_p99_us:.0f} us{inv}").format(inv="" if r["valid"] else "  INVALID (sender behind)",
                                                               **r)
