@@ -84,10 +84,16 @@ def main(argv=None) -> int:
     for paced in (False, True):
         times = run(items, cells, paced)
         print("paced at arrival times (sleeping between datagrams):" if paced else "back to back:")
+        total = 0.0
         for k, v in times.items():
             if v:
                 v = np.asarray(v)
-                print(f"  {k:<20} {v.size:6d} calls  median {np.median(v):6.0f} us  p99 {np.percentile(v, 99):6.0f} us")
+                total += v.sum()
+                print(f"  {k:<20} {v.size:6d} calls  median {np.median(v):6.0f} us  p99 {np.percentile(v, 99):6.0f} us  "
+                      f"mean {v.mean():6.0f} us")
+        # the core's share of one core over the session: what it adds to the daemon's CPU
+        print(f"  core total {total / 1e3:.0f} ms over a {args.duration:g} s session: {100 * total / 1e6 / args.duration:.1f} % "
+              "of one core")
     return 0
 
 

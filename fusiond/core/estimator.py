@@ -88,13 +88,23 @@ socket, no torch.  Units: mm, mm/s, m/s^2, rad, rad/s, s, ms for ``dts``.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
 from fusiond.core.poses import qexp, qlog, qmul, qrot_matrix
 
-__all__ = ["NoiseModel", "Estimator", "N_ERR", "GRAVITY", "M_LEVER", "M_DTS"]
+try:  # the covariance step and the Kalman update compiled (setup.py); the methods below are the reference
+    from fusiond.core import _ekf
+except ImportError:  # not built (no C compiler at install): the pure-Python path, slower
+    _ekf = None
+if os.environ.get("FUSIOND_PURE_PYTHON"):  # for comparing the two paths, and a fallback if the build misbehaves
+    _ekf = None
+
+__all__ = ["NoiseModel", "Estimator", "N_ERR", "GRAVITY", "M_LEVER", "M_DTS", "KERNEL"]
+
+KERNEL = "c" if _ekf is not None else "python"  # which hot path this process runs (status, start-up log)
 
 GRAVITY = 9.80665  # m/s^2, standard gravity
 
@@ -414,7 +424,20 @@ class Estimator:
                 1000.0 * (R[6] * c[0] + R[7] * c[1] + R[8] * c[2] - GRAVITY))
 
     def propagate(self, dt: float, f, g) -> None:
-        """One IMU step of ``dt`` s with specific force ``f`` (m/s^2) and angular rate ``g`` (rad/s), body B."""
+        """One IMU step of ``dt`` s with specific force ``f`` (m/s^2) and angular rate ``g`` (rad/s), body B.
+
+        Compiled when built (``_ekf.strapdown``, the same arithmetic), :meth:`_propagate_py` otherwise.
+        """
+        if _ekf is None:
+            self._propagate_py(dt, f, g)
+            return
+        (self.R, self.u, self.w, self.w_end, self.alpha, self.fb, self.fc, self.a_prev, self.step_rot,
+         self.step_dp) = _ekf.strapdown(self.m, self.g_prev, g, f, self.w_end, self.a_prev, dt)
+        self.g_prev = (g[0], g[1], g[2])
+        self.f = f
+
+    def _propagate_py(self, dt: float, f, g) -> None:
+        """The strapdown step of :meth:`propagate` (module docstring), the reference."""
         m = self.m
         gp = self.g_prev
         u0 = 0.5 * (gp[0] + g[0]) - m[_BG]  # u = (g_prev + g) / 2 - b_g
@@ -478,6 +501,14 @@ class Estimator:
     # covariance (per interval)
 
     def propagate_cov(self, T: float) -> None:
+        """Propagate ``P`` over the last ``T`` s (compiled when built; :meth:`_propagate_cov_py` otherwise)."""
+        if _ekf is not None:
+            _ekf.propagate_cov(self.P, self.m, self.R, self.w, self.u, self.fc, self.fb, T, self._q1, self._q2,
+                               self._q3)
+        else:
+            self._propagate_cov_py(T)
+
+    def _propagate_cov_py(self, T: float) -> None:
         """Propagate ``P`` over the last ``T`` s with the Jacobian at the current state (module docstring).
 
         Only the attitude, position and velocity rows of ``A`` are not zero, so with
@@ -532,6 +563,21 @@ class Estimator:
     def _update(self, H: np.ndarray, y: np.ndarray, Rm: np.ndarray) -> float | None:
         """Kalman update with innovation ``y``; returns its ``d^2``, or None when gated out (nothing changed).
 
+        Compiled when built (``_ekf.update``), :meth:`_update_py` otherwise; the error
+        estimate is then added to the mean (:meth:`_inject`).
+        """
+        if _ekf is not None:
+            r = _ekf.update(self.P, H, y, Rm, self.gate)
+        else:
+            r = self._update_py(H, y, Rm)
+        if r is None:
+            return None
+        self._inject(r[1])
+        return r[0]
+
+    def _update_py(self, H: np.ndarray, y: np.ndarray, Rm: np.ndarray):
+        """The update of ``P`` (in place); ``(d^2, dx)`` with ``dx`` the error estimate (list), or None when gated out.
+
         ``H`` (3 x k) covers the first ``k`` error states only (the layout puts every state a
         measurement sees first), so ``P H^T`` is ``P[:, :k] H^T``.
         """
@@ -546,16 +592,24 @@ class Estimator:
         P -= K @ PHt.T  # P <- P - K S K^T = (I - K H) P
         P += P.T  # symmetrised: P <- (P + P^T) / 2
         P *= 0.5
-        self._inject(K @ y)
-        return d2
+        return d2, (K @ y).tolist()
 
-    def _inject(self, dx: np.ndarray) -> None:
-        """Add the error estimate to the mean (attitude through ``q <- q Exp(dtheta)``)."""
+    def _inject(self, d: list) -> None:
+        """Add the error estimate ``d`` (N_ERR floats) to the mean (attitude through ``q <- q Exp(dtheta)``).
+
+        Compiled when built (``_ekf.inject``), :meth:`_inject_py` otherwise.
+        """
+        if _ekf is None:
+            self._inject_py(d)
+        else:
+            self.R, self.fb, self.fc, self.a_prev = _ekf.inject(self.m, d, self.f)
+
+    def _inject_py(self, d: list) -> None:
+        """The reference of :meth:`_inject`."""
         m = self.m
-        q = qmul((m[0], m[1], m[2], m[3]), qexp(float(dx[0]), float(dx[1]), float(dx[2])))
+        q = qmul((m[0], m[1], m[2], m[3]), qexp(d[0], d[1], d[2]))
         s = 1.0 / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
         m[0], m[1], m[2], m[3] = q[0] * s, q[1] * s, q[2] * s, q[3] * s
-        d = dx.tolist()
         for k in range(3, N_ERR):  # mean index = error index + 1
             m[k + 1] += d[k]
         self.R = qrot_matrix((m[0], m[1], m[2], m[3]))

@@ -27,6 +27,7 @@ import math
 
 import numpy as np
 
+from fusiond.core import estimator as _estimator
 from fusiond.core.estimator import M_DTS, M_LEVER, XLR, XTH, Estimator, NoiseModel, _skew
 from fusiond.core.timeline import APPLIED, ORI, POS, REJECTED, TOO_OLD, Timeline
 from fusiond.protocol import M_ORI, M_POS, quat_to_ypr_deg
@@ -185,13 +186,17 @@ class FilterEngine:
             return self._sig
         est = self.est
         d = self._ahead_s
-        P = est.P[_SIG_IDX]  # attitude, position, velocity, lever arm
-        R = np.array(est.R).reshape(3, 3)
-        r = est.m[M_LEVER]
-        J = self._J
-        J[:, 0:3] = -(R @ _skew(r))  # dtheta
-        J[:, 9:12] = R  # dr
-        ps = math.sqrt(max(float(np.sum((J @ P) * J)), 0.0) / 3.0)  # trace(J P J^T) / 3
+        ekf = _estimator._ekf  # the compiled kernel, or None (read here: a test may switch it off)
+        if ekf is not None:
+            ps = ekf.tip_sigma(est.P, est.R, est.m[M_LEVER], d)  # the same, compiled
+        else:
+            P = est.P[_SIG_IDX]  # attitude, position, velocity, lever arm
+            R = np.array(est.R).reshape(3, 3)
+            r = est.m[M_LEVER]
+            J = self._J
+            J[:, 0:3] = -(R @ _skew(r))  # dtheta
+            J[:, 9:12] = R  # dr
+            ps = math.sqrt(max(float(np.sum((J @ P) * J)), 0.0) / 3.0)  # trace(J P J^T) / 3
         # the DMP's heading drifts by ~0.3 deg/min unobserved: a consider term on the yaw axis, growing with the
         # track's age (the filter does not estimate it: see docs/LEARNING.md, what limits orientation)
         drift = est.noise.dmp_heading_drift_dpm / 60.0 * (self._t - self._t_start) * 1e-6 * (math.pi / 180.0)

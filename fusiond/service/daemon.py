@@ -116,6 +116,12 @@ def load_engine(cfg: DaemonConfig):
         fusion, info = HoldFusion(), {"name": "hold (benchmark floor: the newest fixes, no estimator)", "sha256": None}
     else:
         fusion, info = _load_fusion(cfg)
+        from fusiond.core.estimator import KERNEL
+
+        info["kernel"] = KERNEL  # the filter's hot loops: compiled ("c") or the pure-Python reference
+        if KERNEL != "c" and info.get("estimator") == "filter":
+            log.warning("the compiled filter kernel (fusiond/core/_ekf.c) is not built: running the pure-Python "
+                        "path, about 1.5x the CPU per tick; rebuild with `pip install -e .` where a C compiler is")
     if cfg.core.slow_tick_us:
         from fusiond.core.floor import SlowFusion
 

@@ -1,0 +1,608 @@
+/*
+ * fusiond.core._ekf: the estimator's two hot loops, compiled.
+ *
+ * The covariance step and the Kalman update of fusiond/core/estimator.py (the
+ * math is in that module's docstring; this file computes exactly what the
+ * pure-Python methods `_propagate_cov_py` and `_update_py` compute, which stay
+ * the reference and the fallback when this module is not built).  Profiled
+ * paced at arrival times on the 2-core Xeon, these two were half the core's
+ * time (docs/LEARNING.md, "Cost"): a few hundred small numpy calls a second,
+ * each paying its dispatch, plus the Python that builds their operands.
+ *
+ * Pure: no clock, no I/O, no state; every function takes its arrays and
+ * numbers as arguments and writes only the covariance it is given.
+ *
+ * Layout (estimator.py): error state N = 38, rows 0-8 (attitude, position,
+ * velocity) the only non-zero rows of the Jacobian A; mean m (39 floats) with
+ * E_g at m[21:30] and E_a at m[30:39]; R row-major 3x3.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <string.h>
+
+#define N 38
+#define NDYN 9
+#define M_EG 21
+#define M_EA 30
+#define NM 39
+
+/* A writable, C-contiguous float64 buffer of at least `n` doubles; NULL (and an exception) otherwise. */
+static double *get_doubles(PyObject *obj, Py_buffer *view, Py_ssize_t n, int writable, const char *what)
+{
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) < 0)
+        return NULL;
+    if (view->itemsize != 8 || view->format == NULL || strcmp(view->format, "d") != 0
+        || view->len < n * (Py_ssize_t)sizeof(double)) {
+        PyBuffer_Release(view);
+        PyErr_Format(PyExc_TypeError, "%s: a C-contiguous float64 array of %zd values", what, n);
+        return NULL;
+    }
+    return (double *)view->buf;
+}
+
+/* `n` floats from a sequence (tuple or list of Python floats), into `out`; -1 on error. */
+static int get_floats(PyObject *seq, double *out, Py_ssize_t n, const char *what)
+{
+    PyObject *fast = PySequence_Fast(seq, what);
+    if (fast == NULL)
+        return -1;
+    if (PySequence_Fast_GET_SIZE(fast) < n) {
+        Py_DECREF(fast);
+        PyErr_Format(PyExc_ValueError, "%s: at least %zd values", what, n);
+        return -1;
+    }
+    PyObject **items = PySequence_Fast_ITEMS(fast);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double v = PyFloat_Check(items[i]) ? PyFloat_AS_DOUBLE(items[i]) : PyFloat_AsDouble(items[i]);
+        if (v == -1.0 && PyErr_Occurred()) {
+            Py_DECREF(fast);
+            return -1;
+        }
+        out[i] = v;
+    }
+    Py_DECREF(fast);
+    return 0;
+}
+
+/*
+ * propagate_cov(P, m, R, w, u, fc, fb, T, q1, q2, q3) -> None
+ *
+ *     B = A T (the 9 dynamic rows, 72 non-zeros)
+ *     P <- P + B P + (B P)^T + B P B^T + Qd,   Qd = q1 T + q2 T^2 / 2 + q3 T^3 / 3
+ *
+ * q1, q2, q3: 44 values each, at the diagonal (38) then position-velocity and
+ * velocity-position (3 + 3), as estimator._Q_IDX orders them.
+ */
+static PyObject *propagate_cov(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 11) {
+        PyErr_SetString(PyExc_TypeError, "propagate_cov(P, m, R, w, u, fc, fb, T, q1, q2, q3)");
+        return NULL;
+    }
+    double m[NM], R[9], w[3], u[3], c[3], f[3];
+    if (get_floats(args[1], m, NM, "m") < 0 || get_floats(args[2], R, 9, "R") < 0
+        || get_floats(args[3], w, 3, "w") < 0 || get_floats(args[4], u, 3, "u") < 0
+        || get_floats(args[5], c, 3, "fc") < 0 || get_floats(args[6], f, 3, "fb") < 0)
+        return NULL;
+    double T = PyFloat_AsDouble(args[7]);
+    if (T == -1.0 && PyErr_Occurred())
+        return NULL;
+    if (T <= 0.0)
+        Py_RETURN_NONE;
+    Py_buffer vp, v1, v2, v3;
+    double *P = get_doubles(args[0], &vp, N * N, 1, "P");
+    if (P == NULL)
+        return NULL;
+    double *q1 = get_doubles(args[8], &v1, N + 6, 0, "q1");
+    if (q1 == NULL) {
+        PyBuffer_Release(&vp);
+        return NULL;
+    }
+    double *q2 = get_doubles(args[9], &v2, N + 6, 0, "q2");
+    if (q2 == NULL) {
+        PyBuffer_Release(&vp);
+        PyBuffer_Release(&v1);
+        return NULL;
+    }
+    double *q3 = get_doubles(args[10], &v3, N + 6, 0, "q3");
+    if (q3 == NULL) {
+        PyBuffer_Release(&vp);
+        PyBuffer_Release(&v1);
+        PyBuffer_Release(&v2);
+        return NULL;
+    }
+
+    const double *e = m + M_EG, *a = m + M_EA;
+    const double k = 1000.0 * T;
+    double B[NDYN][N];
+    memset(B, 0, sizeof B);
+    /* dtheta' = -[w]x dtheta - (I + E_g) db_g + U(u) dE_g */
+    B[0][1] = w[2] * T;
+    B[0][2] = -w[1] * T;
+    B[1][0] = -w[2] * T;
+    B[1][2] = w[0] * T;
+    B[2][0] = w[1] * T;
+    B[2][1] = -w[0] * T;
+    for (int i = 0; i < 3; i++) {
+        for (int j = 0; j < 3; j++) {
+            B[i][14 + j] = -T * ((i == j ? 1.0 : 0.0) + e[3 * i + j]);
+            B[i][20 + 3 * i + j] = u[j] * T;
+        }
+        B[3 + i][6 + i] = T; /* dp' = dv */
+    }
+    /* dv' = 1000 (-R [f_C]x dtheta - R (I + E_a) db_a + R U(f_b) dE_a) */
+    for (int i = 0; i < 3; i++) {
+        const double r0 = R[3 * i], r1 = R[3 * i + 1], r2 = R[3 * i + 2];
+        B[6 + i][0] = -k * (r1 * c[2] - r2 * c[1]);
+        B[6 + i][1] = -k * (r2 * c[0] - r0 * c[2]);
+        B[6 + i][2] = -k * (r0 * c[1] - r1 * c[0]);
+        B[6 + i][17] = -k * (r0 * (1.0 + a[0]) + r1 * a[3] + r2 * a[6]);
+        B[6 + i][18] = -k * (r0 * a[1] + r1 * (1.0 + a[4]) + r2 * a[7]);
+        B[6 + i][19] = -k * (r0 * a[2] + r1 * a[5] + r2 * (1.0 + a[8]));
+        for (int j = 0; j < 3; j++)
+            for (int l = 0; l < 3; l++)
+                B[6 + i][29 + 3 * j + l] = k * R[3 * i + j] * f[l];
+    }
+    /* X = B P (9 x N), from the non-zero columns of each row of B */
+    double X[NDYN][N];
+    for (int i = 0; i < NDYN; i++) {
+        double *x = X[i];
+        memset(x, 0, sizeof X[i]);
+        for (int col = 0; col < N; col++) {
+            const double b = B[i][col];
+            if (b == 0.0)
+                continue;
+            const double *p = P + col * N;
+            for (int j = 0; j < N; j++)
+                x[j] += b * p[j];
+        }
+    }
+    /* X B^T (9 x 9) */
+    double XB[NDYN][NDYN];
+    for (int i = 0; i < NDYN; i++)
+        for (int j = 0; j < NDYN; j++) {
+            double s = 0.0;
+            for (int col = 0; col < N; col++)
+                s += X[i][col] * B[j][col];
+            XB[i][j] = s;
+        }
+    /* P[:9, :] += X;  P[:, :9] += X^T;  P[:9, :9] += X B^T */
+    for (int i = 0; i < NDYN; i++)
+        for (int j = 0; j < N; j++)
+            P[i * N + j] += X[i][j];
+    for (int i = 0; i < N; i++)
+        for (int j = 0; j < NDYN; j++)
+            P[i * N + j] += X[j][i];
+    for (int i = 0; i < NDYN; i++)
+        for (int j = 0; j < NDYN; j++)
+            P[i * N + j] += XB[i][j];
+    /* Qd */
+    const double t2 = T * T / 2.0, t3 = T * T * T / 3.0;
+    for (int i = 0; i < N; i++)
+        P[i * (N + 1)] += q1[i] * T + q2[i] * t2 + q3[i] * t3;
+    for (int i = 0; i < 3; i++) {
+        P[(3 + i) * N + 6 + i] += q1[N + i] * T + q2[N + i] * t2 + q3[N + i] * t3;
+        P[(6 + i) * N + 3 + i] += q1[N + 3 + i] * T + q2[N + 3 + i] * t2 + q3[N + 3 + i] * t3;
+    }
+    PyBuffer_Release(&vp);
+    PyBuffer_Release(&v1);
+    PyBuffer_Release(&v2);
+    PyBuffer_Release(&v3);
+    Py_RETURN_NONE;
+}
+
+/*
+ * update(P, H, y, Rm, gate) -> (d2, dx) or None
+ *
+ * H is 3 x k over the first k error states.  With PHt = P[:, :k] H^T:
+ *
+ *     S = H PHt[:k] + Rm,  d2 = y^T S^-1 y      (None when gate > 0 and d2 > gate: P unchanged)
+ *     K = PHt S^-1,  P <- P - K PHt^T,  P <- (P + P^T) / 2,  dx = K y  (a list of N floats)
+ */
+static PyObject *update(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "update(P, H, y, Rm, gate)");
+        return NULL;
+    }
+    double gate = PyFloat_AsDouble(args[4]);
+    if (gate == -1.0 && PyErr_Occurred())
+        return NULL;
+    Py_buffer vp, vh, vy, vr;
+    double *P = get_doubles(args[0], &vp, N * N, 1, "P");
+    if (P == NULL)
+        return NULL;
+    if (PyObject_GetBuffer(args[1], &vh, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_ND) < 0) {
+        PyBuffer_Release(&vp);
+        return NULL;
+    }
+    if (vh.ndim != 2 || vh.shape[0] != 3 || vh.shape[1] < 1 || vh.shape[1] > N || vh.itemsize != 8
+        || strcmp(vh.format, "d") != 0) {
+        PyBuffer_Release(&vp);
+        PyBuffer_Release(&vh);
+        PyErr_SetString(PyExc_TypeError, "H: a C-contiguous float64 array of shape (3, k), k <= 38");
+        return NULL;
+    }
+    const int k = (int)vh.shape[1];
+    const double *H = (const double *)vh.buf;
+    const double *y = get_doubles(args[2], &vy, 3, 0, "y");
+    if (y == NULL) {
+        PyBuffer_Release(&vp);
+        PyBuffer_Release(&vh);
+        return NULL;
+    }
+    const double *Rm = get_doubles(args[3], &vr, 9, 0, "Rm");
+    if (Rm == NULL) {
+        PyBuffer_Release(&vp);
+        PyBuffer_Release(&vh);
+        PyBuffer_Release(&vy);
+        return NULL;
+    }
+    double PHt[N][3];
+    for (int i = 0; i < N; i++) {
+        const double *p = P + i * N;
+        for (int r = 0; r < 3; r++) {
+            const double *h = H + r * k;
+            double s = 0.0;
+            for (int j = 0; j < k; j++)
+                s += p[j] * h[j];
+            PHt[i][r] = s;
+        }
+    }
+    double S[9];
+    for (int r = 0; r < 3; r++)
+        for (int c = 0; c < 3; c++) {
+            double s = 0.0;
+            for (int j = 0; j < k; j++)
+                s += H[r * k + j] * PHt[j][c];
+            S[3 * r + c] = s + Rm[3 * r + c];
+        }
+    /* S^-1 by cofactors */
+    const double a = S[0], b = S[1], c = S[2], d = S[3], e = S[4], f = S[5], g = S[6], h = S[7], i9 = S[8];
+    const double A = e * i9 - f * h, Bc = f * g - d * i9, C = d * h - e * g;
+    const double det = a * A + b * Bc + c * C;
+    PyBuffer_Release(&vh);
+    PyBuffer_Release(&vr);
+    if (det == 0.0) {
+        PyBuffer_Release(&vp);
+        PyBuffer_Release(&vy);
+        PyErr_SetString(PyExc_ZeroDivisionError, "update: singular innovation covariance");
+        return NULL;
+    }
+    const double q = 1.0 / det;
+    const double Si[9] = {A * q, (c * h - b * i9) * q, (b * f - c * e) * q,
+                          Bc * q, (a * i9 - c * g) * q, (c * d - a * f) * q,
+                          C * q, (b * g - a * h) * q, (a * e - b * d) * q};
+    double Sy[3];
+    for (int r = 0; r < 3; r++)
+        Sy[r] = Si[3 * r] * y[0] + Si[3 * r + 1] * y[1] + Si[3 * r + 2] * y[2];
+    const double d2 = y[0] * Sy[0] + y[1] * Sy[1] + y[2] * Sy[2];
+    if (gate > 0.0 && d2 > gate) {
+        PyBuffer_Release(&vp);
+        PyBuffer_Release(&vy);
+        Py_RETURN_NONE;
+    }
+    double K[N][3];
+    for (int i = 0; i < N; i++)
+        for (int r = 0; r < 3; r++)
+            K[i][r] = PHt[i][0] * Si[r] + PHt[i][1] * Si[3 + r] + PHt[i][2] * Si[6 + r];
+    for (int i = 0; i < N; i++) {
+        double *p = P + i * N;
+        for (int j = 0; j < N; j++)
+            p[j] -= K[i][0] * PHt[j][0] + K[i][1] * PHt[j][1] + K[i][2] * PHt[j][2];
+    }
+    for (int i = 0; i < N; i++)
+        for (int j = i + 1; j < N; j++) {
+            const double s = 0.5 * (P[i * N + j] + P[j * N + i]);
+            P[i * N + j] = s;
+            P[j * N + i] = s;
+        }
+    PyObject *dx = PyList_New(N);
+    if (dx == NULL) {
+        PyBuffer_Release(&vp);
+        PyBuffer_Release(&vy);
+        return NULL;
+    }
+    for (int i = 0; i < N; i++) {
+        PyObject *v = PyFloat_FromDouble(K[i][0] * y[0] + K[i][1] * y[1] + K[i][2] * y[2]);
+        if (v == NULL) {
+            Py_DECREF(dx);
+            PyBuffer_Release(&vp);
+            PyBuffer_Release(&vy);
+            return NULL;
+        }
+        PyList_SET_ITEM(dx, i, v);
+    }
+    PyBuffer_Release(&vp);
+    PyBuffer_Release(&vy);
+    return Py_BuildValue("(dN)", d2, dx);
+}
+
+
+/* ---------------------------------------------------------------------------
+ * the strapdown step (the mean), as Estimator._propagate_py writes it
+ */
+
+static void qmul(const double *a, const double *b, double *out)
+{
+    const double w1 = a[0], x1 = a[1], y1 = a[2], z1 = a[3], w2 = b[0], x2 = b[1], y2 = b[2], z2 = b[3];
+    out[0] = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2;
+    out[1] = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2;
+    out[2] = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2;
+    out[3] = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2;
+}
+
+static void qexp(double x, double y, double z, double *out)
+{
+    const double a2 = x * x + y * y + z * z;
+    if (a2 < 1e-16) { /* second-order series */
+        out[0] = 1.0 - a2 / 8.0;
+        out[1] = 0.5 * x;
+        out[2] = 0.5 * y;
+        out[3] = 0.5 * z;
+        return;
+    }
+    const double a = sqrt(a2), s = sin(0.5 * a) / a;
+    out[0] = cos(0.5 * a);
+    out[1] = s * x;
+    out[2] = s * y;
+    out[3] = s * z;
+}
+
+static void qrot(const double *q, double *R)
+{
+    const double w = q[0], x = q[1], y = q[2], z = q[3];
+    R[0] = 1.0 - 2.0 * (y * y + z * z);
+    R[1] = 2.0 * (x * y - w * z);
+    R[2] = 2.0 * (x * z + w * y);
+    R[3] = 2.0 * (x * y + w * z);
+    R[4] = 1.0 - 2.0 * (x * x + z * z);
+    R[5] = 2.0 * (y * z - w * x);
+    R[6] = 2.0 * (x * z - w * y);
+    R[7] = 2.0 * (y * z + w * x);
+    R[8] = 1.0 - 2.0 * (x * x + y * y);
+}
+
+static PyObject *tuple_of(const double *v, int n)
+{
+    PyObject *t = PyTuple_New(n);
+    if (t == NULL)
+        return NULL;
+    for (int i = 0; i < n; i++) {
+        PyObject *x = PyFloat_FromDouble(v[i]);
+        if (x == NULL) {
+            Py_DECREF(t);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(t, i, x);
+    }
+    return t;
+}
+
+#define M_P 4
+#define M_V 7
+#define M_BG 15
+#define M_BA 18
+#define GRAVITY 9.80665
+
+/*
+ * strapdown(m, g_prev, g, f, w_end, a_prev, dt) -> (R, u, w, w_end, alpha, fb, fc, a, step_rot, step_dp)
+ *
+ * One IMU step (estimator.py's module docstring), m (the mean, a list) updated in place:
+ *
+ *     u = (g_prev + g) / 2 - b_g,  w = (I + E_g) u,  q <- q Exp(w dt) (normalised)
+ *     f_b = f - b_a,  f_C = (I + E_a) f_b,  a = 1000 (R f_C - G e_z)
+ *     p <- p + v dt + (a_prev + a) dt^2 / 4,  v <- v + (a_prev + a) dt / 2
+ */
+static PyObject *strapdown(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "strapdown(m, g_prev, g, f, w_end, a_prev, dt)");
+        return NULL;
+    }
+    PyObject *mlist = args[0];
+    if (!PyList_CheckExact(mlist) || PyList_GET_SIZE(mlist) != NM) {
+        PyErr_SetString(PyExc_TypeError, "m: a list of 39 floats");
+        return NULL;
+    }
+    double m[NM], gp[3], g[3], f[3], wp[3], ap[3];
+    if (get_floats(mlist, m, NM, "m") < 0 || get_floats(args[1], gp, 3, "g_prev") < 0
+        || get_floats(args[2], g, 3, "g") < 0 || get_floats(args[3], f, 3, "f") < 0
+        || get_floats(args[4], wp, 3, "w_end") < 0 || get_floats(args[5], ap, 3, "a_prev") < 0)
+        return NULL;
+    const double dt = PyFloat_AsDouble(args[6]);
+    if (dt == -1.0 && PyErr_Occurred())
+        return NULL;
+    const double *e = m + M_EG, *ea = m + M_EA;
+    double u[3], w[3], gb[3], we[3], alpha[3];
+    for (int i = 0; i < 3; i++) {
+        u[i] = 0.5 * (gp[i] + g[i]) - m[M_BG + i];
+        gb[i] = g[i] - m[M_BG + i];
+    }
+    for (int i = 0; i < 3; i++) {
+        w[i] = u[i] + e[3 * i] * u[0] + e[3 * i + 1] * u[1] + e[3 * i + 2] * u[2];
+        we[i] = gb[i] + e[3 * i] * gb[0] + e[3 * i + 1] * gb[1] + e[3 * i + 2] * gb[2];
+    }
+    for (int i = 0; i < 3; i++)
+        alpha[i] = (we[i] - wp[i]) / dt;
+    double dq[4], q[4];
+    qexp(w[0] * dt, w[1] * dt, w[2] * dt, dq);
+    qmul(m, dq, q);
+    const double s = 1.0 / sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    for (int i = 0; i < 4; i++)
+        m[i] = q[i] * s;
+    double R[9];
+    qrot(m, R);
+    double fb[3], fc[3], a[3], dp[3], rot[3];
+    for (int i = 0; i < 3; i++)
+        fb[i] = f[i] - m[M_BA + i];
+    for (int i = 0; i < 3; i++)
+        fc[i] = fb[i] + ea[3 * i] * fb[0] + ea[3 * i + 1] * fb[1] + ea[3 * i + 2] * fb[2];
+    for (int i = 0; i < 3; i++)
+        a[i] = 1000.0 * (R[3 * i] * fc[0] + R[3 * i + 1] * fc[1] + R[3 * i + 2] * fc[2] - (i == 2 ? GRAVITY : 0.0));
+    const double h = 0.5 * dt;
+    for (int i = 0; i < 3; i++) {
+        const double mv = h * (ap[i] + a[i]); /* dv = (a_prev + a) dt / 2 */
+        dp[i] = (m[M_V + i] + 0.5 * mv) * dt;
+        m[M_P + i] += dp[i];
+        m[M_V + i] += mv;
+        rot[i] = w[i] * dt;
+    }
+    /* write back q, p, v (everything else in m is unchanged) */
+    static const int changed[] = {0, 1, 2, 3, M_P, M_P + 1, M_P + 2, M_V, M_V + 1, M_V + 2};
+    for (size_t j = 0; j < sizeof changed / sizeof changed[0]; j++) {
+        PyObject *x = PyFloat_FromDouble(m[changed[j]]);
+        if (x == NULL)
+            return NULL;
+        PyList_SetItem(mlist, changed[j], x); /* steals x, releases the old item */
+    }
+    PyObject *out = PyTuple_New(10);
+    if (out == NULL)
+        return NULL;
+    const double *parts[10] = {R, u, w, we, alpha, fb, fc, a, rot, dp};
+    for (int j = 0; j < 10; j++) {
+        PyObject *t = tuple_of(parts[j], j == 0 ? 9 : 3);
+        if (t == NULL) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(out, j, t);
+    }
+    return out;
+}
+
+/*
+ * tip_sigma(P, R, r, d) -> float
+ *
+ * The published tip's per-axis 1-sigma, mm: sqrt(trace(J P J^T) / 3) with J (3 x 38) non-zero at
+ * dtheta: -R [r]x,  dp: I,  dv: d I,  dr: R  (FilterEngine._sigma).
+ */
+static PyObject *tip_sigma(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "tip_sigma(P, R, r, d)");
+        return NULL;
+    }
+    double R[9], r[3];
+    if (get_floats(args[1], R, 9, "R") < 0 || get_floats(args[2], r, 3, "r") < 0)
+        return NULL;
+    const double d = PyFloat_AsDouble(args[3]);
+    if (d == -1.0 && PyErr_Occurred())
+        return NULL;
+    Py_buffer vp;
+    const double *P = get_doubles(args[0], &vp, N * N, 0, "P");
+    if (P == NULL)
+        return NULL;
+    /* -(R [r]x), row by row: -(R_i x r) */
+    double J[3][12];
+    for (int i = 0; i < 3; i++) {
+        const double r0 = R[3 * i], r1 = R[3 * i + 1], r2 = R[3 * i + 2];
+        J[i][0] = -(r1 * r[2] - r2 * r[1]);
+        J[i][1] = -(r2 * r[0] - r0 * r[2]);
+        J[i][2] = -(r0 * r[1] - r1 * r[0]);
+        for (int j = 0; j < 3; j++) {
+            J[i][3 + j] = i == j ? 1.0 : 0.0;
+            J[i][6 + j] = i == j ? d : 0.0;
+            J[i][9 + j] = R[3 * i + j];
+        }
+    }
+    static const int idx[12] = {0, 1, 2, 3, 4, 5, 6, 7, 8, 10, 11, 12}; /* attitude, p, v, lever arm */
+    double tr = 0.0;
+    for (int i = 0; i < 3; i++)
+        for (int a = 0; a < 12; a++) {
+            double s = 0.0;
+            for (int b = 0; b < 12; b++)
+                s += P[idx[a] * N + idx[b]] * J[i][b];
+            tr += J[i][a] * s;
+        }
+    PyBuffer_Release(&vp);
+    return PyFloat_FromDouble(sqrt(tr > 0.0 ? tr / 3.0 : 0.0));
+}
+
+/*
+ * inject(m, dx, f) -> (R, fb, fc, a)
+ *
+ * Add the error estimate dx (38 floats) to the mean m (a list, in place): q <- q Exp(dtheta)
+ * (normalised), m[k + 1] += dx[k] for the rest; then the sample's derived terms at the new
+ * state, f_b = f - b_a, f_C = (I + E_a) f_b, a = 1000 (R f_C - G e_z) (Estimator._inject).
+ */
+static PyObject *inject(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "inject(m, dx, f)");
+        return NULL;
+    }
+    PyObject *mlist = args[0];
+    if (!PyList_CheckExact(mlist) || PyList_GET_SIZE(mlist) != NM) {
+        PyErr_SetString(PyExc_TypeError, "m: a list of 39 floats");
+        return NULL;
+    }
+    double m[NM], dx[N], f[3];
+    if (get_floats(mlist, m, NM, "m") < 0 || get_floats(args[1], dx, N, "dx") < 0
+        || get_floats(args[2], f, 3, "f") < 0)
+        return NULL;
+    double dq[4], q[4];
+    qexp(dx[0], dx[1], dx[2], dq);
+    qmul(m, dq, q);
+    const double s = 1.0 / sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    for (int i = 0; i < 4; i++)
+        m[i] = q[i] * s;
+    for (int k = 3; k < N; k++)
+        m[k + 1] += dx[k];
+    for (int i = 0; i < NM; i++) {
+        PyObject *x = PyFloat_FromDouble(m[i]);
+        if (x == NULL)
+            return NULL;
+        PyList_SetItem(mlist, i, x);
+    }
+    double R[9], fb[3], fc[3], a[3];
+    qrot(m, R);
+    const double *ea = m + M_EA;
+    for (int i = 0; i < 3; i++)
+        fb[i] = f[i] - m[M_BA + i];
+    for (int i = 0; i < 3; i++)
+        fc[i] = fb[i] + ea[3 * i] * fb[0] + ea[3 * i + 1] * fb[1] + ea[3 * i + 2] * fb[2];
+    for (int i = 0; i < 3; i++)
+        a[i] = 1000.0 * (R[3 * i] * fc[0] + R[3 * i + 1] * fc[1] + R[3 * i + 2] * fc[2] - (i == 2 ? GRAVITY : 0.0));
+    PyObject *out = PyTuple_New(4);
+    if (out == NULL)
+        return NULL;
+    const double *parts[4] = {R, fb, fc, a};
+    for (int j = 0; j < 4; j++) {
+        PyObject *t = tuple_of(parts[j], j == 0 ? 9 : 3);
+        if (t == NULL) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(out, j, t);
+    }
+    return out;
+}
+
+static PyMethodDef methods[] = {
+    {"propagate_cov", (PyCFunction)(void (*)(void))propagate_cov, METH_FASTCALL,
+     "propagate_cov(P, m, R, w, u, fc, fb, T, q1, q2, q3): the covariance step over T s, in place."},
+    {"update", (PyCFunction)(void (*)(void))update, METH_FASTCALL,
+     "update(P, H, y, Rm, gate): the Kalman update in place; (d2, dx) or None when gated out."},
+    {"strapdown", (PyCFunction)(void (*)(void))strapdown, METH_FASTCALL,
+     "strapdown(m, g_prev, g, f, w_end, a_prev, dt): one IMU step of the mean (m in place); the derived terms."},
+    {"inject", (PyCFunction)(void (*)(void))inject, METH_FASTCALL,
+     "inject(m, dx, f): add the error estimate to the mean (m in place); (R, fb, fc, a) at the new state."},
+    {"tip_sigma", (PyCFunction)(void (*)(void))tip_sigma, METH_FASTCALL,
+     "tip_sigma(P, R, r, d): the published tip's per-axis 1-sigma, mm."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_ekf", "The estimator's covariance step and Kalman update, compiled (see _ekf.c).",
+    -1, methods, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__ekf(void) { return PyModule_Create(&module); }

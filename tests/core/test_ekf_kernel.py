@@ -1,0 +1,140 @@
+"""The compiled covariance step and Kalman update (fusiond/core/_ekf.c) compute what the pure-Python
+reference computes, and a whole session gives the same poses on either path."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fusiond.core import estimator as E
+from fusiond.core import poses as Q
+
+_ekf = pytest.importorskip("fusiond.core._ekf", reason="the compiled kernel is not built (setup.py)")
+
+
+def _state(seed: int) -> E.Estimator:
+    """An estimator with a non-zero calibration, a turning and accelerating step, and a full covariance."""
+    rng = np.random.default_rng(seed)
+    est = E.Estimator(E.NoiseModel(), (1.0, -2.0, -90.0), 0.3, 16.27)
+    est.start(Q.qexp(*rng.normal(size=3)), tuple(rng.normal(size=3) * 10), tuple(rng.normal(size=3) * 50),
+              (0.5, -1.0, 9.6), (0.3, -0.2, 0.5))
+    for k in range(E.N_ERR - 3):
+        est.m[4 + k] += float(rng.normal()) * 0.01
+    est.propagate(0.005, tuple(rng.normal(size=3) + (0, 0, 9.8)), tuple(rng.normal(size=3) * 2))
+    A = rng.normal(size=(E.N_ERR, E.N_ERR)) * 0.1
+    est.P[:] = A @ A.T + np.eye(E.N_ERR) * 0.01
+    return est
+
+
+def _twin(est: E.Estimator) -> E.Estimator:
+    e2 = E.Estimator(E.NoiseModel(), (0.0, 0.0, -90.0), 0.3, est.gate)
+    e2.restore(est.snapshot())
+    return e2
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_compiled_covariance_step_equals_the_reference(seed):
+    a = _state(seed)
+    b = _twin(a)
+    a.propagate_cov(0.01)  # compiled (this module is built)
+    b._propagate_cov_py(0.01)
+    np.testing.assert_allclose(a.P, b.P, rtol=1e-12, atol=1e-15)
+    assert np.array_equal(a.P, a.P.T) or np.allclose(a.P, a.P.T, rtol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_compiled_update_equals_the_reference_and_gates_alike(seed):
+    a = _state(seed)
+    b = _twin(a)
+    rng = np.random.default_rng(100 + seed)
+    for k in (10, 14, 17):  # the widths of H the measurements use
+        H = rng.normal(size=(3, k))
+        y = rng.normal(size=3) * 0.1
+        Rm = np.eye(3) * 0.05
+        ra = _ekf.update(a.P, H, y, Rm, a.gate)
+        rb = b._update_py(H, y, Rm)
+        assert ra[0] == pytest.approx(rb[0], rel=1e-12)
+        np.testing.assert_allclose(ra[1], rb[1], rtol=1e-10, atol=1e-15)
+        np.testing.assert_allclose(a.P, b.P, rtol=1e-10, atol=1e-15)
+    big = np.ones(3) * 1e3  # far outside the gate: nothing changes on either path
+    P0 = a.P.copy()
+    assert _ekf.update(a.P, np.eye(3, 10), big, np.eye(3) * 0.05, a.gate) is None
+    assert b._update_py(np.eye(3, 10), big, np.eye(3) * 0.05) is None
+    assert np.array_equal(a.P, P0)
+
+
+def test_compiled_kernel_rejects_wrong_arrays_by_name():
+    P = np.zeros((E.N_ERR, E.N_ERR), dtype=np.float32)
+    with pytest.raises(TypeError, match="P"):
+        _ekf.update(P, np.zeros((3, 10)), np.zeros(3), np.eye(3), 0.0)
+    with pytest.raises(TypeError, match="H"):
+        _ekf.update(np.eye(E.N_ERR), np.zeros((4, 10)), np.zeros(3), np.eye(3), 0.0)
+    with pytest.raises(TypeError, match="P"):
+        _ekf.propagate_cov(np.eye(E.N_ERR)[:, :10].copy(), [0.0] * 39, (0.0,) * 9, (0.0,) * 3, (0.0,) * 3,
+                           (0.0,) * 3, (0.0,) * 3, 0.01, np.zeros(44), np.zeros(44), np.zeros(44))
+
+
+def test_a_session_gives_the_same_poses_compiled_and_pure_python(monkeypatch):
+    from fusiond import protocol
+    from fusiond.core.fusion import Fusion, FusionConfig
+    from fusiond.sim import simulate
+
+    sess = simulate(seed=3, duration_s=4.0)
+    items = sorted((d for d in sess.datagrams if d.stream in ("imu", "dmp", "pos")), key=lambda d: d.arrival_us)
+    msgs = [(protocol.decode(d.data), d.arrival_us) for d in items]
+
+    def run():
+        fusion = Fusion(FusionConfig(), None)
+        out = []
+        for msg, t in msgs:
+            out += fusion.ingest(msg, t)
+            fusion.settle()
+        return np.array([list(p.p) + list(p.q) for p in out])
+
+    compiled = run()
+    monkeypatch.setattr(E, "_ekf", None)
+    pure = run()
+    assert compiled.shape == pure.shape and len(compiled) > 500
+    np.testing.assert_allclose(compiled, pure, rtol=0, atol=1e-6)  # mm and quaternion units
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_compiled_strapdown_step_equals_the_reference(seed):
+    a = _state(seed)
+    b = _twin(a)
+    rng = np.random.default_rng(200 + seed)
+    for _ in range(20):
+        f = tuple(float(x) for x in rng.normal(size=3) + (0.0, 0.0, 9.8))
+        g = tuple(float(x) for x in rng.normal(size=3) * 3.0)
+        a.propagate(0.005, f, g)
+        b._propagate_py(0.005, f, g)
+    assert a.m == pytest.approx(b.m, rel=1e-12, abs=1e-12)
+    for name in ("R", "u", "w", "w_end", "alpha", "fb", "fc", "a_prev", "step_rot", "step_dp", "g_prev", "f"):
+        assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-12, abs=1e-12), name
+    assert all(type(x) is float for x in a.m)
+
+
+def test_compiled_tip_sigma_equals_the_reference(monkeypatch):
+    from fusiond.core.filter_engine import _SIG_IDX
+    est = _state(7)
+    d = 0.004
+    R = np.array(est.R).reshape(3, 3)
+    r = est.m[E.M_LEVER]
+    J = np.zeros((3, 12))
+    J[:, 0:3] = -(R @ E._skew(r))
+    J[:, 3:6] = np.eye(3)
+    J[:, 6:9] = np.eye(3) * d
+    J[:, 9:12] = R
+    ref = float(np.sqrt(np.trace(J @ est.P[_SIG_IDX] @ J.T) / 3.0))
+    assert _ekf.tip_sigma(est.P, est.R, r, d) == pytest.approx(ref, rel=1e-12)
+
+
+def test_compiled_injection_equals_the_reference():
+    a = _state(11)
+    b = _twin(a)
+    dx = [float(x) for x in np.random.default_rng(5).normal(size=E.N_ERR) * 1e-3]
+    a._inject(dx)
+    b._inject_py(dx)
+    assert a.m == pytest.approx(b.m, rel=1e-12, abs=1e-12)
+    for name in ("R", "fb", "fc", "a_prev"):
+        assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-12, abs=1e-12), name
