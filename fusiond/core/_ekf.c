@@ -195,12 +195,99 @@ static PyObject *propagate_cov(PyObject *self, PyObject *const *args, Py_ssize_t
 }
 
 /*
+ * The Kalman update on P (N x N, in place) with H (3 x k, over the first k error states):
+ *
+ *     PHt = P[:, :k] H^T,  S = H PHt[:k] + Rm,  d2 = y^T S^-1 y
+ *     K = PHt S^-1,  P <- P - K PHt^T,  P <- (P + P^T) / 2,  dx = K y
+ *
+ * Returns 0 (applied: *d2 and dx set), 1 (gate > 0 and d2 > gate: P unchanged), -1 (S singular).
+ */
+static int kalman(double *P, const double *H, int k, const double *y, const double *Rm, double gate, double *d2_out,
+                  double *dx)
+{
+    double PHt[N][3];
+    for (int i = 0; i < N; i++) {
+        const double *p = P + i * N;
+        for (int r = 0; r < 3; r++) {
+            const double *h = H + r * k;
+            double s = 0.0;
+            for (int j = 0; j < k; j++)
+                s += p[j] * h[j];
+            PHt[i][r] = s;
+        }
+    }
+    double S[9];
+    for (int r = 0; r < 3; r++)
+        for (int c = 0; c < 3; c++) {
+            double s = 0.0;
+            for (int j = 0; j < k; j++)
+                s += H[r * k + j] * PHt[j][c];
+            S[3 * r + c] = s + Rm[3 * r + c];
+        }
+    /* S^-1 by cofactors */
+    const double a = S[0], b = S[1], c = S[2], d = S[3], e = S[4], f = S[5], g = S[6], h = S[7], i9 = S[8];
+    const double A = e * i9 - f * h, Bc = f * g - d * i9, C = d * h - e * g;
+    const double det = a * A + b * Bc + c * C;
+    if (det == 0.0)
+        return -1;
+    const double q = 1.0 / det;
+    const double Si[9] = {A * q, (c * h - b * i9) * q, (b * f - c * e) * q,
+                          Bc * q, (a * i9 - c * g) * q, (c * d - a * f) * q,
+                          C * q, (b * g - a * h) * q, (a * e - b * d) * q};
+    double Sy[3];
+    for (int r = 0; r < 3; r++)
+        Sy[r] = Si[3 * r] * y[0] + Si[3 * r + 1] * y[1] + Si[3 * r + 2] * y[2];
+    const double d2 = y[0] * Sy[0] + y[1] * Sy[1] + y[2] * Sy[2]; /* Mahalanobis distance of the innovation */
+    if (gate > 0.0 && d2 > gate)
+        return 1;
+    double K[N][3];
+    for (int i = 0; i < N; i++)
+        for (int r = 0; r < 3; r++)
+            K[i][r] = PHt[i][0] * Si[r] + PHt[i][1] * Si[3 + r] + PHt[i][2] * Si[6 + r];
+    for (int i = 0; i < N; i++) {
+        double *p = P + i * N;
+        for (int j = 0; j < N; j++)
+            p[j] -= K[i][0] * PHt[j][0] + K[i][1] * PHt[j][1] + K[i][2] * PHt[j][2];
+    }
+    for (int i = 0; i < N; i++)
+        for (int j = i + 1; j < N; j++) {
+            const double s = 0.5 * (P[i * N + j] + P[j * N + i]);
+            P[i * N + j] = s;
+            P[j * N + i] = s;
+        }
+    for (int i = 0; i < N; i++)
+        dx[i] = K[i][0] * y[0] + K[i][1] * y[1] + K[i][2] * y[2];
+    *d2_out = d2;
+    return 0;
+}
+
+/* (d2, dx as a list), None (gated out), or NULL with an exception, from kalman()'s result */
+static PyObject *kalman_result(int rc, double d2, const double *dx)
+{
+    if (rc < 0) {
+        PyErr_SetString(PyExc_ZeroDivisionError, "update: singular innovation covariance");
+        return NULL;
+    }
+    if (rc > 0)
+        Py_RETURN_NONE;
+    PyObject *lst = PyList_New(N);
+    if (lst == NULL)
+        return NULL;
+    for (int i = 0; i < N; i++) {
+        PyObject *v = PyFloat_FromDouble(dx[i]);
+        if (v == NULL) {
+            Py_DECREF(lst);
+            return NULL;
+        }
+        PyList_SET_ITEM(lst, i, v);
+    }
+    return Py_BuildValue("(dN)", d2, lst);
+}
+
+/*
  * update(P, H, y, Rm, gate) -> (d2, dx) or None
  *
- * H is 3 x k over the first k error states.  With PHt = P[:, :k] H^T:
- *
- *     S = H PHt[:k] + Rm,  d2 = y^T S^-1 y      (None when gate > 0 and d2 > gate: P unchanged)
- *     K = PHt S^-1,  P <- P - K PHt^T,  P <- (P + P^T) / 2,  dx = K y  (a list of N floats)
+ * The Kalman update (kalman() above) with H a float64 array (3, k): Estimator._update_py.
  */
 static PyObject *update(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -227,8 +314,6 @@ static PyObject *update(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         PyErr_SetString(PyExc_TypeError, "H: a C-contiguous float64 array of shape (3, k), k <= 38");
         return NULL;
     }
-    const int k = (int)vh.shape[1];
-    const double *H = (const double *)vh.buf;
     const double *y = get_doubles(args[2], &vy, 3, 0, "y");
     if (y == NULL) {
         PyBuffer_Release(&vp);
@@ -242,84 +327,13 @@ static PyObject *update(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         PyBuffer_Release(&vy);
         return NULL;
     }
-    double PHt[N][3];
-    for (int i = 0; i < N; i++) {
-        const double *p = P + i * N;
-        for (int r = 0; r < 3; r++) {
-            const double *h = H + r * k;
-            double s = 0.0;
-            for (int j = 0; j < k; j++)
-                s += p[j] * h[j];
-            PHt[i][r] = s;
-        }
-    }
-    double S[9];
-    for (int r = 0; r < 3; r++)
-        for (int c = 0; c < 3; c++) {
-            double s = 0.0;
-            for (int j = 0; j < k; j++)
-                s += H[r * k + j] * PHt[j][c];
-            S[3 * r + c] = s + Rm[3 * r + c];
-        }
-    /* S^-1 by cofactors */
-    const double a = S[0], b = S[1], c = S[2], d = S[3], e = S[4], f = S[5], g = S[6], h = S[7], i9 = S[8];
-    const double A = e * i9 - f * h, Bc = f * g - d * i9, C = d * h - e * g;
-    const double det = a * A + b * Bc + c * C;
-    PyBuffer_Release(&vh);
-    PyBuffer_Release(&vr);
-    if (det == 0.0) {
-        PyBuffer_Release(&vp);
-        PyBuffer_Release(&vy);
-        PyErr_SetString(PyExc_ZeroDivisionError, "update: singular innovation covariance");
-        return NULL;
-    }
-    const double q = 1.0 / det;
-    const double Si[9] = {A * q, (c * h - b * i9) * q, (b * f - c * e) * q,
-                          Bc * q, (a * i9 - c * g) * q, (c * d - a * f) * q,
-                          C * q, (b * g - a * h) * q, (a * e - b * d) * q};
-    double Sy[3];
-    for (int r = 0; r < 3; r++)
-        Sy[r] = Si[3 * r] * y[0] + Si[3 * r + 1] * y[1] + Si[3 * r + 2] * y[2];
-    const double d2 = y[0] * Sy[0] + y[1] * Sy[1] + y[2] * Sy[2];
-    if (gate > 0.0 && d2 > gate) {
-        PyBuffer_Release(&vp);
-        PyBuffer_Release(&vy);
-        Py_RETURN_NONE;
-    }
-    double K[N][3];
-    for (int i = 0; i < N; i++)
-        for (int r = 0; r < 3; r++)
-            K[i][r] = PHt[i][0] * Si[r] + PHt[i][1] * Si[3 + r] + PHt[i][2] * Si[6 + r];
-    for (int i = 0; i < N; i++) {
-        double *p = P + i * N;
-        for (int j = 0; j < N; j++)
-            p[j] -= K[i][0] * PHt[j][0] + K[i][1] * PHt[j][1] + K[i][2] * PHt[j][2];
-    }
-    for (int i = 0; i < N; i++)
-        for (int j = i + 1; j < N; j++) {
-            const double s = 0.5 * (P[i * N + j] + P[j * N + i]);
-            P[i * N + j] = s;
-            P[j * N + i] = s;
-        }
-    PyObject *dx = PyList_New(N);
-    if (dx == NULL) {
-        PyBuffer_Release(&vp);
-        PyBuffer_Release(&vy);
-        return NULL;
-    }
-    for (int i = 0; i < N; i++) {
-        PyObject *v = PyFloat_FromDouble(K[i][0] * y[0] + K[i][1] * y[1] + K[i][2] * y[2]);
-        if (v == NULL) {
-            Py_DECREF(dx);
-            PyBuffer_Release(&vp);
-            PyBuffer_Release(&vy);
-            return NULL;
-        }
-        PyList_SET_ITEM(dx, i, v);
-    }
+    double d2 = 0.0, dx[N];
+    const int rc = kalman(P, (const double *)vh.buf, (int)vh.shape[1], y, Rm, gate, &d2, dx);
     PyBuffer_Release(&vp);
+    PyBuffer_Release(&vh);
     PyBuffer_Release(&vy);
-    return Py_BuildValue("(dN)", d2, dx);
+    PyBuffer_Release(&vr);
+    return kalman_result(rc, d2, dx);
 }
 
 
@@ -586,6 +600,109 @@ static PyObject *inject(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     return out;
 }
 
+/* Rotation vector (rad) of a unit quaternion, the shorter way round (poses.qlog) */
+static void qlog(const double *q, double *out)
+{
+    double w = q[0], x = q[1], y = q[2], z = q[3];
+    if (w < 0.0) {
+        w = -w;
+        x = -x;
+        y = -y;
+        z = -z;
+    }
+    const double s = sqrt(x * x + y * y + z * z);
+    if (s < 1e-12) {
+        out[0] = 2.0 * x;
+        out[1] = 2.0 * y;
+        out[2] = 2.0 * z;
+        return;
+    }
+    const double f = 2.0 * atan2(s, w) / s; /* Log(q) = 2 atan2(|v|, w) v / |v| */
+    out[0] = f * x;
+    out[1] = f * y;
+    out[2] = f * z;
+}
+
+#define M_PSI 10
+#define X_PSI 9
+#define X_BG 14
+
+/*
+ * dmp_update(P, m, w, q_m, dt, D, back, var, gate) -> (d2, dx) or None
+ *
+ * A DMP quaternion q_m (C in D) for dt s after the current tick (Estimator.update_orientation):
+ *
+ *     c = Exp(w dt), or with D (the fix is `back` s before the tick) c = D^-1 Exp(w dt)
+ *     h = Rz(-psi) R c,  y = Log(h^T q_m)
+ *     H: dtheta R(c)^T (I without D),  dpsi -h^T e_z,  db_g R(c)^T (I + E_g) back (with D)
+ *     Rm = var I
+ */
+static PyObject *dmp_update(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "dmp_update(P, m, w, q_m, dt, D, back, var, gate)");
+        return NULL;
+    }
+    double m[NM], w[3], qm[4], D[4];
+    if (get_floats(args[1], m, NM, "m") < 0 || get_floats(args[2], w, 3, "w") < 0
+        || get_floats(args[3], qm, 4, "q_m") < 0)
+        return NULL;
+    const int bridged = args[5] != Py_None;
+    if (bridged && get_floats(args[5], D, 4, "D") < 0)
+        return NULL;
+    const double dt = PyFloat_AsDouble(args[4]), back = PyFloat_AsDouble(args[6]), var = PyFloat_AsDouble(args[7]),
+                 gate = PyFloat_AsDouble(args[8]);
+    if (PyErr_Occurred())
+        return NULL;
+    double c[4], q[4], h[4], t[4], y[3], Rh[9];
+    qexp(w[0] * dt, w[1] * dt, w[2] * dt, c);
+    if (bridged) {
+        const double Di[4] = {D[0], -D[1], -D[2], -D[3]};
+        double c2[4];
+        qmul(Di, c, c2);
+        memcpy(c, c2, sizeof c);
+    }
+    qmul(m, c, q); /* R Exp(w dt), or R C */
+    const double half = -0.5 * m[M_PSI];
+    const double rz[4] = {cos(half), 0.0, 0.0, sin(half)};
+    qmul(rz, q, h); /* h = Rz(-psi) R C */
+    const double hinv[4] = {h[0], -h[1], -h[2], -h[3]};
+    qmul(hinv, qm, t);
+    qlog(t, y); /* r = Log(h^T R_m) */
+    qrot(h, Rh);
+    const int k = bridged ? X_BG + 3 : X_PSI + 1;
+    double H[3 * (X_BG + 3)];
+    memset(H, 0, sizeof H);
+    if (!bridged) {
+        for (int i = 0; i < 3; i++)
+            H[i * k + i] = 1.0;
+    } else {
+        double Rc[9];
+        qrot(c, Rc);
+        const double *e = m + M_EG;
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) {
+                H[i * k + j] = Rc[3 * j + i]; /* Ct = R(c)^T */
+                double s = 0.0;           /* (Ct (I + E_g))[i][j] */
+                for (int l = 0; l < 3; l++)
+                    s += Rc[3 * l + i] * ((l == j ? 1.0 : 0.0) + e[3 * l + j]);
+                H[i * k + X_BG + j] = s * back;
+            }
+    }
+    for (int i = 0; i < 3; i++)
+        H[i * k + X_PSI] = -Rh[6 + i]; /* -h^T e_z: the world up axis in C */
+    const double Rm[9] = {var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, var};
+    Py_buffer vp;
+    double *P = get_doubles(args[0], &vp, N * N, 1, "P");
+    if (P == NULL)
+        return NULL;
+    double d2 = 0.0, dx[N];
+    const int rc = kalman(P, H, k, y, Rm, gate, &d2, dx);
+    PyBuffer_Release(&vp);
+    return kalman_result(rc, d2, dx);
+}
+
 static PyMethodDef methods[] = {
     {"propagate_cov", (PyCFunction)(void (*)(void))propagate_cov, METH_FASTCALL,
      "propagate_cov(P, m, R, w, u, fc, fb, T, q1, q2, q3): the covariance step over T s, in place."},
@@ -595,6 +712,8 @@ static PyMethodDef methods[] = {
      "strapdown(m, g_prev, g, f, w_end, a_prev, dt): one IMU step of the mean (m in place); the derived terms."},
     {"inject", (PyCFunction)(void (*)(void))inject, METH_FASTCALL,
      "inject(m, dx, f): add the error estimate to the mean (m in place); (R, fb, fc, a) at the new state."},
+    {"dmp_update", (PyCFunction)(void (*)(void))dmp_update, METH_FASTCALL,
+     "dmp_update(P, m, w, q_m, dt, D, back, var, gate): a DMP fix's Kalman update; (d2, dx) or None."},
     {"tip_sigma", (PyCFunction)(void (*)(void))tip_sigma, METH_FASTCALL,
      "tip_sigma(P, R, r, d): the published tip's per-axis 1-sigma, mm."},
     {NULL, NULL, 0, NULL},

@@ -629,8 +629,24 @@ class Estimator:
         (``R_true C = R C Exp(R(C)^T dtheta)``; the attitude error back then differs from
         today's by what the gyro bias error turned since, ``dtheta' = -(I + E_g) db_g``).
 
-        Returns the innovation's ``d^2``, or None when the gate rejected it.
+        Returns the innovation's ``d^2``, or None when the gate rejected it.  Compiled when
+        built (``_ekf.dmp_update``, the same model), :meth:`_orientation_model_py` otherwise.
         """
+        w = self.w
+        n = self.noise
+        lag = n.dmp_lag_sigma_ms * 1e-3 if lag_sigma_s is None else lag_sigma_s
+        var = (n.dmp_sigma_deg * _DEG) ** 2 + (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]) * lag * lag
+        if _ekf is None:
+            H, y = self._orientation_model_py(q_m, dt, D, back)
+            return self._update(H, y, np.eye(3) * var)
+        r = _ekf.dmp_update(self.P, self.m, w, q_m, dt, D, back, var, self.gate)
+        if r is None:
+            return None
+        self._inject(r[1])
+        return r[0]
+
+    def _orientation_model_py(self, q_m, dt: float, D, back: float):
+        """``(H, y)`` of a DMP fix (:meth:`update_orientation`), the reference."""
         m = self.m
         w = self.w
         c = qexp(w[0] * dt, w[1] * dt, w[2] * dt)
@@ -651,10 +667,7 @@ class Estimator:
             H[:, XTH] = Ct
             H[:, XBG] = (Ct @ (_I3 + np.array(m[_EG:_EG + 9]).reshape(3, 3))) * back
         H[:, XPSI] = (-Rh[6], -Rh[7], -Rh[8])  # -h^T e_z: the world up axis in C
-        n = self.noise
-        lag = n.dmp_lag_sigma_ms * 1e-3 if lag_sigma_s is None else lag_sigma_s
-        var = (n.dmp_sigma_deg * _DEG) ** 2 + (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]) * lag * lag
-        return self._update(H, y, np.eye(3) * var)
+        return H, y
 
     def tip(self, dt: float = 0.0):
         """Tip position (mm, W) ``dt`` s after the current tick: ``p + v dt + R Exp(w dt) r``."""

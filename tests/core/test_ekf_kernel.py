@@ -138,3 +138,21 @@ def test_compiled_injection_equals_the_reference():
     assert a.m == pytest.approx(b.m, rel=1e-12, abs=1e-12)
     for name in ("R", "fb", "fc", "a_prev"):
         assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-12, abs=1e-12), name
+
+
+@pytest.mark.parametrize("bridged", [False, True])
+def test_compiled_dmp_update_equals_the_reference(bridged):
+    a = _state(13)
+    a.m[10] = 0.02  # a heading offset, so the dpsi column is exercised
+    b = _twin(a)
+    rng = np.random.default_rng(21)
+    q_m = Q.qmul(tuple(a.m[0:4]), Q.qexp(*(rng.normal(size=3) * 0.01)))
+    D = Q.qexp(*(rng.normal(size=3) * 0.05)) if bridged else None
+    back = 0.012 if bridged else 0.0
+    var = 1e-5
+    ra = _ekf.dmp_update(a.P, a.m, a.w, q_m, 0.002, D, back, var, a.gate)
+    H, y = b._orientation_model_py(q_m, 0.002, D, back)
+    rb = b._update_py(H, y, np.eye(3) * var)
+    assert ra[0] == pytest.approx(rb[0], rel=1e-10)
+    np.testing.assert_allclose(ra[1], rb[1], rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(a.P, b.P, rtol=1e-9, atol=1e-15)
