@@ -15,6 +15,7 @@ import sys
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("fusiond.service.cli", "run the fusion daemon"),
+    "check-config": ("fusiond.service.check_cli", "validate a daemon config file as `run` would, and exit"),
     "status": ("fusiond.service.status_cli", "print the daemon's health (status socket)"),
     "replay": ("fusiond.replay", "run the fusion core over a recording"),
     "simulate": ("fusiond.sim.cli", "simulate the controllers: stream over UDP or write an MCAP session"),
@@ -29,11 +30,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def _top_parser() -> argparse.ArgumentParser:
+    width = max(map(len, COMMANDS))
     p = argparse.ArgumentParser(
         prog="fusiond",
         description="Visual-inertial fusion daemon for maglev haptic interaction.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="commands:\n" + "\n".join(f"  {n:<10} {h}" for n, (_, h) in COMMANDS.items())
+        epilog="commands:\n" + "\n".join(f"  {n:<{width}} {h}" for n, (_, h) in COMMANDS.items())
         + "\n\nRun 'fusiond COMMAND --help' for a command's options.",
     )
     p.add_argument("--version", action="store_true", help="print the version and exit")

@@ -390,6 +390,25 @@ def _find(model_dir: Path, kind: str, name: str | None) -> Path:
     )
 
 
+def check_model_dir(model_dir: str | os.PathLike) -> Path:
+    """``model_dir`` as a Path once it is known to be a directory.
+
+    Raises
+    ------
+    ModelNotFoundError
+        When it does not exist, or is a file rather than a directory (the message names it
+        and says what a model directory holds).
+    """
+    d = Path(model_dir)
+    what = "the directory of exported cells (orientation.json + .onnx, position.json + .onnx)"
+    if not d.exists():
+        raise ModelNotFoundError(f"model directory {d} does not exist: pass {what}, "
+                                 "or train and export one (docs/LEARNING.md)")
+    if not d.is_dir():
+        raise ModelNotFoundError(f"model directory {d} is a file, not a directory: pass {what}")
+    return d
+
+
 def default_model_dir() -> Path:
     """The shipped models: the repository's ``models/`` directory (beside the ``fusiond`` package)."""
     return Path(__file__).resolve().parents[2] / "models"
@@ -411,9 +430,10 @@ def load_cells(model_dir: str | os.PathLike | None = None, orientation: str | No
     Raises
     ------
     ModelNotFoundError
-        A model is missing; the message says how to train and export one.
+        A model is missing (the message says how to train and export one), or
+        ``model_dir`` does not exist or is a file (:func:`check_model_dir`).
     """
-    d = default_model_dir() if model_dir is None else Path(model_dir)
+    d = check_model_dir(default_model_dir() if model_dir is None else model_dir)
     residual = None
     from fusiond.core.residual import RESIDUAL_FILES, load_residual_cells
 

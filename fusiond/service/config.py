@@ -475,6 +475,53 @@ def _passthrough(name: str, table, source: str) -> tuple[tuple[str, Any], ...]:
     return tuple(pairs)
 
 
+_WILDCARDS = {"0.0.0.0": 4, "": 4, "::": 6}
+
+
+def _ip_version(host: str) -> int | None:
+    try:
+        return ipaddress.ip_address(host).version
+    except ValueError:
+        return None  # a host name: compared as written (no name lookup at validation)
+
+
+def listen_clash(ingest: str, publish: str) -> str | None:
+    """Why the ingest and publish sockets cannot both bind, or None when they can.
+
+    Two UDP sockets clash on the same port (other than 0, an ephemeral one) when their hosts
+    are equal, or when one is a wildcard that covers the other: ``0.0.0.0`` covers every
+    IPv4 address, ``::`` every address (Linux binds ``::`` dual-stack by default).
+
+    Parameters
+    ----------
+    ingest, publish : str
+        ``HOST:PORT`` of each socket (already checked by :func:`parse_hostport`).
+
+    Returns
+    -------
+    str or None
+        The reason, naming both addresses.
+    """
+    (h1, p1), (h2, p2) = parse_hostport(ingest), parse_hostport(publish)
+    if p1 != p2 or p1 == 0:
+        return None
+    same = h1 == h2
+    for wild, other in ((h1, h2), (h2, h1)):
+        fam = _WILDCARDS.get(wild)
+        if fam == 6 or (fam == 4 and _ip_version(other) in (4, None)):
+            same = True
+    if not same:
+        return None
+    return (f"the ingest address {ingest} and the publish address {publish} are the same UDP port {p1} "
+            f"on the same host: give the publish socket another port (default {DEFAULT_PUBLISH})")
+
+
+def _check_listen_clash(cfg: DaemonConfig, source: str, key: str) -> None:
+    why = listen_clash(cfg.ingest.listen, cfg.publish.listen)
+    if why:
+        raise ConfigError(source, key, why)
+
+
 def parse_config(table: dict, source: str = "config") -> DaemonConfig:
     """Build a :class:`DaemonConfig` from a parsed TOML table.
 
@@ -491,6 +538,7 @@ def parse_config(table: dict, source: str = "config") -> DaemonConfig:
         On an unknown key, a wrong type or a bad value.
     """
     cfg = _build(DaemonConfig, table, "", source)
+    _check_listen_clash(cfg, source, "publish.listen")
     return dataclasses.replace(cfg, source=source)
 
 
@@ -566,4 +614,6 @@ def apply_overrides(cfg: DaemonConfig, *, ingest: str | None = None, publish: st
             cfg = r(cfg, log=r(cfg.log, level=_log_level(log_level)))
     except ValueError as exc:
         raise ConfigError(src, "--log-level", str(exc)) from None
+    if ingest is not None or publish is not None:
+        _check_listen_clash(cfg, src, "--publish" if publish is not None else "--ingest")
     return cfg

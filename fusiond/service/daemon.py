@@ -2,6 +2,8 @@
 
 Staged start (each stage fails with a clear message and an exit status):
 
+0. the status socket's directory must exist (exit 2 otherwise; it is not created: under
+   systemd ``RuntimeDirectory=`` provides it);
 1. load the ONNX cells and build ``Fusion`` (a missing model: exit 3, with how to train one);
 2. open the recorder when ``--record`` is given;
 3. bind the ingest and publish UDP sockets (exit 1 when a port is taken);
@@ -137,6 +139,9 @@ def _load_fusion(cfg: DaemonConfig):
     if fcfg.estimator == "filter" and not fcfg.residual_cells:
         # the physics-first filter learns nothing offline: no cells to load (no ONNX Runtime, ~35 MB
         # and ~0.1 s less at start); the model it runs is its noise model, named by a digest
+        if cfg.model.dir and not os.path.isdir(cfg.model.dir):
+            log.warning("model directory %s %s; the filter engine loads no cells, so it is not used", cfg.model.dir,
+                        "is not a directory" if os.path.exists(cfg.model.dir) else "does not exist")
         return Fusion(fcfg, None), filter_model_info(fcfg)
     from fusiond.core.cells import ModelNotFoundError, load_cells
 
@@ -726,13 +731,19 @@ class Daemon:
 
     # -- start / stop ---------------------------------------------------------
 
+    def _check_status_dir(self) -> None:
+        parent = os.path.dirname(self.status_path) or "."
+        # The directory is not created here: under systemd, RuntimeDirectory= creates it (and removes it
+        # at stop); outside systemd a missing directory is usually a typo, and one created here would be
+        # left behind.
+        if not os.path.isdir(parent):
+            why = "is not a directory" if os.path.exists(parent) else "does not exist"
+            raise StartupError(EXIT_CONFIG, f"the status socket's directory {parent} {why}: create it, or pass "
+                                             "--status-socket PATH in an existing directory (under systemd, "
+                                             "RuntimeDirectory=fusiond provides /run/fusiond)")
+
     def _prepare_status_path(self) -> None:
         path = self.status_path
-        parent = os.path.dirname(path) or "."
-        try:
-            os.makedirs(parent, exist_ok=True)
-        except OSError as exc:
-            raise StartupError(EXIT_FAILURE, f"cannot create {parent} for the status socket: {exc.strerror}") from None
         try:
             st = os.lstat(path)
         except FileNotFoundError:
@@ -754,6 +765,7 @@ class Daemon:
         """Run the start-up stages; raises :class:`StartupError` on failure."""
         loop = asyncio.get_running_loop()
         cfg = self.cfg
+        self._check_status_dir()  # before the slow stages: a typo in the path fails at once
         # stage 1: model (ONNX sessions loaded before any socket is bound)
         t0 = time.monotonic()
         self.fusion, self.model = self._engine_factory(cfg)

@@ -227,3 +227,15 @@ def test_imu_rate_far_from_the_models_training_rate_is_flagged():
     assert imu_rate_mismatch(200.0, 5000.0 / 1.15) is None  # within 20 %
     assert imu_rate_mismatch(200.0, 5000.0 / 1.25) == pytest.approx(250.0)
     assert imu_rate_mismatch(None, 1000.0) is None and imu_rate_mismatch(200.0, None) is None
+
+
+def test_a_model_directory_that_does_not_exist_is_named_as_missing(tmp_path):
+    with pytest.raises(ModelNotFoundError, match=f"model directory {tmp_path / 'absent'} does not exist"):
+        load_cells(tmp_path / "absent")
+
+
+def test_a_model_path_that_is_a_file_is_named_as_not_a_directory(tmp_path):
+    f = tmp_path / "orientation.onnx"
+    f.write_bytes(b"")
+    with pytest.raises(ModelNotFoundError, match="is a file, not a directory"):
+        load_cells(f)

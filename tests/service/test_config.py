@@ -53,8 +53,17 @@ def test_shipped_sample_config_is_accepted(tmp_path):
     cfg = load_config(REPO / "deploy" / "fusiond.toml")
     assert cfg.ingest.allow.configured
     assert cfg.publish.max_subscribers == 8
-    assert [d.dev for d in cfg.publish.static] == [None, 0]
+    assert cfg.publish.static == ()  # copied verbatim, it sends poses to no one unasked
     assert cfg.source.endswith("fusiond.toml")
+
+
+def test_shipped_sample_static_destinations_parse_once_uncommented(tmp_path):
+    text = (REPO / "deploy" / "fusiond.toml").read_text()
+    block = text[text.index("# static = ["):]
+    block = block[:block.index("# ]") + 3]
+    uncommented = "\n".join(line.removeprefix("# ") for line in block.splitlines())
+    cfg = load_config(_write(tmp_path, text.replace(block, uncommented)))
+    assert [d.dev for d in cfg.publish.static] == [None, 0]
 
 
 def test_unknown_key_names_file_and_dotted_key(tmp_path):
@@ -123,3 +132,41 @@ def test_ipv6_listen_address_parses_with_brackets():
     assert parse_hostport("[::1]:47800") == ("::1", 47800)
     with pytest.raises(ValueError):
         parse_hostport("::1:47800")
+
+
+@pytest.mark.parametrize("ingest,publish", [
+    ("127.0.0.1:47800", "127.0.0.1:47800"),
+    ("0.0.0.0:47800", "127.0.0.1:47800"),   # the wildcard covers the specific address
+    ("192.168.50.10:47800", "0.0.0.0:47800"),
+    ("[::]:47800", "127.0.0.1:47800"),       # :: binds dual-stack
+])
+def test_ingest_and_publish_on_the_same_port_are_refused_naming_the_clash(tmp_path, ingest, publish):
+    p = _write(tmp_path, f'[ingest]\nlisten = "{ingest}"\n[publish]\nlisten = "{publish}"\n')
+    with pytest.raises(ConfigError) as e:
+        load_config(p)
+    assert e.value.source == str(p) and e.value.key == "publish.listen"
+    assert ingest in e.value.reason and publish in e.value.reason and "same UDP port 47800" in e.value.reason
+
+
+def test_ingest_and_publish_clash_given_by_flags_names_the_flag():
+    with pytest.raises(ConfigError) as e:
+        apply_overrides(DaemonConfig(), publish="127.0.0.1:47800")  # the default ingest is 0.0.0.0:47800
+    assert e.value.source == "command line" and e.value.key == "--publish"
+    assert "0.0.0.0:47800" in e.value.reason and "127.0.0.1:47800" in e.value.reason
+
+
+@pytest.mark.parametrize("ingest,publish", [
+    ("127.0.0.1:0", "127.0.0.1:0"),           # ephemeral ports never clash
+    ("127.0.0.1:47800", "127.0.0.2:47800"),   # two specific addresses
+    ("0.0.0.0:47800", "[::1]:47800"),         # an IPv4 wildcard and an IPv6 address
+    ("0.0.0.0:47800", "0.0.0.0:47810"),
+])
+def test_ingest_and_publish_that_can_both_bind_are_accepted(ingest, publish):
+    cfg = apply_overrides(DaemonConfig(), ingest=ingest, publish=publish)
+    assert (cfg.ingest.listen, cfg.publish.listen) == (ingest, publish)
+
+
+def test_run_exits_2_naming_the_clash_of_ingest_and_publish(capsys):
+    assert cli.main(_run_args(ingest="127.0.0.1:47855", publish="127.0.0.1:47855")) == 2
+    err = capsys.readouterr().err
+    assert "bad configuration" in err and "--publish" in err and "same UDP port 47855" in err

@@ -440,3 +440,26 @@ def test_the_filter_engine_is_not_warned_about_the_cells_rate(tmp_path, svc, cap
         d._check_imu_rates()
     assert not [r for r in caplog.records if "Hz" in r.getMessage()]
     assert not d.status_document().get("warnings")
+
+
+@pytest.mark.parametrize("kind", ["missing", "file"])
+def test_status_socket_in_a_missing_directory_is_refused_naming_it_and_nothing_is_created(tmp_path, run, svc, kind):
+    from fusiond.service.daemon import StartupError
+
+    parent = tmp_path / "no-such-dir"
+    if kind == "file":
+        parent.write_text("")
+    cfg = svc.loopback_config(tmp_path, status={"socket": str(parent / "status.sock")})
+
+    async def body():
+        try:
+            await svc.start_daemon(cfg)
+        except StartupError as exc:
+            assert exc.code == 2  # a configuration to fix: systemd does not restart it
+            words = "does not exist" if kind == "missing" else "is not a directory"
+            assert f"status socket's directory {parent} {words}" in str(exc)
+        else:
+            raise AssertionError("started with its status socket in a missing directory")
+
+    run(body())
+    assert (kind == "missing") == (not parent.exists())
