@@ -22,14 +22,26 @@ Definitions (all on one stream of one stylus):
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
+import warnings
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 
-from fusiond.recording import STREAMS, Recording, RecordingError, load_recording
+from fusiond.recording import (
+    EXIT_BAD_RECORDING,
+    STREAMS,
+    Recording,
+    RecordingError,
+    RecordingInfo,
+    TruncatedRecordingWarning,
+    inspect_recording,
+    load_recording,
+)
 
 DEFAULT_GAP_FACTOR = 3.0
 MAX_LISTED_GAPS = 20
@@ -166,6 +178,10 @@ def format_summary(summary: dict[str, Any], list_gaps: int = 0) -> str:
     rej_s = ", ".join(f"{k} {v}" for k, v in sorted(rej.items())) if rej else "none"
     lines.append(f"{summary['path']}  {summary['size_bytes'] / 1024:.1f} KiB  {total} messages  devs {summary['devs']}")
     lines.append(f"rejected: {rej_s}")
+    cut = summary.get("truncated")
+    if cut:
+        lines.append(f"truncated at byte {cut['cut_at_byte']}: {cut['recovered_messages']} messages recovered, "
+                     "summarised below")
     for key in ("source", "seed", "fusiond_version"):
         if key in summary["metadata"]:
             lines.append(f"{key}: {summary['metadata'][key]}")
@@ -189,6 +205,66 @@ def format_summary(summary: dict[str, Any], list_gaps: int = 0) -> str:
     return "\n".join(lines)
 
 
+# ----------------------------------------------------------------------------
+# the gate of every command that reads a recording
+
+
+def open_recording(path: str | os.PathLike, command: str) -> RecordingInfo | None:
+    """Check a recording for a command; print why it cannot be read, or how much of a cut one is left.
+
+    Every command that reads recordings (``replay``, ``summarize``, ...) calls this first, so
+    the same file gets the same message (after ``fusiond COMMAND:``) and the same exit status,
+    :data:`fusiond.recording.EXIT_BAD_RECORDING`, from each.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The recording.
+    command : str
+        The sub-command, for the message prefix (``"replay"``).
+
+    Returns
+    -------
+    RecordingInfo or None
+        None when the file cannot be read (the reason is printed on stderr).  For a
+        truncated file, one line on stderr says what was recovered and where the file is cut.
+    """
+    try:
+        info = inspect_recording(path)
+    except RecordingError as exc:  # its message names the file
+        print(f"fusiond {command}: {exc}", file=sys.stderr)
+        return None
+    note = info.truncation_note()
+    if note:
+        print(f"fusiond {command}: {note}", file=sys.stderr)
+    return info
+
+
+@contextlib.contextmanager
+def truncation_as_lines(command: str, reported: set[str] | None = None) -> Iterator[None]:
+    """Show each :class:`TruncatedRecordingWarning` raised inside as one ``fusiond COMMAND:`` line, once per file.
+
+    Files in ``reported`` (their paths), already described by :func:`open_recording`, are not
+    repeated.  Other warnings are shown as usual.
+    """
+    seen = set(reported or ())
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", TruncatedRecordingWarning)
+        shown = warnings.showwarning
+
+        def show(message, category, filename, lineno, file=None, line=None):
+            if not issubclass(category, TruncatedRecordingWarning):
+                return shown(message, category, filename, lineno, file, line)
+            text = str(message)
+            key = text.split(": ", 1)[0]  # the message starts with the file's path
+            if key not in seen:
+                seen.add(key)
+                print(f"fusiond {command}: {text}", file=sys.stderr)
+
+        warnings.showwarning = show
+        yield
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``fusiond summarize``."""
     parser.add_argument("files", nargs="+", metavar="FILE", help="MCAP recordings")
@@ -199,7 +275,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    """Summarise each file; exit 1 if any could not be read (the others are still printed)."""
+    """Summarise each file; exit 2 (:data:`~fusiond.recording.EXIT_BAD_RECORDING`) if any could not be read.
+
+    The other files are still printed.  A truncated file is summarised from what it holds
+    before the cut, after one line on stderr that says so.
+    """
     if args.gap_ms is not None and args.gap_ms <= 0:
         print("fusiond summarize: --gap-ms must be > 0", file=sys.stderr)
         return 2
@@ -208,23 +288,33 @@ def main(args: argparse.Namespace) -> int:
         return 2
     status = 0
     docs = []
-    for i, path in enumerate(args.files):
+    printed = 0
+    for path in args.files:
+        info = open_recording(path, "summarize")
+        if info is None:
+            status = EXIT_BAD_RECORDING
+            continue
         try:
-            summary = summarize_recording(path, args.gap_ms, args.gap_factor)
+            with truncation_as_lines("summarize", {info.path}):
+                summary = summarize_recording(path, args.gap_ms, args.gap_factor)
         except RecordingError as exc:  # its message names the file
             print(f"fusiond summarize: {exc}", file=sys.stderr)
-            status = 1
+            status = EXIT_BAD_RECORDING
             continue
         except OSError as exc:
             print(f"fusiond summarize: {path}: {exc.strerror or exc}", file=sys.stderr)
-            status = 1
+            status = EXIT_BAD_RECORDING
             continue
+        summary["truncated"] = None if not info.truncated else {
+            "cut_at_byte": info.cut_at_byte, "recovered_messages": info.messages,
+            "recovered_sensor_datagrams": info.sensor_datagrams}
         if args.json:
             docs.append(summary)
         else:
-            if i:
+            if printed:
                 print()
             print(format_summary(summary, args.list_gaps))
+            printed += 1
     if args.json:
         json.dump(docs, sys.stdout, indent=2)
         print()

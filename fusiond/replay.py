@@ -39,7 +39,6 @@ from fusiond import protocol
 from fusiond.protocol import ProtocolError
 
 SENSOR_STREAMS = ("imu", "dmp", "pos")
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 PROGRESS_MIN_MESSAGES = 20_000  # auto progress bar from this many messages (~30 s of one stylus with truth)
 _PROGRESS_EVERY = 512  # datagrams between progress-bar updates (tqdm costs ~1 us a call)
 _SENSOR_TYPES = (protocol.Imu, protocol.Dmp, protocol.Pos)
@@ -153,21 +152,17 @@ def default_model_dir() -> Path:
 
 
 def check_recording(path: str | Path) -> Path:
-    """``path`` as a Path once it is known to be an MCAP file; else :class:`ReplayError` saying why."""
-    path = Path(path)
-    if not path.exists():
-        raise ReplayError(f"{path}: no such file (record one with `fusiond run --record FILE.mcap` "
-                          f"or simulate one with `fusiond simulate --out FILE.mcap`)")
-    if path.is_dir():
-        raise ReplayError(f"{path}: is a directory, not an MCAP recording")
+    """``path`` as a Path once it is known to be a readable MCAP recording; else :class:`ReplayError` saying why.
+
+    The checks are :func:`fusiond.recording.inspect_recording`'s, shared by every command that reads a recording.
+    """
+    from fusiond.recording import RecordingError, inspect_recording
+
     try:
-        with open(path, "rb") as fh:
-            head = fh.read(len(MCAP_MAGIC))
-    except OSError as exc:
-        raise ReplayError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    if head != MCAP_MAGIC:
-        raise ReplayError(f"{path}: not an MCAP recording (it does not start with the MCAP magic bytes)")
-    return path
+        inspect_recording(path)
+    except RecordingError as exc:
+        raise ReplayError(str(exc)) from None
+    return Path(path)
 
 
 def message_count(path: str | Path) -> int | None:
@@ -536,17 +531,32 @@ def _err(text: str) -> int:
 
 
 def main(args: argparse.Namespace) -> int:
-    """Run ``fusiond replay``; returns the exit status (0 ok, 2 bad input or no model)."""
-    from fusiond.core.cells import ModelNotFoundError, load_cells
-    from fusiond.recording import load_recording
+    """Run ``fusiond replay``; returns the exit status (0 ok, 2 bad input or no model).
+
+    A truncated recording is replayed up to its cut, after one line on stderr that says how
+    much was recovered; one with no sensor datagram at all is refused.
+    """
+    from fusiond.recording_cli import open_recording, truncation_as_lines
 
     if args.speed is not None and not args.speed > 0:
         return _err(f"--speed must be > 0 (times real time), got {args.speed:g}")
     try:
-        path = check_recording(args.recording)
         out = check_out_path(args.out) if args.out else None
-    except (ReplayError, ValueError) as exc:
+    except ValueError as exc:
         return _err(str(exc))
+    info = open_recording(args.recording, "replay")
+    if info is None:
+        from fusiond.recording import EXIT_BAD_RECORDING
+
+        return EXIT_BAD_RECORDING
+    with truncation_as_lines("replay", {info.path}):
+        return _main(args, Path(info.path), out)
+
+
+def _main(args: argparse.Namespace, path: Path, out: Path | None) -> int:
+    from fusiond.core.cells import ModelNotFoundError, load_cells
+    from fusiond.recording import load_recording
+
     progress = args.progress
     if progress is None:
         n = message_count(path)
@@ -562,6 +572,8 @@ def main(args: argparse.Namespace) -> int:
         res = replay(path, cells=cells, speed=args.speed, progress=progress)
     except ReplayError as exc:
         return _err(str(exc))
+    if res.datagrams == 0:
+        return _err(f"{path}: no sensor datagram (imu, dmp or pos) in it: nothing to replay")
     if out is not None:
         write_poses(out, res.poses, {"recording": str(path)})
     rec = load_recording(path)

@@ -264,8 +264,8 @@ def test_summarize_reports_nil_fixes_rejections_and_prints_json(mixed_recording,
     assert recording_cli.main(parser.parse_args([str(mixed_recording), "--json"])) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc[0]["streams"] == json.loads(json.dumps(summary["streams"]))
-    assert recording_cli.main(parser.parse_args([str(mixed_recording) + ".missing"])) == 1
-    assert "No such file" in capsys.readouterr().err
+    assert recording_cli.main(parser.parse_args([str(mixed_recording) + ".missing"])) == 2
+    assert "no such file" in capsys.readouterr().err
 
 
 # ----------------------------------------------------------------------------
@@ -310,3 +310,83 @@ def test_sample_summary_shows_the_nominal_rates():
     assert summary["metadata"]["source"] == "fusiond.sim" and "sim_params" in summary["metadata"]
     assert summary["rejected"] == {}
     assert all(s["duration_s"] == pytest.approx(SAMPLE_DURATION_S, abs=0.2) for s in summary["streams"])
+
+
+# ----------------------------------------------------------------------------
+# the gate of every command that reads a recording (inspect_recording / open_recording)
+
+
+def _cut_recording(tmp_path, n: int = 3000, keep: float = 0.5):
+    """An IMU-only recording in small chunks, and a copy cut at ``keep`` of its bytes."""
+    path = tmp_path / "full.mcap"
+    with RecordingWriter(path, chunk_size=4096) as w:
+        for i in range(n):
+            w.write("imu", encode(Imu(0, i, i * 5000, (0.0, 0.0, 9.8), (0.0, 0.0, 0.0))), T0 + i * 5000, i * 5000)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * keep)])
+    return path, cut
+
+
+def test_inspect_recording_of_a_closed_file_counts_its_messages_from_the_summary(tmp_path):
+    from fusiond.recording import inspect_recording
+
+    full, _ = _cut_recording(tmp_path, n=50)
+    info = inspect_recording(full)
+    assert not info.truncated and info.messages == 50 and info.truncation_note() is None
+
+
+def test_inspect_recording_of_a_cut_file_says_what_was_recovered_and_where(tmp_path):
+    from fusiond.recording import inspect_recording
+
+    _, cut = _cut_recording(tmp_path)
+    info = inspect_recording(cut)
+    with pytest.warns(TruncatedRecordingWarning):
+        readable = len(list(read_datagrams(cut)))
+    assert info.truncated and info.messages == info.sensor_datagrams == readable
+    assert 0 < info.cut_at_byte <= cut.stat().st_size
+    assert info.sensor_span_s == pytest.approx((readable - 1) * 0.005)
+    assert info.truncation_note() == (f"{cut}: truncated; recovered {readable} datagrams "
+                                      f"({info.sensor_span_s:.1f} s) before byte {info.cut_at_byte} "
+                                      f"of {cut.stat().st_size}")
+
+
+def test_a_100_byte_recording_is_refused_as_truncated_before_its_first_message(tmp_path):
+    from fusiond.recording import inspect_recording
+
+    _, cut = _cut_recording(tmp_path)
+    tiny = tmp_path / "tiny.mcap"
+    tiny.write_bytes(cut.read_bytes()[:100])
+    with pytest.raises(RecordingError, match=r"tiny.mcap: truncated at byte \d+ of 100 before its first complete "
+                                             "message: nothing to read"):
+        inspect_recording(tiny)
+
+
+def _summarize(argv) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    recording_cli.add_arguments(parser)
+    return recording_cli.main(parser.parse_args([str(a) for a in argv]))
+
+
+def test_summarize_of_a_truncated_recording_prints_one_line_then_summarises_what_it_holds(tmp_path, capsys):
+    _, cut = _cut_recording(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a raw warning would fail the test
+        assert _summarize([cut, "--json"]) == 0
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"fusiond summarize: {cut}: truncated; recovered ")
+    doc = json.loads(captured.out)[0]
+    n = doc["truncated"]["recovered_sensor_datagrams"]
+    assert f"recovered {n} datagrams" in err[0] and doc["streams"][0]["count"] == n
+
+
+def test_summarize_of_a_100_byte_recording_fails_with_exit_2(tmp_path, capsys):
+    _, cut = _cut_recording(tmp_path)
+    tiny = tmp_path / "tiny.mcap"
+    tiny.write_bytes(cut.read_bytes()[:100])
+    assert _summarize([tiny]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and "tiny.mcap: truncated at byte" in captured.err and "nothing to read" in captured.err

@@ -308,3 +308,82 @@ def test_replay_names_the_fusion_keys_an_older_recording_lacks():
     old = {k: v for k, v in full.items() if k not in ("defer_fix_work", "coast_tau_s")}
     assert missing_config_keys({"fusion_config": json.dumps(old)}) == ["coast_tau_s", "defer_fix_work"]
     assert missing_config_keys({}) == []  # a simulated session records no fusion_config
+
+
+def _cut(src, tmp_path, keep: float = 0.5, chunk_size: int = 4096):
+    """``src`` rewritten in small chunks, then cut at ``keep`` of its bytes (a writer that died)."""
+    from fusiond.recording import RecordingWriter
+
+    whole = tmp_path / "whole.mcap"
+    with RecordingWriter(whole, chunk_size=chunk_size) as w:
+        for d in read_datagrams(src):
+            w.write(d.stream, d.data, d.log_time_us, d.publish_time_us)
+    data = whole.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * keep)])
+    return cut
+
+
+def test_cli_replays_a_truncated_recording_after_one_line_saying_what_was_recovered(one_stylus_file, small_model_dir,
+                                                                                     tmp_path, capsys):
+    import warnings
+
+    cut = _cut(one_stylus_file, tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a raw TruncatedRecordingWarning would fail the test
+        rc = cli(["replay", str(cut), "--model", str(small_model_dir), "--json"])
+    captured = capsys.readouterr()
+    assert rc == 0
+    err = captured.err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"fusiond replay: {cut}: truncated; recovered "), err
+    summary = json.loads(captured.out)
+    assert 0 < summary["datagrams"] < 3 * DURATION_S * 200
+    assert f"recovered {summary['datagrams']} datagrams ({summary['session_s']:.1f} s)" in err[0]
+
+
+def test_cli_refuses_a_100_byte_recording_with_exit_2(one_stylus_file, small_model_dir, tmp_path, capsys):
+    tiny = tmp_path / "tiny.mcap"
+    tiny.write_bytes(one_stylus_file.read_bytes()[:100])
+    rc = cli(["replay", str(tiny), "--model", str(small_model_dir)])
+    captured = capsys.readouterr()
+    assert rc == 2 and captured.out == ""
+    assert f"fusiond replay: {tiny}: truncated at byte" in captured.err and "nothing to read" in captured.err
+
+
+def test_cli_refuses_a_recording_without_sensor_datagrams(tmp_path, small_model_dir, capsys):
+    from fusiond.recording import RecordingWriter
+
+    path = tmp_path / "truth-only.mcap"
+    with RecordingWriter(path) as w:
+        w.write("truth", b"\x80", 1, 1)
+    assert cli(["replay", str(path), "--model", str(small_model_dir)]) == 2
+    assert "no sensor datagram" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("case", ["text", "tiny", "missing"])
+def test_summarize_and_replay_give_the_same_message_and_exit_status_for_a_bad_file(case, one_stylus_file,
+                                                                                   small_model_dir, tmp_path, capsys):
+    path = tmp_path / "bad.mcap"
+    if case == "text":
+        path.write_text("ts,x,y,z\n1,2,3,4\n")
+    elif case == "tiny":
+        path.write_bytes(one_stylus_file.read_bytes()[:100])
+    rc_r = cli(["replay", str(path), "--model", str(small_model_dir)])
+    err_r = capsys.readouterr().err
+    rc_s = cli(["summarize", str(path)])
+    err_s = capsys.readouterr().err
+    assert rc_r == rc_s == 2
+    assert err_r.startswith("fusiond replay: ") and err_s.startswith("fusiond summarize: ")
+    assert err_r.removeprefix("fusiond replay: ") == err_s.removeprefix("fusiond summarize: ")
+    assert str(path) in err_r
+
+
+@pytest.mark.parametrize("kind", ["missing", "file"])
+def test_cli_model_path_that_does_not_exist_or_is_a_file_is_named_as_such(kind, one_stylus_file, tmp_path, capsys):
+    model = tmp_path / "models"
+    if kind == "file":
+        model.write_text("")
+    assert cli(["replay", str(one_stylus_file), "--model", str(model)]) == 2
+    err = capsys.readouterr().err
+    want = "does not exist" if kind == "missing" else "is a file, not a directory"
+    assert f"model directory {model} {want}" in err and "no orientation model" not in err

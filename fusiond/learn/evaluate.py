@@ -1198,12 +1198,14 @@ def main(args) -> int:
     except ValueError as exc:
         print(f"fusiond evaluate: {exc}", file=sys.stderr)
         return 2
-    if args.data:
-        missing = [p for p in args.data if not os.path.isfile(p)]
-        if missing:
-            print(f"fusiond evaluate: recording(s) not found: {', '.join(missing)}", file=sys.stderr)
-            return 2
-    res = run_protocol(cfg, data=args.data, workdir=args.workdir, progress=not args.no_progress)
+    from fusiond.recording import EXIT_BAD_RECORDING
+    from fusiond.recording_cli import open_recording, truncation_as_lines
+
+    infos = [open_recording(p, "evaluate") for p in args.data or ()]  # the gate of every recording command
+    if any(i is None for i in infos):
+        return EXIT_BAD_RECORDING
+    with truncation_as_lines("evaluate", {i.path for i in infos}):
+        res = run_protocol(cfg, data=args.data, workdir=args.workdir, progress=not args.no_progress)
     out = Path(args.out)
     figdir = Path(args.figures) if args.figures else out.parent / "figures"
     figs = make_figures(res, figdir)

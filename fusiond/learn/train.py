@@ -340,8 +340,15 @@ def main(args) -> int:
         tkw["patience"] = 3
     tcfg = TrainConfig(**tkw)
     wcfg = WindowConfig(target=args.target, m=mcfg.m, n=mcfg.n, samples=samples)
+    from fusiond.recording import EXIT_BAD_RECORDING
+    from fusiond.recording_cli import open_recording, truncation_as_lines
+
+    infos = [open_recording(p, "train") for p in args.data]  # the gate of every recording command
+    if any(i is None for i in infos):
+        return EXIT_BAD_RECORDING
     t0 = time.monotonic()
-    splits = build_dataset(list(args.data), wcfg)
+    with truncation_as_lines("train", {i.path for i in infos}):
+        splits = build_dataset(list(args.data), wcfg)
     print(f"dataset: {len(splits.train.y)} train / {len(splits.val.y)} val / {len(splits.test.y)} test windows "
           f"(N={mcfg.window}) in {time.monotonic() - t0:.1f} s")
     window = dataclasses.asdict(wcfg)
