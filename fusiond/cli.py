@@ -29,6 +29,22 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class DefaultsHelpFormatter(argparse.HelpFormatter):
+    """Appends ``(default: X)`` to an option's help when it has a default worth showing.
+
+    Like :class:`argparse.ArgumentDefaultsHelpFormatter`, but silent for a default of None (an
+    unset option), for flags (``store_true``, ...) and when the help already says its default
+    (e.g. one read from the config dataclass that the option's None stands for).
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if (not action.option_strings or action.nargs == 0 or "default" in text
+                or action.default is None or action.default is argparse.SUPPRESS):  # flags have nargs 0
+            return text
+        return f"{text} (default: %(default)s)" if text else "default: %(default)s"
+
+
 def _top_parser() -> argparse.ArgumentParser:
     width = max(map(len, COMMANDS))
     p = argparse.ArgumentParser(
@@ -62,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     name = argv[0]
     module_name, help_text = COMMANDS[name]
     module = importlib.import_module(module_name)
-    parser = argparse.ArgumentParser(prog=f"fusiond {name}", description=help_text)
+    parser = argparse.ArgumentParser(prog=f"fusiond {name}", description=help_text,
+                                     formatter_class=DefaultsHelpFormatter)
     module.add_arguments(parser)
     args = parser.parse_args(argv[1:])
     try:

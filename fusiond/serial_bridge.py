@@ -157,7 +157,7 @@ def _hostport(text: str) -> tuple[str, int]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", required=True, help="serial device (/dev/ttyUSB0, COM3) or pyserial URL (loop://)")
     parser.add_argument("--baud", type=int, default=921600, help="baud rate (firmware default 921600)")
-    parser.add_argument("--to", type=_hostport, default=("127.0.0.1", 47800), help="daemon ingest HOST:PORT")
+    parser.add_argument("--to", type=_hostport, default="127.0.0.1:47800", help="daemon ingest HOST:PORT")
     parser.add_argument("--forward-invalid", action="store_true", help="forward frames that fail validation too")
     parser.add_argument("--stats-s", type=float, default=5.0, help="print counters every this many s (0: never)")
     parser.add_argument("--seconds", type=float, default=None, help="stop after this long (default: run until Ctrl-C)")

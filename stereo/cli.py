@@ -27,8 +27,9 @@ def _markers(text: str) -> tuple[float, ...]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
+    fmt = parser.formatter_class  # the actions show their defaults as the other commands do
 
-    c = sub.add_parser("calibrate", help="stereo calibration from chessboard image pairs")
+    c = sub.add_parser("calibrate", formatter_class=fmt, help="stereo calibration from chessboard image pairs")
     c.add_argument("--left", required=True, help="folder of left images (paired by sorted name)")
     c.add_argument("--right", required=True, help="folder of right images")
     c.add_argument("--board", default="9x6", help="inner corners COLSxROWS (default 9x6)")
@@ -43,9 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p.add_argument("--height", type=int, default=None, help="requested capture height, px")
         p.add_argument("--calib", required=True, help="calibration file (JSON)")
 
-    r = sub.add_parser("run", help="track the stylus and send pos datagrams")
+    r = sub.add_parser("run", formatter_class=fmt, help="track the stylus and send pos datagrams")
     cams(r)
-    r.add_argument("--to", type=_hostport, default=("127.0.0.1", 47800), help="daemon ingest HOST:PORT")
+    r.add_argument("--to", type=_hostport, default="127.0.0.1:47800", help="daemon ingest HOST:PORT")
     r.add_argument("--dev", type=int, default=0, help="stylus id 0..255")
     r.add_argument("--rate", type=float, default=20.0, help="frame-pair rate, Hz")
     r.add_argument("--latency-us", type=int, default=0, help="exposure -> grab delay to subtract, µs")
@@ -53,16 +54,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     r.add_argument("--frames", type=int, default=None, help="stop after this many frame pairs")
     r.add_argument("--verbose", action="store_true", help="print one line per frame")
 
-    lo = sub.add_parser("locate", help="average the tip in the rig frame (for 'register')")
+    lo = sub.add_parser("locate", formatter_class=fmt, help="average the tip in the rig frame (for 'register')")
     cams(lo)
     lo.add_argument("--frames", type=int, default=20, help="frame pairs to average")
 
-    g = sub.add_parser("register", help="fit the rig -> ENU transform from tip/reference point pairs")
+    g = sub.add_parser("register", formatter_class=fmt, help="fit the rig -> ENU transform from tip/reference point pairs")
     g.add_argument("--calib", required=True, help="calibration file to update")
     g.add_argument("--points", required=True, help="CSV with columns x_rig,y_rig,z_rig,x_enu,y_enu,z_enu (mm)")
     g.add_argument("--out", default=None, help="write here instead of updating --calib")
 
-    cp = sub.add_parser("capture", help="save chessboard image pairs for 'calibrate'")
+    cp = sub.add_parser("capture", formatter_class=fmt, help="save chessboard image pairs for 'calibrate'")
     cp.add_argument("--left", default="0", help="left camera")
     cp.add_argument("--right", default="1", help="right camera")
     cp.add_argument("--width", type=int, default=None, help="requested capture width, px")
@@ -72,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cp.add_argument("--count", type=int, default=20, help="pairs to keep")
     cp.add_argument("--every-s", type=float, default=1.5, help="least time between kept pairs (move the board)")
 
-    m = sub.add_parser("measure", help="measure the tip in one still image pair")
+    m = sub.add_parser("measure", formatter_class=fmt, help="measure the tip in one still image pair")
     m.add_argument("--calib", required=True)
     m.add_argument("--left", required=True, help="left image file")
     m.add_argument("--right", required=True, help="right image file")

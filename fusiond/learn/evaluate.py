@@ -1132,23 +1132,35 @@ def _jsonable(x):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``fusiond evaluate``; the defaults shown are :class:`ProtocolConfig`'s and :func:`quick_config`'s."""
+    full, quick = ProtocolConfig(), quick_config()
+
+    def both(key: str) -> str:
+        def fmt(v):
+            return " ".join(map(str, v)) if isinstance(v, tuple) else f"{v:g}"
+
+        return f"default {fmt(getattr(full, key))}; {fmt(getattr(quick, key))} with --quick"
+
     parser.add_argument("--out", default="docs/RESULTS.md", help="Markdown report to write (default docs/RESULTS.md)")
     parser.add_argument("--figures", default=None, help="directory of the PNGs (default: figures/ beside --out)")
     parser.add_argument("--data", nargs="+", default=None, metavar="REC.mcap",
                         help="recordings to evaluate on instead of simulating sessions")
     parser.add_argument("--workdir", default=None, help="keep the simulated sessions here (default: a temp dir)")
     parser.add_argument("--quick", action="store_true", help="small data, one epoch, ratios 2 and 10 (< 2 min)")
-    parser.add_argument("--seeds", type=int, nargs="+", default=None, help="simulator seeds, one session each")
-    parser.add_argument("--duration", type=float, default=None, help="seconds per simulated session")
-    parser.add_argument("--ratios", type=int, nargs="+", default=None, help="OCasLSTM ratios (Table 1)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (1: see ProtocolConfig.threads)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None,
+                        help=f"simulator seeds, one session each ({both('seeds')})")
+    parser.add_argument("--duration", type=float, default=None,
+                        help=f"seconds per simulated session ({both('duration_s')})")
+    parser.add_argument("--ratios", type=int, nargs="+", default=None,
+                        help=f"OCasLSTM ratios, Table 1 ({both('ratios')})")
+    parser.add_argument("--threads", type=int, default=full.threads, help="torch threads (see ProtocolConfig.threads)")
     parser.add_argument("--dmp-lag", choices=("none", "estimate"), default="none",
                         help="orientation labels at the DMP's stamps (none, the paper's) or with each device's "
                              "estimated lag taken off them (estimate)")
     parser.add_argument("--pos-spline", choices=POS_LABELS, default="cubic",
                         help="position labels: interpolating cubic spline (the paper's), GCV smoothing spline, "
                              "or the Kalman smoother over the IMU, DMP and fixes (kalman)")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--report-only", default=None, metavar="RESULTS.json",
                         help="rewrite the Markdown from a saved results.json (figures already in --figures)")
 

@@ -303,24 +303,40 @@ def train(splits, mcfg: ModelConfig, tcfg: TrainConfig, out: str | Path, window:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``fusiond train``; the defaults shown are read from the config dataclasses that hold them."""
+    from fusiond.learn.data import WindowConfig
+
+    t = TrainConfig()
+    o, p = default_model_config("orientation", 2), default_model_config("position", 10)
+
+    def per_target(key: str) -> str:
+        return f"default {getattr(o, key)} orientation, {getattr(p, key)} position"
+
     parser.add_argument("target", choices=["orientation", "position"])
     parser.add_argument("--data", nargs="+", required=True, metavar="REC.mcap", help="recordings with truth or not")
-    parser.add_argument("--ratio", "-n", type=int, default=None, help="n: label step / IMU step (2 ori, 10 pos)")
+    parser.add_argument("--ratio", "-n", type=int, default=None,
+                        help=f"n: label step / IMU step ({per_target('n')})")
     parser.add_argument("--init", default="u", choices=sorted(GAMMA_ALIASES), help="PCasLSTM Gamma: u, ua, r")
     parser.add_argument("--out", required=True, help="checkpoint to write, models/NAME.pt (card NAME.md beside)")
-    parser.add_argument("--epochs", type=int, default=None)
-    parser.add_argument("--hidden", type=int, default=None)
-    parser.add_argument("--m", type=int, default=None, help="IMU samples per cell window")
-    parser.add_argument("--k", type=int, default=None, help="PCasLSTM units")
-    parser.add_argument("--features", default=None, help="feature layout (fusiond.core.features.LAYOUTS)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--samples", type=int, default=30000, help="first IMU samples per recording (0 = all)")
-    parser.add_argument("--batch", type=int, default=None)
-    parser.add_argument("--lr", type=float, default=None)
-    parser.add_argument("--stride", type=int, default=None, help="use every s-th training window")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1; see TrainConfig)")
+    parser.add_argument("--epochs", type=int, default=None,
+                        help=f"upper bound on epochs (default {t.epochs}; 3 with --quick)")
+    parser.add_argument("--hidden", type=int, default=None, help=f"LSTM hidden size ({per_target('hidden')})")
+    parser.add_argument("--m", type=int, default=None, help=f"IMU samples per cell window ({per_target('m')})")
+    parser.add_argument("--k", type=int, default=None, help=f"PCasLSTM units (default {p.k})")
+    parser.add_argument("--features", default=None,
+                        help=f"feature layout, fusiond.core.features.LAYOUTS ({per_target('features')})")
+    parser.add_argument("--seed", type=int, default=None, help=f"seed of torch, numpy and the batch order "
+                                                                 f"(default {t.seed})")
+    parser.add_argument("--samples", type=int, default=WindowConfig.samples,
+                        help="first IMU samples per recording (0 = all)")
+    parser.add_argument("--batch", type=int, default=None, help=f"windows per batch (default {t.batch})")
+    parser.add_argument("--lr", type=float, default=None, help=f"Adam learning rate (default {t.lr:g})")
+    parser.add_argument("--stride", type=int, default=None,
+                        help=f"use every s-th training window (default {t.stride})")
+    parser.add_argument("--threads", type=int, default=None,
+                        help=f"torch threads (default {t.threads}; see TrainConfig)")
     parser.add_argument("--quick", action="store_true", help="a small, fast run (smoke test): 6000 samples, 3 epochs")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def main(args) -> int:
@@ -329,8 +345,8 @@ def main(args) -> int:
     n = args.ratio if args.ratio is not None else (2 if args.target == "orientation" else 10)
     mcfg = default_model_config(args.target, n, GAMMA_ALIASES[args.init], m=args.m, k=args.k, hidden=args.hidden,
                                 features=args.features)
-    tkw = {"seed": args.seed, "threads": args.threads}
-    for key in ("epochs", "batch", "lr", "stride"):
+    tkw = {}
+    for key in ("seed", "threads", "epochs", "batch", "lr", "stride"):  # unset: TrainConfig's default
         if getattr(args, key) is not None:
             tkw[key] = getattr(args, key)
     samples = None if args.samples == 0 else args.samples

@@ -169,3 +169,14 @@ def test_report_flags_a_model_cut_short_by_the_wall_clock_cap():
                           "lr_final": 0.03, "patience": 4, "ori_minutes": 6.0, "pos_minutes": 8.0})
     assert "n=2: 30, n=10: 50 epochs" in rule and "safety cap" in rule and "not reproducible" in rule
     assert "wall-clock budget" not in rule
+
+
+def test_evaluate_help_shows_the_protocol_defaults(capsys):
+    from fusiond.cli import main as fusiond_main
+    from fusiond.learn.evaluate import ProtocolConfig
+
+    with pytest.raises(SystemExit):
+        fusiond_main(["evaluate", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    cfg = ProtocolConfig()
+    assert f"(default {' '.join(map(str, cfg.seeds))};" in text and f"(default {cfg.duration_s:g};" in text

@@ -218,3 +218,21 @@ def test_cosine_learning_rate_falls_from_lr_to_its_final_fraction():
     assert TrainConfig(lr=1e-2, epochs=11).lr_at(11) == 1e-2  # constant by default
     with pytest.raises(ValueError, match="lr_schedule"):
         TrainConfig(lr_schedule="step")
+
+
+def test_train_help_shows_the_defaults_of_the_config_dataclasses(capsys):
+    import re
+
+    from fusiond.cli import main as fusiond_main
+    from fusiond.learn.config import TrainConfig, default_model_config
+
+    with pytest.raises(SystemExit) as e:
+        fusiond_main(["train", "--help"])
+    assert e.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    t, o = TrainConfig(), default_model_config("orientation", 2)
+    for flag, value in (("--epochs", t.epochs), ("--batch", t.batch), ("--lr", f"{t.lr:g}"), ("--seed", t.seed),
+                        ("--hidden", o.hidden)):
+        assert re.search(rf"{flag} \S+ [^-]*\(default {re.escape(str(value))}\b", text), flag
+    assert "(default: False)" not in text and "(default: None)" not in text
+
