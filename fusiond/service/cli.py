@@ -3,6 +3,8 @@
 Flags override the TOML config file (``--config``, default ``/etc/fusiond/fusiond.toml``
 when it exists).  Exit status: 0 after a clean stop (SIGTERM/SIGINT), 1 when a start-up
 stage fails (a port taken, ...), 2 for a bad configuration, 3 when there is no model.
+``fusiond check-config FILE`` (:mod:`fusiond.service.check_cli`) checks a file the same way without
+starting the daemon.
 """
 
 from __future__ import annotations
@@ -32,8 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--publish", metavar="HOST:PORT",
                         help="UDP address poses are sent from and subscriptions received on (default 0.0.0.0:47810)")
     parser.add_argument("--status-socket", metavar="PATH",
-                        help="AF_UNIX status socket (default $RUNTIME_DIRECTORY/status.sock, else "
-                             "/run/fusiond/status.sock)")
+                        help="AF_UNIX status socket, in a directory that exists (default "
+                             "$RUNTIME_DIRECTORY/status.sock, else /run/fusiond/status.sock)")
     parser.add_argument("--model", metavar="DIR", help="directory of the exported ONNX cells (default: models/)")
     parser.add_argument("--record", metavar="FILE.mcap", help="record every ingested datagram and published pose")
     parser.add_argument("--log-level", choices=LOG_LEVELS, help="log level (default info)")

@@ -236,3 +236,14 @@ def test_train_help_shows_the_defaults_of_the_config_dataclasses(capsys):
         assert re.search(rf"{flag} \S+ [^-]*\(default {re.escape(str(value))}\b", text), flag
     assert "(default: False)" not in text and "(default: None)" not in text
 
+
+
+def test_train_refuses_a_file_that_is_not_a_recording_with_the_message_of_every_recording_command(tmp_path, capsys):
+    from fusiond.cli import main as fusiond_main
+
+    bad = tmp_path / "notes.mcap"
+    bad.write_text("not a recording\n")
+    assert fusiond_main(["train", "orientation", "--data", str(bad), "--out", str(tmp_path / "o.pt")]) == 2
+    assert capsys.readouterr().err == (f"fusiond train: {bad}: not an MCAP recording "
+                                       "(it does not start with the MCAP magic bytes)\n")
+    assert not (tmp_path / "o.pt").exists()

@@ -42,3 +42,13 @@ def test_check_config_checks_the_model_directory_when_run_would_load_cells(tmp_p
     assert cli(["check-config", str(p)]) == 3  # fusiond run's "no model" status
     err = capsys.readouterr().err
     assert f"model directory {tmp_path / 'nowhere'} does not exist" in err
+
+
+def test_filter_engine_warns_that_a_missing_model_directory_is_not_used(tmp_path, caplog):
+    from fusiond.service.config import parse_config
+    from fusiond.service.daemon import load_engine
+
+    cfg = parse_config({"model": {"dir": str(tmp_path / "nowhere")}}, "f.toml")
+    _, model = load_engine(cfg)  # the default engine loads no cells: a warning, not an error
+    assert model["name"] == "filter"
+    assert f"model directory {tmp_path / 'nowhere'} does not exist" in caplog.text
