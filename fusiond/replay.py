@@ -37,8 +37,8 @@ import numpy as np
 
 from fusiond import protocol
 from fusiond.protocol import ProtocolError
+from fusiond.recording import SENSOR_STREAMS
 
-SENSOR_STREAMS = ("imu", "dmp", "pos")
 PROGRESS_MIN_MESSAGES = 20_000  # auto progress bar from this many messages (~30 s of one stylus with truth)
 _PROGRESS_EVERY = 512  # datagrams between progress-bar updates (tqdm costs ~1 us a call)
 _SENSOR_TYPES = (protocol.Imu, protocol.Dmp, protocol.Pos)
