@@ -15,6 +15,7 @@ import sys
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("fusiond.service.cli", "run the fusion daemon"),
+    "check-config": ("fusiond.service.check_cli", "validate a daemon config file as `run` would, and exit"),
     "status": ("fusiond.service.status_cli", "print the daemon's health (status socket)"),
     "replay": ("fusiond.replay", "run the fusion core over a recording"),
     "simulate": ("fusiond.sim.cli", "simulate the controllers: stream over UDP or write an MCAP session"),
@@ -28,12 +29,29 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class DefaultsHelpFormatter(argparse.HelpFormatter):
+    """Appends ``(default: X)`` to an option's help when it has a default worth showing.
+
+    Like :class:`argparse.ArgumentDefaultsHelpFormatter`, but silent for a default of None (an
+    unset option), for flags (``store_true``, ...) and when the help already says its default
+    (e.g. one read from the config dataclass that the option's None stands for).
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if (not action.option_strings or action.nargs == 0 or "default" in text
+                or action.default is None or action.default is argparse.SUPPRESS):  # flags have nargs 0
+            return text
+        return f"{text} (default: %(default)s)" if text else "default: %(default)s"
+
+
 def _top_parser() -> argparse.ArgumentParser:
+    width = max(map(len, COMMANDS))
     p = argparse.ArgumentParser(
         prog="fusiond",
         description="Visual-inertial fusion daemon for maglev haptic interaction.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="commands:\n" + "\n".join(f"  {n:<10} {h}" for n, (_, h) in COMMANDS.items())
+        epilog="commands:\n" + "\n".join(f"  {n:<{width}} {h}" for n, (_, h) in COMMANDS.items())
         + "\n\nRun 'fusiond COMMAND --help' for a command's options.",
     )
     p.add_argument("--version", action="store_true", help="print the version and exit")
@@ -60,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     name = argv[0]
     module_name, help_text = COMMANDS[name]
     module = importlib.import_module(module_name)
-    parser = argparse.ArgumentParser(prog=f"fusiond {name}", description=help_text)
+    parser = argparse.ArgumentParser(prog=f"fusiond {name}", description=help_text,
+                                     formatter_class=DefaultsHelpFormatter)
     module.add_arguments(parser)
     args = parser.parse_args(argv[1:])
     try:

@@ -218,3 +218,32 @@ def test_cosine_learning_rate_falls_from_lr_to_its_final_fraction():
     assert TrainConfig(lr=1e-2, epochs=11).lr_at(11) == 1e-2  # constant by default
     with pytest.raises(ValueError, match="lr_schedule"):
         TrainConfig(lr_schedule="step")
+
+
+def test_train_help_shows_the_defaults_of_the_config_dataclasses(capsys):
+    import re
+
+    from fusiond.cli import main as fusiond_main
+    from fusiond.learn.config import TrainConfig, default_model_config
+
+    with pytest.raises(SystemExit) as e:
+        fusiond_main(["train", "--help"])
+    assert e.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    t, o = TrainConfig(), default_model_config("orientation", 2)
+    for flag, value in (("--epochs", t.epochs), ("--batch", t.batch), ("--lr", f"{t.lr:g}"), ("--seed", t.seed),
+                        ("--hidden", o.hidden)):
+        assert re.search(rf"{flag} \S+ [^-]*\(default {re.escape(str(value))}\b", text), flag
+    assert "(default: False)" not in text and "(default: None)" not in text
+
+
+
+def test_train_refuses_a_file_that_is_not_a_recording_with_the_message_of_every_recording_command(tmp_path, capsys):
+    from fusiond.cli import main as fusiond_main
+
+    bad = tmp_path / "notes.mcap"
+    bad.write_text("not a recording\n")
+    assert fusiond_main(["train", "orientation", "--data", str(bad), "--out", str(tmp_path / "o.pt")]) == 2
+    assert capsys.readouterr().err == (f"fusiond train: {bad}: not an MCAP recording "
+                                       "(it does not start with the MCAP magic bytes)\n")
+    assert not (tmp_path / "o.pt").exists()
