@@ -703,6 +703,51 @@ static PyObject *dmp_update(PyObject *self, PyObject *const *args, Py_ssize_t na
     return kalman_result(rc, d2, dx);
 }
 
+#define M_LR 11
+
+/*
+ * ahead(m, w, alpha, a, d) -> (tip, q)
+ *
+ * The tip (mm) and orientation (wxyz, w >= 0) d s after the current tick, to second order
+ * (Estimator.ahead): phi = w d + alpha d^2 / 2, q(d) = q Exp(phi),
+ * tip(d) = p + v d + a d^2 / 2 + R(q(d)) r.
+ */
+static PyObject *ahead(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "ahead(m, w, alpha, a, d)");
+        return NULL;
+    }
+    double m[NM], w[3], al[3], a[3];
+    if (get_floats(args[0], m, NM, "m") < 0 || get_floats(args[1], w, 3, "w") < 0
+        || get_floats(args[2], al, 3, "alpha") < 0 || get_floats(args[3], a, 3, "a") < 0)
+        return NULL;
+    const double d = PyFloat_AsDouble(args[4]);
+    if (d == -1.0 && PyErr_Occurred())
+        return NULL;
+    const double h = 0.5 * d * d;
+    double dq[4], q[4], R[9], tip[3];
+    qexp(w[0] * d + al[0] * h, w[1] * d + al[1] * h, w[2] * d + al[2] * h, dq);
+    qmul(m, dq, q);
+    if (q[0] < 0.0)
+        for (int i = 0; i < 4; i++)
+            q[i] = -q[i];
+    qrot(q, R);
+    const double *r = m + M_LR;
+    for (int i = 0; i < 3; i++)
+        tip[i] = m[M_P + i] + m[M_V + i] * d + a[i] * h + R[3 * i] * r[0] + R[3 * i + 1] * r[1] + R[3 * i + 2] * r[2];
+    PyObject *t = tuple_of(tip, 3);
+    if (t == NULL)
+        return NULL;
+    PyObject *qq = tuple_of(q, 4);
+    if (qq == NULL) {
+        Py_DECREF(t);
+        return NULL;
+    }
+    return Py_BuildValue("(NN)", t, qq);
+}
+
 static PyMethodDef methods[] = {
     {"propagate_cov", (PyCFunction)(void (*)(void))propagate_cov, METH_FASTCALL,
      "propagate_cov(P, m, R, w, u, fc, fb, T, q1, q2, q3): the covariance step over T s, in place."},
@@ -714,6 +759,8 @@ static PyMethodDef methods[] = {
      "inject(m, dx, f): add the error estimate to the mean (m in place); (R, fb, fc, a) at the new state."},
     {"dmp_update", (PyCFunction)(void (*)(void))dmp_update, METH_FASTCALL,
      "dmp_update(P, m, w, q_m, dt, D, back, var, gate): a DMP fix's Kalman update; (d2, dx) or None."},
+    {"ahead", (PyCFunction)(void (*)(void))ahead, METH_FASTCALL,
+     "ahead(m, w, alpha, a, d): tip (mm) and orientation d s after the tick, to second order."},
     {"tip_sigma", (PyCFunction)(void (*)(void))tip_sigma, METH_FASTCALL,
      "tip_sigma(P, R, r, d): the published tip's per-axis 1-sigma, mm."},
     {NULL, NULL, 0, NULL},

@@ -743,6 +743,12 @@ class Estimator:
         publish the pose at the IMU sample's instant from a state that lags it by the
         sensors' filter delay.
         """
+        if _ekf is not None:
+            return _ekf.ahead(self.m, self.w_end, self.alpha, self.a_prev, d)  # the same, compiled
+        return self._ahead_py(d)
+
+    def _ahead_py(self, d: float):
+        """The reference of :meth:`ahead`."""
         m = self.m
         w, al = self.w_end, self.alpha
         h = 0.5 * d * d

@@ -156,3 +156,12 @@ def test_compiled_dmp_update_equals_the_reference(bridged):
     assert ra[0] == pytest.approx(rb[0], rel=1e-10)
     np.testing.assert_allclose(ra[1], rb[1], rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(a.P, b.P, rtol=1e-9, atol=1e-15)
+
+
+def test_compiled_look_ahead_equals_the_reference():
+    est = _state(17)
+    for d in (0.0, 0.004, -0.003):
+        tip, q = est.ahead(d)
+        tip_py, q_py = est._ahead_py(d)
+        assert tip == pytest.approx(tip_py, rel=1e-12, abs=1e-12)
+        assert q == pytest.approx(q_py, rel=1e-12, abs=1e-12) and q[0] >= 0.0
