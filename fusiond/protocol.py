@@ -277,6 +277,28 @@ def to_dict(msg: Message) -> dict:
 _packer = msgpack.Packer(use_bin_type=True)
 
 
+def encode_pose(dev: int, seq: int, ts: int, imu_seq: int, p, q, ypr, m: int, lat: int,
+                ps: float | None = None, qs: float | None = None, ov: int | None = None) -> bytes:
+    """The ``pose`` datagram of these fields: the bytes ``encode(Pose(...))`` gives (without ``tx``).
+
+    The daemon's publishing path (once per pose), written without the intermediate
+    :class:`Pose` (whose frozen construction costs more than the packing).
+    """
+    d = {"v": PROTOCOL_VERSION, "t": "pose", "dev": dev, "seq": seq, "ts": ts, "imu_seq": imu_seq,
+         "p": [float(p[0]), float(p[1]), float(p[2])], "q": [float(q[0]), float(q[1]), float(q[2]), float(q[3])],
+         "ypr": [float(ypr[0]), float(ypr[1]), float(ypr[2])], "m": m, "lat": lat}
+    if ps is not None:
+        d["ps"] = float(ps)
+    if qs is not None:
+        d["qs"] = float(qs)
+    if ov is not None:
+        d["ov"] = ov
+    data = _packer.pack(d)
+    if len(data) > MAX_DATAGRAM:
+        raise ProtocolError("too_large", f"{len(data)} bytes > {MAX_DATAGRAM}")
+    return data
+
+
 def encode(msg: Message) -> bytes:
     """Serialize ``msg`` to one datagram (MessagePack map).
 
@@ -371,6 +393,31 @@ def _position(d: dict, key: str, limits: Limits) -> Vec3:
 
 
 def _imu(d: dict, limits: Limits) -> Imu:
+    """An ``imu`` map; the common well-formed case checked inline (200-4000 a second on the hot path).
+
+    Anything the inline checks do not accept (a missing key, a wrong type, a value out of
+    range, NaN: comparisons with NaN are false) goes through :func:`_imu_checked`, which
+    names the reason; both return the same :class:`Imu` for a valid map.
+    """
+    get = d.get
+    dev, seq, ts, a, g, tx, n = get("dev"), get("seq"), get("ts"), get("a"), get("g"), get("tx"), get("n")
+    if (type(dev) is int and 0 <= dev <= 255 and type(seq) is int and 0 <= seq <= UINT32_MAX
+            and type(ts) is int and 0 <= ts <= UINT64_MAX
+            and (tx is None or (type(tx) is int and 0 <= tx <= UINT64_MAX))
+            and (n is None or (type(n) is int and 1 <= n <= 65535))
+            and type(a) is tuple and len(a) == 3 and type(g) is tuple and len(g) == 3):
+        a0, a1, a2 = a
+        g0, g1, g2 = g
+        am, gm = limits.accel_max, limits.gyro_max
+        if (type(a0) is float and type(a1) is float and type(a2) is float and type(g0) is float
+                and type(g1) is float and type(g2) is float
+                and -am <= a0 <= am and -am <= a1 <= am and -am <= a2 <= am
+                and -gm <= g0 <= gm and -gm <= g1 <= gm and -gm <= g2 <= gm):
+            return Imu(dev, seq, ts, a, g, tx, n)
+    return _imu_checked(d, limits)
+
+
+def _imu_checked(d: dict, limits: Limits) -> Imu:
     dev, seq, ts, tx = _head(d)
     a = _vec(d, "a", 3)
     _bound(a, "a", limits.accel_max)

@@ -431,3 +431,48 @@ def test_merged_sample_keys_round_trip_and_a_bad_one_is_rejected_by_name(value, 
         with pytest.raises(ProtocolError) as exc:
             decode(msgpack.packb(d))
         assert exc.value.reason == reason
+
+
+# -- the hot-path shortcuts give what the general path gives ---------------------------------------
+
+
+@pytest.mark.parametrize("extra", [{}, {"tx": 99}, {"n": 3}, {"tx": 5, "n": 1}])
+def test_imu_fast_path_decodes_what_the_checked_path_decodes(extra):
+    from fusiond.protocol import _imu_checked
+    d = {"v": 1, "t": "imu", "dev": 2, "seq": 7, "ts": 123456, "a": (0.1, -0.2, 9.8), "g": (0.01, 0.0, -3.0), **extra}
+    data = msgpack.packb(d)
+    assert decode(data) == _imu_checked(msgpack.unpackb(data, use_list=False), DEFAULT_LIMITS)
+
+
+@pytest.mark.parametrize("bad, reason", [
+    ({"a": (float("nan"), 0.0, 9.8)}, "non_finite"),
+    ({"a": (float("inf"), 0.0, 9.8)}, "non_finite"),
+    ({"a": (1e6, 0.0, 9.8)}, "out_of_range"),
+    ({"g": (0.0, 0.0)}, "bad_type"),
+    ({"a": (1, 0, 9)}, None),  # integers are numbers: accepted by the checked path
+    ({"seq": -1}, "out_of_range"),
+    ({"dev": 256}, "out_of_range"),
+    ({"n": 0}, "out_of_range"),
+    ({"tx": "x"}, "bad_type"),
+])
+def test_imu_outside_the_fast_path_gets_the_checked_paths_answer(bad, reason):
+    d = {"v": 1, "t": "imu", "dev": 2, "seq": 7, "ts": 123456, "a": (0.1, -0.2, 9.8), "g": (0.01, 0.0, -3.0)}
+    d.update(bad)
+    data = msgpack.packb(d)
+    if reason is None:
+        m = decode(data)
+        assert m.a == (1.0, 0.0, 9.0) and all(type(c) is float for c in m.a)
+    else:
+        with pytest.raises(ProtocolError) as ei:
+            decode(data)
+        assert ei.value.reason == reason
+
+
+@pytest.mark.parametrize("ps, qs, ov", [(None, None, None), (0.25, 0.1, None), (0.3, None, 4)])
+def test_pose_datagram_is_the_bytes_of_the_pose_message(ps, qs, ov):
+    import numpy as np
+
+    from fusiond.core.poses import PoseEstimate, pose_datagram, pose_message
+    pe = PoseEstimate(3, 41, 987654, (1.0, np.float64(2.5), 3), (1.0, 0.0, 0.0, 0.0), (10.0, -5.0, 0.5), 3, 900000,
+                      ps, qs, ov)
+    assert pose_datagram(pe, 12, 321) == encode(pose_message(pe, 12, 321))

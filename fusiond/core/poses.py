@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fusiond.protocol import encode_pose
+
 __all__ = ["PoseEstimate", "pose_message", "ypr_to_quat", "wrap180", "wrap180_array", "CASES", "cases_of", "qmul",
            "qexp", "qlog", "qrot_matrix"]
 
@@ -101,6 +103,12 @@ def wrap180(x: float) -> float:
 def wrap180_array(x):
     """:func:`wrap180` for arrays (degrees into ``[-180, 180)``)."""
     return (np.asarray(x, dtype=np.float64) + 180.0) % 360.0 - 180.0
+
+
+def pose_datagram(pe: "PoseEstimate", seq: int, lat_us: int) -> bytes:
+    """``encode(pose_message(pe, seq, lat_us))``, the same bytes, without building the message (hot path)."""
+    return encode_pose(pe.dev, seq, pe.ts_us, pe.imu_seq, pe.p, pe.q, pe.ypr, int(pe.m), int(lat_us), pe.p_sigma_mm,
+                       pe.q_sigma_deg, pe.merged)
 
 
 def pose_message(pe: "PoseEstimate", seq: int, lat_us: int):

@@ -43,7 +43,7 @@ import msgpack
 
 import fusiond
 from fusiond.core.overload import merge_stale
-from fusiond.core.poses import pose_message
+from fusiond.core.poses import pose_datagram
 from fusiond.protocol import LEASE_S, MAX_DATAGRAM, SENSOR_TYPES, Ack, Dmp, Imu, Pos, ProtocolError, Sub, Unsub, decode, encode
 from fusiond.service.access import AllowList, LeaseTable, SenderPolicy
 from fusiond.service.config import ConfigError, DaemonConfig, parse_hostport
@@ -617,7 +617,7 @@ class Daemon:
                 self.latency.add(_time_ns() // 1000 - pe.arrival_us)
                 continue
             sent_us = _time_ns() // 1000
-            data = encode(pose_message(pe, seq, sent_us - pe.arrival_us))  # lat = send time - arrival, us
+            data = pose_datagram(pe, seq, sent_us - pe.arrival_us)  # lat = send time - arrival, us
             ok = 0
             for addr in targets:
                 ok += self._sendto(sock, data, addr)
