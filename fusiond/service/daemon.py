@@ -123,7 +123,7 @@ def load_engine(cfg: DaemonConfig):
         info["kernel"] = KERNEL  # the filter's hot loops: compiled ("c") or the pure-Python reference
         if KERNEL != "c" and info.get("estimator") == "filter":
             log.warning("the compiled filter kernel (fusiond/core/_ekf.c) is not built: running the pure-Python "
-                        "path, about 1.5x the CPU per tick; rebuild with `pip install -e .` where a C compiler is")
+                        "path, about twice the core's CPU; rebuild with `pip install -e .` where a C compiler is")
     if cfg.core.slow_tick_us:
         from fusiond.core.floor import SlowFusion
 
