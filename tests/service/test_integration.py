@@ -85,6 +85,9 @@ def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path,
         assert doc["state"] == "initializing" and doc["ticks"] == 0
         # the default engine, the filter, loads no cells: its model is named by its noise model's digest
         assert doc["model"]["name"] == "filter" and len(doc["model"]["sha256"]) == 64
+        from fusiond.core.estimator import KERNEL  # the daemon runs the same build as this process
+
+        assert doc["model"]["kernel"] == KERNEL
         ingest, publish = addr_of(doc["ingest"]), addr_of(doc["publish"])
         receiver = PoseReceiver(publish)
         receiver.start()
