@@ -9,7 +9,8 @@ import pytest
 from fusiond.core import estimator as E
 from fusiond.core import poses as Q
 
-_ekf = pytest.importorskip("fusiond.core._ekf", reason="the compiled kernel is not built (setup.py)")
+_ekf = E._ekf
+pytestmark = pytest.mark.skipif(_ekf is None, reason="the compiled kernel is not built (setup.py); test_estimator checks it is where it can be")
 
 
 def _state(seed: int) -> E.Estimator:

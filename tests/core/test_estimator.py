@@ -249,3 +249,15 @@ def test_fix_older_than_the_history_is_dropped_and_the_same_fix_twice_is_ignored
     m = list(est.m)
     assert tl.file(POS, 5000 * 395, 2, (0.0, 0.0, 20.0), 2500) != APPLIED  # a duplicate: filed once
     assert est.m == m
+
+
+def test_the_kernel_is_built_where_a_c_compiler_is():
+    import importlib.util
+    import os
+    import shutil
+
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        pytest.skip("no C compiler on this host: the pure-Python path is what runs")
+    assert importlib.util.find_spec("fusiond.core._ekf") is not None, (
+        "a C compiler is here but fusiond.core._ekf was not built: `pip install -e .` (setup.py)")
+    assert E.KERNEL == "c" or os.environ.get("FUSIOND_PURE_PYTHON")
