@@ -146,27 +146,34 @@ static PyObject *propagate_cov(PyObject *self, PyObject *const *args, Py_ssize_t
             for (int l = 0; l < 3; l++)
                 B[6 + i][29 + 3 * j + l] = k * R[3 * i + j] * f[l];
     }
-    /* X = B P (9 x N), from the non-zero columns of each row of B */
+    /* the non-zero columns of each row of B (at most 12 of 38: 72 in all) */
+    int nz_col[NDYN][N], nz_n[NDYN];
+    for (int i = 0; i < NDYN; i++) {
+        nz_n[i] = 0;
+        for (int col = 0; col < N; col++)
+            if (B[i][col] != 0.0)
+                nz_col[i][nz_n[i]++] = col;
+    }
+    /* X = B P (9 x N), over those columns */
     double X[NDYN][N];
     for (int i = 0; i < NDYN; i++) {
         double *x = X[i];
         memset(x, 0, sizeof X[i]);
-        for (int col = 0; col < N; col++) {
+        for (int t = 0; t < nz_n[i]; t++) {
+            const int col = nz_col[i][t];
             const double b = B[i][col];
-            if (b == 0.0)
-                continue;
             const double *p = P + col * N;
             for (int j = 0; j < N; j++)
                 x[j] += b * p[j];
         }
     }
-    /* X B^T (9 x 9) */
+    /* X B^T (9 x 9), over the non-zero columns of B's row j */
     double XB[NDYN][NDYN];
     for (int i = 0; i < NDYN; i++)
         for (int j = 0; j < NDYN; j++) {
             double s = 0.0;
-            for (int col = 0; col < N; col++)
-                s += X[i][col] * B[j][col];
+            for (int t = 0; t < nz_n[j]; t++)
+                s += X[i][nz_col[j][t]] * B[j][nz_col[j][t]];
             XB[i][j] = s;
         }
     /* P[:9, :] += X;  P[:, :9] += X^T;  P[:9, :9] += X B^T */
