@@ -32,7 +32,6 @@ from fusiond.core.estimator import M_DTS, M_LEVER, XLR, XTH, Estimator, NoiseMod
 from fusiond.core.timeline import APPLIED, ORI, POS, REJECTED, TOO_OLD, Timeline
 from fusiond.protocol import M_ORI, M_POS, quat_to_ypr_deg
 from fusiond.core.poses import wrap180
-from fusiond.core.residual import residual_row
 
 __all__ = ["FilterEngine"]
 
@@ -136,6 +135,8 @@ class FilterEngine:
     def _correct(self):
         """The tick's residual correction from the cells (called once the tick's mean is propagated)."""
         ro, rp = (self._ro, self._rp) if self._res is not None else (np.zeros(9, np.float32), np.zeros(9, np.float32))
+        from fusiond.core.residual import residual_row  # only with residual cells or a capture: not at start-up
+
         residual_row(self.est, ro, rp)
         if self.capture is not None:
             self.capture.append((self._t, ro.copy(), rp.copy()))
