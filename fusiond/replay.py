@@ -413,6 +413,82 @@ def accuracy_against_truth(path: str | Path, poses, rec=None) -> dict:
     return out
 
 
+METRIC_NOTE = ("position MAE = mean |e| over x, y, z at each pose's instant (the README's metric); "
+               "orientation with one constant rotation (DMP frame vs truth) fitted out")
+
+
+def stereo_gaps(pos: dict) -> tuple[int, float]:
+    """Runs of stereo frames without a fix (occlusions, marker out of view) and their total length.
+
+    Parameters
+    ----------
+    pos : dict of str to ndarray
+        One stylus's ``pos`` arrays of a :class:`fusiond.recording.Recording` (``ts`` us, ``p`` mm, NaN
+        where the frame had no fix), in arrival order.
+
+    Returns
+    -------
+    (int, float)
+        Number of gaps and their summed length, s (from a gap's first fixless frame to the next fix's
+        sample instant, on the camera's clock; a gap still open at the end runs to the last frame).
+    """
+    ts = np.asarray(pos.get("ts", []), dtype=np.int64)
+    if len(ts) == 0:
+        return 0, 0.0
+    order = np.argsort(ts, kind="stable")
+    ts = ts[order]
+    miss = np.isnan(np.asarray(pos["p"], dtype=float)[order]).any(axis=1)
+    n, total, start = 0, 0.0, None
+    for t, m in zip(ts.tolist(), miss.tolist()):
+        if m and start is None:
+            start, n = t, n + 1
+        elif not m and start is not None:
+            total += (t - start) / 1e6
+            start = None
+    if start is not None:
+        total += (int(ts[-1]) - start) / 1e6
+    return n, total
+
+
+def session_conditions(rec) -> dict:
+    """Per stylus, the conditions a replay's figures hold for.
+
+    Returns
+    -------
+    dict
+        ``{dev: {...}}`` with ``stereo_gaps`` and ``stereo_gap_s`` (:func:`stereo_gaps`) for every
+        recording and, for a simulated one (metadata ``sim_params``), ``seed``, ``family``,
+        ``stereo_latency_ms`` and ``occlusions_per_min`` as that stylus drew them.
+    """
+    meta = rec.metadata or {}
+    params: dict = {}
+    try:
+        params = {int(p["dev"]): p for p in json.loads(meta.get("sim_params", "[]"))}
+    except (ValueError, TypeError, KeyError):
+        params = {}
+    out = {}
+    for dev in rec.devs:
+        n, gap_s = stereo_gaps(rec.pos.get(dev, {}))
+        entry: dict = {"stereo_gaps": n, "stereo_gap_s": round(gap_s, 2)}
+        p = params.get(dev)
+        if p is not None:
+            entry["seed"] = json.loads(meta["seed"]) if "seed" in meta else None
+            entry["family"] = p.get("motion", {}).get("family")
+            entry["stereo_latency_ms"] = round(float(p["stereo"]["latency_ms"]), 1)
+            entry["occlusions_per_min"] = round(float(p["stereo"]["occlusions_per_min"]), 2)
+        out[int(dev)] = entry
+    return out
+
+
+def _fmt_conditions(c: dict) -> str:
+    parts = []
+    if "seed" in c:
+        parts.append(f"simulated seed {c['seed']}, {c['family']} motion, stereo {c['stereo_latency_ms']:g} ms late, "
+                     f"occlusion rate {c['occlusions_per_min']:g}/min")
+    parts.append(f"{c['stereo_gaps']} stereo gaps ({c['stereo_gap_s']:.1f} s without a fix)")
+    return "  conditions: " + "; ".join(parts)
+
+
 def compare_with_recorded(rec, poses) -> dict:
     """Per stylus, whether the replayed poses equal the ``pose`` channel a live run recorded.
 
@@ -567,6 +643,7 @@ def main(args: argparse.Namespace) -> int:
     rec = load_recording(path)
     acc = accuracy_against_truth(path, res.poses, rec)
     same = compare_with_recorded(rec, res.poses)
+    cond = session_conditions(rec) if acc else {}
     missing = missing_config_keys(rec.metadata)
     if missing:
         from fusiond.core.fusion import FusionConfig
@@ -587,6 +664,8 @@ def main(args: argparse.Namespace) -> int:
         "session_s": round(res.span_us / 1e6, 3),
         "speed": args.speed,
         "accuracy": acc,
+        "conditions": {str(d): c for d, c in cond.items()},
+        "metric": METRIC_NOTE if acc else None,
         "recorded_poses": same,
         "config_keys_not_recorded": missing,
         "out": None if out is None else str(out),
@@ -601,9 +680,13 @@ def main(args: argparse.Namespace) -> int:
         print("  rejected: " + ", ".join(f"{k} {v}" for k, v in summary["rejected"].items()))
     for dev, entry in acc.items():
         print(f" stylus {dev} against the truth channel:")
+        if dev in cond:
+            print(_fmt_conditions(cond[dev]))
         print(_fmt_acc("fused", entry["fused"]))
         if "hold_newest_fix" in entry:
             print(_fmt_acc("hold newest fix", entry["hold_newest_fix"]))
+    if acc:
+        print(f"  ({METRIC_NOTE})")
     for dev, s in same.items():
         verdict = "identical to" if s["identical"] else "DIFFERENT from"
         print(f" stylus {dev}: {s['replayed']} replayed poses {verdict} the {s['recorded']} recorded ones")

@@ -4,6 +4,11 @@
 session starts on the wall clock now, and each datagram is sent when the wall clock
 reaches its simulated arrival time.  ``--out FILE.mcap`` writes a whole session,
 with its ground truth, through :func:`fusiond.recording.write_session`.
+
+By default a session has the README's "lab timing" (:func:`fusiond.sim.config.lab_timing`):
+stereo fixes 35 ms late, 3 occlusions a minute; ``--stereo-latency`` and ``--occlusions``
+change them, ``--drawn-timing`` draws both per stylus from their ranges (20-60 ms, 0-8 a
+minute), as ``SimConfig()`` does.
 """
 
 from __future__ import annotations
@@ -16,7 +21,8 @@ import threading
 import time
 from dataclasses import replace
 
-from fusiond.sim.config import FAMILIES, ConfigError, SimConfig, family_config
+from fusiond.sim.config import (FAMILIES, LAB_OCCLUSIONS_PER_MIN, LAB_STEREO_LATENCY_MS, ConfigError, SimConfig,
+                                family_config, lab_timing, timing_summary)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,10 +43,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--still", action="store_true", help="hold the stylus still and level")
     parser.add_argument("--noise-free", action="store_true", help="switch every sensor imperfection off")
     parser.add_argument("--nominal", action="store_true", help="use nominal parameters instead of random draws")
+    timing = parser.add_argument_group("timing (default: the README's lab timing)")
+    timing.add_argument("--stereo-latency", type=float, default=LAB_STEREO_LATENCY_MS, metavar="MS",
+                        help=f"stereo exposure -> send latency, ms (default {LAB_STEREO_LATENCY_MS:g})")
+    timing.add_argument("--occlusions", type=float, default=LAB_OCCLUSIONS_PER_MIN, metavar="PER_MIN",
+                        help=f"occlusions a minute, each 0.1-2 s (default {LAB_OCCLUSIONS_PER_MIN:g}; 0: none)")
+    timing.add_argument("--drawn-timing", action="store_true",
+                        help="draw the stereo latency (20-60 ms) and occlusion rate (0-8 a minute) per stylus "
+                             "instead (SimConfig's own default)")
 
 
 def _config(args: argparse.Namespace) -> SimConfig:
-    cfg = family_config(args.family, SimConfig(imu_rate_hz=args.imu_rate, randomize=not args.nominal))
+    base = SimConfig(imu_rate_hz=args.imu_rate, randomize=not args.nominal)
+    if not args.drawn_timing:
+        base = lab_timing(base, args.stereo_latency, args.occlusions)
+    cfg = family_config(args.family, base)
     if args.warmup is not None:
         cfg = replace(cfg, dmp=replace(cfg.dmp, warmup_s=args.warmup))
     if args.still:
@@ -67,7 +84,7 @@ def _stream(args: argparse.Namespace, cfg: SimConfig) -> int:
     counts = {"imu": 0, "dmp": 0, "pos": 0}
     late = 0
     print(f"simulate: {args.styluses} stylus(es), {cfg.motion.family} motion, seed {args.seed}, "
-          f"IMU {cfg.imu_rate_hz:g} Hz -> udp://{host}:{port}"
+          f"IMU {cfg.imu_rate_hz:g} Hz, {timing_summary(cfg)} -> udp://{host}:{port}"
           + ("" if args.duration is None else f" for {args.duration:g} s") + " (Ctrl-C stops)", file=sys.stderr)
     # A producer thread generates ahead (a chunk takes milliseconds), so sending never waits for it.
     sys.setswitchinterval(0.0005)
@@ -126,6 +143,7 @@ def _write(args: argparse.Namespace, cfg: SimConfig) -> int:
     c = session.counts
     print(f"simulate: wrote {args.out}: {n} messages (imu={c['imu']} dmp={c['dmp']} pos={c['pos']} "
           f"truth={c['truth']}), {duration:g} s x {args.styluses} stylus(es), {cfg.motion.family} motion, "
+          f"{timing_summary(cfg)}, "
           f"{time.perf_counter() - t:.1f} s")
     return 0
 

@@ -385,6 +385,57 @@ def family_config(name: str, base: SimConfig | None = None) -> SimConfig:
                    imu=replace(base.imu, lever_arm_mm=lever))
 
 
+LAB_STEREO_LATENCY_MS = 35.0  # "lab timing" of the README's headline and docs/LEARNING.md (bench/accuracy.py)
+LAB_OCCLUSIONS_PER_MIN = 3.0
+
+
+def lab_timing(base: SimConfig | None = None, stereo_latency_ms: float = LAB_STEREO_LATENCY_MS,
+               occlusions_per_min: float = LAB_OCCLUSIONS_PER_MIN) -> SimConfig:
+    """``base`` with the stereo latency and the occlusion rate fixed instead of drawn.
+
+    The README's headline figures and ``bench/accuracy.py`` use "lab timing":
+    every stereo fix 35 ms late (exposure to send) and a Poisson rate of 3
+    occlusions a minute (each 0.1-2 s); every other parameter is still drawn
+    from its range.  ``fusiond simulate`` writes these conditions by default.
+
+    Parameters
+    ----------
+    base : SimConfig, optional
+        Configuration to start from (default ``SimConfig()``, whose stereo latency
+        is drawn in 20-60 ms and occlusion rate in 0-8 a minute).
+    stereo_latency_ms : float
+        Exposure -> send latency of every stereo frame, ms (>= 0).
+    occlusions_per_min : float
+        Poisson rate of occlusion gaps, per minute (>= 0).
+
+    Returns
+    -------
+    SimConfig
+
+    Raises
+    ------
+    ConfigError
+        A negative latency or rate (the message names it).
+    """
+    if not stereo_latency_ms >= 0:
+        raise ConfigError(f"stereo latency must be >= 0 ms, got {stereo_latency_ms}")
+    if not occlusions_per_min >= 0:
+        raise ConfigError(f"occlusions per minute must be >= 0, got {occlusions_per_min}")
+    base = SimConfig() if base is None else base
+    return replace(base, stereo=replace(base.stereo, latency_ms=fixed(float(stereo_latency_ms)),
+                                        occlusions_per_min=fixed(float(occlusions_per_min))))
+
+
+def timing_summary(cfg: SimConfig) -> str:
+    """A configuration's stereo timing in words, e.g. ``"stereo 35 ms late, 3 occlusions/min"``."""
+    lat, occ = cfg.stereo.latency_ms, cfg.stereo.occlusions_per_min
+    drawn = lambda r: cfg.randomize and r.lo != r.hi  # noqa: E731
+    lat_text = f"stereo {lat.lo:g}-{lat.hi:g} ms late (drawn)" if drawn(lat) else f"stereo {lat.nominal:g} ms late"
+    occ_text = (f"{occ.lo:g}-{occ.hi:g} occlusions/min (drawn)" if drawn(occ)
+                else f"{occ.nominal:g} occlusions/min")
+    return f"{lat_text}, {occ_text}"
+
+
 def config_to_dict(obj: Any) -> Any:
     """A JSON-friendly nested dict of a configuration (for metadata)."""
     if is_dataclass(obj):
