@@ -308,3 +308,29 @@ def test_replay_names_the_fusion_keys_an_older_recording_lacks():
     old = {k: v for k, v in full.items() if k not in ("defer_fix_work", "coast_tau_s")}
     assert missing_config_keys({"fusion_config": json.dumps(old)}) == ["coast_tau_s", "defer_fix_work"]
     assert missing_config_keys({}) == []  # a simulated session records no fusion_config
+
+
+def test_cli_prints_the_sessions_conditions_and_the_metric_beside_its_figures(one_stylus_file, small_model_dir,
+                                                                             capsys):
+    rc = cli(["replay", str(one_stylus_file), "--model", str(small_model_dir)])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    # fusiond simulate's default: the README's lab timing
+    assert "conditions: simulated seed 3, general motion, stereo 35 ms late, occlusion rate 3/min" in text
+    assert "stereo gaps" in text and "mean |e| over x, y, z" in text
+    assert cli(["replay", str(one_stylus_file), "--model", str(small_model_dir), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    cond = summary["conditions"]["0"]
+    assert cond["stereo_latency_ms"] == 35.0 and cond["occlusions_per_min"] == 3.0 and cond["seed"] == 3
+    assert cond["stereo_gaps"] >= 0 and "mean |e|" in summary["metric"]
+
+
+def test_stereo_gaps_counts_runs_of_fixless_frames_and_their_length():
+    from fusiond.replay import stereo_gaps
+
+    nan = [np.nan] * 3
+    p = np.array([[0, 0, 0], nan, nan, [1, 1, 1], nan, [2, 2, 2], nan], dtype=float)
+    ts = np.arange(len(p)) * 50_000  # 20 Hz
+    n, total = stereo_gaps({"ts": ts, "p": p})
+    assert n == 3
+    assert total == pytest.approx(0.10 + 0.05 + 0.0)  # the last gap is still open at the last frame

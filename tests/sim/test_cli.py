@@ -68,3 +68,31 @@ def test_simulate_family_option_writes_that_family_and_rejects_unknown_names(tmp
     with pytest.raises(SystemExit):
         main(["simulate", "--help"])
     assert "general, palpation, reach, tilt" in " ".join(capsys.readouterr().out.split())
+
+
+def test_simulate_writes_the_readmes_lab_timing_by_default_and_draws_it_on_request(tmp_path, capsys):
+    import json
+
+    from fusiond.recording import read_metadata
+
+    lab = tmp_path / "lab.mcap"
+    assert main(["simulate", "--out", str(lab), "--duration", "1", "--seed", "2"]) == 0
+    assert "stereo 35 ms late, 3 occlusions/min" in capsys.readouterr().out
+    stereo = json.loads(read_metadata(str(lab))["sim_params"])[0]["stereo"]
+    assert stereo["latency_ms"] == 35.0 and stereo["occlusions_per_min"] == 3.0
+
+    other = tmp_path / "other.mcap"
+    assert main(["simulate", "--out", str(other), "--duration", "1", "--seed", "2",
+                 "--stereo-latency", "50", "--occlusions", "0"]) == 0
+    stereo = json.loads(read_metadata(str(other))["sim_params"])[0]["stereo"]
+    assert stereo["latency_ms"] == 50.0 and stereo["occlusions_per_min"] == 0.0
+    capsys.readouterr()
+
+    drawn = tmp_path / "drawn.mcap"
+    assert main(["simulate", "--out", str(drawn), "--duration", "1", "--seed", "2", "--drawn-timing"]) == 0
+    assert "stereo 20-60 ms late (drawn), 0-8 occlusions/min (drawn)" in capsys.readouterr().out
+    stereo = json.loads(read_metadata(str(drawn))["sim_params"])[0]["stereo"]
+    assert 20.0 <= stereo["latency_ms"] <= 60.0 and stereo["latency_ms"] != 35.0
+
+    assert main(["simulate", "--out", str(tmp_path / "never.mcap"), "--occlusions", "-1"]) == 2
+    assert "occlusions per minute" in capsys.readouterr().err
