@@ -403,18 +403,21 @@ def accuracy_against_truth(path: str | Path, poses, rec=None) -> dict:
             continue
         ts, p, q, arr = cols["ts"][sel], cols["p"][sel], cols["q"][sel], cols["arrival"][sel]
         entry = {"fused": pose_errors(ts, p, q, truth["ts"], truth["p"], truth["q"])}
+        _add_two_sided(entry["fused"], ts, q, truth)
         if dev in rec.pos and dev in rec.dmp:
             hp, vp = hold_newest(arr, rec.pos[dev]["arrival"], rec.pos[dev]["p"])
             hq, vq = hold_newest(arr, rec.dmp[dev]["arrival"], rec.dmp[dev]["q"])
             ok = vp & vq
             if ok.any():
                 entry["hold_newest_fix"] = pose_errors(ts[ok], hp[ok], hq[ok], truth["ts"], truth["p"], truth["q"])
+                _add_two_sided(entry["hold_newest_fix"], ts[ok], hq[ok], truth)
         out[int(dev)] = entry
     return out
 
 
-METRIC_NOTE = ("position MAE = mean |e| over x, y, z at each pose's instant (the README's metric); "
-               "orientation with one constant rotation (DMP frame vs truth) fitted out")
+METRIC_NOTE = ("position MAE = mean |e| over x, y, z at each pose's instant (the README's metric); orientation MAE "
+               "with one constant rotation (the DMP's heading) fitted out, and with its mounting fitted out too "
+               "(the README's metric)")
 
 
 def stereo_gaps(pos: dict) -> tuple[int, float]:
@@ -487,6 +490,20 @@ def _fmt_conditions(c: dict) -> str:
                      f"occlusion rate {c['occlusions_per_min']:g}/min")
     parts.append(f"{c['stereo_gaps']} stereo gaps ({c['stereo_gap_s']:.1f} s without a fix)")
     return "  conditions: " + "; ".join(parts)
+
+
+def _add_two_sided(errors: dict, ts, q, truth) -> None:
+    """Add ``ori_mae_both_deg``: orientation MAE with both constant rotations (heading, mounting) fitted out.
+
+    The README's orientation metric (:func:`fusiond.metrics.orientation_error_deg` with ``align="both"``).
+    """
+    from fusiond.metrics import interpolate_reference, orientation_error_deg
+
+    if not errors.get("n"):
+        return
+    _, rq, valid = interpolate_reference(truth["ts"], truth["p"], truth["q"], ts)
+    if valid.sum() >= 10:
+        errors["ori_mae_both_deg"] = float(orientation_error_deg(np.asarray(q)[valid], rq[valid], align="both").mean())
 
 
 def compare_with_recorded(rec, poses) -> dict:
@@ -602,8 +619,10 @@ def _fmt_acc(name: str, e: dict) -> str:
     if not e or not e.get("n"):
         return f"  {name:<16} (no samples)"
     ypr = e["ori_mae_ypr_deg"]
+    both = f", {e['ori_mae_both_deg']:.4f} with the mounting fitted out too" if "ori_mae_both_deg" in e else ""
     return (f"  {name:<16} position MAE {e['pos_mae_mm']:.3f} mm (p99 |e| {e['pos_p99_mm']:.3f} mm)   "
-            f"orientation MAE {e['ori_mae_deg']:.4f} deg (yaw/pitch/roll {ypr[0]:.4f}/{ypr[1]:.4f}/{ypr[2]:.4f})")
+            f"orientation MAE {e['ori_mae_deg']:.4f} deg (yaw/pitch/roll {ypr[0]:.4f}/{ypr[1]:.4f}/{ypr[2]:.4f}"
+            f"{both})")
 
 
 def _err(text: str) -> int:

@@ -323,6 +323,10 @@ def test_cli_prints_the_sessions_conditions_and_the_metric_beside_its_figures(on
     cond = summary["conditions"]["0"]
     assert cond["stereo_latency_ms"] == 35.0 and cond["occlusions_per_min"] == 3.0 and cond["seed"] == 3
     assert cond["stereo_gaps"] >= 0 and "mean |e|" in summary["metric"]
+    fused = summary["accuracy"]["0"]["fused"]
+    # the README's orientation metric, heading and mounting fitted out: a few hundredths of a degree, not a
+    # one-offset figure that keeps the DMP's mounting tilt (~1 deg on some seeds)
+    assert 0 <= fused["ori_mae_both_deg"] < 0.5
 
 
 def test_stereo_gaps_counts_runs_of_fixless_frames_and_their_length():
