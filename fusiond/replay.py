@@ -488,7 +488,8 @@ def _fmt_conditions(c: dict) -> str:
     if "seed" in c:
         parts.append(f"simulated seed {c['seed']}, {c['family']} motion, stereo {c['stereo_latency_ms']:g} ms late, "
                      f"occlusion rate {c['occlusions_per_min']:g}/min")
-    parts.append(f"{c['stereo_gaps']} stereo gaps ({c['stereo_gap_s']:.1f} s without a fix)")
+    n = c["stereo_gaps"]
+    parts.append(f"{n} stereo gap{'' if n == 1 else 's'} ({c['stereo_gap_s']:.1f} s without a fix)")
     return "  conditions: " + "; ".join(parts)
 
 
