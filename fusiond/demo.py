@@ -251,7 +251,7 @@ LIVE_HEADER = (f"{'t':>6} {'imu':>7} {'dmp':>7} {'pos':>7} {'poses':>7} {'lat p5
 
 def _live_line(t_s: float, rates: dict, poses_per_s: float, lat: np.ndarray, pe: np.ndarray, oe: np.ndarray,
                state: str) -> str:
-    """One row of the live table (units in :data:`LIVE_HEADER`; ``dq`` reads ``align`` while the DMP offset is fitted)."""
+    """One row of the live table (units in :data:`LIVE_HEADER`; ``dq`` reads ``align`` until the offsets are fitted)."""
     r = " ".join(f"{rates[k]:7.1f}" for k in STREAMS)
     lat = lat if len(lat) else np.zeros(1)
     dp = f"{np.mean(pe):7.3f}" if len(pe) else f"{'-':>7}"
@@ -380,7 +380,8 @@ def build_figure(client_poses: list, sim: _Simulator, dev: int = 0):
     ax.axvspan(lo, hi, color="gold", alpha=0.3, label=f"zoom ({why})")
     for a, b in spans:
         ax.axvspan(a, b, color="0.5", alpha=0.25)
-    ax.set_title(f"whole session: tip position, fusiond 200 Hz (thin) over the truth (thick grey); grey bands: occlusions")
+    ax.set_title("whole session: tip position, fusiond 200 Hz (thin) over the truth (thick grey); "
+                 "grey bands: occlusions")
     ax.set_ylabel("position (mm)")
     ax.legend(loc="upper right", fontsize=8, ncol=4)
 
@@ -516,18 +517,18 @@ def main(args: argparse.Namespace) -> int:
     if len(pe):
         print(f"  against truth (the live table's metrics): |position error| {np.mean(pe):.3f} mm, "
               f"orientation {np.nanmean(oe):.4f} deg")
-    k = tracks(client.poses, sim)
-    if k is not None:
-        print(f"  stylus 0, the README's metrics: position MAE (mean |e| over x, y, z) fusiond {np.mean(k.pe_axes):.3f} mm "
-              f"vs hold newest stereo fix {np.nanmean(k.he_axes):.3f} mm; orientation MAE (heading and mounting "
-              f"fitted out) fusiond {np.nanmean(k.oe):.3f} deg vs hold newest DMP fix {np.nanmean(k.hoe):.3f} deg; "
-              f"{len(k.spans)} occlusion(s)")
+    trk = tracks(client.poses, sim)
+    if trk is not None:
+        print(f"  stylus 0, the README's metrics: position MAE (mean |e| over x, y, z) fusiond "
+              f"{np.mean(trk.pe_axes):.3f} mm vs hold newest stereo fix {np.nanmean(trk.he_axes):.3f} mm; "
+              f"orientation MAE (heading and mounting fitted out) fusiond {np.nanmean(trk.oe):.3f} deg vs hold "
+              f"newest DMP fix {np.nanmean(trk.hoe):.3f} deg; {len(trk.spans)} occlusion(s)")
     if status:
         src = status.get("sources", {})
         print("  ingest per stream: " + ", ".join(
             f"{k} {src.get(k, {}).get('packets', 0)} packets" for k in ("imu", "dmp", "pos")))
-        print(f"  daemon (read after the simulator stopped): state {status.get('state')}, ticks {status.get('ticks')}, published {status.get('published')}, "
-              f"rejected {sum(status.get('rejected', {}).values())}")
+        print(f"  daemon (read after the simulator stopped): state {status.get('state')}, ticks {status.get('ticks')}, "
+              f"published {status.get('published')}, rejected {sum(status.get('rejected', {}).values())}")
     print(f"  daemon exit status after SIGTERM: {rc}")
     if not args.no_figure:
         if _figure(args.figure, client, sim):

@@ -8,6 +8,7 @@ core with small exported cells (``small_model_dir``).
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -317,7 +318,7 @@ def test_cli_prints_the_sessions_conditions_and_the_metric_beside_its_figures(on
     assert rc == 0, text
     # fusiond simulate's default: the README's lab timing
     assert "conditions: simulated seed 3, general motion, stereo 35 ms late, occlusion rate 3/min" in text
-    assert "stereo gaps" in text and "mean |e| over x, y, z" in text
+    assert re.search(r"\d+ stereo gaps? \(\d+\.\d s without a fix\)", text) and "mean |e| over x, y, z" in text
     assert cli(["replay", str(one_stylus_file), "--model", str(small_model_dir), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     cond = summary["conditions"]["0"]
