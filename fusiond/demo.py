@@ -252,7 +252,7 @@ LIVE_HEADER = (f"{'t':>6} {'imu':>7} {'dmp':>7} {'pos':>7} {'poses':>7} {'lat p5
 def _live_line(t_s: float, rates: dict, poses_per_s: float, lat: np.ndarray, pe: np.ndarray, oe: np.ndarray,
                state: str) -> str:
     """One row of the live table (units in :data:`LIVE_HEADER`; ``dq`` reads ``align`` until the offsets are fitted)."""
-    r = " ".join(f"{rates[k]:7.1f}" for k in STREAMS)
+    r = " ".join(f"{rates[k]:7.1f}" if np.isfinite(rates[k]) else f"{'-':>7}" for k in STREAMS)  # -: no status
     lat = lat if len(lat) else np.zeros(1)
     dp = f"{np.mean(pe):7.3f}" if len(pe) else f"{'-':>7}"
     dq = f"{np.nanmean(oe):8.4f}" if np.isfinite(oe).any() else f"{'align' if len(pe) else '-':>8}"

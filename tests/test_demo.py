@@ -34,6 +34,13 @@ def test_ingest_rates_read_nan_not_zero_when_the_daemon_does_not_answer():
     assert all(np.isnan(v) for v in r.values())
 
 
+def test_live_line_shows_a_dash_not_zero_for_a_rate_it_could_not_read():
+    nan = float("nan")
+    line = _live_line(2.0, {"imu": nan, "dmp": nan, "pos": nan}, 200.0, np.array([300]), np.array([0.5]),
+                      np.array([0.1]), "?")
+    assert line.split()[1:4] == ["-", "-", "-"]
+
+
 def test_live_line_shows_align_until_the_orientation_offsets_are_fitted():
     line = _live_line(1.0, {"imu": 200.0, "dmp": 100.0, "pos": 20.0}, 199.0, np.array([300, 400]),
                       np.array([0.5, 0.7]), np.array([np.nan, np.nan]), "tracking")
@@ -105,7 +112,8 @@ def test_demo_live_rates_are_not_zero_while_poses_flow_and_the_figure_is_written
                           cwd=REPO, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     rows = [line.split() for line in proc.stdout.splitlines() if re.match(r"^\s+\d+\.\d\s+[\d.]+\s", line)]
-    flowing = [r for r in rows if float(r[4]) > 50]  # poses/s received in that second
+    # poses/s received in that second; the last row's second holds the session's end (a backlog may drain in it)
+    flowing = [r for r in rows[:-1] if float(r[4]) > 50]
     assert len(flowing) >= 2, proc.stdout
     for r in flowing:
         imu, dmp, pos = map(float, r[1:4])
