@@ -8,6 +8,7 @@ core with small exported cells (``small_model_dir``).
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -387,3 +388,32 @@ def test_cli_model_path_that_does_not_exist_or_is_a_file_is_named_as_such(kind, 
     err = capsys.readouterr().err
     want = "does not exist" if kind == "missing" else "is a file, not a directory"
     assert f"model directory {model} {want}" in err and "no orientation model" not in err
+
+def test_cli_prints_the_sessions_conditions_and_the_metric_beside_its_figures(one_stylus_file, small_model_dir,
+                                                                             capsys):
+    rc = cli(["replay", str(one_stylus_file), "--model", str(small_model_dir)])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    # fusiond simulate's default: the README's lab timing
+    assert "conditions: simulated seed 3, general motion, stereo 35 ms late, occlusion rate 3/min" in text
+    assert re.search(r"\d+ stereo gaps? \(\d+\.\d s without a fix\)", text) and "mean |e| over x, y, z" in text
+    assert cli(["replay", str(one_stylus_file), "--model", str(small_model_dir), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    cond = summary["conditions"]["0"]
+    assert cond["stereo_latency_ms"] == 35.0 and cond["occlusions_per_min"] == 3.0 and cond["seed"] == 3
+    assert cond["stereo_gaps"] >= 0 and "mean |e|" in summary["metric"]
+    fused = summary["accuracy"]["0"]["fused"]
+    # the README's orientation metric, heading and mounting fitted out: a few hundredths of a degree, not a
+    # one-offset figure that keeps the DMP's mounting tilt (~1 deg on some seeds)
+    assert 0 <= fused["ori_mae_both_deg"] < 0.5
+
+
+def test_stereo_gaps_counts_runs_of_fixless_frames_and_their_length():
+    from fusiond.replay import stereo_gaps
+
+    nan = [np.nan] * 3
+    p = np.array([[0, 0, 0], nan, nan, [1, 1, 1], nan, [2, 2, 2], nan], dtype=float)
+    ts = np.arange(len(p)) * 50_000  # 20 Hz
+    n, total = stereo_gaps({"ts": ts, "p": p})
+    assert n == 3
+    assert total == pytest.approx(0.10 + 0.05 + 0.0)  # the last gap is still open at the last frame
