@@ -23,6 +23,7 @@ is kept across re-initialisations of the same stylus.
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -72,6 +73,8 @@ class FilterEngine:
         self._cov_t = -(1 << 62)  # covariance step of the cached pose sigma
         self._sig = (None, None)
         self._sig_every_us = int(self.est.noise.cov_step_s * 1e6)
+        self._blend_after_us = int(round(float(config.hold_blend_after_s) * 1e6))
+        self._blend_speed = float(config.hold_blend_speed_mm_s)
         self._J = np.zeros((3, 12))  # the published tip's Jacobian: [dtheta, dp, dv, dr]
         self._J[:, 3:6] = np.eye(3)
         self._J[:, 6:9] = np.eye(3) * self._ahead_s
@@ -169,7 +172,46 @@ class FilterEngine:
         p, q = self.est.ahead(self._ahead_s)
         y, pi, r = quat_to_ypr_deg(q)
         ps, qs = self._sigma()
+        if self._blend_after_us:
+            p, ps = self._blend_hold(p, ps)
         return ((float(p[0]), float(p[1]), float(p[2])), q, (wrap180(y), pi, r), ps, qs)
+
+    def _blend_hold(self, p, ps: float):
+        """In an occlusion: the filter's tip ``p`` (sigma ``ps``, mm) weighed against holding the newest fix.
+
+        Holding the newest stereo fix ``z`` (sample instant ``t_z``) is off by what the tip moved
+        since; its per-axis variance is taken as ``s_h^2 = s_z^2 + (v (t - t_z))^2`` with ``s_z^2``
+        the learned stereo noise and ``v`` the tip speed over the last 0.5 s of fixes (at least
+        ``hold_blend_speed_mm_s``).  The two estimates are combined by inverse variance::
+
+            p' = z + s_h^2 / (s_f^2 + s_h^2) (p - z),     s'^2 = s_f^2 s_h^2 / (s_f^2 + s_h^2)
+
+        so a converged filter (small ``s_f``) keeps its track through an occlusion while one whose
+        calibration is still settling, and whose honest sigma grows faster than a hand moves,
+        stays near the fix (a 2 s occlusion 4 s into a session: 70 mm of drift against 1.7 mm of
+        motion).  Only once the fix is ``hold_blend_after_s`` old: in vision the filter alone.
+        The estimator's state is not changed; the next fix corrects it as before.
+        """
+        fx = self.host.pos_fixes
+        ts = fx.t
+        if not ts or ps is None:
+            return p, ps
+        t_z = ts[-1]
+        gap = self._t - t_z
+        if gap < self._blend_after_us:
+            return p, ps
+        z = fx.v[-1]
+        i = bisect.bisect_left(ts, t_z - 500_000)
+        v = self._blend_speed
+        if t_z > ts[i]:
+            d = z - fx.v[i]
+            v = max(v, math.sqrt(float(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])) / ((t_z - ts[i]) * 1e-6))
+        R = self.est.Rpos
+        sh2 = (R[0, 0] + R[1, 1] + R[2, 2]) / 3.0 + (v * gap * 1e-6) ** 2
+        sf2 = ps * ps
+        w = sh2 / (sf2 + sh2)
+        z0, z1, z2 = float(z[0]), float(z[1]), float(z[2])
+        return (z0 + w * (p[0] - z0), z1 + w * (p[1] - z1), z2 + w * (p[2] - z2)), math.sqrt(sf2 * w)
 
     def _sigma(self) -> tuple[float, float]:
         """Per-axis 1-sigma of the published tip (mm) and orientation (deg).

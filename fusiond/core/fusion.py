@@ -157,6 +157,14 @@ class FusionConfig:
         increment (:mod:`fusiond.core.residual`; the model set must hold
         ``residual-*.json``, ``tools/train_residual.py``).  Measured against the filter alone
         in docs/LEARNING.md.
+    hold_blend_after_s : float
+        With the filter: once the newest stereo fix is older than this (an occlusion), the
+        published tip is the filter's weighed against holding that fix, by inverse variance
+        (:meth:`FilterEngine.pose <fusiond.core.filter_engine.FilterEngine.pose>`): early in a
+        session the strapdown drifts faster than a still hand moves; 0 disables.
+    hold_blend_speed_mm_s : float
+        The least tip speed the held fix's uncertainty grows with, mm/s (the speed over the
+        last 0.5 s of fixes when higher).
     defer_fix_work : bool
         Keep fix handling off the path from an IMU datagram's arrival to its
         pose: a DMP datagram is applied, and the whole-cascade refresh a
@@ -204,6 +212,8 @@ class FusionConfig:
     stereo_sigma_mm: float = 0.6
     gate_chi2: float = 16.27
     residual_cells: bool = False
+    hold_blend_after_s: float = 0.15
+    hold_blend_speed_mm_s: float = 5.0
 
     def __post_init__(self) -> None:
         def bad(key: str, why: str) -> None:
@@ -218,7 +228,8 @@ class FusionConfig:
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 bad(key, f"must be an integer >= {lo}")
-        for key in ("coast_tau_s", "coast_after_s", "gamma_smooth_s", "velocity_bias_gain", "gate_chi2"):
+        for key in ("coast_tau_s", "coast_after_s", "gamma_smooth_s", "velocity_bias_gain", "gate_chi2",
+                    "hold_blend_after_s", "hold_blend_speed_mm_s"):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
                 bad(key, "must be a number >= 0")

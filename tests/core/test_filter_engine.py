@@ -187,3 +187,29 @@ def test_residual_cells_missing_from_the_model_set_say_how_to_train_them():
     msg, arr = _items(simulate(2202, 0.5))[0]
     with pytest.raises(ModelNotFoundError, match="tools/train_residual.py"):
         fusion.ingest(msg, arr)
+
+
+def test_an_early_occlusion_of_a_nearly_still_hand_stays_near_the_held_fix():
+    # seed 6, lab timing: a 2 s occlusion 4.2 s in, the tip moving < 2 mm; the strapdown, its calibration
+    # still settling, drifts ~70 mm; weighed against holding the fix (hold_blend_after_s) it stays close
+    from fusiond.sim import lab_timing
+
+    sess = simulate(seed=6, duration_s=8.0, config=lab_timing(SimConfig()))
+    items = _items(sess)
+    t_ref, p_ref, q_ref = _truth(sess)
+
+    def occlusion_error(config):
+        _, poses = _run(items, config)
+        ts = np.array([p.ts_us for p in poses])
+        P = np.array([p.p for p in poses])
+        sel = (ts > ts[0] + 4_400_000) & (ts < ts[0] + 6_200_000)  # inside the occlusion
+        ref, _, ok = interpolate_reference(t_ref, p_ref, q_ref, ts[sel])
+        assert ok.all()
+        ps = np.array([p.p_sigma_mm for p in poses])[sel]
+        return np.abs(P[sel] - ref).mean(), np.abs(P[sel] - ref).max(axis=1), ps
+
+    blend, blend_max, ps = occlusion_error(FusionConfig())
+    drift, _, _ = occlusion_error(dataclasses.replace(FusionConfig(), hold_blend_after_s=0.0))
+    assert drift > 10.0  # what the filter alone does here
+    assert blend < 2.5 and blend < drift / 5  # measured 1.8 against 17.2 mm
+    assert np.all(ps > 0) and np.mean(blend_max < 3 * ps + 1.0) > 0.9  # the blended sigma still covers the error
