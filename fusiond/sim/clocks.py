@@ -8,6 +8,10 @@ by ``drift_ppm``::
     c(t) = boot + (t - t0) (1 + drift)                    (before a restart)
     c(t) = restart_to + (t - t_restart) (1 + drift)       (after it)
 
+A reboot (``restart_silent_s`` > 0, ``restart_seq`` set) also sends nothing for
+``restart_silent_s`` before the restart and starts the seq counters again at
+``restart_seq`` (:meth:`ControllerClock.seq` and :meth:`ControllerClock.sends`).
+
 A message carries ``ts`` (sampling instant on ``c``) and ``tx`` (``c`` at
 transmission); it reaches the daemon after a LAN delay ``base + Exp(jitter)``.
 A link is a FIFO per stream, as one sender's datagrams through one switched
@@ -20,6 +24,8 @@ from __future__ import annotations
 import numpy as np
 
 from fusiond.sim.config import ClockConfig, NetworkConfig
+
+_U32 = 1 << 32
 
 
 class ControllerClock:
@@ -40,8 +46,11 @@ class ControllerClock:
         self.drift = cfg.drift_ppm.draw(rng, randomize) * 1e-6  # fractional rate error
         self.restart_at = cfg.restart_at_s
         self.restart_to_us = float(round(cfg.restart_to_s * 1e6))
+        self.silent_s = float(cfg.restart_silent_s)
+        self.restart_seq = cfg.restart_seq
         self.params = {"boot_us": int(self.boot_us), "drift_ppm": self.drift * 1e6,
-                       "restart_at_s": self.restart_at, "restart_to_us": int(self.restart_to_us)}
+                       "restart_at_s": self.restart_at, "restart_to_us": int(self.restart_to_us),
+                       "restart_silent_s": self.silent_s, "restart_seq": self.restart_seq}
 
     @property
     def rate(self) -> float:
@@ -56,6 +65,26 @@ class ControllerClock:
             after = t >= self.restart_at
             c = np.where(after, self.restart_to_us + (t - self.restart_at) * 1e6 * self.rate, c)
         return np.rint(c).astype(np.int64)
+
+
+    def sends(self, t: np.ndarray) -> np.ndarray:
+        """False for samples at true instants ``t`` (s) inside a reboot's silence, ``[restart_at - silent, restart_at)``."""
+        t = np.asarray(t, dtype=float)
+        if self.restart_at is None or self.silent_s <= 0:
+            return np.ones(t.shape, bool)
+        return ~((t >= self.restart_at - self.silent_s) & (t < self.restart_at))
+
+    def seq(self, seq0: int, idx: np.ndarray, first_after: int) -> np.ndarray:
+        """The seq (uint32) of samples ``idx`` of a stream counting from ``seq0``.
+
+        ``seq0 + idx`` (wrapping); with ``restart_seq``, the samples from ``first_after`` (the
+        stream's first sample at or after the restart) on count again from it:
+        ``restart_seq + idx - first_after``.
+        """
+        idx = np.asarray(idx, dtype=np.int64)
+        if self.restart_at is None or self.restart_seq is None:
+            return (seq0 + idx) % _U32
+        return np.where(idx >= first_after, self.restart_seq + idx - first_after, seq0 + idx) % _U32
 
 
 class Link:

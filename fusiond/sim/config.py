@@ -194,6 +194,8 @@ class ClockConfig:
     drift_ppm: Range = sym(50.0)  # brief: crystal drift +-50 ppm
     restart_at_s: float | None = None  # session time of a clock restart (tests), None: never
     restart_to_s: float = 2.0  # clock value right after the restart, s (a fresh boot)
+    restart_silent_s: float = 0.0  # a reboot's downtime: nothing is sent for this long before restart_at_s, s
+    restart_seq: int | None = None  # seq counters start again here at the restart (0: a reboot); None: they continue
 
 
 @dataclass(frozen=True)
@@ -278,6 +280,11 @@ class SimConfig:
         for key in ("reach_speed_mm_s", "turn_rate_dps"):
             r = getattr(self.motion, key)
             need(r is None or 0 < r[0] <= r[1], f"motion.{key}", "must be None or (lo, hi) with 0 < lo <= hi")
+        for name in ("inertial_clock", "visual_clock"):
+            ck = getattr(self, name)
+            need(ck.restart_silent_s >= 0, f"{name}.restart_silent_s", "must be >= 0 s")
+            need(ck.restart_seq is None or (isinstance(ck.restart_seq, int) and ck.restart_seq >= 0),
+                 f"{name}.restart_seq", "must be None or an integer >= 0")
         for name in ("motion", "imu", "dmp", "stereo", "inertial_clock", "visual_clock", "inertial_net", "visual_net"):
             sub = getattr(self, name)
             for f in fields(sub):

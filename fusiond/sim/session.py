@@ -143,6 +143,17 @@ class _Stylus:
         clk = self.vclock if stream == 2 else self.iclock
         return self.phase[stream] + idx / (rate * clk.rate)  # a period of 1/rate on the controller's clock
 
+    def seq(self, stream: int, idx: np.ndarray) -> np.ndarray:
+        """The seq of samples ``idx`` of stream 0 imu, 1 dmp, 2 pos (restarted by a reboot, ``restart_seq``)."""
+        clk = self.vclock if stream == 2 else self.iclock
+        first = 0
+        if clk.restart_at is not None:
+            rate = (self.cfg.imu_rate_hz, self.cfg.dmp_rate_hz, self.cfg.stereo_rate_hz)[stream]
+            first = max(0, int(math.ceil((clk.restart_at - self.phase[stream]) * rate * clk.rate)) - 1)
+            while self.instants(stream, np.array([first]))[0] < clk.restart_at:  # the first at or after it
+                first += 1
+        return clk.seq(self.seq0[stream], idx, first)
+
     def next_instant(self, chunk: int) -> float:
         """Earliest true instant (s) of any sample of chunks >= ``chunk``."""
         return min(float(self.instants(s, np.array([chunk * self.per_chunk[s]]))[0]) for s in range(3))
@@ -167,10 +178,11 @@ class _Stylus:
         t_tx = t_out + self.inet.imu_proc_s + self.inet.proc_jitter(K)
         tx = np.maximum(self.iclock.read(t_tx), ts)
         arr, kept, dup = self.inet.deliver(t_tx, "imu")
-        seq = (self.seq0[0] + k) % _U32
+        seq = self.seq(0, k)
         sel = np.ones(K, bool) if end_s is None else t_out < end_s
+        sends = self.iclock.sends(t_out)
         truth_ts = t0_us + np.rint(t_out * 1e6).astype(np.int64)
-        self._emit(out, "imu", dev, sel, kept, arr, dup, t0_us, ts,
+        self._emit(out, "imu", dev, sel & sends, kept, arr, dup, t0_us, ts,
                    lambda i, L: encode(Imu(dev, L[0][i], L[1][i], tuple(L[2][i]), tuple(L[3][i]), L[4][i])),
                    (seq.tolist(), ts.tolist(), a.tolist(), g.tolist(), tx.tolist()))
         tl = (truth_ts.tolist(), seq.tolist(), tr.p.tolist(), tr.q.tolist(), tr.v.tolist(), tr.w.tolist())
@@ -186,8 +198,8 @@ class _Stylus:
         t_tx = t_d + self.dmp.read_delay_s + self.inet.proc_jitter(N)
         tx = np.maximum(self.iclock.read(t_tx), ts)
         arr, kept, dup = self.inet.deliver(t_tx, "dmp")
-        seq = (self.seq0[1] + n) % _U32
-        sel = np.ones(N, bool) if end_s is None else t_d < end_s
+        seq = self.seq(1, n)
+        sel = (np.ones(N, bool) if end_s is None else t_d < end_s) & self.iclock.sends(t_d)
         self._emit(out, "dmp", dev, sel, kept, arr, dup, t0_us, ts,
                    lambda i, L: encode(Dmp(dev, L[0][i], L[1][i], tuple(L[2][i]), L[3][i])),
                    (seq.tolist(), ts.tolist(), q.tolist(), tx.tolist()))
@@ -199,8 +211,8 @@ class _Stylus:
         t_tx = t_f + self.stereo.latencies(F)
         tx = np.maximum(self.vclock.read(t_tx), ts)
         arr, kept, dup = self.vnet.deliver(t_tx, "pos")
-        seq = (self.seq0[2] + fi) % _U32
-        sel = np.ones(F, bool) if end_s is None else t_f < end_s
+        seq = self.seq(2, fi)
+        sel = (np.ones(F, bool) if end_s is None else t_f < end_s) & self.vclock.sends(t_f)
         seen = ~np.isnan(p[:, 0])
         markers = self.cfg.stereo.markers
         pl = [tuple(r) if s else None for r, s in zip(p.tolist(), seen.tolist())]

@@ -147,3 +147,28 @@ def test_clock_restart_steps_ts_back_and_keeps_seq(streams):
     assert np.all(np.diff(imu["seq"]) >= 1)
     vis = streams(s)["pos"]["ts"]
     assert np.all(np.diff(vis) > 0)  # the visual controller is unaffected
+
+
+@pytest.mark.parametrize("which", ["inertial", "visual"])
+def test_controller_reboot_goes_silent_then_restarts_its_clock_and_seq(which):
+    from fusiond import protocol
+
+    ck = ClockConfig(restart_at_s=2.0, restart_to_s=0.1, restart_silent_s=0.5, restart_seq=0)
+    cfg = replace(SimConfig(), **{f"{which}_clock": ck})
+    s = simulate(1, 4.0, config=cfg)
+    mine = ("imu", "dmp") if which == "inertial" else ("pos",)
+    for stream in ("imu", "dmp", "pos"):
+        ms = [(d.arrival_us, protocol.decode(d.data)) for d in s.datagrams if d.stream == stream]
+        t = np.array([(m.ts if stream in mine else 0) for _, m in ms])
+        seq = np.array([m.seq for _, m in ms])
+        arr = (np.array([a for a, _ in ms]) - s.t0_us) / 1e6
+        if stream not in mine:
+            assert np.all(np.diff(seq) > -100) and np.max(np.diff(arr)) < 0.3  # the other controller is unaffected
+            continue
+        back = np.flatnonzero(np.diff(seq) < -100)  # late duplicates step back by a few at most
+        assert len(back) == 1
+        k = int(back[0]) + 1  # the first datagram after the reboot
+        assert seq[k] == 0 or seq[k] == 1  # counting again from 0 (sample 0 may be lost)
+        assert abs(t[k] - 100_000) < 60_000  # the clock starts again at 0.1 s
+        assert arr[k] - arr[k - 1] > 0.45  # 0.5 s of silence before it
+        assert np.all(np.diff(seq[k:]) > -100)
