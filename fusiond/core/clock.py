@@ -274,6 +274,28 @@ class ClockAligner:
         s = int(sender_us)
         return s + int(round(self._d_a + self._slope * ((s - self._ref) - self._t_a)))
 
+    def residual_us(self, sender_us: int, arrival_us: int) -> int | None:
+        """``arrival - sender`` of an observation minus the envelope at its sender instant, us (None before data).
+
+        Near zero (the delay above the fastest packets) for a packet of the same clock; far outside
+        +/- ``jump_us`` when the sender clock jumped (or restarted).
+        """
+        if self._ref is None:
+            return None
+        s = int(sender_us)
+        return int(round((int(arrival_us) - s) - (self._d_a + self._slope * ((s - self._ref) - self._t_a))))
+
+    def realign(self, sender_us: int, arrival_us: int) -> None:
+        """The sender restarted (its caller knows, e.g. from its sequence numbers): start over from this packet.
+
+        The window is cleared and refilled with this one observation (the drift estimate is kept:
+        the oscillator did not change), so :meth:`to_local` maps the new clock at once instead of
+        after a run of ``jump_count`` out-of-envelope packets.  Counted in :attr:`resets` (when the
+        estimate was ready) like a detected jump.
+        """
+        self._seen += 1
+        self._restart([(int(sender_us), int(arrival_us))])
+
     # -- update ------------------------------------------------------------
 
     def update(self, sender_us: int, arrival_us: int) -> None:

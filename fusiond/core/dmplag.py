@@ -80,6 +80,20 @@ class DmpLagEstimator:
         """True once ``min_updates`` intervals were compared."""
         return self.updates >= self.min_updates
 
+    def restart(self) -> None:
+        """The streams broke off (an IMU gap, a controller restart): forget the gyro history and the fixes.
+
+        The estimate and its sums ``S`` are kept (the device's lag did not change); comparisons
+        start again once ``keep`` new gyro ticks and ``baseline + 3`` new fixes are in, so no
+        interval spans the break (its gyro integral would be the two end samples' mean times the
+        whole gap, and one such comparison outweighs hundreds of good ones in ``S``).
+        """
+        self.pos = 0
+        self.count = 0
+        self.t_prev = None
+        self.fixes = []
+        self._since = 0
+
     def gyro(self, t_us: int, g) -> None:
         """One IMU tick: integrate the gyro (trapezoid), rad, and store ``G(t)``."""
         if self.t_prev is not None:

@@ -412,6 +412,24 @@ class Fusion:
             active = [d for d in active if pos[d] < len(queues[d])]
         return out
 
+    def take_events(self) -> list[dict]:
+        """The events the trackers reported since the last call (controller restarts), oldest first.
+
+        Each is a dict: ``event`` (``"restart"``), ``dev``, ``source`` (``imu``, ``dmp``, ``pos``),
+        ``seq`` and ``prev_seq`` (the restarted and the newest sequence numbers),
+        ``clock_jump_ms`` (the packet's distance from the old clock's envelope, ms; None before
+        data), ``realigned`` (the clock was re-aligned at this packet), ``arrival_us``.  The
+        daemon logs them; a driver that never takes them loses nothing (a tracker keeps the
+        newest 64).
+        """
+        out: list[dict] = []
+        for dev in sorted(self._trackers):
+            ev = self._trackers[dev].events
+            if ev:
+                out.extend(ev)
+                ev.clear()
+        return out
+
     def status(self, now_us: int) -> dict:
         """Health of the core at daemon-clock instant ``now_us`` (us).
 
@@ -428,7 +446,8 @@ class Fusion:
             ``resets``), ``imu_period_us``, ``packets``, ``drops`` (duplicates,
             out of order, missing, bridged, time fix-ups, nil positions, fixes
             too old / too far ahead), ``rewinds`` (``pos``, ``ori``),
-            ``initializations``, ``reinitializations``.
+            ``initializations``, ``reinitializations``, ``restarts`` (controller restarts
+            detected per source: ``imu``, ``dmp``, ``pos``).
         """
         per = {str(dev): self._trackers[dev].status(now_us) for dev in sorted(self._trackers)}
         states = [s["state"] for s in per.values()]

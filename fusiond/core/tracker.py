@@ -60,7 +60,19 @@ time) and run as internal ticks (they publish no pose); a longer gap, or no IMU 
 ``imu_timeout_s`` of arrival time, re-initialises.  The tick time is the mapped ``ts``,
 unless it departs from the previous tick + seq step * period by more than ``time_jump_us`` (a
 sender clock jump the aligner has not yet re-converged on): then the expected time is used
-(``imu_time_fixups``), for at most ~1.5 s in a row.
+(``imu_time_fixups``), for at most ~1.5 s in a row (of samples at the measured period).
+
+Controller restarts
+-------------------
+A source whose ``seq`` falls more than ``restart_seq_back`` behind its newest is a restarted
+controller (a reboot: its sequence numbers start again).  Its clock is re-aligned at once when
+the packet lies outside that clock's envelope (the controller's clock restarted too:
+:meth:`~fusiond.core.clock.ClockAligner.realign`), instead of after the aligner's run of
+``jump_count`` out-of-envelope packets, during which every fix would be mapped to a wrong
+instant.  An IMU restart re-initialises the stylus (its state integrated a stream that
+broke off); a DMP or stereo restart keeps the track.  Each restart is counted per source
+(``restarts`` in the status) and reported as an event (:attr:`Tracker.events`: the shell
+logs them).
 """
 
 from __future__ import annotations
@@ -92,6 +104,8 @@ _PERIOD_MEAN_N = 20  # IMU steps averaged for the first period estimate; an EMA 
 _SEQ_KEEP = 16  # recent fix seqs kept per source (duplicate detection)
 _SUBSTEP_US = 5000  # a merged sample's internal ticks integrate at most this much (the 200 Hz step)
 _WORK_MAX = 64  # deferred items at most (IMU stream stopped): beyond, the oldest runs at once
+_EVENTS_MAX = 64  # restart events kept until the shell takes them (replay never does)
+_FIXUP_S = 1.5  # longest run of IMU time fix-ups, s of samples at the measured period
 
 
 @dataclass(slots=True)
@@ -179,7 +193,6 @@ class Tracker:
         self.period = 1e6 / float(config.nominal_imu_rate_hz)  # us, measured EMA
         self._period_n = 0
         self._fixups_run = 0
-        self._max_fixups = int(1.5 * rate)
         self._a_last = (0.0, 0.0, 0.0)
         self._g_last = (0.0, 0.0, 0.0)
 
@@ -187,6 +200,11 @@ class Tracker:
         self.ori_fixes = RecentFixes()  # DMP fixes as [yaw, pitch, roll] deg, at their motion instants
         self.dmp_newest: tuple[int, tuple] | None = None  # (motion instant, q) of the newest DMP fix
         self._recent_seq = {"dmp": [], "pos": []}
+        self._newest_seq = {"dmp": None, "pos": None}  # newest fix seq per source (restart detection)
+        self._restart_back = int(config.restart_seq_back)
+        self._clock_jump_us = int(clock_config.jump_us)
+        self.restarts = {"imu": 0, "dmp": 0, "pos": 0}  # controller restarts detected per source
+        self.events: list[dict] = []  # restart events for the shell to log (take them with Fusion.take_events)
         self.last_t = {"imu": None, "dmp": None, "pos": None}  # newest sample instant per source
 
         self._t_cur = 0
@@ -230,6 +248,40 @@ class Tracker:
             del recent[0]
         return False
 
+    def _restart(self, source: str, clk: ClockAligner, s: int, arrival_us: int, seq: int, prev_seq: int) -> None:
+        """A controller restart seen on ``source``: re-align its clock when it jumped, count it, report it."""
+        r = clk.residual_us(s, arrival_us)
+        realigned = r is not None and abs(r) > self._clock_jump_us
+        if realigned:
+            clk.realign(s, arrival_us)
+        else:
+            clk.update(s, arrival_us)
+        self.restarts[source] += 1
+        ev = self.events
+        ev.append({"event": "restart", "dev": self.dev, "source": source, "seq": seq, "prev_seq": prev_seq,
+                   "clock_jump_ms": None if r is None else round(r / 1000.0, 1), "realigned": realigned,
+                   "arrival_us": arrival_us})
+        if len(ev) > _EVENTS_MAX:
+            del ev[0]
+
+    def _fix_clock(self, source: str, clk: ClockAligner, msg, arrival_us: int) -> None:
+        """Feed a fix's clock observation; a seq far behind the newest is a controller restart."""
+        s = msg.ts if msg.tx is None else msg.tx
+        seq = msg.seq
+        prev = self._newest_seq[source]
+        if prev is not None:
+            d = (seq - prev) & _U32
+            if d >= _HALF_U32 and (1 << 32) - d > self._restart_back:
+                self._newest_seq[source] = seq
+                self._recent_seq[source].clear()  # the new run's seqs are not duplicates of the old run's
+                self._restart(source, clk, s, arrival_us, seq, prev)
+                return
+            if d and d < _HALF_U32:
+                self._newest_seq[source] = seq
+        else:
+            self._newest_seq[source] = seq
+        clk.update(s, arrival_us)
+
     def on_dmp(self, msg, arrival_us: int) -> None:
         """Ingest one DMP orientation (an orientation fix); with ``defer_fix_work``, after the next pose."""
         if self._defer:
@@ -252,7 +304,7 @@ class Tracker:
         c = self.counts
         c["dmp_packets"] += 1
         clk = self.clk_dmp
-        clk.update(msg.ts if msg.tx is None else msg.tx, arrival_us)
+        self._fix_clock("dmp", clk, msg, arrival_us)
         if self._dup("dmp", msg.seq):
             c["dmp_duplicate"] += 1
             return
@@ -275,7 +327,7 @@ class Tracker:
         c = self.counts
         c["pos_packets"] += 1
         clk = self.clk_pos
-        clk.update(msg.ts if msg.tx is None else msg.tx, arrival_us)
+        self._fix_clock("pos", clk, msg, arrival_us)
         if self._dup("pos", msg.seq):
             c["pos_duplicate"] += 1
             return
@@ -338,6 +390,8 @@ class Tracker:
         self.engine.reset()
         self.work = [it for it in self.work if it.kind != "refresh"]  # refreshes of the old track go; data stays
         self._flag = 0
+        if self.lag is not None:
+            self.lag.restart()  # no lag comparison across the break
         self.counts["reinitializations"] += 1
 
     def begin(self, msg, arrival_us: int, out: list) -> int:
@@ -352,21 +406,24 @@ class Tracker:
             self.settle()  # not settled after the previous datagram (batched): run it now, before this tick
         c["imu_packets"] += 1
         clk = self.clk_imu
-        clk.update(msg.ts if msg.tx is None else msg.tx, arrival_us)
-        t_map = clk.to_local(msg.ts)
         seq = msg.seq
         prev = self._seq
+        d = 0 if prev is None else (seq - prev) & _U32
+        if d >= _HALF_U32 and (1 << 32) - d > self._restart_back:
+            self._restart("imu", clk, msg.ts if msg.tx is None else msg.tx, arrival_us, seq, prev)
+        else:
+            clk.update(msg.ts if msg.tx is None else msg.tx, arrival_us)
+        t_map = clk.to_local(msg.ts)
         step = 1
         if prev is not None:
-            d = (seq - prev) & _U32
             if d == 0:
                 c["imu_duplicate"] += 1
                 return NONE
             if d >= _HALF_U32:
-                if (1 << 32) - d <= self.cfg.restart_seq_back:
+                if (1 << 32) - d <= self._restart_back:
                     c["imu_out_of_order"] += 1
                     return NONE
-                self._reinit()  # sender restart: far behind
+                self._reinit()  # sender restart: far behind (its clock re-aligned above)
                 prev = None
             elif d - (msg.n or 1) > self.cfg.max_bridge_samples or d > self._max_step:
                 # a merged sample (overload) covers n steps; none covers more than the IMU timeout
@@ -440,7 +497,7 @@ class Tracker:
             else:
                 self.period += 0.01 * (dt - self.period)  # period <- period + 0.01 (dt - period)
         expected = t_prev + step * self.period
-        if abs(t_map - expected) > self._jump_us and self._fixups_run < self._max_fixups:
+        if abs(t_map - expected) > self._jump_us and self._fixups_run < _FIXUP_S * 1e6 / self.period:
             self._fixups_run += 1
             self.counts["imu_time_fixups"] += 1
             return int(expected)
@@ -584,6 +641,7 @@ class Tracker:
             "applied": {"pos": c["applied_pos"], "ori": c["applied_ori"]},
             "initializations": c["initializations"],
             "reinitializations": c["reinitializations"],
+            "restarts": dict(self.restarts),
             "refreshes": c["refreshes"],
             "dmp_lag_ms": None if self.lag is None else round(self.lag.lag_us / 1000.0, 2),
             **self.engine.status(),

@@ -209,3 +209,18 @@ def test_aligner_maps_simulated_controller_traffic_to_true_sample_instants():
     assert np.percentile(np.abs(errs - np.median(errs)), 99) < 400
     assert abs(al.drift_ppm - s.params[0]["inertial_clock"]["drift_ppm"]) < 25
     assert al.resets == 0
+
+
+def test_realign_maps_a_restarted_clock_at_once_and_keeps_the_drift():
+    true, sender, arrival = sender_series(4.0, 200.0, offset_us=-5_000_000, drift_ppm=40.0)
+    al = ClockAligner()
+    feed(al, sender, arrival)
+    drift = al.drift_ppm
+    # the sender reboots: its clock starts again at 0.1 s, 0.5 s of true time later
+    t_new = int(true[-1]) + 500_000
+    s_new, a_new = 100_000, t_new + MIN_DELAY + 50
+    assert al.residual_us(s_new, a_new) > 1_000_000  # far outside the old envelope
+    al.realign(s_new, a_new)
+    assert abs(al.to_local(s_new + 5000) - (t_new + 5000 + MIN_DELAY)) < 200  # mapped at once, not after a run
+    assert al.resets == 1 and al.drift_ppm == drift
+    assert abs(al.residual_us(s_new + 5000, t_new + 5000 + MIN_DELAY + 60)) < 100
