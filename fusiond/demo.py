@@ -285,7 +285,11 @@ def main(args: argparse.Namespace) -> int:
         src = status.get("sources", {})
         print("  ingest per stream: " + ", ".join(
             f"{k} {src.get(k, {}).get('packets', 0)} packets" for k in ("imu", "dmp", "pos")))
-        print(f"  daemon: state {status.get('state')}, ticks {status.get('ticks')}, published {status.get('published')}, "
+        reason = status.get("state_reason")
+        if reason and reason.startswith("no sensor data"):
+            reason += ": the demo's senders stopped, as they do at its end"
+        print(f"  daemon: state {status.get('state')}" + (f" ({reason})" if reason else "")
+              + f", ticks {status.get('ticks')}, published {status.get('published')}, "
               f"rejected {sum(status.get('rejected', {}).values())}")
     print(f"  daemon exit status after SIGTERM: {rc}")
     if not args.no_figure:

@@ -307,12 +307,14 @@ class Fusion:
         self._gamma_fn = gamma_fn
         self._clock_config = clock_config or ClockConfig()
         self._trackers: dict[int, Tracker] = {}
+        self.events: list[dict] = []  # reported by the trackers, oldest first; see take_events
 
     def tracker(self, dev: int) -> Tracker:
         """The tracker of ``dev``, created on first use."""
         tr = self._trackers.get(dev)
         if tr is None:
             tr = Tracker(dev, self.config, self.cells, self._gamma_fn, self._clock_config)
+            tr.events = self.events  # one list for all styluses: the shell checks it in O(1)
             self._trackers[dev] = tr
         return tr
 
@@ -420,14 +422,10 @@ class Fusion:
         ``clock_jump_ms`` (the packet's distance from the old clock's envelope, ms; None before
         data), ``realigned`` (the clock was re-aligned at this packet), ``arrival_us``.  The
         daemon logs them; a driver that never takes them loses nothing (a tracker keeps the
-        newest 64).
+        newest 64; :attr:`events` is non-empty while some wait).
         """
-        out: list[dict] = []
-        for dev in sorted(self._trackers):
-            ev = self._trackers[dev].events
-            if ev:
-                out.extend(ev)
-                ev.clear()
+        out = list(self.events)
+        self.events.clear()
         return out
 
     def status(self, now_us: int) -> dict:
@@ -438,10 +436,13 @@ class Fusion:
         dict
             ``state``: the worst stylus state (``initializing`` when none yet);
             ``ticks``, ``poses``: totals; ``styluses``: ``{str(dev): {...}}``
-            with, per stylus, ``state``, ``degraded`` (reasons: ``vision``,
-            ``dmp``), ``ticks``, ``poses``, ``cases`` (``imu_only``,
-            ``pos_fix``, ``ori_fix``, ``both``), ``last_fix_age_ms``
-            (``imu``, ``dmp``, ``pos``: now minus the newest sample instant),
+            with, per stylus, ``state`` (at ``now_us``: a tracked stylus whose data
+            stopped reads ``degraded``), ``degraded`` (reasons: ``vision``, ``dmp``: no
+            such fix for ``degraded_after_s``; ``imu``: no IMU sample for
+            ``imu_timeout_s``), ``ticks``, ``poses``, ``cases`` (the published poses
+            by the fix flags they carry: ``imu_only``, ``pos_fix``, ``ori_fix``,
+            ``both``), ``last_fix_age_ms`` (``imu``, ``dmp``, ``pos``: now minus the
+            newest sample instant, the IMU's as its clock maps it),
             ``clock`` (per source ``offset_us``, ``drift_ppm``, ``ready``,
             ``resets``), ``imu_period_us``, ``packets``, ``drops`` (duplicates,
             out of order, missing, bridged, time fix-ups, nil positions, fixes

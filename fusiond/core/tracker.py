@@ -27,6 +27,10 @@ States
 ``degraded``
     As tracking, when no valid stereo fix (``vision``) or no DMP fix (``dmp``) has been
     sampled for more than ``degraded_after_s`` before the tick (``status()["degraded"]``).
+    The status (:meth:`Tracker.status` at ``now_us``) also reads ``degraded`` when the data
+    stopped: no IMU sample (``imu``) for ``imu_timeout_s`` (its next one re-initialises), or no
+    fix for ``degraded_after_s`` before ``now_us``, so a stylus whose streams went quiet is
+    not shown ``tracking``.
 
 Fixes and sample time
 ---------------------
@@ -65,7 +69,11 @@ sender clock jump the aligner has not yet re-converged on): then the expected ti
 Controller restarts
 -------------------
 A source whose ``seq`` falls more than ``restart_seq_back`` behind its newest is a restarted
-controller (a reboot: its sequence numbers start again).  Its clock is re-aligned at once when
+controller (a reboot: its sequence numbers start again); so is an IMU whose ``seq`` leaps
+ahead further than a bridgeable gap while its clock jumps out of the aligner's envelope (the
+track re-initialises either way; the clock must not keep mapping the old one).  A fix source
+whose ``seq`` leaps ahead is left to the aligner's own jump detection (``jump_count``
+packets).  Its clock is re-aligned at once when
 the packet lies outside that clock's envelope (the controller's clock restarted too:
 :meth:`~fusiond.core.clock.ClockAligner.realign`), instead of after the aligner's run of
 ``jump_count`` out-of-envelope packets, during which every fix would be mapped to a wrong
@@ -105,6 +113,7 @@ _SEQ_KEEP = 16  # recent fix seqs kept per source (duplicate detection)
 _SUBSTEP_US = 5000  # a merged sample's internal ticks integrate at most this much (the 200 Hz step)
 _WORK_MAX = 64  # deferred items at most (IMU stream stopped): beyond, the oldest runs at once
 _EVENTS_MAX = 64  # restart events kept until the shell takes them (replay never does)
+_DMP_FOLLOW = 16  # DMP datagrams after an IMU restart checked for its clock restart (those queued before come first)
 _FIXUP_S = 1.5  # longest run of IMU time fix-ups, s of samples at the measured period
 
 
@@ -202,10 +211,12 @@ class Tracker:
         self._recent_seq = {"dmp": [], "pos": []}
         self._newest_seq = {"dmp": None, "pos": None}  # newest fix seq per source (restart detection)
         self._restart_back = int(config.restart_seq_back)
+        self._dmp_follow = 0  # after an IMU restart: DMP datagrams still checked for the same clock restart
         self._clock_jump_us = int(clock_config.jump_us)
         self.restarts = {"imu": 0, "dmp": 0, "pos": 0}  # controller restarts detected per source
         self.events: list[dict] = []  # restart events for the shell to log (take them with Fusion.take_events)
         self.last_t = {"imu": None, "dmp": None, "pos": None}  # newest sample instant per source
+        self._imu_mapped: int | None = None  # the newest IMU datagram's ts on the daemon clock (its fix age)
 
         self._t_cur = 0
         self.span = 1  # IMU samples the current tick integrates (> 1: part of a merged sample, overload)
@@ -257,6 +268,12 @@ class Tracker:
         else:
             clk.update(s, arrival_us)
         self.restarts[source] += 1
+        if source == "imu":
+            # the DMP is the same controller: its fixes are the old run's, and its clock restarted with
+            # the IMU's (re-aligned at its first packet off the old envelope, however its seq moved)
+            self.ori_fixes = RecentFixes()
+            self.dmp_newest = None
+            self._dmp_follow = _DMP_FOLLOW
         ev = self.events
         ev.append({"event": "restart", "dev": self.dev, "source": source, "seq": seq, "prev_seq": prev_seq,
                    "clock_jump_ms": None if r is None else round(r / 1000.0, 1), "realigned": realigned,
@@ -269,8 +286,19 @@ class Tracker:
         s = msg.ts if msg.tx is None else msg.tx
         seq = msg.seq
         prev = self._newest_seq[source]
+        if source == "dmp" and self._dmp_follow:
+            r = clk.residual_us(s, arrival_us)
+            if r is not None and abs(r) > self._clock_jump_us:  # the inertial controller restarted (seen on the IMU)
+                self._dmp_follow = 0
+                self._newest_seq[source] = seq
+                self._recent_seq[source].clear()
+                self._restart(source, clk, s, arrival_us, seq, prev)
+                return
+            self._dmp_follow -= 1  # DMP datagrams queued before the restart come first
         if prev is not None:
             d = (seq - prev) & _U32
+            # far behind: a restart (far ahead is left to the aligner's jump detection: a single stray
+            # packet must not move the clock, and a fix source has no gap rule that needs it at once)
             if d >= _HALF_U32 and (1 << 32) - d > self._restart_back:
                 self._newest_seq[source] = seq
                 self._recent_seq[source].clear()  # the new run's seqs are not duplicates of the old run's
@@ -409,22 +437,30 @@ class Tracker:
         seq = msg.seq
         prev = self._seq
         d = 0 if prev is None else (seq - prev) & _U32
-        if d >= _HALF_U32 and (1 << 32) - d > self._restart_back:
-            self._restart("imu", clk, msg.ts if msg.tx is None else msg.tx, arrival_us, seq, prev)
+        s_clk = msg.ts if msg.tx is None else msg.tx
+        restart = False
+        if d >= _HALF_U32:
+            restart = (1 << 32) - d > self._restart_back  # far behind: the sender restarted
+        elif d > self._max_step or d - (msg.n or 1) > self.cfg.max_bridge_samples:
+            r = clk.residual_us(s_clk, arrival_us)  # far ahead: a gap, or a restart if its clock jumped too
+            restart = r is not None and abs(r) > self._clock_jump_us
+        if restart:
+            self._restart("imu", clk, s_clk, arrival_us, seq, prev)
         else:
-            clk.update(msg.ts if msg.tx is None else msg.tx, arrival_us)
+            clk.update(s_clk, arrival_us)
         t_map = clk.to_local(msg.ts)
+        self._imu_mapped = t_map  # what the data says, even while the tick time is fixed up
         step = 1
         if prev is not None:
             if d == 0:
                 c["imu_duplicate"] += 1
                 return NONE
-            if d >= _HALF_U32:
-                if (1 << 32) - d <= self._restart_back:
-                    c["imu_out_of_order"] += 1
-                    return NONE
-                self._reinit()  # sender restart: far behind (its clock re-aligned above)
+            if restart:
+                self._reinit()  # the sender restarted (its clock re-aligned above)
                 prev = None
+            elif d >= _HALF_U32:
+                c["imu_out_of_order"] += 1
+                return NONE
             elif d - (msg.n or 1) > self.cfg.max_bridge_samples or d > self._max_step:
                 # a merged sample (overload) covers n steps; none covers more than the IMU timeout
                 c["imu_missing"] += d - 1
@@ -619,13 +655,23 @@ class Tracker:
             return {"offset_us": c.offset_us, "drift_ppm": round(c.drift_ppm, 3), "ready": c.ready, "resets": c.resets}
 
         c = self.counts
+        state, degraded = self.state, list(self.degraded)
+        if state != INITIALIZING:
+            # the data stopped: the state was decided at the last tick, which is long past
+            lim = self._degraded_us
+            ti, lp, lo = self._imu_mapped, self.last_t["pos"], self.last_t["dmp"]
+            quiet = [k for k, bad in (("imu", ti is None or now_us - ti > self._timeout_us),
+                                      ("vision", lp is None or now_us - lp > lim),
+                                      ("dmp", lo is None or now_us - lo > lim)) if bad and k not in degraded]
+            if quiet:
+                state, degraded = DEGRADED, degraded + quiet
         return {
-            "state": self.state,
-            "degraded": list(self.degraded),
+            "state": state,
+            "degraded": degraded,
             "ticks": c["ticks"],
             "poses": c["poses"],
             "cases": dict(self.cases),
-            "last_fix_age_ms": {"imu": age(self.last_t["imu"]), "dmp": age(self.last_t["dmp"]), "pos": age(self.last_t["pos"])},
+            "last_fix_age_ms": {"imu": age(self._imu_mapped), "dmp": age(self.last_t["dmp"]), "pos": age(self.last_t["pos"])},
             "clock": {"imu": clk(self.clk_imu), "dmp": clk(self.clk_dmp), "pos": clk(self.clk_pos)},
             "imu_period_us": round(self.period, 2),
             "packets": {"imu": c["imu_packets"], "dmp": c["dmp_packets"], "pos": c["pos_packets"]},

@@ -557,7 +557,26 @@ class Daemon:
             self.fusion.settle()  # deferred fix work (FusionConfig.defer_fix_work): after the poses are out
         except Exception as exc:
             self._core_failed(exc, None)
+        if getattr(self.fusion, "events", None):
+            self._log_core_events()
         self.notifier.watchdog(now)
+
+    def _log_core_events(self) -> None:
+        """Log what the core reported (controller restarts), one line each."""
+        for ev in self.fusion.take_events():
+            if ev.get("event") == "restart":
+                src = ev.get("source")
+                what = {"imu": "inertial controller (imu stream)", "dmp": "inertial controller (dmp stream)",
+                        "pos": "visual controller (pos stream)"}.get(src, str(src))
+                jump = ev.get("clock_jump_ms")
+                clock = (f"its clock jumped {jump / 1000:+.1f} s and was re-aligned at once" if ev.get("realigned")
+                         else "its clock did not jump")
+                then = ("the stylus re-initialises (initializing until a DMP and a stereo fix are in)" if src == "imu"
+                        else "tracking continues")
+                log.warning("stylus %s: %s restarted (seq %s after %s): %s; %s", ev.get("dev"), what, ev.get("seq"),
+                            ev.get("prev_seq"), clock, then)
+            else:
+                log.info("stylus %s: core event %s", ev.get("dev"), ev)
 
     def _overloaded(self, merged: int, dropped_dmp: int) -> None:
         """Count one wakeup that merged ``merged`` stale IMU samples and left out ``dropped_dmp`` DMP ones; warn once."""
@@ -677,6 +696,7 @@ class Daemon:
         styluses = core.get("styluses", {}) if isinstance(core, dict) else {}
         return {
             "state": overall_state(styluses, self.sources["imu"], now),
+            "state_reason": state_reason(styluses, self.sources, now),
             "uptime_s": round(time.monotonic() - self.started_mono, 3),
             "ticks": self.ticks,
             "published": self.published,
@@ -1036,6 +1056,42 @@ def overall_state(per_dev: dict, imu: SourceStats, now_us: int, stale_us: int = 
     if all(s == "tracking" for s in states):
         return "tracking"
     return "initializing"
+
+
+_REASON_WORDS = {"vision": "no stereo fix", "dmp": "no DMP orientation", "imu": "no IMU sample"}
+_REASON_AGE = {"vision": "pos", "dmp": "dmp", "imu": "imu"}
+
+
+def state_reason(per_dev: dict, sources: dict, now_us: int, stale_us: int = 1_000_000) -> str | None:
+    """Why :func:`overall_state` reads what it does, in one line (None while every stylus tracks).
+
+    ``no sensor data for N s`` when every stream stopped (a sender that ended or a cable); else the
+    styluses that are not tracking and why (from their ``degraded`` reasons and fix ages).
+    """
+    ages = {k: (now_us - st.last_us) / 1e6 for k, st in sources.items() if st.last_us is not None}
+    if not ages:
+        return "no sensor data yet"
+    imu_age = ages.get("imu")
+    if imu_age is not None and imu_age > stale_us / 1e6:
+        if all(a > stale_us / 1e6 for a in ages.values()):
+            return f"no sensor data for {min(ages.values()):.1f} s (every stream stopped)"
+        return f"no IMU data for {imu_age:.1f} s"
+    parts = []
+    for dev, st in sorted(per_dev.items(), key=lambda kv: str(kv[0])):
+        if not isinstance(st, dict) or st.get("state") == "tracking":
+            continue
+        if st.get("state") == "initializing":
+            parts.append(f"stylus {dev} initializing (needs IMU samples, a DMP orientation and a stereo fix)")
+            continue
+        fix_age = st.get("last_fix_age_ms") or {}
+        why = []
+        for r in st.get("degraded") or ():
+            a = fix_age.get(_REASON_AGE.get(r, ""))
+            why.append(_REASON_WORDS.get(r, str(r)) + ("" if a is None else f" for {a / 1000:.1f} s"))
+        parts.append(f"stylus {dev} degraded: {', '.join(why) or '?'}")
+    if not parts:
+        return None if per_dev else "no stylus seen yet"
+    return "; ".join(parts)
 
 
 def _sockname(sock: socket.socket | None) -> str | None:

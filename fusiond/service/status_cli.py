@@ -1,7 +1,8 @@
 """``fusiond status``: ask the running daemon for its health over the status socket.
 
-Prints a compact table (``--json``: the raw document).  Exit status 0 when the daemon
-answered, 1 when no daemon answers at the socket.
+Prints a compact table (``--json``: the raw document; ``--explain``: the table, then one line
+per figure saying what it means and what to do when it is bad).  Exit status 0 when the daemon
+answered, 1 when no daemon answers at the socket (``--explain`` still prints the explanations).
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--socket", metavar="PATH",
                         help="status socket (default $RUNTIME_DIRECTORY/status.sock, else /run/fusiond/status.sock)")
     parser.add_argument("--json", action="store_true", help="print the status document as JSON")
+    parser.add_argument("--explain", action="store_true",
+                        help="after the table, one line per figure: what it means and what to do when it is bad")
 
 
 def query(path: str, timeout_s: float = TIMEOUT_S) -> dict:
@@ -83,17 +86,48 @@ def _counts(d: dict | None) -> str:
     return ", ".join(f"{k} {v}" for k, v in sorted(nz, key=lambda kv: -kv[1])) or "none"
 
 
-def _stylus_rows(styluses) -> list[str]:
-    """One line per stylus: state, ticks, the four cases, late fixes placed by rewind, fix ages, drops, re-inits.
+# drops counters: (label, really dropped?) -- bridged samples, time fix-ups and occluded frames are not losses
+DROP_LABELS = {
+    "imu_duplicate": ("IMU duplicates", True),
+    "imu_out_of_order": ("IMU late, out of order", True),
+    "imu_missing": ("IMU samples lost on the way", True),
+    "dmp_duplicate": ("DMP duplicates", True),
+    "pos_duplicate": ("stereo duplicates", True),
+    "fix_too_old": ("fixes older than the history", True),
+    "fix_too_far_ahead": ("fixes too far ahead", True),
+    "imu_bridged": ("IMU gaps bridged by interpolation", False),
+    "imu_time_fixups": ("IMU times replaced by the expected time", False),
+    "pos_nil": ("stereo frames without the marker (occluded)", False),
+}
 
-    Stereo fixes arrive 20-60 ms after their exposure, so they are almost never "at this tick": they are
-    placed in the past by the history rewind and counted there, which the ``late pos/ori`` column shows.
+
+def _drops(st: dict) -> tuple[int, str]:
+    """The total of what was really dropped, and every non-zero counter named (dropped first)."""
+    d = {k: v for k, v in (st.get("drops") or {}).items() if isinstance(v, (int, float))}
+    total = sum(v for k, v in d.items() if DROP_LABELS.get(k, (k, True))[1])
+    parts = []
+    for really in (True, False):
+        items = [(k, v) for k, v in d.items() if v and DROP_LABELS.get(k, (k, True))[1] == really]
+        if items:
+            txt = ", ".join(f"{DROP_LABELS.get(k, (k,))[0]} {v}" for k, v in sorted(items, key=lambda kv: -kv[1]))
+            parts.append(("dropped: " if really else "not dropped: ") + txt)
+    return total, "; ".join(parts)
+
+
+def _stylus_rows(styluses) -> list[str]:
+    """One line per stylus: state, ticks, the four cases, late fixes among them, fix ages, drops, re-inits, restarts.
+
+    ``cases`` counts the published poses by the fix flags they carry.  Stereo fixes arrive
+    20-60 ms after their exposure, so they take effect by the history rewind: such a late fix
+    is in the cases at the pose that followed it, and also counted in ``late pos/ori``.  Below
+    the table, a line per stylus names its drops (and what is counted beside them).
     """
     if not isinstance(styluses, dict) or not styluses:
         return ["styluses: none yet"]
     rows = [f"{'dev':<5}{'state':<18}{'ticks':>8}  {'cases imu/pos/ori/both':<24}{'late pos/ori':<14}"
             f"{'fix age ms imu/dmp/pos':<24}"
-            f"{'drops':>6}{'reinit':>7}"]
+            f"{'drops':>6}{'reinit':>7}{'restarts':>9}"]
+    notes = []
     for dev, st in sorted(styluses.items(), key=lambda kv: str(kv[0])):
         if not isinstance(st, dict):
             rows.append(f"{dev:<5}{st}")
@@ -107,10 +141,18 @@ def _stylus_rows(styluses) -> list[str]:
         late_txt = "/".join(_fmt(rw.get(k)) for k in ("pos", "ori"))
         ages = st.get("last_fix_age_ms") or {}
         age_txt = "/".join(_fmt(None if ages.get(k) is None else round(ages[k])) for k in ("imu", "dmp", "pos"))
-        drops = sum(v for v in (st.get("drops") or {}).values() if isinstance(v, (int, float)))
+        drops, named = _drops(st)
+        rs = st.get("restarts")
+        rs_txt = "-" if not isinstance(rs, dict) else str(sum(v for v in rs.values() if isinstance(v, int)))
         rows.append(f"{dev:<5}{state:<18}{_fmt(st.get('ticks')):>8}  {case_txt:<24}{late_txt:<14}{age_txt:<24}"
-                    f"{drops:>6}{_fmt(st.get('reinitializations')):>7}")
-    return rows
+                    f"{drops:>6}{_fmt(st.get('reinitializations')):>7}{rs_txt:>9}")
+        if named:
+            notes.append(f"  dev {dev} {named}")
+        if isinstance(rs, dict) and any(rs.values()):
+            notes.append(f"  dev {dev} controller restarts: " + ", ".join(f"{k} {v}" for k, v in rs.items() if v))
+    rows.append("  (cases: published poses by the fix flags they carry; a late fix counts at the pose it "
+                "reached, and under late)")
+    return rows + notes
 
 
 def render(doc: dict) -> str:
@@ -118,9 +160,11 @@ def render(doc: dict) -> str:
     model = doc.get("model") or {}
     sha = str(model.get("sha256") or "")[:12]
     lat = doc.get("tick_latency_us") or {}
+    reason = doc.get("state_reason")
     lines = [
         f"fusiond {doc.get('version', '?')} (pid {doc.get('pid', '?')})  state {str(doc.get('state', '?')).upper()}"
-        f"  up {_fmt(doc.get('uptime_s'), ' s')}  model {model.get('name') or '-'} {sha}",
+        + (f" ({reason})" if reason else "")
+        + f"  up {_fmt(doc.get('uptime_s'), ' s')}  model {model.get('name') or '-'} {sha}",
         f"ticks {doc.get('ticks', 0)}  published {doc.get('published', 0)}  subscribers {doc.get('subscribers', 0)}"
         f"  tick latency p50 {_fmt(lat.get('p50'))} / p99 {_fmt(lat.get('p99'))} / max {_fmt(lat.get('max'))} us",
         f"{'source':<7}{'packets':>10}{'rate Hz':>10}{'last ms':>10}",
@@ -144,13 +188,62 @@ def render(doc: dict) -> str:
     return "\n".join(lines)
 
 
+# one line per figure of the table: (name, what it means, what to do when it is bad)
+EXPLAIN = (
+    ("state", "TRACKING: every stylus tracks; INITIALIZING: a stylus waits for its first IMU samples, DMP "
+     "orientation and stereo fix; DEGRADED: a stream is missing or stale (the reason is in brackets)",
+     "check the named stream's controller and cable; 'no sensor data' means every sender stopped"),
+    ("up / model", "seconds since start; the model set (the default filter: 'filter' and a digest of its settings)",
+     "a model that is not the one you trained: fix [model] dir in the config and restart"),
+    ("ticks / published", "IMU samples processed; poses sent to subscribers",
+     "published far below ticks: nobody subscribed, or send errors (see below)"),
+    ("subscribers", "live leases plus static destinations", "0 while a client runs: it does not renew its sub"),
+    ("tick latency", "processing time per IMU datagram, p50 / p99 / max, us",
+     "p99 above a few ms: the machine is loaded; see overload, move other work off its cores"),
+    ("source packets / rate Hz / last ms", "datagrams per stream, their rate over the last second, the newest's age",
+     "a rate off its nominal (imu 200, dmp 100, pos 20 Hz) or a large last ms: that sender or its link"),
+    ("stylus state", "tracking, initializing, or degraded(reasons: vision / dmp / imu = no such data lately)",
+     "degraded(vision): marker occluded or camera stopped; (dmp) or (imu): the inertial controller"),
+    ("ticks (stylus)", "IMU samples this stylus's tracker processed", "not growing: its IMU stream stopped"),
+    ("cases imu/pos/ori/both", "published poses by the fix flags they carry: none, a stereo fix, a DMP fix, both "
+     "took effect since the previous pose (late fixes count where they took effect)",
+     "pos/both far below 20 per second: stereo fixes are lost, occluded or gated (see drops)"),
+    ("late pos/ori", "fixes placed at their past sample instant by the history rewind (inside the cases)",
+     "informational: nearly every stereo fix is late (20-60 ms)"),
+    ("fix age ms imu/dmp/pos", "now minus the newest sample instant per stream on the daemon clock, ms",
+     "imu above ~20, dmp above ~50 or pos above ~150 while streaming: that sender lags or its clock is off"),
+    ("drops", "samples and fixes really lost (duplicates, late or missing IMU samples, fixes too old); the line "
+     "below the table names each, and what is counted beside them (bridged gaps, occluded frames)",
+     "growing imu_missing: packet loss on the LAN (raise [ingest] rcvbuf_bytes, check the link)"),
+    ("reinit", "times a stylus's track started over (IMU gap, stopped stream, controller restart)",
+     "growing without reboots: IMU gaps longer than max_bridge_samples; check the link"),
+    ("restarts", "controller restarts detected (its seq started again), per stylus, named below the table",
+     "unexpected restarts: the controller is rebooting (power, watchdog): check it"),
+    ("rejected", "ingest datagrams refused, per reason (malformed, out of range, not allowed)",
+     "not_allowed: add the sender to [ingest.allow]; others: the sender's firmware or version"),
+    ("overload", "IMU samples merged because the core fell behind", "free CPU, or lower the IMU rate"),
+    ("send errors", "pose datagrams the kernel refused, per reason", "a subscriber went away or the network is down"),
+)
+
+
+def explain(doc: dict | None = None) -> str:
+    """One line per figure: its name, what it means, what to do when it is bad."""
+    width = max(len(n) for n, _, _ in EXPLAIN)
+    return "\n".join(f"{n:<{width}}  {what}. When bad: {todo}." for n, what, todo in EXPLAIN)
+
+
 def main(args: argparse.Namespace) -> int:
     """Print the daemon's status; 1 when it is not running."""
     path = args.socket or default_status_socket(os.environ)
+    want_explain = getattr(args, "explain", False)
     try:
         doc = query(path)
     except StatusUnavailable as exc:
         print(f"fusiond status: {exc}", file=sys.stderr)
+        if want_explain:
+            print(explain())
         return 1
     print(json.dumps(doc, indent=2) if args.json else render(doc))
+    if want_explain:
+        print("\n" + explain(doc))
     return 0

@@ -77,9 +77,10 @@ def test_controller_reboot_uses_every_fix_within_a_second_and_recovers_the_error
     fusion, poses, (counts, gated), fixes, first_after = _run(sess)
     tr = fusion.tracker(0)
     c = tr.counts
-    # every fix from 1 s after the reboot on took effect (or was weighed by the gate), none was dropped
-    used_pos = c["applied_pos"] - counts["applied_pos"] + tr.engine.status()["gated"]["pos"] - gated["pos"]
-    used_ori = c["applied_ori"] - counts["applied_ori"] + tr.engine.status()["gated"]["ori"] - gated["ori"]
+    # every fix from 1 s after the reboot on took effect: none dropped, none gated out
+    used_pos = c["applied_pos"] - counts["applied_pos"]
+    used_ori = c["applied_ori"] - counts["applied_ori"]
+    assert tr.engine.status()["gated"] == gated
     assert fixes["pos"] > 30 and fixes["dmp"] > 150
     assert fixes["pos"] - 1 <= used_pos <= fixes["pos"]  # the last one may still wait for its tick
     assert fixes["dmp"] - 2 <= used_ori <= fixes["dmp"]
@@ -123,3 +124,31 @@ def test_imu_time_fixups_run_for_at_most_one_and_a_half_seconds_at_the_measured_
             run = 0
         seq, ts, arr = seq + 1, ts + 5000, arr + 5000
     assert runs and max(runs) <= 301  # 1.5 s of 5 ms samples, not 1.5 s at max_imu_rate_hz (1500)
+
+
+def test_a_second_simulator_run_is_a_restart_of_both_controllers_and_is_tracked_within_a_second():
+    """``fusiond simulate --to`` twice against one daemon: new clocks, new seqs (ahead or behind), a new motion."""
+    first = simulate(2420, 3.0)
+    second = simulate(2421, 4.0, t0_us=first.t0_us + 3_300_000)
+    fusion = Fusion(FusionConfig(), _NoCells())
+    tr = fusion.tracker(0)
+    one_s_after = second.t0_us + 1_000_000
+    poses, snap, fixes = [], None, 0
+    for d in first.datagrams + second.datagrams:
+        msg = protocol.decode(d.data)
+        if snap is None and d.arrival_us >= one_s_after:
+            snap, snap_gated = dict(tr.counts), dict(tr.engine.status()["gated"])
+        if snap is not None and d.stream == "pos" and msg.p is not None:
+            fixes += 1
+        poses += fusion.ingest(msg, d.arrival_us)
+        fusion.settle()
+    c = tr.counts
+    st = fusion.status(poses[-1].ts_us)["styluses"]["0"]
+    assert st["restarts"]["imu"] + st["restarts"]["dmp"] >= 1 or st["clock"]["imu"]["resets"] >= 1
+    assert c["imu_missing"] < 20  # a restart is not counted as millions of lost samples
+    assert c["imu_time_fixups"] < 10 and c["fix_too_old"] - snap["fix_too_old"] == 0
+    used = c["applied_pos"] - snap["applied_pos"] + st["gated"]["pos"] - snap_gated["pos"]
+    assert fixes - 2 <= used <= fixes + 1
+    # the new run's stylus is another device (lever arm, biases) the kept calibration re-learns: a few mm
+    after = _errors(second, poses, 1.5, 4.0)
+    assert after["n"] > 450 and after["pos_mae_mm"] < 5.0 and after["ori_mae_deg"] < 0.5, after
