@@ -381,6 +381,28 @@ class Estimator:
         self.a_prev = self._accel()
         self.started = True
 
+    def forget(self, names) -> None:
+        """Return calibration states to their priors (mean and covariance, no cross-covariance).
+
+        ``names``: any of ``"yaw_offset"`` (the DMP's heading reference), ``"gyro_bias"``,
+        ``"accel_bias"``, ``"stereo_offset"``.  For a controller restart: the DMP's yaw reference
+        restarts with it, a power-cycled MPU-6050 comes up with other turn-on biases, and the
+        re-aligned clock moves the stereo time offset by its new minimum-latency bias.
+        """
+        n = self.noise
+        table = {"yaw_offset": (slice(_PSI, _PSI + 1), slice(XPSI, XPSI + 1), (n.psi0_deg * _DEG) ** 2),
+                 "gyro_bias": (slice(_BG, _BG + 3), XBG, n.gyro_bias0 ** 2),
+                 "accel_bias": (slice(_BA, _BA + 3), XBA, n.accel_bias0 ** 2),
+                 "stereo_offset": (slice(_DTS, _DTS + 1), slice(XDTS, XDTS + 1), n.dts0_ms ** 2)}
+        P = self.P
+        for name in names:
+            ms, es, var = table[name]
+            self.m[ms] = [0.0] * (ms.stop - ms.start)
+            P[es, :] = 0.0
+            P[:, es] = 0.0
+            k = np.arange(es.start, es.stop)
+            P[k, k] = var
+
     def snapshot(self) -> tuple:
         """Everything a rewind must restore (a copy)."""
         return (self.m.copy(), self.P.copy(), self.R, self.w, self.u, self.fc, self.fb, self.a_prev, self.g_prev,

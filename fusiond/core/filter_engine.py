@@ -98,6 +98,9 @@ class FilterEngine:
     def reset(self) -> None:
         """Forget the track (its calibration stays in the estimator)."""
         self._cov_t = -(1 << 62)
+        forget = self.host.forget_calibration
+        if forget:
+            self.est.forget(forget)  # a controller restart: what it re-learns (Estimator.forget)
         if self._res is not None:
             self._ring_o.count = self._ring_p.count = 0
 

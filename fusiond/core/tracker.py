@@ -114,6 +114,7 @@ _SUBSTEP_US = 5000  # a merged sample's internal ticks integrate at most this mu
 _WORK_MAX = 64  # deferred items at most (IMU stream stopped): beyond, the oldest runs at once
 _EVENTS_MAX = 64  # restart events kept until the shell takes them (replay never does)
 _DMP_FOLLOW = 16  # DMP datagrams after an IMU restart checked for its clock restart (those queued before come first)
+_FORGET_ON_RESTART = ("yaw_offset", "gyro_bias", "accel_bias")  # re-learnt after an inertial controller restart
 _FIXUP_S = 1.5  # longest run of IMU time fix-ups, s of samples at the measured period
 
 
@@ -212,6 +213,7 @@ class Tracker:
         self._newest_seq = {"dmp": None, "pos": None}  # newest fix seq per source (restart detection)
         self._restart_back = int(config.restart_seq_back)
         self._dmp_follow = 0  # after an IMU restart: DMP datagrams still checked for the same clock restart
+        self.forget_calibration: tuple = ()  # what the engine's next reset forgets (set by an IMU restart)
         self._clock_jump_us = int(clock_config.jump_us)
         self.restarts = {"imu": 0, "dmp": 0, "pos": 0}  # controller restarts detected per source
         self.events: list[dict] = []  # restart events for the shell to log (take them with Fusion.take_events)
@@ -274,6 +276,7 @@ class Tracker:
             self.ori_fixes = RecentFixes()
             self.dmp_newest = None
             self._dmp_follow = _DMP_FOLLOW
+            self.forget_calibration = _FORGET_ON_RESTART
         ev = self.events
         ev.append({"event": "restart", "dev": self.dev, "source": source, "seq": seq, "prev_seq": prev_seq,
                    "clock_jump_ms": None if r is None else round(r / 1000.0, 1), "realigned": realigned,
@@ -415,11 +418,12 @@ class Tracker:
     def _reinit(self) -> None:
         self.state = INITIALIZING
         self.degraded = ()
-        self.engine.reset()
+        self.engine.reset()  # reads forget_calibration
         self.work = [it for it in self.work if it.kind != "refresh"]  # refreshes of the old track go; data stays
         self._flag = 0
         if self.lag is not None:
             self.lag.restart()  # no lag comparison across the break
+        self.forget_calibration = ()
         self.counts["reinitializations"] += 1
 
     def begin(self, msg, arrival_us: int, out: list) -> int:

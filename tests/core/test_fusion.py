@@ -301,6 +301,19 @@ def test_vision_loss_is_reported_in_status():
     assert s0["last_fix_age_ms"]["dmp"] < 50
 
 
+def test_a_stylus_whose_data_stopped_is_not_reported_tracking():
+    sess, fusion, poses = tracking_fusion(2.0)
+    end = poses[-1].ts_us
+    st = fusion.status(end + 100_000)
+    assert st["state"] == "tracking" and st["styluses"]["0"]["state"] == "tracking"
+    st = fusion.status(end + 700_000)  # past imu_timeout_s (0.5 s) and degraded_after_s (0.5 s): every stream quiet
+    s0 = st["styluses"]["0"]
+    assert st["state"] == "degraded" and s0["state"] == "degraded"
+    assert set(s0["degraded"]) == {"imu", "vision", "dmp"}
+    assert s0["last_fix_age_ms"]["imu"] > 600
+    assert fusion.tracker(0).state == "tracking"  # the track itself is untouched (its next datagram decides)
+
+
 def test_two_styluses_do_not_affect_each_other():
     a = synth_session(2.0, dev=0)
     b = synth_session(2.0, dev=1, seed=5, motion=Motion(c=(10.0, -20.0, 30.0), freq=(0.9, 0.3, 0.6)),

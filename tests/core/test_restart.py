@@ -2,9 +2,9 @@
 
 The sessions come from the simulator (``ClockConfig.restart_at_s`` / ``restart_silent_s`` /
 ``restart_seq``) and run through the core with the default filter.  Seeds 2410+ (never trained
-on, not used by the benches).  Seed 2410's inertial reboot recovers more slowly (2-4 mm MAE
-at 2-3 s after it, 0.3 mm from 3.5 s on), as does a plain 0.5 s IMU gap in that session: the
-filter's re-initialisation, not the reboot handling.
+on, not used by the benches).  Seed 2410 (not used here) shows a 2-9 mm excursion 2-2.5 s after
+its inertial reboot before it settles below 1 mm; a plain 0.5 s IMU gap in that session (no
+restart) shows a like one: the filter's re-initialisation, not the restart handling.
 """
 
 from __future__ import annotations
@@ -45,8 +45,11 @@ def _run(sess):
     one_s_after = sess.t0_us + int((REBOOT_S + 1.0) * 1e6)
     poses, snap, fixes, first_after = [], None, {"pos": 0, "dmp": 0}, None
     seen = {"pos": set(), "dmp": set()}
+    imu_age_ms = []  # the status's IMU fix age at every 20th IMU datagram from 0.1 s after the reboot
     for d in sess.datagrams:
         msg = protocol.decode(d.data)
+        if d.stream == "imu" and d.arrival_us > sess.t0_us + (REBOOT_S + 0.1) * 1e6 and msg.seq % 20 == 0:
+            imu_age_ms.append(fusion.status(d.arrival_us)["styluses"]["0"]["last_fix_age_ms"]["imu"])
         if snap is None and d.arrival_us >= one_s_after:
             snap = (dict(tr.counts), dict(tr.engine.status()["gated"]))
         if snap is not None and d.stream in fixes and msg.seq not in seen[d.stream]:
@@ -58,6 +61,7 @@ def _run(sess):
                 and msg.seq < 1000:
             first_after = (tr.state, list(out))
         poses += out
+    assert len(imu_age_ms) > 25 and max(imu_age_ms) < 12.0  # streaming at 200 Hz: a few ms, not seconds
     return fusion, poses, snap, fixes, first_after
 
 
@@ -149,6 +153,6 @@ def test_a_second_simulator_run_is_a_restart_of_both_controllers_and_is_tracked_
     assert c["imu_time_fixups"] < 10 and c["fix_too_old"] - snap["fix_too_old"] == 0
     used = c["applied_pos"] - snap["applied_pos"] + st["gated"]["pos"] - snap_gated["pos"]
     assert fixes - 2 <= used <= fixes + 1
-    # the new run's stylus is another device (lever arm, biases) the kept calibration re-learns: a few mm
+    # the new run's stylus is another device: its yaw offset and biases are re-learnt (Estimator.forget)
     after = _errors(second, poses, 1.5, 4.0)
-    assert after["n"] > 450 and after["pos_mae_mm"] < 5.0 and after["ori_mae_deg"] < 0.5, after
+    assert after["n"] > 450 and after["pos_mae_mm"] < 2.0 and after["ori_mae_deg"] < 0.5, after

@@ -94,3 +94,73 @@ def test_table_says_when_and_why_the_daemon_merged_ticks_under_overload():
                                               "reason": "the core fell behind the sensors: stale IMU samples were merged"}}
     text = render(busy)
     assert "overload: 340 IMU samples merged in 12 wakeups" in text and "fell behind" in text
+
+
+def test_drops_are_named_and_what_is_not_a_loss_is_not_summed():
+    from fusiond.service.status_cli import render
+
+    doc = {"state": "tracking", "styluses": {"0": {
+        "state": "tracking", "ticks": 900, "cases": {"imu_only": 500, "pos_fix": 30, "ori_fix": 300, "both": 70},
+        "drops": {"imu_missing": 3, "imu_duplicate": 1, "pos_nil": 58, "imu_bridged": 3, "imu_time_fixups": 0},
+        "restarts": {"imu": 1, "dmp": 1, "pos": 0}, "reinitializations": 1}}}
+    text = render(doc)
+    row = next(line for line in text.splitlines() if line.startswith("0 "))
+    assert row.split()[-3:] == ["4", "1", "2"]  # drops (3 missing + 1 duplicate), reinit, restarts
+    assert "dropped: IMU samples lost on the way 3, IMU duplicates 1" in text
+    assert "not dropped: stereo frames without the marker (occluded) 58, IMU gaps bridged by interpolation 3" in text
+    assert "controller restarts: imu 1, dmp 1" in text
+    assert "a late fix counts at the pose it reached" in text
+
+
+def test_state_line_says_why_the_daemon_is_not_tracking():
+    from fusiond.service.status_cli import render
+
+    text = render({"state": "degraded", "state_reason": "no sensor data for 3.2 s (every stream stopped)"})
+    assert "state DEGRADED (no sensor data for 3.2 s (every stream stopped))" in text
+
+
+def test_explain_prints_one_line_per_figure_with_what_to_do(tmp_path, capsys):
+    from fusiond.service.status_cli import EXPLAIN
+
+    t = _serve_once(tmp_path / "s.sock", b'{"state":"tracking"}')
+    args = _args(tmp_path / "s.sock")
+    args.explain = True
+    assert status_cli.main(args) == 0
+    t.join(2)
+    out = capsys.readouterr().out
+    lines = [ln for ln in out.split("\n\n", 1)[1].splitlines() if ln.strip()]
+    assert len(lines) == len(EXPLAIN)
+    for (name, _, _), line in zip(EXPLAIN, lines):
+        assert line.startswith(name) and "When bad:" in line
+    for figure in ("cases imu/pos/ori/both", "fix age ms imu/dmp/pos", "drops", "restarts", "state"):
+        assert any(line.startswith(figure) for line in lines)
+    # without a daemon the explanations are still printed (exit 1, the error on stderr)
+    args = _args(tmp_path / "none.sock")
+    args.explain = True
+    assert status_cli.main(args) == 1
+    cap = capsys.readouterr()
+    assert "no status socket" in cap.err and "When bad:" in cap.out
+
+
+def test_state_reason_names_stopped_streams_and_degraded_styluses():
+    from fusiond.service.daemon import state_reason
+    from fusiond.service.stats import SourceStats
+
+    def sources(**last):
+        out = {}
+        for k in ("imu", "dmp", "pos"):
+            st = SourceStats()
+            if last.get(k) is not None:
+                st.add(last[k])
+            out[k] = st
+        return out
+
+    now = 10_000_000
+    assert state_reason({}, sources(), now) == "no sensor data yet"
+    quiet = sources(imu=now - 3_200_000, dmp=now - 3_300_000, pos=now - 3_250_000)
+    assert state_reason({"0": {"state": "degraded"}}, quiet, now) == "no sensor data for 3.2 s (every stream stopped)"
+    live = sources(imu=now - 5_000, dmp=now - 9_000, pos=now - 40_000)
+    assert state_reason({"0": {"state": "tracking"}}, live, now) is None
+    occluded = {"0": {"state": "degraded", "degraded": ["vision"], "last_fix_age_ms": {"pos": 1800.0}}}
+    assert state_reason(occluded, live, now) == "stylus 0 degraded: no stereo fix for 1.8 s"
+    assert "stylus 1 initializing" in state_reason({"1": {"state": "initializing"}}, live, now)
