@@ -287,7 +287,7 @@ def main(args: argparse.Namespace) -> int:
             f"{k} {src.get(k, {}).get('packets', 0)} packets" for k in ("imu", "dmp", "pos")))
         reason = status.get("state_reason")
         if reason and reason.startswith("no sensor data"):
-            reason += ": the demo's senders stopped, as they do at its end"
+            reason += " (the demo's senders stop at its end)"
         print(f"  daemon: state {status.get('state')}" + (f" ({reason})" if reason else "")
               + f", ticks {status.get('ticks')}, published {status.get('published')}, "
               f"rejected {sum(status.get('rejected', {}).values())}")

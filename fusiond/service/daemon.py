@@ -571,8 +571,9 @@ class Daemon:
                 jump = ev.get("clock_jump_ms")
                 clock = (f"its clock jumped {jump / 1000:+.1f} s and was re-aligned at once" if ev.get("realigned")
                          else "its clock did not jump")
-                then = ("the stylus re-initialises (initializing until a DMP and a stereo fix are in)" if src == "imu"
-                        else "tracking continues")
+                then = {"imu": "the stylus re-initialises (initializing until a DMP and a stereo fix are in)",
+                        "dmp": "its orientations are placed on the new clock at once"}.get(
+                            src, "its fixes are placed on the new clock at once; the track continues")
                 log.warning("stylus %s: %s restarted (seq %s after %s): %s; %s", ev.get("dev"), what, ev.get("seq"),
                             ev.get("prev_seq"), clock, then)
             else:
@@ -1074,7 +1075,7 @@ def state_reason(per_dev: dict, sources: dict, now_us: int, stale_us: int = 1_00
     imu_age = ages.get("imu")
     if imu_age is not None and imu_age > stale_us / 1e6:
         if all(a > stale_us / 1e6 for a in ages.values()):
-            return f"no sensor data for {min(ages.values()):.1f} s (every stream stopped)"
+            return f"no sensor data for {min(ages.values()):.1f} s: every stream stopped"
         return f"no IMU data for {imu_age:.1f} s"
     parts = []
     for dev, st in sorted(per_dev.items(), key=lambda kv: str(kv[0])):

@@ -124,7 +124,7 @@ def _stylus_rows(styluses) -> list[str]:
     """
     if not isinstance(styluses, dict) or not styluses:
         return ["styluses: none yet"]
-    rows = [f"{'dev':<5}{'state':<18}{'ticks':>8}  {'cases imu/pos/ori/both':<24}{'late pos/ori':<14}"
+    rows = [f"{'dev':<5}{'state':<26}{'ticks':>8}  {'cases imu/pos/ori/both':<24}{'late pos/ori':<14}"
             f"{'fix age ms imu/dmp/pos':<24}"
             f"{'drops':>6}{'reinit':>7}{'restarts':>9}"]
     notes = []
@@ -144,7 +144,7 @@ def _stylus_rows(styluses) -> list[str]:
         drops, named = _drops(st)
         rs = st.get("restarts")
         rs_txt = "-" if not isinstance(rs, dict) else str(sum(v for v in rs.values() if isinstance(v, int)))
-        rows.append(f"{dev:<5}{state:<18}{_fmt(st.get('ticks')):>8}  {case_txt:<24}{late_txt:<14}{age_txt:<24}"
+        rows.append(f"{dev:<5}{state:<26}{_fmt(st.get('ticks')):>8}  {case_txt:<24}{late_txt:<14}{age_txt:<24}"
                     f"{drops:>6}{_fmt(st.get('reinitializations')):>7}{rs_txt:>9}")
         if named:
             notes.append(f"  dev {dev} {named}")

@@ -115,8 +115,8 @@ def test_drops_are_named_and_what_is_not_a_loss_is_not_summed():
 def test_state_line_says_why_the_daemon_is_not_tracking():
     from fusiond.service.status_cli import render
 
-    text = render({"state": "degraded", "state_reason": "no sensor data for 3.2 s (every stream stopped)"})
-    assert "state DEGRADED (no sensor data for 3.2 s (every stream stopped))" in text
+    text = render({"state": "degraded", "state_reason": "no sensor data for 3.2 s: every stream stopped"})
+    assert "state DEGRADED (no sensor data for 3.2 s: every stream stopped)" in text
 
 
 def test_explain_prints_one_line_per_figure_with_what_to_do(tmp_path, capsys):
@@ -158,7 +158,7 @@ def test_state_reason_names_stopped_streams_and_degraded_styluses():
     now = 10_000_000
     assert state_reason({}, sources(), now) == "no sensor data yet"
     quiet = sources(imu=now - 3_200_000, dmp=now - 3_300_000, pos=now - 3_250_000)
-    assert state_reason({"0": {"state": "degraded"}}, quiet, now) == "no sensor data for 3.2 s (every stream stopped)"
+    assert state_reason({"0": {"state": "degraded"}}, quiet, now) == "no sensor data for 3.2 s: every stream stopped"
     live = sources(imu=now - 5_000, dmp=now - 9_000, pos=now - 40_000)
     assert state_reason({"0": {"state": "tracking"}}, live, now) is None
     occluded = {"0": {"state": "degraded", "degraded": ["vision"], "last_fix_age_ms": {"pos": 1800.0}}}
