@@ -61,7 +61,10 @@ class FusionConfig:
         No IMU datagram for this long (arrival time) re-initialises, s.
     restart_seq_back : int
         An IMU ``seq`` more than this far behind the newest means a sender
-        restart (re-initialise); closer behind, a late packet (dropped).
+        restart (re-initialise); closer behind, a late packet (dropped).  A DMP
+        or stereo ``seq`` this far behind is a restart of its controller too;
+        either way the source's clock is re-aligned at once when it jumped
+        (:mod:`fusiond.core.tracker`, *Controller restarts*).
     estimator : str
         ``"filter"``: the physics-first strapdown Kalman filter
         (:mod:`fusiond.core.estimator`, :mod:`fusiond.core.filter_engine`), no cells;

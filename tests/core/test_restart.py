@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 
 from fusiond import protocol
+from fusiond.core.clock import ClockConfig as CoreClockConfig
 from fusiond.core.fusion import Fusion, FusionConfig
 from fusiond.core.tracker import Tracker
-from fusiond.core.clock import ClockConfig as CoreClockConfig
 from fusiond.metrics import pose_errors
 from fusiond.protocol import Imu
 from fusiond.sim import SimConfig, simulate
