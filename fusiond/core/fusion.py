@@ -61,7 +61,10 @@ class FusionConfig:
         No IMU datagram for this long (arrival time) re-initialises, s.
     restart_seq_back : int
         An IMU ``seq`` more than this far behind the newest means a sender
-        restart (re-initialise); closer behind, a late packet (dropped).
+        restart (re-initialise); closer behind, a late packet (dropped).  A DMP
+        or stereo ``seq`` this far behind is a restart of its controller too;
+        either way the source's clock is re-aligned at once when it jumped
+        (:mod:`fusiond.core.tracker`, *Controller restarts*).
     estimator : str
         ``"filter"``: the physics-first strapdown Kalman filter
         (:mod:`fusiond.core.estimator`, :mod:`fusiond.core.filter_engine`), no cells;
@@ -318,12 +321,14 @@ class Fusion:
         self._gamma_fn = gamma_fn
         self._clock_config = clock_config or ClockConfig()
         self._trackers: dict[int, Tracker] = {}
+        self.events: list[dict] = []  # reported by the trackers, oldest first; see take_events
 
     def tracker(self, dev: int) -> Tracker:
         """The tracker of ``dev``, created on first use."""
         tr = self._trackers.get(dev)
         if tr is None:
             tr = Tracker(dev, self.config, self.cells, self._gamma_fn, self._clock_config)
+            tr.events = self.events  # one list for all styluses: the shell checks it in O(1)
             self._trackers[dev] = tr
         return tr
 
@@ -423,6 +428,20 @@ class Fusion:
             active = [d for d in active if pos[d] < len(queues[d])]
         return out
 
+    def take_events(self) -> list[dict]:
+        """The events the trackers reported since the last call (controller restarts), oldest first.
+
+        Each is a dict: ``event`` (``"restart"``), ``dev``, ``source`` (``imu``, ``dmp``, ``pos``),
+        ``seq`` and ``prev_seq`` (the restarted and the newest sequence numbers),
+        ``clock_jump_ms`` (the packet's distance from the old clock's envelope, ms; None before
+        data), ``realigned`` (the clock was re-aligned at this packet), ``arrival_us``.  The
+        daemon logs them; a driver that never takes them loses nothing (a tracker keeps the
+        newest 64; :attr:`events` is non-empty while some wait).
+        """
+        out = list(self.events)
+        self.events.clear()
+        return out
+
     def status(self, now_us: int) -> dict:
         """Health of the core at daemon-clock instant ``now_us`` (us).
 
@@ -431,15 +450,19 @@ class Fusion:
         dict
             ``state``: the worst stylus state (``initializing`` when none yet);
             ``ticks``, ``poses``: totals; ``styluses``: ``{str(dev): {...}}``
-            with, per stylus, ``state``, ``degraded`` (reasons: ``vision``,
-            ``dmp``), ``ticks``, ``poses``, ``cases`` (``imu_only``,
-            ``pos_fix``, ``ori_fix``, ``both``), ``last_fix_age_ms``
-            (``imu``, ``dmp``, ``pos``: now minus the newest sample instant),
+            with, per stylus, ``state`` (at ``now_us``: a tracked stylus whose data
+            stopped reads ``degraded``), ``degraded`` (reasons: ``vision``, ``dmp``: no
+            such fix for ``degraded_after_s``; ``imu``: no IMU sample for
+            ``imu_timeout_s``), ``ticks``, ``poses``, ``cases`` (the published poses
+            by the fix flags they carry: ``imu_only``, ``pos_fix``, ``ori_fix``,
+            ``both``), ``last_fix_age_ms`` (``imu``, ``dmp``, ``pos``: now minus the
+            newest sample instant, the IMU's as its clock maps it),
             ``clock`` (per source ``offset_us``, ``drift_ppm``, ``ready``,
             ``resets``), ``imu_period_us``, ``packets``, ``drops`` (duplicates,
             out of order, missing, bridged, time fix-ups, nil positions, fixes
             too old / too far ahead), ``rewinds`` (``pos``, ``ori``),
-            ``initializations``, ``reinitializations``.
+            ``initializations``, ``reinitializations``, ``restarts`` (controller restarts
+            detected per source: ``imu``, ``dmp``, ``pos``).
         """
         per = {str(dev): self._trackers[dev].status(now_us) for dev in sorted(self._trackers)}
         states = [s["state"] for s in per.values()]
