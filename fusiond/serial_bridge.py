@@ -2,17 +2,24 @@
 
 Boards without networking send each protocol datagram SLIP-framed (RFC 1055:
 ``END`` = 0xC0 delimits frames, ``ESC`` = 0xDB escapes 0xC0 as ``DB DC`` and
-0xDB as ``DB DD``) over a serial port.  The bridge splits the byte stream into
-frames, validates each with :func:`fusiond.protocol.decode` and forwards the
-valid ones *unchanged* (same bytes) to the ingest port; invalid frames (line
-noise, a partial frame after a reset) are counted under the protocol's
-rejection reason and dropped, unless ``--forward-invalid`` asks to let the
-daemon count them instead.  pyserial is imported only when the command runs.
+0xDB as ``DB DD``) over a serial port.  Each frame is a body followed by its
+CRC-16/CCITT-FALSE (2 bytes, big-endian, over the body): the body is one protocol
+datagram, or a log line (``0x00`` + text: the firmware's boot messages, errors
+and health lines, which never reach the daemon).  The bridge splits the byte
+stream into frames and checks the CRC first: a frame whose CRC is wrong (a
+flipped bit on the wire, line noise, a frame cut off by a reset) is dropped and
+counted under ``bad_crc``.  It then validates each datagram with
+:func:`fusiond.protocol.decode` and forwards the valid ones *unchanged* (same
+bytes, without the CRC) to the ingest port; invalid ones are counted under the
+protocol's rejection reason and dropped, unless ``--forward-invalid`` asks to
+let the daemon count them instead.  pyserial is imported only when the command
+runs.
 """
 
 from __future__ import annotations
 
 import argparse
+import binascii
 import socket
 import sys
 import time
@@ -21,6 +28,9 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from fusiond.protocol import DEFAULT_LIMITS, MAX_DATAGRAM, Limits, ProtocolError, decode
+
+LOG_FRAME = 0x00  # first body byte of a log line (a datagram starts with a MessagePack fixmap, 0x80-0x8F)
+CRC_SIZE = 2
 
 END, ESC, ESC_END, ESC_ESC = 0xC0, 0xDB, 0xDC, 0xDD
 _END_B = bytes([END])
@@ -33,6 +43,29 @@ def slip_encode(payload: bytes) -> bytes:
     return _END_B + body + _END_B
 
 
+def crc16_ccitt(data: bytes) -> int:
+    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final xor), as the firmware's."""
+    return binascii.crc_hqx(data, 0xFFFF)
+
+
+def serial_frame(body: bytes) -> bytes:
+    """Frame one body as the firmware does: ``slip_encode(body + CRC16 big-endian)``."""
+    return slip_encode(body + crc16_ccitt(body).to_bytes(CRC_SIZE, "big"))
+
+
+def serial_log_frame(text: str) -> bytes:
+    """A firmware log line as it appears on the serial link."""
+    return serial_frame(bytes([LOG_FRAME]) + text.encode())
+
+
+def check_frame(frame: bytes) -> bytes | None:
+    """The body of a de-framed ``body + CRC``, or None when the CRC does not match."""
+    if len(frame) <= CRC_SIZE:
+        return None
+    body, crc = frame[:-CRC_SIZE], int.from_bytes(frame[-CRC_SIZE:], "big")
+    return body if crc16_ccitt(body) == crc else None
+
+
 class SlipDecoder:
     """Incremental SLIP de-framer.
 
@@ -42,7 +75,7 @@ class SlipDecoder:
         Largest accepted decoded frame, bytes; longer ones are dropped and counted in ``oversize``.
     """
 
-    def __init__(self, max_frame: int = MAX_DATAGRAM) -> None:
+    def __init__(self, max_frame: int = MAX_DATAGRAM + CRC_SIZE) -> None:
         self.max_frame = max_frame
         self._buf = bytearray()
         self._skip = False  # inside an oversize frame: drop until the next END
@@ -83,11 +116,13 @@ class BridgeStats:
     forwarded: int = 0
     rejected: Counter = field(default_factory=Counter)
     oversize: int = 0
+    bad_crc: int = 0  # frames dropped because their CRC did not match
+    logs: int = 0  # firmware log lines received
 
     def line(self) -> str:
         rej = ", ".join(f"{k} {v}" for k, v in sorted(self.rejected.items())) or "none"
         return (f"bytes {self.bytes_in} frames {self.frames} forwarded {self.forwarded} "
-                f"oversize {self.oversize} rejected: {rej}")
+                f"bad_crc {self.bad_crc} logs {self.logs} oversize {self.oversize} rejected: {rej}")
 
 
 class SerialBridge:
@@ -104,14 +139,17 @@ class SerialBridge:
     limits : Limits
         Validation ranges passed to :func:`fusiond.protocol.decode`.
     forward_invalid : bool
-        Forward frames that fail validation too (still counted).
+        Forward datagrams that fail validation too (still counted); a bad CRC is always dropped.
+    on_log : callable, optional
+        Called with each firmware log line (text); default: ignore them (they are still counted).
     """
 
     def __init__(self, port, sock: socket.socket, addr: tuple[str, int], limits: Limits = DEFAULT_LIMITS,
-                 forward_invalid: bool = False) -> None:
+                 forward_invalid: bool = False, on_log: Callable[[str], None] | None = None) -> None:
         self.port, self.sock, self.addr = port, sock, addr
         self.limits = limits
         self.forward_invalid = forward_invalid
+        self.on_log = on_log
         self.decoder = SlipDecoder()
         self.stats = BridgeStats()
 
@@ -119,8 +157,17 @@ class SerialBridge:
         """Process received bytes; returns how many datagrams were forwarded."""
         self.stats.bytes_in += len(data)
         sent = 0
-        for frame in self.decoder.feed(data):
+        for raw in self.decoder.feed(data):
             self.stats.frames += 1
+            frame = check_frame(raw)
+            if frame is None:
+                self.stats.bad_crc += 1
+                continue
+            if frame[0] == LOG_FRAME:
+                self.stats.logs += 1
+                if self.on_log is not None:
+                    self.on_log(frame[1:].decode("utf-8", "replace"))
+                continue
             try:
                 decode(frame, self.limits)
             except ProtocolError as exc:
@@ -176,7 +223,8 @@ def main(args: argparse.Namespace) -> int:
         print(f"fusiond serial-bridge: cannot open {args.port!r}: {exc}", file=sys.stderr)
         return 2
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    bridge = SerialBridge(port, sock, args.to, forward_invalid=args.forward_invalid)
+    bridge = SerialBridge(port, sock, args.to, forward_invalid=args.forward_invalid,
+                          on_log=lambda text: print(f"firmware: {text}", flush=True))
     t_end = None if args.seconds is None else time.monotonic() + args.seconds
     print(f"bridging {args.port} @ {args.baud} baud -> {args.to[0]}:{args.to[1]}")
     try:

@@ -6,7 +6,6 @@ and every value is checked against an independent Python computation.
 """
 
 import math
-import shutil
 import struct
 import subprocess
 from pathlib import Path
@@ -16,7 +15,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from fusiond.protocol import GRAVITY, MAX_DATAGRAM, Dmp, Imu, decode
-from fusiond.serial_bridge import SlipDecoder, slip_encode
+from fusiond.serial_bridge import SerialBridge, SlipDecoder, serial_frame, serial_log_frame, slip_encode
 
 FW = Path(__file__).resolve().parents[2] / "firmware" / "mpu6050_dmp"
 ACCEL_LSB = [16384.0, 8192.0, 4096.0, 2048.0]  # LSB/g per AFS_SEL
@@ -44,10 +43,7 @@ class Host:
 
 
 @pytest.fixture(scope="module")
-def host(tmp_path_factory):
-    gxx = shutil.which("g++")
-    if gxx is None:
-        pytest.skip("g++ not found: the firmware contract tests need a host C++ compiler")
+def host(tmp_path_factory, gxx):
     exe = tmp_path_factory.mktemp("fw") / "contract"
     src = FW / "lib" / "fusion_wire" / "src"
     subprocess.run(
@@ -119,7 +115,7 @@ def _fifo_packet(q, rng) -> bytes:
     return struct.pack(">4i", *q30) + struct.pack(">6i", *tail) + b"\x00\x00"
 
 
-def test_fifo_quaternion_follows_the_i2cdevlib_convention(host):
+def test_fifo_quaternion_uses_the_full_q30_words(host):
     rng = np.random.default_rng(4)
     for k, q_xyzw in enumerate(Rotation.random(25, random_state=5).as_quat()):
         q = np.roll(q_xyzw, 1)  # (w, x, y, z)
@@ -127,18 +123,40 @@ def test_fifo_quaternion_follows_the_i2cdevlib_convention(host):
         assert len(pkt) == 42
         msg = decode(host.datagram(f"fifo 3 {k} {10_000 * k} {10_000 * k + 800} {pkt.hex()}"))
         assert type(msg) is Dmp and (msg.dev, msg.seq, msg.ts, msg.tx) == (3, k, 10_000 * k, 10_000 * k + 800)
-        hi16 = np.array(struct.unpack(">hxxhxxhxxhxx", pkt[:16]), float) / 16384.0  # high 16 bits / 2^14
-        want = hi16 / np.linalg.norm(hi16)
-        np.testing.assert_allclose(msg.q, want, atol=2e-7)
-        np.testing.assert_allclose(msg.q, q, atol=2e-4)  # the truncation costs < 2^-14 per component
+        q30 = np.array(struct.unpack(">4i", pkt[:16]), float) / 2**30  # int32 / 2^30
+        want = q30 / np.linalg.norm(q30)
+        np.testing.assert_allclose(msg.q, want, atol=1e-7)  # float32 rounding only
+        np.testing.assert_allclose(msg.q, q, atol=1e-7)
         assert abs(np.linalg.norm(msg.q) - 1.0) < 1e-6
 
 
-def test_q30_variant_keeps_full_precision(host):
-    rng = np.random.default_rng(6)
-    q = np.roll(Rotation.random(random_state=7).as_quat(), 1)
-    out = np.array(host(f"q30 {_fifo_packet(q, rng).hex()}").split(), float)
-    np.testing.assert_allclose(out, q, atol=1e-7)
+# Known MotionApps 2.0 packets, written out by hand: the quaternion's four big-endian Q30 words, then
+# gyro/accel words and the 2-byte footer (zero here; the conversion reads only bytes 0-15).
+KNOWN_PACKETS = [
+    ("40000000" "00000000" "00000000" "00000000", (1.0, 0.0, 0.0, 0.0)),  # identity: 2^30 = 1.0
+    ("2d413ccd" "00000000" "00000000" "2d413ccd", (math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5))),  # 90 deg about z
+    ("c0000000" "00000000" "00000000" "00000000", (-1.0, 0.0, 0.0, 0.0)),  # the same rotation, -q
+    ("20000000" "e0000000" "20000000" "e0000000", (0.5, -0.5, 0.5, -0.5)),  # 120 deg about (-1, 1, -1)
+    # a 0.51 deg roll, x = 0.0044721: the low 16 bits hold 0xd60f and 0x4559; the high 16 bits alone lose
+    # them (x = 0x0049 / 2^14 = 0.0044556, 3.7e-3 relative error)
+    ("3fffd60f" "00494559" "00000000" "00000000", (math.sqrt(1 - 0.0044721**2), 0.0044721, 0.0, 0.0)),
+]
+
+
+@pytest.mark.parametrize("words, want", KNOWN_PACKETS)
+def test_known_dmp_packets_convert_to_their_quaternion(host, words, want):
+    pkt = bytes.fromhex(words) + bytes(26)
+    got = np.array(host(f"q30 {pkt.hex()}").split(), float)
+    np.testing.assert_allclose(got, np.array(want) / np.linalg.norm(want), atol=2e-7)
+
+
+def test_full_q30_is_finer_than_the_high_16_bits(host):
+    pkt = bytes.fromhex(KNOWN_PACKETS[-1][0]) + bytes(26)
+    want = np.array(KNOWN_PACKETS[-1][1])
+    full = np.array(host(f"q30 {pkt.hex()}").split(), float)
+    hi16 = np.array(host(f"hi16 {pkt.hex()}").split(), float)
+    assert np.abs(full - want).max() < 2e-7
+    assert np.abs(hi16 - want).max() > 1e-5  # what the previous conversion threw away
 
 
 @pytest.mark.parametrize("packet", [bytes(42), bytes(range(42)), bytes([0x7F, 0xFF, 0, 0]) * 4 + bytes(26)])
@@ -199,3 +217,69 @@ def test_imu_and_dmp_datagrams_survive_the_serial_path(host):
     frames = SlipDecoder().feed(stream)
     assert frames == [imu, dmp]
     assert decode(frames[1]).q == (1.0, 0.0, 0.0, 0.0)
+
+
+# --- serial frames: SLIP(body + CRC-16/CCITT-FALSE) --------------------------------------------------
+
+
+def test_firmware_crc_is_ccitt_false(host):
+    assert host(f"crc {b'123456789'.hex()}") == "29b1"
+    assert host("crc ") == "ffff"
+
+
+def test_serial_frames_match_the_bridge(host):
+    imu = host.datagram("imu 1 5 123456 123999 0 0 9.80665 0.01 0.02 0.03")
+    assert bytes.fromhex(host(f"frame {imu.hex()}")) == serial_frame(imu)
+    assert bytes.fromhex(host("logframe fusiond-fw: gyro bias done")) == serial_log_frame("fusiond-fw: gyro bias done")
+
+
+def _flip_az(framed: bytes) -> bytes:
+    """The serial frame of an imu datagram with one bit of a_z flipped: 9.807 -> 9.307 m/s^2."""
+    az = struct.pack(">f", 9.807)
+    i = framed.index(b"\xca" + az, framed.index(b"\xa1a"))
+    flipped = struct.pack(">f", struct.unpack(">f", az)[0] - 0.5)  # mantissa bit of 2^-1 at exponent 2^3
+    assert bin(int.from_bytes(az, "big") ^ int.from_bytes(flipped, "big")).count("1") == 1
+    return framed[:i + 1] + flipped + framed[i + 5:]
+
+
+def test_a_flipped_bit_is_dropped_and_counted_and_good_frames_pass(host, tmp_path):
+    import socket
+
+    imu = host.datagram("imu 1 5 123456 123999 0.01 -0.02 9.807 0.01 0.02 0.03")
+    good = bytes.fromhex(host(f"frame {imu.hex()}"))
+    bad = _flip_az(good)
+    # without the CRC the corrupted datagram would be a perfectly valid imu message
+    body = SlipDecoder().feed(bad)[0][:-2]
+    assert decode(body).a[2] == pytest.approx(9.307, abs=1e-6)
+    # the firmware's own de-framer and the bridge both refuse it
+    assert host(f"unframe {(good + bad + good).hex()}") == f"frames {imu.hex()} badcrc {imu.hex()}"
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        rx.bind(("127.0.0.1", 0))
+        rx.settimeout(2.0)
+        bridge = SerialBridge(None, tx, rx.getsockname())
+        assert bridge.pump(good + bad + good) == 2
+        assert [rx.recv(2048), rx.recv(2048)] == [imu, imu]
+        assert bridge.stats.bad_crc == 1 and bridge.stats.forwarded == 2 and not bridge.stats.rejected
+        assert "bad_crc 1" in bridge.stats.line()
+    finally:
+        rx.close()
+        tx.close()
+
+
+def test_dmp_seq_counts_packets_lost_to_a_stall(host):
+    assert host("seqafter 10 100000 110000 10000") == "11"
+    assert host("seqafter 10 100000 110400 10000") == "11"  # jitter rounds away
+    assert host("seqafter 10 100000 170000 10000") == "17"  # 60 ms without packets: 5 lost
+    assert host("seqafter 10 100000 100000 10000") == "11"  # never stands still
+    assert host(f"seqafter {2**32 - 1} 0 10000 10000") == "0"  # wraps
+
+
+@pytest.mark.parametrize("mode, code, on_ms, period_ms", [(0, 0, 100, 200), (1, 0, 500, 1000), (2, 0, 900, 1000),
+                                                          (3, 1, 200, 3000), (3, 3, 600, 3000)])
+def test_status_led_patterns(host, mode, code, on_ms, period_ms):
+    levels = [int(host(f"led {mode} {code} {t}")) for t in range(0, period_ms, 50)]
+    assert sum(levels) * 50 == on_ms
+    if mode == 3:  # `code` separate flashes
+        assert sum(1 for a, b in zip([0] + levels, levels) if b and not a) == code

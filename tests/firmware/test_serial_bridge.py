@@ -1,4 +1,4 @@
-"""fusiond serial-bridge: SLIP frames from a serial port -> unchanged UDP datagrams (no hardware)."""
+"""fusiond serial-bridge: SLIP frames (body + CRC) from a serial port -> unchanged UDP datagrams (no hardware)."""
 
 import os
 import socket
@@ -8,7 +8,8 @@ import pytest
 
 from fusiond.cli import main
 from fusiond.protocol import Dmp, Imu, encode
-from fusiond.serial_bridge import SerialBridge, SlipDecoder, slip_encode
+from fusiond.serial_bridge import (SerialBridge, SlipDecoder, check_frame, crc16_ccitt, serial_frame,
+                                   serial_log_frame, slip_encode)
 
 serial = pytest.importorskip("serial")
 
@@ -52,23 +53,24 @@ def test_decoder_drops_an_oversize_frame_and_resynchronises():
 def test_bridge_forwards_valid_datagrams_unchanged_over_a_loop_port(udp_rx):
     rx, tx = udp_rx
     port = serial.serial_for_url("loop://", timeout=0.05)
-    port.write(b"\x13\x37noise" + slip_encode(IMU) + slip_encode(b"\x92\x01\x02") + slip_encode(BAD_VERSION)
-               + slip_encode(DMP))
+    port.write(b"\x13\x37noise" + serial_frame(IMU) + serial_frame(b"\x92\x01\x02") + serial_frame(BAD_VERSION)
+               + serial_frame(b"\xff\xff") + serial_frame(DMP))
     bridge = SerialBridge(port, tx, rx.getsockname())
-    stats = _run_until(bridge, frames=5)
+    stats = _run_until(bridge, frames=6)
     port.close()
     got = [rx.recv(2048), rx.recv(2048)]
     assert got == [IMU, DMP]
     assert stats.forwarded == 2
-    # line noise before the first END is a frame of its own, and is rejected like the others
+    # line noise before the first END is a frame of its own, and fails its CRC
+    assert stats.bad_crc == 1
     assert stats.rejected == {"bad_msgpack": 1, "not_a_map": 1, "bad_version": 1}
-    assert stats.frames == 5
+    assert stats.frames == 6
 
 
 def test_forward_invalid_passes_rejects_on_but_still_counts_them(udp_rx):
     rx, tx = udp_rx
     bridge = SerialBridge(None, tx, rx.getsockname(), forward_invalid=True)
-    assert bridge.pump(slip_encode(b"\xff\xff")) == 1
+    assert bridge.pump(serial_frame(b"\xff\xff")) == 1
     assert rx.recv(2048) == b"\xff\xff"
     assert bridge.stats.rejected["bad_msgpack"] == 1
 
@@ -78,7 +80,7 @@ def test_bridge_reads_a_pty_like_a_usb_serial_port(udp_rx):
     master, slave = os.openpty()
     try:
         port = serial.Serial(os.ttyname(slave), 921600, timeout=0.05)
-        os.write(master, slip_encode(DMP) + slip_encode(IMU))
+        os.write(master, serial_frame(DMP) + serial_frame(IMU))
         bridge = SerialBridge(port, tx, rx.getsockname())
         _run_until(bridge, frames=2)
         port.close()
@@ -99,3 +101,33 @@ def test_command_runs_for_the_requested_time_and_reports(capsys, udp_rx):
 def test_command_names_a_port_it_cannot_open(capsys):
     assert main(["serial-bridge", "--port", "/dev/does-not-exist-fusiond", "--seconds", "0.1"]) == 2
     assert "cannot open '/dev/does-not-exist-fusiond'" in capsys.readouterr().err
+
+
+def test_crc_is_ccitt_false():
+    assert crc16_ccitt(b"123456789") == 0x29B1  # the catalogue check value of CRC-16/CCITT-FALSE
+    assert check_frame(serial_frame(IMU)[1:-1]) == IMU
+
+
+def test_frame_with_a_flipped_bit_is_dropped_and_counted(udp_rx):
+    rx, tx = udp_rx
+    rx.settimeout(0.2)
+    good = serial_frame(IMU)
+    i = good.index(b"\xa1a") + 4  # inside the first number of "a"
+    assert not {good[i], good[i] ^ 0x01} & {0xC0, 0xDB, 0xDC, 0xDD}  # the flip leaves the framing alone
+    bad = bytearray(good)
+    bad[i] ^= 0x01
+    bridge = SerialBridge(None, tx, rx.getsockname(), forward_invalid=True)
+    assert bridge.pump(bytes(bad)) == 0  # a bad CRC is dropped even with forward_invalid
+    assert bridge.stats.bad_crc == 1 and not bridge.stats.rejected
+    assert "bad_crc 1" in bridge.stats.line()
+    assert bridge.pump(good) == 1 and rx.recv(2048) == IMU
+
+
+def test_log_frames_reach_the_log_callback_not_the_daemon(udp_rx):
+    rx, tx = udp_rx
+    lines = []
+    bridge = SerialBridge(None, tx, rx.getsockname(), on_log=lines.append)
+    assert bridge.pump(serial_log_frame("fusiond-fw: gyro bias done") + serial_frame(DMP)) == 1
+    assert rx.recv(2048) == DMP
+    assert lines == ["fusiond-fw: gyro bias done"]
+    assert bridge.stats.logs == 1 and bridge.stats.forwarded == 1 and not bridge.stats.rejected

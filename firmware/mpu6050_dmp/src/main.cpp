@@ -80,8 +80,8 @@ bool read_regs(uint8_t addr, uint8_t reg, uint8_t* buf, uint8_t n) {
 void send(const uint8_t* data, size_t n) {
   if (n == 0) return;
 #if FW_LINK == FW_LINK_SERIAL
-  uint8_t frame[2 * fw::kMaxDatagram + 2];
-  size_t k = fw::slip_encode(data, n, frame, sizeof frame);
+  uint8_t frame[fw::kMaxSerialFrame];
+  size_t k = fw::serial_frame(data, n, frame, sizeof frame);  // SLIP(datagram + CRC-16)
   if (k == 0 || Serial.write(frame, k) != k) ++g_send_errors;
 #else
   if (!g_udp.beginPacket(g_target, FW_TARGET_PORT) || g_udp.write(data, n) != n || !g_udp.endPacket()) ++g_send_errors;

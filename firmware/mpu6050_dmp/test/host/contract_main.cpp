@@ -5,14 +5,21 @@
 //   imu  DEV SEQ TS TX ax ay az gx gy gz          -> datagram hex
 //   dmpq DEV SEQ TS TX w x y z                    -> datagram hex
 //   raw  AFS FS BX BY BZ DEV SEQ TS TX REGS28HEX  -> datagram hex (a, g converted from registers)
-//   fifo DEV SEQ TS TX PACKET84HEX                -> datagram hex, or "reject"
-//   q30  PACKET84HEX                              -> "w x y z" (full-precision variant)
+//   fifo DEV SEQ TS TX PACKET84HEX                -> datagram hex, or "reject" (full Q30 quaternion)
+//   q30  PACKET84HEX                              -> "w x y z" (dmp_quaternion), or "reject"
+//   hi16 PACKET84HEX                              -> "w x y z" (the high-16-bit variant), or "reject"
 //   temp RAW                                      -> degC
 //   slip HEX                                      -> framed hex
 //   unslip CAP HEX                                -> "frames HEX1 HEX2 ..." ("-" for none)
 //   cfg  RATE DLPF AFS FS                         -> "n RR=VV ... rate=HZ" or "n 0"
 //   remap M0 M1 M2 x y z                          -> "x y z" or "bad"
 //   bias N RAW28HEX...                            -> "bx by bz ready"
+//   crc  HEX                                      -> CRC-16/CCITT-FALSE, 4 hex digits
+//   frame HEX                                     -> serial frame hex (SLIP of body + CRC)
+//   logframe TEXT...                              -> serial frame hex of a log line
+//   unframe HEX                                   -> "frames BODY1 ..." CRC-checked ("badcrc" in place of a bad one)
+//   seqafter LASTSEQ LASTTS TS PERIOD             -> seq
+//   led MODE CODE MS                              -> 0 or 1
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -76,14 +83,15 @@ int main() {
       float a[3], g[3];
       fw::raw_to_si(s, fw::AccelRange(afs), fw::GyroRange(fs), bias, a, g);
       answer(buf, fw::encode_imu(buf, sizeof buf, h, a, g));
-    } else if (cmd == "fifo" || cmd == "q30") {
+    } else if (cmd == "fifo" || cmd == "q30" || cmd == "hi16") {
       fw::Header h{};
       if (cmd == "fifo") h = header(in);
       std::string hex;
       in >> hex;
       std::vector<uint8_t> pkt = unhex(hex);
+      pkt.resize(fw::kDmpPacketSize);
       float q[4];
-      bool ok = cmd == "fifo" ? fw::dmp_quaternion(pkt.data(), q) : fw::dmp_quaternion_q30(pkt.data(), q);
+      bool ok = cmd == "hi16" ? fw::dmp_quaternion_hi16(pkt.data(), q) : fw::dmp_quaternion(pkt.data(), q);
       if (!ok) {
         printf("reject\n");
       } else if (cmd == "fifo") {
@@ -144,6 +152,53 @@ int main() {
       std::string hex;
       while (in >> hex) fw::gyro_bias_add(b, fw::parse_raw(unhex(hex).data()));
       printf("%.9g %.9g %.9g %d\n", b.bias_lsb[0], b.bias_lsb[1], b.bias_lsb[2], b.ready ? 1 : 0);
+    } else if (cmd == "crc") {
+      std::string hex;
+      in >> hex;
+      std::vector<uint8_t> p = unhex(hex);
+      printf("%04x\n", fw::crc16_ccitt(p.data(), p.size()));
+    } else if (cmd == "frame" || cmd == "logframe") {
+      std::vector<uint8_t> out(fw::kMaxSerialFrame);
+      size_t n;
+      if (cmd == "frame") {
+        std::string hex;
+        in >> hex;
+        std::vector<uint8_t> p = unhex(hex);
+        n = fw::serial_frame(p.data(), p.size(), out.data(), out.size());
+      } else {
+        std::string text;
+        std::getline(in >> std::ws, text);
+        n = fw::serial_log_frame(text.c_str(), out.data(), out.size());
+      }
+      answer(out.data(), n);
+    } else if (cmd == "unframe") {
+      std::string hex;
+      in >> hex;
+      std::vector<uint8_t> frame(fw::kMaxDatagram + fw::kCrcSize), p = unhex(hex);
+      fw::SlipDecoder d = fw::slip_decoder(frame.data(), frame.size());
+      printf("frames");
+      for (uint8_t b : p) {
+        size_t n = fw::slip_feed(d, b);
+        if (!n) continue;
+        size_t body = fw::serial_frame_check(frame.data(), n);
+        printf(" ");
+        if (body)
+          print_hex(frame.data(), body);
+        else
+          printf("badcrc");
+      }
+      printf("\n");
+    } else if (cmd == "seqafter") {
+      unsigned long last;
+      unsigned long long last_ts, ts;
+      unsigned long period;
+      in >> last >> last_ts >> ts >> period;
+      printf("%lu\n", static_cast<unsigned long>(fw::seq_after(static_cast<uint32_t>(last), last_ts, ts,
+                                                                 static_cast<uint32_t>(period))));
+    } else if (cmd == "led") {
+      unsigned mode, code, ms;
+      in >> mode >> code >> ms;
+      printf("%d\n", fw::led_level(fw::LedMode(mode), static_cast<uint8_t>(code), ms) ? 1 : 0);
     } else if (!cmd.empty()) {
       printf("unknown %s\n", cmd.c_str());
     }

@@ -204,13 +204,13 @@ static bool normalise(double q[4], float out[4]) {
 
 bool dmp_quaternion(const uint8_t packet[kDmpPacketSize], float q[4]) {
   double v[4];
-  for (int i = 0; i < 4; ++i) v[i] = be16(packet + 4 * i) / 16384.0;  // high 16 bits of Q30 / 2^14
+  for (int i = 0; i < 4; ++i) v[i] = be32(packet + 4 * i) / 1073741824.0;  // Q30: int32 / 2^30
   return normalise(v, q);
 }
 
-bool dmp_quaternion_q30(const uint8_t packet[kDmpPacketSize], float q[4]) {
+bool dmp_quaternion_hi16(const uint8_t packet[kDmpPacketSize], float q[4]) {
   double v[4];
-  for (int i = 0; i < 4; ++i) v[i] = be32(packet + 4 * i) / 1073741824.0;  // Q30: int32 / 2^30
+  for (int i = 0; i < 4; ++i) v[i] = be16(packet + 4 * i) / 16384.0;  // high 16 bits of Q30 / 2^14
   return normalise(v, q);
 }
 
@@ -258,6 +258,75 @@ size_t slip_feed(SlipDecoder& d, uint8_t b) {
   }
   d.buf[d.len++] = b;
   return 0;
+}
+
+// ---------------------------------------------------------------------------
+// serial frames
+
+uint16_t crc16_ccitt(const uint8_t* p, size_t n, uint16_t crc) {
+  for (size_t i = 0; i < n; ++i) {
+    crc = static_cast<uint16_t>(crc ^ (static_cast<uint16_t>(p[i]) << 8));
+    for (int b = 0; b < 8; ++b)  // MSB first, poly x^16 + x^12 + x^5 + 1
+      crc = static_cast<uint16_t>((crc & 0x8000) ? ((crc << 1) ^ 0x1021) : (crc << 1));
+  }
+  return crc;
+}
+
+size_t serial_frame(const uint8_t* body, size_t n, uint8_t* out, size_t cap) {
+  if (n == 0 || n > kMaxDatagram) return 0;
+  uint8_t tmp[kMaxDatagram + kCrcSize];
+  memcpy(tmp, body, n);
+  uint16_t crc = crc16_ccitt(body, n);
+  tmp[n] = static_cast<uint8_t>(crc >> 8);
+  tmp[n + 1] = static_cast<uint8_t>(crc & 0xFF);
+  return slip_encode(tmp, n + kCrcSize, out, cap);
+}
+
+size_t serial_log_frame(const char* text, uint8_t* out, size_t cap) {
+  uint8_t body[kMaxDatagram];
+  body[0] = kLogFrame;
+  size_t n = strlen(text);
+  if (n > kMaxDatagram - 1) n = kMaxDatagram - 1;
+  memcpy(body + 1, text, n);
+  return serial_frame(body, n + 1, out, cap);
+}
+
+size_t serial_frame_check(const uint8_t* frame, size_t n) {
+  if (n <= kCrcSize) return 0;
+  size_t body = n - kCrcSize;
+  uint16_t want = static_cast<uint16_t>((frame[body] << 8) | frame[body + 1]);
+  return crc16_ccitt(frame, body) == want ? body : 0;
+}
+
+// ---------------------------------------------------------------------------
+// sequence numbers
+
+uint32_t seq_after(uint32_t last_seq, uint64_t last_ts, uint64_t ts, uint32_t period_us) {
+  uint64_t steps = 1;
+  if (period_us > 0 && ts > last_ts) {
+    steps = (ts - last_ts + period_us / 2) / period_us;  // round((ts - last_ts) / period)
+    if (steps == 0) steps = 1;
+  }
+  return static_cast<uint32_t>(last_seq + steps);  // wraps at 2^32
+}
+
+// ---------------------------------------------------------------------------
+// status LED
+
+bool led_level(LedMode mode, uint8_t code, uint32_t now_ms) {
+  switch (mode) {
+    case kLedCalibrating:
+      return (now_ms % 200) < 100;
+    case kLedLinkWait:
+      return (now_ms % 1000) < 500;
+    case kLedRunning:
+      return (now_ms % 1000) >= 100;
+    case kLedFault: {
+      uint32_t t = now_ms % 3000;
+      return t < 400u * code && (t % 400) < 200;
+    }
+  }
+  return false;
 }
 
 }  // namespace fw

@@ -115,14 +115,15 @@ size_t raw_config(uint16_t rate_hz, uint8_t dlpf_cfg, AccelRange ar, GyroRange g
 
 constexpr size_t kDmpPacketSize = 42;
 
-// Quaternion as i2cdevlib's dmpGetQuaternion: the high 16 bits of each big-endian Q30 int32
-// (bytes 0-1, 4-5, 8-9, 12-13) divided by 16384 (= 2^30 / 2^16), then renormalised so the
-// decoder's 1e-3 unit-norm check holds.  Returns false for a packet whose norm is far from 1
-// (|n - 1| > 0.05: a desynchronised FIFO), leaving q untouched.
+// MotionApps 2.0 packet layout: bytes 0-15 the quaternion w, x, y, z as big-endian int32 Q30
+// (1.0 = 2^30), then gyro and accel words.  q_i = int32_i / 2^30, using all 32 bits (i2cdevlib's
+// MotionApps 2.0 dmpGetQuaternion keeps only the high 16 bits, a 2^-14 = 6e-5 truncation), then
+// renormalised so the decoder's 1e-3 unit-norm check holds.  Returns false for a packet whose norm is
+// far from 1 (|n - 1| > 0.05: a desynchronised FIFO), leaving q untouched.
 bool dmp_quaternion(const uint8_t packet[kDmpPacketSize], float q[4]);
 
-// Full-precision variant: int32 / 2^30, renormalised.
-bool dmp_quaternion_q30(const uint8_t packet[kDmpPacketSize], float q[4]);
+// The high-16-bit variant (i2cdevlib's dmpGetQuaternion: int16 / 16384), kept for comparison only.
+bool dmp_quaternion_hi16(const uint8_t packet[kDmpPacketSize], float q[4]);
 
 // ---------------------------------------------------------------------------
 // SLIP framing (RFC 1055) for the serial link: END, payload with END/ESC escaped, END.
@@ -141,5 +142,47 @@ struct SlipDecoder {
 SlipDecoder slip_decoder(uint8_t* buf, size_t cap);
 // Feed one byte; returns the length of a completed non-empty frame (in dec.buf), else 0.
 size_t slip_feed(SlipDecoder& dec, uint8_t byte);
+
+// ---------------------------------------------------------------------------
+// Serial frames (FW_LINK_SERIAL): SLIP(body + CRC), the CRC big-endian over the body.
+//   body = one protocol datagram (it starts with a MessagePack fixmap byte, 0x80-0x8F), or
+//   body = kLogFrame (0x00) + a text line (boot messages, errors, health), never sent on to UDP.
+// fusiond serial-bridge checks the CRC first and drops (and counts) a frame whose CRC is wrong.
+
+constexpr uint8_t kLogFrame = 0x00;
+constexpr size_t kCrcSize = 2;
+constexpr size_t kMaxSerialFrame = 2 * (kMaxDatagram + kCrcSize) + 2;  // every byte escaped, two ENDs
+
+// CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final xor ("123456789" -> 0x29B1).
+uint16_t crc16_ccitt(const uint8_t* p, size_t n, uint16_t crc = 0xFFFF);
+// Frame a body: returns the framed length, 0 if it does not fit (or n > kMaxDatagram).
+size_t serial_frame(const uint8_t* body, size_t n, uint8_t* out, size_t cap);
+// Frame a log line (truncated to fit a datagram).
+size_t serial_log_frame(const char* text, uint8_t* out, size_t cap);
+// A de-framed frame (body + CRC): the body length if the CRC matches, else 0.
+size_t serial_frame_check(const uint8_t* frame, size_t n);
+
+// ---------------------------------------------------------------------------
+// Sequence numbers that count samples taken, sent or not.
+
+// The DMP's seq for a packet stamped ts after one stamped last_ts with last_seq: a stall or a FIFO reset
+// that lost packets shows as a gap.  seq = last_seq + max(1, round((ts - last_ts) / period_us)).
+uint32_t seq_after(uint32_t last_seq, uint64_t last_ts, uint64_t ts, uint32_t period_us);
+
+// ---------------------------------------------------------------------------
+// Status LED (FW_STATUS_LED_PIN): what the board is doing, from the pattern alone.
+
+enum LedMode : uint8_t {
+  kLedCalibrating = 0,  // 5 Hz blink (100 ms on, 100 ms off): gyro bias window, keep the stylus still
+  kLedLinkWait = 1,     // 1 Hz blink (500 ms on, 500 ms off): waiting for Wi-Fi / Ethernet
+  kLedRunning = 2,      // on, dark 100 ms once a second (heartbeat: a frozen LED is a stalled loop)
+  kLedFault = 3,        // `code` flashes (200 ms on, 200 ms off), then dark, repeating every 3 s
+};
+// Fault codes (the number of flashes).
+constexpr uint8_t kFaultRawSensor = 1;   // raw MPU-6050 (0x68) not answering: retried every 2 s
+constexpr uint8_t kFaultNoDataReady = 2; // raw sensor configured but no data-ready interrupts
+constexpr uint8_t kFaultDmp = 3;         // DMP MPU-6050 (0x69) did not start: running, imu only
+constexpr uint8_t kFaultConfig = 4;      // a build setting is missing (FW_WIFI_SSID, FW_TARGET_IP)
+bool led_level(LedMode mode, uint8_t code, uint32_t now_ms);
 
 }  // namespace fw
