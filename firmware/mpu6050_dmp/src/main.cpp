@@ -213,43 +213,50 @@ void service_raw() {
   if (n && g_link_up) ++g_imu_sent;
 }
 
+// One DMP packet per call, so that a backlog (after a stall) never holds up the next raw sample.
 void service_dmp() {
+  static uint16_t pending = 0;  // packets in the FIFO, the newest stamped newest_ts
+  static int64_t newest_ts = 0;
   if (!g_dmp_ok) return;
   noInterrupts();
   bool ready = g_dmp_ready;
   int64_t ts = g_dmp_ts;
   g_dmp_ready = false;
   interrupts();
-  if (!ready) return;
-  uint8_t status = g_dmp.getIntStatus();
-  uint16_t count = g_dmp.getFIFOCount();
-  if ((status & 0x10) || count >= 1024) {  // FIFO_OFLOW_INT: packets are no longer aligned
-    g_dmp.resetFIFO();
-    ++g_fifo_overflows;
-    return;  // the packets lost show as a seq gap (fw::seq_after)
-  }
-  uint16_t packets = count / fw::kDmpPacketSize;
-  for (uint16_t k = 0; k < packets; ++k) {
-    uint8_t pkt[fw::kDmpPacketSize];
-    g_dmp.getFIFOBytes(pkt, fw::kDmpPacketSize);
-    float q[4];
-    if (!fw::dmp_quaternion(pkt, q)) {  // misaligned packet: start over
-      ++g_dmp_rejects;
+  if (ready) {
+    uint8_t status = g_dmp.getIntStatus();
+    uint16_t count = g_dmp.getFIFOCount();
+    if ((status & 0x10) || count >= 1024) {  // FIFO_OFLOW_INT: packets are no longer aligned
       g_dmp.resetFIFO();
-      return;
+      ++g_fifo_overflows;
+      pending = 0;
+      return;  // the packets lost show as a seq gap (fw::seq_after)
     }
-    // older packets in a backlog were produced one DMP period apart before the newest
-    uint64_t t_k = static_cast<uint64_t>(ts - static_cast<int64_t>(packets - 1 - k) * kDmpPeriodUs);
-    if (g_dmp_any) g_dmp_seq = fw::seq_after(g_dmp_seq, g_dmp_last_ts, t_k, kDmpPeriodUs);
-    g_dmp_any = true;
-    g_dmp_last_ts = t_k;
-    if (!g_bias.ready) continue;  // the streams start together, after the bias window
-    uint8_t buf[fw::kMaxDatagram];
-    fw::Header h{FW_DEV, g_dmp_seq, t_k, static_cast<uint64_t>(esp_timer_get_time())};
-    size_t n = fw::encode_dmp(buf, sizeof buf, h, q);
-    send(buf, n);
-    if (n && g_link_up) ++g_dmp_sent;
+    pending = count / fw::kDmpPacketSize;
+    newest_ts = ts;
   }
+  if (pending == 0) return;
+  uint8_t pkt[fw::kDmpPacketSize];
+  g_dmp.getFIFOBytes(pkt, fw::kDmpPacketSize);
+  --pending;
+  float q[4];
+  if (!fw::dmp_quaternion(pkt, q)) {  // misaligned packet: start over
+    ++g_dmp_rejects;
+    g_dmp.resetFIFO();
+    pending = 0;
+    return;
+  }
+  // older packets in a backlog were produced one DMP period apart before the newest
+  uint64_t t_k = static_cast<uint64_t>(newest_ts - static_cast<int64_t>(pending) * kDmpPeriodUs);
+  if (g_dmp_any) g_dmp_seq = fw::seq_after(g_dmp_seq, g_dmp_last_ts, t_k, kDmpPeriodUs);
+  g_dmp_any = true;
+  g_dmp_last_ts = t_k;
+  if (!g_bias.ready) return;  // the streams start together, after the bias window
+  uint8_t buf[fw::kMaxDatagram];
+  fw::Header h{FW_DEV, g_dmp_seq, t_k, static_cast<uint64_t>(esp_timer_get_time())};
+  size_t n = fw::encode_dmp(buf, sizeof buf, h, q);
+  send(buf, n);
+  if (n && g_link_up) ++g_dmp_sent;
 }
 
 // Everything that must keep running while the firmware waits for something.
@@ -298,6 +305,7 @@ void calibrate_gyro_bias() {
     }
     delay(1);
   }
+  g_raw_missed = 0;  // counted from here on
   say("fusiond-fw: gyro bias done: %.1f %.1f %.1f LSB from %lu samples", g_bias.bias_lsb[0], g_bias.bias_lsb[1],
        g_bias.bias_lsb[2], static_cast<unsigned long>(g_bias.count));
 }
@@ -415,10 +423,7 @@ void setup() {
 #endif
   say("fusiond-fw: boot, stylus %d, link %s, I2C SDA %d SCL %d", FW_DEV, link_name(), FW_I2C_SDA, FW_I2C_SCL);
   if (!Wire.begin(FW_I2C_SDA, FW_I2C_SCL, FW_I2C_HZ)) say("fusiond-fw: ERROR Wire.begin failed");
-  pinMode(FW_RAW_INT_PIN, INPUT);
-  attachInterrupt(digitalPinToInterrupt(FW_RAW_INT_PIN), on_raw_ready, RISING);
-  start_raw_sensor();
-  g_dmp_ok = setup_dmp();
+  g_dmp_ok = setup_dmp();  // first: its image upload takes a while, and the raw sensor is not running yet
   if (g_dmp_ok) {
     pinMode(FW_DMP_INT_PIN, INPUT);
     attachInterrupt(digitalPinToInterrupt(FW_DMP_INT_PIN), on_dmp_ready, RISING);
@@ -426,6 +431,9 @@ void setup() {
   } else {
     say("fusiond-fw: ERROR DMP MPU-6050 at 0x69 failed to start (check AD0 high); sending imu only");
   }
+  pinMode(FW_RAW_INT_PIN, INPUT);
+  attachInterrupt(digitalPinToInterrupt(FW_RAW_INT_PIN), on_raw_ready, RISING);
+  start_raw_sensor();
   calibrate_gyro_bias();
   setup_link();
   say("fusiond-fw: running");

@@ -48,7 +48,7 @@ void loop();
 namespace sim {
 
 // motion (keep in step with tests/firmware/test_main_host.py)
-constexpr double kMoveS = 2.5;
+constexpr double kMoveS = 3.0;
 constexpr double kOmega = 0.8;                                 // rad/s
 constexpr double kAxis[3] = {1.0 / 3, 2.0 / 3, 2.0 / 3};       // unit
 constexpr double kGyroBiasLsb[3] = {40.0, -25.0, 12.0};        // zero-rate offset of the raw sensor
