@@ -1,26 +1,10 @@
-"""Shared fixtures of the firmware tests: the host C++ compiler.
-
-Locally a missing g++ skips these tests (with the reason); in CI (``CI`` set to anything but
-``""``, ``0`` or ``false``, as CI services and ``.ci/run`` do) it fails them, so a CI image without a
-compiler cannot pass the firmware checks by skipping them.
-"""
-
-import os
-import shutil
+"""Shared fixtures of the firmware tests: the host C++ compiler (skipped locally, failed in CI when missing)."""
 
 import pytest
 
-
-def in_ci() -> bool:
-    return os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+from helpers.compiler import require_gxx
 
 
 @pytest.fixture(scope="session")
 def gxx() -> str:
-    path = shutil.which("g++")
-    if path is None:
-        msg = "g++ not found: the firmware tests need a host C++ compiler (apt-get install g++)"
-        if in_ci():
-            pytest.fail(msg + "; CI must have one", pytrace=False)
-        pytest.skip(msg)
-    return path
+    return require_gxx()
