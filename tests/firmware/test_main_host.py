@@ -49,7 +49,8 @@ def pio_build_flags(env: str) -> list[str]:
 
 def compile_board(gxx: str, link: str, out: Path) -> Path:
     exe = out / f"board-{link}"
-    cmd = [gxx, "-std=c++17", "-O1", "-Wall", "-Wextra", "-Werror", *pio_build_flags(ENVS[link]),
+    # gnu++11: the dialect the arduino-esp32 2.0.x core compiles C++ in
+    cmd = [gxx, "-std=gnu++11", "-O1", "-Wall", "-Wextra", "-Werror", *pio_build_flags(ENVS[link]),
            f"-I{FW / 'test' / 'host' / 'stubs'}", f"-I{FW / 'include'}", f"-I{FW / 'lib' / 'fusion_wire' / 'src'}",
            str(FW / "src" / "main.cpp"), str(FW / "test" / "host" / "sim_board.cpp"),
            str(FW / "lib" / "fusion_wire" / "src" / "fusion_wire.cpp"), "-o", str(exe)]
@@ -135,6 +136,18 @@ LINKS = list(ENVS)
 @pytest.mark.parametrize("link", LINKS)
 def test_main_builds_warning_free_for_every_platformio_env(boards, link):
     assert boards(link).exists()
+
+
+def test_platformio_envs_target_the_real_boards():
+    ini = configparser.ConfigParser(inline_comment_prefixes=(";",), interpolation=None)
+    ini.read(FW / "platformio.ini")
+    assert ini["env"]["platform"].startswith("espressif32@^6.")  # Arduino core 2.0.x, the API the stubs copy
+    assert ini["env"]["framework"] == "arduino" and ini["env"]["board"] == "esp32dev"
+    assert ini["env:wt32-eth01"]["board"] == "wt32-eth01"
+    assert set(ini["platformio"]["default_envs"].split()) <= {f"env:{e}"[4:] for e in ENVS.values()}
+    flags = {link: pio_build_flags(env) for link, env in ENVS.items()}
+    assert [f"-DFW_LINK={i}" in flags[link] for i, link in enumerate(LINKS, 1)] == [True] * 3
+    assert "-DFW_BOARD_WT32_ETH01" in flags["ethernet"] and "-DFW_BOARD_WT32_ETH01" not in flags["wifi"]
 
 
 def test_the_wired_build_keeps_i2c_off_the_lan8720_pins(run):
