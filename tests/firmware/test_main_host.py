@@ -144,7 +144,7 @@ def test_platformio_envs_target_the_real_boards():
     assert ini["env"]["platform"].startswith("espressif32@^6.")  # Arduino core 2.0.x, the API the stubs copy
     assert ini["env"]["framework"] == "arduino" and ini["env"]["board"] == "esp32dev"
     assert ini["env:wt32-eth01"]["board"] == "wt32-eth01"
-    assert set(ini["platformio"]["default_envs"].split()) <= {f"env:{e}"[4:] for e in ENVS.values()}
+    assert set(ini["platformio"]["default_envs"].split()) <= set(ENVS.values())
     flags = {link: pio_build_flags(env) for link, env in ENVS.items()}
     assert [f"-DFW_LINK={i}" in flags[link] for i, link in enumerate(LINKS, 1)] == [True] * 3
     assert "-DFW_BOARD_WT32_ETH01" in flags["ethernet"] and "-DFW_BOARD_WT32_ETH01" not in flags["wifi"]
@@ -218,6 +218,8 @@ def test_a_stall_longer_than_the_dmp_fifo_shows_as_a_dmp_seq_gap(run):
     dseq, dts = np.diff([m.seq for m in dmp]), np.diff([m.ts for m in dmp])
     assert dseq.max() > 1 and np.all(dts == 10000 * dseq)
     assert np.all(np.diff([m.seq for m in r.msgs(Imu)]) >= 1)
+    assert any("fifo_oflow 1" in line for line in r.logs)  # counted in the health line
+    assert not any("ERROR" in line for line in r.logs)  # a stall is not a sensor fault
 
 
 @pytest.mark.parametrize("link, up", [("wifi", "Wi-Fi up"), ("ethernet", "Ethernet up"),
