@@ -250,6 +250,16 @@ def test_wifi_connection_times_out_and_retries_with_messages(run):
     assert any("Wi-Fi up" in line for line in r.logs) and r.msgs(Imu)
 
 
+def test_a_lost_wifi_link_is_reported_and_its_samples_show_as_a_seq_gap(run):
+    r = run("wifi", wifi_drop_at_ms=5000, wifi_drop_ms=1000, seconds=8)
+    assert any("wifi link lost" in line for line in r.logs) and any("wifi link back" in line for line in r.logs)
+    imu = r.msgs(Imu)
+    dseq, dts = np.diff([m.seq for m in imu]), np.diff([m.ts for m in imu])
+    assert np.all(dts == 5000 * dseq)  # every sample taken advanced seq, sent or not
+    assert 150 <= dseq.max() <= 250  # about 1 s at 200 Hz not sent (the link is polled every 0.5 s)
+    assert np.count_nonzero(dseq > 1) == 1
+
+
 def test_a_missing_raw_sensor_is_reported_and_retried_not_waited_on_silently(run):
     r = run("ethernet", raw_absent_ms=5000, seconds=12)
     errors = [line for line in r.logs if "ERROR raw MPU-6050 at 0x68 not answering" in line]

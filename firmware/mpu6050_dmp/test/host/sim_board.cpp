@@ -22,7 +22,8 @@
 //   - Wi-Fi association / Ethernet link and DHCP after a delay, optionally failing at first.
 //
 // Options (argv, key=value): seconds, stall_at_ms + stall_ms (the loop does not run for stall_ms),
-// wifi_fail (association attempts that never succeed), raw_absent_ms (the raw sensor answers only
+// wifi_fail (association attempts that never succeed), wifi_drop_at_ms + wifi_drop_ms (the link is lost
+// for a while when streaming), raw_absent_ms (the raw sensor answers only
 // after this), no_dmp=1 (the DMP chip is absent).
 #include <math.h>
 #include <stdio.h>
@@ -61,6 +62,7 @@ bool in_advance = false;
 double opt_seconds = 6.0;
 double opt_stall_at_ms = -1, opt_stall_ms = 0;
 int opt_wifi_fail = 0;
+double opt_wifi_drop_at_ms = -1, opt_wifi_drop_ms = 0;
 double opt_raw_absent_ms = 0;
 bool opt_no_dmp = false;
 
@@ -271,6 +273,9 @@ wl_status_t WiFiClass::begin(const char*, const char*) {
 }
 wl_status_t WiFiClass::status() {
   if (sim::wifi_attempts == 0 || sim::wifi_attempts <= sim::opt_wifi_fail) return WL_DISCONNECTED;
+  double ms = sim::now_us / 1000.0;
+  if (sim::opt_wifi_drop_at_ms >= 0 && ms >= sim::opt_wifi_drop_at_ms && ms < sim::opt_wifi_drop_at_ms + sim::opt_wifi_drop_ms)
+    return WL_CONNECTION_LOST;  // the access point went away for a while (the driver reconnects by itself)
   return sim::now_us - sim::wifi_begin_us >= 1500000 ? WL_CONNECTED : WL_DISCONNECTED;
 }
 bool WiFiClass::disconnect(bool, bool) { return true; }
@@ -352,6 +357,8 @@ int main(int argc, char** argv) {
     else if (k == "stall_at_ms") sim::opt_stall_at_ms = x;
     else if (k == "stall_ms") sim::opt_stall_ms = x;
     else if (k == "wifi_fail") sim::opt_wifi_fail = static_cast<int>(x);
+    else if (k == "wifi_drop_at_ms") sim::opt_wifi_drop_at_ms = x;
+    else if (k == "wifi_drop_ms") sim::opt_wifi_drop_ms = x;
     else if (k == "raw_absent_ms") sim::opt_raw_absent_ms = x;
     else if (k == "no_dmp") sim::opt_no_dmp = x != 0;
     else {
