@@ -39,24 +39,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-TRAIN_SEEDS = tuple(range(1000, 1006))  # simulator seeds of the training sessions
-EVAL_SEEDS = tuple(range(2000, 2005))  # never trained on (bench/accuracy.py, tests use 2100+)
-DURATION_S = 120.0
-STYLUSES = 2
+from fusiond.learn import recipes  # noqa: E402  (the recipe's one definition)
 
-# (model config overrides, window config overrides, train config overrides)
-RECIPES = {
-    "orientation": dict(
-        model=dict(n=2, m=10, hidden=32, features="ag_up"),
-        window=dict(),
-        train=dict(epochs=25, patience=5, stride=2, batch=256, lr=3e-3),
-    ),
-    "position": dict(
-        model=dict(n=10, m=10, k=3, hidden=32, features="enu", gamma="uniform_velocity"),
-        window=dict(pos_spline="kalman"),
-        train=dict(epochs=10, patience=4, stride=6, batch=256, lr=3e-3, loss_weighting="linear"),
-    ),
-}
+TRAIN_SEEDS = recipes.SIM["train_seeds"]  # simulator seeds of the training sessions
+EVAL_SEEDS = recipes.SIM["eval_seeds"]  # never trained on (bench/accuracy.py, tests use 2100+)
+DURATION_S = recipes.SIM["duration_s"]
+STYLUSES = recipes.SIM["styluses"]
+
+# per target: model shape, window (label kinds), train config (fusiond/learn/recipes.py)
+RECIPES = recipes.RECIPES
 
 
 def simulate_training_data(workdir: Path, seeds=TRAIN_SEEDS, duration_s: float = DURATION_S,
@@ -99,26 +90,17 @@ def train_one(kind: str, paths, out_dir: Path, log=print, features: str | None =
     """Train, save, export one shipped model; returns a summary (seconds, metrics)."""
     import torch
 
-    from fusiond.learn.config import TrainConfig, default_model_config
-    from fusiond.learn.data import WindowConfig, build_dataset
+    from fusiond.learn.data import build_dataset
     from fusiond.learn.export import export_checkpoint
     from fusiond.learn.train import train
+    from fusiond.learn.train_all import configs
 
     torch.set_num_threads(1)  # two threads were 35-70x slower on the shared 2-core machine
-    r = RECIPES[kind]
-    mk = dict(r["model"])
+    # the recipe's label kinds: dmp_lag="estimate" (every stylus's DMP stamps move back by its estimated lag,
+    # as the daemon places each DMP fix at its stamp minus the online estimate) and, for position, pos_spline
+    mcfg, tcfg, wcfg = configs(kind, pos_spline=labels or recipes.POS_SPLINE)
     if features:
-        mk["features"] = features
-    n = mk.pop("n")
-    mcfg = default_model_config(kind, n, **mk)
-    tcfg = TrainConfig(seed=0, threads=1, max_minutes=60.0, **r["train"])
-    wk = dict(r["window"])
-    if labels:
-        wk["pos_spline"] = labels
-    # dmp_lag="estimate": every stylus's DMP stamps move back by its estimated lag (fusiond.learn.lag), as the
-    # daemon places each DMP fix at its stamp minus the online estimate, so the orientation cell learns
-    # increments at the instants it is used at (and the position features are rotated by the same q)
-    wcfg = WindowConfig(target=kind, m=mcfg.m, n=mcfg.n, samples=None, dmp_lag="estimate", **wk)
+        mcfg = dataclasses.replace(mcfg, features=features)
     t0 = time.monotonic()
     splits = build_dataset(paths, wcfg, progress=False)
     t_data = time.monotonic() - t0

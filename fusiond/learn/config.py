@@ -10,6 +10,8 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields
 
+from fusiond.learn import recipes as _r
+
 GAMMA_KINDS = ("uniform_velocity", "uniform_acceleration", "random")
 GAMMA_ALIASES = {"u": "uniform_velocity", "ua": "uniform_acceleration", "r": "random"}
 TARGETS = ("orientation", "position")
@@ -46,10 +48,10 @@ class ModelConfig:
     """
 
     target: str = "orientation"
-    m: int = 10
+    m: int = _r.M
     n: int = 2
     k: int = 1
-    hidden: int = 32
+    hidden: int = _r.HIDDEN
     layers: int = 1
     features: str = "ag"
     gamma: str = "uniform_velocity"
@@ -122,17 +124,17 @@ class TrainConfig:
         Cosine schedule: last epoch's learning rate as a fraction of ``lr`` (0 < lr_final <= 1).
     """
 
-    lr: float = 3e-3
+    lr: float = _r.LR
     epochs: int = 30
-    batch: int = 256
-    patience: int = 5
-    seed: int = 0
-    threads: int = 1
+    batch: int = _r.BATCH
+    patience: int = _r.PATIENCE["orientation"]
+    seed: int = _r.SEED
+    threads: int = _r.THREADS
     stride: int = 1
     loss_weighting: str = "sum"
     max_minutes: float = 10.0
     lr_schedule: str = "constant"
-    lr_final: float = 0.1
+    lr_final: float = _r.LR_FINAL
 
     def __post_init__(self) -> None:
         _check(self.lr > 0, "lr", f"must be > 0, got {self.lr}")
@@ -162,11 +164,14 @@ class TrainConfig:
         return cls(**{k: v for k, v in d.items() if k in names})
 
 
-def default_model_config(target: str, n: int, gamma: str = "uniform_velocity", **kw) -> ModelConfig:
-    """The project's default shape for ``target`` (features chosen by measurement, see train.py)."""
-    if target == "orientation":
-        base = dict(target=target, m=10, n=n, k=1, hidden=32, features="ag_up", gamma="uniform_velocity")
-    else:
-        base = dict(target=target, m=10, n=n, k=3, hidden=32, features="enu", gamma=gamma)
+def default_model_config(target: str, n: int | None = None, gamma: str | None = None, **kw) -> ModelConfig:
+    """The shipped recipe's shape for ``target`` (:data:`fusiond.learn.recipes.RECIPES`), overridden by the
+    arguments that are not None (``n``: the recipe's ratio when None)."""
+    _check(target in TARGETS, "target", f"{target!r} not in {TARGETS}")
+    base = dict(_r.RECIPES[target]["model"], target=target)
+    if n is not None:
+        base["n"] = n
+    if gamma is not None and target == "position":
+        base["gamma"] = gamma
     base.update({k: v for k, v in kw.items() if v is not None})
     return ModelConfig(**base)

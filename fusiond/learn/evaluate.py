@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from fusiond.learn import baselines as bl
+from fusiond.learn import recipes as _recipes
 from fusiond.learn.data import POS_LABELS
 
 GAMMA_KINDS = ("uniform_velocity", "uniform_acceleration", "random")
@@ -157,27 +158,27 @@ class ProtocolConfig:
     seeds: tuple = (101, 102, 103)
     duration_s: float = 152.0
     samples: int | None = 30000
-    m: int = 10
+    m: int = _recipes.M
     ratios: tuple = (2, 4, 6, 8, 10)
     pos_ratio: int = 10
     pos_k: int = 10
     inits: tuple = GAMMA_KINDS
-    hidden: int = 32
+    hidden: int = _recipes.HIDDEN
     ori_epochs: int | tuple = ((2, 25), (4, 25), (6, 30), (8, 30), (10, 30))
     pos_epochs: int = 8
     ori_stride: int = 2
     pos_stride: int = 4
     val_stride: int = 2
-    batch: int = 256
-    lr: float = 3e-3
+    batch: int = _recipes.BATCH
+    lr: float = _recipes.LR
     ori_lr_schedule: str = "cosine"
     pos_lr_schedule: str = "constant"
-    lr_final: float = 0.02
-    patience: int = 4
+    lr_final: float = _recipes.LR_FINAL
+    patience: int = _recipes.PROTOCOL_PATIENCE
     ori_minutes: float = 6.0
     pos_minutes: float = 8.0
-    threads: int = 1
-    seed: int = 0
+    threads: int = _recipes.THREADS
+    seed: int = _recipes.SEED
     kalman_warmup_s: float = 2.0
     fig4_seconds: float = 8.0
     dmp_lag: str | None = None

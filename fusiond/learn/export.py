@@ -84,6 +84,9 @@ def export_checkpoint(ckpt: Checkpoint | str | os.PathLike, out: str | os.PathLi
         "files": files,
         "sha256": {k: sha256_file(out.parent / v) for k, v in files.items()},
         "metrics": ckpt.metrics,
+        # the full recipe: shape, optimiser, and the windows / label kinds (dmp_lag, pos_spline) the cell learned;
+        # the daemon checks the label kinds and the rate against its FusionConfig (fusiond.core.recipe_check)
+        "recipe": {"model": cfg.to_dict(), "train": ckpt.train.to_dict(), "window": dict(ckpt.window or {})},
         "checkpoint": {"name": ckpt.name, "git_rev": ckpt.git_rev, "created": ckpt.created,
                        "sources": ckpt.sources},
     }

@@ -191,8 +191,13 @@ def _val_loss(model, data: Prepared, batch: int = 4096) -> float:
     return tot / max(cnt, 1)
 
 
-def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress: bool = True, log=print):
+def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress=True, log=print, init: Checkpoint | None = None):
     """Train a model on ``splits`` (``.train``, ``.val``, ``.test`` Windows).
+
+    ``progress``: True for a per-model tqdm bar, False for none, or a tqdm bar to advance by one per
+    epoch (``fusiond train all``'s bar over both models; the epochs an early stop skips are added at
+    the end).  ``init``: a checkpoint of the same shape to start from (fine-tuning): its weights and
+    its normalisation (the weights were fitted to it) replace the fresh ones.
 
     Returns
     -------
@@ -226,6 +231,12 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress: bool = True, log
     }
     model = build_model(mcfg)
     model.set_stats(stats["feat_mean"], stats["feat_std"], stats["y_mean"], stats["y_std"])
+    if init is not None:
+        if init.model.to_dict() != mcfg.to_dict():
+            raise ValueError(f"cannot fine-tune from {init.name}: its shape {init.model.to_dict()} is not "
+                             f"{mcfg.to_dict()}")
+        model.load_state_dict(init.state_dict)
+        stats = {k: np.asarray(init.stats[k], dtype=np.float64) for k in ("feat_mean", "feat_std", "y_mean", "y_std")}
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr)
     weights = _weights(mcfg.k, tcfg.loss_weighting)
     gen = torch.Generator().manual_seed(tcfg.seed)
@@ -233,8 +244,11 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress: bool = True, log
     best = (math.inf, None, 0)
     history = []
     t_start = time.monotonic()
-    bar = None
-    if progress:
+    bar, own_bar = None, False
+    if progress is not None and hasattr(progress, "update"):
+        bar = progress
+    elif progress:
+        own_bar = True
         from tqdm import tqdm
 
         bar = tqdm(total=tcfg.epochs, desc=f"{mcfg.target} n={mcfg.n}", unit="epoch", leave=True)
@@ -274,8 +288,10 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress: bool = True, log
                 f"the epochs reached depend on the machine's load, this run is not reproducible")
             stop = "time_cap"
             break
-    if bar is not None:
+    if own_bar:
         bar.close()
+    elif bar is not None and epoch < tcfg.epochs:
+        bar.update(tcfg.epochs - epoch)  # the epochs an early stop skipped: the shared bar's total stays right
     history[-1]["stop"] = stop
     model.load_state_dict(best[1])
     model.eval()
@@ -283,12 +299,14 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress: bool = True, log
 
 
 def train(splits, mcfg: ModelConfig, tcfg: TrainConfig, out: str | Path, window: dict | None = None,
-          sources: list | None = None, progress: bool = True, log=print) -> Checkpoint:
+          sources: list | None = None, progress=True, log=print, init: Checkpoint | None = None) -> Checkpoint:
     """:func:`fit`, :func:`evaluate` on the test split, and save the checkpoint + model card at ``out``."""
     t0 = time.monotonic()
-    model, history, stats, prep = fit(splits, mcfg, tcfg, progress=progress, log=log)
+    model, history, stats, prep = fit(splits, mcfg, tcfg, progress=progress, log=log, init=init)
     metrics = evaluate(model, prep["test"]) if len(prep["test"]) else {"windows": 0}
     metrics["train_seconds"] = time.monotonic() - t0
+    if init is not None:
+        metrics["fine_tuned_from"] = {"name": init.name, "git_rev": init.git_rev, "created": init.created}
     out = Path(out)
     ckpt = Checkpoint(
         name=out.stem, model=mcfg, train=tcfg, state_dict=model.state_dict(), window=window or {},
@@ -312,8 +330,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     def per_target(key: str) -> str:
         return f"default {getattr(o, key)} orientation, {getattr(p, key)} position"
 
-    parser.add_argument("target", choices=["orientation", "position"])
+    from fusiond.learn import recipes
+    from fusiond.learn.data import POS_LABELS
+
+    parser.add_argument("target", choices=["orientation", "position", "all"],
+                        help="one cell, or `all`: both cells with the shipped recipe, exported, scored beside the "
+                        "shipped models (--out is then a model directory)")
     parser.add_argument("--data", nargs="+", required=True, metavar="REC.mcap", help="recordings with truth or not")
+    parser.add_argument("--dmp-lag", default=recipes.DMP_LAG, choices=["none", "estimate"],
+                        help="orientation labels: DMP stamps as recorded (none, as the paper) or moved back by "
+                        "each stylus's estimated lag (WindowConfig.dmp_lag; default %(default)s, the shipped recipe)")
+    parser.add_argument("--pos-spline", default=recipes.POS_SPLINE, choices=POS_LABELS,
+                        help="position labels from the stereo fixes (WindowConfig.pos_spline; default %(default)s, "
+                        "the shipped recipe)")
+    parser.add_argument("--from", dest="init_from", default=None, metavar="DIR",
+                        help="fine-tune from the checkpoints (NAME.pt) in DIR, e.g. the shipped models/")
+    parser.add_argument("--shipped", default=None, metavar="DIR",
+                        help="train all: the models to compare with (default: the shipped models/)")
     parser.add_argument("--ratio", "-n", type=int, default=None,
                         help=f"n: label step / IMU step ({per_target('n')})")
     parser.add_argument("--init", default="u", choices=sorted(GAMMA_ALIASES), help="PCasLSTM Gamma: u, ua, r")
@@ -342,8 +375,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args) -> int:
     from fusiond.learn.data import WindowConfig, build_dataset
 
-    n = args.ratio if args.ratio is not None else (2 if args.target == "orientation" else 10)
-    mcfg = default_model_config(args.target, n, GAMMA_ALIASES[args.init], m=args.m, k=args.k, hidden=args.hidden,
+    if args.target == "all":
+        from fusiond.learn.train_all import main_all
+
+        return main_all(args)
+
+    mcfg = default_model_config(args.target, args.ratio, GAMMA_ALIASES[args.init], m=args.m, k=args.k, hidden=args.hidden,
                                 features=args.features)
     tkw = {}
     for key in ("seed", "threads", "epochs", "batch", "lr", "stride"):  # unset: TrainConfig's default
@@ -355,7 +392,13 @@ def main(args) -> int:
         tkw.setdefault("epochs", 3)
         tkw["patience"] = 3
     tcfg = TrainConfig(**tkw)
-    wcfg = WindowConfig(target=args.target, m=mcfg.m, n=mcfg.n, samples=samples)
+    wcfg = WindowConfig(target=args.target, m=mcfg.m, n=mcfg.n, samples=samples,
+                        dmp_lag=None if args.dmp_lag == "none" else args.dmp_lag, pos_spline=args.pos_spline)
+    init = None
+    if args.init_from:
+        from fusiond.learn.checkpoint import load_checkpoint
+
+        init = load_checkpoint(Path(args.init_from) / f"{args.target}.pt")
     from fusiond.recording import EXIT_BAD_RECORDING
     from fusiond.recording_cli import open_recording, truncation_as_lines
 
@@ -369,7 +412,7 @@ def main(args) -> int:
           f"(N={mcfg.window}) in {time.monotonic() - t0:.1f} s")
     window = dataclasses.asdict(wcfg)
     ckpt = train(splits, mcfg, tcfg, args.out, window=window, sources=getattr(splits, "sources", []),
-                 progress=not args.no_progress)
+                 progress=not args.no_progress, init=init)
     _print_metrics(ckpt)
     print(f"checkpoint: {args.out}  card: {Path(args.out).with_suffix('.md')}")
     return 0

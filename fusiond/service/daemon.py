@@ -157,6 +157,10 @@ def _load_fusion(cfg: DaemonConfig):
         raise StartupError(EXIT_NO_MODEL, str(exc)) from None
     except (OSError, ValueError) as exc:
         raise StartupError(EXIT_FAILURE, f"cannot load the model in {cfg.model_dir()}: {exc}") from None
+    from fusiond.core.recipe_check import recipe_mismatches
+
+    for msg in recipe_mismatches(cfg.model_dir(), fcfg):  # the cells' training recipe vs this fusion config
+        log.warning("model %s: %s", cfg.model_dir(), msg)
     try:
         fusion = Fusion(fcfg, cells)
     except (TypeError, ValueError) as exc:

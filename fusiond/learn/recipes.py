@@ -1,0 +1,84 @@
+"""The training recipe, in one place: every value the shipped cells were trained with.
+
+``tools/train_shipped.py`` (the shipped models), the defaults of :mod:`fusiond.learn.config`
+(``fusiond train``), ``fusiond train all`` and ``fusiond evaluate``'s
+:class:`~fusiond.learn.evaluate.ProtocolConfig` read their values from here; a value defined
+here is defined nowhere else.  This module imports neither torch nor numpy, so the daemon's
+recipe check (:mod:`fusiond.core.recipe_check`) and ``fusiond summarize --coverage`` can read it.
+
+The shared values
+-----------------
+``M``, ``HIDDEN``, ``LR``, ``BATCH``, ``SEED``, ``THREADS``
+    Cell window (IMU samples), LSTM width, Adam rate, windows per batch, seed, torch threads
+    (one: on the shared 2-core machine two threads measured 35-70x slower per batch).
+``PATIENCE``
+    Early-stopping patience per target: 5 epochs for orientation (the shipped model and
+    ``TrainConfig``'s default), 4 for position (the shipped model, and the patience of
+    ``fusiond evaluate``'s protocol, which uses one patience for both of its models).
+``LR_FINAL``
+    The cosine schedule's last rate as a fraction of ``LR``: 0.02, the value measured in
+    ``ProtocolConfig.ori_epochs``'s docstring.  ``TrainConfig`` used 0.1 before, a value no run
+    measured; no shipped model uses a cosine schedule, so no shipped weight depends on it.
+
+The shipped recipe (:data:`RECIPES`)
+------------------------------------
+Per target: the model shape, the window (label kinds: ``dmp_lag`` and ``pos_spline``, see
+:class:`fusiond.learn.data.WindowConfig`) and the optimiser settings; with the simulated
+training data (:data:`SIM`) it reproduces ``models/orientation.*`` and ``models/position.*``.
+"""
+
+from __future__ import annotations
+
+import copy
+
+M = 10
+HIDDEN = 32
+LR = 3e-3
+BATCH = 256
+SEED = 0
+THREADS = 1
+LR_FINAL = 0.02
+PATIENCE = {"orientation": 5, "position": 4}
+PROTOCOL_PATIENCE = PATIENCE["position"]
+
+# label kinds (WindowConfig): the daemon places DMP fixes at their stamp minus the estimated lag, so the cells
+# learn increments at the same instants; the position labels are the Kalman smoother's tip (docs/LEARNING.md)
+DMP_LAG = "estimate"
+POS_SPLINE = "kalman"
+
+RECIPES = {
+    "orientation": dict(
+        model=dict(n=2, m=M, k=1, hidden=HIDDEN, features="ag_up", gamma="uniform_velocity"),
+        window=dict(dmp_lag=DMP_LAG),
+        train=dict(epochs=25, patience=PATIENCE["orientation"], stride=2, batch=BATCH, lr=LR),
+    ),
+    "position": dict(
+        model=dict(n=10, m=M, k=3, hidden=HIDDEN, features="enu", gamma="uniform_velocity"),
+        window=dict(dmp_lag=DMP_LAG, pos_spline=POS_SPLINE),
+        train=dict(epochs=10, patience=PATIENCE["position"], stride=6, batch=BATCH, lr=LR,
+                   loss_weighting="linear"),
+    ),
+}
+
+#: The shipped models' simulated training data (``tools/train_shipped.py``): seeds, length, styluses, IMU rate.
+SIM = dict(train_seeds=tuple(range(1000, 1006)), eval_seeds=tuple(range(2000, 2005)), duration_s=120.0,
+           styluses=2, imu_rate_hz=200)
+
+#: ``--quick`` (tests, smoke runs): the recipe's shape, a few epochs on a few thousand samples.
+QUICK = dict(samples=6000, epochs=2, patience=2, stride=8)
+
+
+def recipe(target: str, quick: bool = False) -> dict:
+    """A deep copy of :data:`RECIPES` ``[target]`` (``model``, ``window``, ``train``); ``quick`` shortens training."""
+    if target not in RECIPES:
+        raise ValueError(f"no recipe for {target!r}; one of {sorted(RECIPES)}")
+    r = copy.deepcopy(RECIPES[target])
+    if quick:
+        r["train"].update(epochs=QUICK["epochs"], patience=QUICK["patience"],
+                          stride=max(r["train"]["stride"], QUICK["stride"]))
+        r["window"]["samples"] = QUICK["samples"]
+    return r
+
+
+__all__ = ["M", "HIDDEN", "LR", "BATCH", "SEED", "THREADS", "LR_FINAL", "PATIENCE", "PROTOCOL_PATIENCE",
+           "DMP_LAG", "POS_SPLINE", "RECIPES", "SIM", "QUICK", "recipe"]

@@ -1,0 +1,51 @@
+"""``fusiond train all --quick``: both cells trained, exported, carded, scored beside the shipped ones."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    from fusiond.recording import write_session
+    from fusiond.sim import simulate
+
+    p = tmp_path_factory.mktemp("rec") / "s.mcap"
+    write_session(str(p), simulate(seed=2103, duration_s=25.0))
+    return p
+
+
+def test_train_all_quick_fine_tunes_exports_and_compares_with_the_shipped_models(recording, tmp_path, capsys):
+    from fusiond.cli import main as fusiond_main
+    from fusiond.core.cells import load_cells
+    from fusiond.core.fusion import FusionConfig
+    from fusiond.core.recipe_check import recipe_mismatches
+    from fusiond.learn.checkpoint import load_checkpoint
+
+    out = tmp_path / "myrig"
+    assert fusiond_main(["train", "all", "--data", str(recording), "--out", str(out), "--quick", "--no-progress",
+                         "--from", str(ROOT / "models")]) == 0
+    text = capsys.readouterr().out
+    assert "held-out windows" in text and text.count("shipped") >= 4
+    cells = load_cells(out)  # what `fusiond run --model out` loads
+    assert cells.orientation.name == "orientation" and cells.position.k == 3
+    for kind in ("orientation", "position"):
+        meta = json.loads((out / f"{kind}.json").read_text())
+        assert meta["recipe"]["window"]["dmp_lag"] == "estimate"
+        assert (out / f"{kind}.md").exists()
+        assert load_checkpoint(out / f"{kind}.pt").metrics["fine_tuned_from"]["name"] == kind
+    assert json.loads((out / "position.json").read_text())["recipe"]["window"]["pos_spline"] == "kalman"
+    cmp = json.loads((out / "comparison.json").read_text())["results"]
+    for kind in ("orientation", "position"):
+        assert cmp[kind]["shipped"]["windows"] == cmp[kind]["new"]["windows"] > 0  # the same held-out windows
+    assert recipe_mismatches(out, FusionConfig(estimator="cascade")) == []
+
+
+def test_train_all_wants_a_directory(recording, tmp_path, capsys):
+    from fusiond.cli import main as fusiond_main
+
+    assert fusiond_main(["train", "all", "--data", str(recording), "--out", str(tmp_path / "m.pt"), "--quick"]) == 2
+    assert "model directory" in capsys.readouterr().out
