@@ -272,6 +272,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gap-ms", type=float, default=None, help="time-gap threshold in ms (default: --gap-factor x median interval)")
     parser.add_argument("--gap-factor", type=float, default=DEFAULT_GAP_FACTOR, help=f"gap threshold as a multiple of the median interval (default {DEFAULT_GAP_FACTOR:g})")
     parser.add_argument("--list-gaps", type=int, default=0, metavar="N", help="list up to N time gaps per stream in the table")
+    parser.add_argument("--coverage", action="store_true",
+                        help="what the motion of the files (pooled) covers, against what the shipped models trained "
+                        "on; warns where a range is thinly covered and says what to record more of")
+    parser.add_argument("--reference", default=None, metavar="DIR",
+                        help="--coverage: the model directory whose sidecars hold the reference coverage "
+                        "(default: the shipped models/)")
+    parser.add_argument("--min-seconds", type=float, default=None,
+                        help="--coverage: fewest seconds a range needs (default 3)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -286,6 +294,8 @@ def main(args: argparse.Namespace) -> int:
     if args.gap_factor <= 0:
         print("fusiond summarize: --gap-factor must be > 0", file=sys.stderr)
         return 2
+    if getattr(args, "coverage", False):
+        return coverage_main(args)
     status = 0
     docs = []
     printed = 0
@@ -319,3 +329,34 @@ def main(args: argparse.Namespace) -> int:
         json.dump(docs, sys.stdout, indent=2)
         print()
     return status
+
+
+def coverage_main(args: argparse.Namespace) -> int:
+    """``fusiond summarize --coverage FILE...``: exit 0 (thin ranges are warnings; ``--json`` has
+    ``comparison.sufficient``), 2 on an unreadable file or no reference."""
+    from fusiond.learn.coverage import MIN_SECONDS, compare, coverage_of, format_comparison, shipped_coverage
+
+    recs = []
+    for path in args.files:
+        info = open_recording(path, "summarize")
+        if info is None:
+            return EXIT_BAD_RECORDING
+        try:
+            with truncation_as_lines("summarize", {info.path}):
+                recs.append(load_recording(path))
+        except (RecordingError, OSError) as exc:
+            print(f"fusiond summarize: {path}: {exc}", file=sys.stderr)
+            return EXIT_BAD_RECORDING
+    ref = shipped_coverage(args.reference)
+    if ref is None:
+        print(f"fusiond summarize: no reference coverage in the sidecars of {args.reference or 'models/'}; "
+              "write it with `python tools/shipped_coverage.py --models DIR`", file=sys.stderr)
+        return 2
+    cov = coverage_of(recs)
+    cmp = compare(cov, ref, MIN_SECONDS if args.min_seconds is None else args.min_seconds)
+    if args.json:
+        json.dump({"coverage": cov, "comparison": cmp}, sys.stdout, indent=2)
+        print()
+    else:
+        print(format_comparison(cov, ref, cmp, ", ".join(os.path.basename(f) for f in args.files)))
+    return 0

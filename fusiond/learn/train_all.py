@@ -133,6 +133,15 @@ def train_all(paths, out_dir, quick: bool = False, init_dir=None, shipped_dir=No
     finally:
         if bar is not None:
             bar.close()
+    from fusiond.learn.coverage import coverage_of_paths
+
+    cov = coverage_of_paths(paths)  # what these cells trained on: the reference for the next recordings
+    for kind in TARGETS:
+        sc = out_dir / f"{kind}.json"
+        meta = json.loads(sc.read_text())
+        meta["coverage"] = dict(cov, source="the recordings `fusiond train all` trained on: "
+                                + ", ".join(Path(p).name for p in paths))
+        sc.write_text(json.dumps(meta, indent=2) + "\n")
     (out_dir / "comparison.json").write_text(json.dumps(
         {"data": [str(p) for p in paths], "shipped_dir": str(shipped_dir), "quick": quick,
          "held_out": "test split: the last tenth in time of every stylus series", "results": results},
