@@ -17,7 +17,9 @@ arrival and publication, so a stop between two datagrams leaves nothing half-don
 Stop (SIGTERM/SIGINT): close the sockets, send ``STOPPING=1``, flush and close the
 recorder, remove the status socket; exit 0.  SIGHUP re-reads the config file and
 applies what is safe to change live (allowlists, subscriber cap, static
-destinations, decode limits, log level); what needs a restart is logged.
+destinations, decode limits, log level, and the model directory: loaded and
+checked beside the running models, it takes over once it has a pose of every
+stylus); what needs a restart is logged.
 """
 
 from __future__ import annotations
@@ -64,6 +66,13 @@ _RECV_BYTES = MAX_DATAGRAM + 1  # a longer datagram is still seen (and rejected)
 
 _time_ns = time.time_ns
 _STREAM = {Imu: "imu", Dmp: "dmp", Pos: "pos"}
+
+
+def _utc_now() -> str:
+    """ISO UTC time, seconds (when a model was loaded: the status's ``model.loaded_at``)."""
+    import datetime
+
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
 class StartupError(RuntimeError):
@@ -363,6 +372,8 @@ class Daemon:
         self.status_path = cfg.status_socket_path(self.env)
         self.fusion = None
         self.model: dict = {}
+        self.model_loaded_at: str | None = None  # ISO UTC: at start, and when a SIGHUP's model took over
+        self._pending = None  # (fusion, model, devs with a pose, cfg): a SIGHUP's model warming up beside the running one
         self.recorder: Recorder | None = None
         self.ingest_sock: socket.socket | None = None
         self.publish_sock: socket.socket | None = None
@@ -572,6 +583,8 @@ class Daemon:
             self.fusion.settle()  # deferred fix work (FusionConfig.defer_fix_work): after the poses are out
         except Exception as exc:
             self._core_failed(exc, None)
+        if self._pending is not None:
+            self._feed_pending([(msg, now)] if batch is None else batch)
         self.notifier.watchdog(now)
 
     def _overloaded(self, merged: int, dropped_dmp: int) -> None:
@@ -700,6 +713,7 @@ class Daemon:
             "rejected": dict(self.rejected),
             "tick_latency_us": self.latency.summary(),
             "model": self.model,
+            "model_loaded_at": self.model_loaded_at,
             "warnings": list(self.warnings.values()),
             "styluses": _jsonable(styluses),
             "core": _jsonable({k: v for k, v in core.items() if k != "styluses"}),
@@ -779,6 +793,7 @@ class Daemon:
         # stage 1: model (ONNX sessions loaded before any socket is bound)
         t0 = time.monotonic()
         self.fusion, self.model = self._engine_factory(cfg)
+        self.model_loaded_at = _utc_now()
         log.info("model %s (sha256 %s) loaded in %.0f ms", self.model.get("name"),
                  str(self.model.get("sha256"))[:12], (time.monotonic() - t0) * 1e3)
         # stage 2: recorder
@@ -940,7 +955,8 @@ class Daemon:
     def reload(self) -> None:
         """SIGHUP: re-read the config and apply what can change while running."""
         if self._reload_config is None:
-            log.warning("SIGHUP: no config file was given; nothing to re-read")
+            log.warning("SIGHUP: no config file was given; nothing to re-read but the model directory")
+            self._reload_model(self.cfg)
             return
         try:
             new = self._reload_config()
@@ -953,7 +969,6 @@ class Daemon:
             ("ingest.rcvbuf_bytes", old.ingest.rcvbuf_bytes, new.ingest.rcvbuf_bytes),
             ("publish.listen", old.publish.listen, new.publish.listen),
             ("status.socket", old.status_socket_path(self.env), new.status_socket_path(self.env)),
-            ("model.dir", old.model_dir(), new.model_dir()),
             ("record.path", old.record.path, new.record.path),
             ("fusion", old.fusion, new.fusion),
         ) if a != b]
@@ -970,6 +985,49 @@ class Daemon:
                  new.source, f"; ended {dropped} lease(s) no longer allowed" if dropped else "")
         if restart:
             log.warning("SIGHUP: not applied, needs a restart: %s", ", ".join(restart))
+        self._reload_model(new)
+
+    def _reload_model(self, new: DaemonConfig) -> None:
+        """SIGHUP: load ``new``'s model directory beside the running one, checked first (the running models stay
+        when it fails); it takes over once it has a pose of every stylus (:meth:`_feed_pending`): no tick is lost."""
+        import dataclasses
+
+        cfg = dataclasses.replace(self.cfg, model=new.model)  # the running fusion config: [fusion] needs a restart
+        try:
+            fusion, model = self._engine_factory(cfg)
+        except Exception as exc:  # StartupError (no model, bad sidecar, sha256 mismatch) or anything else
+            log.error("SIGHUP: model in %s not loaded, keeping %s: %s", cfg.model_dir(), self.model.get("name"), exc)
+            return
+        if model.get("sha256") == self.model.get("sha256"):
+            return  # the same model (or the filter, which loads none)
+        self._pending = (fusion, model, set(), cfg)
+        log.info("SIGHUP: model %s (sha256 %s) loaded from %s; it takes over once it has a pose of every stylus",
+                 model.get("name"), str(model.get("sha256"))[:12], cfg.model_dir())
+        if not getattr(self.fusion, "devs", None):
+            self._switch_model()  # no stylus yet: nothing to warm up
+
+    def _feed_pending(self, items) -> None:
+        """The datagrams the running core just took, to the model waiting to take over; switch when it is warm."""
+        fusion, _, seen, _ = self._pending
+        try:
+            for m, t in items:
+                seen.update(p.dev for p in fusion.ingest(m, t))
+            fusion.settle()
+        except Exception as exc:
+            log.error("SIGHUP: the new model failed on live data, keeping %s: %s: %s", self.model.get("name"),
+                      type(exc).__name__, exc)
+            self._pending = None
+            return
+        if set(getattr(self.fusion, "devs", ()) or ()) <= seen:
+            self._switch_model()
+
+    def _switch_model(self) -> None:
+        fusion, model, _, cfg = self._pending
+        self._pending = None
+        old = self.model.get("name")
+        self.fusion, self.model, self.cfg, self.model_loaded_at = fusion, model, cfg, _utc_now()
+        log.info("model %s (sha256 %s) now running, replacing %s", model.get("name"),
+                 str(model.get("sha256"))[:12], old)
 
     async def serve(self) -> None:
         """Wait for a stop signal."""
