@@ -68,6 +68,22 @@ _time_ns = time.time_ns
 _STREAM = {Imu: "imu", Dmp: "dmp", Pos: "pos"}
 
 
+def _model_fingerprint(cfg) -> str | None:
+    """sha256 over the model directory's path and its sidecars (``*.json``, which name their ONNX files'
+    sha256): a SIGHUP loads the directory only when this changed.  None when it cannot be read."""
+    import hashlib
+    from pathlib import Path
+
+    try:
+        d = Path(cfg.model_dir())
+        h = hashlib.sha256(str(d.resolve()).encode())
+        for f in sorted(d.glob("*.json")):
+            h.update(f.name.encode() + b"\0" + f.read_bytes())
+        return h.hexdigest()
+    except (OSError, TypeError, ValueError):
+        return None
+
+
 def _utc_now() -> str:
     """ISO UTC time, seconds (when a model was loaded: the status's ``model.loaded_at``)."""
     import datetime
@@ -373,6 +389,7 @@ class Daemon:
         self.fusion = None
         self.model: dict = {}
         self.model_loaded_at: str | None = None  # ISO UTC: at start, and when a SIGHUP's model took over
+        self._model_fp: str | None = None  # the model directory's sidecars as loaded (_model_fingerprint)
         self._pending = None  # (fusion, model, devs with a pose, cfg): a SIGHUP's model warming up beside the running one
         self.recorder: Recorder | None = None
         self.ingest_sock: socket.socket | None = None
@@ -794,6 +811,7 @@ class Daemon:
         t0 = time.monotonic()
         self.fusion, self.model = self._engine_factory(cfg)
         self.model_loaded_at = _utc_now()
+        self._model_fp = _model_fingerprint(cfg)
         log.info("model %s (sha256 %s) loaded in %.0f ms", self.model.get("name"),
                  str(self.model.get("sha256"))[:12], (time.monotonic() - t0) * 1e3)
         # stage 2: recorder
@@ -989,15 +1007,43 @@ class Daemon:
 
     def _reload_model(self, new: DaemonConfig) -> None:
         """SIGHUP: load ``new``'s model directory beside the running one, checked first (the running models stay
-        when it fails); it takes over once it has a pose of every stylus (:meth:`_feed_pending`): no tick is lost."""
+        when it fails); it takes over once it has a pose of every stylus (:meth:`_feed_pending`): no tick is lost.
+
+        The loading (sha256 checks, ONNX sessions: ~0.1 s) runs in a worker thread, so the loop keeps
+        ticking on the running models meanwhile; without a running loop (a direct call) it runs inline."""
         import dataclasses
 
         cfg = dataclasses.replace(self.cfg, model=new.model)  # the running fusion config: [fusion] needs a restart
+        fcfg = getattr(self.fusion, "config", None)
+        if fcfg is not None and fcfg.estimator == "filter" and not fcfg.residual_cells:
+            return  # the filter loads no cells
+        fp = _model_fingerprint(cfg)
+        if fp == self._model_fp:
+            return  # the same directory with the same sidecars: nothing to load (loading costs ticks, below)
+        self._model_fp = fp
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:
+            loop = None
+        if loop is None:
+            self._model_loaded(cfg, *self._load_model(cfg))
+            return
+        fut = loop.run_in_executor(None, self._load_model, cfg)
+        fut.add_done_callback(lambda f: self._model_loaded(cfg, *f.result()))
+
+    def _load_model(self, cfg: DaemonConfig):
         try:
             fusion, model = self._engine_factory(cfg)
         except Exception as exc:  # StartupError (no model, bad sidecar, sha256 mismatch) or anything else
+            return None, exc
+        return (fusion, model), None
+
+    def _model_loaded(self, cfg: DaemonConfig, loaded, exc) -> None:
+        if loaded is None:
             log.error("SIGHUP: model in %s not loaded, keeping %s: %s", cfg.model_dir(), self.model.get("name"), exc)
+            self._model_fp = None  # the next SIGHUP tries again
             return
+        fusion, model = loaded
         if model.get("sha256") == self.model.get("sha256"):
             return  # the same model (or the filter, which loads none)
         self._pending = (fusion, model, set(), cfg)
