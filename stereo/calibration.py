@@ -66,6 +66,15 @@ class RigToEnu:
         """Map Nx3 (or 3,) rig points, mm, to ENU, mm."""
         return np.asarray(p_rig, float) @ self.R.T + self.t_mm  # p_enu = R p + t
 
+    def to_rig(self, p_enu: np.ndarray) -> np.ndarray:
+        """Map Nx3 (or 3,) ENU points, mm, back to the rig frame, mm."""
+        return (np.asarray(p_enu, float) - self.t_mm) @ self.R  # p_rig = R^T (p_enu - t)
+
+    @property
+    def is_identity(self) -> bool:
+        """True for the default transform (a calibration not registered yet)."""
+        return bool(np.array_equal(self.R, np.eye(3)) and not np.any(self.t_mm))
+
     def to_json(self) -> dict:
         return {"R": self.R.tolist(), "t_mm": self.t_mm.tolist()}
 

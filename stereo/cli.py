@@ -25,6 +25,16 @@ def _markers(text: str) -> tuple[float, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated mm distances like 30,55,100, got {text!r}") from None
 
 
+def _vector(text: str) -> tuple[float, float, float]:
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 3 or not any(v):
+        raise argparse.ArgumentTypeError(f"expected a non-zero vector X,Y,Z, got {text!r}")
+    return v
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
     fmt = parser.formatter_class  # the actions show their defaults as the other commands do
@@ -57,6 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lo = sub.add_parser("locate", formatter_class=fmt, help="average the tip in the rig frame (for 'register')")
     cams(lo)
     lo.add_argument("--frames", type=int, default=20, help="frame pairs to average")
+    lo.add_argument("--up", type=_vector, default=(0.0, -1.0, 0.0),
+                    help="tip -> markers direction in the rig frame, used only before 'register' (camera up)")
 
     g = sub.add_parser("register", formatter_class=fmt, help="fit the rig -> ENU transform from tip/reference point pairs")
     g.add_argument("--calib", required=True, help="calibration file to update")
@@ -159,13 +171,21 @@ def _run(args) -> int:
 
 
 def _locate(args) -> int:
-    from stereo.calibration import RigToEnu, StereoCalibration
+    from stereo.calibration import StereoCalibration, StylusGeometry
     from stereo.pipeline import VisualController
 
-    calib = StereoCalibration.load(args.calib).with_rig_to_enu(RigToEnu())  # identity: report rig frame
+    # The fit runs in ENU exactly as in 'run' (the up hint is an ENU direction); only the reported tip is
+    # mapped back to the rig frame.  Replacing rig_to_enu by the identity would keep the ENU hint and pick
+    # the wrong end whenever two markers are visible.
+    calib = StereoCalibration.load(args.calib)
+    if calib.rig_to_enu.is_identity:
+        # not registered yet: ENU is the rig frame, where "up" is the camera's up unless told otherwise
+        calib = calib.with_stylus(StylusGeometry(calib.stylus.marker_offsets_mm, args.up))
+        print(f"fusiond stereo locate: {args.calib} has no rig_to_enu yet; markers assumed towards "
+              f"{list(args.up)} in the rig frame (--up)", file=sys.stderr)
     vc = VisualController(calib)
     left, right = _open(args.left, args.width, args.height), _open(args.right, args.width, args.height)
-    tips = []
+    tips, two = [], 0
     try:
         for _ in range(args.frames):
             if not (left.grab() and right.grab()):
@@ -175,7 +195,8 @@ def _locate(args) -> int:
             if ok_l and ok_r:
                 m = vc.process(il, ir)
                 if m.p is not None:
-                    tips.append(m.p)
+                    tips.append(calib.rig_to_enu.to_rig(m.p))
+                    two += m.n == 2
     finally:
         left.release()
         right.release()
@@ -184,7 +205,8 @@ def _locate(args) -> int:
         return 1
     t = np.array(tips)
     mean, sd = t.mean(0), t.std(0)
-    print(f"{mean[0]:.3f},{mean[1]:.3f},{mean[2]:.3f}   # rig frame mm, {len(t)} frames, sd {np.round(sd, 3).tolist()}")
+    print(f"{mean[0]:.3f},{mean[1]:.3f},{mean[2]:.3f}   # rig frame mm, {len(t)} frames ({two} with two markers), "
+          f"sd {np.round(sd, 3).tolist()}")
     return 0
 
 

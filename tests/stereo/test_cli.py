@@ -136,3 +136,51 @@ def test_capture_command_keeps_pairs_showing_the_board(tmp_path, capsys):
     assert rc == 0
     assert len(list((tmp_path / "cap" / "left").glob("*.png"))) == 3  # the pair with a blank view is skipped
     assert len(list((tmp_path / "cap" / "right").glob("*.png"))) == 3
+
+
+def _camera_up(calib):
+    from stereo.calibration import RigToEnu
+
+    R = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # camera -y (up) -> ENU z
+    return calib.with_rig_to_enu(RigToEnu(R, np.array([10.0, -400.0, 250.0])))
+
+
+def _locate_output(tmp_path, capsys, calib, vis_left):
+    tip = np.array([60.0, 10.0, 420.0])
+    # leaning towards the cameras: an up hint taken as the rig's +z (forward) would pick the wrong end
+    pts = stylus_points(tip, [0.2, -1.0, -0.4], calib.stylus.marker_offsets_mm)
+    pairs = [render_markers(calib, pts, seed=20 + k, visible_left=vis) for k, vis in enumerate(vis_left)]
+    left = _write_sequence(tmp_path / "L", [p[0] for p in pairs])
+    right = _write_sequence(tmp_path / "R", [p[1] for p in pairs])
+    calib.save(tmp_path / "calib.json")
+    rc = main(["stereo", "locate", "--left", left, "--right", right, "--calib", str(tmp_path / "calib.json"),
+               "--frames", str(len(pairs))])
+    cap = capsys.readouterr()
+    assert rc == 0, cap
+    return tip, cap.out + cap.err
+
+
+def test_locate_reports_the_rig_frame_tip_with_three_markers(tmp_path, capsys):
+    calib = _camera_up(SyntheticRig().calibration())
+    tip, out = _locate_output(tmp_path, capsys, calib, [None] * 3)
+    located = np.array([float(x) for x in out.split()[0].split(",")])
+    assert np.linalg.norm(located - tip) < 1.0
+    assert "3 frames (0 with two markers)" in out
+
+
+def test_locate_reports_the_rig_frame_tip_with_two_markers_under_the_enu_up_hint(tmp_path, capsys):
+    calib = _camera_up(SyntheticRig().calibration())
+    hide_far = np.array([True, True, False])  # only the 30 and 55 mm markers: the ends are ambiguous
+    tip, out = _locate_output(tmp_path, capsys, calib, [None] + [hide_far] * 3)
+    located = np.array([float(x) for x in out.split()[0].split(",")])
+    assert "4 frames (3 with two markers)" in out
+    assert np.linalg.norm(located - tip) < 1.0
+
+
+def test_locate_before_register_uses_the_camera_up_in_the_rig_frame(tmp_path, capsys):
+    calib = SyntheticRig().calibration()  # rig_to_enu not registered yet
+    hide_far = np.array([True, True, False])
+    tip, out = _locate_output(tmp_path, capsys, calib, [None] + [hide_far] * 3)
+    located = np.array([float(x) for x in out.split()[0].split(",")])
+    assert np.linalg.norm(located - tip) < 1.0
+    assert "no rig_to_enu yet" in out
