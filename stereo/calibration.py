@@ -100,10 +100,15 @@ class StylusGeometry:
         ENU direction the tip -> markers axis usually points to (the stylus is
         held tip-down: ``(0, 0, 1)``); it only breaks ties when the visible
         markers cannot tell the two ends apart (e.g. two markers).
+    marker_diameter_mm : float or None
+        Diameter of the marker spheres, mm.  When given, a left/right blob pair
+        whose apparent size disagrees with its triangulated depth (by more than
+        the pipeline's ``size_tolerance``) is not a marker.  None skips the check.
     """
 
     marker_offsets_mm: tuple[float, ...] = (30.0, 55.0, 100.0)
     markers_up_hint: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    marker_diameter_mm: float | None = None
 
     def __post_init__(self) -> None:
         d = self.marker_offsets_mm
@@ -111,17 +116,32 @@ class StylusGeometry:
             raise ValueError(f"stylus.marker_offsets_mm must hold >= 2 strictly increasing distances, got {d}")
         if np.linalg.norm(self.markers_up_hint) == 0.0:
             raise ValueError("stylus.markers_up_hint must be a non-zero vector")
+        if len(self.markers_up_hint) != 3:
+            raise ValueError(f"stylus.markers_up_hint must be 3 numbers, got {self.markers_up_hint}")
+        if self.marker_diameter_mm is not None and not self.marker_diameter_mm > 0:
+            raise ValueError(f"stylus.marker_diameter_mm must be > 0 mm (or absent), got {self.marker_diameter_mm}")
 
     def to_json(self) -> dict:
-        return {"marker_offsets_mm": list(self.marker_offsets_mm), "markers_up_hint": list(self.markers_up_hint)}
+        d = {"marker_offsets_mm": list(self.marker_offsets_mm), "markers_up_hint": list(self.markers_up_hint)}
+        if self.marker_diameter_mm is not None:
+            d["marker_diameter_mm"] = self.marker_diameter_mm
+        return d
 
     @staticmethod
     def from_json(d: dict) -> "StylusGeometry":
+        if not isinstance(d, dict):
+            raise ValueError(f"calibration.stylus must be an object, got {type(d).__name__}")
         base = StylusGeometry()
-        return StylusGeometry(
-            tuple(float(x) for x in d.get("marker_offsets_mm", base.marker_offsets_mm)),
-            tuple(float(x) for x in d.get("markers_up_hint", base.markers_up_hint)),
-        )
+        out = []
+        for key, default in (("marker_offsets_mm", base.marker_offsets_mm), ("markers_up_hint", base.markers_up_hint)):
+            try:
+                out.append(tuple(float(x) for x in d.get(key, default)))
+            except (TypeError, ValueError):
+                raise ValueError(f"calibration.stylus.{key} must be a list of numbers, got {d.get(key)!r}") from None
+        dia = d.get("marker_diameter_mm")
+        if dia is not None and (isinstance(dia, bool) or not isinstance(dia, (int, float))):
+            raise ValueError(f"calibration.stylus.marker_diameter_mm must be a number, mm, got {dia!r}")
+        return StylusGeometry(out[0], out[1], None if dia is None else float(dia))
 
 
 @dataclass(frozen=True)

@@ -171,7 +171,9 @@ def _run(args) -> int:
 
 
 def _locate(args) -> int:
-    from stereo.calibration import StereoCalibration, StylusGeometry
+    from dataclasses import replace
+
+    from stereo.calibration import StereoCalibration
     from stereo.pipeline import VisualController
 
     # The fit runs in ENU exactly as in 'run' (the up hint is an ENU direction); only the reported tip is
@@ -180,7 +182,7 @@ def _locate(args) -> int:
     calib = StereoCalibration.load(args.calib)
     if calib.rig_to_enu.is_identity:
         # not registered yet: ENU is the rig frame, where "up" is the camera's up unless told otherwise
-        calib = calib.with_stylus(StylusGeometry(calib.stylus.marker_offsets_mm, args.up))
+        calib = calib.with_stylus(replace(calib.stylus, markers_up_hint=args.up))
         print(f"fusiond stereo locate: {args.calib} has no rig_to_enu yet; markers assumed towards "
               f"{list(args.up)} in the rig frame (--up)", file=sys.stderr)
     vc = VisualController(calib)

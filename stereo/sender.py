@@ -2,15 +2,27 @@
 
 Timing
 ------
-Each tick grabs both cameras back to back (``grab()`` latches a frame without
-decoding, so the two exposures are as close as the driver allows), then
-decodes them (``retrieve()``).  The exposure instant is estimated as the
-midpoint of the two grabs minus ``capture_latency_us``, the rig's measured
-delay from exposure to the frame reaching ``grab()`` (USB cameras: one frame
-period or more; measure it with an LED, see docs/CONTROLLERS.md).  ``ts`` is
-that instant, ``tx`` the clock just before the datagram is sent, both on the
-controller's clock (``CLOCK_MONOTONIC`` by default, which never jumps; the
-daemon estimates the offset).
+Free-running cameras are not synchronised: each ``grab()`` waits for *that*
+camera's next frame, so the two frames of a pair can be up to a frame period
+apart (10 mm at 200 mm/s and 20 Hz... 30 fps).  Each tick therefore grabs
+both cameras first (``grab()`` latches a frame without decoding) and then
+decodes both (``retrieve()``), and stamps each frame with its own capture
+time: the source's ``frame_time_us()`` when it has one (the driver's buffer
+time stamp, or a test's model), else the controller clock when that
+camera's ``grab()`` returned.  The pair's skew ``t_right - t_left`` is
+measured every tick.  When it exceeds ``max_skew_us`` the earlier camera is
+grabbed once more (its next frame may be closer to the other one); a pair
+still skewed is dropped and counted (``stats.skewed``), no datagram is sent
+for it.  Cameras with a hardware trigger input, fired by one line, remove
+the skew altogether (docs/CONTROLLERS.md).
+
+The exposure instant is the mean of the two stamps minus
+``capture_latency_us``, the rig's measured delay from exposure to the frame
+reaching ``grab()`` (USB cameras: one frame period or more; measure it with
+an LED, see docs/CONTROLLERS.md).  ``ts`` is that instant, ``tx`` the clock
+just before the datagram is sent, both on the controller's clock
+(``CLOCK_MONOTONIC`` by default, which never jumps; the daemon estimates the
+offset).
 """
 
 from __future__ import annotations
@@ -27,7 +39,11 @@ from stereo.pipeline import Measurement, VisualController
 
 
 class FrameSource(Protocol):
-    """What the sender needs from a camera (``cv2.VideoCapture`` has it)."""
+    """What the sender needs from a camera (``cv2.VideoCapture`` has it).
+
+    A source may also have ``frame_time_us() -> int | None``: the capture time
+    of the frame the last ``grab()`` latched, on the controller clock, µs.
+    """
 
     def grab(self) -> bool: ...
 
@@ -60,7 +76,13 @@ class SenderConfig:
     capture_latency_us : int
         Exposure -> ``grab()`` delay subtracted from the grab midpoint, µs.
     max_grab_failures : int
-        Consecutive failed grabs after which the loop stops with an error.
+        Consecutive failed grabs after which the loop stops with an error
+        (the CLI reopens the cameras instead, ``reopen`` below).
+    max_skew_us : int
+        Largest accepted ``|t_right - t_left|`` of a pair, µs; a pair more
+        skewed is dropped (counted in ``stats.skewed``).
+    regrab_on_skew : bool
+        Grab the earlier camera once more when a pair is too skewed.
     limits : Limits
         A tip outside ``limits``' workspace is sent as ``p: nil`` (the daemon would reject it).
     """
@@ -69,6 +91,8 @@ class SenderConfig:
     rate_hz: float = 20.0
     capture_latency_us: int = 0
     max_grab_failures: int = 20
+    max_skew_us: int = 5000
+    regrab_on_skew: bool = True
     limits: Limits = field(default_factory=lambda: DEFAULT_LIMITS)
 
     def __post_init__(self) -> None:
@@ -78,6 +102,8 @@ class SenderConfig:
             raise ValueError(f"SenderConfig.rate_hz must be in (0, 200], got {self.rate_hz}")
         if self.capture_latency_us < 0:
             raise ValueError("SenderConfig.capture_latency_us must be >= 0")
+        if self.max_skew_us < 0:
+            raise ValueError(f"SenderConfig.max_skew_us must be >= 0 µs, got {self.max_skew_us}")
 
 
 @dataclass
@@ -91,6 +117,10 @@ class SenderStats:
     outside_workspace: int = 0
     grab_failures: int = 0
     late_ticks: int = 0
+    skewed: int = 0
+    regrabs: int = 0
+    max_skew_us: int = 0
+    last_skew_us: int = 0
 
 
 class GrabError(RuntimeError):
@@ -138,20 +168,50 @@ class StereoSender:
         self.seq = 0
         self.stats = SenderStats()
         self.last: Measurement | None = None
+        self.skew_rejected = False
+
+    def _stamp(self, cam: FrameSource) -> int:
+        get = getattr(cam, "frame_time_us", None)
+        t = get() if get is not None else None
+        return self.clock_us() if t is None else int(t)
 
     def capture(self) -> tuple[int, np.ndarray, np.ndarray] | None:
-        """Grab both cameras; returns ``(ts_us, left, right)`` or None if a camera failed."""
-        t0 = self.clock_us()
+        """Grab both cameras, then retrieve both.
+
+        Returns ``(ts_us, left, right)``; None if a camera failed (counted by
+        the caller) or the pair is more skewed than ``max_skew_us`` (counted
+        here in ``stats.skewed``; ``self.skew_rejected`` tells which).
+        """
+        self.skew_rejected = False
         ok_l = self.left.grab()
+        t_l = self._stamp(self.left)
         ok_r = self.right.grab()
-        t1 = self.clock_us()
+        t_r = self._stamp(self.right)
         if not (ok_l and ok_r):
+            return None
+        skew = t_r - t_l
+        if abs(skew) > self.cfg.max_skew_us and self.cfg.regrab_on_skew:
+            self.stats.regrabs += 1
+            if skew > 0:  # the left frame is the older one: take the left camera's next frame
+                ok = self.left.grab()
+                t_l = self._stamp(self.left)
+            else:
+                ok = self.right.grab()
+                t_r = self._stamp(self.right)
+            if not ok:
+                return None
+            skew = t_r - t_l
+        self.stats.last_skew_us = skew
+        self.stats.max_skew_us = max(self.stats.max_skew_us, abs(skew))
+        if abs(skew) > self.cfg.max_skew_us:
+            self.stats.skewed += 1
+            self.skew_rejected = True
             return None
         ok_l, img_l = self.left.retrieve()
         ok_r, img_r = self.right.retrieve()
         if not (ok_l and ok_r) or img_l is None or img_r is None:
             return None
-        ts = (t0 + t1) // 2 - self.cfg.capture_latency_us  # exposure = grab midpoint - latency
+        ts = (t_l + t_r) // 2 - self.cfg.capture_latency_us  # exposure = mean of the two stamps - latency
         return max(ts, 0), img_l, img_r
 
     def _message(self, ts: int, m: Measurement) -> Pos:
@@ -172,11 +232,15 @@ class StereoSender:
         """One frame pair: capture, measure, send.  Returns the sent message (None if the grab failed)."""
         shot = self.capture()
         if shot is None:
-            self.stats.grab_failures += 1
+            if not self.skew_rejected:
+                self.stats.grab_failures += 1
             return None
-        ts, img_l, img_r = shot
+        return self.send(*shot)
+
+    def send(self, ts: int, img_l: np.ndarray, img_r: np.ndarray) -> Pos:
+        """Measure one captured pair and send its datagram (also used for the first pair the CLI checks)."""
         self.stats.frames += 1
-        m = self.controller.process(img_l, img_r)
+        m = self.controller.process(img_l, img_r, ts)
         self.last = m
         msg = self._message(ts, m)
         self.sock.sendto(encode(msg), self.addr)
@@ -197,7 +261,7 @@ class StereoSender:
         failures = 0
         while not should_stop() and (max_frames is None or self.stats.frames < max_frames):
             msg = self.step()
-            if msg is None and self.stats.grab_failures:
+            if msg is None and not self.skew_rejected:
                 failures += 1
                 if failures >= self.cfg.max_grab_failures:
                     raise GrabError(

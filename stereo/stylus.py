@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -73,6 +74,8 @@ def fit_stylus(
     geom: StylusGeometry,
     max_rms_mm: float = 2.0,
     hint_weight_mm: float = 1.0,
+    hint: np.ndarray | None = None,
+    accept: Callable[["StylusFit"], bool] | None = None,
 ) -> StylusFit | None:
     """Fit the stylus to triangulated marker points.
 
@@ -86,6 +89,12 @@ def fit_stylus(
         Residual gate, mm.
     hint_weight_mm : float
         Weight of the up hint in the score, mm.
+    hint : numpy.ndarray, optional
+        Direction tip -> markers to prefer instead of ``geom.markers_up_hint``
+        (the tracker passes the last fitted axis).
+    accept : callable, optional
+        ``accept(fit) -> bool``: fits it refuses are skipped (the tracker's
+        time-consistency gate), so a smaller subset that passes can still win.
 
     Returns
     -------
@@ -94,7 +103,7 @@ def fit_stylus(
     """
     pts = np.asarray(points, float).reshape(-1, 3)
     offs = np.asarray(geom.marker_offsets_mm, float)
-    hint = np.asarray(geom.markers_up_hint, float)
+    hint = np.asarray(geom.markers_up_hint if hint is None else hint, float)
     hint = hint / np.linalg.norm(hint)
     k = len(offs)
     best: StylusFit | None = None
@@ -113,7 +122,9 @@ def fit_stylus(
                     score = rms + hint_weight_mm * (1.0 - float(u @ hint)) / 2.0
                     if best is None or score < best.score:
                         used = tuple(subset[i] for i in ordered)
-                        best = StylusFit(c, u, used, combo, rms, score)
+                        fit = StylusFit(c, u, used, combo, rms, score)
+                        if accept is None or accept(fit):
+                            best = fit
         if best is not None:
             return best  # the largest subset that fits wins
     return None

@@ -119,6 +119,8 @@ def render_markers(
     visible_right: np.ndarray | None = None,
     noise_sigma: float = 2.0,
     clutter: bool = True,
+    points_right: np.ndarray | None = None,
+    radii_mm: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Render red marker spheres (as discs) at rig-frame points into both cameras.
 
@@ -138,6 +140,12 @@ def render_markers(
         Additive Gaussian pixel noise, grey levels.
     clutter : bool
         Draw the cluttered background and red distractors.
+    points_right : numpy.ndarray, optional
+        Where the markers are when the right camera exposes (same shape as
+        ``points_rig``): models unsynchronised cameras, the stylus having moved
+        between the two exposures.  Default: ``points_rig``.
+    radii_mm : numpy.ndarray, optional
+        Per-point radius, mm (overrides ``radius_mm``; red distractor balls).
 
     Returns
     -------
@@ -147,9 +155,11 @@ def render_markers(
 
     rng = np.random.default_rng(seed)
     pts = np.asarray(points_rig, float).reshape(-1, 3)
+    pts_r = pts if points_right is None else np.asarray(points_right, float).reshape(-1, 3)
+    radii = np.full(len(pts), radius_mm) if radii_mm is None else np.asarray(radii_mm, float).ravel()
     w, h = calib.image_size
-    uv = project(calib, pts)
-    depth = [pts[:, 2], pts @ calib.R[2] + calib.T[2]]
+    uv = (project(calib, pts)[0], project(calib, pts_r)[1])
+    depth = [pts[:, 2], pts_r @ calib.R[2] + calib.T[2]]
     vis = [visible_left, visible_right]
     out = []
     for side, (cam, uvs) in enumerate(zip((calib.left, calib.right), uv)):
@@ -162,7 +172,7 @@ def render_markers(
         for k, ((u, v), z) in enumerate(zip(uvs, depth[side])):
             if vis[side] is not None and not vis[side][k]:
                 continue
-            r = f * radius_mm / z  # disc radius, px
+            r = f * radii[k] / z  # disc radius, px
             c = (u * SS + (SS - 1) / 2, v * SS + (SS - 1) / 2)
             shade = int(rng.integers(200, 240))
             cv2.circle(img, (int(round(c[0] * 16)), int(round(c[1] * 16))), int(round(r * SS * 16)),
@@ -171,6 +181,15 @@ def render_markers(
         small += rng.normal(0.0, noise_sigma, small.shape).astype(np.float32)
         out.append(np.clip(small, 0, 255).astype(np.uint8))
     return out[0], out[1]
+
+
+def distractor_pair(rng: np.random.Generator, gap_mm: float, centre_rig: np.ndarray, spread_mm: float = 60.0) -> np.ndarray:
+    """Two red balls ``gap_mm`` apart (a gap of the stylus model) around ``centre_rig``: a false-fix test (2x3, mm)."""
+    c = np.asarray(centre_rig, float) + rng.uniform(-spread_mm, spread_mm, 3) * [1.0, 1.0, 0.5]
+    d = rng.normal(size=3)
+    d[2] *= 0.3  # mostly across the view, so both balls stay visible
+    d /= np.linalg.norm(d)
+    return np.vstack([c - d * gap_mm / 2, c + d * gap_mm / 2])
 
 
 def occlude(img: np.ndarray, center_px: tuple[float, float], radius_px: float) -> np.ndarray:

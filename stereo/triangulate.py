@@ -95,13 +95,14 @@ class Candidates:
 
 
 def candidate_pairs(
-    calib: StereoCalibration, uv_left: np.ndarray, uv_right: np.ndarray, cfg: TriangulationConfig
+    calib: StereoCalibration, uv_left: np.ndarray, uv_right: np.ndarray, cfg: TriangulationConfig,
+    F: np.ndarray | None = None,
 ) -> Candidates:
-    """All left/right pairs passing the epipolar gate and the depth range."""
+    """All left/right pairs passing the epipolar gate and the depth range (``F``: the cached fundamental matrix)."""
     x1, x2 = undistort_px(calib.left, uv_left), undistort_px(calib.right, uv_right)
     if len(x1) == 0 or len(x2) == 0:
         return Candidates([], np.zeros((0, 3)), np.zeros(0))
-    D = epipolar_distances(calib.fundamental(), x1, x2)
+    D = epipolar_distances(calib.fundamental() if F is None else F, x1, x2)
     ii, jj = np.nonzero(D <= cfg.max_epipolar_px)
     if len(ii) == 0:
         return Candidates([], np.zeros((0, 3)), np.zeros(0))

@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 
 from stereo.calibration import RigToEnu, StylusGeometry
 from stereo.pipeline import VisualController
-from stereo.synthetic import render_markers
+from stereo.synthetic import distractor_pair, render_markers
 from stereo.triangulate import project
 
 from .conftest import stylus_points
@@ -35,13 +35,12 @@ def _camera_up_calib(rig):
 
 def test_tip_from_cluttered_synthetic_pairs_is_within_bound(rig):
     calib = _camera_up_calib(rig)
-    vc = VisualController(calib)
     rng = np.random.default_rng(7)
     errors = []
     for k in range(8):
         tip_rig, axis = _random_pose(rng, calib)
         left, right = render_markers(calib, stylus_points(tip_rig, axis, calib.stylus.marker_offsets_mm), seed=k)
-        m = vc.process(left, right)
+        m = VisualController(calib).process(left, right)  # independent poses: no track between them
         assert m.reason == "ok" and m.n == 3
         assert 0.0 <= m.e < 0.5  # px
         errors.append(np.linalg.norm(m.p - calib.rig_to_enu.apply(tip_rig)))
@@ -85,14 +84,24 @@ def test_unequal_spacing_finds_the_tip_even_against_the_up_hint(rig):
     assert np.linalg.norm(m.p - calib.rig_to_enu.apply(tip_rig)) < TIP_BOUND_MM
 
 
-def test_one_occluded_marker_leaves_a_two_marker_fix(rig):
+def test_one_occluded_marker_leaves_a_two_marker_fix_once_tracking(rig):
     calib = _camera_up_calib(rig)
     tip_rig, axis = np.array([80.0, 30.0, 400.0]), np.array([0.3, -1.0, 0.2])
     pts = stylus_points(tip_rig, axis, calib.stylus.marker_offsets_mm)
+    vc = VisualController(calib)
+    assert vc.process(*render_markers(calib, pts, seed=3)).n == 3  # acquired with three markers
+    left, right = render_markers(calib, pts + [2.0, 0, 0], seed=4, visible_left=np.array([True, False, True]))
+    m = vc.process(left, right)
+    assert m.n == 2 and m.tracked
+    assert np.linalg.norm(m.p - calib.rig_to_enu.apply(tip_rig + [2.0, 0, 0])) < 2 * TIP_BOUND_MM
+
+
+def test_two_markers_without_a_track_are_not_a_fix(rig):
+    calib = _camera_up_calib(rig)
+    pts = stylus_points(np.array([80.0, 30.0, 400.0]), np.array([0.3, -1.0, 0.2]), calib.stylus.marker_offsets_mm)
     left, right = render_markers(calib, pts, seed=4, visible_left=np.array([True, False, True]))
     m = VisualController(calib).process(left, right)
-    assert m.n == 2
-    assert np.linalg.norm(m.p - calib.rig_to_enu.apply(tip_rig)) < 2 * TIP_BOUND_MM
+    assert m.p is None and m.reason == "unconfirmed"
 
 
 @pytest.mark.parametrize(
@@ -106,7 +115,7 @@ def test_occluded_markers_give_no_position(rig, vis_left, vis_right):
     left, right = render_markers(calib, pts, seed=5, visible_left=np.array(vis_left), visible_right=np.array(vis_right))
     m = VisualController(calib).process(left, right)
     assert m.p is None and m.n == 0
-    assert m.reason in ("no_blobs", "no_match", "no_fit")
+    assert m.reason in ("no_blobs", "no_match", "no_fit", "unconfirmed")
 
 
 def test_unrelated_red_blobs_do_not_fake_a_stylus(rig):
@@ -116,3 +125,73 @@ def test_unrelated_red_blobs_do_not_fake_a_stylus(rig):
     left, right = render_markers(calib, pts, seed=6)
     m = VisualController(calib).process(left, right)
     assert m.p is None and m.reason == "no_fit"
+
+
+# -- false fixes: red objects spaced like stylus markers -----------------------------------------
+
+
+def _stylus_frame(calib, tip_rig, seed, extra=None, extra_radius=5.0):
+    pts = stylus_points(tip_rig, np.array([0.2, -1.0, 0.1]), calib.stylus.marker_offsets_mm)
+    if extra is None:
+        return render_markers(calib, pts, seed=seed)
+    allp = np.vstack([pts, extra])
+    radii = np.r_[np.full(len(pts), 5.0), np.full(len(extra), extra_radius)]
+    return render_markers(calib, allp, seed=seed, radii_mm=radii)
+
+
+@pytest.mark.parametrize("gap", [25.0, 45.0, 70.0])  # every gap of the 30/55/100 mm layout
+def test_two_red_balls_spaced_like_two_markers_never_give_a_position(rig, gap):
+    calib = _camera_up_calib(rig)
+    balls = distractor_pair(np.random.default_rng(int(gap)), gap, [75.0, 10.0, 420.0])
+    vc = VisualController(calib)
+    reasons = set()
+    for k in range(4):  # a static scene over several frames: still never confirmed
+        m = vc.process(*render_markers(calib, balls, seed=40 + k))
+        assert m.p is None
+        reasons.add(m.reason)
+    assert "unconfirmed" in reasons  # the pair was seen and fits two markers: refused for want of a third
+
+
+def test_a_distractor_pair_out_of_reach_of_the_track_is_a_jump(rig):
+    calib = _camera_up_calib(rig)
+    vc = VisualController(calib)
+    tip = np.array([40.0, 20.0, 420.0])
+    for k in range(2):
+        assert vc.process(*_stylus_frame(calib, tip + [3.0 * k, 0, 0], seed=50 + k)).n == 3
+    # the stylus leaves the view; 50 ms later two balls 45 mm apart appear 120 mm away
+    balls = np.array([[160.0, 0.0, 420.0], [160.0, -45.0, 420.0]])
+    m = vc.process(*render_markers(calib, balls, seed=52))
+    assert m.p is None and m.reason == "jump"
+
+
+def test_the_stylus_is_found_beside_a_distractor_pair(rig):
+    calib = _camera_up_calib(rig)
+    tip = np.array([20.0, 20.0, 420.0])
+    balls = np.array([[150.0, 0.0, 400.0], [150.0, -45.0, 400.0]])
+    m = VisualController(calib).process(*_stylus_frame(calib, tip, seed=53, extra=balls))
+    assert m.n == 3 and np.linalg.norm(m.p - calib.rig_to_enu.apply(tip)) < TIP_BOUND_MM
+
+
+def test_balls_of_the_wrong_size_within_reach_are_refused_when_the_diameter_is_known(rig):
+    base = _camera_up_calib(rig)
+    tip = np.array([40.0, 20.0, 420.0])
+    balls = np.array([[70.0, 0.0, 420.0], [70.0, -45.0, 420.0]])  # 30 mm from the tip: within reach
+    results = {}
+    for dia in (None, 10.0):
+        calib = base.with_stylus(StylusGeometry(base.stylus.marker_offsets_mm, base.stylus.markers_up_hint, dia))
+        vc = VisualController(calib)
+        assert vc.process(*_stylus_frame(calib, tip, seed=54)).n == 3
+        results[dia] = vc.process(*render_markers(calib, balls, seed=55, radii_mm=np.array([9.0, 9.0])))
+    assert results[None].p is not None  # without the size, geometry and time alone accept it
+    assert results[10.0].p is None
+
+
+def test_marker_size_check_keeps_real_markers(rig):
+    base = _camera_up_calib(rig)
+    calib = base.with_stylus(StylusGeometry(base.stylus.marker_offsets_mm, base.stylus.markers_up_hint, 10.0))
+    rng = np.random.default_rng(8)
+    for k in range(4):
+        tip_rig, axis = _random_pose(rng, calib)
+        m = VisualController(calib).process(
+            *render_markers(calib, stylus_points(tip_rig, axis, calib.stylus.marker_offsets_mm), seed=60 + k))
+        assert m.n == 3
