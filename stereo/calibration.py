@@ -48,10 +48,19 @@ class CameraModel:
 
     @staticmethod
     def from_json(d: dict, where: str) -> "CameraModel":
+        if not isinstance(d, dict):
+            raise ValueError(f"{where} must be an object with K and dist, got {type(d).__name__}")
         K = _array(d, "K", (3, 3), where)
-        dist = np.asarray(d.get("dist", [0.0] * 5), dtype=float).ravel()
+        if not (K[0, 0] > 0 and K[1, 1] > 0) or np.abs(K[2] - [0.0, 0.0, 1.0]).max() > 1e-9 or K[1, 0] != 0 or K[2, 0] != 0:
+            raise ValueError(f"{where}.K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 px, got {K.tolist()}")
+        try:
+            dist = np.asarray(d.get("dist", [0.0] * 5), dtype=float).ravel()
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}.dist must be a list of numbers") from None
         if dist.size not in (4, 5, 8, 12, 14):
             raise ValueError(f"{where}.dist: need 4, 5, 8, 12 or 14 coefficients, got {dist.size}")
+        if not np.all(np.isfinite(dist)):
+            raise ValueError(f"{where}.dist must be finite numbers")
         return CameraModel(K, dist)
 
 
@@ -80,10 +89,9 @@ class RigToEnu:
 
     @staticmethod
     def from_json(d: dict, where: str) -> "RigToEnu":
-        R = _array(d, "R", (3, 3), where)
-        if abs(np.linalg.det(R) - 1.0) > 1e-6 or np.abs(R.T @ R - np.eye(3)).max() > 1e-6:
-            raise ValueError(f"{where}.R is not a rotation matrix (need R^T R = I, det R = +1)")
-        return RigToEnu(R, _array(d, "t_mm", (3,), where))
+        if not isinstance(d, dict):
+            raise ValueError(f"{where} must be an object with R and t_mm, got {type(d).__name__}")
+        return RigToEnu(_rotation(d, "R", where), _array(d, "t_mm", (3,), where))
 
 
 @dataclass(frozen=True)
@@ -233,6 +241,9 @@ class StereoCalibration:
 
     @staticmethod
     def from_json(d: dict) -> "StereoCalibration":
+        if not isinstance(d, dict):
+            raise ValueError(f"the file must hold a JSON object (with version, image_size, left, right, R, T_mm), "
+                             f"got a JSON {type(d).__name__}")
         if d.get("version") != CALIB_VERSION:
             raise ValueError(f"calibration: version must be {CALIB_VERSION}, got {d.get('version')!r}")
         size = d.get("image_size")
@@ -240,17 +251,21 @@ class StereoCalibration:
             raise ValueError(f"calibration.image_size must be [width, height] in px, got {size!r}")
         for key in ("left", "right"):
             if not isinstance(d.get(key), dict):
-                raise ValueError(f"calibration.{key} is missing (needs K and dist)")
-        R = _array(d, "R", (3, 3), "calibration")
-        if abs(np.linalg.det(R) - 1.0) > 1e-6:
-            raise ValueError("calibration.R is not a rotation matrix (det != 1)")
+                raise ValueError(f"calibration.{key} is missing or not an object (needs K and dist)")
+        R = _rotation(d, "R", "calibration")
+        T = _array(d, "T_mm", (3,), "calibration")
+        if not np.linalg.norm(T) > 1.0:
+            raise ValueError(f"calibration.T_mm is the baseline between the cameras and must be longer than 1 mm, "
+                             f"got {T.tolist()}")
         rms = d.get("rms_px")
+        if rms is not None and (isinstance(rms, bool) or not isinstance(rms, (int, float))):
+            raise ValueError(f"calibration.rms_px must be a number (px) or null, got {rms!r}")
         return StereoCalibration(
             image_size=(size[0], size[1]),
             left=CameraModel.from_json(d["left"], "calibration.left"),
             right=CameraModel.from_json(d["right"], "calibration.right"),
             R=R,
-            T=_array(d, "T_mm", (3,), "calibration"),
+            T=T,
             rms_px=math.nan if rms is None else float(rms),
             rig_to_enu=RigToEnu.from_json(d["rig_to_enu"], "calibration.rig_to_enu") if "rig_to_enu" in d
             else RigToEnu(),
@@ -262,7 +277,11 @@ class StereoCalibration:
         """Read a calibration file; errors name the file and the bad key."""
         path = Path(path)
         try:
-            d = json.loads(path.read_text())
+            d = json.loads(path.read_bytes().decode("utf-8"))
+        except IsADirectoryError:
+            raise ValueError(f"{path}: is a folder, not a calibration file") from None
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"{path}: not a calibration file (not UTF-8 text: byte {exc.start} is invalid)") from None
         except FileNotFoundError:
             raise FileNotFoundError(
                 f"{path}: no calibration file; make one with 'fusiond stereo calibrate --left DIR --right DIR "
@@ -274,6 +293,15 @@ class StereoCalibration:
             return StereoCalibration.from_json(d)
         except ValueError as exc:
             raise ValueError(f"{path}: {exc}") from None
+
+
+def _rotation(d: dict, key: str, where: str) -> np.ndarray:
+    R = _array(d, key, (3, 3), where)
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > 1e-6 or abs(np.linalg.det(R) - 1.0) > 1e-6:
+        raise ValueError(f"{where}.{key} is not a rotation matrix (need R^T R = I and det R = +1; "
+                         f"|R^T R - I| is {err:.3g}, det R {np.linalg.det(R):.6g})")
+    return R
 
 
 def _array(d: dict, key: str, shape: tuple, where: str) -> np.ndarray:

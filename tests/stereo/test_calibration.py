@@ -65,14 +65,51 @@ def test_calibration_file_round_trips(tmp_path, rig):
      (lambda d: d.update(version=7), "version must be 1"),
      (lambda d: d["rig_to_enu"].update(R=[[2, 0, 0], [0, 1, 0], [0, 0, 1]]), "rig_to_enu.R is not a rotation"),
      (lambda d: d["left"].update(K=[[1, 0], [0, 1]]), "left.K must be finite numbers of shape"),
-     (lambda d: d["stylus"].update(marker_offsets_mm=[50, 20]), "strictly increasing")],
+     (lambda d: d["stylus"].update(marker_offsets_mm=[50, 20]), "strictly increasing"),
+     (lambda d: d["left"].update(K=[[0, 0, 0], [0, 0, 0], [0, 0, 0]]), r"calibration.left.K must be \[\[fx"),
+     (lambda d: d["right"].update(K=[[554, 0, 320], [0, 554, 240], [0, 0, 0]]), r"calibration.right.K must be"),
+     (lambda d: d.update(R=[[1, 0.5, 0], [0, 1, 0], [0, 0, 1]]), r"calibration.R is not a rotation matrix \(need R\^T R = I"),
+     (lambda d: d["rig_to_enu"].update(R=[[1, 0.2, 0], [0, 1, 0], [0, 0, 1]]), "rig_to_enu.R is not a rotation"),
+     (lambda d: d.update(T_mm=[0, 0, 0]), "T_mm is the baseline"),
+     (lambda d: d.update(left=[1, 2]), "calibration.left is missing"),
+     (lambda d: d.update(rig_to_enu=[]), "calibration.rig_to_enu must be an object"),
+     (lambda d: d.update(stylus="30,55"), "calibration.stylus must be an object"),
+     (lambda d: d["stylus"].update(marker_diameter_mm=-3), "marker_diameter_mm must be > 0"),
+     (lambda d: d["left"].update(dist=["a", 0, 0, 0, 0]), "left.dist must be a list of numbers")],
 )
 def test_bad_calibration_file_names_the_key(tmp_path, rig, edit, message):
     doc = rig.calibration().to_json()
     edit(doc)
     (tmp_path / "c.json").write_text(json.dumps(doc))
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError, match=message) as info:
         StereoCalibration.load(tmp_path / "c.json")
+    assert str(info.value).startswith(str(tmp_path / "c.json"))  # the error names the file
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [(b"[]", "must hold a JSON object"), (b"null", "must hold a JSON object"),
+     (bytes(np.random.default_rng(0).integers(128, 256, 64, dtype=np.uint8)), "not UTF-8 text"),
+     (b"{\"version\": 1,", "not JSON")],
+)
+def test_a_file_that_is_not_a_calibration_gives_one_line_naming_it(tmp_path, content, message):
+    (tmp_path / "c.json").write_bytes(content)
+    with pytest.raises(ValueError, match=message) as info:
+        StereoCalibration.load(tmp_path / "c.json")
+    assert str(info.value).startswith(str(tmp_path / "c.json"))
+
+
+def test_the_cli_reports_a_bad_calibration_file_without_a_traceback(tmp_path, capsys):
+    from fusiond.cli import main
+
+    (tmp_path / "c.json").write_text("[]")
+    img = tmp_path / "x.png"
+    import cv2
+
+    cv2.imwrite(str(img), np.zeros((8, 8, 3), np.uint8))
+    assert main(["stereo", "measure", "--calib", str(tmp_path / "c.json"), "--left", str(img), "--right", str(img)]) == 2
+    err = capsys.readouterr().err
+    assert "c.json: the file must hold a JSON object" in err and "Traceback" not in err
 
 
 def test_missing_calibration_file_says_how_to_make_one(tmp_path):
