@@ -351,6 +351,99 @@ def find_corners(image: np.ndarray, board: tuple[int, int]) -> np.ndarray | None
 
 
 @dataclass(frozen=True)
+class BoardSpec:
+    """A calibration target.
+
+    Parameters
+    ----------
+    kind : str
+        ``"chessboard"`` or ``"charuco"`` (a chessboard with ArUco markers in
+        its white squares: every corner is identified, so a board partly out
+        of view or partly occluded still counts).
+    cols, rows : int
+        Chessboard: inner corners per row and column (``9x6``).  ChArUco:
+        squares per row and column (``10x7`` has 9x6 inner corners).
+    square_mm : float
+        Square side, mm (sets the unit of ``T``).
+    marker_mm : float or None
+        ChArUco marker side, mm (default 0.75 of the square).
+    dictionary : str
+        ChArUco's ArUco dictionary, a ``cv2.aruco`` name (``DICT_4X4_50``).
+    """
+
+    kind: str
+    cols: int
+    rows: int
+    square_mm: float
+    marker_mm: float | None = None
+    dictionary: str = "DICT_4X4_50"
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("chessboard", "charuco"):
+            raise ValueError(f"--board: kind must be chessboard or charuco, got {self.kind!r}")
+        if not self.square_mm > 0:
+            raise ValueError(f"--square-mm must be > 0, got {self.square_mm}")
+        if self.kind == "charuco":
+            if self.cols < 3 or self.rows < 3:
+                raise ValueError(f"--board charuco needs at least 3x3 squares, got {self.cols}x{self.rows}")
+            if not hasattr(cv2.aruco, self.dictionary):
+                raise ValueError(f"--dict: cv2.aruco has no dictionary {self.dictionary!r} (e.g. DICT_4X4_50)")
+            if not 0 < self.marker_side_mm < self.square_mm:
+                raise ValueError(f"--marker-mm must be between 0 and the square ({self.square_mm} mm), "
+                                 f"got {self.marker_side_mm}")
+
+    @property
+    def marker_side_mm(self) -> float:
+        return 0.75 * self.square_mm if self.marker_mm is None else self.marker_mm
+
+    @property
+    def label(self) -> str:
+        return f"{self.cols}x{self.rows}" if self.kind == "chessboard" else f"charuco:{self.cols}x{self.rows}"
+
+    def charuco(self):
+        """The ``cv2.aruco.CharucoBoard`` (board frame: origin at the outer top-left corner, mm)."""
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        return cv2.aruco.CharucoBoard((self.cols, self.rows), self.square_mm, self.marker_side_mm, d)
+
+    def object_points(self) -> np.ndarray:
+        """Every corner on the board plane (z = 0), mm, in id order (Nx3 float32)."""
+        if self.kind == "chessboard":
+            return board_points((self.cols, self.rows), self.square_mm)
+        return np.asarray(self.charuco().getChessboardCorners(), np.float32).reshape(-1, 3)
+
+    def detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Corner ids (N,) and sub-pixel corners (Nx1x2 float32) found in an image, or None."""
+        if self.kind == "chessboard":
+            c = find_corners(image, (self.cols, self.rows))
+            return None if c is None else (np.arange(len(c)), c)
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        corners, ids, _, _ = cv2.aruco.CharucoDetector(self.charuco()).detectBoard(gray)
+        if ids is None or len(ids) < 6:
+            return None
+        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
+        corners = cv2.cornerSubPix(gray, corners.astype(np.float32).reshape(-1, 1, 2), (5, 5), (-1, -1), crit)
+        return ids.ravel().astype(int), corners
+
+
+def parse_board_spec(text: str, square_mm: float, marker_mm: float | None = None,
+                     dictionary: str = "DICT_4X4_50") -> BoardSpec:
+    """``"9x6"`` / ``"chessboard:9x6"`` (inner corners) or ``"charuco:10x7"`` (squares) -> :class:`BoardSpec`."""
+    kind, _, size = text.rpartition(":")
+    kind = kind.lower() or "chessboard"
+    if kind not in ("chessboard", "charuco"):
+        raise ValueError(f"--board must be COLSxROWS, chessboard:COLSxROWS or charuco:COLSxROWS, got {text!r}")
+    try:
+        cols, rows = (int(x) for x in size.lower().split("x"))
+    except ValueError:
+        what = "inner corners" if kind == "chessboard" else "squares"
+        raise ValueError(f"--board must look like {'9x6' if kind == 'chessboard' else 'charuco:10x7'} "
+                         f"({what}), got {text!r}") from None
+    if kind == "chessboard":
+        parse_board(size)  # the 2x2 minimum and its message
+    return BoardSpec(kind, cols, rows, float(square_mm), marker_mm, dictionary)
+
+
+@dataclass(frozen=True)
 class CalibrationReport:
     """What :func:`calibrate_stereo` used and achieved."""
 
@@ -363,25 +456,26 @@ class CalibrationReport:
 
 def calibrate_stereo(
     pairs: Sequence[tuple[np.ndarray, np.ndarray]],
-    board: tuple[int, int],
-    square_mm: float,
+    board: "tuple[int, int] | BoardSpec",
+    square_mm: float | None = None,
     fix_k3: bool = True,
     min_pairs: int = 5,
 ) -> tuple[StereoCalibration, CalibrationReport]:
-    """Calibrate a stereo rig from chessboard image pairs.
+    """Calibrate a stereo rig from image pairs of a chessboard or ChArUco board.
 
     Each camera is first calibrated alone (``cv2.calibrateCamera``), then the
     extrinsics are refined jointly with ``cv2.stereoCalibrate`` starting from
-    those intrinsics (``CALIB_USE_INTRINSIC_GUESS``).
+    those intrinsics (``CALIB_USE_INTRINSIC_GUESS``).  A ChArUco view uses the
+    corners seen in both images.
 
     Parameters
     ----------
     pairs : sequence of (left, right) images
         Same size; pairs where either side misses the board are skipped.
-    board : (int, int)
-        Inner corners ``(cols, rows)``.
+    board : (int, int) or BoardSpec
+        Chessboard inner corners ``(cols, rows)`` (with ``square_mm``), or a board.
     square_mm : float
-        Square side, mm (sets the unit of ``T``).
+        Square side, mm, for a ``(cols, rows)`` board.
     fix_k3 : bool
         Fix the sixth-order radial term (advisable below ~90 deg field of view).
     min_pairs : int
@@ -391,9 +485,8 @@ def calibrate_stereo(
     -------
     (StereoCalibration, CalibrationReport)
     """
-    if square_mm <= 0:
-        raise ValueError(f"--square-mm must be > 0, got {square_mm}")
-    obj = board_points(board, square_mm)
+    spec = board if isinstance(board, BoardSpec) else BoardSpec("chessboard", board[0], board[1], float(square_mm))
+    allobj = spec.object_points()
     objs, lefts, rights = [], [], []
     size = None
     for i, (left, right) in enumerate(pairs):
@@ -404,16 +497,20 @@ def calibrate_stereo(
             size = s
         elif s != size:
             raise ValueError(f"pair {i}: size {s} differs from the first pair's {size}")
-        cl, cr = find_corners(left, board), find_corners(right, board)
-        if cl is None or cr is None:
+        dl, dr = spec.detect(left), spec.detect(right)
+        if dl is None or dr is None:
             continue
-        objs.append(obj)
-        lefts.append(cl)
-        rights.append(cr)
+        common, il, ir = np.intersect1d(dl[0], dr[0], return_indices=True)
+        if len(common) < 6:
+            continue
+        objs.append(allobj[common])
+        lefts.append(dl[1][il])
+        rights.append(dr[1][ir])
     if len(objs) < min_pairs:
+        hint = "it counts inner corners" if spec.kind == "chessboard" else "charuco counts squares; check --dict"
         raise ValueError(
-            f"only {len(objs)} of {len(pairs)} image pairs show the {board[0]}x{board[1]} board in both views; "
-            f"need at least {min_pairs} (check --board: it counts inner corners)"
+            f"only {len(objs)} of {len(pairs)} image pairs show the {spec.label} board in both views; "
+            f"need at least {min_pairs} (check --board: {hint})"
         )
     flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
     rms_l, K1, D1, _, _ = cv2.calibrateCamera(objs, lefts, size, None, None, flags=flags)

@@ -25,6 +25,19 @@ def _markers(text: str) -> tuple[float, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated mm distances like 30,55,100, got {text!r}") from None
 
 
+def _skew(text: str) -> int | None:
+    if text.lower() == "off":
+        return None
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(f"expected microseconds >= 0 or 'off', got {text!r}")
+    return int(text)
+
+
+def _is_device(src: str) -> bool:
+    """A camera (index or /dev/video*), as opposed to a file, an image sequence or a URL."""
+    return src.isdigit() or src.startswith("/dev/")
+
+
 def _vector(text: str) -> tuple[float, float, float]:
     try:
         v = tuple(float(x) for x in text.split(","))
@@ -39,12 +52,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
     fmt = parser.formatter_class  # the actions show their defaults as the other commands do
 
-    c = sub.add_parser("calibrate", formatter_class=fmt, help="stereo calibration from chessboard image pairs")
+    def board(p: argparse.ArgumentParser, square_required: bool) -> None:
+        p.add_argument("--board", default="9x6",
+                       help="chessboard inner corners COLSxROWS, or charuco:COLSxROWS (squares) for a ChArUco board")
+        p.add_argument("--square-mm", type=float, required=square_required, default=None if square_required else 20.0,
+                       help="board square side, mm")
+        p.add_argument("--marker-mm", type=float, default=None, help="ChArUco marker side, mm (default 0.75 square)")
+        p.add_argument("--dict", default="DICT_4X4_50", help="ChArUco ArUco dictionary (cv2.aruco name)")
+
+    c = sub.add_parser("calibrate", formatter_class=fmt, help="stereo calibration from chessboard or ChArUco image pairs")
     c.add_argument("--left", required=True, help="folder of left images (paired by sorted name)")
     c.add_argument("--right", required=True, help="folder of right images")
-    c.add_argument("--board", default="9x6", help="inner corners COLSxROWS (default 9x6)")
-    c.add_argument("--square-mm", type=float, required=True, help="chessboard square side, mm")
+    board(c, True)
     c.add_argument("--markers", type=_markers, default=None, help="stylus marker distances from the tip, mm")
+    c.add_argument("--marker-diameter-mm", type=float, default=None,
+                   help="stylus marker ball diameter, mm (enables the marker-size check)")
     c.add_argument("--out", required=True, help="calibration file to write (JSON)")
 
     def cams(p: argparse.ArgumentParser) -> None:
@@ -62,6 +84,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     r.add_argument("--latency-us", type=int, default=0, help="exposure -> grab delay to subtract, µs")
     r.add_argument("--clock", choices=("monotonic", "realtime"), default="monotonic", help="controller clock")
     r.add_argument("--frames", type=int, default=None, help="stop after this many frame pairs")
+    r.add_argument("--max-skew-us", type=_skew, default=5000,
+                   help="drop a pair whose two frames are further apart, µs ('off': no check; off anyway for files)")
+    r.add_argument("--reopen-s", type=float, default=1.0, help="wait before reopening cameras that stopped, s")
+    r.add_argument("--max-reopens", type=int, default=None, help="give up after this many reopenings (default: never)")
     r.add_argument("--verbose", action="store_true", help="print one line per frame")
 
     lo = sub.add_parser("locate", formatter_class=fmt, help="average the tip in the rig frame (for 'register')")
@@ -75,12 +101,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--points", required=True, help="CSV with columns x_rig,y_rig,z_rig,x_enu,y_enu,z_enu (mm)")
     g.add_argument("--out", default=None, help="write here instead of updating --calib")
 
-    cp = sub.add_parser("capture", formatter_class=fmt, help="save chessboard image pairs for 'calibrate'")
+    cp = sub.add_parser("capture", formatter_class=fmt, help="save board image pairs for 'calibrate'")
     cp.add_argument("--left", default="0", help="left camera")
     cp.add_argument("--right", default="1", help="right camera")
     cp.add_argument("--width", type=int, default=None, help="requested capture width, px")
     cp.add_argument("--height", type=int, default=None, help="requested capture height, px")
-    cp.add_argument("--board", default="9x6", help="inner corners COLSxROWS")
+    board(cp, False)
     cp.add_argument("--out", required=True, help="folder; pairs go to OUT/left and OUT/right")
     cp.add_argument("--count", type=int, default=20, help="pairs to keep")
     cp.add_argument("--every-s", type=float, default=1.5, help="least time between kept pairs (move the board)")
@@ -106,13 +132,15 @@ def _open(src: str, width: int | None, height: int | None):
 
 
 def _calibrate(args) -> int:
-    from stereo.calibration import StylusGeometry, calibrate_stereo, load_image_pairs, parse_board
+    from stereo.calibration import StylusGeometry, calibrate_stereo, load_image_pairs, parse_board_spec
 
-    board = parse_board(args.board)
+    spec = parse_board_spec(args.board, args.square_mm, args.marker_mm, args.dict)
     pairs = load_image_pairs(args.left, args.right)
-    calib, rep = calibrate_stereo(pairs, board, args.square_mm)
-    if args.markers:
-        calib = calib.with_stylus(StylusGeometry(args.markers))
+    calib, rep = calibrate_stereo(pairs, spec)
+    if args.markers or args.marker_diameter_mm is not None:
+        base = StylusGeometry()
+        calib = calib.with_stylus(StylusGeometry(args.markers or base.marker_offsets_mm, base.markers_up_hint,
+                                                 args.marker_diameter_mm))
     calib.save(args.out)
     print(
         f"used {rep.pairs_used}/{rep.pairs_total} pairs; rms {rep.rms_px:.3f} px "
@@ -131,34 +159,67 @@ def _check_size(calib, img, which: str) -> None:
 
 def _run(args) -> int:
     import socket
+    import time
 
     from stereo.calibration import StereoCalibration
     from stereo.pipeline import VisualController
     from stereo.sender import CLOCKS, GrabError, SenderConfig, StereoSender
 
     calib = StereoCalibration.load(args.calib)
-    cfg = SenderConfig(dev=args.dev, rate_hz=args.rate, capture_latency_us=args.latency_us)
+    skew = args.max_skew_us if (_is_device(args.left) and _is_device(args.right)) else None
+    cfg = SenderConfig(dev=args.dev, rate_hz=args.rate, capture_latency_us=args.latency_us, max_skew_us=skew)
     left, right = _open(args.left, args.width, args.height), _open(args.right, args.width, args.height)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sender = StereoSender(left, right, VisualController(calib), sock, args.to, cfg, CLOCKS[args.clock])
-    shot = sender.capture()
+    sender.skew_rejected = False
+    shot = None
+    for _ in range(cfg.max_grab_failures):
+        shot = sender.capture()
+        if shot is not None:
+            break
     if shot is None:
-        raise SystemExit("fusiond stereo: the cameras gave no first frame")
+        raise SystemExit("fusiond stereo: the cameras gave no first frame pair")
     _check_size(calib, shot[1], "left")
     _check_size(calib, shot[2], "right")
     print(f"sending pos for dev {args.dev} to {args.to[0]}:{args.to[1]} at {args.rate:g} Hz (Ctrl-C stops)")
+    if skew is None:
+        print("fusiond stereo: skew check off (image files, or --max-skew-us off)", file=sys.stderr)
+
+    def report() -> None:
+        m = sender.last
+        print(f"seq {sender.seq - 1} n {m.n} e {m.e if m.e is None else round(m.e, 3)} p "
+              f"{None if m.p is None else np.round(m.p, 2).tolist()} ({m.reason})")
+
+    sender.send(*shot)  # the first pair is a measurement like any other
+    if args.verbose:
+        report()
+    reopens = 0
     try:
-        if args.verbose:
-            while args.frames is None or sender.stats.frames < args.frames:
-                sender.run(max_frames=sender.stats.frames + 1)
-                m = sender.last
-                print(f"seq {sender.seq - 1} n {m.n} e {m.e if m.e is None else round(m.e, 3)} p "
-                      f"{None if m.p is None else np.round(m.p, 2).tolist()} ({m.reason})")
-        else:
-            sender.run(max_frames=args.frames)
-    except GrabError as exc:
-        print(f"fusiond stereo: {exc}", file=sys.stderr)
-        return 1
+        while args.frames is None or sender.stats.frames < args.frames:
+            try:
+                if args.verbose:
+                    before = sender.stats.frames
+                    sender.run(max_frames=before + 1)
+                    if sender.stats.frames > before:
+                        report()
+                else:
+                    sender.run(max_frames=args.frames)
+            except GrabError as exc:
+                if args.max_reopens is not None and reopens >= args.max_reopens:
+                    print(f"fusiond stereo: {exc}; gave up after {reopens} reopenings", file=sys.stderr)
+                    return 1
+                reopens += 1
+                print(f"fusiond stereo: {exc}; reopening the cameras in {args.reopen_s:g} s "
+                      f"(attempt {reopens})", file=sys.stderr)
+                left.release()
+                right.release()
+                time.sleep(args.reopen_s)
+                try:
+                    left, right = _open(args.left, args.width, args.height), _open(args.right, args.width, args.height)
+                except SystemExit as err:
+                    print(err, file=sys.stderr)
+                    left = right = _Closed()
+                sender.left, sender.right = left, right
     except KeyboardInterrupt:
         pass
     finally:
@@ -166,8 +227,22 @@ def _run(args) -> int:
         right.release()
     s = sender.stats
     print(f"frames {s.frames} sent {s.sent} seen {s.seen} not_seen {s.not_seen} "
-          f"outside_workspace {s.outside_workspace} grab_failures {s.grab_failures} late {s.late_ticks}")
+          f"outside_workspace {s.outside_workspace} grab_failures {s.grab_failures} late {s.late_ticks} "
+          f"skewed {s.skewed} max_skew_us {s.max_skew_us} reopened {reopens}")
     return 0
+
+
+class _Closed:
+    """A camera that could not be reopened: every grab fails (the next GrabError retries)."""
+
+    def grab(self) -> bool:
+        return False
+
+    def retrieve(self):
+        return False, None
+
+    def release(self) -> None:
+        pass
 
 
 def _locate(args) -> int:
@@ -236,9 +311,9 @@ def _capture(args) -> int:
 
     import cv2
 
-    from stereo.calibration import find_corners, parse_board
+    from stereo.calibration import parse_board_spec
 
-    board = parse_board(args.board)
+    spec = parse_board_spec(args.board, args.square_mm, args.marker_mm, args.dict)
     out_l, out_r = Path(args.out) / "left", Path(args.out) / "right"
     out_l.mkdir(parents=True, exist_ok=True)
     out_r.mkdir(parents=True, exist_ok=True)
@@ -252,7 +327,7 @@ def _capture(args) -> int:
             _, ir = right.retrieve()
             if time.monotonic() - last < args.every_s:
                 continue
-            if find_corners(il, board) is None or find_corners(ir, board) is None:
+            if spec.detect(il) is None or spec.detect(ir) is None:
                 continue
             cv2.imwrite(str(out_l / f"{kept:03d}.png"), il)
             cv2.imwrite(str(out_r / f"{kept:03d}.png"), ir)
@@ -262,7 +337,8 @@ def _capture(args) -> int:
     finally:
         left.release()
         right.release()
-    print(f"now: fusiond stereo calibrate --left {out_l} --right {out_r} --board {args.board} --square-mm S --out calib.json")
+    print(f"now: fusiond stereo calibrate --left {out_l} --right {out_r} --board {args.board} --square-mm S "
+          f"--out calib.json")
     return 0
 
 

@@ -78,9 +78,10 @@ class SenderConfig:
     max_grab_failures : int
         Consecutive failed grabs after which the loop stops with an error
         (the CLI reopens the cameras instead, ``reopen`` below).
-    max_skew_us : int
+    max_skew_us : int or None
         Largest accepted ``|t_right - t_left|`` of a pair, µs; a pair more
-        skewed is dropped (counted in ``stats.skewed``).
+        skewed is dropped (counted in ``stats.skewed``).  None: no check (image
+        files, whose grab time is their decoding time, or triggered cameras).
     regrab_on_skew : bool
         Grab the earlier camera once more when a pair is too skewed.
     limits : Limits
@@ -91,7 +92,7 @@ class SenderConfig:
     rate_hz: float = 20.0
     capture_latency_us: int = 0
     max_grab_failures: int = 20
-    max_skew_us: int = 5000
+    max_skew_us: int | None = 5000
     regrab_on_skew: bool = True
     limits: Limits = field(default_factory=lambda: DEFAULT_LIMITS)
 
@@ -102,7 +103,7 @@ class SenderConfig:
             raise ValueError(f"SenderConfig.rate_hz must be in (0, 200], got {self.rate_hz}")
         if self.capture_latency_us < 0:
             raise ValueError("SenderConfig.capture_latency_us must be >= 0")
-        if self.max_skew_us < 0:
+        if self.max_skew_us is not None and self.max_skew_us < 0:
             raise ValueError(f"SenderConfig.max_skew_us must be >= 0 µs, got {self.max_skew_us}")
 
 
@@ -190,7 +191,8 @@ class StereoSender:
         if not (ok_l and ok_r):
             return None
         skew = t_r - t_l
-        if abs(skew) > self.cfg.max_skew_us and self.cfg.regrab_on_skew:
+        bound = self.cfg.max_skew_us
+        if bound is not None and abs(skew) > bound and self.cfg.regrab_on_skew:
             self.stats.regrabs += 1
             if skew > 0:  # the left frame is the older one: take the left camera's next frame
                 ok = self.left.grab()
@@ -203,7 +205,7 @@ class StereoSender:
             skew = t_r - t_l
         self.stats.last_skew_us = skew
         self.stats.max_skew_us = max(self.stats.max_skew_us, abs(skew))
-        if abs(skew) > self.cfg.max_skew_us:
+        if bound is not None and abs(skew) > bound:
             self.stats.skewed += 1
             self.skew_rejected = True
             return None

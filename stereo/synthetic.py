@@ -216,6 +216,76 @@ def _board_texture(board: tuple[int, int], px_per_mm: float, square_mm: float) -
     return tex, square_mm + margin  # texture origin sits at (-(square + margin), -(square + margin)) mm
 
 
+_MAPS: dict = {}
+
+
+def _ideal_coords(cam: CameraModel, image_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """For every pixel centre of a *distorted* image, its ideal (pinhole) image coordinates, px.
+
+    Inverts OpenCV's distortion model by its own fixed-point iteration
+    ``x <- (x_d - delta(x)) / radial(x)`` on normalised coordinates (cached per camera).
+    """
+    dist = np.zeros(5) if cam.dist is None else np.asarray(cam.dist, float).ravel()
+    key = (np.asarray(cam.K).tobytes(), dist.tobytes(), tuple(image_size))
+    if key in _MAPS:
+        return _MAPS[key]
+    w, h = image_size
+    K = np.asarray(cam.K, float)
+    yy, xx = np.mgrid[0:h, 0:w].astype(float)
+    yd = (yy - K[1, 2]) / K[1, 1]
+    xd = (xx - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+    k = np.zeros(8)
+    k[: min(len(dist), 8)] = dist[:8]
+    k1, k2, p1, p2, k3, k4, k5, k6 = k
+    x, y = xd.copy(), yd.copy()
+    for _ in range(20 if np.any(dist) else 0):
+        r2 = x * x + y * y
+        icdist = (1 + ((k6 * r2 + k5) * r2 + k4) * r2) / (1 + ((k3 * r2 + k2) * r2 + k1) * r2)
+        dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        x = (xd - dx) * icdist
+        y = (yd - dy) * icdist
+    out = (K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2])
+    if len(_MAPS) > 8:
+        _MAPS.clear()
+    _MAPS[key] = out
+    return out
+
+
+def _render_plane(
+    cam: CameraModel,
+    image_size: tuple[int, int],
+    R_board: np.ndarray,
+    t_board_mm: np.ndarray,
+    tex: np.ndarray,
+    A: np.ndarray,
+    seed: int,
+    noise_sigma: float,
+) -> np.ndarray:
+    """A planar texture seen by ``cam`` *with its lens distortion* (BGR uint8).
+
+    ``A`` maps texture px -> board mm; ``X_cam = R_board X_board + t_board``.
+    Each distorted pixel centre looks up the texture through the inverse
+    distortion and the inverse plane homography; that map, smooth at the
+    pixel scale, is resized to the super-sampled grid (``cv2.resize`` aligns
+    pixel centres exactly as ``x_s = SS x + (SS - 1) / 2``), the texture is
+    sampled there and the image area-averaged down.
+    """
+    Rt = np.column_stack([R_board[:, 0], R_board[:, 1], np.asarray(t_board_mm, float)])
+    Hi = np.linalg.inv(cam.K @ Rt @ A)  # ideal image px -> texture px
+    u, v = _ideal_coords(cam, image_size)
+    den = Hi[2, 0] * u + Hi[2, 1] * v + Hi[2, 2]
+    mx = ((Hi[0, 0] * u + Hi[0, 1] * v + Hi[0, 2]) / den).astype(np.float32)
+    my = ((Hi[1, 0] * u + Hi[1, 1] * v + Hi[1, 2]) / den).astype(np.float32)
+    w, h = image_size
+    mx = cv2.resize(mx, (w * SS, h * SS), interpolation=cv2.INTER_LINEAR)
+    my = cv2.resize(my, (w * SS, h * SS), interpolation=cv2.INTER_LINEAR)
+    big = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=110)
+    img = cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+    img += np.random.default_rng(seed).normal(0.0, noise_sigma, img.shape).astype(np.float32)
+    return cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+
+
 def render_chessboard(
     cam: CameraModel,
     image_size: tuple[int, int],
@@ -226,51 +296,82 @@ def render_chessboard(
     seed: int = 0,
     noise_sigma: float = 2.0,
 ) -> np.ndarray:
-    """Render a planar chessboard seen by an undistorted pinhole camera (BGR uint8).
+    """Render a planar chessboard seen by ``cam``, lens distortion included (BGR uint8).
 
     The board frame has inner corner (0, 0) at its origin, x along the
     ``cols`` corners, z = 0 on the board; ``X_cam = R_board X_board + t_board``.
     """
     px_per_mm = 4.0
     tex, off = _board_texture(board, px_per_mm, square_mm)
-    A = np.array([[1 / px_per_mm, 0, -off], [0, 1 / px_per_mm, -off], [0, 0, 1.0]])  # texture px -> board mm
-    Rt = np.column_stack([R_board[:, 0], R_board[:, 1], np.asarray(t_board_mm, float)])
-    Hm = _super_matrix() @ cam.K @ Rt @ A  # texture px -> super-sampled image px
-    w, h = image_size
-    big = cv2.warpPerspective(tex, Hm, (w * SS, h * SS), flags=cv2.INTER_LINEAR, borderValue=110)
-    img = cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
-    img += np.random.default_rng(seed).normal(0.0, noise_sigma, img.shape).astype(np.float32)
-    return cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+    # texture pixel u covers [u - 1/2, u + 1/2]: board mm x = (u + 1/2) / px_per_mm - off
+    A = np.array([[1 / px_per_mm, 0, 0.5 / px_per_mm - off], [0, 1 / px_per_mm, 0.5 / px_per_mm - off], [0, 0, 1.0]])
+    return _render_plane(cam, image_size, R_board, t_board_mm, tex, A, seed, noise_sigma)
 
 
-def chessboard_pairs(
-    rig: SyntheticRig, board: tuple[int, int], square_mm: float, n: int, seed: int = 0
-) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``n`` stereo views of a chessboard at random poses fully visible in both cameras."""
-    from stereo.calibration import board_points
+def render_charuco(
+    cam: CameraModel,
+    image_size: tuple[int, int],
+    R_board: np.ndarray,
+    t_board_mm: np.ndarray,
+    spec,
+    seed: int = 0,
+    noise_sigma: float = 2.0,
+) -> np.ndarray:
+    """Render a ChArUco board (:class:`stereo.calibration.BoardSpec`) seen by ``cam``, distortion included.
+
+    The board frame is OpenCV's: origin at the outer top-left corner, x along
+    the columns, z = 0 on the board.
+    """
+    ppm = 4.0
+    margin = int(round(spec.square_mm * ppm / 2))  # white quiet zone of half a square
+    size = (int(round(spec.cols * spec.square_mm * ppm)) + 2 * margin, int(round(spec.rows * spec.square_mm * ppm)) + 2 * margin)
+    tex = spec.charuco().generateImage(size, marginSize=margin, borderBits=1)
+    # generateImage puts board mm x at texture px u = margin + ppm x - 1/2 (pixel centres at integers)
+    A = np.array([[1 / ppm, 0, (0.5 - margin) / ppm], [0, 1 / ppm, (0.5 - margin) / ppm], [0, 0, 1.0]])
+    return _render_plane(cam, image_size, R_board, t_board_mm, tex, A, seed, noise_sigma)
+
+
+def board_pairs(rig: SyntheticRig, spec, n: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``n`` stereo views of a board (:class:`stereo.calibration.BoardSpec`) at random poses, fully visible in both
+    cameras, rendered with the rig's lens distortion."""
+    import cv2 as _cv2
 
     calib = rig.calibration()
     rng = np.random.default_rng(seed)
-    obj = board_points(board, square_mm).astype(float)
+    obj = spec.object_points().astype(float)
     centre = obj.mean(0)
     w, h = rig.width, rig.height
     pairs = []
     while len(pairs) < n:
         rot = Rotation.from_euler("xyz", rng.uniform([-35, -35, -20], [35, 35, 20]), degrees=True).as_matrix()
-        target = np.array([rig.baseline_mm / 2 + rng.uniform(-60, 60), rng.uniform(-50, 50), rng.uniform(450, 750)])
+        # aim the board centre at a random pixel of the left image, so the views cover its corners too
+        z = rng.uniform(380, 700)
+        px = rng.uniform([0, 0], [w, h])
+        target = np.array([(px[0] - calib.left.K[0, 2]) * z / calib.left.K[0, 0],
+                           (px[1] - calib.left.K[1, 2]) * z / calib.left.K[1, 1], z])
         t = target - rot @ centre  # board centre at target (rig frame)
         Xl = obj @ rot.T + t
-        Xr = Xl @ calib.R.T + calib.T
         ok = True
-        for X, K in ((Xl, calib.left.K), (Xr, calib.right.K)):
-            uv = (X @ K.T)[:, :2] / X[:, 2:3]
-            if X[:, 2].min() <= 0 or uv.min() < 30 or uv[:, 0].max() > w - 30 or uv[:, 1].max() > h - 30:
+        for cam, rv, tv in ((calib.left, np.zeros(3), np.zeros(3)), (calib.right, _cv2.Rodrigues(calib.R)[0], calib.T)):
+            Xc = Xl if cam is calib.left else Xl @ calib.R.T + calib.T
+            uv = _cv2.projectPoints(Xl, rv, np.asarray(tv, float), cam.K, cam.dist)[0].reshape(-1, 2)
+            if Xc[:, 2].min() <= 0 or uv.min() < 30 or uv[:, 0].max() > w - 30 or uv[:, 1].max() > h - 30:
                 ok = False
         if not ok:
             continue
         k = len(pairs)
-        left = render_chessboard(calib.left, (w, h), rot, t, board, square_mm, seed=seed * 1000 + 2 * k)
-        right = render_chessboard(calib.right, (w, h), calib.R @ rot, calib.R @ t + calib.T, board, square_mm,
-                                  seed=seed * 1000 + 2 * k + 1)
+        render = (lambda cam, R_, t_, sd: render_chessboard(cam, (w, h), R_, t_, (spec.cols, spec.rows), spec.square_mm, sd)) \
+            if spec.kind == "chessboard" else (lambda cam, R_, t_, sd: render_charuco(cam, (w, h), R_, t_, spec, sd))
+        left = render(calib.left, rot, t, seed * 1000 + 2 * k)
+        right = render(calib.right, calib.R @ rot, calib.R @ t + calib.T, seed * 1000 + 2 * k + 1)
         pairs.append((left, right))
     return pairs
+
+
+def chessboard_pairs(
+    rig: SyntheticRig, board: tuple[int, int], square_mm: float, n: int, seed: int = 0
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``n`` stereo views of a chessboard (inner corners ``board``) at random poses fully visible in both cameras."""
+    from stereo.calibration import BoardSpec
+
+    return board_pairs(rig, BoardSpec("chessboard", board[0], board[1], square_mm), n, seed)

@@ -4,15 +4,19 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+import cv2
+
 from stereo.calibration import (
+    BoardSpec,
     RigToEnu,
     StereoCalibration,
     StylusGeometry,
     calibrate_stereo,
     fit_rig_to_enu,
     parse_board,
+    parse_board_spec,
 )
-from stereo.synthetic import chessboard_pairs
+from stereo.synthetic import board_pairs as render_board_pairs, chessboard_pairs
 
 
 @pytest.fixture(scope="module")
@@ -33,6 +37,49 @@ def test_chessboard_renders_calibrate_to_known_intrinsics_and_baseline(board_pai
     dR = Rotation.from_matrix(calib.R @ truth.R.T).magnitude()
     assert np.degrees(dR) < 0.2
     assert np.linalg.norm(calib.T - truth.T) < 1.5  # mm
+
+
+def _heldout_reprojection_px(calib, spec, pairs):
+    """RMS reprojection error on views not used for calibrating: board pose by PnP in the left camera, the right
+    camera's view through R, T (gauge-free: a camera frame rotated with the rig would not change it)."""
+    obj = spec.object_points().astype(float)
+    sq = []
+    for left, right in pairs:
+        (il, cl), (ir, cr) = spec.detect(left), spec.detect(right)
+        _, rv, tv = cv2.solvePnP(obj[il], cl, calib.left.K, calib.left.dist)
+        Rb = cv2.Rodrigues(rv)[0]
+        pl = cv2.projectPoints(obj[il], rv, tv, calib.left.K, calib.left.dist)[0].reshape(-1, 2)
+        pr = cv2.projectPoints(obj[ir], cv2.Rodrigues(calib.R @ Rb)[0], calib.R @ tv.ravel() + calib.T,
+                               calib.right.K, calib.right.dist)[0].reshape(-1, 2)
+        sq += list(((pl - cl.reshape(-1, 2)) ** 2).sum(1)) + list(((pr - cr.reshape(-1, 2)) ** 2).sum(1))
+    return float(np.sqrt(np.mean(sq)))
+
+
+@pytest.mark.parametrize("spec, bound_px", [(BoardSpec("chessboard", 9, 6, 20.0), 0.1),
+                                             (BoardSpec("charuco", 10, 7, 20.0), 0.2)])
+def test_distorted_boards_calibrate_to_the_reprojection_error_of_the_true_model(rig, spec, bound_px):
+    truth = rig.calibration()  # k1 -0.08, k2 0.02: the boards are rendered through this distortion
+    calib, rep = calibrate_stereo(render_board_pairs(rig, spec, 12, seed=0), spec)
+    assert rep.pairs_used == 12
+    held_out = render_board_pairs(rig, spec, 5, seed=9)
+    est, best = _heldout_reprojection_px(calib, spec, held_out), _heldout_reprojection_px(truth, spec, held_out)
+    assert est < bound_px and est < best + 0.02  # as good as the exact model on views it has not seen
+    for cam in (calib.left, calib.right):
+        assert abs(cam.dist[0] - (-0.08)) < 0.01 and abs(cam.dist[1] - 0.02) < 0.015
+    assert calib.baseline_mm == pytest.approx(150.0, abs=0.5)
+
+
+def test_charuco_board_spec_parses_and_refuses_a_bad_dictionary():
+    spec = parse_board_spec("charuco:10x7", 20.0, 15.0)
+    assert (spec.kind, spec.cols, spec.rows, spec.marker_side_mm) == ("charuco", 10, 7, 15.0)
+    assert spec.object_points().shape == (54, 3)
+    assert parse_board_spec("9x6", 20.0).kind == "chessboard"
+    with pytest.raises(ValueError, match="no dictionary 'DICT_9X9'"):
+        parse_board_spec("charuco:10x7", 20.0, dictionary="DICT_9X9")
+    with pytest.raises(ValueError, match="--marker-mm must be between 0 and the square"):
+        parse_board_spec("charuco:10x7", 20.0, 25.0)
+    with pytest.raises(ValueError, match="charuco:10x7"):
+        parse_board_spec("charuco:ten", 20.0)
 
 
 def test_too_few_board_views_is_an_error_naming_the_board(board_pairs):

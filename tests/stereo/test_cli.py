@@ -97,17 +97,17 @@ def test_run_command_sends_decodable_pos_datagrams_from_real_videocaptures(tmp_p
     try:
         host, port = rx.getsockname()
         rc = main(["stereo", "run", "--left", left, "--right", right, "--calib", str(tmp_path / "calib.json"),
-                   "--to", f"{host}:{port}", "--dev", "4", "--frames", "3", "--rate", "50"])
-        msgs = [decode(rx.recv(2048)) for _ in range(3)]
+                   "--to", f"{host}:{port}", "--dev", "4", "--frames", "4", "--rate", "50"])
+        msgs = [decode(rx.recv(2048)) for _ in range(4)]
     finally:
         rx.close()
     assert rc == 0
-    assert "frames 3 sent 3 seen 2 not_seen 1" in capsys.readouterr().out
-    # the first pair is used to check the frame size, so pairs 1..3 are sent
-    assert [m.seq for m in msgs] == [0, 1, 2] and all(m.dev == 4 for m in msgs)
-    for m, tip in zip(msgs[:2], tips[1:3]):
+    assert "frames 4 sent 4 seen 3 not_seen 1" in capsys.readouterr().out
+    # the first pair is checked for its size and then sent like the others
+    assert [m.seq for m in msgs] == [0, 1, 2, 3] and all(m.dev == 4 for m in msgs)
+    for m, tip in zip(msgs[:3], tips[:3]):
         assert np.linalg.norm(np.array(m.p) - tip) < 1.0 and m.n == 3
-    assert msgs[2].p is None
+    assert msgs[3].p is None
 
 
 def test_run_command_refuses_frames_of_another_size(tmp_path, capsys):
@@ -184,3 +184,60 @@ def test_locate_before_register_uses_the_camera_up_in_the_rig_frame(tmp_path, ca
     located = np.array([float(x) for x in out.split()[0].split(",")])
     assert np.linalg.norm(located - tip) < 1.0
     assert "no rig_to_enu yet" in out
+
+
+def test_calibrate_command_takes_a_charuco_board(tmp_path, capsys):
+    from stereo.calibration import BoardSpec
+    from stereo.synthetic import board_pairs
+
+    rig = SyntheticRig(dist=(-0.08, 0.02, 0.0, 0.0, 0.0))
+    for side in ("L", "R"):
+        (tmp_path / side).mkdir()
+    for k, (l, r) in enumerate(board_pairs(rig, BoardSpec("charuco", 10, 7, 20.0, 15.0), 8, seed=3)):
+        cv2.imwrite(str(tmp_path / "L" / f"{k:02d}.png"), l)
+        cv2.imwrite(str(tmp_path / "R" / f"{k:02d}.png"), r)
+    out = tmp_path / "calib.json"
+    rc = main(["stereo", "calibrate", "--left", str(tmp_path / "L"), "--right", str(tmp_path / "R"),
+               "--board", "charuco:10x7", "--square-mm", "20", "--marker-mm", "15", "--marker-diameter-mm", "10",
+               "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    assert "used 8/8 pairs" in capsys.readouterr().out
+    calib = StereoCalibration.load(out)
+    assert abs(calib.baseline_mm - 150.0) < 1.0 and abs(calib.left.dist[0] + 0.08) < 0.015
+    assert calib.stylus.marker_diameter_mm == 10.0
+
+
+def test_run_command_reopens_cameras_that_stop_delivering(tmp_path, capsys):
+    import socket
+
+    calib = SyntheticRig().calibration()
+    calib.save(tmp_path / "calib.json")
+    pairs = [render_markers(calib, stylus_points(np.array([60.0 + k, 10.0, 420.0]), [0.1, -1.0, 0.2],
+                                                 calib.stylus.marker_offsets_mm), seed=k) for k in range(2)]
+    left = _write_sequence(tmp_path / "L", [p[0] for p in pairs])  # two pairs, then the "camera" stops
+    right = _write_sequence(tmp_path / "R", [p[1] for p in pairs])
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    try:
+        host, port = rx.getsockname()
+        rc = main(["stereo", "run", "--left", left, "--right", right, "--calib", str(tmp_path / "calib.json"),
+                   "--to", f"{host}:{port}", "--frames", "4", "--rate", "200", "--reopen-s", "0"])
+    finally:
+        rx.close()
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    assert "frames 4 sent 4" in cap.out and "reopened 1" in cap.out
+    assert "reopening the cameras" in cap.err
+
+
+def test_run_command_gives_up_after_max_reopens(tmp_path, capsys):
+    calib = SyntheticRig().calibration()
+    calib.save(tmp_path / "calib.json")
+    img = render_markers(calib, stylus_points(np.array([60.0, 10.0, 420.0]), [0.1, -1.0, 0.2],
+                                              calib.stylus.marker_offsets_mm), seed=0)
+    left = _write_sequence(tmp_path / "L", [img[0]])
+    right = _write_sequence(tmp_path / "R", [img[1]])
+    rc = main(["stereo", "run", "--left", left, "--right", right, "--calib", str(tmp_path / "calib.json"),
+               "--to", "127.0.0.1:9", "--frames", "5", "--rate", "200", "--reopen-s", "0", "--max-reopens", "0"])
+    assert rc == 1
+    assert "gave up after 0 reopenings" in capsys.readouterr().err
