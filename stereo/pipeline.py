@@ -21,12 +21,21 @@ and axis, and when):
   at most ``max_rate_deg_s * dt + margin_deg`` (``dt`` since the last accepted
   fix); anything else is a jump the stylus cannot make and is reported as
   ``"jump"``.  The last axis, not the up hint, settles the two-marker ends.
+
+Search window
+-------------
+While tracking, the markers are looked for only in a window of each image:
+the bounding box of the markers predicted at ``t`` (last tip moved by its last
+velocity, last axis), padded by ``window_mm`` at the markers' depth.  When the
+window gives no fix the whole frame is searched in the same call, so a fast
+move costs time, never a fix.  Blobs cut by the window's edge are dropped by
+the detector like blobs cut by the image edge.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -81,6 +90,7 @@ class Track:
     tip: np.ndarray
     axis: np.ndarray
     t_us: int
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))  # mm/s, from the last two fixes
 
 
 @dataclass(frozen=True)
@@ -107,6 +117,9 @@ class VisualControllerConfig:
     size_tolerance : float
         With ``stylus.marker_diameter_mm`` set, a blob's radius ``sqrt(A / pi)``
         may differ from ``f d / (2 z)`` by this factor either way.
+    window_mm : float or None
+        Padding of the search window around the predicted markers, mm; None
+        always searches the whole frame.
     """
 
     detector: MarkerDetectorConfig = field(default_factory=MarkerDetectorConfig)
@@ -117,6 +130,7 @@ class VisualControllerConfig:
     min_markers: int = 2
     tracking: TrackingConfig | None = field(default_factory=TrackingConfig)
     size_tolerance: float = 1.6
+    window_mm: float | None = 40.0
 
     def __post_init__(self) -> None:
         if self.min_markers < 2:
@@ -152,6 +166,13 @@ class Measurement:
     right: list[Blob]
     fit: StylusFit | None = None
     tracked: bool = False
+    windowed: bool = False
+
+
+def _detect_in(img: np.ndarray, box: tuple[int, int, int, int], det: MarkerDetectorConfig) -> list[Blob]:
+    """Blobs found in ``img[y0:y1, x0:x1]``, in full-image px."""
+    x0, y0, x1, y1 = box
+    return [replace(b, u=b.u + x0, v=b.v + y0) for b in detect_markers(img[y0:y1, x0:x1], det)]
 
 
 class VisualController:
@@ -210,11 +231,49 @@ class VisualController:
             t_us = self._t_us + int(round((cfg.tracking.frame_period_s if cfg.tracking else 0.05) * 1e6))
         self._t_us = t_us
         track = self._tracking(t_us)
-        bl, br = detect_markers(left, cfg.detector), detect_markers(right, cfg.detector)
-        m = self._measure(bl, br, track, t_us)
+        m = None
+        windows = self._windows(track, t_us, left.shape) if track is not None and cfg.window_mm else None
+        if windows is not None:
+            bl = _detect_in(left, windows[0], cfg.detector)
+            br = _detect_in(right, windows[1], cfg.detector)
+            m = self._measure(bl, br, track, t_us)
+            if m.p is None:
+                m = None  # lost in the window: search the whole frame
+            else:
+                m = replace(m, windowed=True)
+        if m is None:
+            bl, br = detect_markers(left, cfg.detector), detect_markers(right, cfg.detector)
+            m = self._measure(bl, br, track, t_us)
         if m.p is not None and cfg.tracking is not None:
-            self.track = Track(m.p.copy(), m.fit.axis.copy(), t_us)
+            v = np.zeros(3)
+            if track is not None and t_us > track.t_us:
+                v = (m.p - track.tip) / ((t_us - track.t_us) * 1e-6)  # v = (p - p_last) / dt
+            self.track = Track(m.p.copy(), m.fit.axis.copy(), t_us, v)
         return m
+
+    def _windows(self, track: Track, t_us: int, shape: tuple) -> tuple[tuple, tuple] | None:
+        """Search boxes ``(x0, y0, x1, y1)`` in px for both images, or None for the whole frames."""
+        calib = self.calib
+        dt = (t_us - track.t_us) * 1e-6
+        offs = np.asarray(calib.stylus.marker_offsets_mm, float)
+        X = calib.rig_to_enu.to_rig(track.tip + track.velocity * dt + offs[:, None] * track.axis)  # predicted markers
+        z = [X[:, 2], X @ calib.R[2] + calib.T[2]]
+        if min(z[0].min(), z[1].min()) <= 1.0:
+            return None
+        uv = project(calib, X)
+        h, w = shape[:2]
+        out = []
+        for side, (cam, p, depth) in enumerate(zip((calib.left, calib.right), uv, z)):
+            pad = cam.K[0, 0] * self.cfg.window_mm / depth.min() + 4.0  # px = f mm / z
+            x0, y0 = np.floor(p.min(0) - pad).astype(int)
+            x1, y1 = np.ceil(p.max(0) + pad).astype(int)
+            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                return None  # predicted out of view
+            out.append((x0, y0, x1, y1))
+        if sum((b[2] - b[0]) * (b[3] - b[1]) for b in out) > 1.2 * w * h:
+            return None  # windows cover most of the frames anyway
+        return out[0], out[1]
 
     def _gate(self, track: Track | None, t_us: int, refused: list[int]):
         tc = self.cfg.tracking

@@ -5,7 +5,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from stereo.calibration import RigToEnu, StylusGeometry
-from stereo.pipeline import VisualController
+from stereo.pipeline import VisualController, VisualControllerConfig
 from stereo.synthetic import distractor_pair, render_markers
 from stereo.triangulate import project
 
@@ -195,3 +195,32 @@ def test_marker_size_check_keeps_real_markers(rig):
         m = VisualController(calib).process(
             *render_markers(calib, stylus_points(tip_rig, axis, calib.stylus.marker_offsets_mm), seed=60 + k))
         assert m.n == 3
+
+
+# -- search window ---------------------------------------------------------------------------------
+
+
+def test_a_tracked_stylus_is_found_in_the_window_with_the_whole_frame_result(rig):
+    calib = _camera_up_calib(rig)
+    tips = [np.array([30.0 + 6.0 * k, 20.0, 420.0]) for k in range(3)]
+    frames = [_stylus_frame(calib, t, seed=70 + k) for k, t in enumerate(tips)]
+    vc = VisualController(calib)
+    ms = [vc.process(*f) for f in frames]
+    assert [m.windowed for m in ms] == [False, True, True]
+    full = VisualController(calib, VisualControllerConfig(window_mm=None))
+    for f in frames[:2]:
+        ref = full.process(*f)
+    np.testing.assert_allclose(ms[1].p, ref.p, atol=1e-9)
+    for m, t in zip(ms, tips):
+        assert np.linalg.norm(m.p - calib.rig_to_enu.apply(t)) < TIP_BOUND_MM
+
+
+def test_a_move_out_of_the_window_falls_back_to_the_whole_frame(rig):
+    calib = _camera_up_calib(rig)
+    cfg = VisualControllerConfig(window_mm=5.0)  # a tight window the next move leaves
+    vc = VisualController(calib, cfg)
+    tip = np.array([30.0, 20.0, 420.0])
+    assert vc.process(*_stylus_frame(calib, tip, seed=73)).n == 3
+    m = vc.process(*_stylus_frame(calib, tip + [40.0, 0, 0], seed=74))  # 40 mm in 50 ms: reachable, out of window
+    assert m.n == 3 and not m.windowed
+    assert np.linalg.norm(m.p - calib.rig_to_enu.apply(tip + [40.0, 0, 0])) < TIP_BOUND_MM
