@@ -1,4 +1,5 @@
-"""``fusiond stereo ...``: capture and calibrate the rig, locate, register to ENU, measure stills, run the sender."""
+"""``fusiond stereo ...``: capture and calibrate the rig, locate, register to ENU, measure stills, run the sender,
+render synthetic pairs."""
 
 from __future__ import annotations
 
@@ -23,6 +24,13 @@ def _markers(text: str) -> tuple[float, ...]:
         return tuple(float(x) for x in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated mm distances like 30,55,100, got {text!r}") from None
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers like -0.08,0.02, got {text!r}") from None
 
 
 def _skew(text: str) -> int | None:
@@ -110,6 +118,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cp.add_argument("--out", required=True, help="folder; pairs go to OUT/left and OUT/right")
     cp.add_argument("--count", type=int, default=20, help="pairs to keep")
     cp.add_argument("--every-s", type=float, default=1.5, help="least time between kept pairs (move the board)")
+
+    rd = sub.add_parser("render", formatter_class=fmt,
+                        help="render synthetic stereo pairs (stylus scenes or calibration boards) for dry runs")
+    rd.add_argument("what", choices=("scene", "boards"), help="scene: a moving stylus; boards: calibration views")
+    rd.add_argument("--out", required=True, help="folder; pairs go to OUT/left/NNN.png and OUT/right/NNN.png")
+    rd.add_argument("--count", type=int, default=20, help="image pairs to render")
+    rd.add_argument("--dist", type=_floats, default=(0.0, 0.0), help="lens distortion k1,k2 of both cameras (write --dist=-0.08,0.02)")
+    rd.add_argument("--seed", type=int, default=0, help="random seed (poses, clutter, noise)")
+    board(rd, False)
+    rd.add_argument("--distractors", action="store_true", help="scene: add two red balls 45 mm apart")
+    rd.add_argument("--skew-ms", type=float, default=0.0, help="scene: right frame this much after the left, ms")
+    rd.add_argument("--speed-mm-s", type=float, default=100.0, help="scene: tip speed along x, mm/s")
 
     m = sub.add_parser("measure", formatter_class=fmt, help="measure the tip in one still image pair")
     m.add_argument("--calib", required=True)
@@ -358,10 +378,58 @@ def _measure(args) -> int:
     return 0 if m.p is not None else 1
 
 
+def _render(args) -> int:
+    import cv2
+
+    from stereo.calibration import parse_board_spec
+    from stereo.synthetic import SyntheticRig, board_pairs, distractor_pair, render_markers
+
+    if args.count < 1:
+        raise ValueError(f"--count must be >= 1, got {args.count}")
+    k = (tuple(args.dist) + (0.0,) * 5)[:5]
+    rig = SyntheticRig(dist=(k[0], k[1], 0.0, 0.0, 0.0))
+    calib = rig.calibration()
+    out = Path(args.out)
+    (out / "left").mkdir(parents=True, exist_ok=True)
+    (out / "right").mkdir(parents=True, exist_ok=True)
+    if args.what == "boards":
+        spec = parse_board_spec(args.board, args.square_mm, args.marker_mm, args.dict)
+        pairs = board_pairs(rig, spec, args.count, seed=args.seed)
+    else:
+        rng = np.random.default_rng(args.seed)
+        balls = distractor_pair(rng, 45.0, [75.0, 10.0, 420.0]) if args.distractors else np.zeros((0, 3))
+        axis = np.array([0.15, -1.0, 0.2]) / np.linalg.norm([0.15, -1.0, 0.2])
+        pairs, rows = [], []
+        for i in range(args.count):
+            t = i / 20.0
+            at = lambda t: (np.array([20.0 + args.speed_mm_s * t, 20.0, 420.0]) +
+                            np.outer(calib.stylus.marker_offsets_mm, axis))
+            tr = t + args.skew_ms * 1e-3
+            pairs.append(render_markers(calib, np.vstack([at(t), balls]), seed=args.seed * 1000 + i,
+                                        points_right=np.vstack([at(tr), balls])))
+            rows.append((i, t, *(np.array([20.0 + args.speed_mm_s * t, 20.0, 420.0]))))
+        with open(out / "truth.csv", "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["frame", "t_s", "x_rig", "y_rig", "z_rig"])
+            w.writerows(rows)
+    for i, (left, right) in enumerate(pairs):
+        cv2.imwrite(str(out / "left" / f"{i:03d}.png"), left)
+        cv2.imwrite(str(out / "right" / f"{i:03d}.png"), right)
+    calib.save(out / "calib.json")
+    print(f"{len(pairs)} {args.what} pairs -> {out}/left, {out}/right; the exact calibration -> {out}/calib.json")
+    if args.what == "scene":
+        print(f"try: fusiond stereo run --left {out}/left/%03d.png --right {out}/right/%03d.png "
+              f"--calib {out}/calib.json --frames {len(pairs)} --verbose")
+    else:
+        print(f"try: fusiond stereo calibrate --left {out}/left --right {out}/right --board {args.board} "
+              f"--square-mm {args.square_mm:g} --out {out}/estimated.json")
+    return 0
+
+
 def main(args: argparse.Namespace) -> int:
     try:
         return {"calibrate": _calibrate, "run": _run, "locate": _locate, "register": _register,
-                "measure": _measure, "capture": _capture}[args.action](args)
+                "measure": _measure, "capture": _capture, "render": _render}[args.action](args)
     except (ValueError, FileNotFoundError) as exc:
         print(f"fusiond stereo {args.action}: {exc}", file=sys.stderr)
         return 2

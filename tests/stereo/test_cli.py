@@ -241,3 +241,35 @@ def test_run_command_gives_up_after_max_reopens(tmp_path, capsys):
                "--to", "127.0.0.1:9", "--frames", "5", "--rate", "200", "--reopen-s", "0", "--max-reopens", "0"])
     assert rc == 1
     assert "gave up after 0 reopenings" in capsys.readouterr().err
+
+
+def test_render_scene_then_run_on_the_rendered_pairs(tmp_path, capsys):
+    import socket
+
+    from fusiond.protocol import decode
+
+    assert main(["stereo", "render", "scene", "--out", str(tmp_path / "s"), "--count", "3", "--distractors"]) == 0
+    assert "3 scene pairs" in capsys.readouterr().out
+    truth = list(csv.DictReader(open(tmp_path / "s" / "truth.csv")))
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(5.0)
+    try:
+        host, port = rx.getsockname()
+        assert main(["stereo", "run", "--left", str(tmp_path / "s" / "left" / "%03d.png"),
+                     "--right", str(tmp_path / "s" / "right" / "%03d.png"), "--calib", str(tmp_path / "s" / "calib.json"),
+                     "--to", f"{host}:{port}", "--frames", "3", "--rate", "50"]) == 0
+        msgs = [decode(rx.recv(2048)) for _ in range(3)]
+    finally:
+        rx.close()
+    for m, row in zip(msgs, truth):
+        assert np.linalg.norm(np.array(m.p) - [float(row[c]) for c in ("x_rig", "y_rig", "z_rig")]) < 1.0
+
+
+def test_render_boards_writes_pairs_calibrate_accepts(tmp_path, capsys):
+    assert main(["stereo", "render", "boards", "--out", str(tmp_path / "b"), "--count", "6",
+                 "--board", "charuco:10x7", "--dist=-0.08,0.02"]) == 0
+    capsys.readouterr()
+    assert main(["stereo", "calibrate", "--left", str(tmp_path / "b" / "left"), "--right", str(tmp_path / "b" / "right"),
+                 "--board", "charuco:10x7", "--square-mm", "20", "--out", str(tmp_path / "c.json")]) == 0
+    assert "used 6/6 pairs" in capsys.readouterr().out
