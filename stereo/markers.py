@@ -12,6 +12,7 @@ sub-pixel precision (typically 0.05-0.2 px for a disc of radius 5-15 px).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -93,11 +94,17 @@ def red_mask(bgr: np.ndarray, cfg: MarkerDetectorConfig = MarkerDetectorConfig()
     if bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8:
         raise ValueError(f"detect_markers needs an HxWx3 uint8 BGR image, got {bgr.shape} {bgr.dtype}")
     hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
-    low = cv2.inRange(hsv, (0, cfg.sat_min, cfg.val_min), (cfg.hue_low_max, 255, 255))
-    high = cv2.inRange(hsv, (cfg.hue_high_min, cfg.sat_min, cfg.val_min), (179, 255, 255))
-    return cv2.bitwise_or(low, high)
+    lo1, hi1, lo2, hi2 = _bounds(cfg.hue_low_max, cfg.hue_high_min, cfg.sat_min, cfg.val_min)
+    return cv2.bitwise_or(cv2.inRange(hsv, lo1, hi1), cv2.inRange(hsv, lo2, hi2))
 
 
+@functools.lru_cache(maxsize=8)
+def _bounds(h1: int, h2: int, s0: int, v0: int) -> tuple[np.ndarray, ...]:
+    u8 = lambda *x: np.array(x, np.uint8)  # noqa: E731
+    return u8(0, s0, v0), u8(h1, 255, 255), u8(h2, s0, v0), u8(179, 255, 255)
+
+
+@functools.lru_cache(maxsize=8)
 def _kernel(size: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
 
