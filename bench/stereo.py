@@ -15,7 +15,8 @@ and bars, noise sigma 2 grey levels; the tip follows a smooth path at 300-500 mm
 
 Each run processes the whole sequence with a fresh controller and times every ``process()`` call with
 ``time.perf_counter``; the figure is the median over runs of the per-run median (and of the per-run 90th
-percentile), on one OpenCV thread (``cv2.setNumThreads(1)``).  "window" is the default pipeline (the search window
+percentile), on one OpenCV thread (``cv2.setNumThreads(1)``); "cpu ms" is the median CPU time of the thread
+(``time.thread_time_ns``), which leaves out the time other work on a shared machine held the core.  "window" is the default pipeline (the search window
 while tracking), "full" always searches the whole frame.  The machine is shared: the load average is printed
 before and after, and the figures are only as quiet as it was.
 """
@@ -120,19 +121,21 @@ def kabsch_residuals(p: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 
 def run(calib, seq, cfg: VisualControllerConfig, runs: int):
-    med, p90, results = [], [], None
+    med, p90, cpu, results = [], [], [], None
     for _ in range(runs):
         vc = VisualController(calib, cfg)
-        times, out = [], []
+        times, cpus, out = [], [], []
         for k, (left, right, _, _) in enumerate(seq):
-            t0 = time.perf_counter()
+            c0, t0 = time.thread_time_ns(), time.perf_counter_ns()
             m = vc.process(left, right, 1_000_000 + 50_000 * k)
-            times.append((time.perf_counter() - t0) * 1e3)
+            times.append((time.perf_counter_ns() - t0) * 1e-6)
+            cpus.append((time.thread_time_ns() - c0) * 1e-6)
             out.append(m)
         med.append(statistics.median(times))
         p90.append(float(np.percentile(times, 90)))
+        cpu.append(statistics.median(cpus))
         results = out
-    return statistics.median(med), statistics.median(p90), results
+    return statistics.median(med), statistics.median(p90), statistics.median(cpu), results
 
 
 def errors(name, seq, results, keep=None):
@@ -159,17 +162,19 @@ def main() -> None:
           f"1 OpenCV thread; load average before {os.getloadavg()[0]:.2f}")
     scenes = build(args.frames)
     # the scenes are rendered in the rig frame and the calibrations keep rig_to_enu = identity, so ENU = rig
-    print(f"{'scene':<18}{'search':<8}{'ms median':>10}{'ms p90':>8}{'rms mm':>8}{'p95 mm':>8}{'fixes':>8}{'wrong':>7}")
+    print(f"{'scene':<18}{'search':<8}{'ms median':>10}{'ms p90':>8}{'cpu ms':>8}{'rms mm':>8}{'p95 mm':>8}"
+          f"{'fixes':>8}{'wrong':>7}")
     for name, (calib, seq) in scenes.items():
         for label, cfg in (("window", VisualControllerConfig()), ("full", VisualControllerConfig(window_mm=None))):
-            med, p90, res = run(calib, seq, cfg, args.runs)
+            med, p90, cpu, res = run(calib, seq, cfg, args.runs)
             rows = [(name, None)]
             if name == "skewed":
                 rows = [("skewed, no check", None),
                         (f"skewed, kept", lambda k, s=seq: s[k][3] <= MAX_SKEW_US)]
             for row_name, keep in rows:
                 rms, p95, n, total, wrong = errors(name, seq, res, keep)
-                print(f"{row_name:<18}{label:<8}{med:>10.2f}{p90:>8.2f}{rms:>8.3f}{p95:>8.3f}{f'{n}/{total}':>8}{wrong:>7}")
+                print(f"{row_name:<18}{label:<8}{med:>10.2f}{p90:>8.2f}{cpu:>8.2f}{rms:>8.3f}{p95:>8.3f}"
+                      f"{f'{n}/{total}':>8}{wrong:>7}")
     print(f"target: median <= {TARGET_MS:g} ms per pair with the window; 'wrong' = positions > {WRONG_MM:g} mm off "
           f"(or given where the stylus is hidden), target 0; load average after {os.getloadavg()[0]:.2f}")
 

@@ -16,6 +16,7 @@ known ENU points.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass, field, replace
@@ -187,6 +188,15 @@ class StereoCalibration:
     def baseline_mm(self) -> float:
         """``|T|``, mm."""
         return float(np.linalg.norm(self.T))
+
+    @functools.cached_property
+    def _projection(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.projection_matrices()
+
+    @functools.cached_property
+    def rvec(self) -> np.ndarray:
+        """``R`` as a Rodrigues vector (cached: the calibration is frozen)."""
+        return cv2.Rodrigues(np.asarray(self.R, np.float64))[0]
 
     def projection_matrices(self) -> tuple[np.ndarray, np.ndarray]:
         """``P1 = K1 [I | 0]``, ``P2 = K2 [R | T]`` (3x4, px and mm)."""

@@ -4,7 +4,7 @@ Timing
 ------
 Free-running cameras are not synchronised: each ``grab()`` waits for *that*
 camera's next frame, so the two frames of a pair can be up to a frame period
-apart (10 mm at 200 mm/s and 20 Hz... 30 fps).  Each tick therefore grabs
+apart (a frame period: 50 ms at 20 fps, 10 mm of motion at 200 mm/s).  Each tick therefore grabs
 both cameras first (``grab()`` latches a frame without decoding) and then
 decodes both (``retrieve()``), and stamps each frame with its own capture
 time: the source's ``frame_time_us()`` when it has one (the driver's buffer

@@ -66,7 +66,7 @@ def triangulate(calib: StereoCalibration, x1: np.ndarray, x2: np.ndarray) -> np.
     """Triangulate undistorted pixel pairs (Nx2 each) to rig-frame points (Nx3, mm), linear DLT."""
     if len(x1) == 0:
         return np.zeros((0, 3))
-    P1, P2 = calib.projection_matrices()
+    P1, P2 = calib._projection
     X = cv2.triangulatePoints(P1, P2, np.asarray(x1, float).T, np.asarray(x2, float).T)
     return (X[:3] / X[3]).T  # homogeneous -> Euclidean
 
@@ -75,8 +75,7 @@ def project(calib: StereoCalibration, X_rig: np.ndarray) -> tuple[np.ndarray, np
     """Project rig-frame points (Nx3, mm) into both images with distortion (Nx2 px each)."""
     X = np.asarray(X_rig, np.float64).reshape(-1, 3)
     ul, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), calib.left.K, calib.left.dist)
-    rv, _ = cv2.Rodrigues(calib.R)
-    ur, _ = cv2.projectPoints(X, rv, calib.T.astype(np.float64), calib.right.K, calib.right.dist)
+    ur, _ = cv2.projectPoints(X, calib.rvec, calib.T.astype(np.float64), calib.right.K, calib.right.dist)
     return ul.reshape(-1, 2), ur.reshape(-1, 2)
 
 
