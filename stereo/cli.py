@@ -94,6 +94,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     r.add_argument("--frames", type=int, default=None, help="stop after this many frame pairs")
     r.add_argument("--max-skew-us", type=_skew, default=5000,
                    help="drop a pair whose two frames are further apart, µs ('off': no check; off anyway for files)")
+    r.add_argument("--stamps", choices=("grab", "driver"), default="grab",
+                   help="frame capture times: when each grab returns, or the driver's buffer stamp (V4L2, "
+                        "needs --clock monotonic)")
     r.add_argument("--reopen-s", type=float, default=1.0, help="wait before reopening cameras that stopped, s")
     r.add_argument("--max-reopens", type=int, default=None, help="give up after this many reopenings (default: never)")
     r.add_argument("--verbose", action="store_true", help="print one line per frame")
@@ -183,12 +186,18 @@ def _run(args) -> int:
 
     from stereo.calibration import StereoCalibration
     from stereo.pipeline import VisualController
-    from stereo.sender import CLOCKS, GrabError, SenderConfig, StereoSender
+    from stereo.sender import CLOCKS, DriverStamped, GrabError, SenderConfig, StereoSender
 
     calib = StereoCalibration.load(args.calib)
+    if args.stamps == "driver" and args.clock != "monotonic":
+        raise ValueError("--stamps driver needs --clock monotonic (V4L2 stamps frames on CLOCK_MONOTONIC)")
     skew = args.max_skew_us if (_is_device(args.left) and _is_device(args.right)) else None
     cfg = SenderConfig(dev=args.dev, rate_hz=args.rate, capture_latency_us=args.latency_us, max_skew_us=skew)
-    left, right = _open(args.left, args.width, args.height), _open(args.right, args.width, args.height)
+    def open_both():
+        cams = _open(args.left, args.width, args.height), _open(args.right, args.width, args.height)
+        return tuple(DriverStamped(c) for c in cams) if args.stamps == "driver" else cams
+
+    left, right = open_both()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sender = StereoSender(left, right, VisualController(calib), sock, args.to, cfg, CLOCKS[args.clock])
     sender.skew_rejected = False
@@ -235,7 +244,7 @@ def _run(args) -> int:
                 right.release()
                 time.sleep(args.reopen_s)
                 try:
-                    left, right = _open(args.left, args.width, args.height), _open(args.right, args.width, args.height)
+                    left, right = open_both()
                 except SystemExit as err:
                     print(err, file=sys.stderr)
                     left = right = _Closed()

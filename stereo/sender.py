@@ -124,6 +124,40 @@ class SenderStats:
     last_skew_us: int = 0
 
 
+class DriverStamped:
+    """A ``cv2.VideoCapture`` whose frames carry the driver's capture time stamp.
+
+    V4L2 stamps each buffer when the frame is captured, on ``CLOCK_MONOTONIC``,
+    and OpenCV returns it as ``CAP_PROP_POS_MSEC`` after ``grab()``.  That is a
+    better capture time than the instant ``grab()`` returned (it leaves out USB
+    and decoding delays), but only on the monotonic clock, and only where the
+    backend provides it: a zero or missing stamp falls back to the grab time.
+
+    Parameters
+    ----------
+    cap : cv2.VideoCapture
+        The opened camera.
+    """
+
+    def __init__(self, cap) -> None:
+        self.cap = cap
+
+    def grab(self) -> bool:
+        return self.cap.grab()
+
+    def retrieve(self):
+        return self.cap.retrieve()
+
+    def release(self) -> None:
+        self.cap.release()
+
+    def frame_time_us(self) -> int | None:
+        import cv2
+
+        ms = self.cap.get(cv2.CAP_PROP_POS_MSEC)
+        return int(round(ms * 1000.0)) if ms and ms > 0 else None  # ms -> µs
+
+
 class GrabError(RuntimeError):
     """The cameras stopped delivering frames."""
 

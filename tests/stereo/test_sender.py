@@ -206,3 +206,39 @@ def test_the_earlier_camera_is_grabbed_again_when_the_pair_is_skewed(scene):
     assert msg.ts == 1_020_500
     truth = calib.rig_to_enu.apply(np.array([40.0 + 200.0 * 0.0205, 20.0, 400.0]))
     assert np.linalg.norm(np.array(msg.p) - truth) < 1.0
+
+
+class StampedCap(FakeCapture):
+    """A VideoCapture look-alike answering CAP_PROP_POS_MSEC like V4L2 (0 when the backend has no stamp)."""
+
+    def get(self, prop):
+        import cv2
+
+        assert prop == cv2.CAP_PROP_POS_MSEC
+        return self.times[self.i] / 1000.0
+
+    def release(self):
+        pass
+
+
+def test_driver_stamps_are_the_frames_capture_times(scene):
+    from stereo.sender import DriverStamped
+
+    calib, tips_enu, frames = scene
+    left = DriverStamped(StampedCap([frames[0][0]], [2_000_000]))
+    right = DriverStamped(StampedCap([frames[0][1]], [2_001_500]))
+    s = StereoSender(left, right, VisualController(calib), ListSocket(), ("h", 1), SenderConfig(),
+                     clock_us=StampClock([9_000_000, 9_000_100]), sleep=lambda _: None)
+    msg = s.step()
+    assert msg.ts == 2_000_750 and s.stats.last_skew_us == 1500  # the driver's stamps, not the grab times
+
+
+def test_a_missing_driver_stamp_falls_back_to_the_grab_time(scene):
+    from stereo.sender import DriverStamped
+
+    calib, _, frames = scene
+    left = DriverStamped(StampedCap([frames[0][0]], [0]))
+    right = DriverStamped(StampedCap([frames[0][1]], [0]))
+    s = StereoSender(left, right, VisualController(calib), ListSocket(), ("h", 1), SenderConfig(),
+                     clock_us=StampClock([3_000_000, 3_000_400]), sleep=lambda _: None)
+    assert s.step().ts == 3_000_200
