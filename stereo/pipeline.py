@@ -291,7 +291,8 @@ class VisualController:
         cos_turn = math.cos(min(turn, math.pi))
 
         def follow(fit: StylusFit) -> bool:
-            ok = float(np.linalg.norm(fit.tip - track.tip)) <= reach and float(fit.axis @ track.axis) >= cos_turn
+            dp = fit.tip - track.tip
+            ok = float(dp @ dp) <= reach * reach and float(fit.axis @ track.axis) >= cos_turn  # |dp| <= reach
             refused[1] += not ok
             return ok
         return follow

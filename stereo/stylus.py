@@ -18,6 +18,7 @@ breaks the two-marker end ambiguity (the stylus is held tip-down).
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -60,13 +61,17 @@ class StylusFit:
 
 
 def _line_fit(p: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    dm, pm = d.mean(), p.mean(0)
-    us = ((d - dm)[:, None] * (p - pm)).sum(0) / ((d - dm) ** 2).sum()  # u* = S_dp / S_dd
-    n = np.linalg.norm(us)
-    u = us / n if n > 0 else us
+    # sums instead of .mean() and np.linalg.norm: this runs for every assignment, on 2-4 points
+    n = len(d)
+    dm = float(d.sum()) / n
+    pm = p.sum(0) / n
+    dd = d - dm
+    us = dd @ (p - pm) / float(dd @ dd)  # u* = S_dp / S_dd
+    nrm = math.sqrt(float(us @ us))
+    u = us / nrm if nrm > 0 else us
     c = pm - dm * u  # c = p_mean - d_mean u
     r = p - c - d[:, None] * u
-    return c, u, float(np.sqrt((r**2).sum(1).mean()))
+    return c, u, math.sqrt(float((r * r).sum()) / n)
 
 
 def fit_stylus(
@@ -110,7 +115,7 @@ def fit_stylus(
     for size in range(min(len(pts), k), 1, -1):
         for subset in itertools.combinations(range(len(pts)), size):
             p = pts[list(subset)]
-            centred = p - p.mean(0)
+            centred = p - p.sum(0) / len(p)
             w = np.linalg.svd(centred, full_matrices=False)[2][0]  # principal direction
             order = np.argsort(centred @ w)
             for ordered in (order, order[::-1]):
