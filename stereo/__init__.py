@@ -7,18 +7,23 @@ Pipeline, one stereo frame pair at a time (20 Hz):
 2. :mod:`stereo.triangulate` pairs left/right blobs by the epipolar
    constraint and triangulates them (rig frame = left camera, mm).
 3. :mod:`stereo.stylus` maps the rig frame to the fusion frame (ENU) and fits
-   the stylus axis through the markers, extrapolating to the tip.
-4. :mod:`stereo.sender` stamps the exposure instant and sends protocol
-   ``pos`` datagrams through :func:`fusiond.protocol.encode`.
+   the stylus axis through the markers, extrapolating to the tip;
+   :mod:`stereo.pipeline` keeps the track that rejects fixes the stylus cannot
+   have made (two red objects spaced like two markers) and searches a window
+   around it.
+4. :mod:`stereo.sender` stamps each frame's capture time, drops pairs whose
+   two frames are too far apart, and sends protocol ``pos`` datagrams through
+   :func:`fusiond.protocol.encode`.
 
-:mod:`stereo.calibration` holds the rig calibration (chessboard stereo
+:mod:`stereo.calibration` holds the rig calibration (chessboard or ChArUco stereo
 calibration, rig -> ENU rigid transform, stylus marker layout) and its JSON
-file; :mod:`stereo.synthetic` renders test images with a pinhole model.
+file; :mod:`stereo.synthetic` renders test images with a pinhole model and
+lens distortion (markers, distractors, skewed pairs, boards).
 """
 
 from stereo.calibration import CameraModel, RigToEnu, StereoCalibration, StylusGeometry
 from stereo.markers import Blob, MarkerDetectorConfig, detect_markers
-from stereo.pipeline import Measurement, VisualController, VisualControllerConfig
+from stereo.pipeline import Measurement, TrackingConfig, VisualController, VisualControllerConfig
 
 __all__ = [
     "Blob",
@@ -28,6 +33,7 @@ __all__ = [
     "RigToEnu",
     "StereoCalibration",
     "StylusGeometry",
+    "TrackingConfig",
     "VisualController",
     "VisualControllerConfig",
     "detect_markers",
