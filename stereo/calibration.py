@@ -9,7 +9,7 @@ Frames and units
   ``p_enu = R_re p_rig + t_re`` stored under ``rig_to_enu``.
 
 The JSON file (``version`` 1) holds everything the visual controller needs;
-:func:`calibrate_stereo` makes the camera part from chessboard image pairs and
+:func:`calibrate_stereo` makes the camera part from chessboard or ChArUco image pairs and
 :func:`fit_rig_to_enu` the rigid transform from tip positions measured at
 known ENU points.
 """
