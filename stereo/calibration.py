@@ -9,13 +9,14 @@ Frames and units
   ``p_enu = R_re p_rig + t_re`` stored under ``rig_to_enu``.
 
 The JSON file (``version`` 1) holds everything the visual controller needs;
-:func:`calibrate_stereo` makes the camera part from chessboard image pairs and
+:func:`calibrate_stereo` makes the camera part from chessboard or ChArUco image pairs and
 :func:`fit_rig_to_enu` the rigid transform from tip positions measured at
 known ENU points.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass, field, replace
@@ -48,10 +49,19 @@ class CameraModel:
 
     @staticmethod
     def from_json(d: dict, where: str) -> "CameraModel":
+        if not isinstance(d, dict):
+            raise ValueError(f"{where} must be an object with K and dist, got {type(d).__name__}")
         K = _array(d, "K", (3, 3), where)
-        dist = np.asarray(d.get("dist", [0.0] * 5), dtype=float).ravel()
+        if not (K[0, 0] > 0 and K[1, 1] > 0) or np.abs(K[2] - [0.0, 0.0, 1.0]).max() > 1e-9 or K[1, 0] != 0 or K[2, 0] != 0:
+            raise ValueError(f"{where}.K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 px, got {K.tolist()}")
+        try:
+            dist = np.asarray(d.get("dist", [0.0] * 5), dtype=float).ravel()
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}.dist must be a list of numbers") from None
         if dist.size not in (4, 5, 8, 12, 14):
             raise ValueError(f"{where}.dist: need 4, 5, 8, 12 or 14 coefficients, got {dist.size}")
+        if not np.all(np.isfinite(dist)):
+            raise ValueError(f"{where}.dist must be finite numbers")
         return CameraModel(K, dist)
 
 
@@ -66,15 +76,23 @@ class RigToEnu:
         """Map Nx3 (or 3,) rig points, mm, to ENU, mm."""
         return np.asarray(p_rig, float) @ self.R.T + self.t_mm  # p_enu = R p + t
 
+    def to_rig(self, p_enu: np.ndarray) -> np.ndarray:
+        """Map Nx3 (or 3,) ENU points, mm, back to the rig frame, mm."""
+        return (np.asarray(p_enu, float) - self.t_mm) @ self.R  # p_rig = R^T (p_enu - t)
+
+    @property
+    def is_identity(self) -> bool:
+        """True for the default transform (a calibration not registered yet)."""
+        return bool(np.array_equal(self.R, np.eye(3)) and not np.any(self.t_mm))
+
     def to_json(self) -> dict:
         return {"R": self.R.tolist(), "t_mm": self.t_mm.tolist()}
 
     @staticmethod
     def from_json(d: dict, where: str) -> "RigToEnu":
-        R = _array(d, "R", (3, 3), where)
-        if abs(np.linalg.det(R) - 1.0) > 1e-6 or np.abs(R.T @ R - np.eye(3)).max() > 1e-6:
-            raise ValueError(f"{where}.R is not a rotation matrix (need R^T R = I, det R = +1)")
-        return RigToEnu(R, _array(d, "t_mm", (3,), where))
+        if not isinstance(d, dict):
+            raise ValueError(f"{where} must be an object with R and t_mm, got {type(d).__name__}")
+        return RigToEnu(_rotation(d, "R", where), _array(d, "t_mm", (3,), where))
 
 
 @dataclass(frozen=True)
@@ -91,10 +109,15 @@ class StylusGeometry:
         ENU direction the tip -> markers axis usually points to (the stylus is
         held tip-down: ``(0, 0, 1)``); it only breaks ties when the visible
         markers cannot tell the two ends apart (e.g. two markers).
+    marker_diameter_mm : float or None
+        Diameter of the marker spheres, mm.  When given, a left/right blob pair
+        whose apparent size disagrees with its triangulated depth (by more than
+        the pipeline's ``size_tolerance``) is not a marker.  None skips the check.
     """
 
     marker_offsets_mm: tuple[float, ...] = (30.0, 55.0, 100.0)
     markers_up_hint: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    marker_diameter_mm: float | None = None
 
     def __post_init__(self) -> None:
         d = self.marker_offsets_mm
@@ -102,17 +125,32 @@ class StylusGeometry:
             raise ValueError(f"stylus.marker_offsets_mm must hold >= 2 strictly increasing distances, got {d}")
         if np.linalg.norm(self.markers_up_hint) == 0.0:
             raise ValueError("stylus.markers_up_hint must be a non-zero vector")
+        if len(self.markers_up_hint) != 3:
+            raise ValueError(f"stylus.markers_up_hint must be 3 numbers, got {self.markers_up_hint}")
+        if self.marker_diameter_mm is not None and not self.marker_diameter_mm > 0:
+            raise ValueError(f"stylus.marker_diameter_mm must be > 0 mm (or absent), got {self.marker_diameter_mm}")
 
     def to_json(self) -> dict:
-        return {"marker_offsets_mm": list(self.marker_offsets_mm), "markers_up_hint": list(self.markers_up_hint)}
+        d = {"marker_offsets_mm": list(self.marker_offsets_mm), "markers_up_hint": list(self.markers_up_hint)}
+        if self.marker_diameter_mm is not None:
+            d["marker_diameter_mm"] = self.marker_diameter_mm
+        return d
 
     @staticmethod
     def from_json(d: dict) -> "StylusGeometry":
+        if not isinstance(d, dict):
+            raise ValueError(f"calibration.stylus must be an object, got {type(d).__name__}")
         base = StylusGeometry()
-        return StylusGeometry(
-            tuple(float(x) for x in d.get("marker_offsets_mm", base.marker_offsets_mm)),
-            tuple(float(x) for x in d.get("markers_up_hint", base.markers_up_hint)),
-        )
+        out = []
+        for key, default in (("marker_offsets_mm", base.marker_offsets_mm), ("markers_up_hint", base.markers_up_hint)):
+            try:
+                out.append(tuple(float(x) for x in d.get(key, default)))
+            except (TypeError, ValueError):
+                raise ValueError(f"calibration.stylus.{key} must be a list of numbers, got {d.get(key)!r}") from None
+        dia = d.get("marker_diameter_mm")
+        if dia is not None and (isinstance(dia, bool) or not isinstance(dia, (int, float))):
+            raise ValueError(f"calibration.stylus.marker_diameter_mm must be a number, mm, got {dia!r}")
+        return StylusGeometry(out[0], out[1], None if dia is None else float(dia))
 
 
 @dataclass(frozen=True)
@@ -150,6 +188,15 @@ class StereoCalibration:
     def baseline_mm(self) -> float:
         """``|T|``, mm."""
         return float(np.linalg.norm(self.T))
+
+    @functools.cached_property
+    def _projection(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.projection_matrices()
+
+    @functools.cached_property
+    def rvec(self) -> np.ndarray:
+        """``R`` as a Rodrigues vector (cached: the calibration is frozen)."""
+        return cv2.Rodrigues(np.asarray(self.R, np.float64))[0]
 
     def projection_matrices(self) -> tuple[np.ndarray, np.ndarray]:
         """``P1 = K1 [I | 0]``, ``P2 = K2 [R | T]`` (3x4, px and mm)."""
@@ -204,6 +251,9 @@ class StereoCalibration:
 
     @staticmethod
     def from_json(d: dict) -> "StereoCalibration":
+        if not isinstance(d, dict):
+            raise ValueError(f"the file must hold a JSON object (with version, image_size, left, right, R, T_mm), "
+                             f"got a JSON {type(d).__name__}")
         if d.get("version") != CALIB_VERSION:
             raise ValueError(f"calibration: version must be {CALIB_VERSION}, got {d.get('version')!r}")
         size = d.get("image_size")
@@ -211,17 +261,21 @@ class StereoCalibration:
             raise ValueError(f"calibration.image_size must be [width, height] in px, got {size!r}")
         for key in ("left", "right"):
             if not isinstance(d.get(key), dict):
-                raise ValueError(f"calibration.{key} is missing (needs K and dist)")
-        R = _array(d, "R", (3, 3), "calibration")
-        if abs(np.linalg.det(R) - 1.0) > 1e-6:
-            raise ValueError("calibration.R is not a rotation matrix (det != 1)")
+                raise ValueError(f"calibration.{key} is missing or not an object (needs K and dist)")
+        R = _rotation(d, "R", "calibration")
+        T = _array(d, "T_mm", (3,), "calibration")
+        if not np.linalg.norm(T) > 1.0:
+            raise ValueError(f"calibration.T_mm is the baseline between the cameras and must be longer than 1 mm, "
+                             f"got {T.tolist()}")
         rms = d.get("rms_px")
+        if rms is not None and (isinstance(rms, bool) or not isinstance(rms, (int, float))):
+            raise ValueError(f"calibration.rms_px must be a number (px) or null, got {rms!r}")
         return StereoCalibration(
             image_size=(size[0], size[1]),
             left=CameraModel.from_json(d["left"], "calibration.left"),
             right=CameraModel.from_json(d["right"], "calibration.right"),
             R=R,
-            T=_array(d, "T_mm", (3,), "calibration"),
+            T=T,
             rms_px=math.nan if rms is None else float(rms),
             rig_to_enu=RigToEnu.from_json(d["rig_to_enu"], "calibration.rig_to_enu") if "rig_to_enu" in d
             else RigToEnu(),
@@ -233,7 +287,11 @@ class StereoCalibration:
         """Read a calibration file; errors name the file and the bad key."""
         path = Path(path)
         try:
-            d = json.loads(path.read_text())
+            d = json.loads(path.read_bytes().decode("utf-8"))
+        except IsADirectoryError:
+            raise ValueError(f"{path}: is a folder, not a calibration file") from None
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"{path}: not a calibration file (not UTF-8 text: byte {exc.start} is invalid)") from None
         except FileNotFoundError:
             raise FileNotFoundError(
                 f"{path}: no calibration file; make one with 'fusiond stereo calibrate --left DIR --right DIR "
@@ -245,6 +303,15 @@ class StereoCalibration:
             return StereoCalibration.from_json(d)
         except ValueError as exc:
             raise ValueError(f"{path}: {exc}") from None
+
+
+def _rotation(d: dict, key: str, where: str) -> np.ndarray:
+    R = _array(d, key, (3, 3), where)
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > 1e-6 or abs(np.linalg.det(R) - 1.0) > 1e-6:
+        raise ValueError(f"{where}.{key} is not a rotation matrix (need R^T R = I and det R = +1; "
+                         f"|R^T R - I| is {err:.3g}, det R {np.linalg.det(R):.6g})")
+    return R
 
 
 def _array(d: dict, key: str, shape: tuple, where: str) -> np.ndarray:
@@ -294,6 +361,99 @@ def find_corners(image: np.ndarray, board: tuple[int, int]) -> np.ndarray | None
 
 
 @dataclass(frozen=True)
+class BoardSpec:
+    """A calibration target.
+
+    Parameters
+    ----------
+    kind : str
+        ``"chessboard"`` or ``"charuco"`` (a chessboard with ArUco markers in
+        its white squares: every corner is identified, so a board partly out
+        of view or partly occluded still counts).
+    cols, rows : int
+        Chessboard: inner corners per row and column (``9x6``).  ChArUco:
+        squares per row and column (``10x7`` has 9x6 inner corners).
+    square_mm : float
+        Square side, mm (sets the unit of ``T``).
+    marker_mm : float or None
+        ChArUco marker side, mm (default 0.75 of the square).
+    dictionary : str
+        ChArUco's ArUco dictionary, a ``cv2.aruco`` name (``DICT_4X4_50``).
+    """
+
+    kind: str
+    cols: int
+    rows: int
+    square_mm: float
+    marker_mm: float | None = None
+    dictionary: str = "DICT_4X4_50"
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("chessboard", "charuco"):
+            raise ValueError(f"--board: kind must be chessboard or charuco, got {self.kind!r}")
+        if not self.square_mm > 0:
+            raise ValueError(f"--square-mm must be > 0, got {self.square_mm}")
+        if self.kind == "charuco":
+            if self.cols < 3 or self.rows < 3:
+                raise ValueError(f"--board charuco needs at least 3x3 squares, got {self.cols}x{self.rows}")
+            if not hasattr(cv2.aruco, self.dictionary):
+                raise ValueError(f"--dict: cv2.aruco has no dictionary {self.dictionary!r} (e.g. DICT_4X4_50)")
+            if not 0 < self.marker_side_mm < self.square_mm:
+                raise ValueError(f"--marker-mm must be between 0 and the square ({self.square_mm} mm), "
+                                 f"got {self.marker_side_mm}")
+
+    @property
+    def marker_side_mm(self) -> float:
+        return 0.75 * self.square_mm if self.marker_mm is None else self.marker_mm
+
+    @property
+    def label(self) -> str:
+        return f"{self.cols}x{self.rows}" if self.kind == "chessboard" else f"charuco:{self.cols}x{self.rows}"
+
+    def charuco(self):
+        """The ``cv2.aruco.CharucoBoard`` (board frame: origin at the outer top-left corner, mm)."""
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        return cv2.aruco.CharucoBoard((self.cols, self.rows), self.square_mm, self.marker_side_mm, d)
+
+    def object_points(self) -> np.ndarray:
+        """Every corner on the board plane (z = 0), mm, in id order (Nx3 float32)."""
+        if self.kind == "chessboard":
+            return board_points((self.cols, self.rows), self.square_mm)
+        return np.asarray(self.charuco().getChessboardCorners(), np.float32).reshape(-1, 3)
+
+    def detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Corner ids (N,) and sub-pixel corners (Nx1x2 float32) found in an image, or None."""
+        if self.kind == "chessboard":
+            c = find_corners(image, (self.cols, self.rows))
+            return None if c is None else (np.arange(len(c)), c)
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        corners, ids, _, _ = cv2.aruco.CharucoDetector(self.charuco()).detectBoard(gray)
+        if ids is None or len(ids) < 6:
+            return None
+        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
+        corners = cv2.cornerSubPix(gray, corners.astype(np.float32).reshape(-1, 1, 2), (5, 5), (-1, -1), crit)
+        return ids.ravel().astype(int), corners
+
+
+def parse_board_spec(text: str, square_mm: float, marker_mm: float | None = None,
+                     dictionary: str = "DICT_4X4_50") -> BoardSpec:
+    """``"9x6"`` / ``"chessboard:9x6"`` (inner corners) or ``"charuco:10x7"`` (squares) -> :class:`BoardSpec`."""
+    kind, _, size = text.rpartition(":")
+    kind = kind.lower() or "chessboard"
+    if kind not in ("chessboard", "charuco"):
+        raise ValueError(f"--board must be COLSxROWS, chessboard:COLSxROWS or charuco:COLSxROWS, got {text!r}")
+    try:
+        cols, rows = (int(x) for x in size.lower().split("x"))
+    except ValueError:
+        what = "inner corners" if kind == "chessboard" else "squares"
+        raise ValueError(f"--board must look like {'9x6' if kind == 'chessboard' else 'charuco:10x7'} "
+                         f"({what}), got {text!r}") from None
+    if kind == "chessboard":
+        parse_board(size)  # the 2x2 minimum and its message
+    return BoardSpec(kind, cols, rows, float(square_mm), marker_mm, dictionary)
+
+
+@dataclass(frozen=True)
 class CalibrationReport:
     """What :func:`calibrate_stereo` used and achieved."""
 
@@ -306,25 +466,26 @@ class CalibrationReport:
 
 def calibrate_stereo(
     pairs: Sequence[tuple[np.ndarray, np.ndarray]],
-    board: tuple[int, int],
-    square_mm: float,
+    board: "tuple[int, int] | BoardSpec",
+    square_mm: float | None = None,
     fix_k3: bool = True,
     min_pairs: int = 5,
 ) -> tuple[StereoCalibration, CalibrationReport]:
-    """Calibrate a stereo rig from chessboard image pairs.
+    """Calibrate a stereo rig from image pairs of a chessboard or ChArUco board.
 
     Each camera is first calibrated alone (``cv2.calibrateCamera``), then the
     extrinsics are refined jointly with ``cv2.stereoCalibrate`` starting from
-    those intrinsics (``CALIB_USE_INTRINSIC_GUESS``).
+    those intrinsics (``CALIB_USE_INTRINSIC_GUESS``).  A ChArUco view uses the
+    corners seen in both images.
 
     Parameters
     ----------
     pairs : sequence of (left, right) images
         Same size; pairs where either side misses the board are skipped.
-    board : (int, int)
-        Inner corners ``(cols, rows)``.
+    board : (int, int) or BoardSpec
+        Chessboard inner corners ``(cols, rows)`` (with ``square_mm``), or a board.
     square_mm : float
-        Square side, mm (sets the unit of ``T``).
+        Square side, mm, for a ``(cols, rows)`` board.
     fix_k3 : bool
         Fix the sixth-order radial term (advisable below ~90 deg field of view).
     min_pairs : int
@@ -334,9 +495,8 @@ def calibrate_stereo(
     -------
     (StereoCalibration, CalibrationReport)
     """
-    if square_mm <= 0:
-        raise ValueError(f"--square-mm must be > 0, got {square_mm}")
-    obj = board_points(board, square_mm)
+    spec = board if isinstance(board, BoardSpec) else BoardSpec("chessboard", board[0], board[1], float(square_mm))
+    allobj = spec.object_points()
     objs, lefts, rights = [], [], []
     size = None
     for i, (left, right) in enumerate(pairs):
@@ -347,16 +507,20 @@ def calibrate_stereo(
             size = s
         elif s != size:
             raise ValueError(f"pair {i}: size {s} differs from the first pair's {size}")
-        cl, cr = find_corners(left, board), find_corners(right, board)
-        if cl is None or cr is None:
+        dl, dr = spec.detect(left), spec.detect(right)
+        if dl is None or dr is None:
             continue
-        objs.append(obj)
-        lefts.append(cl)
-        rights.append(cr)
+        common, il, ir = np.intersect1d(dl[0], dr[0], return_indices=True)
+        if len(common) < 6:
+            continue
+        objs.append(allobj[common])
+        lefts.append(dl[1][il])
+        rights.append(dr[1][ir])
     if len(objs) < min_pairs:
+        hint = "it counts inner corners" if spec.kind == "chessboard" else "charuco counts squares; check --dict"
         raise ValueError(
-            f"only {len(objs)} of {len(pairs)} image pairs show the {board[0]}x{board[1]} board in both views; "
-            f"need at least {min_pairs} (check --board: it counts inner corners)"
+            f"only {len(objs)} of {len(pairs)} image pairs show the {spec.label} board in both views; "
+            f"need at least {min_pairs} (check --board: {hint})"
         )
     flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
     rms_l, K1, D1, _, _ = cv2.calibrateCamera(objs, lefts, size, None, None, flags=flags)

@@ -18,7 +18,9 @@ breaks the two-marker end ambiguity (the stylus is held tip-down).
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -59,13 +61,17 @@ class StylusFit:
 
 
 def _line_fit(p: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    dm, pm = d.mean(), p.mean(0)
-    us = ((d - dm)[:, None] * (p - pm)).sum(0) / ((d - dm) ** 2).sum()  # u* = S_dp / S_dd
-    n = np.linalg.norm(us)
-    u = us / n if n > 0 else us
+    # sums instead of .mean() and np.linalg.norm: this runs for every assignment, on 2-4 points
+    n = len(d)
+    dm = float(d.sum()) / n
+    pm = p.sum(0) / n
+    dd = d - dm
+    us = dd @ (p - pm) / float(dd @ dd)  # u* = S_dp / S_dd
+    nrm = math.sqrt(float(us @ us))
+    u = us / nrm if nrm > 0 else us
     c = pm - dm * u  # c = p_mean - d_mean u
     r = p - c - d[:, None] * u
-    return c, u, float(np.sqrt((r**2).sum(1).mean()))
+    return c, u, math.sqrt(float((r * r).sum()) / n)
 
 
 def fit_stylus(
@@ -73,6 +79,8 @@ def fit_stylus(
     geom: StylusGeometry,
     max_rms_mm: float = 2.0,
     hint_weight_mm: float = 1.0,
+    hint: np.ndarray | None = None,
+    accept: Callable[["StylusFit"], bool] | None = None,
 ) -> StylusFit | None:
     """Fit the stylus to triangulated marker points.
 
@@ -86,6 +94,12 @@ def fit_stylus(
         Residual gate, mm.
     hint_weight_mm : float
         Weight of the up hint in the score, mm.
+    hint : numpy.ndarray, optional
+        Direction tip -> markers to prefer instead of ``geom.markers_up_hint``
+        (the tracker passes the last fitted axis).
+    accept : callable, optional
+        ``accept(fit) -> bool``: fits it refuses are skipped (the tracker's
+        time-consistency gate), so a smaller subset that passes can still win.
 
     Returns
     -------
@@ -94,14 +108,14 @@ def fit_stylus(
     """
     pts = np.asarray(points, float).reshape(-1, 3)
     offs = np.asarray(geom.marker_offsets_mm, float)
-    hint = np.asarray(geom.markers_up_hint, float)
+    hint = np.asarray(geom.markers_up_hint if hint is None else hint, float)
     hint = hint / np.linalg.norm(hint)
     k = len(offs)
     best: StylusFit | None = None
     for size in range(min(len(pts), k), 1, -1):
         for subset in itertools.combinations(range(len(pts)), size):
             p = pts[list(subset)]
-            centred = p - p.mean(0)
+            centred = p - p.sum(0) / len(p)
             w = np.linalg.svd(centred, full_matrices=False)[2][0]  # principal direction
             order = np.argsort(centred @ w)
             for ordered in (order, order[::-1]):
@@ -113,7 +127,9 @@ def fit_stylus(
                     score = rms + hint_weight_mm * (1.0 - float(u @ hint)) / 2.0
                     if best is None or score < best.score:
                         used = tuple(subset[i] for i in ordered)
-                        best = StylusFit(c, u, used, combo, rms, score)
+                        fit = StylusFit(c, u, used, combo, rms, score)
+                        if accept is None or accept(fit):
+                            best = fit
         if best is not None:
             return best  # the largest subset that fits wins
     return None

@@ -97,17 +97,17 @@ def test_run_command_sends_decodable_pos_datagrams_from_real_videocaptures(tmp_p
     try:
         host, port = rx.getsockname()
         rc = main(["stereo", "run", "--left", left, "--right", right, "--calib", str(tmp_path / "calib.json"),
-                   "--to", f"{host}:{port}", "--dev", "4", "--frames", "3", "--rate", "50"])
-        msgs = [decode(rx.recv(2048)) for _ in range(3)]
+                   "--to", f"{host}:{port}", "--dev", "4", "--frames", "4", "--rate", "50"])
+        msgs = [decode(rx.recv(2048)) for _ in range(4)]
     finally:
         rx.close()
     assert rc == 0
-    assert "frames 3 sent 3 seen 2 not_seen 1" in capsys.readouterr().out
-    # the first pair is used to check the frame size, so pairs 1..3 are sent
-    assert [m.seq for m in msgs] == [0, 1, 2] and all(m.dev == 4 for m in msgs)
-    for m, tip in zip(msgs[:2], tips[1:3]):
+    assert "frames 4 sent 4 seen 3 not_seen 1" in capsys.readouterr().out
+    # the first pair is checked for its size and then sent like the others
+    assert [m.seq for m in msgs] == [0, 1, 2, 3] and all(m.dev == 4 for m in msgs)
+    for m, tip in zip(msgs[:3], tips[:3]):
         assert np.linalg.norm(np.array(m.p) - tip) < 1.0 and m.n == 3
-    assert msgs[2].p is None
+    assert msgs[3].p is None
 
 
 def test_run_command_refuses_frames_of_another_size(tmp_path, capsys):
@@ -136,3 +136,140 @@ def test_capture_command_keeps_pairs_showing_the_board(tmp_path, capsys):
     assert rc == 0
     assert len(list((tmp_path / "cap" / "left").glob("*.png"))) == 3  # the pair with a blank view is skipped
     assert len(list((tmp_path / "cap" / "right").glob("*.png"))) == 3
+
+
+def _camera_up(calib):
+    from stereo.calibration import RigToEnu
+
+    R = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # camera -y (up) -> ENU z
+    return calib.with_rig_to_enu(RigToEnu(R, np.array([10.0, -400.0, 250.0])))
+
+
+def _locate_output(tmp_path, capsys, calib, vis_left):
+    tip = np.array([60.0, 10.0, 420.0])
+    # leaning towards the cameras: an up hint taken as the rig's +z (forward) would pick the wrong end
+    pts = stylus_points(tip, [0.2, -1.0, -0.4], calib.stylus.marker_offsets_mm)
+    pairs = [render_markers(calib, pts, seed=20 + k, visible_left=vis) for k, vis in enumerate(vis_left)]
+    left = _write_sequence(tmp_path / "L", [p[0] for p in pairs])
+    right = _write_sequence(tmp_path / "R", [p[1] for p in pairs])
+    calib.save(tmp_path / "calib.json")
+    rc = main(["stereo", "locate", "--left", left, "--right", right, "--calib", str(tmp_path / "calib.json"),
+               "--frames", str(len(pairs))])
+    cap = capsys.readouterr()
+    assert rc == 0, cap
+    return tip, cap.out + cap.err
+
+
+def test_locate_reports_the_rig_frame_tip_with_three_markers(tmp_path, capsys):
+    calib = _camera_up(SyntheticRig().calibration())
+    tip, out = _locate_output(tmp_path, capsys, calib, [None] * 3)
+    located = np.array([float(x) for x in out.split()[0].split(",")])
+    assert np.linalg.norm(located - tip) < 1.0
+    assert "3 frames (0 with two markers)" in out
+
+
+def test_locate_reports_the_rig_frame_tip_with_two_markers_under_the_enu_up_hint(tmp_path, capsys):
+    calib = _camera_up(SyntheticRig().calibration())
+    hide_far = np.array([True, True, False])  # only the 30 and 55 mm markers: the ends are ambiguous
+    tip, out = _locate_output(tmp_path, capsys, calib, [None] + [hide_far] * 3)
+    located = np.array([float(x) for x in out.split()[0].split(",")])
+    assert "4 frames (3 with two markers)" in out
+    assert np.linalg.norm(located - tip) < 1.0
+
+
+def test_locate_before_register_uses_the_camera_up_in_the_rig_frame(tmp_path, capsys):
+    calib = SyntheticRig().calibration()  # rig_to_enu not registered yet
+    hide_far = np.array([True, True, False])
+    tip, out = _locate_output(tmp_path, capsys, calib, [None] + [hide_far] * 3)
+    located = np.array([float(x) for x in out.split()[0].split(",")])
+    assert np.linalg.norm(located - tip) < 1.0
+    assert "no rig_to_enu yet" in out
+
+
+def test_calibrate_command_takes_a_charuco_board(tmp_path, capsys):
+    from stereo.calibration import BoardSpec
+    from stereo.synthetic import board_pairs
+
+    rig = SyntheticRig(dist=(-0.08, 0.02, 0.0, 0.0, 0.0))
+    for side in ("L", "R"):
+        (tmp_path / side).mkdir()
+    for k, (l, r) in enumerate(board_pairs(rig, BoardSpec("charuco", 10, 7, 20.0, 15.0), 8, seed=3)):
+        cv2.imwrite(str(tmp_path / "L" / f"{k:02d}.png"), l)
+        cv2.imwrite(str(tmp_path / "R" / f"{k:02d}.png"), r)
+    out = tmp_path / "calib.json"
+    rc = main(["stereo", "calibrate", "--left", str(tmp_path / "L"), "--right", str(tmp_path / "R"),
+               "--board", "charuco:10x7", "--square-mm", "20", "--marker-mm", "15", "--marker-diameter-mm", "10",
+               "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    assert "used 8/8 pairs" in capsys.readouterr().out
+    calib = StereoCalibration.load(out)
+    assert abs(calib.baseline_mm - 150.0) < 1.0 and abs(calib.left.dist[0] + 0.08) < 0.015
+    assert calib.stylus.marker_diameter_mm == 10.0
+
+
+def test_run_command_reopens_cameras_that_stop_delivering(tmp_path, capsys):
+    import socket
+
+    calib = SyntheticRig().calibration()
+    calib.save(tmp_path / "calib.json")
+    pairs = [render_markers(calib, stylus_points(np.array([60.0 + k, 10.0, 420.0]), [0.1, -1.0, 0.2],
+                                                 calib.stylus.marker_offsets_mm), seed=k) for k in range(2)]
+    left = _write_sequence(tmp_path / "L", [p[0] for p in pairs])  # two pairs, then the "camera" stops
+    right = _write_sequence(tmp_path / "R", [p[1] for p in pairs])
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    try:
+        host, port = rx.getsockname()
+        rc = main(["stereo", "run", "--left", left, "--right", right, "--calib", str(tmp_path / "calib.json"),
+                   "--to", f"{host}:{port}", "--frames", "4", "--rate", "200", "--reopen-s", "0"])
+    finally:
+        rx.close()
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    assert "frames 4 sent 4" in cap.out and "reopened 1" in cap.out
+    assert "reopening the cameras" in cap.err
+
+
+def test_run_command_gives_up_after_max_reopens(tmp_path, capsys):
+    calib = SyntheticRig().calibration()
+    calib.save(tmp_path / "calib.json")
+    img = render_markers(calib, stylus_points(np.array([60.0, 10.0, 420.0]), [0.1, -1.0, 0.2],
+                                              calib.stylus.marker_offsets_mm), seed=0)
+    left = _write_sequence(tmp_path / "L", [img[0]])
+    right = _write_sequence(tmp_path / "R", [img[1]])
+    rc = main(["stereo", "run", "--left", left, "--right", right, "--calib", str(tmp_path / "calib.json"),
+               "--to", "127.0.0.1:9", "--frames", "5", "--rate", "200", "--reopen-s", "0", "--max-reopens", "0"])
+    assert rc == 1
+    assert "gave up after 0 reopenings" in capsys.readouterr().err
+
+
+def test_render_scene_then_run_on_the_rendered_pairs(tmp_path, capsys):
+    import socket
+
+    from fusiond.protocol import decode
+
+    assert main(["stereo", "render", "scene", "--out", str(tmp_path / "s"), "--count", "3", "--distractors"]) == 0
+    assert "3 scene pairs" in capsys.readouterr().out
+    truth = list(csv.DictReader(open(tmp_path / "s" / "truth.csv")))
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(5.0)
+    try:
+        host, port = rx.getsockname()
+        assert main(["stereo", "run", "--left", str(tmp_path / "s" / "left" / "%03d.png"),
+                     "--right", str(tmp_path / "s" / "right" / "%03d.png"), "--calib", str(tmp_path / "s" / "calib.json"),
+                     "--to", f"{host}:{port}", "--frames", "3", "--rate", "50"]) == 0
+        msgs = [decode(rx.recv(2048)) for _ in range(3)]
+    finally:
+        rx.close()
+    for m, row in zip(msgs, truth):
+        assert np.linalg.norm(np.array(m.p) - [float(row[c]) for c in ("x_rig", "y_rig", "z_rig")]) < 1.0
+
+
+def test_render_boards_writes_pairs_calibrate_accepts(tmp_path, capsys):
+    assert main(["stereo", "render", "boards", "--out", str(tmp_path / "b"), "--count", "6",
+                 "--board", "charuco:10x7", "--dist=-0.08,0.02"]) == 0
+    capsys.readouterr()
+    assert main(["stereo", "calibrate", "--left", str(tmp_path / "b" / "left"), "--right", str(tmp_path / "b" / "right"),
+                 "--board", "charuco:10x7", "--square-mm", "20", "--out", str(tmp_path / "c.json")]) == 0
+    assert "used 6/6 pairs" in capsys.readouterr().out
