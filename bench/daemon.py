@@ -65,6 +65,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from fusiond import protocol  # noqa: E402
+from fusiond.client import sub_datagram  # noqa: E402
 from fusiond.service.status_cli import StatusUnavailable, query  # noqa: E402
 from fusiond.sim import SimConfig, simulate  # noqa: E402
 
@@ -237,8 +238,9 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
         client.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
         client.bind(("127.0.0.1", 0))
         client.settimeout(0.2)
-        client.sendto(protocol.encode(protocol.Sub(None)), ("127.0.0.1", publish))
+        client.sendto(sub_datagram(None), ("127.0.0.1", publish))
         received: list = []
+        cookie: list = [None]  # the daemon's return-address cookie, echoed in every sub
         stop = threading.Event()
 
         def receive() -> None:
@@ -246,13 +248,18 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
             recv, clock = client.recv, time.time_ns
             while not stop.is_set():
                 if time.monotonic() - last_sub > 1.0:
-                    client.sendto(protocol.encode(protocol.Sub(None)), ("127.0.0.1", publish))
+                    client.sendto(sub_datagram(None, cookie[0]), ("127.0.0.1", publish))
                     last_sub = time.monotonic()
                 try:
                     data = recv(2048)
                 except OSError:
                     continue
                 received.append((clock() // 1000, data))
+                if len(data) < 100 and b"ack" in data:  # an ack (poses are longer): keep its cookie
+                    try:
+                        cookie[0] = getattr(protocol.decode(data), "ck", None) or cookie[0]
+                    except protocol.ProtocolError:
+                        pass
 
         rx = threading.Thread(target=receive, daemon=True)
         rx.start()

@@ -31,6 +31,7 @@ import msgpack
 import numpy as np
 
 from fusiond import protocol
+from fusiond.client import sub_datagram
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -104,13 +105,14 @@ class _Client:
         self.sock.settimeout(0.05)
         self.poses: list[protocol.Pose] = []
         self.acked = False
+        self.ck = None  # the daemon's return-address cookie, echoed in every sub
         self.last_sub = 0.0
 
     def pump(self, until: float) -> None:
         while time.monotonic() < until:
             now = time.monotonic()
             if now - self.last_sub >= 1.0:
-                self.sock.sendto(protocol.encode(protocol.Sub(None)), self.publish)
+                self.sock.sendto(sub_datagram(None, self.ck), self.publish)
                 self.last_sub = now
             try:
                 data, _ = self.sock.recvfrom(2048)
@@ -125,7 +127,11 @@ class _Client:
             if isinstance(msg, protocol.Pose):
                 self.poses.append(msg)
             elif isinstance(msg, protocol.Ack):
-                self.acked = True
+                self.acked = msg.lease_s > 0
+                if msg.ck is not None:
+                    self.ck = msg.ck
+                    if not self.acked:
+                        self.last_sub = 0.0  # a cookie challenge: echo it at once
 
     def close(self) -> None:
         try:

@@ -172,12 +172,17 @@ class Pose:
 
 @dataclass(frozen=True, slots=True)
 class Sub:
-    """Subscription (lease of :data:`LEASE_S` s); ``dev`` None means all styluses."""
+    """Subscription (lease of :data:`LEASE_S` s); ``dev`` None means all styluses.
+
+    ``ck`` (wire key ``ck``, optional bytes): the return-address cookie of the daemon's
+    latest ``ack``, echoed; see PROTOCOL.md "Return-address check".
+    """
 
     dev: int | None
     seq: int | None = None
     ts: int | None = None
     tx: int | None = None
+    ck: bytes | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -192,13 +197,17 @@ class Unsub:
 
 @dataclass(frozen=True, slots=True)
 class Ack:
-    """Answer to each ``sub``."""
+    """Answer to each ``sub``; ``lease_s`` 0 (with ``ck``): no lease yet, echo ``ck`` in the next ``sub``.
+
+    ``ck`` (wire key ``ck``, optional bytes): the return-address cookie the client echoes.
+    """
 
     lease_s: int = LEASE_S
     dev: int | None = None
     seq: int | None = None
     ts: int | None = None
     tx: int | None = None
+    ck: bytes | None = None
 
 
 Message = Union[Imu, Dmp, Pos, Pose, Sub, Unsub, Ack]
@@ -269,6 +278,8 @@ def to_dict(msg: Message) -> dict:
         _opt(d, "seq", msg.seq)
         _opt(d, "ts", msg.ts)
         _opt(d, "tx", msg.tx)
+        if tm is not Unsub:
+            _opt(d, "ck", None if msg.ck is None else bytes(msg.ck))
     else:
         raise TypeError(f"not a protocol message: {msg!r}")
     return d
@@ -487,10 +498,25 @@ def _client_tail(d: dict) -> tuple:
     )
 
 
+MAX_COOKIE = 64  # bytes of a ck
+
+
+def _opt_cookie(d: dict) -> bytes | None:
+    """The optional ``ck`` (MessagePack bin, at most :data:`MAX_COOKIE` bytes)."""
+    ck = d.get("ck")
+    if ck is None:
+        return None
+    if type(ck) is not bytes:
+        raise ProtocolError("bad_type", "ck must be bin")
+    if len(ck) > MAX_COOKIE:
+        raise ProtocolError("out_of_range", f"ck longer than {MAX_COOKIE} bytes")
+    return ck
+
+
 def _sub(d: dict, limits: Limits) -> Sub:
     if "dev" not in d:
         raise ProtocolError("missing_key", "dev")
-    return Sub(_client_dev(d), *_client_tail(d))
+    return Sub(_client_dev(d), *_client_tail(d), _opt_cookie(d))
 
 
 def _unsub(d: dict, limits: Limits) -> Unsub:
@@ -498,7 +524,7 @@ def _unsub(d: dict, limits: Limits) -> Unsub:
 
 
 def _ack(d: dict, limits: Limits) -> Ack:
-    return Ack(_int(d, "lease_s", 0, 3600), _client_dev(d), *_client_tail(d))
+    return Ack(_int(d, "lease_s", 0, 3600), _client_dev(d), *_client_tail(d), _opt_cookie(d))
 
 
 _PARSERS = {"imu": _imu, "dmp": _dmp, "pos": _pos, "pose": _pose, "sub": _sub, "unsub": _unsub, "ack": _ack}

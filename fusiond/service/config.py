@@ -253,12 +253,21 @@ class PublishConfig:
         Cap on simultaneous subscribers (distinct client addresses).
     static : tuple of StaticDestination
         Destinations that always receive poses (``"HOST:PORT"`` strings or tables).
+    require_cookie : bool
+        A ``sub`` starts a lease only once it echoes the return-address cookie of the
+        daemon's ``ack`` (no amplification by forged source addresses;
+        :mod:`fusiond.service.cookies`). False: any allowed ``sub`` starts a lease (clients
+        older than the check).
+    cookie_exempt_loopback : bool
+        Clients on loopback need no cookie (they cannot be forged from the network).
     """
 
     listen: str = field(default=DEFAULT_PUBLISH, metadata=_check(_hostport))
     clients: tuple[str, ...] = field(default=LOOPBACK_NETS, metadata=_check(_networks))
     max_subscribers: int = field(default=16, metadata=_check(_positive))
     static: tuple[StaticDestination, ...] = ()
+    require_cookie: bool = True
+    cookie_exempt_loopback: bool = True
 
 
 @dataclass(frozen=True)

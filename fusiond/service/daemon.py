@@ -46,6 +46,7 @@ from fusiond.core.overload import merge_stale
 from fusiond.core.poses import pose_datagram
 from fusiond.protocol import LEASE_S, MAX_DATAGRAM, SENSOR_TYPES, Ack, Dmp, Imu, Pos, ProtocolError, Sub, Unsub, decode, encode
 from fusiond.service.access import AllowList, LeaseTable, SenderPolicy
+from fusiond.service.cookies import ReturnCheck
 from fusiond.service.config import ConfigError, DaemonConfig, parse_hostport
 from fusiond.service.sdnotify import Notifier
 from fusiond.service.stats import LatencyWindow, SourceStats, new_reason_counts
@@ -387,6 +388,7 @@ class Daemon:
         self._last_rate_check = 0.0
         self.warnings: dict[str, str] = {}  # key -> message, in the status document and logged once
         self.leases = LeaseTable(cfg.publish.max_subscribers, LEASE_S * 1_000_000)
+        self.cookies = ReturnCheck()  # return-address check of sub (fusiond.service.cookies)
         self._apply_live(cfg)
 
     # -- live-applicable parts of the config --------------------------------
@@ -396,6 +398,8 @@ class Daemon:
         self.policy = SenderPolicy(allow.networks("imu"), allow.networks("dmp"), allow.networks("pos"))
         self.clients = AllowList(cfg.publish.clients)
         self.leases.max_subscribers = cfg.publish.max_subscribers
+        self.cookies.required = cfg.publish.require_cookie
+        self.cookies.exempt_loopback = cfg.publish.cookie_exempt_loopback
         self.batch_max = cfg.ingest.batch_max
         self.drain_max = max(cfg.ingest.drain_max, cfg.ingest.batch_max)
         self.max_age_us = int(round(cfg.ingest.max_imu_age_ms * 1000))
@@ -664,11 +668,21 @@ class Daemon:
         tm = type(msg)
         if tm is Sub:
             self.subs_received += 1
+            cookies = self.cookies
+            if not cookies.admit(addr, msg.ck, now):
+                # return address not proven: a cookie, never more bytes than received (no amplification)
+                ack = encode(Ack(0, msg.dev, msg.seq, ck=cookies.cookie(addr, now)))
+                if len(ack) <= len(data):
+                    self._sendto(self.publish_sock, ack, addr)
+                else:
+                    cookies.counts["too_short"] += 1
+                return
             refused = self.leases.subscribe(addr, msg.dev, now)
             if refused:
                 self.rejected[refused] += 1
                 return
-            self._sendto(self.publish_sock, encode(Ack(LEASE_S, msg.dev, msg.seq)), addr)
+            ck = None if msg.ck is None else cookies.cookie(addr, now)  # a client that echoes gets a fresh one
+            self._sendto(self.publish_sock, encode(Ack(LEASE_S, msg.dev, msg.seq, ck=ck)), addr)
         elif tm is Unsub:
             self.leases.unsubscribe(addr, msg.dev)
         else:
@@ -707,6 +721,7 @@ class Daemon:
             "send_errors": dict(self.send_errors),
             "socket_errors": dict(self.socket_errors),
             "static_destinations": len(self.static_cfg),
+            "cookies": self.cookies.status(),
             "leases": [{"addr": f"{lease.addr[0]}:{lease.addr[1]}", "dev": lease.dev,
                         "expires_in_s": round((lease.expires_us - now) / 1e6, 2)} for lease in self.leases.leases()],
             "ingest": _sockname(self.ingest_sock) or self.cfg.ingest.listen,
@@ -1036,7 +1051,8 @@ def _merge_live(old: DaemonConfig, new: DaemonConfig) -> DaemonConfig:
     return r(old,
              ingest=r(old.ingest, allow=new.ingest.allow, batch_max=new.ingest.batch_max),
              publish=r(old.publish, clients=new.publish.clients, max_subscribers=new.publish.max_subscribers,
-                       static=new.publish.static),
+                       static=new.publish.static, require_cookie=new.publish.require_cookie,
+                       cookie_exempt_loopback=new.publish.cookie_exempt_loopback),
              limits=new.limits, log=new.log, source=new.source)
 
 

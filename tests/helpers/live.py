@@ -9,7 +9,8 @@ import sys
 import threading
 import time
 
-from fusiond.protocol import Pose, Sub, decode, encode
+from fusiond.client import sub_datagram
+from fusiond.protocol import Pose, decode
 from fusiond.service.status_cli import StatusUnavailable, query
 
 SYSTEMD_VARS = ("RUNTIME_DIRECTORY", "NOTIFY_SOCKET", "WATCHDOG_USEC")
@@ -66,10 +67,11 @@ class PoseReceiver(threading.Thread):
         self.poses: list[Pose] = []
         self.rx_us: list[int] = []  # receive instant of each pose, us (wall clock)
         self.acks = 0
+        self.ck = None  # the daemon's return-address cookie, echoed in every sub
         self.stop = threading.Event()
 
     def subscribe(self) -> None:
-        self.sock.sendto(encode(Sub(None)), self.addr)
+        self.sock.sendto(sub_datagram(None, self.ck), self.addr)
 
     def run(self) -> None:
         last_sub = 0.0
@@ -88,6 +90,10 @@ class PoseReceiver(threading.Thread):
                 self.rx_us.append(t)
             else:
                 self.acks += 1
+                if getattr(msg, "ck", None) is not None:
+                    challenged, self.ck = msg.lease_s == 0, msg.ck
+                    if challenged:
+                        self.subscribe()
         self.sock.close()
 
 
