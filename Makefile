@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml setup.py fusiond/core/_ekf.c
 	$(PY) -m pip install --quiet --upgrade pip
 	@# torch first and pinned: an unpinned torch would pull a CUDA build of several GB
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[train,stereo,serial,test]'
+	$(PY) -m pip install --quiet -e '.[train,stereo,serial,test,foxglove]'
 	@touch $(STAMP)
 
 venv: $(STAMP)

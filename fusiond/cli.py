@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "status": ("fusiond.service.status_cli", "print the daemon's health (status socket)"),
     "replay": ("fusiond.replay", "run the fusion core over a recording"),
     "simulate": ("fusiond.sim.cli", "simulate the controllers: stream over UDP or write an MCAP session"),
+    "convert": ("fusiond.foxglove_convert", "write a recording with Foxglove's schemas (opens in Foxglove)"),
     "summarize": ("fusiond.recording_cli", "summarise a recording: duration, rates, gaps"),
     "train": ("fusiond.learn.train", "train OCasLSTM / PCasLSTM on recordings"),
     "evaluate": ("fusiond.learn.evaluate", "Table 1 / Fig. 5 and baselines on the test split"),

@@ -507,6 +507,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     pace.add_argument("--speed", type=float, default=None, metavar="X", help="pace at X times real time")
     pace.add_argument("--fast", action="store_true", help="as fast as possible (the default)")
     parser.add_argument("--out", metavar="FILE", help="write the poses to a .csv or .mcap file")
+    parser.add_argument("--foxglove", action="store_true",
+                        help="with --out X.mcap: write the fused track with Foxglove's schemas (opens in Foxglove) "
+                             "instead of pose datagrams")
     parser.add_argument("--model", default=None, metavar="DIR",
                         help="directory of the ONNX cells (default: the shipped models/)")
     bar = parser.add_mutually_exclusive_group()
@@ -544,6 +547,8 @@ def main(args: argparse.Namespace) -> int:
         out = check_out_path(args.out) if args.out else None
     except ValueError as exc:
         return _err(str(exc))
+    if getattr(args, "foxglove", False) and (out is None or out.suffix != ".mcap"):
+        return _err("--foxglove needs --out FILE.mcap")
     info = open_recording(args.recording, "replay")
     if info is None:
         from fusiond.recording import EXIT_BAD_RECORDING
@@ -551,6 +556,13 @@ def main(args: argparse.Namespace) -> int:
         return EXIT_BAD_RECORDING
     with truncation_as_lines("replay", {info.path}):
         return _main(args, Path(info.path), out)
+
+
+def rec_meta(path: Path) -> dict:
+    """The recording's metadata (for its decode limits)."""
+    from fusiond.recording import read_metadata
+
+    return read_metadata(path)
 
 
 def _main(args: argparse.Namespace, path: Path, out: Path | None) -> int:
@@ -574,7 +586,11 @@ def _main(args: argparse.Namespace, path: Path, out: Path | None) -> int:
         return _err(str(exc))
     if res.datagrams == 0:
         return _err(f"{path}: no sensor datagram (imu, dmp or pos) in it: nothing to replay")
-    if out is not None:
+    if out is not None and getattr(args, "foxglove", False):
+        from fusiond.foxglove_convert import write_foxglove_poses
+
+        write_foxglove_poses(out, res.poses, limits_from_metadata(rec_meta(path)))
+    elif out is not None:
         write_poses(out, res.poses, {"recording": str(path)})
     rec = load_recording(path)
     acc = accuracy_against_truth(path, res.poses, rec)
