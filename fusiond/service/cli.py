@@ -41,12 +41,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", choices=LOG_LEVELS, help="log level (default info)")
     parser.add_argument("--core", choices=("fusion", "hold"),
                         help="fusion (default) or hold: the benchmark floor, the newest fixes per IMU datagram, no model")
+    parser.add_argument("--foxglove", metavar="[HOST:]PORT",
+                        help="serve the live view (Foxglove WebSocket protocol) here, e.g. 8765 (default off; "
+                             "open ws://HOST:PORT in Foxglove)")
 
 
 def _overrides(args: argparse.Namespace) -> dict:
     return {"ingest": args.ingest, "publish": args.publish, "status_socket": args.status_socket,
             "model": args.model, "record": args.record, "log_level": args.log_level,
-            "core": getattr(args, "core", None)}
+            "core": getattr(args, "core", None), "foxglove": getattr(args, "foxglove", None)}
 
 
 def build_config(args: argparse.Namespace) -> tuple[DaemonConfig, str | None]:

@@ -311,6 +311,40 @@ class RecordConfig:
     path: str | None = None
 
 
+def _view_listen(value: str | None) -> str | None:
+    """``[HOST:]PORT`` of the Foxglove live view (HOST default 127.0.0.1), or None (off)."""
+    if value is None or value == "":
+        return None
+    text = value if ":" in value else f"127.0.0.1:{value}"
+    parse_hostport(text)
+    return text
+
+
+def _view_hz(value: float) -> float:
+    if not 1.0 <= value <= 100.0:
+        raise ValueError(f"must be within 1-100 Hz, got {value:g}")
+    return value
+
+
+@dataclass(frozen=True)
+class FoxgloveConfig:
+    """The Foxglove live view (``fusiond run --foxglove [HOST:]PORT``; off by default).
+
+    Attributes
+    ----------
+    listen : str or None
+        ``HOST:PORT`` of its WebSocket server (Foxglove's protocol; ``PORT`` alone: 127.0.0.1), None: off.
+    view_hz : float
+        Rate the fused poses and the scene are handed to the view, Hz (decimated from the tick rate).
+    cameras_mm : tuple of (x, y, z)
+        Camera positions in the fusion frame, mm, shown in the scene (from the stereo rig's registration).
+    """
+
+    listen: str | None = field(default=None, metadata=_check(_view_listen))
+    view_hz: float = field(default=50.0, metadata=_check(_view_hz))
+    cameras_mm: tuple[tuple[float, ...], ...] = ()
+
+
 @dataclass(frozen=True)
 class LogConfig:
     """``level``: one of debug, info, warning, error, critical."""
@@ -333,6 +367,7 @@ class DaemonConfig:
     model: ModelConfig = ModelConfig()
     core: CoreConfig = CoreConfig()
     record: RecordConfig = RecordConfig()
+    foxglove: FoxgloveConfig = FoxgloveConfig()
     log: LogConfig = LogConfig()
     fusion: tuple[tuple[str, Any], ...] = ()
     limits: tuple[tuple[str, Any], ...] = ()
@@ -583,7 +618,8 @@ def resolve_config_path(flag: str | None) -> str | None:
 
 def apply_overrides(cfg: DaemonConfig, *, ingest: str | None = None, publish: str | None = None,
                     status_socket: str | None = None, model: str | None = None, record: str | None = None,
-                    log_level: str | None = None, core: str | None = None) -> DaemonConfig:
+                    log_level: str | None = None, core: str | None = None,
+                    foxglove: str | None = None) -> DaemonConfig:
     """Return ``cfg`` with the command-line flags that were given (not None) applied.
 
     Raises
@@ -623,6 +659,11 @@ def apply_overrides(cfg: DaemonConfig, *, ingest: str | None = None, publish: st
             cfg = r(cfg, log=r(cfg.log, level=_log_level(log_level)))
     except ValueError as exc:
         raise ConfigError(src, "--log-level", str(exc)) from None
+    try:
+        if foxglove is not None:
+            cfg = r(cfg, foxglove=r(cfg.foxglove, listen=_view_listen(foxglove)))
+    except ValueError as exc:
+        raise ConfigError(src, "--foxglove", str(exc)) from None
     if ingest is not None or publish is not None:
         _check_listen_clash(cfg, src, "--publish" if publish is not None else "--ingest")
     return cfg

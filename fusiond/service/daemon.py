@@ -389,6 +389,7 @@ class Daemon:
         self.warnings: dict[str, str] = {}  # key -> message, in the status document and logged once
         self.leases = LeaseTable(cfg.publish.max_subscribers, LEASE_S * 1_000_000)
         self.cookies = ReturnCheck()  # return-address check of sub (fusiond.service.cookies)
+        self.view = None  # the Foxglove live view (fusiond.service.foxglove_view), with --foxglove
         self._apply_live(cfg)
 
     # -- live-applicable parts of the config --------------------------------
@@ -722,6 +723,7 @@ class Daemon:
             "socket_errors": dict(self.socket_errors),
             "static_destinations": len(self.static_cfg),
             "cookies": self.cookies.status(),
+            "foxglove": None if self.view is None else self.view.url,
             "leases": [{"addr": f"{lease.addr[0]}:{lease.addr[1]}", "dev": lease.dev,
                         "expires_in_s": round((lease.expires_us - now) / 1e6, 2)} for lease in self.leases.leases()],
             "ingest": _sockname(self.ingest_sock) or self.cfg.ingest.listen,
@@ -827,6 +829,16 @@ class Daemon:
         except ConfigError as exc:
             raise StartupError(EXIT_CONFIG, str(exc)) from None
         self._warn_open_ingest()
+        if cfg.foxglove.listen:  # the live view: hooks around publish/_admit, its own timer (off the tick path)
+            try:
+                from fusiond.service.foxglove_view import start_view
+
+                self.view = start_view(self, loop)
+            except ImportError as exc:
+                raise StartupError(EXIT_FAILURE, f"--foxglove needs the Foxglove SDK ({exc}): "
+                                                 "pip install -e '.[foxglove]'") from None
+            except Exception as exc:
+                raise StartupError(EXIT_FAILURE, f"cannot serve the live view on {cfg.foxglove.listen}: {exc}") from None
         # stage 4: status socket, signals, ready
         self._prepare_status_path()
         try:
@@ -1001,6 +1013,8 @@ class Daemon:
         for t in self._transports:  # no datagram is handled after this: nothing is half-done
             t.close()
         self._transports.clear()
+        if self.view is not None:
+            self.view.close()
         if self._status_server is not None:
             self._status_server.close()
             try:
@@ -1041,6 +1055,8 @@ class Daemon:
                 s.close()
         if self.recorder is not None:
             self.recorder.close()
+        if self.view is not None:
+            self.view.close()
 
 
 def _merge_live(old: DaemonConfig, new: DaemonConfig) -> DaemonConfig:

@@ -1,0 +1,135 @@
+"""The daemon's live view: a Foxglove WebSocket server (``fusiond run --foxglove [HOST:]PORT``).
+
+It costs the tick path a dictionary store per published pose and a list append per fix, nothing
+more: :meth:`LiveView.attach` wraps the daemon's ``publish`` (keeping each stylus's newest pose) and
+``_admit`` (keeping the stereo fixes and DMP orientations as they arrive), and a timer on the event
+loop hands them to the Foxglove SDK at ``[foxglove] view_hz`` (50 Hz: the poses decimated from the
+tick rate, every fix as it came), the scene at 10 Hz and the status document once a second.  The SDK
+serializes and serves from its own (Rust) threads.  Topics: :mod:`fusiond.foxglove_log`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+from fusiond.protocol import Dmp, Pos
+
+log = logging.getLogger("fusiond")
+
+SCENE_EVERY = 5  # view ticks per scene (10 Hz at 50 Hz)
+
+
+class LiveView:
+    """Foxglove server + channels fed from the daemon, off its hot path.
+
+    Parameters
+    ----------
+    daemon : fusiond.service.daemon.Daemon
+        The daemon (its ``publish``, ``_admit`` and ``status_document``).
+    cfg : fusiond.service.config.FoxgloveConfig
+        ``listen``, ``view_hz``, ``cameras_mm``.
+    """
+
+    def __init__(self, daemon, cfg) -> None:
+        import foxglove
+
+        from fusiond.foxglove_log import FoxgloveLog
+        from fusiond.service.config import parse_hostport
+
+        host, port = parse_hostport(cfg.listen)
+        self.daemon = daemon
+        self.period_s = 1.0 / cfg.view_hz
+        self.context = foxglove.Context()
+        lim = daemon.limits
+        self.log = FoxgloveLog(self.context, (lim.workspace_min, lim.workspace_max), cfg.cameras_mm)
+        self.server = foxglove.start_server(name="fusiond", host=host, port=port, context=self.context)
+        self.port = self.server.port
+        self.host = host
+        self.latest: dict = {}  # dev -> newest PoseEstimate (the publish wrapper writes it)
+        self.fixes: list = []  # (msg, arrival_us) of pos / dmp (the _admit wrapper appends)
+        self._handle = None
+        self._ticks = 0
+        self._last_status = 0.0
+        self.logged = 0
+
+    @property
+    def url(self) -> str:
+        """``ws://HOST:PORT`` of the server (what to open in Foxglove)."""
+        return f"ws://{self.host}:{self.port}"
+
+    def attach(self, loop) -> None:
+        """Wrap the daemon's ``publish`` and ``_admit`` and start the view timer on ``loop``."""
+        d = self.daemon
+        publish, admit = d.publish, d._admit
+        latest = self.latest
+        view = self
+
+        def publish_and_view(poses) -> None:
+            publish(poses)
+            for pe in poses:
+                latest[pe.dev] = pe
+
+        def admit_and_view(data, addr, now):
+            msg = admit(data, addr, now)
+            if msg is not None and (type(msg) is Pos or type(msg) is Dmp):
+                view.fixes.append((msg, now))
+            return msg
+
+        d.publish = publish_and_view
+        d._admit = admit_and_view
+        self._loop = loop
+        self._handle = loop.call_later(self.period_s, self._tick)
+
+    def _tick(self) -> None:
+        try:
+            self.flush()
+        except Exception:  # the view must never stop the daemon
+            log.exception("live view: logging failed")
+        self._handle = self._loop.call_later(self.period_s, self._tick)
+
+    def flush(self, now_us: int | None = None) -> None:
+        """Hand what arrived since the last call to the SDK (the fixes, the newest poses, scene, status)."""
+        now = time.time_ns() // 1000 if now_us is None else now_us
+        fl = self.log
+        fixes, self.fixes = self.fixes, []
+        for msg, t in fixes:
+            if type(msg) is Pos:
+                if msg.p is not None:
+                    fl.stereo(msg.dev, msg.ts, msg.p, t)
+            else:
+                fl.dmp(msg.dev, msg.ts, msg.q, t)
+        latest = self.latest
+        if latest:
+            poses = list(latest.values())
+            latest.clear()
+            for pe in poses:
+                fl.pose(pe.dev, pe.ts_us, pe.p, pe.q, pe.p_sigma_mm, pe.q_sigma_deg, pe.m, None, now)
+                self.logged += 1
+        self._ticks += 1
+        if self._ticks % SCENE_EVERY == 0 and fl.last:
+            fl.scene(now, now)
+        mono = time.monotonic()
+        if mono - self._last_status >= 1.0:
+            self._last_status = mono
+            fl.status(self.daemon.status_document(), now)
+            if not fl.last and fl.workspace_mm is not None:
+                fl.scene(now, now)  # the box before any stylus
+
+    def close(self) -> None:
+        """Stop the timer and the server."""
+        if self._handle is not None:
+            self._handle.cancel()
+        try:
+            self.server.stop()
+        except Exception:
+            pass
+        self.log.close()
+
+
+def start_view(daemon, loop):
+    """Start the live view of ``daemon.cfg.foxglove`` on ``loop``; a :class:`LiveView`."""
+    view = LiveView(daemon, daemon.cfg.foxglove)
+    view.attach(loop)
+    log.info("live view (Foxglove) on %s: open it in Foxglove (Open connection > Foxglove WebSocket)", view.url)
+    return view
