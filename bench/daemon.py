@@ -41,6 +41,8 @@ Usage::
     python bench/daemon.py                                   # every configuration, 3 runs each
     python bench/daemon.py --only 1x200 --duration 20 --runs 1
     python bench/daemon.py --only hog --sched none           # the hog without real-time scheduling
+    python bench/daemon.py --only 1x200 --foxglove           # fusiond with the live view on (one Foxglove
+                                                             # client subscribed to every channel) beside off
 """
 
 from __future__ import annotations
@@ -208,9 +210,38 @@ def _sched_prefix(sched: str | None) -> list[str]:
     raise SystemExit(f"--sched: fifo:P, rr:P, nice:N or none, not {sched!r}")
 
 
+def _view_client(url: str, stop, counts: dict) -> None:
+    """A Foxglove WebSocket client (foxglove.sdk.v1) subscribed to every advertised channel, counting messages."""
+    import json
+
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
+        n = 0
+        while not stop.is_set():
+            try:
+                frame = ws.recv(timeout=0.2)
+            except TimeoutError:
+                continue
+            except ConnectionClosed:  # the daemon stopped
+                return
+            if isinstance(frame, str):
+                op = json.loads(frame)
+                if op.get("op") == "advertise":
+                    subs = []
+                    for ch in op["channels"]:
+                        n += 1
+                        subs.append({"id": n, "channelId": ch["id"]})
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+            else:
+                counts["messages"] = counts.get("messages", 0) + 1
+
+
 def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us: int = 0,
-             hog: bool = False, sched: str | None = None) -> dict:
-    """Stream ``session`` to one daemon (``core`` "fusion" or "hold"); what it did."""
+             hog: bool = False, sched: str | None = None, foxglove: bool = False) -> dict:
+    """Stream ``session`` to one daemon (``core`` "fusion" or "hold"; ``foxglove``: the live view on, one
+    client connected); what it did."""
     ingest, publish = _free_port(), _free_port()
     tmp = tempfile.mkdtemp(prefix="fusiond-bench-")
     sock_path = os.path.join(tmp, "status.sock")
@@ -221,6 +252,10 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
     cmd = _sched_prefix(sched) + [sys.executable, "-m", "fusiond", "run", "--ingest", f"127.0.0.1:{ingest}",
                                   "--publish", f"127.0.0.1:{publish}", "--status-socket", sock_path,
                                   "--log-level", "warning", "--core", core, "--config", cfg_path]
+    if foxglove:
+        cmd += ["--foxglove", "127.0.0.1:0"]
+    view_counts: dict = {}
+    view_stop = threading.Event()
     stop_hog = mp.Event()
     hogs = [mp.Process(target=_hog, args=(stop_hog,), daemon=True) for _ in range(os.cpu_count() or 1)] if hog else []
     for h in hogs:
@@ -263,6 +298,10 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
 
         rx = threading.Thread(target=receive, daemon=True)
         rx.start()
+        if foxglove:
+            viewer = threading.Thread(target=_view_client, args=((_status(sock_path) or {})["foxglove"], view_stop,
+                                                                 view_counts), daemon=True)
+            viewer.start()
         # the session is re-timed to start 1 s from now (same datagrams, same spacing)
         base = session.datagrams[0].arrival_us
         t0 = time.time() + 1.0
@@ -285,6 +324,7 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
         status = _status(sock_path) or {}
         stop.set()
         rx.join()
+        view_stop.set()
     finally:
         stop_hog.set()
         for h in hogs:
@@ -298,7 +338,9 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
             daemon.kill()
     span = CLK_TCK * (wall1 - wall0)
     cpu = ((cpu1[0] - cpu0[0]) / span, (cpu1[1] - cpu0[1]) / span)  # user, kernel: shares of one core
-    return _score(received, session, styluses, shift_us, late, startup_s, cpu, rss_peak, drops, status)
+    out = _score(received, session, styluses, shift_us, late, startup_s, cpu, rss_peak, drops, status)
+    out["view_messages"] = view_counts.get("messages", 0)
+    return out
 
 
 def _score(received, session, styluses, shift_us, late, startup_s, cpu, rss_peak, drops, status) -> dict:
@@ -357,6 +399,35 @@ def _median(rows: list, key: str) -> float:
     return statistics.median(r[key] for r in rows)
 
 
+def main_foxglove(args) -> int:
+    """``--foxglove``: fusiond with the live view off and on (one client), same sessions; CPU and lat ratios."""
+    for name, c in CONFIGS.items():
+        if args.only and name not in args.only:
+            continue
+        duration = args.duration or c["duration"]
+        print(f"\n== {name} --foxglove: {c['styluses']} stylus(es) x {c['imu_rate']} Hz, {duration:.0f} s, "
+              f"{args.runs} run(s), view off / on", flush=True)
+        rows: dict[str, list] = {"off": [], "on": []}
+        for i in range(args.runs):
+            session = simulate(args.seed + i, duration, c["styluses"], SimConfig(imu_rate_hz=c["imu_rate"]))
+            for key in ("off", "on"):
+                r = run_once("fusion", session, c["styluses"], args.config, c.get("slow_tick_us", 0),
+                             c.get("hog", False), args.sched if args.sched is not None else c.get("sched"),
+                             foxglove=key == "on")
+                rows[key].append(r)
+                extra = f", view messages {r['view_messages']}" if key == "on" else ""
+                print(f"  run {i + 1} view {key:<3} {_fmt(r)}{extra}", flush=True)
+        med = {k: {m: _median([r for r in v if r["valid"]] or v, m) for m in ("lat_p50_us", "lat_p99_us", "cpu_pct")}
+               for k, v in rows.items()}
+        off, on = med["off"], med["on"]
+        print(f"  medians: view off lat p50 {off['lat_p50_us']:.0f} us, p99 {off['lat_p99_us']:.0f} us, CPU "
+              f"{off['cpu_pct']:.1f} %; view on lat p50 {on['lat_p50_us']:.0f} us, p99 {on['lat_p99_us']:.0f} us, "
+              f"CPU {on['cpu_pct']:.1f} %")
+        print(f"  on / off: CPU {on['cpu_pct'] / off['cpu_pct']:.2f}x, lat p99 {on['lat_p99_us'] / off['lat_p99_us']:.2f}x "
+              f"({(on['lat_p99_us'] - off['lat_p99_us']):+.0f} us)")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", choices=sorted(CONFIGS), action="append", help="run this configuration (repeatable)")
@@ -367,7 +438,12 @@ def main() -> int:
                     help="the daemon's scheduling in the hog configuration: fifo:P, rr:P, nice:N or none "
                          "(default nice:-10, as the shipped unit)")
     ap.add_argument("--seed", type=int, default=101, help="first simulator seed (run i uses seed + i)")
+    ap.add_argument("--foxglove", action="store_true",
+                    help="compare fusiond with the live view on (one Foxglove client connected) against off, "
+                         "instead of fusiond against its floor")
     args = ap.parse_args()
+    if args.foxglove:
+        return main_foxglove(args)
     rt = _realtime(20)  # the receiver thread outranks the daemon and the hogs (the sender child: nice -20)
     print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; Python {platform.python_version()}; "
           f"Linux {platform.release()}; load generator and receiver "

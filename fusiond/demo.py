@@ -41,6 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default=None, help="model directory (default: shipped models/)")
     parser.add_argument("--figure", default="out/demo.png", help="where to write the summary figure")
     parser.add_argument("--no-figure", action="store_true", help="do not write the figure")
+    parser.add_argument("--foxglove", default="127.0.0.1:8765", metavar="[HOST:]PORT",
+                        help="serve the live view (Foxglove WebSocket) here when the SDK is installed; 'off': not")
 
 
 def _free_udp_port() -> int:
@@ -221,6 +223,25 @@ def _figure(path: str, client: _Client, sim: _Simulator) -> None:
     plt.close(fig)
 
 
+def _view_listen(arg: str) -> str | None:
+    """The ``--foxglove`` value for the daemon: ``arg`` (or an ephemeral port when its port is taken), None when
+    ``off`` or the SDK is missing."""
+    if arg == "off":
+        return None
+    try:
+        import foxglove  # noqa: F401
+    except ImportError:
+        return None
+    host, _, port = arg.rpartition(":")
+    host = host or "127.0.0.1"
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, int(port)))
+        except OSError:
+            return f"{host}:0"
+    return f"{host}:{port}"
+
+
 def main(args: argparse.Namespace) -> int:
     ingest = ("127.0.0.1", _free_udp_port())
     publish = ("127.0.0.1", _free_udp_port())
@@ -230,6 +251,9 @@ def main(args: argparse.Namespace) -> int:
            "--publish", f"{publish[0]}:{publish[1]}", "--status-socket", status_sock, "--log-level", "warning"]
     if args.model:
         cmd += ["--model", args.model]
+    view = _view_listen(getattr(args, "foxglove", "off"))
+    if view:
+        cmd += ["--foxglove", view]
     print(f"demo: starting the daemon: {' '.join(cmd[1:])}")
     daemon = subprocess.Popen(cmd)
     try:
@@ -242,6 +266,13 @@ def main(args: argparse.Namespace) -> int:
                 print("demo: the daemon did not answer on its status socket within 10 s", file=sys.stderr)
                 return 1
             time.sleep(0.05)
+        url = (_read_status(status_sock) or {}).get("foxglove")
+        if url:
+            print(f"demo: live view: open Foxglove (the desktop app, or https://app.foxglove.dev in a browser) > "
+                  f"Open connection > Foxglove WebSocket > {url}; then Layouts > Import "
+                  f"deploy/foxglove/fusiond-layout.json")
+        elif view is None and getattr(args, "foxglove", "off") != "off":
+            print("demo: no live view: the Foxglove SDK is not installed (pip install -e '.[foxglove]')")
         print(f"demo: daemon ready; simulating {args.styluses} stylus(es) for {args.duration:.0f} s "
               f"(seed {args.seed}) -> udp {ingest[1]}; client subscribed on udp {publish[1]}")
         client = _Client(publish)
