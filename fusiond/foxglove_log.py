@@ -96,6 +96,8 @@ class FoxgloveLog:
             else:
                 ch = getattr(self._C, kind)(topic, context=self.context)
             self._ch[topic] = ch
+        if not ch.has_sinks():  # nobody subscribed (live view without a client): build nothing
+            return _NOBODY
         self.counts[topic] = self.counts.get(topic, 0) + 1
         return ch
 
@@ -110,38 +112,51 @@ class FoxgloveLog:
         M = self.M
         log_ns = (ts_us if log_us is None else log_us) * 1000
         self.last[dev] = (ts_us, tuple(p), tuple(q))
-        self._channel(f"/stylus/{dev}/pose", "PoseInFrameChannel").log(
-            M.PoseInFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
-                          pose=M.Pose(position=_vec_m(M, p), orientation=_quat(M, q))), log_time=log_ns)
-        self._channel(f"/stylus/{dev}/sigma", "json").log(
-            {"ts_us": int(ts_us), "p_mm": [float(c) for c in p], "ps_mm": _num(ps), "qs_deg": _num(qs),
-             "m": int(m), "lat_us": None if lat_us is None else int(lat_us)}, log_time=log_ns)
+        ch = self._channel(f"/stylus/{dev}/pose", "PoseInFrameChannel")
+        if ch is not _NOBODY:
+            ch.log(
+                M.PoseInFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
+                              pose=M.Pose(position=_vec_m(M, p), orientation=_quat(M, q))), log_time=log_ns)
+        ch = self._channel(f"/stylus/{dev}/sigma", "json")
+        if ch is not _NOBODY:
+            ch.log(
+                {"ts_us": int(ts_us), "p_mm": [float(c) for c in p], "ps_mm": _num(ps), "qs_deg": _num(qs),
+                 "m": int(m), "lat_us": None if lat_us is None else int(lat_us)}, log_time=log_ns)
 
     def stereo(self, dev: int, ts_us: int, p, log_us: int) -> None:
         """A stereo position fix (mm) as it arrived at ``log_us``."""
         M = self.M
-        self._channel(f"/stylus/{dev}/stereo", "Point3InFrameChannel").log(
-            M.Point3InFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
-                            point=M.Point3(x=p[0] * M_PER_MM, y=p[1] * M_PER_MM, z=p[2] * M_PER_MM)),
-            log_time=log_us * 1000)
+        ch = self._channel(f"/stylus/{dev}/stereo", "Point3InFrameChannel")
+        if ch is not _NOBODY:
+            ch.log(
+                M.Point3InFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
+                                point=M.Point3(x=p[0] * M_PER_MM, y=p[1] * M_PER_MM, z=p[2] * M_PER_MM)),
+                log_time=log_us * 1000)
 
     def dmp(self, dev: int, ts_us: int, q, log_us: int) -> None:
         """A DMP orientation as it arrived at ``log_us``, placed at the stylus's newest fused tip."""
         M = self.M
         p = self.last.get(dev, (0, (0.0, 0.0, 0.0), None))[1]
-        self._channel(f"/stylus/{dev}/dmp", "PoseInFrameChannel").log(
-            M.PoseInFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
-                          pose=M.Pose(position=_vec_m(M, p), orientation=_quat(M, q))), log_time=log_us * 1000)
+        ch = self._channel(f"/stylus/{dev}/dmp", "PoseInFrameChannel")
+        if ch is not _NOBODY:
+            ch.log(
+                M.PoseInFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
+                              pose=M.Pose(position=_vec_m(M, p), orientation=_quat(M, q))), log_time=log_us * 1000)
 
     def truth(self, dev: int, ts_us: int, p, q, log_us: int) -> None:
         """Simulator ground truth (p mm, q)."""
         M = self.M
-        self._channel(f"/stylus/{dev}/truth", "PoseInFrameChannel").log(
-            M.PoseInFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
-                          pose=M.Pose(position=_vec_m(M, p), orientation=_quat(M, q))), log_time=log_us * 1000)
+        ch = self._channel(f"/stylus/{dev}/truth", "PoseInFrameChannel")
+        if ch is not _NOBODY:
+            ch.log(
+                M.PoseInFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
+                              pose=M.Pose(position=_vec_m(M, p), orientation=_quat(M, q))), log_time=log_us * 1000)
 
     def scene(self, ts_us: int, log_us: int | None = None) -> None:
         """The scene at ``ts_us``: workspace box, one cylinder per stylus (its newest fused pose), cameras."""
+        ch = self._channel("/scene", "SceneUpdateChannel")
+        if ch is _NOBODY:
+            return
         M = self.M
         stamp = _stamp(M, ts_us)
         ident = M.Quaternion(w=1.0, x=0.0, y=0.0, z=0.0)
@@ -174,18 +189,30 @@ class FoxgloveLog:
                 spheres=[M.SpherePrimitive(pose=M.Pose(position=_vec_m(M, c), orientation=ident),
                                            size=M.Vector3(x=0.03, y=0.03, z=0.03),
                                            color=M.Color(r=0.2, g=0.9, b=0.3, a=1.0))]))
-        self._channel("/scene", "SceneUpdateChannel").log(
-            M.SceneUpdate(entities=entities), log_time=(ts_us if log_us is None else log_us) * 1000)
+        ch.log(M.SceneUpdate(entities=entities), log_time=(ts_us if log_us is None else log_us) * 1000)
 
     def status(self, doc: dict, log_us: int) -> None:
         """The status document (JSON)."""
-        self._channel("/status", "json").log(json.loads(json.dumps(doc, default=str)), log_time=log_us * 1000)
+        ch = self._channel("/status", "json")
+        if ch is not _NOBODY:
+            ch.log(json.dumps(doc, default=str).encode(), log_time=log_us * 1000)
 
     def close(self) -> None:
         """Close the channels."""
         for ch in self._ch.values():
             ch.close()
         self._ch.clear()
+
+
+class _Nobody:
+    """Stands for a channel nobody listens to: logging to it costs a call."""
+
+    @staticmethod
+    def log(*args, **kwargs) -> None:
+        return None
+
+
+_NOBODY = _Nobody()
 
 
 def _num(x):
