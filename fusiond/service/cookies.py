@@ -87,6 +87,11 @@ class ReturnCheck:
         self.counts["challenged" if not ck else "bad_cookie"] += 1
         return False
 
+    def too_short(self) -> bool:
+        """Count a cookie-less ``sub`` too short to answer; True the first time (to log it once)."""
+        self.counts["too_short"] += 1
+        return self.counts["too_short"] == 1
+
     def status(self) -> dict:
         """``{"required", "exempt_loopback", "challenged", "validated", "too_short", "bad_cookie"}``."""
         return {"required": self.required, "exempt_loopback": self.exempt_loopback, **self.counts}

@@ -675,8 +675,10 @@ class Daemon:
                 ack = encode(Ack(0, msg.dev, msg.seq, ck=cookies.cookie(addr, now)))
                 if len(ack) <= len(data):
                     self._sendto(self.publish_sock, ack, addr)
-                else:
-                    cookies.counts["too_short"] += 1
+                elif cookies.too_short():  # first time: say why an old client hears nothing
+                    log.warning("a sub from %s:%s without the return-address cookie is too short to answer (a client "
+                                "older than the check?): it gets no poses; update it, or set [publish] "
+                                "require_cookie = false (docs/DEPLOY.md)", addr[0], addr[1])
                 return
             refused = self.leases.subscribe(addr, msg.dev, now)
             if refused:

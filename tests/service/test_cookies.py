@@ -73,6 +73,7 @@ def test_forged_sub_sends_victim_nothing_beyond_one_ack_no_larger_than_the_sub(t
             assert all(len(g) <= len(sub) for g in got)  # never more bytes than were received
             assert all(type(decode(g)) is Ack and decode(g).lease_s == 0 for g in got)
             assert len(got) == (3 if len(sub) >= 40 else 0)  # a short (old-style) sub gets no answer at all
+            assert d.status_document()["cookies"]["too_short"] == (0 if len(sub) >= 40 else 3)
         finally:
             victim.close(), sensor.close()
             await d.shutdown()
