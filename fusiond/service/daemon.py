@@ -981,6 +981,7 @@ class Daemon:
             ("model.dir", old.model_dir(), new.model_dir()),
             ("record.path", old.record.path, new.record.path),
             ("fusion", old.fusion, new.fusion),
+            ("foxglove", old.foxglove, new.foxglove),
         ) if a != b]
         keep_static, keep_static_cfg = self._static, self.static_cfg
         self.cfg = _merge_live(old, new)
