@@ -417,8 +417,11 @@ def main_foxglove(args) -> int:
                 rows[key].append(r)
                 extra = f", view messages {r['view_messages']}" if key == "on" else ""
                 print(f"  run {i + 1} view {key:<3} {_fmt(r)}{extra}", flush=True)
-        med = {k: {m: _median([r for r in v if r["valid"]] or v, m) for m in ("lat_p50_us", "lat_p99_us", "cpu_pct")}
-               for k, v in rows.items()}
+        valid = {k: [r for r in v if r["valid"]] for k, v in rows.items()}
+        if not valid["off"] or not valid["on"]:
+            print("  INVALID: the sender fell behind by more than 1 ms at p99 in every run of a side; nothing is reported")
+            continue
+        med = {k: {m: _median(v, m) for m in ("lat_p50_us", "lat_p99_us", "cpu_pct")} for k, v in valid.items()}
         off, on = med["off"], med["on"]
         print(f"  medians: view off lat p50 {off['lat_p50_us']:.0f} us, p99 {off['lat_p99_us']:.0f} us, CPU "
               f"{off['cpu_pct']:.1f} %; view on lat p50 {on['lat_p50_us']:.0f} us, p99 {on['lat_p99_us']:.0f} us, "
