@@ -43,6 +43,31 @@ STATUS_SCHEMA = {"title": "fusiond.Status", "type": "object",
                  "description": "the daemon's status document (docs/PROTOCOL.md)", "additionalProperties": True}
 
 
+def cameras_from_registration(path) -> list[tuple[float, float, float]]:
+    """The two camera centres in the fusion frame, mm, from a stereo calibration JSON (``fusiond stereo calibrate``).
+
+    Left camera at the rig origin, right at ``-R^T T``; both mapped by ``rig_to_enu``
+    (``p_enu = R_re p_rig + t_re``).  Read without OpenCV.
+
+    Raises
+    ------
+    ValueError
+        The file lacks ``R``, ``T_mm`` or ``rig_to_enu`` or they have the wrong shapes.
+    """
+    import numpy as np
+
+    with open(path) as fh:
+        d = json.load(fh)
+    try:
+        R, T = np.asarray(d["R"], float).reshape(3, 3), np.asarray(d["T_mm"], float).reshape(3)
+        re = d["rig_to_enu"]
+        R_re, t_re = np.asarray(re["R"], float).reshape(3, 3), np.asarray(re["t_mm"], float).reshape(3)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: not a stereo calibration with rig_to_enu ({exc})") from None
+    centres = [np.zeros(3), -R.T @ T]  # camera centres in the rig (left camera) frame, mm
+    return [tuple(float(v) for v in R_re @ c + t_re) for c in centres]  # p_enu = R_re p + t_re
+
+
 def _stamp(M, us: int):
     return M.Timestamp(int(us // 1_000_000), int(us % 1_000_000) * 1000)
 

@@ -337,12 +337,16 @@ class FoxgloveConfig:
     view_hz : float
         Rate the fused poses and the scene are handed to the view, Hz (decimated from the tick rate).
     cameras_mm : tuple of (x, y, z)
-        Camera positions in the fusion frame, mm, shown in the scene (from the stereo rig's registration).
+        Camera positions in the fusion frame, mm, shown in the scene.
+    registration : str or None
+        A stereo calibration JSON with ``rig_to_enu`` (``fusiond stereo``): the cameras' positions
+        are taken from it (beside ``cameras_mm``).
     """
 
     listen: str | None = field(default=None, metadata=_check(_view_listen))
     view_hz: float = field(default=50.0, metadata=_check(_view_hz))
     cameras_mm: tuple[tuple[float, ...], ...] = ()
+    registration: str | None = None
 
 
 @dataclass(frozen=True)

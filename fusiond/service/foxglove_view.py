@@ -42,7 +42,12 @@ class LiveView:
         self.period_s = 1.0 / cfg.view_hz
         self.context = foxglove.Context()
         lim = daemon.limits
-        self.log = FoxgloveLog(self.context, (lim.workspace_min, lim.workspace_max), cfg.cameras_mm)
+        cameras = list(cfg.cameras_mm)
+        if getattr(cfg, "registration", None):
+            from fusiond.foxglove_log import cameras_from_registration
+
+            cameras += cameras_from_registration(cfg.registration)
+        self.log = FoxgloveLog(self.context, (lim.workspace_min, lim.workspace_max), cameras)
         self.server = foxglove.start_server(name="fusiond", host=host, port=port, context=self.context)
         self.port = self.server.port
         self.host = host

@@ -109,3 +109,17 @@ def test_foxglove_client_receives_poses_scene_and_status_decoding_with_their_sch
     status = got["/status"][-1][1]
     assert status["state"] in ("initializing", "tracking", "degraded") and "ticks" in status
     assert got["/stylus/0/sigma"][-1][1]["ps_mm"] is not None
+
+
+def test_camera_positions_come_from_the_stereo_registration(tmp_path):
+    import numpy as np
+
+    from fusiond.foxglove_log import cameras_from_registration
+
+    # right camera 150 mm to the right of the left one (X_r = X_l + T with T = (-150, 0, 0)); the rig 500 mm up
+    calib = {"R": np.eye(3).tolist(), "T_mm": [-150.0, 0.0, 0.0],
+             "rig_to_enu": {"R": np.eye(3).tolist(), "t_mm": [0.0, 0.0, 500.0]}}
+    path = tmp_path / "stereo.json"
+    path.write_text(json.dumps(calib))
+    left, right = cameras_from_registration(path)
+    assert left == pytest.approx((0.0, 0.0, 500.0)) and right == pytest.approx((150.0, 0.0, 500.0))
