@@ -219,7 +219,20 @@ def _view_client(url: str, stop, counts: dict) -> None:
 
     with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
         n = 0
+        channels: dict = {}  # channel id -> messages received (through any of its subscriptions)
+        by_sub: dict = {}
+        retry = time.monotonic() + 2.0
         while not stop.is_set():
+            if time.monotonic() > retry:  # the SDK's "unknown channel" race (see tests/service/test_foxglove_view.py)
+                retry = time.monotonic() + 2.0
+                again = []
+                for cid, got in channels.items():
+                    if not got:
+                        n += 1
+                        by_sub[n] = cid
+                        again.append({"id": n, "channelId": cid})
+                if again:
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": again}))
             try:
                 frame = ws.recv(timeout=0.2)
             except TimeoutError:
@@ -232,10 +245,15 @@ def _view_client(url: str, stop, counts: dict) -> None:
                     subs = []
                     for ch in op["channels"]:
                         n += 1
+                        by_sub[n] = ch["id"]
+                        channels.setdefault(ch["id"], 0)
                         subs.append({"id": n, "channelId": ch["id"]})
                     ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
             else:
                 counts["messages"] = counts.get("messages", 0) + 1
+                cid = by_sub.get(int.from_bytes(frame[1:5], "little"))
+                if cid is not None:
+                    channels[cid] = channels.get(cid, 0) + 1
 
 
 def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us: int = 0,

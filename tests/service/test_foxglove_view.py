@@ -56,10 +56,11 @@ def test_foxglove_client_receives_poses_scene_and_status_decoding_with_their_sch
 
     from fusiond.sim import simulate
 
-    items = acc.session_items(simulate(seed=2, duration_s=6.0, styluses=1))
+    items = acc.session_items(simulate(seed=2, duration_s=12.0, styluses=1))
     items = [it for it in items if it.stream != "truth"]
+    err = open(tmp_path / "daemon.err", "w")
     proc, before = start_daemon(["--foxglove", "127.0.0.1:0"], str(tmp_path / "s.sock"), tmp_path,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                stdout=subprocess.DEVNULL, stderr=err)
     stop = threading.Event()
     got: dict[str, list] = {}
     try:
@@ -72,8 +73,22 @@ def test_foxglove_client_receives_poses_scene_and_status_decoding_with_their_sch
         want = {"/stylus/0/pose", "/stylus/0/stereo", "/stylus/0/dmp", "/stylus/0/sigma", "/scene", "/status"}
         with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
             assert ws.subprotocol == "foxglove.sdk.v1"
-            end = time.monotonic() + 20
+            end = time.monotonic() + 30
+            retry = time.monotonic() + 2.0
             while time.monotonic() < end and not all(len(got.get(t, ())) >= 3 for t in want):
+                if time.monotonic() > retry:
+                    # The SDK (0.30) sometimes answers a subscription to a channel created a moment before with
+                    # "unknown channel" (a race between its advertise and its channel table); subscribe again
+                    # to every advertised channel that has sent nothing yet.
+                    retry = time.monotonic() + 2.0
+                    again = []
+                    for cid, ch in channels.items():
+                        if not got.get(ch["topic"]):
+                            sid = len(subs) + 1
+                            subs[sid] = (ch["topic"], ch["schemaName"], _decoder(ch))
+                            again.append({"id": sid, "channelId": cid})
+                    if again:
+                        ws.send(json.dumps({"op": "subscribe", "subscriptions": again}))
                 try:
                     frame = ws.recv(timeout=1.0)
                 except TimeoutError:
@@ -96,7 +111,9 @@ def test_foxglove_client_receives_poses_scene_and_status_decoding_with_their_sch
     finally:
         stop.set()
         stop_all(proc)
-    assert want <= set(got), sorted(got)
+    err.close()
+    assert want <= set(got), (sorted(want - set(got)), sorted(c["topic"] for c in channels.values()),
+                              (tmp_path / "daemon.err").read_text()[-1500:])
     assert {n for n, _ in got["/stylus/0/pose"]} == {"foxglove.PoseInFrame"}
     assert {n for n, _ in got["/scene"]} == {"foxglove.SceneUpdate"}
     pose = got["/stylus/0/pose"][-1][1]
