@@ -463,9 +463,9 @@ def main() -> int:
                     help="compare fusiond with the live view on (one Foxglove client connected) against off, "
                          "instead of fusiond against its floor")
     args = ap.parse_args()
+    rt = _realtime(20)  # the receiver thread outranks the daemon and the hogs (the sender child: nice -20)
     if args.foxglove:
         return main_foxglove(args)
-    rt = _realtime(20)  # the receiver thread outranks the daemon and the hogs (the sender child: nice -20)
     print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; Python {platform.python_version()}; "
           f"Linux {platform.release()}; load generator and receiver "
           f"{'at nice -20 / SCHED_FIFO 20' if rt else 'at normal priority (not permitted to raise it)'}", flush=True)
