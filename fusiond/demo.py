@@ -37,6 +37,7 @@ import msgpack
 import numpy as np
 
 from fusiond import protocol
+from fusiond.client import sub_datagram
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,6 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default=None, help="model directory (default: shipped models/)")
     parser.add_argument("--figure", default="out/demo.png", help="where to write the summary figure")
     parser.add_argument("--no-figure", action="store_true", help="do not write the figure")
+    parser.add_argument("--foxglove", default="127.0.0.1:8765", metavar="[HOST:]PORT",
+                        help="serve the live view (Foxglove WebSocket) here when the SDK is installed; 'off': not")
 
 
 def _free_udp_port() -> int:
@@ -131,13 +134,14 @@ class _Client:
         self.sock.settimeout(0.05)
         self.poses: list[protocol.Pose] = []
         self.acked = False
+        self.ck = None  # the daemon's return-address cookie, echoed in every sub
         self.last_sub = 0.0
 
     def pump(self, until: float) -> None:
         while time.monotonic() < until:
             now = time.monotonic()
             if now - self.last_sub >= 1.0:
-                self.sock.sendto(protocol.encode(protocol.Sub(None)), self.publish)
+                self.sock.sendto(sub_datagram(None, self.ck), self.publish)
                 self.last_sub = now
             try:
                 data, _ = self.sock.recvfrom(2048)
@@ -152,7 +156,11 @@ class _Client:
             if isinstance(msg, protocol.Pose):
                 self.poses.append(msg)
             elif isinstance(msg, protocol.Ack):
-                self.acked = True
+                self.acked = msg.lease_s > 0
+                if msg.ck is not None:
+                    self.ck = msg.ck
+                    if not self.acked:
+                        self.last_sub = 0.0  # a cookie challenge: echo it at once
 
     def close(self) -> None:
         try:
@@ -443,6 +451,25 @@ def _figure(path: str, client: _Client, sim: _Simulator) -> bool:
     return True
 
 
+def _view_listen(arg: str) -> str | None:
+    """The ``--foxglove`` value for the daemon: ``arg`` (or an ephemeral port when its port is taken), None when
+    ``off`` or the SDK is missing."""
+    if arg == "off":
+        return None
+    try:
+        import foxglove  # noqa: F401
+    except ImportError:
+        return None
+    host, _, port = arg.rpartition(":")
+    host = host or "127.0.0.1"
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, int(port)))
+        except OSError:
+            return f"{host}:0"
+    return f"{host}:{port}"
+
+
 def main(args: argparse.Namespace) -> int:
     ingest = ("127.0.0.1", _free_udp_port())
     publish = ("127.0.0.1", _free_udp_port())
@@ -452,6 +479,9 @@ def main(args: argparse.Namespace) -> int:
            "--publish", f"{publish[0]}:{publish[1]}", "--status-socket", status_sock, "--log-level", "warning"]
     if args.model:
         cmd += ["--model", args.model]
+    view = _view_listen(getattr(args, "foxglove", "off"))
+    if view:
+        cmd += ["--foxglove", view]
     print(f"demo: starting the daemon: {' '.join(cmd[1:])}")
     daemon = subprocess.Popen(cmd)
     try:
@@ -464,6 +494,13 @@ def main(args: argparse.Namespace) -> int:
                 print("demo: the daemon did not answer on its status socket within 10 s", file=sys.stderr)
                 return 1
             time.sleep(0.05)
+        url = (_read_status(status_sock) or {}).get("foxglove")
+        if url:
+            print(f"demo: live view: open Foxglove (the desktop app, or https://app.foxglove.dev in a browser) > "
+                  f"Open connection > Foxglove WebSocket > {url}; then Layouts > Import "
+                  f"deploy/foxglove/fusiond-layout.json")
+        elif view is None and getattr(args, "foxglove", "off") != "off":
+            print("demo: no live view: the Foxglove SDK is not installed (pip install -e '.[foxglove]')")
         client = _Client(publish)
         sim = _Simulator(args.seed, args.duration, args.styluses, ingest)
         from fusiond.sim import timing_summary

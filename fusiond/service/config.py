@@ -253,12 +253,21 @@ class PublishConfig:
         Cap on simultaneous subscribers (distinct client addresses).
     static : tuple of StaticDestination
         Destinations that always receive poses (``"HOST:PORT"`` strings or tables).
+    require_cookie : bool
+        A ``sub`` starts a lease only once it echoes the return-address cookie of the
+        daemon's ``ack`` (no amplification by forged source addresses;
+        :mod:`fusiond.service.cookies`). False: any allowed ``sub`` starts a lease (clients
+        older than the check).
+    cookie_exempt_loopback : bool
+        Clients on loopback need no cookie (they cannot be forged from the network).
     """
 
     listen: str = field(default=DEFAULT_PUBLISH, metadata=_check(_hostport))
     clients: tuple[str, ...] = field(default=LOOPBACK_NETS, metadata=_check(_networks))
     max_subscribers: int = field(default=16, metadata=_check(_positive))
     static: tuple[StaticDestination, ...] = ()
+    require_cookie: bool = True
+    cookie_exempt_loopback: bool = True
 
 
 @dataclass(frozen=True)
@@ -302,6 +311,44 @@ class RecordConfig:
     path: str | None = None
 
 
+def _view_listen(value: str | None) -> str | None:
+    """``[HOST:]PORT`` of the Foxglove live view (HOST default 127.0.0.1), or None (off)."""
+    if value is None or value == "":
+        return None
+    text = value if ":" in value else f"127.0.0.1:{value}"
+    parse_hostport(text)
+    return text
+
+
+def _view_hz(value: float) -> float:
+    if not 1.0 <= value <= 100.0:
+        raise ValueError(f"must be within 1-100 Hz, got {value:g}")
+    return value
+
+
+@dataclass(frozen=True)
+class FoxgloveConfig:
+    """The Foxglove live view (``fusiond run --foxglove [HOST:]PORT``; off by default).
+
+    Attributes
+    ----------
+    listen : str or None
+        ``HOST:PORT`` of its WebSocket server (Foxglove's protocol; ``PORT`` alone: 127.0.0.1), None: off.
+    view_hz : float
+        Rate the fused poses and the scene are handed to the view, Hz (decimated from the tick rate).
+    cameras_mm : tuple of (x, y, z)
+        Camera positions in the fusion frame, mm, shown in the scene.
+    registration : str or None
+        A stereo calibration JSON with ``rig_to_enu`` (``fusiond stereo``): the cameras' positions
+        are taken from it (beside ``cameras_mm``).
+    """
+
+    listen: str | None = field(default=None, metadata=_check(_view_listen))
+    view_hz: float = field(default=50.0, metadata=_check(_view_hz))
+    cameras_mm: tuple[tuple[float, ...], ...] = ()
+    registration: str | None = None
+
+
 @dataclass(frozen=True)
 class LogConfig:
     """``level``: one of debug, info, warning, error, critical."""
@@ -324,6 +371,7 @@ class DaemonConfig:
     model: ModelConfig = ModelConfig()
     core: CoreConfig = CoreConfig()
     record: RecordConfig = RecordConfig()
+    foxglove: FoxgloveConfig = FoxgloveConfig()
     log: LogConfig = LogConfig()
     fusion: tuple[tuple[str, Any], ...] = ()
     limits: tuple[tuple[str, Any], ...] = ()
@@ -574,7 +622,8 @@ def resolve_config_path(flag: str | None) -> str | None:
 
 def apply_overrides(cfg: DaemonConfig, *, ingest: str | None = None, publish: str | None = None,
                     status_socket: str | None = None, model: str | None = None, record: str | None = None,
-                    log_level: str | None = None, core: str | None = None) -> DaemonConfig:
+                    log_level: str | None = None, core: str | None = None,
+                    foxglove: str | None = None) -> DaemonConfig:
     """Return ``cfg`` with the command-line flags that were given (not None) applied.
 
     Raises
@@ -614,6 +663,11 @@ def apply_overrides(cfg: DaemonConfig, *, ingest: str | None = None, publish: st
             cfg = r(cfg, log=r(cfg.log, level=_log_level(log_level)))
     except ValueError as exc:
         raise ConfigError(src, "--log-level", str(exc)) from None
+    try:
+        if foxglove is not None:
+            cfg = r(cfg, foxglove=r(cfg.foxglove, listen=_view_listen(foxglove)))
+    except ValueError as exc:
+        raise ConfigError(src, "--foxglove", str(exc)) from None
     if ingest is not None or publish is not None:
         _check_listen_clash(cfg, src, "--publish" if publish is not None else "--ingest")
     return cfg

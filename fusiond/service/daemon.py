@@ -48,6 +48,7 @@ from fusiond.core.overload import merge_stale
 from fusiond.core.poses import pose_datagram
 from fusiond.protocol import LEASE_S, MAX_DATAGRAM, SENSOR_TYPES, Ack, Dmp, Imu, Pos, ProtocolError, Sub, Unsub, decode, encode
 from fusiond.service.access import AllowList, LeaseTable, SenderPolicy
+from fusiond.service.cookies import ReturnCheck
 from fusiond.service.config import ConfigError, DaemonConfig, parse_hostport
 from fusiond.service.sdnotify import Notifier
 from fusiond.service.stats import LatencyWindow, SourceStats, new_reason_counts
@@ -419,6 +420,8 @@ class Daemon:
         self._last_rate_check = 0.0
         self.warnings: dict[str, str] = {}  # key -> message, in the status document and logged once
         self.leases = LeaseTable(cfg.publish.max_subscribers, LEASE_S * 1_000_000)
+        self.cookies = ReturnCheck()  # return-address check of sub (fusiond.service.cookies)
+        self.view = None  # the Foxglove live view (fusiond.service.foxglove_view), with --foxglove
         self._apply_live(cfg)
 
     # -- live-applicable parts of the config --------------------------------
@@ -428,6 +431,8 @@ class Daemon:
         self.policy = SenderPolicy(allow.networks("imu"), allow.networks("dmp"), allow.networks("pos"))
         self.clients = AllowList(cfg.publish.clients)
         self.leases.max_subscribers = cfg.publish.max_subscribers
+        self.cookies.required = cfg.publish.require_cookie
+        self.cookies.exempt_loopback = cfg.publish.cookie_exempt_loopback
         self.batch_max = cfg.ingest.batch_max
         self.drain_max = max(cfg.ingest.drain_max, cfg.ingest.batch_max)
         self.max_age_us = int(round(cfg.ingest.max_imu_age_ms * 1000))
@@ -718,11 +723,23 @@ class Daemon:
         tm = type(msg)
         if tm is Sub:
             self.subs_received += 1
+            cookies = self.cookies
+            if not cookies.admit(addr, msg.ck, now):
+                # return address not proven: a cookie, never more bytes than received (no amplification)
+                ack = encode(Ack(0, msg.dev, msg.seq, ck=cookies.cookie(addr, now)))
+                if len(ack) <= len(data):
+                    self._sendto(self.publish_sock, ack, addr)
+                elif cookies.too_short():  # first time: say why an old client hears nothing
+                    log.warning("a sub from %s:%s without the return-address cookie is too short to answer (a client "
+                                "older than the check?): it gets no poses; update it, or set [publish] "
+                                "require_cookie = false (docs/DEPLOY.md)", addr[0], addr[1])
+                return
             refused = self.leases.subscribe(addr, msg.dev, now)
             if refused:
                 self.rejected[refused] += 1
                 return
-            self._sendto(self.publish_sock, encode(Ack(LEASE_S, msg.dev, msg.seq)), addr)
+            ck = None if msg.ck is None else cookies.cookie(addr, now)  # a client that echoes gets a fresh one
+            self._sendto(self.publish_sock, encode(Ack(LEASE_S, msg.dev, msg.seq, ck=ck)), addr)
         elif tm is Unsub:
             self.leases.unsubscribe(addr, msg.dev)
         else:
@@ -763,6 +780,8 @@ class Daemon:
             "send_errors": dict(self.send_errors),
             "socket_errors": dict(self.socket_errors),
             "static_destinations": len(self.static_cfg),
+            "cookies": self.cookies.status(),
+            "foxglove": None if self.view is None else self.view.url,
             "leases": [{"addr": f"{lease.addr[0]}:{lease.addr[1]}", "dev": lease.dev,
                         "expires_in_s": round((lease.expires_us - now) / 1e6, 2)} for lease in self.leases.leases()],
             "ingest": _sockname(self.ingest_sock) or self.cfg.ingest.listen,
@@ -870,6 +889,16 @@ class Daemon:
         except ConfigError as exc:
             raise StartupError(EXIT_CONFIG, str(exc)) from None
         self._warn_open_ingest()
+        if cfg.foxglove.listen:  # the live view: hooks around publish/_admit, its own timer (off the tick path)
+            try:
+                from fusiond.service.foxglove_view import start_view
+
+                self.view = start_view(self, loop)
+            except ImportError as exc:
+                raise StartupError(EXIT_FAILURE, f"--foxglove needs the Foxglove SDK ({exc}): "
+                                                 "pip install -e '.[foxglove]'") from None
+            except Exception as exc:
+                raise StartupError(EXIT_FAILURE, f"cannot serve the live view on {cfg.foxglove.listen}: {exc}") from None
         # stage 4: status socket, signals, ready
         self._prepare_status_path()
         try:
@@ -1010,6 +1039,7 @@ class Daemon:
             ("status.socket", old.status_socket_path(self.env), new.status_socket_path(self.env)),
             ("record.path", old.record.path, new.record.path),
             ("fusion", old.fusion, new.fusion),
+            ("foxglove", old.foxglove, new.foxglove),
         ) if a != b]
         keep_static, keep_static_cfg = self._static, self.static_cfg
         self.cfg = _merge_live(old, new)
@@ -1115,6 +1145,8 @@ class Daemon:
         for t in self._transports:  # no datagram is handled after this: nothing is half-done
             t.close()
         self._transports.clear()
+        if self.view is not None:
+            self.view.close()
         if self._status_server is not None:
             self._status_server.close()
             try:
@@ -1155,6 +1187,8 @@ class Daemon:
                 s.close()
         if self.recorder is not None:
             self.recorder.close()
+        if self.view is not None:
+            self.view.close()
 
 
 def _merge_live(old: DaemonConfig, new: DaemonConfig) -> DaemonConfig:
@@ -1165,7 +1199,8 @@ def _merge_live(old: DaemonConfig, new: DaemonConfig) -> DaemonConfig:
     return r(old,
              ingest=r(old.ingest, allow=new.ingest.allow, batch_max=new.ingest.batch_max),
              publish=r(old.publish, clients=new.publish.clients, max_subscribers=new.publish.max_subscribers,
-                       static=new.publish.static),
+                       static=new.publish.static, require_cookie=new.publish.require_cookie,
+                       cookie_exempt_loopback=new.publish.cookie_exempt_loopback),
              limits=new.limits, log=new.log, source=new.source)
 
 
