@@ -184,8 +184,9 @@ class FilterEngine:
 
         Holding the newest stereo fix ``z`` (sample instant ``t_z``) is off by what the tip moved
         since; its per-axis variance is taken as ``s_h^2 = s_z^2 + (v (t - t_z))^2`` with ``s_z^2``
-        the learned stereo noise and ``v`` the tip speed over the last 0.5 s of fixes (at least
-        ``hold_blend_speed_mm_s``).  The two estimates are combined by inverse variance::
+        the learned stereo noise and ``v`` the largest of ``hold_blend_speed_mm_s``, the tip speed
+        over the last 0.5 s of fixes, and the filter's tip speed less three sigmas of its velocity
+        (a motion the filter is sure of).  The two estimates are combined by inverse variance::
 
             p' = z + s_h^2 / (s_f^2 + s_h^2) (p - z),     s'^2 = s_f^2 s_h^2 / (s_f^2 + s_h^2)
 
@@ -209,7 +210,13 @@ class FilterEngine:
         if t_z > ts[i]:
             d = z - fx.v[i]
             v = max(v, math.sqrt(float(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])) / ((t_z - ts[i]) * 1e-6))
-        R = self.est.Rpos
+        est = self.est
+        vt = est.tip_velocity()
+        P = est.P
+        sv = math.sqrt(max(P[6, 6] + P[7, 7] + P[8, 8], 0.0))  # sigma of the filter's velocity (norm), mm/s
+        # motion the filter is sure of (its speed well beyond its velocity's sigma) moves the tip away from the fix
+        v = max(v, math.sqrt(vt[0] * vt[0] + vt[1] * vt[1] + vt[2] * vt[2]) - 3.0 * sv)
+        R = est.Rpos
         sh2 = (R[0, 0] + R[1, 1] + R[2, 2]) / 3.0 + (v * gap * 1e-6) ** 2
         sf2 = ps * ps
         w = sh2 / (sf2 + sh2)
