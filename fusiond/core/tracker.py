@@ -502,7 +502,15 @@ class Tracker:
                 span = self._substeps(step, t, a, g)
         else:
             if step > 1:
-                c["imu_missing"] += step - 1
+                if n > 1:
+                    # merged by the shell, but this engine's cells step one IMU period: bridged (interpolated
+                    # towards the merged mean) as lost samples are, yet counted as merged and flagged on the pose
+                    c["imu_merged"] += min(n, step) - 1
+                    c["imu_missing"] += max(step - n, 0)
+                    c["merged_ticks"] += 1
+                    merged = step
+                else:
+                    c["imu_missing"] += step - 1
                 self._bridge(step, t, a, g, out)
         self._a_last, self._g_last = a, g
         self.t_last = t

@@ -141,3 +141,35 @@ def test_a_merged_sample_cannot_stand_for_more_than_its_step_or_span_past_the_im
     before = tr.counts["reinitializations"]
     fusion.ingest(far, t_arr + 10_000)
     assert tr.counts["reinitializations"] == before + 1
+
+
+def test_a_merged_sample_on_the_cascade_is_bridged_but_counted_as_merged_and_flagged(shipped_model_dir):
+    # the cascade's cells step one period: it bridges the merged samples, and the pose still says what it stands for
+    from fusiond.core.cells import load_cells
+
+    sess = simulate(2302, 4.0)
+    items = _items(sess)
+    t_over = items[0][1] + 3_000_000
+    fed, pending = [], []
+    for it in items:
+        if it[1] < t_over:
+            fed.append([it])
+            continue
+        pending.append(it)
+        if type(it[0]) is Imu and sum(type(m) is Imu for m, _ in pending) == 4:
+            fed.append(merge_stale(pending, 5_000, it[1] + 10_000)[0])
+            pending = []
+    fusion = Fusion(FusionConfig(estimator="cascade"), load_cells(shipped_model_dir))
+    poses = []
+    for group in fed:
+        poses += fusion.ingest_many(group)
+        fusion.settle()
+    merged = [p for p in poses if p.merged]
+    assert merged and all(p.merged == 4 for p in merged)
+    st = fusion.status(0)["styluses"]["0"]
+    assert st["merged"]["ticks"] == len(merged)
+    assert st["merged"]["imu"] == 3 * len(merged)
+    # every IMU sample after the first pose is a pose or is covered by a merged one
+    covered = {p.imu_seq - k for p in poses for k in range(p.merged or 1)}
+    sent = [m.seq for m, _ in items if type(m) is Imu and m.seq >= poses[0].imu_seq]
+    assert all(q in covered for q in sent)

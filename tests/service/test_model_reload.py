@@ -189,10 +189,11 @@ def test_record_train_all_quick_sighup_and_the_new_models_publish(tmp_path):
         covered = {p.imu_seq - k for p in receiver.poses if p.dev == 0 for k in range(p.ov or 1)}  # merged ticks
         sent = sorted({decode(d.data).seq for d in sess.datagrams if d.stream == "imu"})
         missing = [q for q in sent if q >= got[0] and q not in covered]
-        # Not asserted zero: loading the new cells (ONNX sessions, ~0.3 s in a worker thread) beside the running
-        # core costs ticks on the shared 2-core machine (43 and 44 of 1599 in two runs; 4 without a SIGHUP,
-        # docs/LEARNING.md): printed for the record.
+        # Loading the new cells (ONNX sessions, ~0.3 s in a worker thread) can hold the loop up: the samples that
+        # waited are merged (overload) into poses flagged ov, which cover them; none may go without a pose.  (43
+        # and 44 of 1599 went uncovered before the cascade engine flagged the merges it bridges.)
         print(f"IMU ticks without a pose after the first one: {len(missing)} of {len(sent)}")
+        assert not missing, f"{len(missing)} IMU ticks without a pose across the reload"
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=20) == 0
         err = proc.stderr.read()
