@@ -410,6 +410,59 @@ static PyObject *tuple_of(const double *v, int n)
 #define M_BA 18
 #define GRAVITY 9.80665
 
+/* The sample's derived terms at the state m (rotation R): f_b = f - b_a, f_C = (I + E_a) f_b,
+ * a = 1000 (R f_C - G e_z), mm/s^2 (Estimator._forces and _accel) */
+static void forces(const double *m, const double *R, const double *f, double *fb, double *fc, double *a)
+{
+    const double *ea = m + M_EA;
+    for (int i = 0; i < 3; i++)
+        fb[i] = f[i] - m[M_BA + i];
+    for (int i = 0; i < 3; i++)
+        fc[i] = fb[i] + ea[3 * i] * fb[0] + ea[3 * i + 1] * fb[1] + ea[3 * i + 2] * fb[2];
+    for (int i = 0; i < 3; i++)
+        a[i] = 1000.0 * (R[3 * i] * fc[0] + R[3 * i + 1] * fc[1] + R[3 * i + 2] * fc[2] - (i == 2 ? GRAVITY : 0.0));
+}
+
+/* m[0:4] <- q Exp(v) normalised, with q = m[0:4] */
+static void rotate_by(double *m, double x, double y, double z)
+{
+    double dq[4], q[4];
+    qexp(x, y, z, dq);
+    qmul(m, dq, q);
+    const double s = 1.0 / sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    for (int i = 0; i < 4; i++)
+        m[i] = q[i] * s;
+}
+
+/* A tuple of n tuples of floats: parts[j] holding sizes[j] values; NULL with an exception on failure */
+static PyObject *tuple_of_parts(const double *const *parts, const int *sizes, int n)
+{
+    PyObject *out = PyTuple_New(n);
+    if (out == NULL)
+        return NULL;
+    for (int j = 0; j < n; j++) {
+        PyObject *t = tuple_of(parts[j], sizes[j]);
+        if (t == NULL) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(out, j, t);
+    }
+    return out;
+}
+
+/* mlist[idx[j]] <- m[idx[j]] for the n indices (a list of floats, in place); -1 on failure */
+static int write_back(PyObject *mlist, const double *m, const int *idx, int n)
+{
+    for (int j = 0; j < n; j++) {
+        PyObject *x = PyFloat_FromDouble(m[idx[j]]);
+        if (x == NULL)
+            return -1;
+        PyList_SetItem(mlist, idx[j], x); /* steals x, releases the old item */
+    }
+    return 0;
+}
+
 /*
  * strapdown(m, g_prev, g, f, w_end, a_prev, dt) -> (R, u, w, w_end, alpha, fb, fc, a, step_rot, step_dp)
  *
@@ -439,7 +492,7 @@ static PyObject *strapdown(PyObject *self, PyObject *const *args, Py_ssize_t nar
     const double dt = PyFloat_AsDouble(args[6]);
     if (dt == -1.0 && PyErr_Occurred())
         return NULL;
-    const double *e = m + M_EG, *ea = m + M_EA;
+    const double *e = m + M_EG;
     double u[3], w[3], gb[3], we[3], alpha[3];
     for (int i = 0; i < 3; i++) {
         u[i] = 0.5 * (gp[i] + g[i]) - m[M_BG + i];
@@ -451,21 +504,10 @@ static PyObject *strapdown(PyObject *self, PyObject *const *args, Py_ssize_t nar
     }
     for (int i = 0; i < 3; i++)
         alpha[i] = (we[i] - wp[i]) / dt;
-    double dq[4], q[4];
-    qexp(w[0] * dt, w[1] * dt, w[2] * dt, dq);
-    qmul(m, dq, q);
-    const double s = 1.0 / sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
-    for (int i = 0; i < 4; i++)
-        m[i] = q[i] * s;
-    double R[9];
+    rotate_by(m, w[0] * dt, w[1] * dt, w[2] * dt); /* q <- q Exp(w dt) */
+    double R[9], fb[3], fc[3], a[3], dp[3], rot[3];
     qrot(m, R);
-    double fb[3], fc[3], a[3], dp[3], rot[3];
-    for (int i = 0; i < 3; i++)
-        fb[i] = f[i] - m[M_BA + i];
-    for (int i = 0; i < 3; i++)
-        fc[i] = fb[i] + ea[3 * i] * fb[0] + ea[3 * i + 1] * fb[1] + ea[3 * i + 2] * fb[2];
-    for (int i = 0; i < 3; i++)
-        a[i] = 1000.0 * (R[3 * i] * fc[0] + R[3 * i + 1] * fc[1] + R[3 * i + 2] * fc[2] - (i == 2 ? GRAVITY : 0.0));
+    forces(m, R, f, fb, fc, a);
     const double h = 0.5 * dt;
     for (int i = 0; i < 3; i++) {
         const double mv = h * (ap[i] + a[i]); /* dv = (a_prev + a) dt / 2 */
@@ -476,25 +518,11 @@ static PyObject *strapdown(PyObject *self, PyObject *const *args, Py_ssize_t nar
     }
     /* write back q, p, v (everything else in m is unchanged) */
     static const int changed[] = {0, 1, 2, 3, M_P, M_P + 1, M_P + 2, M_V, M_V + 1, M_V + 2};
-    for (size_t j = 0; j < sizeof changed / sizeof changed[0]; j++) {
-        PyObject *x = PyFloat_FromDouble(m[changed[j]]);
-        if (x == NULL)
-            return NULL;
-        PyList_SetItem(mlist, changed[j], x); /* steals x, releases the old item */
-    }
-    PyObject *out = PyTuple_New(10);
-    if (out == NULL)
+    if (write_back(mlist, m, changed, (int)(sizeof changed / sizeof changed[0])) < 0)
         return NULL;
-    const double *parts[10] = {R, u, w, we, alpha, fb, fc, a, rot, dp};
-    for (int j = 0; j < 10; j++) {
-        PyObject *t = tuple_of(parts[j], j == 0 ? 9 : 3);
-        if (t == NULL) {
-            Py_DECREF(out);
-            return NULL;
-        }
-        PyTuple_SET_ITEM(out, j, t);
-    }
-    return out;
+    const double *const parts[10] = {R, u, w, we, alpha, fb, fc, a, rot, dp};
+    static const int sizes[10] = {9, 3, 3, 3, 3, 3, 3, 3, 3, 3};
+    return tuple_of_parts(parts, sizes, 10);
 }
 
 /*
@@ -569,42 +597,19 @@ static PyObject *inject(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     if (get_floats(mlist, m, NM, "m") < 0 || get_floats(args[1], dx, N, "dx") < 0
         || get_floats(args[2], f, 3, "f") < 0)
         return NULL;
-    double dq[4], q[4];
-    qexp(dx[0], dx[1], dx[2], dq);
-    qmul(m, dq, q);
-    const double s = 1.0 / sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
-    for (int i = 0; i < 4; i++)
-        m[i] = q[i] * s;
+    rotate_by(m, dx[0], dx[1], dx[2]); /* q <- q Exp(dtheta) */
     for (int k = 3; k < N; k++)
         m[k + 1] += dx[k];
-    for (int i = 0; i < NM; i++) {
-        PyObject *x = PyFloat_FromDouble(m[i]);
-        if (x == NULL)
-            return NULL;
-        PyList_SetItem(mlist, i, x);
-    }
+    static const int all[NM] = {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19,
+                                20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38};
+    if (write_back(mlist, m, all, NM) < 0)
+        return NULL;
     double R[9], fb[3], fc[3], a[3];
     qrot(m, R);
-    const double *ea = m + M_EA;
-    for (int i = 0; i < 3; i++)
-        fb[i] = f[i] - m[M_BA + i];
-    for (int i = 0; i < 3; i++)
-        fc[i] = fb[i] + ea[3 * i] * fb[0] + ea[3 * i + 1] * fb[1] + ea[3 * i + 2] * fb[2];
-    for (int i = 0; i < 3; i++)
-        a[i] = 1000.0 * (R[3 * i] * fc[0] + R[3 * i + 1] * fc[1] + R[3 * i + 2] * fc[2] - (i == 2 ? GRAVITY : 0.0));
-    PyObject *out = PyTuple_New(4);
-    if (out == NULL)
-        return NULL;
-    const double *parts[4] = {R, fb, fc, a};
-    for (int j = 0; j < 4; j++) {
-        PyObject *t = tuple_of(parts[j], j == 0 ? 9 : 3);
-        if (t == NULL) {
-            Py_DECREF(out);
-            return NULL;
-        }
-        PyTuple_SET_ITEM(out, j, t);
-    }
-    return out;
+    forces(m, R, f, fb, fc, a);
+    const double *const parts[4] = {R, fb, fc, a};
+    static const int sizes[4] = {9, 3, 3, 3};
+    return tuple_of_parts(parts, sizes, 4);
 }
 
 /* Rotation vector (rad) of a unit quaternion, the shorter way round (poses.qlog) */
@@ -744,15 +749,9 @@ static PyObject *ahead(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     const double *r = m + M_LR;
     for (int i = 0; i < 3; i++)
         tip[i] = m[M_P + i] + m[M_V + i] * d + a[i] * h + R[3 * i] * r[0] + R[3 * i + 1] * r[1] + R[3 * i + 2] * r[2];
-    PyObject *t = tuple_of(tip, 3);
-    if (t == NULL)
-        return NULL;
-    PyObject *qq = tuple_of(q, 4);
-    if (qq == NULL) {
-        Py_DECREF(t);
-        return NULL;
-    }
-    return Py_BuildValue("(NN)", t, qq);
+    const double *const parts[2] = {tip, q};
+    static const int sizes[2] = {3, 4};
+    return tuple_of_parts(parts, sizes, 2);
 }
 
 static PyMethodDef methods[] = {
