@@ -255,18 +255,8 @@ def to_dict(msg: Message) -> dict:
         _opt(d, "e", msg.e)
         _opt(d, "n", msg.n)
     elif tm is Pose:
-        d = _header(msg, "pose")
-        d["imu_seq"] = msg.imu_seq
-        d["p"] = _floats(msg.p)
-        d["q"] = _floats(msg.q)
-        d["ypr"] = _floats(msg.ypr)
-        d["m"] = msg.m
-        d["lat"] = msg.lat
-        if msg.p_sigma is not None:
-            d["ps"] = float(msg.p_sigma)
-        if msg.q_sigma is not None:
-            d["qs"] = float(msg.q_sigma)
-        _opt(d, "ov", msg.ov)
+        d = _pose_map(msg.dev, msg.seq, msg.ts, msg.tx, msg.imu_seq, msg.p, msg.q, msg.ypr, msg.m, msg.lat,
+                      msg.p_sigma, msg.q_sigma, msg.ov)
     elif tm is Sub or tm is Unsub or tm is Ack:
         d = {"v": PROTOCOL_VERSION, "t": TYPE_NAMES[tm], "dev": msg.dev}
         if tm is Ack:
@@ -288,6 +278,26 @@ def to_dict(msg: Message) -> dict:
 _packer = msgpack.Packer(use_bin_type=True)
 
 
+def _pose_map(dev, seq, ts, tx, imu_seq, p, q, ypr, m, lat, ps, qs, ov) -> dict:
+    """The ``pose`` map (keys in the order of PROTOCOL.md; optional ones only when set)."""
+    d = {"v": PROTOCOL_VERSION, "t": "pose", "dev": dev, "seq": seq, "ts": ts}
+    if tx is not None:
+        d["tx"] = tx
+    d["imu_seq"] = imu_seq
+    d["p"] = [float(p[0]), float(p[1]), float(p[2])]
+    d["q"] = [float(q[0]), float(q[1]), float(q[2]), float(q[3])]
+    d["ypr"] = [float(ypr[0]), float(ypr[1]), float(ypr[2])]
+    d["m"] = m
+    d["lat"] = lat
+    if ps is not None:
+        d["ps"] = float(ps)
+    if qs is not None:
+        d["qs"] = float(qs)
+    if ov is not None:
+        d["ov"] = ov
+    return d
+
+
 def encode_pose(dev: int, seq: int, ts: int, imu_seq: int, p, q, ypr, m: int, lat: int,
                 ps: float | None = None, qs: float | None = None, ov: int | None = None) -> bytes:
     """The ``pose`` datagram of these fields: the bytes ``encode(Pose(...))`` gives (without ``tx``).
@@ -295,15 +305,7 @@ def encode_pose(dev: int, seq: int, ts: int, imu_seq: int, p, q, ypr, m: int, la
     The daemon's publishing path (once per pose), written without the intermediate
     :class:`Pose` (whose frozen construction costs more than the packing).
     """
-    d = {"v": PROTOCOL_VERSION, "t": "pose", "dev": dev, "seq": seq, "ts": ts, "imu_seq": imu_seq,
-         "p": [float(p[0]), float(p[1]), float(p[2])], "q": [float(q[0]), float(q[1]), float(q[2]), float(q[3])],
-         "ypr": [float(ypr[0]), float(ypr[1]), float(ypr[2])], "m": m, "lat": lat}
-    if ps is not None:
-        d["ps"] = float(ps)
-    if qs is not None:
-        d["qs"] = float(qs)
-    if ov is not None:
-        d["ov"] = ov
+    d = _pose_map(dev, seq, ts, None, imu_seq, p, q, ypr, m, lat, ps, qs, ov)
     data = _packer.pack(d)
     if len(data) > MAX_DATAGRAM:
         raise ProtocolError("too_large", f"{len(data)} bytes > {MAX_DATAGRAM}")
