@@ -472,6 +472,61 @@ static int write_back(PyObject *mlist, const double *m, const int *idx, int n)
  *     f_b = f - b_a,  f_C = (I + E_a) f_b,  a = 1000 (R f_C - G e_z)
  *     p <- p + v dt + (a_prev + a) dt^2 / 4,  v <- v + (a_prev + a) dt / 2
  */
+/* One strapdown step of the mean m (a C array, in place) from the previous rate gp, the sample (g, f),
+ * the previous end rate wp and acceleration ap over dt s; the derived terms into out (R, u, w, we,
+ * alpha, fb, fc, a, rot, dp: 9 + 9 x 3 doubles, the order strapdown returns them in). */
+static void step(double *m, const double *gp, const double *g, const double *f, const double *wp, const double *ap,
+                 double dt, double *out)
+{
+    double *R = out, *u = out + 9, *w = out + 12, *we = out + 15, *alpha = out + 18, *fb = out + 21, *fc = out + 24,
+           *a = out + 27, *rot = out + 30, *dp = out + 33;
+    const double *e = m + M_EG;
+    double gb[3];
+    for (int i = 0; i < 3; i++) {
+        u[i] = 0.5 * (gp[i] + g[i]) - m[M_BG + i];
+        gb[i] = g[i] - m[M_BG + i];
+    }
+    for (int i = 0; i < 3; i++) {
+        w[i] = u[i] + e[3 * i] * u[0] + e[3 * i + 1] * u[1] + e[3 * i + 2] * u[2];
+        we[i] = gb[i] + e[3 * i] * gb[0] + e[3 * i + 1] * gb[1] + e[3 * i + 2] * gb[2];
+    }
+    for (int i = 0; i < 3; i++)
+        alpha[i] = (we[i] - wp[i]) / dt;
+    rotate_by(m, w[0] * dt, w[1] * dt, w[2] * dt); /* q <- q Exp(w dt) */
+    qrot(m, R);
+    forces(m, R, f, fb, fc, a);
+    const double h = 0.5 * dt;
+    for (int i = 0; i < 3; i++) {
+        const double mv = h * (ap[i] + a[i]); /* dv = (a_prev + a) dt / 2 */
+        dp[i] = (m[M_V + i] + 0.5 * mv) * dt;
+        m[M_P + i] += dp[i];
+        m[M_V + i] += mv;
+        rot[i] = w[i] * dt;
+    }
+}
+
+/* q, p, v: what a step changes in m */
+static const int step_changed[] = {0, 1, 2, 3, M_P, M_P + 1, M_P + 2, M_V, M_V + 1, M_V + 2};
+#define N_STEP_CHANGED ((int)(sizeof step_changed / sizeof step_changed[0]))
+
+/* The 10-tuple of a step's derived terms (out as step writes it) */
+static PyObject *step_result(const double *out)
+{
+    const double *const parts[10] = {out, out + 9, out + 12, out + 15, out + 18, out + 21, out + 24, out + 27,
+                                     out + 30, out + 33};
+    static const int sizes[10] = {9, 3, 3, 3, 3, 3, 3, 3, 3, 3};
+    return tuple_of_parts(parts, sizes, 10);
+}
+
+/*
+ * strapdown(m, g_prev, g, f, w_end, a_prev, dt) -> (R, u, w, w_end, alpha, fb, fc, a, step_rot, step_dp)
+ *
+ * One IMU step (estimator.py's module docstring), m (the mean, a list) updated in place:
+ *
+ *     u = (g_prev + g) / 2 - b_g,  w = (I + E_g) u,  q <- q Exp(w dt) (normalised)
+ *     f_b = f - b_a,  f_C = (I + E_a) f_b,  a = 1000 (R f_C - G e_z)
+ *     p <- p + v dt + (a_prev + a) dt^2 / 4,  v <- v + (a_prev + a) dt / 2
+ */
 static PyObject *strapdown(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     (void)self;
@@ -492,37 +547,72 @@ static PyObject *strapdown(PyObject *self, PyObject *const *args, Py_ssize_t nar
     const double dt = PyFloat_AsDouble(args[6]);
     if (dt == -1.0 && PyErr_Occurred())
         return NULL;
-    const double *e = m + M_EG;
-    double u[3], w[3], gb[3], we[3], alpha[3];
-    for (int i = 0; i < 3; i++) {
-        u[i] = 0.5 * (gp[i] + g[i]) - m[M_BG + i];
-        gb[i] = g[i] - m[M_BG + i];
-    }
-    for (int i = 0; i < 3; i++) {
-        w[i] = u[i] + e[3 * i] * u[0] + e[3 * i + 1] * u[1] + e[3 * i + 2] * u[2];
-        we[i] = gb[i] + e[3 * i] * gb[0] + e[3 * i + 1] * gb[1] + e[3 * i + 2] * gb[2];
-    }
-    for (int i = 0; i < 3; i++)
-        alpha[i] = (we[i] - wp[i]) / dt;
-    rotate_by(m, w[0] * dt, w[1] * dt, w[2] * dt); /* q <- q Exp(w dt) */
-    double R[9], fb[3], fc[3], a[3], dp[3], rot[3];
-    qrot(m, R);
-    forces(m, R, f, fb, fc, a);
-    const double h = 0.5 * dt;
-    for (int i = 0; i < 3; i++) {
-        const double mv = h * (ap[i] + a[i]); /* dv = (a_prev + a) dt / 2 */
-        dp[i] = (m[M_V + i] + 0.5 * mv) * dt;
-        m[M_P + i] += dp[i];
-        m[M_V + i] += mv;
-        rot[i] = w[i] * dt;
-    }
-    /* write back q, p, v (everything else in m is unchanged) */
-    static const int changed[] = {0, 1, 2, 3, M_P, M_P + 1, M_P + 2, M_V, M_V + 1, M_V + 2};
-    if (write_back(mlist, m, changed, (int)(sizeof changed / sizeof changed[0])) < 0)
+    double out[36];
+    step(m, gp, g, f, wp, ap, dt, out);
+    if (write_back(mlist, m, step_changed, N_STEP_CHANGED) < 0)
         return NULL;
-    const double *const parts[10] = {R, u, w, we, alpha, fb, fc, a, rot, dp};
-    static const int sizes[10] = {9, 3, 3, 3, 3, 3, 3, 3, 3, 3};
-    return tuple_of_parts(parts, sizes, 10);
+    return step_result(out);
+}
+
+/*
+ * strapdown_span(m, g_prev, w_end, a_prev, dts, fs, gs, rots, j0, j1) -> the last step's terms, or None
+ *
+ * The strapdown steps of ticks j0 .. j1-1 in a row (a rewind's ticks that need no covariance step,
+ * fix or correction: Timeline._rewind), exactly as j1 - j0 calls of strapdown would run them, each
+ * tick's rate the next one's g_prev: dts[j] (s), fs[j], gs[j] the ticks' inputs (lists), rots[j]
+ * set to each tick's step rotation (rad).  m is written back once, at the end.  Returns the last
+ * step's (R, u, w, w_end, alpha, fb, fc, a, step_rot, step_dp); None when the span is empty.
+ */
+static PyObject *strapdown_span(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 10) {
+        PyErr_SetString(PyExc_TypeError, "strapdown_span(m, g_prev, w_end, a_prev, dts, fs, gs, rots, j0, j1)");
+        return NULL;
+    }
+    PyObject *mlist = args[0], *dts = args[4], *fs = args[5], *gs = args[6], *rots = args[7];
+    if (!PyList_CheckExact(mlist) || PyList_GET_SIZE(mlist) != NM) {
+        PyErr_SetString(PyExc_TypeError, "m: a list of 39 floats");
+        return NULL;
+    }
+    if (!PyList_CheckExact(dts) || !PyList_CheckExact(fs) || !PyList_CheckExact(gs) || !PyList_CheckExact(rots)) {
+        PyErr_SetString(PyExc_TypeError, "dts, fs, gs, rots: lists");
+        return NULL;
+    }
+    const Py_ssize_t j0 = PyLong_AsSsize_t(args[8]), j1 = PyLong_AsSsize_t(args[9]);
+    if ((j0 == -1 || j1 == -1) && PyErr_Occurred())
+        return NULL;
+    const Py_ssize_t len = PyList_GET_SIZE(dts);
+    if (j0 < 0 || j1 > len || PyList_GET_SIZE(fs) < j1 || PyList_GET_SIZE(gs) < j1 || PyList_GET_SIZE(rots) < j1) {
+        PyErr_SetString(PyExc_IndexError, "strapdown_span: j0 .. j1 outside the lists");
+        return NULL;
+    }
+    if (j1 <= j0)
+        Py_RETURN_NONE;
+    double m[NM], gp[3], wp[3], ap[3], g[3], f[3], out[36];
+    if (get_floats(mlist, m, NM, "m") < 0 || get_floats(args[1], gp, 3, "g_prev") < 0
+        || get_floats(args[2], wp, 3, "w_end") < 0 || get_floats(args[3], ap, 3, "a_prev") < 0)
+        return NULL;
+    for (Py_ssize_t j = j0; j < j1; j++) {
+        const double dt = PyFloat_AsDouble(PyList_GET_ITEM(dts, j));
+        if (dt == -1.0 && PyErr_Occurred())
+            return NULL;
+        if (get_floats(PyList_GET_ITEM(gs, j), g, 3, "g") < 0 || get_floats(PyList_GET_ITEM(fs, j), f, 3, "f") < 0)
+            return NULL;
+        step(m, gp, g, f, wp, ap, dt, out);
+        PyObject *rot = tuple_of(out + 30, 3);
+        if (rot == NULL)
+            return NULL;
+        PyList_SetItem(rots, j, rot); /* steals rot */
+        for (int i = 0; i < 3; i++) {
+            gp[i] = g[i];
+            wp[i] = out[15 + i]; /* w_end */
+            ap[i] = out[27 + i]; /* a_prev */
+        }
+    }
+    if (write_back(mlist, m, step_changed, N_STEP_CHANGED) < 0)
+        return NULL;
+    return step_result(out);
 }
 
 /*
@@ -761,6 +851,8 @@ static PyMethodDef methods[] = {
      "update(P, H, y, Rm, gate): the Kalman update in place; (d2, dx) or None when gated out."},
     {"strapdown", (PyCFunction)(void (*)(void))strapdown, METH_FASTCALL,
      "strapdown(m, g_prev, g, f, w_end, a_prev, dt): one IMU step of the mean (m in place); the derived terms."},
+    {"strapdown_span", (PyCFunction)(void (*)(void))strapdown_span, METH_FASTCALL,
+     "strapdown_span(m, g_prev, w_end, a_prev, dts, fs, gs, rots, j0, j1): the steps of ticks j0..j1-1 in a row."},
     {"inject", (PyCFunction)(void (*)(void))inject, METH_FASTCALL,
      "inject(m, dx, f): add the error estimate to the mean (m in place); (R, fb, fc, a) at the new state."},
     {"dmp_update", (PyCFunction)(void (*)(void))dmp_update, METH_FASTCALL,

@@ -458,6 +458,27 @@ class Estimator:
         self.g_prev = (g[0], g[1], g[2])
         self.f = f
 
+    def propagate_span(self, dts: list, fs: list, gs: list, rots: list, j0: int, j1: int) -> None:
+        """The steps of :meth:`propagate` for ticks ``j0 .. j1-1`` of the lists in a row, each tick's step rotation into ``rots[j]``.
+
+        What a rewind runs between covariance steps and fixes (:meth:`Timeline._rewind`):
+        one compiled call for the span (``_ekf.strapdown_span``, the same arithmetic as
+        ``j1 - j0`` calls of :meth:`propagate`), or those calls when the kernel is not built.
+        """
+        if _ekf is None:
+            for j in range(j0, j1):
+                self._propagate_py(dts[j], fs[j], gs[j])
+                rots[j] = self.step_rot
+            return
+        r = _ekf.strapdown_span(self.m, self.g_prev, self.w_end, self.a_prev, dts, fs, gs, rots, j0, j1)
+        if r is None:
+            return
+        (self.R, self.u, self.w, self.w_end, self.alpha, self.fb, self.fc, self.a_prev, self.step_rot,
+         self.step_dp) = r
+        g = gs[j1 - 1]
+        self.g_prev = (g[0], g[1], g[2])
+        self.f = fs[j1 - 1]
+
     def _propagate_py(self, dt: float, f, g) -> None:
         """The strapdown step of :meth:`propagate` (module docstring), the reference."""
         m = self.m

@@ -84,6 +84,7 @@ class Timeline:
 
     __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "res", "rot", "base", "snap_k", "snap_v", "fixes",
                  "pending", "t_cov", "counts", "_state", "applied_since", "rejects", "ori_at_newest")
+    span_rewinds = True  # a rewind runs the mean-only ticks between covariance steps as spans (False: tick by tick)
 
     def __init__(self, est: Estimator, capacity: int, cov_step_us: int, ori_at_newest: bool = False) -> None:
         self.est = est
@@ -195,8 +196,29 @@ class Timeline:
         self.counts["rewinds"] += 1
         n = self.newest
         self.counts["rewound_ticks"] += n - k
-        for i in range(k + 1, n + 1):
+        base = self.base
+        if not self.span_rewinds or any(r is not None for r in self.res[k + 1 - base:]):  # corrections: tick by tick
+            for i in range(k + 1, n + 1):
+                self._run(i)
+            return
+        # The ticks between covariance steps and fixes only propagate the mean: each such span
+        # runs in one call (Estimator.propagate_span), the ticks that need more through _run.
+        ts, step, est, fixes = self.t, self.cov_step_us, self.est, self.fixes
+        i = k + 1
+        while i <= n:
+            c = bisect.bisect_left(ts, self.t_cov + step, i - base) + base  # the first tick due a covariance step
+            if c > n + 1:
+                c = n + 1
+            e = i
+            while e < c and e not in fixes:  # ... or with a fix
+                e += 1
+            if e > i + 1:  # two or more: one call (a single tick is cheaper through _run)
+                est.propagate_span(self.dt, self.f, self.g, self.rot, i - base, e - base)
+                i = e
+                if i > n:
+                    break
             self._run(i)
+            i += 1
 
     def _run(self, i: int, correct=None) -> None:
         est = self.est

@@ -166,3 +166,52 @@ def test_compiled_look_ahead_equals_the_reference():
         tip_py, q_py = est._ahead_py(d)
         assert tip == pytest.approx(tip_py, rel=1e-12, abs=1e-12)
         assert q == pytest.approx(q_py, rel=1e-12, abs=1e-12) and q[0] >= 0.0
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_compiled_strapdown_span_equals_steps_one_by_one(seed):
+    a = _state(seed)
+    b = _twin(a)
+    rng = np.random.default_rng(300 + seed)
+    n = 12
+    dts = [0.001 * (1.0 + 0.01 * k) for k in range(n)]
+    fs = [tuple(float(x) for x in rng.normal(size=3) + (0.0, 0.0, 9.8)) for _ in range(n)]
+    gs = [tuple(float(x) for x in rng.normal(size=3) * 3.0) for _ in range(n)]
+    rots_a, rots_b = [None] * n, [None] * n
+    a.propagate_span(dts, fs, gs, rots_a, 2, 9)  # ticks 2..8 in one call
+    for j in range(2, 9):
+        b.propagate(dts[j], fs[j], gs[j])
+        rots_b[j] = b.step_rot
+    assert a.m == b.m  # the same arithmetic: bit for bit
+    assert rots_a == rots_b and rots_a[:2] == [None, None] and rots_a[9:] == [None] * 3
+    for name in ("R", "u", "w", "w_end", "alpha", "fb", "fc", "a_prev", "step_rot", "step_dp", "g_prev", "f"):
+        assert getattr(a, name) == getattr(b, name), name
+    a.propagate_span(dts, fs, gs, rots_a, 5, 5)  # an empty span changes nothing
+    assert a.m == b.m
+    with pytest.raises(IndexError):
+        a.propagate_span(dts, fs, gs, rots_a, 0, n + 1)
+
+
+@pytest.mark.parametrize("rate", [200, 1000])
+def test_span_rewinds_give_the_same_poses_as_tick_by_tick_rewinds(monkeypatch, rate):
+    from fusiond import protocol
+    from fusiond.core.fusion import Fusion, FusionConfig
+    from fusiond.core.timeline import Timeline
+    from fusiond.sim import SimConfig, simulate
+
+    sess = simulate(seed=5, duration_s=3.0, config=SimConfig(imu_rate_hz=rate))
+    items = sorted((d for d in sess.datagrams if d.stream in ("imu", "dmp", "pos")), key=lambda d: d.arrival_us)
+    msgs = [(protocol.decode(d.data), d.arrival_us) for d in items]
+
+    def run():
+        fusion = Fusion(FusionConfig(), None)
+        out = []
+        for msg, t in msgs:
+            out += fusion.ingest(msg, t)
+            fusion.settle()
+        return out
+
+    spans = run()
+    monkeypatch.setattr(Timeline, "span_rewinds", False)
+    one_by_one = run()
+    assert len(spans) > rate * 2 and spans == one_by_one  # every field of every pose (PoseEstimate equality)
