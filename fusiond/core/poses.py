@@ -28,7 +28,7 @@ def cases_of(m: int) -> str:
     return CASES[m & 3]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True, unsafe_hash=True)  # immutable by contract, not frozen: see protocol._NOT_FROZEN
 class PoseEstimate:
     """One fused pose, produced per processed IMU tick (re-exported by :mod:`fusiond.core.fusion`).
 
