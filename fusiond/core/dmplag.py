@@ -61,8 +61,10 @@ class DmpLagEstimator:
         self.S = np.zeros(self.cands.size)
         self.updates = 0
         self.size = keep
-        self.t = np.zeros(2 * keep)
-        self.G = np.zeros((3, 2 * keep))
+        # two copies of a ring (written at p and p + keep, so the newest ``keep`` are one slice), plain
+        # lists: a numpy item write costs several times a list's, and gyro() writes eight per tick
+        self.t = [0.0] * (2 * keep)
+        self.G = ([0.0] * (2 * keep), [0.0] * (2 * keep), [0.0] * (2 * keep))
         self.pos = 0
         self.count = 0
         self.gx = self.gy = self.gz = 0.0
@@ -108,11 +110,11 @@ class DmpLagEstimator:
         self.t_prev = t_us
         self.g_prev = (g[0], g[1], g[2])
         p, k = self.pos, self.size
-        for i in (p, p + k):
-            self.t[i] = t_us
-            self.G[0, i] = self.gx
-            self.G[1, i] = self.gy
-            self.G[2, i] = self.gz
+        t, (G0, G1, G2) = self.t, self.G
+        t[p] = t[p + k] = float(t_us)
+        G0[p] = G0[p + k] = self.gx
+        G1[p] = G1[p + k] = self.gy
+        G2[p] = G2[p + k] = self.gz
         self.pos = p + 1 if p + 1 < k else 0
         self.count += 1
 
@@ -144,13 +146,13 @@ class DmpLagEstimator:
         sn = math.sqrt(x * x + y * y + z * z)
         f = 2.0 * math.atan2(sn, w) / sn if sn > 1e-12 else 2.0  # rotvec = 2 atan2(|v|, w) v / |v|
         r = np.array((f * x, f * y, f * z))
-        tw = self.t[self.pos : self.pos + self.size]
+        tw = np.array(self.t[self.pos : self.pos + self.size])
         a, b = t0 - self.cands, t1 - self.cands
         if a[-1] < tw[0] or b[0] > tw[-1]:
             return  # the gyro history does not cover the interval
         d = np.empty((3, self.cands.size))
         for c in range(3):
-            gw = self.G[c, self.pos : self.pos + self.size]
+            gw = np.array(self.G[c][self.pos : self.pos + self.size])
             d[c] = np.interp(b, tw, gw) - np.interp(a, tw, gw)  # G(t1 - L) - G(t0 - L)
         self.S = self.forget * self.S + ((r[:, None] - d) ** 2).sum(axis=0)
         self.updates += 1
