@@ -22,3 +22,19 @@ def test_subcommand_help_appends_real_defaults_but_not_for_flags_or_unset_option
 def test_top_level_help_lists_check_config(capsys):
     _help([])
     assert "check-config" in capsys.readouterr().out
+
+
+def test_a_reader_that_goes_away_stops_a_command_quietly(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    sample = Path(__file__).resolve().parents[1] / "tools" / "replay" / "sample.mcap"
+    r, w = os.pipe()
+    os.close(r)  # `| head` that has already exited
+    proc = subprocess.run([sys.executable, "-m", "fusiond", "summarize", str(sample), "--list-gaps", "100"],
+                          stdout=w, stderr=subprocess.PIPE, text=True, timeout=120)
+    os.close(w)
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert proc.returncode == 141
