@@ -180,3 +180,22 @@ def test_evaluate_help_shows_the_protocol_defaults(capsys):
     text = " ".join(capsys.readouterr().out.split())
     cfg = ProtocolConfig()
     assert f"(default {' '.join(map(str, cfg.seeds))};" in text and f"(default {cfg.duration_s:g};" in text
+
+
+def test_evaluate_writes_into_out_by_default_and_into_docs_only_when_told(tmp_path, monkeypatch):
+    # `fusiond evaluate --quick` must leave the shipped docs/RESULTS.md alone: the default lands in out/
+    # (gitignored) under the working directory; the report is rewritten here from a saved results.json
+    from pathlib import Path
+
+    from fusiond.learn.evaluate import main
+
+    saved = Path(__file__).resolve().parents[2] / "docs" / "figures" / "results.json"
+    ap = argparse.ArgumentParser()
+    add_arguments(ap)
+    assert ap.parse_args([]).out == "out/RESULTS.md"
+    monkeypatch.chdir(tmp_path)
+    assert main(ap.parse_args(["--report-only", str(saved)])) == 0
+    assert (tmp_path / "out" / "RESULTS.md").read_text().startswith("# ")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert main(ap.parse_args(["--report-only", str(saved), "--out", str(tmp_path / "docs" / "R.md")])) == 0
+    assert (tmp_path / "docs" / "R.md").is_file()
