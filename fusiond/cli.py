@@ -18,7 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "check-config": ("fusiond.service.check_cli", "validate a daemon config file as `run` would, and exit"),
     "status": ("fusiond.service.status_cli", "print the daemon's health (status socket)"),
     "replay": ("fusiond.replay", "run the fusion core over a recording"),
-    "simulate": ("fusiond.sim.cli", "simulate the controllers: stream over UDP or write an MCAP session"),
+    "simulate": ("fusiond.sim_cli", "simulate the controllers: stream over UDP or write an MCAP session"),
     "convert": ("fusiond.foxglove_convert", "write a recording with Foxglove's schemas (opens in Foxglove)"),
     "summarize": ("fusiond.recording_cli", "summarise a recording: duration, rates, gaps (--coverage: its motion)"),
     "capture": ("fusiond.capture", "a guided recording: prompts for the motion the coverage still misses"),

@@ -145,10 +145,10 @@ def limits_from_metadata(metadata: dict) -> protocol.Limits:
 
 
 def default_model_dir() -> Path:
-    """The shipped ``models/`` directory (the daemon's default too)."""
-    from fusiond.service.config import default_model_dir as daemon_default
+    """The shipped ``models/`` directory (the daemon's default too: :func:`fusiond.core.cells.default_model_dir`)."""
+    from fusiond.core.cells import default_model_dir as shipped
 
-    return daemon_default()
+    return shipped()
 
 
 def check_recording(path: str | Path) -> Path:

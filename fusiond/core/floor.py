@@ -1,28 +1,23 @@
-"""Benchmark cores: the floor that holds the newest fixes, and a core made slow on purpose.
+"""The benchmark floor: a core that holds the newest fixes.
 
-Neither estimates anything.  They exist so that the daemon's cost can be measured against
-what its shell alone costs, and its overload handling against a core that cannot keep up:
+It estimates nothing.  It exists so that the daemon's cost can be measured against
+what its shell alone costs (the core made slow on purpose, for overload tests, is
+:class:`fusiond.service.engine.SlowFusion`: it reads a clock, so it lives in the shell):
 
 * :class:`HoldFusion` (``fusiond run --core hold``): the same ingest interface as
   :class:`~fusiond.core.fusion.Fusion`, but a pose per IMU datagram is just the newest
   stereo position and the newest DMP orientation of the stylus.  Run by
   ``bench/daemon.py`` in the same invocation as the real core: the *floor* of the
   service shell (sockets, decode, admission, publishing, status) on the same sessions.
-* :class:`SlowFusion` (``[core] slow_tick_us``): wraps a core and busy-waits a fixed time
-  per IMU tick it runs, so that a test or benchmark can overload the daemon on any machine.
-
-Pure: times are integers given by the caller; no clock is read except by the busy-wait
-of :class:`SlowFusion`, which is its purpose.
+Pure: times are integers given by the caller; no clock is read.
 """
 
 from __future__ import annotations
 
-import time
-
 from fusiond.core.poses import PoseEstimate
 from fusiond.protocol import M_ORI, M_POS, Dmp, Imu, Pos, quat_to_ypr_deg
 
-__all__ = ["HoldFusion", "SlowFusion"]
+__all__ = ["HoldFusion"]
 
 
 class _HeldStylus:
@@ -99,39 +94,3 @@ class HoldFusion:
         states = {v["state"] for v in per.values()}
         return {"state": "initializing" if not per or "initializing" in states else "tracking",
                 "ticks": ticks, "poses": ticks, "styluses": per}
-
-
-class SlowFusion:
-    """A core that costs ``extra_us`` more per IMU tick: the inner core, then a busy-wait.
-
-    Parameters
-    ----------
-    inner : Fusion or HoldFusion
-        The core that computes the poses (unchanged by the wait).
-    extra_us : int
-        Busy-wait per IMU message ingested, us (a merged message counts once).
-    """
-
-    def __init__(self, inner, extra_us: int) -> None:
-        self.inner = inner
-        self.extra_us = int(extra_us)
-        self.cells = getattr(inner, "cells", None)
-
-    def _wait(self, n: int) -> None:
-        end = time.perf_counter_ns() + n * self.extra_us * 1000
-        while time.perf_counter_ns() < end:
-            pass
-
-    def ingest(self, msg, arrival_us: int):
-        out = self.inner.ingest(msg, arrival_us)
-        if type(msg) is Imu:
-            self._wait(1)
-        return out
-
-    def ingest_many(self, items):
-        out = self.inner.ingest_many(items)
-        self._wait(sum(1 for m, _ in items if type(m) is Imu))
-        return out
-
-    def __getattr__(self, name):  # tracker, devs, settle, status: the inner core's
-        return getattr(self.inner, name)

@@ -25,329 +25,49 @@ stylus); what needs a restart is logged.
 from __future__ import annotations
 
 import asyncio
-import errno
 import gc
 import json
 import logging
 import os
-import queue
 import signal
 import socket
 import stat
-import struct
 import sys
-import threading
 import time
 from collections.abc import Callable
-from typing import Any
-
-import msgpack
 
 import fusiond
 from fusiond.core.overload import merge_stale
 from fusiond.core.poses import pose_datagram
-from fusiond.protocol import LEASE_S, MAX_DATAGRAM, SENSOR_TYPES, Ack, Dmp, Imu, Pos, ProtocolError, Sub, Unsub, decode, encode
+from fusiond.protocol import LEASE_S, SENSOR_TYPES, Ack, Dmp, Imu, Pos, ProtocolError, Sub, Unsub, decode, encode
 from fusiond.service.access import AllowList, LeaseTable, SenderPolicy
 from fusiond.service.cookies import ReturnCheck
 from fusiond.service.config import ConfigError, DaemonConfig, parse_hostport
+from fusiond.service.engine import (  # noqa: F401  (re-exported: the daemon's engine API, as before the split)
+    EXIT_CONFIG,
+    EXIT_FAILURE,
+    EXIT_NO_MODEL,
+    EXIT_OK,
+    StartupError,
+    _model_fingerprint,
+    _utc_now,
+    filter_model_info,
+    load_engine,
+    model_info,
+)
+from fusiond.service.net import _ANC_BYTES, _RECV_BYTES, _Reader, _bind_udp, _errname, _is_loopback_host, _kernel_us
+from fusiond.service.recorder import Recorder, _peek
 from fusiond.service.sdnotify import Notifier
 from fusiond.service.stats import LatencyWindow, SourceStats, new_reason_counts
 
 log = logging.getLogger("fusiond")
 
-EXIT_OK = 0
-EXIT_FAILURE = 1
-EXIT_CONFIG = 2
-EXIT_NO_MODEL = 3
-
 HOUSEKEEPING_S = 0.1  # lease expiry, recorder hand-off, idle watchdog
 STATUS_LINE_S = 5.0  # sd_notify STATUS= refresh
 STATUS_CLIENT_TIMEOUT_S = 1.0
-_RECV_BYTES = MAX_DATAGRAM + 1  # a longer datagram is still seen (and rejected) as too_large
 
 _time_ns = time.time_ns
 _STREAM = {Imu: "imu", Dmp: "dmp", Pos: "pos"}
-
-
-def _model_fingerprint(cfg) -> str | None:
-    """sha256 over the model directory's path and its sidecars (``*.json``, which name their ONNX files'
-    sha256): a SIGHUP loads the directory only when this changed.  None when it cannot be read."""
-    import hashlib
-    from pathlib import Path
-
-    try:
-        d = Path(cfg.model_dir())
-        h = hashlib.sha256(str(d.resolve()).encode())
-        for f in sorted(d.glob("*.json")):
-            h.update(f.name.encode() + b"\0" + f.read_bytes())
-        return h.hexdigest()
-    except (OSError, TypeError, ValueError):
-        return None
-
-
-def _utc_now() -> str:
-    """ISO UTC time, seconds (when a model was loaded: the status's ``model.loaded_at``)."""
-    import datetime
-
-    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-
-
-class StartupError(RuntimeError):
-    """A start-up stage failed; ``code`` is the process exit status."""
-
-    def __init__(self, code: int, message: str) -> None:
-        super().__init__(message)
-        self.code = code
-
-
-# ----------------------------------------------------------------------------
-# engine (Fusion + cells)
-
-
-def model_info(cells) -> dict:
-    """``{"name", "sha256", "orientation": {...}, "position": {...}}`` of a ``CellSet``."""
-    parts = {}
-    for role in ("orientation", "position"):
-        cell = getattr(cells, role, None)
-        if cell is not None:
-            parts[role] = {"name": getattr(cell, "name", None), "sha256": getattr(cell, "sha256", None),
-                           "imu_rate_hz": getattr(cell, "imu_rate_hz", None)}
-    names = [p["name"] for p in parts.values() if p["name"]]
-    info: dict[str, Any] = {"name": getattr(cells, "name", None) or "+".join(dict.fromkeys(names)) or None,
-                            "sha256": getattr(cells, "sha256", None)}
-    if info["sha256"] is None and parts:
-        import hashlib
-
-        # one digest naming the pair: sha256(orientation sha256 + position sha256)
-        info["sha256"] = hashlib.sha256("".join(str(p["sha256"]) for p in parts.values()).encode()).hexdigest()
-    info.update(parts)
-    return info
-
-
-def load_engine(cfg: DaemonConfig):
-    """Build the core ``[core] kind`` names: ``Fusion`` with the cells of ``cfg.model_dir()``,
-    or the benchmark floor (``hold``); wrapped in a ``SlowFusion`` when ``[core] slow_tick_us``.
-
-    Returns
-    -------
-    (Fusion, dict)
-        The core and its model description for the status document.
-
-    Raises
-    ------
-    StartupError
-        Exit 3 when there is no model (the message says how to train one), 1 otherwise.
-    """
-    if cfg.core.kind == "hold":
-        from fusiond.core.floor import HoldFusion
-
-        fusion, info = HoldFusion(), {"name": "hold (benchmark floor: the newest fixes, no estimator)", "sha256": None}
-    else:
-        fusion, info = _load_fusion(cfg)
-        from fusiond.core.estimator import KERNEL
-
-        info["kernel"] = KERNEL  # the filter's hot loops: compiled ("c") or the pure-Python reference
-        if KERNEL != "c" and info.get("estimator") == "filter":
-            log.warning("the compiled filter kernel (fusiond/core/_ekf.c) is not built: running the pure-Python "
-                        "path, about twice the core's CPU; rebuild with `pip install -e .` where a C compiler is")
-    if cfg.core.slow_tick_us:
-        from fusiond.core.floor import SlowFusion
-
-        log.warning("core slowed on purpose by %d us per IMU tick ([core] slow_tick_us: testing only)",
-                    cfg.core.slow_tick_us)
-        fusion = SlowFusion(fusion, cfg.core.slow_tick_us)
-    return fusion, info
-
-
-def _load_fusion(cfg: DaemonConfig):
-    try:
-        from fusiond.core.fusion import Fusion
-    except ImportError as exc:
-        raise StartupError(EXIT_FAILURE, f"the fusion core is not installed: {exc}") from None
-    try:
-        fcfg = cfg.fusion_config()
-    except (TypeError, ValueError) as exc:
-        raise StartupError(EXIT_CONFIG, f"{cfg.source}: fusion: {exc}") from None
-    if fcfg.estimator == "filter" and not fcfg.residual_cells:
-        # the physics-first filter learns nothing offline: no cells to load (no ONNX Runtime, ~35 MB
-        # and ~0.1 s less at start); the model it runs is its noise model, named by a digest
-        if cfg.model.dir and not os.path.isdir(cfg.model.dir):
-            log.warning("model directory %s %s; the filter engine loads no cells, so it is not used", cfg.model.dir,
-                        "is not a directory" if os.path.exists(cfg.model.dir) else "does not exist")
-        return Fusion(fcfg, None), filter_model_info(fcfg)
-    from fusiond.core.cells import ModelNotFoundError, load_cells
-
-    try:
-        cells = load_cells(cfg.model_dir())
-    except ModelNotFoundError as exc:
-        raise StartupError(EXIT_NO_MODEL, str(exc)) from None
-    except (OSError, ValueError) as exc:
-        raise StartupError(EXIT_FAILURE, f"cannot load the model in {cfg.model_dir()}: {exc}") from None
-    from fusiond.core.recipe_check import recipe_mismatches
-
-    for msg in recipe_mismatches(cfg.model_dir(), fcfg):  # the cells' training recipe vs this fusion config
-        log.warning("model %s: %s", cfg.model_dir(), msg)
-    try:
-        fusion = Fusion(fcfg, cells)
-    except (TypeError, ValueError) as exc:
-        raise StartupError(EXIT_CONFIG, f"{cfg.source}: fusion: {exc}") from None
-    return fusion, model_info(cells)
-
-
-def filter_model_info(fcfg) -> dict:
-    """``{"name": "filter", "sha256", "estimator"}``: the filter's model is its noise model and fusion config."""
-    import dataclasses
-    import hashlib
-
-    from fusiond.core.estimator import NoiseModel
-
-    blob = json.dumps({"fusion": fcfg.to_dict(), "noise": dataclasses.asdict(NoiseModel())}, sort_keys=True)
-    return {"name": "filter", "sha256": hashlib.sha256(blob.encode()).hexdigest(), "estimator": "filter"}
-
-
-# ----------------------------------------------------------------------------
-# recorder (MCAP in a thread; the loop hands it batches)
-
-
-class Recorder:
-    """Writes datagrams to an MCAP file from a background thread.
-
-    The event loop appends ``(stream, data, log_time_us, publish_time_us)`` tuples to a
-    list (:attr:`add`, no locking, no wake-up) and :meth:`handoff` passes the batch to
-    the writer thread every :data:`HOUSEKEEPING_S`, so the tick path never waits for
-    serialisation or compression.
-    """
-
-    def __init__(self, path: str, metadata: dict[str, str]) -> None:
-        from fusiond.recording import RecordingWriter
-
-        self.path = path
-        self.writer = RecordingWriter(path, metadata)
-        self.batch: list[tuple] = []
-        self.add = self.batch.append
-        self.written = 0
-        self.errors = 0
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._run, name="fusiond-recorder", daemon=True)
-        self._thread.start()
-
-    def handoff(self) -> None:
-        """Pass the pending batch to the writer thread."""
-        if self.batch:
-            self._q.put(self.batch)
-            self.batch = []
-            self.add = self.batch.append
-
-    def _run(self) -> None:
-        write = self.writer.write
-        while True:
-            batch = self._q.get()
-            if batch is None:
-                break
-            for item in batch:
-                try:
-                    write(*item)
-                    self.written += 1
-                except Exception:  # a bad record must not stop the others
-                    self.errors += 1
-        self.writer.close()
-
-    def close(self, timeout_s: float = 0.8) -> bool:
-        """Hand off the last batch, finish writing, close the file; True when done in time."""
-        self.handoff()
-        self._q.put(None)
-        self._thread.join(timeout_s)
-        return not self._thread.is_alive()
-
-
-def _peek(data: bytes) -> tuple[str, int | None]:
-    """Topic and ``ts`` of a rejected datagram, as far as they can be read.
-
-    A recording has one topic per sensor stream and no topic for garbage; a datagram
-    whose type cannot be read is filed under ``"imu"`` (the bulk of the ingest
-    traffic), where a replay's decode rejects it for the same reason the daemon did.
-    """
-    try:
-        d = msgpack.unpackb(data, raw=False, strict_map_key=False)
-    except Exception:
-        return "imu", None
-    if not isinstance(d, dict):
-        return "imu", None
-    t, ts = d.get("t"), d.get("ts")
-    topic = t if t in SENSOR_TYPES else "imu"
-    return topic, ts if type(ts) is int and 0 <= ts < 2**63 else None
-
-
-# ----------------------------------------------------------------------------
-# sockets
-
-
-_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux: the kernel's receive time with each datagram
-_ANC_BYTES = socket.CMSG_SPACE(16)
-
-
-def _kernel_us(anc, default):
-    """The SO_TIMESTAMPNS receive time in ``recvmsg`` ancillary data, us; ``default`` when absent."""
-    for level, kind, cdata in anc:
-        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(cdata) >= 16:
-            sec, nsec = struct.unpack_from("qq", cdata)
-            return sec * 1_000_000 + nsec // 1000
-    return default
-
-
-def _bind_udp(listen: str, rcvbuf: int | None = None) -> tuple[socket.socket, int | None]:
-    host, port = parse_hostport(listen)
-    infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM, flags=socket.AI_PASSIVE)
-    family, _, _, _, addr = infos[0]
-    sock = socket.socket(family, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
-    granted = None
-    try:
-        if family == socket.AF_INET6:
-            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 0)  # accept IPv4-mapped too
-        if rcvbuf:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
-            granted = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
-            try:  # the ingest socket: the kernel's receive time with each datagram (overload detection)
-                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
-            except OSError:
-                pass  # not Linux: datagrams taken in a batch are timed when read
-        sock.setblocking(False)
-        sock.bind(addr)
-    except OSError:
-        sock.close()
-        raise
-    return sock, granted
-
-
-def _is_loopback_host(host: str) -> bool:
-    import ipaddress
-
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return host == "localhost"
-
-
-def _errname(exc: OSError) -> str:
-    if isinstance(exc, ConnectionRefusedError):
-        return "refused"
-    if isinstance(exc, BlockingIOError):
-        return "would_block"
-    return errno.errorcode.get(exc.errno or 0, type(exc).__name__).lower()
-
-
-class _Reader:
-    """The ingest socket's reader registration, closed like a transport at shutdown."""
-
-    def __init__(self, loop, sock: socket.socket) -> None:
-        self._loop, self._sock = loop, sock
-
-    def close(self) -> None:
-        try:
-            self._loop.remove_reader(self._sock.fileno())
-        except (ValueError, OSError):
-            pass
-        self._sock.close()
 
 
 class _PublishProtocol(asyncio.DatagramProtocol):

@@ -1,7 +1,9 @@
-"""``python -m fusiond.learn.evaluate``: the same as ``fusiond evaluate``."""
+"""``python -m fusiond.learn.evaluate``: the same options as ``fusiond evaluate``."""
 
-import sys
+import argparse
 
-from fusiond.cli import main
+from fusiond.learn.evaluate.cli import add_arguments, main
 
-raise SystemExit(main(["evaluate", *sys.argv[1:]]))
+parser = argparse.ArgumentParser(prog="python -m fusiond.learn.evaluate", description=__doc__)
+add_arguments(parser)
+raise SystemExit(main(parser.parse_args()))

@@ -1,0 +1,79 @@
+"""Socket helpers of the daemon: binding UDP, the kernel's receive time, error names, the reader registration."""
+
+from __future__ import annotations
+
+import errno
+import socket
+import struct
+
+from fusiond.protocol import MAX_DATAGRAM
+from fusiond.service.config import parse_hostport
+
+_RECV_BYTES = MAX_DATAGRAM + 1  # a longer datagram is still seen (and rejected) as too_large
+
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux: the kernel's receive time with each datagram
+_ANC_BYTES = socket.CMSG_SPACE(16)
+
+
+def _kernel_us(anc, default):
+    """The SO_TIMESTAMPNS receive time in ``recvmsg`` ancillary data, us; ``default`` when absent."""
+    for level, kind, cdata in anc:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(cdata) >= 16:
+            sec, nsec = struct.unpack_from("qq", cdata)
+            return sec * 1_000_000 + nsec // 1000
+    return default
+
+
+def _bind_udp(listen: str, rcvbuf: int | None = None) -> tuple[socket.socket, int | None]:
+    host, port = parse_hostport(listen)
+    infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM, flags=socket.AI_PASSIVE)
+    family, _, _, _, addr = infos[0]
+    sock = socket.socket(family, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+    granted = None
+    try:
+        if family == socket.AF_INET6:
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 0)  # accept IPv4-mapped too
+        if rcvbuf:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+            granted = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+            try:  # the ingest socket: the kernel's receive time with each datagram (overload detection)
+                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            except OSError:
+                pass  # not Linux: datagrams taken in a batch are timed when read
+        sock.setblocking(False)
+        sock.bind(addr)
+    except OSError:
+        sock.close()
+        raise
+    return sock, granted
+
+
+def _is_loopback_host(host: str) -> bool:
+    import ipaddress
+
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
+def _errname(exc: OSError) -> str:
+    if isinstance(exc, ConnectionRefusedError):
+        return "refused"
+    if isinstance(exc, BlockingIOError):
+        return "would_block"
+    return errno.errorcode.get(exc.errno or 0, type(exc).__name__).lower()
+
+
+class _Reader:
+    """The ingest socket's reader registration, closed like a transport at shutdown."""
+
+    def __init__(self, loop, sock: socket.socket) -> None:
+        self._loop, self._sock = loop, sock
+
+    def close(self) -> None:
+        try:
+            self._loop.remove_reader(self._sock.fileno())
+        except (ValueError, OSError):
+            pass
+        self._sock.close()
