@@ -36,12 +36,10 @@ from pathlib import Path
 import numpy as np
 
 from fusiond import protocol
-from fusiond.protocol import ProtocolError
 from fusiond.recording import SENSOR_STREAMS
 
 PROGRESS_MIN_MESSAGES = 20_000  # auto progress bar from this many messages (~30 s of one stylus with truth)
 _PROGRESS_EVERY = 512  # datagrams between progress-bar updates (tqdm costs ~1 us a call)
-_SENSOR_TYPES = (protocol.Imu, protocol.Dmp, protocol.Pos)
 
 
 class ReplayError(RuntimeError):
@@ -215,16 +213,16 @@ def replay_datagrams(datagrams, cells, fusion_config=None, limits: protocol.Limi
     -------
     ReplayResult
     """
+    from fusiond.core.driver import Driver
     from fusiond.core.fusion import Fusion, FusionConfig
 
     clock = time.perf_counter if clock is None else clock
     sleep = time.sleep if sleep is None else sleep
     fusion = Fusion(FusionConfig() if fusion_config is None else fusion_config, cells)
+    driver = Driver(fusion, limits)  # the daemon's path: decode, classify and count, ingest, settle
+    admit = driver.admit
     ingest = fusion.ingest
-    settle = fusion.settle
-    decode = protocol.decode
-    rejected = {r: 0 for r in protocol.REASONS}
-    rejected["wrong_port"] = 0
+    settle = driver.settle
     poses: list = []
     n_sensor = 0
     n_read = 0
@@ -248,13 +246,8 @@ def replay_datagrams(datagrams, cells, fusion_config=None, limits: protocol.Limi
             if lag > 0:
                 sleep(lag)
                 slept += lag
-        try:
-            msg = decode(d.data, limits)
-        except ProtocolError as exc:
-            rejected[exc.reason] += 1
-            continue
-        if type(msg) not in _SENSOR_TYPES:
-            rejected["wrong_port"] += 1  # a valid pose / sub / ack on the ingest port, as the daemon counts it
+        msg = admit(d.data)
+        if msg is None:
             continue
         out = ingest(msg, t_log)
         if out:
@@ -265,7 +258,7 @@ def replay_datagrams(datagrams, cells, fusion_config=None, limits: protocol.Limi
         settle()  # deferred fix work runs after the poses are out, as the daemon does after publishing
     if progress is not None:
         progress.update(n_read % _PROGRESS_EVERY)
-    result = ReplayResult(poses=poses, rejected=rejected, datagrams=n_sensor, wall_s=clock() - t_start,
+    result = ReplayResult(poses=poses, rejected=driver.rejected, datagrams=n_sensor, wall_s=clock() - t_start,
                           slept_s=slept, span_us=0 if first_log is None else last_log - first_log)
     result.status = fusion.status(0 if last_log is None else last_log)
     return result

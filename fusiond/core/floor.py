@@ -54,6 +54,10 @@ class HoldFusion:
     def devs(self) -> list[int]:
         return sorted(self._devs)
 
+    def imu_periods(self) -> dict[int, float | None]:
+        """Per stylus: None (the floor measures no IMU period)."""
+        return {dev: self._devs[dev].imu_period_us for dev in sorted(self._devs)}
+
     def ingest(self, msg, arrival_us: int) -> list[PoseEstimate]:
         s = self._devs.get(msg.dev) or self.tracker(msg.dev)
         tm = type(msg)

@@ -337,6 +337,10 @@ class Fusion:
         """Styluses seen so far, ascending."""
         return sorted(self._trackers)
 
+    def imu_periods(self) -> dict[int, float | None]:
+        """Per stylus seen so far: its IMU sample period as measured from the stream, us (None until measured)."""
+        return {dev: self._trackers[dev].imu_period_us for dev in sorted(self._trackers)}
+
     def ingest(self, msg: Imu | Dmp | Pos, arrival_us: int) -> list[PoseEstimate]:
         """Process one sensor message.
 

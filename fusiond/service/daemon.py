@@ -37,9 +37,11 @@ import time
 from collections.abc import Callable
 
 import fusiond
+from fusiond.core.driver import SENSOR_STREAMS as _STREAM
+from fusiond.core.driver import Driver
 from fusiond.core.overload import merge_stale
 from fusiond.core.poses import pose_datagram
-from fusiond.protocol import LEASE_S, SENSOR_TYPES, Ack, Dmp, Imu, Pos, ProtocolError, Sub, Unsub, decode, encode
+from fusiond.protocol import LEASE_S, SENSOR_TYPES, Ack, ProtocolError, Sub, Unsub, decode, encode
 from fusiond.service.access import AllowList, LeaseTable, SenderPolicy
 from fusiond.service.cookies import ReturnCheck
 from fusiond.service.config import ConfigError, DaemonConfig, parse_hostport
@@ -67,7 +69,6 @@ STATUS_LINE_S = 5.0  # sd_notify STATUS= refresh
 STATUS_CLIENT_TIMEOUT_S = 1.0
 
 _time_ns = time.time_ns
-_STREAM = {Imu: "imu", Dmp: "dmp", Pos: "pos"}
 
 
 class _PublishProtocol(asyncio.DatagramProtocol):
@@ -123,6 +124,9 @@ class Daemon:
         self.rcvbuf_granted: int | None = None
         # counters
         self.rejected = new_reason_counts()
+        # decode, classify and count; the batch ingest and its order (fusiond.core.driver: replay's path too)
+        self.driver = Driver(None, rejected=self.rejected)
+        self._decode = self.driver.admit
         self.send_errors: dict[str, int] = {}
         self.socket_errors: dict[str, int] = {}
         self.sources = {s: SourceStats() for s in SENSOR_TYPES}
@@ -156,7 +160,7 @@ class Daemon:
         self.batch_max = cfg.ingest.batch_max
         self.drain_max = max(cfg.ingest.drain_max, cfg.ingest.batch_max)
         self.max_age_us = int(round(cfg.ingest.max_imu_age_ms * 1000))
-        self.limits = cfg.limits_config()
+        self.limits = self.driver.limits = cfg.limits_config()
         self.static_cfg = cfg.publish.static
         self._static: dict[int | None, tuple] = {}  # resolved once the publish socket exists
         self._static_by_dev: dict[int, tuple] = {}
@@ -197,21 +201,17 @@ class Daemon:
         if not self.policy.may_send_any(host):
             self.rejected["not_allowed"] += 1
             return None
-        rec = self.recorder
-        try:
-            msg = decode(data, self.limits)
-        except ProtocolError as exc:
-            self.rejected[exc.reason] += 1
+        msg = self._decode(data)  # Driver.admit: decode, classify, count the rejections
+        if msg is None:
+            rec = self.recorder
             if rec is not None:
-                topic, ts = _peek(data)
-                rec.add((topic, data, now, now if ts is None else ts))
+                if self.driver.last_rejection == "wrong_port":
+                    rec.add(("imu", data, now, now))
+                else:
+                    topic, ts = _peek(data)
+                    rec.add((topic, data, now, now if ts is None else ts))
             return None
-        stream = _STREAM.get(type(msg))
-        if stream is None:
-            self.rejected["wrong_port"] += 1
-            if rec is not None:
-                rec.add(("imu", data, now, now))
-            return None
+        stream = _STREAM[type(msg)]
         if not self.policy.may_send(stream, host):
             self.rejected["not_allowed"] += 1
             return None
@@ -301,17 +301,9 @@ class Daemon:
             if rec is not None:
                 self._record(batch, raw)
             try:
-                poses = self.fusion.ingest_many(batch)
-                if len(poses) > 1:
-                    # Publish in the order one-by-one ingest calls would give (poses of an
-                    # earlier IMU datagram first), which is the order replay reproduces; the
-                    # values do not depend on batching (the cells compute rows independently).
-                    order: dict = {}
-                    for i, (m, _) in enumerate(batch):
-                        if type(m) is Imu:
-                            order.setdefault((m.dev, m.seq), i)  # a duplicate keeps the first copy's place
-                    last = len(batch)
-                    poses.sort(key=lambda pe: order.get((pe.dev, pe.imu_seq), last))
+                # one cell call per stage for all styluses, the poses in the order one-by-one calls give
+                # (the order replay reproduces): Driver.ingest
+                poses = self.driver.ingest(batch)
             except Exception:
                 # A core bug on one datagram must not cost the others: run the batch again
                 # one by one.  Datagrams the failed call had already taken come back as
@@ -570,6 +562,7 @@ class Daemon:
         # stage 1: model (ONNX sessions loaded before any socket is bound)
         t0 = time.monotonic()
         self.fusion, self.model = self._engine_factory(cfg)
+        self.driver.fusion = self.fusion
         self.model_loaded_at = _utc_now()
         self._model_fp = _model_fingerprint(cfg)
         log.info("model %s (sha256 %s) loaded in %.0f ms", self.model.get("name"),
@@ -712,11 +705,10 @@ class Daemon:
             return
         from fusiond.core.cells import imu_rate_mismatch
 
-        for dev in devs:
+        for dev, period in fusion.imu_periods().items():
             key = f"imu_rate.{dev}"
             if key in self.warnings:
                 continue
-            period = getattr(fusion.tracker(dev), "imu_period_us", None)
             for role, want in rates.items():
                 got = imu_rate_mismatch(want, period)
                 if got is not None:
@@ -843,6 +835,7 @@ class Daemon:
         self._pending = None
         old = self.model.get("name")
         self.fusion, self.model, self.cfg, self.model_loaded_at = fusion, model, cfg, _utc_now()
+        self.driver.fusion = fusion
         log.info("model %s (sha256 %s) now running, replacing %s", model.get("name"),
                  str(model.get("sha256"))[:12], old)
 

@@ -394,15 +394,13 @@ def test_waiting_datagrams_are_taken_as_one_core_batch_and_all_published(tmp_pat
 
 def _rate_daemon(tmp_path, svc, periods: dict, config=None):
     """A daemon whose fake core reports the given IMU periods (us) per stylus, with 200 Hz cells."""
-    import types
-
     from fusiond.service.daemon import Daemon
 
     class RateFusion(svc.FakeFusion):
         devs = sorted(periods)
 
-        def tracker(self, dev):
-            return types.SimpleNamespace(imu_period_us=periods[dev])
+        def imu_periods(self):
+            return dict(periods)
 
     if config is not None:
         RateFusion.config = config
