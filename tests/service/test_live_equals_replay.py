@@ -1,0 +1,84 @@
+"""The live daemon (batching its core calls) and replay (the shared driver) give the same run.
+
+A two-stylus session with malformed and wrong-port datagrams mixed in is sent to an in-process daemon in
+bursts, so that several datagrams wait in the socket at once and go through ``Fusion.ingest_many`` as one batch;
+the daemon records what it took and what it published.  Replaying the recording must give back every field of
+every published pose, in the published order, every counter of the core's status and every rejection count.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+
+import pytest
+
+from fusiond import protocol
+from fusiond.core.fusion import Fusion, FusionConfig
+from fusiond.core.poses import pose_message
+from fusiond.recording import read_datagrams, read_metadata
+from fusiond.replay import fusion_config_from_metadata, limits_from_metadata, replay_datagrams
+from fusiond.sim import simulate
+
+pytestmark = pytest.mark.integration
+
+
+def test_live_batched_daemon_and_replay_agree_on_every_pose_field_and_every_status_counter(tmp_path, run, svc,
+                                                                                            acc):
+    rec_path = tmp_path / "live.mcap"
+    session = simulate(seed=21, duration_s=1.5, styluses=2)
+    items, injected = acc.interleave_malformed(acc.session_items(session), fraction=0.05, seed=3)
+    sub = protocol.encode(protocol.Sub(None))  # valid, but not a sensor message: wrong_port on the ingest socket
+    t_first = items[0].log_time_us
+    bursts: list[list[bytes]] = [[]]
+    for it in items:  # 10 ms of the session per burst: 4-8 datagrams of two styluses wait together
+        if it.stream not in ("imu", "dmp", "pos"):
+            continue
+        k = (it.log_time_us - t_first) // 10_000
+        while len(bursts) <= k:
+            bursts.append([])
+        bursts[k].append(it.data)
+    bursts[len(bursts) // 2].append(sub)
+
+    async def body():
+        cfg = svc.loopback_config(tmp_path, ingest={"batch_max": 4}, record={"path": str(rec_path)})
+        d = await svc.start_daemon(cfg, Fusion(FusionConfig(), None))
+        loop = asyncio.get_running_loop()
+        ingest = d.ingest_sock.getsockname()[:2]
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sent = 0
+        try:
+            t0 = loop.time()
+            for k, burst in enumerate(bursts):
+                for data in burst:  # sent while the loop does not run: they wait in the kernel together
+                    tx.sendto(data, ingest)
+                sent += len(burst)
+                await asyncio.sleep(max(0.0, t0 + (k + 1) * 0.010 - loop.time()))
+            await svc.settle(d, lambda: sum(d.sources[s].packets for s in ("imu", "dmp", "pos"))
+                             + sum(d.rejected.values()) >= sent, timeout=5.0)
+        finally:
+            tx.close()
+            await d.shutdown()
+        return d
+
+    d = run(body())
+    assert d.batches > 0 and d.batched > d.batches  # the core was given batches, not only single datagrams
+    published = [protocol.decode(r.data) for r in read_datagrams(rec_path, streams=["pose"])]
+    assert len(published) == d.ticks > 100
+
+    meta = read_metadata(rec_path)
+    res = replay_datagrams(read_datagrams(rec_path), None, fusion_config_from_metadata(meta),
+                           limits_from_metadata(meta))
+    # every field of every pose, in the published order (seq per stylus, lat as it was sent)
+    assert len(res.poses) == len(published)
+    for i, (pe, live) in enumerate(zip(res.poses, published)):
+        assert pose_message(pe, live.seq, live.lat) == live, f"pose {i}"
+    # every counter of the core's status, at the same instant
+    last = max(r.log_time_us for r in read_datagrams(rec_path, streams=["imu", "dmp", "pos"]))
+    assert res.status == d.fusion.status(last)
+    assert res.status["ticks"] > 100 and set(res.status["styluses"]) == {"0", "1"}
+    # every rejection the daemon counted before the core is the replay's count
+    assert res.rejected == {k: d.rejected[k] for k in res.rejected}
+    assert res.rejected["wrong_port"] == 1
+    assert {k: v for k, v in res.rejected.items() if k != "wrong_port"} == {k: v for k, v in injected.items()}
+    assert all(v == 0 for k, v in d.rejected.items() if k not in res.rejected)
