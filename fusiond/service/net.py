@@ -77,3 +77,11 @@ class _Reader:
         except (ValueError, OSError):
             pass
         self._sock.close()
+
+
+def _sockname(sock: socket.socket | None) -> str | None:
+    """``HOST:PORT`` a socket is bound to (``[v6]:PORT`` for IPv6), None when closed."""
+    if sock is None or sock.fileno() < 0:
+        return None
+    host, port = sock.getsockname()[:2]
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
