@@ -261,17 +261,6 @@ def unit_losses(outs: list[torch.Tensor], y_norm: torch.Tensor) -> torch.Tensor:
 
 
 # ----------------------------------------------------------------------------
-# Gamma (numpy; the runtime's fusiond.core.cells.gamma_steps is the same code)
-
-
-def gamma_steps_np(kind: str, y_prev: np.ndarray, n: int, big_n: int, rng: np.random.Generator | None = None):
-    """See :func:`fusiond.core.cells.gamma_steps` (re-exported for training)."""
-    from fusiond.core.cells import gamma_steps
-
-    return gamma_steps(kind, y_prev, n, big_n, rng)
-
-
-# ----------------------------------------------------------------------------
 # export wrappers: raw features in, physical increments out
 
 

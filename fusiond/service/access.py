@@ -54,11 +54,6 @@ class AllowList:
         self._cache[host] = ok
         return ok
 
-    @property
-    def is_loopback_only(self) -> bool:
-        """True when every network is a loopback network."""
-        return all(n.is_loopback for n in self.networks)
-
 
 class SenderPolicy:
     """Per-stream sender allowlists for the ingest socket.
