@@ -7,6 +7,16 @@ from pathlib import Path
 import numpy as np
 
 
+def _save(fig, path: Path) -> str:
+    """Lay out, write at 110 dpi and close ``fig``; its path as a string."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
 def make_figures(res: dict, figdir: str | Path) -> dict[str, str]:
     """Write the PNGs (Table 1 plot, Fig. 4 per ratio, Fig. 5) into ``figdir``; returns name -> path."""
     import matplotlib
@@ -33,11 +43,7 @@ def make_figures(res: dict, figdir: str | Path) -> dict[str, str]:
             ax.set_yscale("log")
             ax.grid(True, which="both", alpha=0.3)
         axs[0].legend(fontsize=8)
-        fig.tight_layout()
-        p = figdir / "table1_orientation_mae.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        out["table1"] = str(p)
+        out["table1"] = _save(fig, figdir / "table1_orientation_mae.png")
     # Fig. 4: predicted vs actual orientation, per ratio
     for n, arr in sorted(res.get("_fig4", {}).items()):
         if not arr:
@@ -58,11 +64,7 @@ def make_figures(res: dict, figdir: str | Path) -> dict[str, str]:
         axs[0, 1].set_title("predicted - actual")
         axs[-1, 0].set_xlabel("time in the test split (s)")
         axs[-1, 1].set_xlabel("time in the test split (s)")
-        fig.tight_layout()
-        p = figdir / f"fig4_orientation_n{n}.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        out[f"fig4_n{n}"] = str(p)
+        out[f"fig4_n{n}"] = _save(fig, figdir / f"fig4_orientation_n{n}.png")
     # Fig. 5: per-unit MAE of PCasLSTM for each init
     if res["position"]:
         fig, axs = plt.subplots(1, 2, figsize=(13, 4.5), sharey=True)
@@ -82,9 +84,5 @@ def make_figures(res: dict, figdir: str | Path) -> dict[str, str]:
             ax.set_ylabel("MAE, mean of x/y/z (mm)")
             ax.grid(True, alpha=0.3)
         axs[0].legend(fontsize=7)
-        fig.tight_layout()
-        p = figdir / "fig5_position_units.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        out["fig5"] = str(p)
+        out["fig5"] = _save(fig, figdir / "fig5_position_units.png")
     return out
