@@ -103,7 +103,9 @@ def test_c_and_python_clients_each_receive_99_percent_of_a_live_10_s_session(tmp
             c.terminate()
             out = c.communicate(timeout=5)[0]
         stop_all(proc)
-    assert published > 0.95 * n_imu
+    # every IMU sample became a pose, or was merged into one when a loaded machine made the daemon fall
+    # behind (graceful overload): what the clients must receive is what was published
+    assert published + doc["overload"]["merged_imu"] > 0.95 * n_imu, (published, doc["overload"], n_imu)
     c_lines = [ln for ln in out.splitlines() if ln.startswith("t=")]
     assert c_lines, out
     c_poses = max(int(ln.split("poses=")[1].split()[0]) for ln in c_lines if "poses=" in ln)
