@@ -211,6 +211,14 @@ class IngestConfig:
         near twice this.  0 turns it off.
     drain_max : int
         Most datagrams taken in one go when overloaded.
+    coalesce_us : int
+        Dense traffic only: when the previous wakeup emptied the socket less than
+        ``2 coalesce_us`` ago, the loop waits this long before reading, so that one wakeup
+        takes the datagrams of several styluses (a batch) instead of one each.  A wakeup has a
+        fixed cost (on a virtual machine, much of a datagram's); this trades it for at most
+        ``coalesce_us`` of added latency, and only when datagrams come faster than one every
+        ``2 coalesce_us`` (1 stylus at 200 Hz never waits).  0 turns it off.  Measured in
+        bench/daemon.py (docs/DEPLOY.md, "Ingest").
     allow : AllowConfig
         Per-stream sender allowlists.
     """
@@ -220,6 +228,7 @@ class IngestConfig:
     batch_max: int = field(default=4, metadata=_check(_positive))
     max_imu_age_ms: float = field(default=5.0, metadata=_check(_non_negative))
     drain_max: int = field(default=1024, metadata=_check(_positive))
+    coalesce_us: int = field(default=0, metadata=_check(_non_negative))
     allow: AllowConfig = AllowConfig()
 
 

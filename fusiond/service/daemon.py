@@ -72,6 +72,7 @@ log = logging.getLogger("fusiond")
 
 
 _time_ns = time.time_ns
+_monotonic = time.monotonic
 
 
 class Daemon(Publisher, Status, Lifecycle):
@@ -127,6 +128,9 @@ class Daemon(Publisher, Status, Lifecycle):
         self.subs_received = 0
         self.batches = 0  # core calls that took more than one datagram
         self.batched = 0  # datagrams in those calls
+        self.coalesced = 0  # wakeups that waited [ingest] coalesce_us for more datagrams
+        self._drained = False  # the last wakeup read the ingest socket empty
+        self._woke = 0.0  # when (time.monotonic, s)
         self.overload = {"events": 0, "merged_imu": 0, "dropped_dmp": 0, "backlog_max": 0}
         self._core_errors_seen: set[str] = set()
         self._pose_seq: dict[int, int] = {}
@@ -150,6 +154,7 @@ class Daemon(Publisher, Status, Lifecycle):
         self.batch_max = cfg.ingest.batch_max
         self.drain_max = max(cfg.ingest.drain_max, cfg.ingest.batch_max)
         self.max_age_us = int(round(cfg.ingest.max_imu_age_ms * 1000))
+        self.coalesce_s = cfg.ingest.coalesce_us * 1e-6
         self.limits = self.driver.limits = cfg.limits_config()
         self.static_cfg = cfg.publish.static
         self._static: dict[int | None, tuple] = {}  # resolved once the publish socket exists
@@ -194,6 +199,15 @@ class Daemon(Publisher, Status, Lifecycle):
 
     def _on_ingest_readable(self) -> None:
         """The ingest socket is readable: take one datagram (and what waits behind it) through the core."""
+        c = self.coalesce_s
+        if c:
+            # dense traffic ([ingest] coalesce_us): the last wakeup emptied the socket moments ago, so
+            # wait for what the other styluses are about to send and take it in this wakeup
+            t = _monotonic()
+            if self._drained and t - self._woke < 2.0 * c:
+                time.sleep(c)
+                self.coalesced += 1
+            self._woke = t
         try:
             data, anc, _flags, addr = self.ingest_sock.recvmsg(_RECV_BYTES, _ANC_BYTES)
         except (BlockingIOError, InterruptedError):
@@ -227,10 +241,12 @@ class Daemon(Publisher, Status, Lifecycle):
             recvmsg = self.ingest_sock.recvmsg
             limit = self.batch_max - 1
             taken = 0
+            drained = False
             while taken < limit:
                 try:
                     data, anc, _flags, addr = recvmsg(_RECV_BYTES, _ANC_BYTES)
                 except (BlockingIOError, InterruptedError):
+                    drained = True
                     break
                 except OSError as exc:
                     self.socket_errors[_errname(exc)] = self.socket_errors.get(_errname(exc), 0) + 1
@@ -247,6 +263,7 @@ class Daemon(Publisher, Status, Lifecycle):
                         batch = [] if msg is None else [(msg, now)]
                     batch.append((m, t))
                     kernel.append(_kernel_us(anc, t))  # when it reached the host (SO_TIMESTAMPNS)
+            self._drained = drained
             if batch is not None and taken >= self.batch_max - 1 and self.max_age_us:
                 n_in = len(batch)
                 batch, merged, dropped = merge_stale(batch, self.max_age_us, _time_ns() // 1000, kernel)

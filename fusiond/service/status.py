@@ -50,7 +50,7 @@ class Status:
             "styluses": _jsonable(styluses),
             "core": _jsonable({k: v for k, v in core.items() if k != "styluses"}),
             "datagrams_sent": self.datagrams_sent,
-            "batches": {"count": self.batches, "datagrams": self.batched},
+            "batches": {"count": self.batches, "datagrams": self.batched, "coalesced_wakeups": self.coalesced},
             "overload": {**self.overload, "max_imu_age_ms": self.max_age_us / 1000,
                          "reason": ("the core fell behind the sensors: stale IMU samples were merged"
                                     if self.overload["events"] else None)},

@@ -382,7 +382,7 @@ def test_waiting_datagrams_are_taken_as_one_core_batch_and_all_published(tmp_pat
                 sensor.sendto(imu(k, dev=k % 2), ingest)
             await svc.settle(d, lambda: d.ticks == 10)
             assert fusion.batches == [8, 2]  # batch_max caps a batch
-            assert d.status_document()["batches"] == {"count": 2, "datagrams": 10}
+            assert d.status_document()["batches"] == {"count": 2, "datagrams": 10, "coalesced_wakeups": 0}
             got = sorted((p.dev, p.imu_seq) for p in [decode(await svc.recv(client)) for _ in range(10)])
             assert got == sorted((k % 2, k) for k in range(10))
         finally:

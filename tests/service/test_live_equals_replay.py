@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import asyncio
 import socket
+import threading
+import time
 
 import pytest
 
@@ -82,3 +84,43 @@ def test_live_batched_daemon_and_replay_agree_on_every_pose_field_and_every_stat
     assert res.rejected["wrong_port"] == 1
     assert {k: v for k, v in res.rejected.items() if k != "wrong_port"} == {k: v for k, v in injected.items()}
     assert all(v == 0 for k, v in d.rejected.items() if k not in res.rejected)
+
+
+def test_coalesced_wakeups_take_dense_datagrams_together_and_replay_alike(tmp_path, run, svc, acc):
+    rec_path = tmp_path / "coalesced.mcap"
+    session = simulate(seed=22, duration_s=1.0, styluses=2)
+    datas = [it.data for it in acc.session_items(session) if it.stream in ("imu", "dmp", "pos")]
+
+    async def body():
+        # 2 ms of coalescing against datagrams sent one by one about 1 ms apart: dense traffic
+        cfg = svc.loopback_config(tmp_path, ingest={"batch_max": 8, "coalesce_us": 2000},
+                                  record={"path": str(rec_path)})
+        d = await svc.start_daemon(cfg, Fusion(FusionConfig(), None))
+        ingest = d.ingest_sock.getsockname()[:2]
+
+        def send() -> None:  # another thread, as a sensor is: it keeps sending while the loop waits
+            tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            for data in datas:
+                tx.sendto(data, ingest)
+                time.sleep(0.001)
+            tx.close()
+
+        sender = threading.Thread(target=send, daemon=True)
+        sender.start()
+        try:
+            await svc.settle(d, lambda: sum(d.sources[s].packets for s in ("imu", "dmp", "pos")) >= len(datas),
+                             timeout=30.0)
+        finally:
+            sender.join(30)
+            await d.shutdown()
+        return d
+
+    d = run(body())
+    assert d.coalesced > 0 and d.batches > 0 and d.batched > d.batches
+    assert d.status_document()["batches"]["coalesced_wakeups"] == d.coalesced
+    published = [protocol.decode(r.data) for r in read_datagrams(rec_path, streams=["pose"])]
+    assert len(published) == d.ticks > 100
+    meta = read_metadata(rec_path)
+    res = replay_datagrams(read_datagrams(rec_path), None, fusion_config_from_metadata(meta),
+                           limits_from_metadata(meta))
+    assert [pose_message(pe, live.seq, live.lat) for pe, live in zip(res.poses, published)] == published
