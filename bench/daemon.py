@@ -105,6 +105,13 @@ def _cpu_ticks(pid: int) -> tuple[int, int]:
     return int(fields[11]), int(fields[12])
 
 
+def _main_thread_ticks(pid: int) -> int:
+    """utime + stime of ``pid``'s main thread (the event loop), clock ticks: the rest of the process is its
+    other threads (the recorder's, the Foxglove SDK's)."""
+    fields = Path(f"/proc/{pid}/task/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return int(fields[11]) + int(fields[12])
+
+
 def _rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -211,49 +218,11 @@ def _sched_prefix(sched: str | None) -> list[str]:
 
 
 def _view_client(url: str, stop, counts: dict) -> None:
-    """A Foxglove WebSocket client (foxglove.sdk.v1) subscribed to every advertised channel, counting messages."""
-    import json
+    """A Foxglove WebSocket client (fusiond.foxglove_ws) subscribed to every advertised channel, counting messages."""
+    from fusiond.foxglove_ws import messages
 
-    from websockets.exceptions import ConnectionClosed
-    from websockets.sync.client import connect
-
-    with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
-        n = 0
-        channels: dict = {}  # channel id -> messages received (through any of its subscriptions)
-        by_sub: dict = {}
-        retry = time.monotonic() + 2.0
-        while not stop.is_set():
-            if time.monotonic() > retry:  # the SDK's "unknown channel" race (see tests/service/test_foxglove_view.py)
-                retry = time.monotonic() + 2.0
-                again = []
-                for cid, got in channels.items():
-                    if not got:
-                        n += 1
-                        by_sub[n] = cid
-                        again.append({"id": n, "channelId": cid})
-                if again:
-                    ws.send(json.dumps({"op": "subscribe", "subscriptions": again}))
-            try:
-                frame = ws.recv(timeout=0.2)
-            except TimeoutError:
-                continue
-            except ConnectionClosed:  # the daemon stopped
-                return
-            if isinstance(frame, str):
-                op = json.loads(frame)
-                if op.get("op") == "advertise":
-                    subs = []
-                    for ch in op["channels"]:
-                        n += 1
-                        by_sub[n] = ch["id"]
-                        channels.setdefault(ch["id"], 0)
-                        subs.append({"id": n, "channelId": ch["id"]})
-                    ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
-            else:
-                counts["messages"] = counts.get("messages", 0) + 1
-                cid = by_sub.get(int.from_bytes(frame[1:5], "little"))
-                if cid is not None:
-                    channels[cid] = channels.get(cid, 0) + 1
+    for _ in messages(url, until=stop.is_set):
+        counts["messages"] = counts.get("messages", 0) + 1
 
 
 def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us: int = 0,
@@ -329,14 +298,14 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
         tx = mp.Process(target=_send, args=(datagrams, ingest, child), daemon=True)
         tx.start()
         time.sleep(max(0.0, t0 - time.time()))
-        cpu0, wall0 = _cpu_ticks(daemon.pid), time.monotonic()
+        cpu0, main0, wall0 = _cpu_ticks(daemon.pid), _main_thread_ticks(daemon.pid), time.monotonic()
         rss_peak = _rss_mb(daemon.pid)
         while tx.is_alive():
             tx.join(1.0)
             rss_peak = max(rss_peak, _rss_mb(daemon.pid))
         late = parent.recv()
         time.sleep(0.3)
-        cpu1, wall1 = _cpu_ticks(daemon.pid), time.monotonic()
+        cpu1, main1, wall1 = _cpu_ticks(daemon.pid), _main_thread_ticks(daemon.pid), time.monotonic()
         rss_peak = max(rss_peak, _rss_mb(daemon.pid))
         drops = _udp_drops(ingest)
         status = _status(sock_path) or {}
@@ -358,6 +327,7 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
     cpu = ((cpu1[0] - cpu0[0]) / span, (cpu1[1] - cpu0[1]) / span)  # user, kernel: shares of one core
     out = _score(received, session, styluses, shift_us, late, startup_s, cpu, rss_peak, drops, status)
     out["view_messages"] = view_counts.get("messages", 0)
+    out["cpu_main_pct"] = 100.0 * (main1 - main0) / span  # the main thread's share; the rest: other threads
     return out
 
 
@@ -433,7 +403,8 @@ def main_foxglove(args) -> int:
                              c.get("hog", False), args.sched if args.sched is not None else c.get("sched"),
                              foxglove=key == "on")
                 rows[key].append(r)
-                extra = f", view messages {r['view_messages']}" if key == "on" else ""
+                extra = f"  main thread {r['cpu_main_pct']:.1f} %, other threads {r['cpu_pct'] - r['cpu_main_pct']:.1f} %"
+                extra += f", view messages {r['view_messages']}" if key == "on" else ""
                 print(f"  run {i + 1} view {key:<3} {_fmt(r)}{extra}", flush=True)
         valid = {k: [r for r in v if r["valid"]] for k, v in rows.items()}
         if not valid["off"] or not valid["on"]:

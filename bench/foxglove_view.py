@@ -1,21 +1,32 @@
-"""What the live view (``fusiond run --foxglove``) costs the daemon, in process: medians of repeats.
+#!/usr/bin/env python3
+"""What the live view (``fusiond run --foxglove``) costs, in process: the tick-path hooks, the encoding, and the
+whole process's CPU with the view off and on, side by side.
 
-- the tick path: the wrappers around ``publish`` (per pose) and ``_admit`` (per datagram), ns over the
-  unwrapped calls;
-- the view timer on the event loop: one ``flush`` (every 20 ms at 50 Hz) with a stylus at 200 / 100 / 20 Hz
-  (4 poses, 2 DMP, 1 stereo fix per flush, the scene every 5th, the status once a second), us, with one
-  Foxglove client subscribed to every channel; and its share of one core.
+1. The tick path: the hooks around ``publish`` (per pose) and ``_admit`` (per datagram), ns over the unwrapped
+   calls (medians of repeats).
+2. One message of each kind as the view logs it (hand-encoded protobuf, :mod:`fusiond.foxglove_pb`) beside the
+   same pose built with the Foxglove SDK's classes, with one client subscribed, us (medians).
+3. The process's CPU, % of one core: a child process runs an event loop fed at the simulator's rates (one
+   stylus: a pose every 5 ms, a DMP orientation every 10 ms, a stereo fix every 50 ms) through stand-ins for
+   ``publish`` and ``_admit``, for ``--seconds``, with the view off (no view) or on (the view attached, its
+   timer at ``--view-hz``, one Foxglove client in another process subscribed to every channel).  Off and on
+   alternate, ``--repeats`` times each; the figures are medians, the main thread (event loop, the view's
+   encoding) and the other threads (the SDK's server) apart.  The difference is the view's cost; the whole
+   daemon spends about 13-15 % of a core at 1 x 200 Hz (``bench/daemon.py``), so 5 % of it is ~0.7 points.
 
-    python bench/foxglove_view.py [--repeats 7]
+    python bench/foxglove_view.py [--repeats 5] [--seconds 10] [--view-hz 30]
 
-The live comparison (whole daemon, view off / on, CPU and lat p99) is ``bench/daemon.py --foxglove``.
+The live comparison (the whole daemon, view off / on, CPU and lat p99) is ``bench/daemon.py --foxglove``.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
+import os
 import statistics
+import subprocess
 import sys
 import threading
 import time
@@ -29,104 +40,187 @@ from fusiond.core.poses import PoseEstimate  # noqa: E402
 from fusiond.protocol import DEFAULT_LIMITS, Dmp, Imu, Pos  # noqa: E402
 from fusiond.service.config import FoxgloveConfig  # noqa: E402
 
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+T0_US = 1_700_000_000_000_000
 
-def _client(url: str, stop: threading.Event, got: list) -> None:
-    from websockets.exceptions import ConnectionClosed
-    from websockets.sync.client import connect
 
-    with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
-        sid = 0
-        while not stop.is_set():
-            try:
-                frame = ws.recv(timeout=0.1)
-            except TimeoutError:
-                continue
-            except ConnectionClosed:
-                return
-            if isinstance(frame, str):
-                op = json.loads(frame)
-                if op.get("op") == "advertise":
-                    subs = []
-                    for ch in op["channels"]:
-                        sid += 1
-                        subs.append({"id": sid, "channelId": ch["id"]})
-                    ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
-            else:
-                got.append(len(frame))
+def _ticks(path: str) -> int:
+    fields = Path(path).read_text().rsplit(")", 1)[1].split()
+    return int(fields[11]) + int(fields[12])
+
+
+def _pose(k: int) -> PoseEstimate:
+    ts = T0_US + 5000 * k
+    return PoseEstimate(0, k, ts, (1.0 + k * 1e-3, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, ts, 0.3, 0.1)
+
+
+def _fake_daemon(view_hz: float):
+    def publish(poses):
+        return None
+
+    def admit(data, addr, now):  # the stand-in decodes nothing: the "datagram" is the message
+        return data
+
+    return types.SimpleNamespace(limits=DEFAULT_LIMITS, publish=publish, _admit=admit,
+                                 status_document=lambda: {"state": "tracking", "ticks": 1, "published": 1},
+                                 cfg=types.SimpleNamespace(foxglove=FoxgloveConfig(listen="127.0.0.1:0",
+                                                                                   view_hz=view_hz)))
+
+
+# ----------------------------------------------------------------------------
+# 3: one side in a child process
+
+
+def _client_main(url: str, seconds: float) -> None:
+    from fusiond.foxglove_ws import messages
+
+    end = time.monotonic() + seconds
+    n = 0
+    for _ in messages(url, until=lambda: time.monotonic() > end):
+        n += 1
+    print(n, flush=True)
+
+
+def _side_main(side: str, seconds: float, view_hz: float) -> None:
+    d = _fake_daemon(view_hz)
+    loop = asyncio.new_event_loop()
+    view = client = None
+    if side == "on":
+        from fusiond.service.foxglove_view import LiveView
+
+        view = LiveView(d, d.cfg.foxglove)
+        view.attach(loop)
+        client = subprocess.Popen([sys.executable, __file__, "--client", view.url, "--seconds", str(seconds + 4)],
+                                  stdout=subprocess.PIPE, text=True)
+    k = [0]
+
+    def feed() -> None:  # 200 Hz: a pose per tick, a DMP every 2nd, a stereo fix every 10th
+        i = k[0] = k[0] + 1
+        now = T0_US + 5000 * i
+        d._admit(Imu(0, i, now, (0.0, 0.0, 9.81), (0.0, 0.0, 0.0)), None, now)
+        if i % 2 == 0:
+            d._admit(Dmp(0, i, now, (1.0, 0.0, 0.0, 0.0)), None, now)
+        if i % 10 == 0:
+            d._admit(Pos(0, i, now, (10.0, 20.0, 30.0)), None, now)
+        d.publish([_pose(i)])
+        loop.call_at(t_next[0] + 0.005 * i, feed)
+
+    t_next = [loop.time()]
+    loop.call_soon(feed)
+    loop.run_until_complete(asyncio.sleep(3.0))  # the client connects and subscribes
+    pid = os.getpid()
+    c0, m0, w0 = _ticks(f"/proc/{pid}/stat"), _ticks(f"/proc/{pid}/task/{pid}/stat"), time.monotonic()
+    loop.run_until_complete(asyncio.sleep(seconds))
+    c1, m1, w1 = _ticks(f"/proc/{pid}/stat"), _ticks(f"/proc/{pid}/task/{pid}/stat"), time.monotonic()
+    received = None
+    if view is not None:
+        view.close()
+        received = int(client.communicate(timeout=30)[0].strip() or 0)
+    span = CLK_TCK * (w1 - w0)
+    print(json.dumps({"cpu": 100 * (c1 - c0) / span, "main": 100 * (m1 - m0) / span, "ticks": k[0],
+                      "received": received, "logged": None if view is None else view.log.counts}))
+
+
+# ----------------------------------------------------------------------------
+# 1 and 2: in this process
+
+
+def _per_call_ns(fn, n, *a) -> float:
+    t = time.perf_counter()
+    for _ in range(n):
+        fn(*a)
+    return (time.perf_counter() - t) / n * 1e9
+
+
+def _hooks_and_encoding(repeats: int) -> None:
+    from fusiond.service.foxglove_view import LiveView
+
+    d = _fake_daemon(50.0)
+    publish, admit = d.publish, d._admit
+    view = LiveView(d, d.cfg.foxglove)
+    view.attach(types.SimpleNamespace(call_later=lambda *a: None))
+    poses, n = [_pose(1)], 200_000
+    imu = Imu(0, 1, T0_US, (0.0, 0.0, 9.81), (0.0, 0.0, 0.0))
+    pub = [_per_call_ns(d.publish, n, poses) - _per_call_ns(publish, n, poses) for _ in range(repeats)]
+    adm = [_per_call_ns(d._admit, n, imu, None, 0) - _per_call_ns(admit, n, imu, None, 0) for _ in range(repeats)]
+    print(f"1. tick path: publish hook +{statistics.median(pub):.0f} ns per call (one pose), _admit hook "
+          f"+{statistics.median(adm):.0f} ns per datagram (medians of {repeats} x {n})")
+    stop = threading.Event()
+    th = threading.Thread(target=lambda: [None for _ in __import__("fusiond.foxglove_ws").foxglove_ws.messages(
+        view.url, until=stop.is_set)], daemon=True)
+    th.start()
+    fl = view.log
+    for k in range(100):  # every channel advertised and subscribed
+        fl.pose(0, T0_US, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), 0.3, 0.1, 0, None, T0_US)
+        fl.stereo(0, T0_US, (1.0, 2.0, 3.0), T0_US)
+        fl.dmp(0, T0_US, (1.0, 0.0, 0.0, 0.0), T0_US)
+        fl.scene(T0_US, T0_US)
+        time.sleep(0.03)
+    from foxglove import messages as M
+
+    ch = fl._channel("/stylus/0/pose", "pose")
+    with_sinks = ch.has_sinks()
+
+    def sdk_pose() -> None:
+        ch.log(M.PoseInFrame(timestamp=M.Timestamp(1_700_000_000, 0), frame_id="fusion",
+                             pose=M.Pose(position=M.Vector3(x=1e-3, y=2e-3, z=3e-3),
+                                         orientation=M.Quaternion(w=1.0, x=0.0, y=0.0, z=0.0))).encode(),
+               log_time=T0_US * 1000)
+
+    cases = [("pose + sigma", lambda: fl.pose(0, T0_US, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), 0.3, 0.1, 0, None,
+                                              T0_US)),
+             ("stereo", lambda: fl.stereo(0, T0_US, (1.0, 2.0, 3.0), T0_US)),
+             ("dmp", lambda: fl.dmp(0, T0_US, (1.0, 0.0, 0.0, 0.0), T0_US)),
+             ("scene", lambda: fl.scene(T0_US, T0_US)),
+             ("pose built with the SDK's classes", sdk_pose)]
+    out = []
+    for name, fn in cases:
+        us = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            for _ in range(200):
+                fn()
+            us.append((time.perf_counter() - t) / 200 * 1e6)
+            time.sleep(0.05)  # let the server drain
+        out.append(f"{name} {statistics.median(us):.1f}")
+    stop.set()
+    th.join(3)
+    view.close()
+    print(f"2. one message, logged with {'one client subscribed' if with_sinks else 'NO client subscribed'}, us "
+          f"(medians of {repeats} x 200): " + ", ".join(out))
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--seconds", type=float, default=10.0, help="measured span of each side's run, s")
+    ap.add_argument("--view-hz", type=float, default=FoxgloveConfig().view_hz)
+    ap.add_argument("--side", choices=("off", "on"), help=argparse.SUPPRESS)
+    ap.add_argument("--client", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    from fusiond.service.foxglove_view import LiveView
-
-    pos = Pos(0, 1, 1_700_000_000_000_000, (10.0, 20.0, 30.0))
-    dmp = Dmp(0, 1, 1_700_000_000_000_000, (1.0, 0.0, 0.0, 0.0))
-
-    def publish(poses):
-        return None
-
-    imu = Imu(0, 1, 1_700_000_000_000_000, (0.0, 0.0, 9.81), (0.0, 0.0, 0.0))
-
-    def admit(data, addr, now):  # the bulk of the ingest: IMU datagrams (a fix costs one list append more)
-        return imu
-
-    daemon = types.SimpleNamespace(limits=DEFAULT_LIMITS, publish=publish, _admit=admit,
-                                   status_document=lambda: {"state": "tracking", "ticks": 1, "published": 1},
-                                   cfg=types.SimpleNamespace(foxglove=FoxgloveConfig(listen="127.0.0.1:0")))
-    view = LiveView(daemon, daemon.cfg.foxglove)
-    loop = types.SimpleNamespace(call_later=lambda *a: None)
-    view.attach(loop)
-    pe = PoseEstimate(0, 1, 1_700_000_000_000_000, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0,
-                      1_700_000_000_000_000, 0.3, 0.1)
-    poses = [pe]
-    n = 200_000
-
-    def per_call_ns(fn, *a) -> float:
-        t = time.perf_counter()
-        for _ in range(n):
-            fn(*a)
-        return (time.perf_counter() - t) / n * 1e9
-
-    pub = [per_call_ns(daemon.publish, poses) - per_call_ns(publish, poses) for _ in range(args.repeats)]
-    adm = [per_call_ns(daemon._admit, b"", None, 0) - per_call_ns(admit, b"", None, 0) for _ in range(args.repeats)]
-    t = time.perf_counter()
-    for k in range(50):
-        view.fixes += [(dmp, 0), (dmp, 0), (pos, 0)]
-        for _ in range(4):
-            daemon.publish(poses)
-        view.flush()
-    idle_us = (time.perf_counter() - t) / 50 * 1e6  # no client: channels without sinks build nothing
-    stop, got = threading.Event(), []
-    th = threading.Thread(target=_client, args=(view.url, stop, got), daemon=True)
-    th.start()
-    for k in range(60):  # let every channel be advertised and subscribed
-        daemon.publish(poses)
-        view.fixes += [(pos, 0), (dmp, 0)]
-        view.flush()
-        time.sleep(0.02)
-    flush_us = []
+    if args.client:
+        _client_main(args.client, args.seconds)
+        return 0
+    if args.side:
+        _side_main(args.side, args.seconds, args.view_hz)
+        return 0
+    _hooks_and_encoding(args.repeats)
+    rows: dict[str, list] = {"off": [], "on": []}
     for r in range(args.repeats):
-        ts = []
-        for k in range(50):
-            for _ in range(4):
-                daemon.publish(poses)
-            view.fixes += [(dmp, 0), (dmp, 0), (pos, 0)]
-            t = time.perf_counter()
-            view.flush()
-            ts.append((time.perf_counter() - t) * 1e6)
-            time.sleep(0.02)
-        flush_us.append(statistics.median(ts))
-    stop.set()
-    th.join(2)
-    view.close()
-    med_flush = statistics.median(flush_us)
-    print(f"tick path: publish wrapper +{statistics.median(pub):.0f} ns per call (one pose), "
-          f"_admit wrapper +{statistics.median(adm):.0f} ns per datagram (medians of {args.repeats} x {n})")
-    print(f"view timer, no client connected: flush {idle_us:.0f} us per 20 ms")
-    print(f"view timer, one client: flush median {med_flush:.0f} us (repeats {min(flush_us):.0f}-{max(flush_us):.0f}) per 20 ms, "
-          f"{med_flush * 50 / 1e4:.2f} % of one core at 50 Hz; the client received {len(got)} messages")
+        for side in ("off", "on"):
+            res = subprocess.run([sys.executable, __file__, "--side", side, "--seconds", str(args.seconds),
+                                  "--view-hz", str(args.view_hz)], capture_output=True, text=True, check=True)
+            rows[side].append(json.loads(res.stdout.strip().splitlines()[-1]))
+            x = rows[side][-1]
+            print(f"   run {r + 1} view {side:<3} cpu {x['cpu']:5.2f} % (main thread {x['main']:5.2f}, other threads "
+                  f"{x['cpu'] - x['main']:5.2f})" + (f", client received {x['received']}" if side == "on" else ""),
+                  flush=True)
+    med = {s: {k: statistics.median(x[k] for x in v) for k in ("cpu", "main")} for s, v in rows.items()}
+    off, on = med["off"], med["on"]
+    print(f"3. process CPU, % of one core, medians of {args.repeats} x {args.seconds:.0f} s, one stylus at 200 Hz, "
+          f"view at {args.view_hz:g} Hz: off {off['cpu']:.2f} (main {off['main']:.2f}), on {on['cpu']:.2f} "
+          f"(main {on['main']:.2f}, other threads {on['cpu'] - on['main']:.2f}): the view costs "
+          f"{on['cpu'] - off['cpu']:+.2f} points (main thread {on['main'] - off['main']:+.2f})")
     return 0
 
 

@@ -48,7 +48,7 @@ class LiveView:
 
             cameras += cameras_from_registration(cfg.registration)
         self.log = FoxgloveLog(self.context, (lim.workspace_min, lim.workspace_max), cameras)
-        for topic, kind in (("/scene", "SceneUpdateChannel"), ("/status", "json")):
+        for topic, kind in (("/scene", "scene"), ("/status", "json")):
             self.log._channel(topic, kind)  # advertised before any client connects (the per-stylus ones come later)
         self.server = foxglove.start_server(name="fusiond", host=host, port=port, context=self.context)
         self.port = self.server.port

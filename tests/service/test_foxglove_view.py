@@ -4,10 +4,8 @@ each decoding with the schema its channel advertised."""
 
 from __future__ import annotations
 
-import base64
 import json
 import socket
-import struct
 import subprocess
 import threading
 import time
@@ -20,22 +18,6 @@ pytest.importorskip("websockets")
 from helpers.live import addr_of, start_daemon, stop_all  # noqa: E402
 
 pytestmark = pytest.mark.integration
-
-
-def _decoder(ch: dict):
-    """A function bytes -> message for an advertised channel (protobuf from its FileDescriptorSet, or JSON)."""
-    if ch["encoding"] == "json":
-        json.loads(ch["schema"]) if ch["schema"] else None
-        return lambda b: json.loads(b)
-    assert ch["encoding"] == "protobuf"
-    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-
-    fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(ch["schema"]))
-    pool = descriptor_pool.DescriptorPool()
-    for f in fds.file:
-        pool.Add(f)
-    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(ch["schemaName"]))
-    return cls.FromString
 
 
 def _stream(items, ingest, stop: threading.Event) -> None:
@@ -52,8 +34,7 @@ def _stream(items, ingest, stop: threading.Event) -> None:
 
 
 def test_foxglove_client_receives_poses_scene_and_status_decoding_with_their_schemas(tmp_path, acc):
-    from websockets.sync.client import connect
-
+    from fusiond.foxglove_ws import decoder, messages
     from fusiond.sim import simulate
 
     items = acc.session_items(simulate(seed=2, duration_s=12.0, styluses=1))
@@ -63,58 +44,30 @@ def test_foxglove_client_receives_poses_scene_and_status_decoding_with_their_sch
                                 stdout=subprocess.DEVNULL, stderr=err)
     stop = threading.Event()
     got: dict[str, list] = {}
+    topics: set[str] = set()
     try:
         url = before["foxglove"]
         assert url and url.startswith("ws://127.0.0.1:")
         sender = threading.Thread(target=_stream, args=(items, addr_of(before["ingest"]), stop), daemon=True)
         sender.start()
-        channels: dict[int, dict] = {}
-        subs: dict[int, tuple] = {}
         want = {"/stylus/0/pose", "/stylus/0/stereo", "/stylus/0/dmp", "/stylus/0/sigma", "/scene", "/status"}
-        with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
-            assert ws.subprotocol == "foxglove.sdk.v1"
-            end = time.monotonic() + 30
-            retry = time.monotonic() + 2.0
-            while time.monotonic() < end and not all(len(got.get(t, ())) >= 3 for t in want):
-                if time.monotonic() > retry:
-                    # The SDK (0.30) sometimes answers a subscription to a channel created a moment before with
-                    # "unknown channel" (a race between its advertise and its channel table); subscribe again
-                    # to every advertised channel that has sent nothing yet.
-                    retry = time.monotonic() + 2.0
-                    again = []
-                    for cid, ch in channels.items():
-                        if not got.get(ch["topic"]):
-                            sid = len(subs) + 1
-                            subs[sid] = (ch["topic"], ch["schemaName"], _decoder(ch))
-                            again.append({"id": sid, "channelId": cid})
-                    if again:
-                        ws.send(json.dumps({"op": "subscribe", "subscriptions": again}))
-                try:
-                    frame = ws.recv(timeout=1.0)
-                except TimeoutError:
-                    continue
-                if isinstance(frame, str):
-                    op = json.loads(frame)
-                    if op["op"] == "advertise":
-                        new = []
-                        for ch in op["channels"]:
-                            channels[ch["id"]] = ch
-                            sid = len(subs) + 1
-                            subs[sid] = (ch["topic"], ch["schemaName"], _decoder(ch))
-                            new.append({"id": sid, "channelId": ch["id"]})
-                        ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
-                    continue
-                assert frame[0] == 0x01  # message data
-                sid, _ts = struct.unpack_from("<IQ", frame, 1)
-                topic, schema_name, decode = subs[sid]
-                got.setdefault(topic, []).append((schema_name, decode(frame[13:])))
+        decoders: dict[int, object] = {}
+        end = time.monotonic() + 30
+
+        def done() -> bool:
+            return time.monotonic() > end or all(len(got.get(t, ())) >= 3 for t in want)
+
+        for ch, _log_ns, payload in messages(url, until=done, recv_timeout_s=1.0):
+            topics.add(ch["topic"])
+            decode = decoders.get(ch["id"]) or decoders.setdefault(ch["id"], decoder(ch))
+            got.setdefault(ch["topic"], []).append((ch["schemaName"], decode(payload)))
     finally:
         stop.set()
         stop_all(proc)
     err.close()
-    assert want <= set(got), (sorted(want - set(got)), sorted(c["topic"] for c in channels.values()),
-                              (tmp_path / "daemon.err").read_text()[-1500:])
+    assert want <= set(got), (sorted(want - set(got)), sorted(topics), (tmp_path / "daemon.err").read_text()[-1500:])
     assert {n for n, _ in got["/stylus/0/pose"]} == {"foxglove.PoseInFrame"}
+    assert {n for n, _ in got["/stylus/0/stereo"]} == {"foxglove.Point3InFrame"}
     assert {n for n, _ in got["/scene"]} == {"foxglove.SceneUpdate"}
     pose = got["/stylus/0/pose"][-1][1]
     assert pose.frame_id == "fusion" and abs(pose.pose.orientation.w) <= 1.0
