@@ -14,7 +14,7 @@ whole process's CPU with the view off and on, side by side.
    encoding) and the other threads (the SDK's server) apart.  The difference is the view's cost; the whole
    daemon spends about 13-15 % of a core at 1 x 200 Hz (``bench/daemon.py``), so 5 % of it is ~0.7 points.
 
-    python bench/foxglove_view.py [--repeats 5] [--seconds 10] [--view-hz 30]
+    python bench/foxglove_view.py [--repeats 5] [--seconds 10] [--view-hz 30] [--fixes all] [--skip-micro]
 
 The live comparison (the whole daemon, view off / on, CPU and lat p99) is ``bench/daemon.py --foxglove``.
 """
@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
 import statistics
 import subprocess
 import sys
@@ -40,13 +39,7 @@ from fusiond.core.poses import PoseEstimate  # noqa: E402
 from fusiond.protocol import DEFAULT_LIMITS, Dmp, Imu, Pos  # noqa: E402
 from fusiond.service.config import FoxgloveConfig  # noqa: E402
 
-CLK_TCK = os.sysconf("SC_CLK_TCK")
 T0_US = 1_700_000_000_000_000
-
-
-def _ticks(path: str) -> int:
-    fields = Path(path).read_text().rsplit(")", 1)[1].split()
-    return int(fields[11]) + int(fields[12])
 
 
 def _pose(k: int) -> PoseEstimate:
@@ -54,7 +47,7 @@ def _pose(k: int) -> PoseEstimate:
     return PoseEstimate(0, k, ts, (1.0 + k * 1e-3, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, ts, 0.3, 0.1)
 
 
-def _fake_daemon(view_hz: float):
+def _fake_daemon(view_hz: float, fixes: str = "newest"):
     def publish(poses):
         return None
 
@@ -64,7 +57,7 @@ def _fake_daemon(view_hz: float):
     return types.SimpleNamespace(limits=DEFAULT_LIMITS, publish=publish, _admit=admit,
                                  status_document=lambda: {"state": "tracking", "ticks": 1, "published": 1},
                                  cfg=types.SimpleNamespace(foxglove=FoxgloveConfig(listen="127.0.0.1:0",
-                                                                                   view_hz=view_hz)))
+                                                                                   view_hz=view_hz, fixes=fixes)))
 
 
 # ----------------------------------------------------------------------------
@@ -81,8 +74,8 @@ def _client_main(url: str, seconds: float) -> None:
     print(n, flush=True)
 
 
-def _side_main(side: str, seconds: float, view_hz: float) -> None:
-    d = _fake_daemon(view_hz)
+def _side_main(side: str, seconds: float, view_hz: float, fixes: str) -> None:
+    d = _fake_daemon(view_hz, fixes)
     loop = asyncio.new_event_loop()
     view = client = None
     if side == "on":
@@ -108,15 +101,14 @@ def _side_main(side: str, seconds: float, view_hz: float) -> None:
     t_next = [loop.time()]
     loop.call_soon(feed)
     loop.run_until_complete(asyncio.sleep(3.0))  # the client connects and subscribes
-    pid = os.getpid()
-    c0, m0, w0 = _ticks(f"/proc/{pid}/stat"), _ticks(f"/proc/{pid}/task/{pid}/stat"), time.monotonic()
+    c0, m0, w0 = time.process_time(), time.thread_time(), time.monotonic()  # the process; this (main) thread
     loop.run_until_complete(asyncio.sleep(seconds))
-    c1, m1, w1 = _ticks(f"/proc/{pid}/stat"), _ticks(f"/proc/{pid}/task/{pid}/stat"), time.monotonic()
+    c1, m1, w1 = time.process_time(), time.thread_time(), time.monotonic()
     received = None
     if view is not None:
         view.close()
         received = int(client.communicate(timeout=30)[0].strip() or 0)
-    span = CLK_TCK * (w1 - w0)
+    span = w1 - w0
     print(json.dumps({"cpu": 100 * (c1 - c0) / span, "main": 100 * (m1 - m0) / span, "ticks": k[0],
                       "received": received, "logged": None if view is None else view.log.counts}))
 
@@ -195,6 +187,8 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seconds", type=float, default=10.0, help="measured span of each side's run, s")
     ap.add_argument("--view-hz", type=float, default=FoxgloveConfig().view_hz)
+    ap.add_argument("--fixes", choices=("newest", "all"), default=FoxgloveConfig().fixes)
+    ap.add_argument("--skip-micro", action="store_true", help="only the process CPU, view off / on (3.)")
     ap.add_argument("--side", choices=("off", "on"), help=argparse.SUPPRESS)
     ap.add_argument("--client", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -202,14 +196,15 @@ def main() -> int:
         _client_main(args.client, args.seconds)
         return 0
     if args.side:
-        _side_main(args.side, args.seconds, args.view_hz)
+        _side_main(args.side, args.seconds, args.view_hz, args.fixes)
         return 0
-    _hooks_and_encoding(args.repeats)
+    if not args.skip_micro:
+        _hooks_and_encoding(args.repeats)
     rows: dict[str, list] = {"off": [], "on": []}
     for r in range(args.repeats):
         for side in ("off", "on"):
             res = subprocess.run([sys.executable, __file__, "--side", side, "--seconds", str(args.seconds),
-                                  "--view-hz", str(args.view_hz)], capture_output=True, text=True, check=True)
+                                  "--view-hz", str(args.view_hz), "--fixes", args.fixes], capture_output=True, text=True, check=True)
             rows[side].append(json.loads(res.stdout.strip().splitlines()[-1]))
             x = rows[side][-1]
             print(f"   run {r + 1} view {side:<3} cpu {x['cpu']:5.2f} % (main thread {x['main']:5.2f}, other threads "
@@ -218,7 +213,7 @@ def main() -> int:
     med = {s: {k: statistics.median(x[k] for x in v) for k in ("cpu", "main")} for s, v in rows.items()}
     off, on = med["off"], med["on"]
     print(f"3. process CPU, % of one core, medians of {args.repeats} x {args.seconds:.0f} s, one stylus at 200 Hz, "
-          f"view at {args.view_hz:g} Hz: off {off['cpu']:.2f} (main {off['main']:.2f}), on {on['cpu']:.2f} "
+          f"view at {args.view_hz:g} Hz, fixes {args.fixes}: off {off['cpu']:.2f} (main {off['main']:.2f}), on {on['cpu']:.2f} "
           f"(main {on['main']:.2f}, other threads {on['cpu'] - on['main']:.2f}): the view costs "
           f"{on['cpu'] - off['cpu']:+.2f} points (main thread {on['main'] - off['main']:+.2f})")
     return 0

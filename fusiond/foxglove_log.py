@@ -123,6 +123,30 @@ class FoxgloveLog:
         self.last: dict[int, tuple] = {}  # dev -> (ts_us, p mm, q) of the newest fused pose
         self.counts: dict[str, int] = {}
         self._static = self._static_entities()  # the scene's box and cameras (SceneEntity tails, no timestamp)
+        self._pending: list | None = None  # messages held by begin() until commit()
+
+    def begin(self) -> None:
+        """Hold the messages logged from now on until :meth:`commit`.
+
+        The SDK's first message after an idle spell wakes its server's threads, which costs ~60 us
+        of the caller's CPU on the lab VM (the next ones ~5 us each): a burst logged back to back
+        pays that once.
+        """
+        if self._pending is None:
+            self._pending = []
+
+    def commit(self) -> int:
+        """Log the messages held since :meth:`begin`, back to back; how many."""
+        pending, self._pending = self._pending, None
+        for log, data, log_ns in pending or ():
+            log(data, log_time=log_ns)
+        return len(pending or ())
+
+    def _emit(self, ch, data, log_ns: int) -> None:
+        if self._pending is None:
+            ch.log(data, log_time=log_ns)
+        else:
+            self._pending.append((ch.log, data, log_ns))
 
     def _channel(self, topic: str, kind: str):
         """The channel of ``topic`` (``kind``: ``pose``, ``point``, ``scene`` (protobuf) or ``json``), or
@@ -155,39 +179,37 @@ class FoxgloveLog:
         self.last[dev] = (ts_us, p, q)
         ch = self._channel(f"/stylus/{dev}/pose", "pose")
         if ch is not _NOBODY:
-            ch.log(pb.pose_in_frame(pb.timestamp(ts_us), _FRAME_FIELD,
-                                    pb.pose(p[0] * M_PER_MM, p[1] * M_PER_MM, p[2] * M_PER_MM, *q)), log_time=log_ns)
+            self._emit(ch, pb.pose_in_frame(pb.timestamp(ts_us), _FRAME_FIELD,
+                                    pb.pose(p[0] * M_PER_MM, p[1] * M_PER_MM, p[2] * M_PER_MM, *q)), log_ns)
         ch = self._channel(f"/stylus/{dev}/sigma", "json")
         if ch is not _NOBODY:
-            ch.log((f'{{"ts_us":{int(ts_us)},"p_mm":[{_jnum(p[0])},{_jnum(p[1])},{_jnum(p[2])}],'
+            self._emit(ch, (f'{{"ts_us":{int(ts_us)},"p_mm":[{_jnum(p[0])},{_jnum(p[1])},{_jnum(p[2])}],'
                     f'"ps_mm":{_jnum(ps)},"qs_deg":{_jnum(qs)},"m":{int(m)},'
-                    f'"lat_us":{"null" if lat_us is None else int(lat_us)}}}').encode(), log_time=log_ns)
+                    f'"lat_us":{"null" if lat_us is None else int(lat_us)}}}').encode(), log_ns)
 
     def stereo(self, dev: int, ts_us: int, p, log_us: int) -> None:
         """A stereo position fix (mm) as it arrived at ``log_us``."""
         ch = self._channel(f"/stylus/{dev}/stereo", "point")
         if ch is not _NOBODY:
-            ch.log(pb.point3_in_frame(pb.timestamp(ts_us), _FRAME_FIELD, float(p[0]) * M_PER_MM,
-                                      float(p[1]) * M_PER_MM, float(p[2]) * M_PER_MM), log_time=log_us * 1000)
+            self._emit(ch, pb.point3_in_frame(pb.timestamp(ts_us), _FRAME_FIELD, float(p[0]) * M_PER_MM,
+                                      float(p[1]) * M_PER_MM, float(p[2]) * M_PER_MM), log_us * 1000)
 
     def dmp(self, dev: int, ts_us: int, q, log_us: int) -> None:
         """A DMP orientation as it arrived at ``log_us``, placed at the stylus's newest fused tip."""
         ch = self._channel(f"/stylus/{dev}/dmp", "pose")
         if ch is not _NOBODY:
             p = self.last.get(dev, (0, (0.0, 0.0, 0.0), None))[1]
-            ch.log(pb.pose_in_frame(pb.timestamp(ts_us), _FRAME_FIELD,
+            self._emit(ch, pb.pose_in_frame(pb.timestamp(ts_us), _FRAME_FIELD,
                                     pb.pose(p[0] * M_PER_MM, p[1] * M_PER_MM, p[2] * M_PER_MM,
-                                            float(q[0]), float(q[1]), float(q[2]), float(q[3]))),
-                   log_time=log_us * 1000)
+                                            float(q[0]), float(q[1]), float(q[2]), float(q[3]))), log_us * 1000)
 
     def truth(self, dev: int, ts_us: int, p, q, log_us: int) -> None:
         """Simulator ground truth (p mm, q)."""
         ch = self._channel(f"/stylus/{dev}/truth", "pose")
         if ch is not _NOBODY:
-            ch.log(pb.pose_in_frame(pb.timestamp(ts_us), _FRAME_FIELD,
+            self._emit(ch, pb.pose_in_frame(pb.timestamp(ts_us), _FRAME_FIELD,
                                     pb.pose(float(p[0]) * M_PER_MM, float(p[1]) * M_PER_MM, float(p[2]) * M_PER_MM,
-                                            float(q[0]), float(q[1]), float(q[2]), float(q[3]))),
-                   log_time=log_us * 1000)
+                                            float(q[0]), float(q[1]), float(q[2]), float(q[3]))), log_us * 1000)
 
     def _static_entities(self) -> list[bytes]:
         """The scene's fixed entities (workspace box, cameras) without their timestamps."""
@@ -224,13 +246,13 @@ class FoxgloveLog:
                                         pb.cylinder_scales(0.3, 1.0))])))
         start = 1 if self.workspace_mm is not None else 0
         parts += [pb.entity(stamp, tail) for tail in self._static[start:]]
-        ch.log(b"".join(parts), log_time=(ts_us if log_us is None else log_us) * 1000)
+        self._emit(ch, b"".join(parts), (ts_us if log_us is None else log_us) * 1000)
 
     def status(self, doc: dict, log_us: int) -> None:
         """The status document (JSON)."""
         ch = self._channel("/status", "json")
         if ch is not _NOBODY:
-            ch.log(json.dumps(doc, default=str).encode(), log_time=log_us * 1000)
+            self._emit(ch, json.dumps(doc, default=str).encode(), log_us * 1000)
 
     def close(self) -> None:
         """Close the channels."""

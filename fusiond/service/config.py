@@ -326,6 +326,12 @@ def _view_hz(value: float) -> float:
     return value
 
 
+def _view_fixes(value: str) -> str:
+    if value not in ("newest", "all"):
+        raise ValueError(f"must be 'newest' or 'all', got {value!r}")
+    return value
+
+
 @dataclass(frozen=True)
 class FoxgloveConfig:
     """The Foxglove live view (``fusiond run --foxglove [HOST:]PORT``; off by default).
@@ -335,7 +341,12 @@ class FoxgloveConfig:
     listen : str or None
         ``HOST:PORT`` of its WebSocket server (Foxglove's protocol; ``PORT`` alone: 127.0.0.1), None: off.
     view_hz : float
-        Rate the fused poses and the scene are handed to the view, Hz (decimated from the tick rate).
+        Rate the view hands messages to the Foxglove SDK, Hz: each stylus's newest fused pose and its sigma
+        record per view tick (decimated from the tick rate); the scene at ``min(view_hz, 10)`` Hz.
+    fixes : str
+        ``"newest"``: per view tick, each stylus's newest stereo fix and newest DMP orientation (a fix
+        stream slower than ``view_hz`` keeps every fix); ``"all"``: every fix as it arrived (each is one
+        message, and a message is what the view's CPU goes into).
     cameras_mm : tuple of (x, y, z)
         Camera positions in the fusion frame, mm, shown in the scene.
     registration : str or None
@@ -345,6 +356,7 @@ class FoxgloveConfig:
 
     listen: str | None = field(default=None, metadata=_check(_view_listen))
     view_hz: float = field(default=50.0, metadata=_check(_view_hz))
+    fixes: str = field(default="newest", metadata=_check(_view_fixes))
     cameras_mm: tuple[tuple[float, ...], ...] = ()
     registration: str | None = None
 

@@ -17,7 +17,8 @@ from fusiond.protocol import Dmp, Pos
 
 log = logging.getLogger("fusiond")
 
-SCENE_EVERY = 5  # view ticks per scene (10 Hz at 50 Hz)
+SCENE_HZ = 10.0  # the scene's rate at most, Hz (every view tick below it)
+IDLE_S = 1.0  # the slow timer's period, s (status; fixes and the box while no pose is published)
 
 
 class LiveView:
@@ -40,6 +41,8 @@ class LiveView:
         host, port = parse_hostport(cfg.listen)
         self.daemon = daemon
         self.period_s = 1.0 / cfg.view_hz
+        self.scene_every = max(1, round(cfg.view_hz / SCENE_HZ))  # view ticks per scene
+        self.all_fixes = cfg.fixes == "all"
         self.context = foxglove.Context()
         lim = daemon.limits
         cameras = list(cfg.cameras_mm)
@@ -54,7 +57,8 @@ class LiveView:
         self.port = self.server.port
         self.host = host
         self.latest: dict = {}  # dev -> newest PoseEstimate (the publish wrapper writes it)
-        self.fixes: list = []  # (msg, arrival_us) of pos / dmp (the _admit wrapper appends)
+        self.fixes: list = []  # (msg, arrival_us) of pos / dmp (the _admit wrapper appends; fixes = "all")
+        self.newest: dict = {}  # (dev, Pos or Dmp) -> (msg, arrival_us), the newest (fixes = "newest")
         self._handle = None
         self._ticks = 0
         self._last_status = 0.0
@@ -72,56 +76,88 @@ class LiveView:
         latest = self.latest
         view = self
 
+        period_us = int(round(self.period_s * 1e6))
+        due = [0]  # arrival (us) from which the next pose asks for a flush
+        call_soon = loop.call_soon
+        flush = self._flush_safely
+
         def publish_and_view(poses) -> None:
             publish(poses)
             for pe in poses:
                 latest[pe.dev] = pe
+            if poses:
+                a = poses[-1].arrival_us
+                if a >= due[0] or due[0] - a > period_us:  # due (or the clock stepped back)
+                    due[0] = a + period_us
+                    call_soon(flush)  # after this wake's work, in the same wake: no timer of its own
 
-        def admit_and_view(data, addr, now):
-            msg = admit(data, addr, now)
-            if msg is not None and (type(msg) is Pos or type(msg) is Dmp):
-                view.fixes.append((msg, now))
-            return msg
+        if self.all_fixes:
+            def admit_and_view(data, addr, now):
+                msg = admit(data, addr, now)
+                if msg is not None and (type(msg) is Pos or type(msg) is Dmp):
+                    view.fixes.append((msg, now))
+                return msg
+        else:
+            newest = self.newest
+
+            def admit_and_view(data, addr, now):
+                msg = admit(data, addr, now)
+                t = type(msg)
+                if t is Dmp or (t is Pos and msg.p is not None):  # a nil stereo fix never hides a real one
+                    newest[(msg.dev, t)] = (msg, now)
+                return msg
 
         d.publish = publish_and_view
         d._admit = admit_and_view
         self._loop = loop
-        self._handle = loop.call_later(self.period_s, self._tick)
+        self._handle = loop.call_later(IDLE_S, self._tick)
 
-    def _tick(self) -> None:
+    def _flush_safely(self) -> None:
         try:
             self.flush()
         except Exception:  # the view must never stop the daemon
             log.exception("live view: logging failed")
-        self._handle = self._loop.call_later(self.period_s, self._tick)
+
+    def _tick(self) -> None:
+        """The slow timer: the status document, and the fixes and box while no pose flows."""
+        self._flush_safely()
+        self._handle = self._loop.call_later(IDLE_S, self._tick)
 
     def flush(self, now_us: int | None = None) -> None:
         """Hand what arrived since the last call to the SDK (the fixes, the newest poses, scene, status)."""
         now = time.time_ns() // 1000 if now_us is None else now_us
         fl = self.log
-        fixes, self.fixes = self.fixes, []
-        for msg, t in fixes:
-            if type(msg) is Pos:
-                if msg.p is not None:
-                    fl.stereo(msg.dev, msg.ts, msg.p, t)
+        fl.begin()  # encode everything first, then hand it to the SDK back to back (one wake of its threads)
+        try:
+            if self.all_fixes:
+                fixes, self.fixes = self.fixes, []
             else:
-                fl.dmp(msg.dev, msg.ts, msg.q, t)
-        latest = self.latest
-        if latest:
-            poses = list(latest.values())
-            latest.clear()
-            for pe in poses:
-                fl.pose(pe.dev, pe.ts_us, pe.p, pe.q, pe.p_sigma_mm, pe.q_sigma_deg, pe.m, None, now)
-                self.logged += 1
-        self._ticks += 1
-        if self._ticks % SCENE_EVERY == 0 and fl.last:
-            fl.scene(now, now)
-        mono = time.monotonic()
-        if mono - self._last_status >= 1.0:
-            self._last_status = mono
-            fl.status(self.daemon.status_document(), now)
-            if not fl.last and fl.workspace_mm is not None:
-                fl.scene(now, now)  # the box before any stylus
+                fixes = list(self.newest.values())
+                self.newest.clear()
+            for msg, t in fixes:
+                if type(msg) is Pos:
+                    if msg.p is not None:
+                        fl.stereo(msg.dev, msg.ts, msg.p, t)
+                else:
+                    fl.dmp(msg.dev, msg.ts, msg.q, t)
+            latest = self.latest
+            if latest:
+                poses = list(latest.values())
+                latest.clear()
+                for pe in poses:
+                    fl.pose(pe.dev, pe.ts_us, pe.p, pe.q, pe.p_sigma_mm, pe.q_sigma_deg, pe.m, None, now)
+                    self.logged += 1
+            self._ticks += 1
+            if self._ticks % self.scene_every == 0 and fl.last:
+                fl.scene(now, now)
+            mono = time.monotonic()
+            if mono - self._last_status >= 1.0:
+                self._last_status = mono
+                fl.status(self.daemon.status_document(), now)
+                if not fl.last and fl.workspace_mm is not None:
+                    fl.scene(now, now)  # the box before any stylus
+        finally:
+            fl.commit()
 
     def close(self) -> None:
         """Stop the timer and the server."""
