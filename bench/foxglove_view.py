@@ -9,8 +9,8 @@ whole process's CPU with the view off and on, side by side.
 3. The process's CPU, % of one core: a child process runs an event loop fed at the simulator's rates (one
    stylus: a pose every 5 ms, a DMP orientation every 10 ms, a stereo fix every 50 ms) through stand-ins for
    ``publish`` and ``_admit``, for ``--seconds``, with the view off (no view) or on (the view attached, its
-   timer at ``--view-hz``, one Foxglove client in another process subscribed to every channel).  Off and on
-   alternate, ``--repeats`` times each; the figures are medians, the main thread (event loop, the view's
+   rate ``--view-hz``, one Foxglove client in another process subscribed to every channel).  Off and on run
+   at the same time, over the same span (the machine's other load falls on both), ``--repeats`` times; the figures are medians, the main thread (event loop, the view's
    encoding) and the other threads (the SDK's server) apart.  The difference is the view's cost; the whole
    daemon spends about 13-15 % of a core at 1 x 200 Hz (``bench/daemon.py``), so 5 % of it is ~0.7 points.
 
@@ -83,8 +83,18 @@ def _side_main(side: str, seconds: float, view_hz: float, fixes: str) -> None:
 
         view = LiveView(d, d.cfg.foxglove)
         view.attach(loop)
+        flush = view.flush
+
+        def timed_flush(now_us=None) -> None:  # the view's own work, this thread's CPU
+            t = time.thread_time()
+            flush(now_us)
+            flush_s[0] += time.thread_time() - t
+            flush_s[1] += 1
+
+        view.flush = timed_flush
         client = subprocess.Popen([sys.executable, __file__, "--client", view.url, "--seconds", str(seconds + 4)],
                                   stdout=subprocess.PIPE, text=True)
+    flush_s = [0.0, 0]
     k = [0]
 
     def feed() -> None:  # 200 Hz: a pose per tick, a DMP every 2nd, a stereo fix every 10th
@@ -101,6 +111,7 @@ def _side_main(side: str, seconds: float, view_hz: float, fixes: str) -> None:
     t_next = [loop.time()]
     loop.call_soon(feed)
     loop.run_until_complete(asyncio.sleep(3.0))  # the client connects and subscribes
+    flush_s[:] = [0.0, 0]
     c0, m0, w0 = time.process_time(), time.thread_time(), time.monotonic()  # the process; this (main) thread
     loop.run_until_complete(asyncio.sleep(seconds))
     c1, m1, w1 = time.process_time(), time.thread_time(), time.monotonic()
@@ -110,6 +121,7 @@ def _side_main(side: str, seconds: float, view_hz: float, fixes: str) -> None:
         received = int(client.communicate(timeout=30)[0].strip() or 0)
     span = w1 - w0
     print(json.dumps({"cpu": 100 * (c1 - c0) / span, "main": 100 * (m1 - m0) / span, "ticks": k[0],
+                      "flush": 100 * flush_s[0] / span, "flushes": flush_s[1],
                       "received": received, "logged": None if view is None else view.log.counts}))
 
 
@@ -202,20 +214,29 @@ def main() -> int:
         _hooks_and_encoding(args.repeats)
     rows: dict[str, list] = {"off": [], "on": []}
     for r in range(args.repeats):
+        # both sides at once, over the same span: the machine's other load falls on both alike
+        procs = {side: subprocess.Popen([sys.executable, __file__, "--side", side, "--seconds", str(args.seconds),
+                                         "--view-hz", str(args.view_hz), "--fixes", args.fixes],
+                                        stdout=subprocess.PIPE, text=True) for side in ("off", "on")}
+        for side, proc in procs.items():
+            out, _ = proc.communicate()
+            if proc.returncode:
+                raise SystemExit(f"the {side} side failed ({proc.returncode})")
+            rows[side].append(json.loads(out.strip().splitlines()[-1]))
         for side in ("off", "on"):
-            res = subprocess.run([sys.executable, __file__, "--side", side, "--seconds", str(args.seconds),
-                                  "--view-hz", str(args.view_hz), "--fixes", args.fixes], capture_output=True, text=True, check=True)
-            rows[side].append(json.loads(res.stdout.strip().splitlines()[-1]))
             x = rows[side][-1]
             print(f"   run {r + 1} view {side:<3} cpu {x['cpu']:5.2f} % (main thread {x['main']:5.2f}, other threads "
-                  f"{x['cpu'] - x['main']:5.2f})" + (f", client received {x['received']}" if side == "on" else ""),
+                  f"{x['cpu'] - x['main']:5.2f})" + (f"; the view's flushes {x['flush']:.2f} ({x['flushes']} of them), the "
+                                                    f"client received {x['received']}" if side == "on" else ""),
                   flush=True)
     med = {s: {k: statistics.median(x[k] for x in v) for k in ("cpu", "main")} for s, v in rows.items()}
     off, on = med["off"], med["on"]
+    diff = statistics.median(a["cpu"] - b["cpu"] for a, b in zip(rows["on"], rows["off"]))
     print(f"3. process CPU, % of one core, medians of {args.repeats} x {args.seconds:.0f} s, one stylus at 200 Hz, "
           f"view at {args.view_hz:g} Hz, fixes {args.fixes}: off {off['cpu']:.2f} (main {off['main']:.2f}), on {on['cpu']:.2f} "
           f"(main {on['main']:.2f}, other threads {on['cpu'] - on['main']:.2f}): the view costs "
-          f"{on['cpu'] - off['cpu']:+.2f} points (main thread {on['main'] - off['main']:+.2f})")
+          f"{on['cpu'] - off['cpu']:+.2f} points (main thread {on['main'] - off['main']:+.2f}; median of the runs' "
+          f"differences {diff:+.2f})")
     return 0
 
 

@@ -78,7 +78,6 @@ class LiveView:
 
         period_us = int(round(self.period_s * 1e6))
         due = [0]  # arrival (us) from which the next pose asks for a flush
-        call_soon = loop.call_soon
         flush = self._flush_safely
 
         def publish_and_view(poses) -> None:
@@ -89,7 +88,7 @@ class LiveView:
                 a = poses[-1].arrival_us
                 if a >= due[0] or due[0] - a > period_us:  # due (or the clock stepped back)
                     due[0] = a + period_us
-                    call_soon(flush)  # after this wake's work, in the same wake: no timer of its own
+                    flush()  # the pose is out; in this wake of the loop (no timer, no loop iteration of its own)
 
         if self.all_fixes:
             def admit_and_view(data, addr, now):
