@@ -180,19 +180,19 @@ class FoxgloveLog:
         ch = self._channel(f"/stylus/{dev}/pose", "pose")
         if ch is not _NOBODY:
             self._emit(ch, pb.pose_in_frame(pb.timestamp(ts_us), _FRAME_FIELD,
-                                    pb.pose(p[0] * M_PER_MM, p[1] * M_PER_MM, p[2] * M_PER_MM, *q)), log_ns)
+                                            pb.pose(p[0] * M_PER_MM, p[1] * M_PER_MM, p[2] * M_PER_MM, *q)), log_ns)
         ch = self._channel(f"/stylus/{dev}/sigma", "json")
         if ch is not _NOBODY:
             self._emit(ch, (f'{{"ts_us":{int(ts_us)},"p_mm":[{_jnum(p[0])},{_jnum(p[1])},{_jnum(p[2])}],'
-                    f'"ps_mm":{_jnum(ps)},"qs_deg":{_jnum(qs)},"m":{int(m)},'
-                    f'"lat_us":{"null" if lat_us is None else int(lat_us)}}}').encode(), log_ns)
+                            f'"ps_mm":{_jnum(ps)},"qs_deg":{_jnum(qs)},"m":{int(m)},'
+                            f'"lat_us":{"null" if lat_us is None else int(lat_us)}}}').encode(), log_ns)
 
     def stereo(self, dev: int, ts_us: int, p, log_us: int) -> None:
         """A stereo position fix (mm) as it arrived at ``log_us``."""
         ch = self._channel(f"/stylus/{dev}/stereo", "point")
         if ch is not _NOBODY:
             self._emit(ch, pb.point3_in_frame(pb.timestamp(ts_us), _FRAME_FIELD, float(p[0]) * M_PER_MM,
-                                      float(p[1]) * M_PER_MM, float(p[2]) * M_PER_MM), log_us * 1000)
+                                              float(p[1]) * M_PER_MM, float(p[2]) * M_PER_MM), log_us * 1000)
 
     def dmp(self, dev: int, ts_us: int, q, log_us: int) -> None:
         """A DMP orientation as it arrived at ``log_us``, placed at the stylus's newest fused tip."""
@@ -200,16 +200,18 @@ class FoxgloveLog:
         if ch is not _NOBODY:
             p = self.last.get(dev, (0, (0.0, 0.0, 0.0), None))[1]
             self._emit(ch, pb.pose_in_frame(pb.timestamp(ts_us), _FRAME_FIELD,
-                                    pb.pose(p[0] * M_PER_MM, p[1] * M_PER_MM, p[2] * M_PER_MM,
-                                            float(q[0]), float(q[1]), float(q[2]), float(q[3]))), log_us * 1000)
+                                            pb.pose(p[0] * M_PER_MM, p[1] * M_PER_MM, p[2] * M_PER_MM,
+                                                    float(q[0]), float(q[1]), float(q[2]), float(q[3]))),
+                       log_us * 1000)
 
     def truth(self, dev: int, ts_us: int, p, q, log_us: int) -> None:
         """Simulator ground truth (p mm, q)."""
         ch = self._channel(f"/stylus/{dev}/truth", "pose")
         if ch is not _NOBODY:
             self._emit(ch, pb.pose_in_frame(pb.timestamp(ts_us), _FRAME_FIELD,
-                                    pb.pose(float(p[0]) * M_PER_MM, float(p[1]) * M_PER_MM, float(p[2]) * M_PER_MM,
-                                            float(q[0]), float(q[1]), float(q[2]), float(q[3]))), log_us * 1000)
+                                            pb.pose(float(p[0]) * M_PER_MM, float(p[1]) * M_PER_MM,
+                                                    float(p[2]) * M_PER_MM, float(q[0]), float(q[1]), float(q[2]),
+                                                    float(q[3]))), log_us * 1000)
 
     def _static_entities(self) -> list[bytes]:
         """The scene's fixed entities (workspace box, cameras) without their timestamps."""

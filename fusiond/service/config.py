@@ -355,7 +355,7 @@ class FoxgloveConfig:
     """
 
     listen: str | None = field(default=None, metadata=_check(_view_listen))
-    view_hz: float = field(default=50.0, metadata=_check(_view_hz))
+    view_hz: float = field(default=20.0, metadata=_check(_view_hz))
     fixes: str = field(default="newest", metadata=_check(_view_fixes))
     cameras_mm: tuple[tuple[float, ...], ...] = ()
     registration: str | None = None

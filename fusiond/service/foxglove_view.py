@@ -1,11 +1,19 @@
 """The daemon's live view: a Foxglove WebSocket server (``fusiond run --foxglove [HOST:]PORT``).
 
-It costs the tick path a dictionary store per published pose and a list append per fix, nothing
-more: :meth:`LiveView.attach` wraps the daemon's ``publish`` (keeping each stylus's newest pose) and
-``_admit`` (keeping the stereo fixes and DMP orientations as they arrive), and a timer on the event
-loop hands them to the Foxglove SDK at ``[foxglove] view_hz`` (50 Hz: the poses decimated from the
-tick rate, every fix as it came), the scene at 10 Hz and the status document once a second.  The SDK
-serializes and serves from its own (Rust) threads.  Topics: :mod:`fusiond.foxglove_log`.
+On the tick path it costs a dictionary store per published pose and per stereo fix / DMP
+orientation: :meth:`LiveView.attach` wraps the daemon's ``publish`` (keeping each stylus's newest
+pose) and ``_admit`` (keeping the newest fix of each kind, or every fix with ``[foxglove] fixes =
+"all"``).  Once a view period (``[foxglove] view_hz``, default 20 Hz) has passed, the publish that
+finds it due hands the newest poses, their sigma records and the kept fixes to the Foxglove SDK
+after its own poses are out; the scene goes at most at 10 Hz, the status document once a second
+(a 1 s timer, which also carries the fixes and the workspace box while no pose flows).  The view
+has no timer at the view rate: its work rides the loop wake the pose came in.
+
+What the view costs is per message and per flush, not per pose: the protobuf messages are encoded
+by hand (:mod:`fusiond.foxglove_pb`, a few microseconds each, where the SDK's classes take tens),
+and a flush's messages are handed over back to back (the SDK's first message after an idle spell
+wakes its server threads, ~60 us of this thread's CPU on the lab VM).  Topics:
+:mod:`fusiond.foxglove_log`.  Figures: ``bench/foxglove_view.py``, ``bench/daemon.py --foxglove``.
 """
 
 from __future__ import annotations
@@ -29,7 +37,7 @@ class LiveView:
     daemon : fusiond.service.daemon.Daemon
         The daemon (its ``publish``, ``_admit`` and ``status_document``).
     cfg : fusiond.service.config.FoxgloveConfig
-        ``listen``, ``view_hz``, ``cameras_mm``.
+        ``listen``, ``view_hz``, ``fixes``, ``cameras_mm``, ``registration``.
     """
 
     def __init__(self, daemon, cfg) -> None:
@@ -70,7 +78,7 @@ class LiveView:
         return f"ws://{self.host}:{self.port}"
 
     def attach(self, loop) -> None:
-        """Wrap the daemon's ``publish`` and ``_admit`` and start the view timer on ``loop``."""
+        """Wrap the daemon's ``publish`` and ``_admit`` and start the view's 1 s timer on ``loop``."""
         d = self.daemon
         publish, admit = d.publish, d._admit
         latest = self.latest
@@ -159,7 +167,7 @@ class LiveView:
             fl.commit()
 
     def close(self) -> None:
-        """Stop the timer and the server."""
+        """Stop the timer and the server (the wrappers stay, flushing to channels without sinks)."""
         if self._handle is not None:
             self._handle.cancel()
         try:

@@ -93,3 +93,91 @@ def test_camera_positions_come_from_the_stereo_registration(tmp_path):
     path.write_text(json.dumps(calib))
     left, right = cameras_from_registration(path)
     assert left == pytest.approx((0.0, 0.0, 500.0)) and right == pytest.approx((150.0, 0.0, 500.0))
+
+
+class _Recorder:
+    """Stands for FoxgloveLog: what the view hands over, call by call."""
+
+    workspace_mm = None
+
+    def __init__(self) -> None:
+        self.calls: list = []
+        self.last: dict = {}
+
+    def __getattr__(self, name):
+        def record(*a):
+            self.calls.append((name, a))
+            if name == "pose":
+                self.last[a[0]] = a
+        return record
+
+    def close(self) -> None:
+        pass
+
+
+def _view(fixes: str, view_hz: float = 20.0):
+    import types
+
+    from fusiond.protocol import DEFAULT_LIMITS
+    from fusiond.service.config import FoxgloveConfig
+    from fusiond.service.foxglove_view import LiveView
+
+    published: list = []
+    d = types.SimpleNamespace(limits=DEFAULT_LIMITS, publish=published.extend, _admit=lambda data, addr, now: data,
+                              status_document=lambda: {"state": "tracking"})
+    view = LiveView(d, FoxgloveConfig(listen="127.0.0.1:0", view_hz=view_hz, fixes=fixes))
+    view.log.close()
+    view.log = _Recorder()
+    view.attach(types.SimpleNamespace(call_later=lambda *a: None))
+    return view, d, published
+
+
+def _feed(d, n: int) -> None:
+    """``n`` ticks of one stylus at 200 Hz: an IMU sample and a pose each, a DMP orientation every 2nd, a stereo
+    fix every 10th (a nil one between)."""
+    from fusiond.core.poses import PoseEstimate
+    from fusiond.protocol import Dmp, Imu, Pos
+
+    t0 = 1_700_000_000_000_000
+    for i in range(1, n + 1):
+        now = t0 + 5000 * i
+        d._admit(Imu(0, i, now, (0.0, 0.0, 9.81), (0.0, 0.0, 0.0)), None, now)
+        if i % 2 == 0:
+            d._admit(Dmp(0, i, now, (1.0, 0.0, 0.0, 0.0)), None, now)
+        if i % 10 == 0:
+            d._admit(Pos(0, i, now, (10.0, 20.0, 30.0)), None, now)
+        if i % 10 == 1:
+            d._admit(Pos(0, i, now, None), None, now)  # the cameras lost it
+        d.publish([PoseEstimate(0, i, now, (1.0, 2.0, float(i)), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, now,
+                                0.3, 0.1)])
+
+
+def test_view_hands_over_the_newest_pose_and_newest_fixes_once_per_view_period():
+    view, d, published = _view("newest", view_hz=20.0)
+    try:
+        _feed(d, 200)  # 1 s at 200 Hz
+    finally:
+        view.close()
+    assert len(published) == 200  # every pose still published, first
+    calls = view.log.calls
+    poses = [a for name, a in calls if name == "pose"]
+    assert len(poses) == 20  # 20 Hz: one flush every 10 poses (the first pose starts one)
+    assert [p[2][2] for p in poses] == [float(i) for i in range(1, 200, 10)]  # the newest pose at each flush
+    assert [name for name, _ in calls].count("begin") == [name for name, _ in calls].count("commit") == 20
+    dmps = [a for name, a in calls if name == "dmp"]
+    stereo = [a for name, a in calls if name == "stereo"]
+    assert len(dmps) == 19 and [a[1] for a in dmps] == [1_700_000_000_000_000 + 5000 * i for i in range(10, 200, 10)]  # the newest of each period's 5
+    assert len(stereo) == 19 and all(a[2] == (10.0, 20.0, 30.0) for a in stereo)  # a nil fix after it hides none
+    scenes = [a for name, a in calls if name == "scene"]
+    assert len(scenes) == 10  # at most 10 Hz
+
+
+def test_view_with_all_fixes_hands_over_every_fix_as_it_arrived():
+    view, d, _ = _view("all", view_hz=20.0)
+    try:
+        _feed(d, 200)
+    finally:
+        view.close()
+    calls = view.log.calls
+    assert len([a for name, a in calls if name == "dmp"]) == 95  # all but the 5 waiting since the last flush
+    assert len([a for name, a in calls if name == "stereo"]) == 19  # every real fix (nil ones are not logged)
