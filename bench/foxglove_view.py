@@ -27,7 +27,6 @@ import json
 import statistics
 import subprocess
 import sys
-import threading
 import time
 import types
 from pathlib import Path
@@ -149,10 +148,8 @@ def _hooks_and_encoding(repeats: int) -> None:
     adm = [_per_call_ns(d._admit, n, imu, None, 0) - _per_call_ns(admit, n, imu, None, 0) for _ in range(repeats)]
     print(f"1. tick path: publish hook +{statistics.median(pub):.0f} ns per call (one pose), _admit hook "
           f"+{statistics.median(adm):.0f} ns per datagram (medians of {repeats} x {n})")
-    stop = threading.Event()
-    th = threading.Thread(target=lambda: [None for _ in __import__("fusiond.foxglove_ws").foxglove_ws.messages(
-        view.url, until=stop.is_set)], daemon=True)
-    th.start()
+    client = subprocess.Popen([sys.executable, __file__, "--client", view.url, "--seconds", "60"],
+                              stdout=subprocess.DEVNULL)  # another process: no GIL shared with this one
     fl = view.log
     for k in range(100):  # every channel advertised and subscribed
         fl.pose(0, T0_US, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), 0.3, 0.1, 0, None, T0_US)
@@ -171,26 +168,33 @@ def _hooks_and_encoding(repeats: int) -> None:
                                          orientation=M.Quaternion(w=1.0, x=0.0, y=0.0, z=0.0))).encode(),
                log_time=T0_US * 1000)
 
+    from fusiond import foxglove_pb as pb
+
+    def hand_pose() -> None:
+        ch.log(pb.pose_in_frame(pb.timestamp(1_700_000_000_000_000), pb.frame_id("fusion"),
+                                pb.pose(1e-3, 2e-3, 3e-3, 1.0, 0.0, 0.0, 0.0)), log_time=T0_US * 1000)
+
     cases = [("pose + sigma", lambda: fl.pose(0, T0_US, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), 0.3, 0.1, 0, None,
                                               T0_US)),
              ("stereo", lambda: fl.stereo(0, T0_US, (1.0, 2.0, 3.0), T0_US)),
              ("dmp", lambda: fl.dmp(0, T0_US, (1.0, 0.0, 0.0, 0.0), T0_US)),
              ("scene", lambda: fl.scene(T0_US, T0_US)),
-             ("pose built with the SDK's classes", sdk_pose)]
+             ("the same pose built with the SDK's classes", sdk_pose),
+             ("... hand-encoded", hand_pose)]
     out = []
     for name, fn in cases:
         us = []
         for _ in range(repeats):
-            t = time.perf_counter()
+            t = time.thread_time()  # this thread's CPU (the SDK's own threads apart)
             for _ in range(200):
                 fn()
-            us.append((time.perf_counter() - t) / 200 * 1e6)
+            us.append((time.thread_time() - t) / 200 * 1e6)
             time.sleep(0.05)  # let the server drain
         out.append(f"{name} {statistics.median(us):.1f}")
-    stop.set()
-    th.join(3)
+    client.kill()
+    client.wait()
     view.close()
-    print(f"2. one message, logged with {'one client subscribed' if with_sinks else 'NO client subscribed'}, us "
+    print(f"2. one message, this thread's CPU, logged with {'one client subscribed' if with_sinks else 'NO client subscribed'}, us "
           f"(medians of {repeats} x 200): " + ", ".join(out))
 
 

@@ -95,8 +95,8 @@ _SCHEMAS = {"pose": "PoseInFrame", "point": "Point3InFrame", "scene": "SceneUpda
 class FoxgloveLog:
     """Log fusiond data to Foxglove channels (an MCAP file, or a WebSocket server, or both: the context's sinks).
 
-    The protobuf messages are encoded by :mod:`fusiond.foxglove_pb` (a few microseconds each) and logged
-    as bytes on channels carrying the SDK's own schemas; a channel nobody listens to (the live view
+    The protobuf messages are encoded by :mod:`fusiond.foxglove_pb` and logged as bytes on channels
+    carrying the SDK's own schemas; a channel nobody listens to (the live view
     without a client) costs a ``has_sinks`` call and builds nothing.
 
     Parameters

@@ -1,10 +1,8 @@
 """Protobuf wire encoding of the few Foxglove messages fusiond logs, by hand (no SDK objects).
 
-Building a message with the Foxglove SDK's Python classes costs tens of microseconds (one
-extension object per ``Vector3``, ``Quaternion``, ``Timestamp``, ...) and the SDK encodes it again;
-these functions write the same messages' bytes with :mod:`struct` in a few microseconds, and the
-channels (``foxglove.Channel`` with the SDK's own schemas, see :mod:`fusiond.foxglove_log`) send
-them as they are.
+Measured (``bench/foxglove_view.py``, part 2, lab VM under load): a pose encoded here and logged
+costs about 16 us of the caller's CPU, the same pose built with the SDK's classes and encoded by the
+SDK about 9 us: this encoding is not the cheaper one, and the SDK's classes may replace it.
 
 The layouts follow the schemas the SDK advertises (``foxglove.messages.X.get_schema()``):
 

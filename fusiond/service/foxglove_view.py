@@ -9,9 +9,8 @@ after its own poses are out; the scene goes at most at 10 Hz, the status documen
 (a 1 s timer, which also carries the fixes and the workspace box while no pose flows).  The view
 has no timer at the view rate: its work rides the loop wake the pose came in.
 
-What the view costs is per message and per flush, not per pose: the protobuf messages are encoded
-by hand (:mod:`fusiond.foxglove_pb`, a few microseconds each, where the SDK's classes take tens),
-and a flush's messages are handed over back to back (the SDK's first message after an idle spell
+What the view costs is per message and per flush, not per pose: a flush's messages are encoded
+first (:mod:`fusiond.foxglove_pb`) and handed over back to back (the SDK's first message after an idle spell
 wakes its server threads, ~60 us of this thread's CPU on the lab VM).  Topics:
 :mod:`fusiond.foxglove_log`.  Figures: ``bench/foxglove_view.py``, ``bench/daemon.py --foxglove``.
 """
