@@ -4,8 +4,8 @@ whole process's CPU with the view off and on, side by side.
 
 1. The tick path: the hooks around ``publish`` (per pose) and ``_admit`` (per datagram), ns over the unwrapped
    calls (medians of repeats).
-2. One message of each kind as the view logs it (hand-encoded protobuf, :mod:`fusiond.foxglove_pb`) beside the
-   same pose built with the Foxglove SDK's classes, with one client subscribed, us (medians).
+2. One message of each kind as the view logs it (the Foxglove SDK's classes), with one client subscribed, us
+   (medians).
 3. The process's CPU, % of one core: a child process runs an event loop fed at the simulator's rates (one
    stylus: a pose every 5 ms, a DMP orientation every 10 ms, a stereo fix every 50 ms) through stand-ins for
    ``publish`` and ``_admit``, for ``--seconds``, with the view off (no view) or on (the view attached, its
@@ -157,30 +157,14 @@ def _hooks_and_encoding(repeats: int) -> None:
         fl.dmp(0, T0_US, (1.0, 0.0, 0.0, 0.0), T0_US)
         fl.scene(T0_US, T0_US)
         time.sleep(0.03)
-    from foxglove import messages as M
-
-    ch = fl._channel("/stylus/0/pose", "pose")
+    ch = fl._channel("/stylus/0/pose", "PoseInFrameChannel")
     with_sinks = ch.has_sinks()
-
-    def sdk_pose() -> None:
-        ch.log(M.PoseInFrame(timestamp=M.Timestamp(1_700_000_000, 0), frame_id="fusion",
-                             pose=M.Pose(position=M.Vector3(x=1e-3, y=2e-3, z=3e-3),
-                                         orientation=M.Quaternion(w=1.0, x=0.0, y=0.0, z=0.0))).encode(),
-               log_time=T0_US * 1000)
-
-    from fusiond import foxglove_pb as pb
-
-    def hand_pose() -> None:
-        ch.log(pb.pose_in_frame(pb.timestamp(1_700_000_000_000_000), pb.frame_id("fusion"),
-                                pb.pose(1e-3, 2e-3, 3e-3, 1.0, 0.0, 0.0, 0.0)), log_time=T0_US * 1000)
 
     cases = [("pose + sigma", lambda: fl.pose(0, T0_US, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), 0.3, 0.1, 0, None,
                                               T0_US)),
              ("stereo", lambda: fl.stereo(0, T0_US, (1.0, 2.0, 3.0), T0_US)),
              ("dmp", lambda: fl.dmp(0, T0_US, (1.0, 0.0, 0.0, 0.0), T0_US)),
-             ("scene", lambda: fl.scene(T0_US, T0_US)),
-             ("the same pose built with the SDK's classes", sdk_pose),
-             ("... hand-encoded", hand_pose)]
+             ("scene", lambda: fl.scene(T0_US, T0_US))]
     out = []
     for name, fn in cases:
         us = []

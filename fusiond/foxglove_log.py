@@ -22,16 +22,10 @@ from __future__ import annotations
 import json
 import math
 
-from fusiond import foxglove_pb as pb
-
 FRAME = "fusion"
 M_PER_MM = 1e-3
 STYLUS_LENGTH_MM = 140.0
 STYLUS_DIAMETER_MM = 10.0
-_FRAME_FIELD = pb.frame_id(FRAME)
-_TIP_SIZE = pb.vector3(0.004, 0.004, 0.004)  # the tip's sphere, m
-_TIP_COLOR = pb.color(1.0, 1.0, 0.2, 1.0)
-_STYLUS_COLOR = pb.color(0.95, 0.35, 0.2, 0.9)
 
 SIGMA_SCHEMA = {
     "title": "fusiond.PoseSigma",
@@ -74,30 +68,30 @@ def cameras_from_registration(path) -> list[tuple[float, float, float]]:
     return [tuple(float(v) for v in R_re @ c + t_re) for c in centres]  # p_enu = R_re p + t_re
 
 
+def _stamp(M, us: int):
+    return M.Timestamp(int(us // 1_000_000), int(us % 1_000_000) * 1000)
+
+
+def _vec_m(M, p):
+    return M.Vector3(x=float(p[0]) * M_PER_MM, y=float(p[1]) * M_PER_MM, z=float(p[2]) * M_PER_MM)
+
+
+def _quat(M, q):
+    return M.Quaternion(w=float(q[0]), x=float(q[1]), y=float(q[2]), z=float(q[3]))
+
+
 def _rotate_z(q, length: float):
     """``R(q) @ [0, 0, length]`` for ``q = (w, x, y, z)``."""
     w, x, y, z = q
     return (2 * (x * z + w * y) * length, 2 * (y * z - w * x) * length, (1 - 2 * (x * x + y * y)) * length)
 
 
-def _jnum(x) -> str:
-    """``x`` as a JSON number, ``null`` when None or not finite."""
-    if x is None:
-        return "null"
-    x = float(x)
-    return repr(x) if math.isfinite(x) else "null"
-
-
-_IDENT_Q = (1.0, 0.0, 0.0, 0.0)
-_SCHEMAS = {"pose": "PoseInFrame", "point": "Point3InFrame", "scene": "SceneUpdate"}
-
-
 class FoxgloveLog:
     """Log fusiond data to Foxglove channels (an MCAP file, or a WebSocket server, or both: the context's sinks).
 
-    The protobuf messages are encoded by :mod:`fusiond.foxglove_pb` and logged as bytes on channels
-    carrying the SDK's own schemas; a channel nobody listens to (the live view
-    without a client) costs a ``has_sinks`` call and builds nothing.
+    The messages are the SDK's own (``foxglove.messages``) on its typed channels; a channel
+    nobody listens to (the live view without a client) costs a ``has_sinks`` call and builds
+    nothing.  (Encoding them by hand with struct was tried: 16 us a pose against the SDK's 9.)
 
     Parameters
     ----------
@@ -112,17 +106,15 @@ class FoxgloveLog:
 
     def __init__(self, context=None, workspace_mm=None, cameras_mm=()) -> None:
         import foxglove
-        from foxglove import messages
+        from foxglove import channels, messages
 
-        self._fg = foxglove
-        self._schemas = {k: getattr(messages, v).get_schema() for k, v in _SCHEMAS.items()}
+        self._fg, self._C, self.M = foxglove, channels, messages
         self.context = foxglove.Context() if context is None else context
         self.workspace_mm = workspace_mm
         self.cameras_mm = [tuple(map(float, c)) for c in cameras_mm]
         self._ch: dict[str, object] = {}
         self.last: dict[int, tuple] = {}  # dev -> (ts_us, p mm, q) of the newest fused pose
         self.counts: dict[str, int] = {}
-        self._static = self._static_entities()  # the scene's box and cameras (SceneEntity tails, no timestamp)
         self._pending: list | None = None  # messages held by begin() until commit()
 
     def begin(self) -> None:
@@ -149,7 +141,7 @@ class FoxgloveLog:
             self._pending.append((ch.log, data, log_ns))
 
     def _channel(self, topic: str, kind: str):
-        """The channel of ``topic`` (``kind``: ``pose``, ``point``, ``scene`` (protobuf) or ``json``), or
+        """The channel of ``topic`` (``kind``: an SDK typed channel's class name, or ``json``), or
         ``_NOBODY`` while it has no sink."""
         ch = self._ch.get(topic)
         if ch is None:
@@ -157,8 +149,7 @@ class FoxgloveLog:
                 schema = STATUS_SCHEMA if topic == "/status" else SIGMA_SCHEMA
                 ch = self._fg.Channel(topic, schema=schema, context=self.context)
             else:
-                ch = self._fg.Channel(topic, schema=self._schemas[kind], message_encoding="protobuf",
-                                      context=self.context)
+                ch = getattr(self._C, kind)(topic, context=self.context)
             self._ch[topic] = ch
         if not ch.has_sinks():  # nobody subscribed (live view without a client): build nothing
             return _NOBODY
@@ -173,82 +164,83 @@ class FoxgloveLog:
     def pose(self, dev: int, ts_us: int, p, q, ps=None, qs=None, m: int = 0, lat_us=None,
              log_us: int | None = None) -> None:
         """A fused pose (p mm, q ``w, x, y, z``), and its sigma record; logged at ``log_us`` (default ``ts_us``)."""
+        M = self.M
         log_ns = (ts_us if log_us is None else log_us) * 1000
-        p = (float(p[0]), float(p[1]), float(p[2]))
-        q = (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
-        self.last[dev] = (ts_us, p, q)
-        ch = self._channel(f"/stylus/{dev}/pose", "pose")
+        self.last[dev] = (ts_us, tuple(p), tuple(q))
+        ch = self._channel(f"/stylus/{dev}/pose", "PoseInFrameChannel")
         if ch is not _NOBODY:
-            self._emit(ch, pb.pose_in_frame(pb.timestamp(ts_us), _FRAME_FIELD,
-                                            pb.pose(p[0] * M_PER_MM, p[1] * M_PER_MM, p[2] * M_PER_MM, *q)), log_ns)
+            self._emit(ch, M.PoseInFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
+                                         pose=M.Pose(position=_vec_m(M, p), orientation=_quat(M, q))), log_ns)
         ch = self._channel(f"/stylus/{dev}/sigma", "json")
         if ch is not _NOBODY:
-            self._emit(ch, (f'{{"ts_us":{int(ts_us)},"p_mm":[{_jnum(p[0])},{_jnum(p[1])},{_jnum(p[2])}],'
-                            f'"ps_mm":{_jnum(ps)},"qs_deg":{_jnum(qs)},"m":{int(m)},'
-                            f'"lat_us":{"null" if lat_us is None else int(lat_us)}}}').encode(), log_ns)
+            self._emit(ch, {"ts_us": int(ts_us), "p_mm": [float(c) for c in p], "ps_mm": _num(ps),
+                            "qs_deg": _num(qs), "m": int(m), "lat_us": None if lat_us is None else int(lat_us)},
+                       log_ns)
 
     def stereo(self, dev: int, ts_us: int, p, log_us: int) -> None:
         """A stereo position fix (mm) as it arrived at ``log_us``."""
-        ch = self._channel(f"/stylus/{dev}/stereo", "point")
+        M = self.M
+        ch = self._channel(f"/stylus/{dev}/stereo", "Point3InFrameChannel")
         if ch is not _NOBODY:
-            self._emit(ch, pb.point3_in_frame(pb.timestamp(ts_us), _FRAME_FIELD, float(p[0]) * M_PER_MM,
-                                              float(p[1]) * M_PER_MM, float(p[2]) * M_PER_MM), log_us * 1000)
+            self._emit(ch, M.Point3InFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
+                                           point=M.Point3(x=p[0] * M_PER_MM, y=p[1] * M_PER_MM, z=p[2] * M_PER_MM)),
+                       log_us * 1000)
 
     def dmp(self, dev: int, ts_us: int, q, log_us: int) -> None:
         """A DMP orientation as it arrived at ``log_us``, placed at the stylus's newest fused tip."""
-        ch = self._channel(f"/stylus/{dev}/dmp", "pose")
+        M = self.M
+        ch = self._channel(f"/stylus/{dev}/dmp", "PoseInFrameChannel")
         if ch is not _NOBODY:
             p = self.last.get(dev, (0, (0.0, 0.0, 0.0), None))[1]
-            self._emit(ch, pb.pose_in_frame(pb.timestamp(ts_us), _FRAME_FIELD,
-                                            pb.pose(p[0] * M_PER_MM, p[1] * M_PER_MM, p[2] * M_PER_MM,
-                                                    float(q[0]), float(q[1]), float(q[2]), float(q[3]))),
-                       log_us * 1000)
+            self._emit(ch, M.PoseInFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
+                                         pose=M.Pose(position=_vec_m(M, p), orientation=_quat(M, q))), log_us * 1000)
 
     def truth(self, dev: int, ts_us: int, p, q, log_us: int) -> None:
         """Simulator ground truth (p mm, q)."""
-        ch = self._channel(f"/stylus/{dev}/truth", "pose")
+        M = self.M
+        ch = self._channel(f"/stylus/{dev}/truth", "PoseInFrameChannel")
         if ch is not _NOBODY:
-            self._emit(ch, pb.pose_in_frame(pb.timestamp(ts_us), _FRAME_FIELD,
-                                            pb.pose(float(p[0]) * M_PER_MM, float(p[1]) * M_PER_MM,
-                                                    float(p[2]) * M_PER_MM, float(q[0]), float(q[1]), float(q[2]),
-                                                    float(q[3]))), log_us * 1000)
-
-    def _static_entities(self) -> list[bytes]:
-        """The scene's fixed entities (workspace box, cameras) without their timestamps."""
-        out = []
-        if self.workspace_mm is not None:
-            lo, hi = self.workspace_mm
-            c = [(a + b) / 2 * M_PER_MM for a, b in zip(lo, hi)]
-            size = [(b - a) * M_PER_MM for a, b in zip(lo, hi)]
-            out.append(pb.entity_tail(_FRAME_FIELD, "workspace", cubes=[pb.primitive(
-                pb.pose(c[0], c[1], c[2], *_IDENT_Q), pb.vector3(*size), pb.color(0.3, 0.6, 1.0, 0.08))]))
-        for i, c in enumerate(self.cameras_mm):
-            out.append(pb.entity_tail(_FRAME_FIELD, f"camera/{i}", spheres=[pb.primitive(
-                pb.pose(c[0] * M_PER_MM, c[1] * M_PER_MM, c[2] * M_PER_MM, *_IDENT_Q), pb.vector3(0.03, 0.03, 0.03),
-                pb.color(0.2, 0.9, 0.3, 1.0))]))
-        return out
+            self._emit(ch, M.PoseInFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
+                                         pose=M.Pose(position=_vec_m(M, p), orientation=_quat(M, q))), log_us * 1000)
 
     def scene(self, ts_us: int, log_us: int | None = None) -> None:
         """The scene at ``ts_us``: workspace box, one cylinder per stylus (its newest fused pose), cameras."""
-        ch = self._channel("/scene", "scene")
+        ch = self._channel("/scene", "SceneUpdateChannel")
         if ch is _NOBODY:
             return
-        stamp = pb.timestamp(ts_us)
-        parts = [pb.entity(stamp, tail) for tail in self._static[:1]]  # the box first, the cameras last
-        d = STYLUS_DIAMETER_MM * M_PER_MM
+        M = self.M
+        stamp = _stamp(M, ts_us)
+        ident = M.Quaternion(w=1.0, x=0.0, y=0.0, z=0.0)
+        entities = []
+        if self.workspace_mm is not None:
+            lo, hi = self.workspace_mm
+            centre = [(a + b) / 2 for a, b in zip(lo, hi)]
+            size = [(b - a) * M_PER_MM for a, b in zip(lo, hi)]
+            entities.append(M.SceneEntity(
+                timestamp=stamp, frame_id=FRAME, id="workspace", frame_locked=False,
+                cubes=[M.CubePrimitive(pose=M.Pose(position=_vec_m(M, centre), orientation=ident),
+                                       size=M.Vector3(x=size[0], y=size[1], z=size[2]),
+                                       color=M.Color(r=0.3, g=0.6, b=1.0, a=0.08))]))
         for dev, (_, p, q) in sorted(self.last.items()):
             half = _rotate_z(q, STYLUS_LENGTH_MM / 2)  # the stylus runs from the tip along body +z
-            parts.append(pb.entity(stamp, pb.entity_tail(
-                _FRAME_FIELD, f"stylus/{dev}",
-                spheres=[pb.primitive(pb.pose(p[0] * M_PER_MM, p[1] * M_PER_MM, p[2] * M_PER_MM, *_IDENT_Q),
-                                      _TIP_SIZE, _TIP_COLOR)],
-                cylinders=[pb.primitive(pb.pose((p[0] + half[0]) * M_PER_MM, (p[1] + half[1]) * M_PER_MM,
-                                                (p[2] + half[2]) * M_PER_MM, *q),
-                                        pb.vector3(d, d, STYLUS_LENGTH_MM * M_PER_MM), _STYLUS_COLOR,
-                                        pb.cylinder_scales(0.3, 1.0))])))
-        start = 1 if self.workspace_mm is not None else 0
-        parts += [pb.entity(stamp, tail) for tail in self._static[start:]]
-        self._emit(ch, b"".join(parts), (ts_us if log_us is None else log_us) * 1000)
+            centre = [p[i] + half[i] for i in range(3)]
+            d = STYLUS_DIAMETER_MM * M_PER_MM
+            entities.append(M.SceneEntity(
+                timestamp=stamp, frame_id=FRAME, id=f"stylus/{dev}",
+                cylinders=[M.CylinderPrimitive(pose=M.Pose(position=_vec_m(M, centre), orientation=_quat(M, q)),
+                                               size=M.Vector3(x=d, y=d, z=STYLUS_LENGTH_MM * M_PER_MM),
+                                               bottom_scale=0.3, top_scale=1.0,
+                                               color=M.Color(r=0.95, g=0.35, b=0.2, a=0.9))],
+                spheres=[M.SpherePrimitive(pose=M.Pose(position=_vec_m(M, p), orientation=ident),
+                                           size=M.Vector3(x=0.004, y=0.004, z=0.004),
+                                           color=M.Color(r=1.0, g=1.0, b=0.2, a=1.0))]))
+        for i, c in enumerate(self.cameras_mm):
+            entities.append(M.SceneEntity(
+                timestamp=stamp, frame_id=FRAME, id=f"camera/{i}",
+                spheres=[M.SpherePrimitive(pose=M.Pose(position=_vec_m(M, c), orientation=ident),
+                                           size=M.Vector3(x=0.03, y=0.03, z=0.03),
+                                           color=M.Color(r=0.2, g=0.9, b=0.3, a=1.0))]))
+        self._emit(ch, M.SceneUpdate(entities=entities), (ts_us if log_us is None else log_us) * 1000)
 
     def status(self, doc: dict, log_us: int) -> None:
         """The status document (JSON)."""
@@ -273,3 +265,9 @@ class _Nobody:
 
 _NOBODY = _Nobody()
 
+
+def _num(x):
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None

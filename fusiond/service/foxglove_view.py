@@ -9,8 +9,8 @@ after its own poses are out; the scene goes at most at 10 Hz, the status documen
 (a 1 s timer, which also carries the fixes and the workspace box while no pose flows).  The view
 has no timer at the view rate: its work rides the loop wake the pose came in.
 
-What the view costs is per message and per flush, not per pose: a flush's messages are encoded
-first (:mod:`fusiond.foxglove_pb`) and handed over back to back (the SDK's first message after an idle spell
+What the view costs is per message and per flush, not per pose: a flush's messages are built
+first (the SDK's message classes) and handed over back to back (the SDK's first message after an idle spell
 wakes its server threads, ~60 us of this thread's CPU on the lab VM).  Topics:
 :mod:`fusiond.foxglove_log`.  Figures: ``bench/foxglove_view.py``, ``bench/daemon.py --foxglove``.
 """
@@ -58,7 +58,7 @@ class LiveView:
 
             cameras += cameras_from_registration(cfg.registration)
         self.log = FoxgloveLog(self.context, (lim.workspace_min, lim.workspace_max), cameras)
-        for topic, kind in (("/scene", "scene"), ("/status", "json")):
+        for topic, kind in (("/scene", "SceneUpdateChannel"), ("/status", "json")):
             self.log._channel(topic, kind)  # advertised before any client connects (the per-stylus ones come later)
         self.server = foxglove.start_server(name="fusiond", host=host, port=port, context=self.context)
         self.port = self.server.port
