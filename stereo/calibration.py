@@ -194,6 +194,27 @@ class StereoCalibration:
         return self.projection_matrices()
 
     @functools.cached_property
+    def _lens(self) -> tuple | None:
+        """``((left, right), (R, T))`` for :func:`stereo.triangulate.project` (cached), or None.
+
+        Each camera is ``(fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, k5, k6)`` (px; missing
+        coefficients 0), ``R`` and ``T`` (mm) nested lists, all Python floats.  None when a
+        camera has the thin-prism or tilt terms (12 or 14 coefficients), which only OpenCV
+        projects.
+        """
+        cams = []
+        for c in (self.left, self.right):
+            d = np.asarray(c.dist, np.float64).ravel()
+            if d.size > 8:
+                return None
+            k = np.zeros(8)
+            k[: d.size] = d
+            K = np.asarray(c.K, np.float64)
+            cams.append(tuple(float(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2], *k)))
+        R = np.asarray(self.R, np.float64)
+        return (cams[0], cams[1]), (R.tolist(), np.asarray(self.T, np.float64).ravel().tolist())
+
+    @functools.cached_property
     def rvec(self) -> np.ndarray:
         """``R`` as a Rodrigues vector (cached: the calibration is frozen)."""
         return cv2.Rodrigues(np.asarray(self.R, np.float64))[0]

@@ -109,30 +109,53 @@ def _kernel(size: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
 
 
-def detect_markers(bgr: np.ndarray, cfg: MarkerDetectorConfig = MarkerDetectorConfig()) -> list[Blob]:
+def detect_markers(
+    bgr: np.ndarray, cfg: MarkerDetectorConfig = MarkerDetectorConfig(), origin: tuple[int, int] = (0, 0)
+) -> list[Blob]:
     """Find red, roughly circular blobs in a BGR image.
 
     Parameters
     ----------
     bgr : numpy.ndarray
-        HxWx3 uint8 image in OpenCV's BGR order.
+        HxWx3 uint8 image in OpenCV's BGR order (a view into a larger image is fine).
     cfg : MarkerDetectorConfig
         Thresholds.
+    origin : tuple of int
+        ``(x0, y0)``, px: where ``bgr``'s pixel (0, 0) sits in the full image
+        (a search window); added to the returned centroids.
 
     Returns
     -------
     list of Blob
-        Largest first, at most ``cfg.max_blobs``.
+        Largest first, at most ``cfg.max_blobs``; centroids in full-image px.
+
+    Notes
+    -----
+    The result is that of the whole-image recipe in the module docstring, computed
+    with less work: the opening and closing run only on the red pixels' bounding
+    box padded by ``pad = open_px + close_px + 2`` px (beyond the morphology's reach,
+    ``open_px // 2 + 2 (close_px // 2)`` px, so nothing outside the box can change
+    inside it), and the centroid regions of all kept blobs are drawn and dilated on
+    one canvas.  A blob whose region box meets another kept blob's box gets its
+    own canvas, as before, so a neighbour never enters its centroid.
     """
     raw = red_mask(bgr, cfg)
-    mask = raw
+    h, w = raw.shape
+    rx, ry, rw, rh = cv2.boundingRect(raw)  # bounding box of the red pixels
+    if rw == 0:
+        return []
+    pad = cfg.open_px + cfg.close_px + 2
+    cx0, cy0 = max(rx - pad, 0), max(ry - pad, 0)
+    cx1, cy1 = min(rx + rw + pad, w), min(ry + rh + pad, h)
+    raw_c = raw[cy0:cy1, cx0:cx1]
+    mask = raw_c
     if cfg.open_px > 0:
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _kernel(cfg.open_px))
     if cfg.close_px > 0:
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _kernel(cfg.close_px))
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    blobs: list[Blob] = []
-    h, w = raw.shape
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)  # crop coordinates
+    kept = []  # (contour, area, circularity, region box in crop px)
+    b = cfg.border_px
     for c in contours:
         area = cv2.contourArea(c)
         if area < cfg.min_area_px or area > cfg.max_area_px:
@@ -144,21 +167,35 @@ def detect_markers(bgr: np.ndarray, cfg: MarkerDetectorConfig = MarkerDetectorCo
         if circ < cfg.min_circularity:
             continue
         x, y, bw, bh = cv2.boundingRect(c)
-        b = cfg.border_px
+        x += cx0
+        y += cy0  # image (window) px
         if x < b or y < b or x + bw > w - b or y + bh > h - b:
             continue
         # one pixel of margin keeps the anti-aliased rim the opening may have eaten
-        x0, y0 = max(x - 1, 0), max(y - 1, 0)
-        x1, y1 = min(x + bw + 1, w), min(y + bh + 1, h)
-        region = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        cv2.drawContours(region, [c - np.array([x0, y0])], -1, 255, thickness=cv2.FILLED)
-        region = cv2.dilate(region, _kernel(3))
-        roi = cv2.bitwise_and(raw[y0:y1, x0:x1], region)
+        box = (max(x - 1, 0) - cx0, max(y - 1, 0) - cy0, min(x + bw + 1, w) - cx0, min(y + bh + 1, h) - cy0)
+        kept.append((c, area, circ, box))
+    if not kept:
+        return []
+    canvas = np.zeros_like(raw_c)
+    cv2.drawContours(canvas, [k[0] for k in kept], -1, 255, thickness=cv2.FILLED)
+    roi_all = cv2.bitwise_and(raw_c, cv2.dilate(canvas, _kernel(3)))
+    ox, oy = origin[0] + cx0, origin[1] + cy0
+    blobs: list[Blob] = []
+    for n, (c, area, circ, (x0, y0, x1, y1)) in enumerate(kept):
+        alone = all(
+            x1 <= q[0] or q[2] <= x0 or y1 <= q[1] or q[3] <= y0 for m, (_, _, _, q) in enumerate(kept) if m != n
+        )
+        if alone:
+            roi = roi_all[y0:y1, x0:x1]
+        else:  # a neighbour's region reaches into this box: this blob's region alone
+            region = np.zeros((y1 - y0, x1 - x0), np.uint8)
+            cv2.drawContours(region, [c], -1, 255, thickness=cv2.FILLED, offset=(-x0, -y0))
+            roi = cv2.bitwise_and(raw_c[y0:y1, x0:x1], cv2.dilate(region, _kernel(3)))
         m = cv2.moments(roi, binaryImage=True)
         if m["m00"] <= 0.0:
             continue
-        u = x0 + m["m10"] / m["m00"]  # u = sum(x) / N
-        v = y0 + m["m01"] / m["m00"]  # v = sum(y) / N
+        u = ox + x0 + m["m10"] / m["m00"]  # u = sum(x) / N
+        v = oy + y0 + m["m01"] / m["m00"]  # v = sum(y) / N
         blobs.append(Blob(float(u), float(v), float(area), float(min(circ, 1.0))))
     blobs.sort(key=lambda b: -b.area)
     return blobs[: cfg.max_blobs]

@@ -35,7 +35,7 @@ the detector like blobs cut by the image edge.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -172,7 +172,7 @@ class Measurement:
 def _detect_in(img: np.ndarray, box: tuple[int, int, int, int], det: MarkerDetectorConfig) -> list[Blob]:
     """Blobs found in ``img[y0:y1, x0:x1]``, in full-image px."""
     x0, y0, x1, y1 = box
-    return [replace(b, u=b.u + x0, v=b.v + y0) for b in detect_markers(img[y0:y1, x0:x1], det)]
+    return detect_markers(img[y0:y1, x0:x1], det, origin=(x0, y0))
 
 
 class VisualController:
@@ -236,11 +236,9 @@ class VisualController:
         if windows is not None:
             bl = _detect_in(left, windows[0], cfg.detector)
             br = _detect_in(right, windows[1], cfg.detector)
-            m = self._measure(bl, br, track, t_us)
+            m = self._measure(bl, br, track, t_us, windowed=True)
             if m.p is None:
                 m = None  # lost in the window: search the whole frame
-            else:
-                m = replace(m, windowed=True)
         if m is None:
             bl, br = detect_markers(left, cfg.detector), detect_markers(right, cfg.detector)
             m = self._measure(bl, br, track, t_us)
@@ -297,7 +295,9 @@ class VisualController:
             return ok
         return follow
 
-    def _measure(self, bl: list[Blob], br: list[Blob], track: Track | None, t_us: int) -> Measurement:
+    def _measure(
+        self, bl: list[Blob], br: list[Blob], track: Track | None, t_us: int, windowed: bool = False
+    ) -> Measurement:
         cfg, calib = self.cfg, self.calib
         tracked = track is not None
         if len(bl) < cfg.min_markers or len(br) < cfg.min_markers:
@@ -341,4 +341,4 @@ class VisualController:
         e = float(np.sqrt(np.concatenate([(dl**2).sum(1), (dr**2).sum(1)]).mean()))  # RMS over 2n points
         if e > cfg.max_reprojection_px:
             return Measurement(None, e, 0, "reprojection", bl, br, fit, tracked)
-        return Measurement(fit.tip.copy(), e, len(fit.used), "ok", bl, br, fit, tracked)
+        return Measurement(fit.tip.copy(), e, len(fit.used), "ok", bl, br, fit, tracked, windowed)

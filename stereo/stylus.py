@@ -60,18 +60,49 @@ class StylusFit:
         return self.tip + d[:, None] * self.axis
 
 
-def _line_fit(p: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    # sums instead of .mean() and np.linalg.norm: this runs for every assignment, on 2-4 points
+def _line_fit(p: list, d: list) -> tuple[tuple, tuple, float]:
+    """Least-squares line ``p_i = c + d_i u`` through points ``p`` (n triples, mm) at offsets ``d`` (mm).
+
+    Returns ``(c, u, rms)``: tip and unit axis as triples, RMS residual, mm.  Plain Python
+    floats: this runs for every assignment, on 2-4 points, where numpy's per-call cost
+    would be most of the time.
+    """
     n = len(d)
-    dm = float(d.sum()) / n
-    pm = p.sum(0) / n
-    dd = d - dm
-    us = dd @ (p - pm) / float(dd @ dd)  # u* = S_dp / S_dd
-    nrm = math.sqrt(float(us @ us))
-    u = us / nrm if nrm > 0 else us
-    c = pm - dm * u  # c = p_mean - d_mean u
-    r = p - c - d[:, None] * u
-    return c, u, math.sqrt(float((r * r).sum()) / n)
+    dm = sum(d) / n
+    pm = [sum(q[a] for q in p) / n for a in range(3)]
+    dd = [di - dm for di in d]
+    sdd = sum(x * x for x in dd)
+    us = [sum(w * q[a] for w, q in zip(dd, p)) / sdd for a in range(3)]  # u* = S_dp / S_dd (sum dd = 0)
+    nrm = math.sqrt(us[0] * us[0] + us[1] * us[1] + us[2] * us[2])
+    u = [x / nrm for x in us] if nrm > 0 else us
+    c = [pm[a] - dm * u[a] for a in range(3)]  # c = p_mean - d_mean u
+    ss = 0.0
+    for q, di in zip(p, d):
+        for a in range(3):
+            r = q[a] - c[a] - di * u[a]
+            ss += r * r
+    return tuple(c), tuple(u), math.sqrt(ss / n)
+
+
+def _order_along(p: list) -> list[int]:
+    """Indices of the points ``p`` (n triples) in their order along the line they lie on.
+
+    The direction is that of the two points farthest apart.  Points that lie within a
+    few mm of a line and are spread along it (the only ones the line fit accepts) come
+    out in the same order as along their principal direction, at a fraction of the
+    cost of an SVD.
+    """
+    n = len(p)
+    if n == 2:
+        return [0, 1]
+    best, a, b = -1.0, 0, 1
+    for i in range(n):
+        for j in range(i + 1, n):
+            d2 = sum((p[i][k] - p[j][k]) ** 2 for k in range(3))
+            if d2 > best:
+                best, a, b = d2, i, j
+    w = [p[b][k] - p[a][k] for k in range(3)]
+    return sorted(range(n), key=lambda i: p[i][0] * w[0] + p[i][1] * w[1] + p[i][2] * w[2])
 
 
 def fit_stylus(
@@ -106,28 +137,28 @@ def fit_stylus(
     StylusFit or None
         None when fewer than two points fit the model.
     """
-    pts = np.asarray(points, float).reshape(-1, 3)
-    offs = np.asarray(geom.marker_offsets_mm, float)
-    hint = np.asarray(geom.markers_up_hint if hint is None else hint, float)
-    hint = hint / np.linalg.norm(hint)
+    pts = np.asarray(points, float).reshape(-1, 3).tolist()
+    offs = [float(x) for x in geom.marker_offsets_mm]
+    h = [float(x) for x in np.asarray(geom.markers_up_hint if hint is None else hint, float).ravel()]
+    hn = math.sqrt(h[0] * h[0] + h[1] * h[1] + h[2] * h[2])
+    h = [x / hn for x in h]
     k = len(offs)
     best: StylusFit | None = None
     for size in range(min(len(pts), k), 1, -1):
+        combos = [(combo, [offs[i] for i in combo]) for combo in itertools.combinations(range(k), size)]
         for subset in itertools.combinations(range(len(pts)), size):
-            p = pts[list(subset)]
-            centred = p - p.sum(0) / len(p)
-            w = np.linalg.svd(centred, full_matrices=False)[2][0]  # principal direction
-            order = np.argsort(centred @ w)
+            p = [pts[i] for i in subset]
+            order = _order_along(p)
             for ordered in (order, order[::-1]):
-                ps = p[ordered]
-                for combo in itertools.combinations(range(k), size):
-                    c, u, rms = _line_fit(ps, offs[list(combo)])
+                ps = [p[i] for i in ordered]
+                for combo, d in combos:
+                    c, u, rms = _line_fit(ps, d)
                     if rms > max_rms_mm:
                         continue
-                    score = rms + hint_weight_mm * (1.0 - float(u @ hint)) / 2.0
+                    score = rms + hint_weight_mm * (1.0 - (u[0] * h[0] + u[1] * h[1] + u[2] * h[2])) / 2.0
                     if best is None or score < best.score:
                         used = tuple(subset[i] for i in ordered)
-                        fit = StylusFit(c, u, used, combo, rms, score)
+                        fit = StylusFit(np.array(c), np.array(u), used, combo, rms, score)
                         if accept is None or accept(fit):
                             best = fit
         if best is not None:

@@ -52,14 +52,12 @@ def undistort_px(cam: CameraModel, uv: np.ndarray) -> np.ndarray:
 
 def epipolar_distances(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     """Symmetric epipolar distance matrix (len(x1) x len(x2)), px."""
-    h1 = np.hstack([x1, np.ones((len(x1), 1))])
-    h2 = np.hstack([x2, np.ones((len(x2), 1))])
-    l2 = h1 @ F.T  # l2_i = F x1_i (lines in the right image)
-    l1 = h2 @ F  # l1_j = F^T x2_j (lines in the left image)
-    alg = h2 @ F @ h1.T  # alg[j, i] = x2_j^T F x1_i
-    d2 = np.abs(alg.T) / np.linalg.norm(l2[:, :2], axis=1, keepdims=True)
-    d1 = np.abs(alg.T) / np.linalg.norm(l1[:, :2], axis=1)[None, :]
-    return 0.5 * (d1 + d2)
+    l2 = x1 @ F[:, :2].T + F[:, 2]  # l2_i = F x1_i (lines in the right image), x1 homogeneous
+    l1 = x2 @ F[:2] + F[2]  # l1_j = F^T x2_j (lines in the left image)
+    alg = l2[:, :2] @ x2.T + l2[:, 2:]  # alg[i, j] = x2_j^T F x1_i
+    inv2 = 1.0 / np.sqrt((l2[:, :2] ** 2).sum(1))  # 1 / ||l2_i[:2]||
+    inv1 = 1.0 / np.sqrt((l1[:, :2] ** 2).sum(1))
+    return 0.5 * np.abs(alg) * (inv2[:, None] + inv1[None, :])
 
 
 def triangulate(calib: StereoCalibration, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
@@ -72,11 +70,56 @@ def triangulate(calib: StereoCalibration, x1: np.ndarray, x2: np.ndarray) -> np.
 
 
 def project(calib: StereoCalibration, X_rig: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Project rig-frame points (Nx3, mm) into both images with distortion (Nx2 px each)."""
+    """Project rig-frame points (Nx3, mm) into both images with distortion (Nx2 px each).
+
+    The same model as ``cv2.projectPoints`` (which also ignores the skew ``K[0, 1]``): in
+    each camera ``x = X / Z``, ``y = Y / Z`` (Z = 0 taken as 1), ``r^2 = x^2 + y^2``,
+
+        x' = x g + 2 p1 x y + p2 (r^2 + 2 x^2),   y' = y g + p1 (r^2 + 2 y^2) + 2 p2 x y,
+        g = (1 + k1 r^2 + k2 r^4 + k3 r^6) / (1 + k4 r^2 + k5 r^4 + k6 r^6),
+
+    and ``u = fx x' + cx``, ``v = fy y' + cy``.  It is computed for both cameras in one
+    pass of numpy (OpenCV's call also builds the Jacobians, and costs several times
+    more for the few points of a frame); cameras with 12 or 14 coefficients go to OpenCV.
+    """
     X = np.asarray(X_rig, np.float64).reshape(-1, 3)
-    ul, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), calib.left.K, calib.left.dist)
-    ur, _ = cv2.projectPoints(X, calib.rvec, calib.T.astype(np.float64), calib.right.K, calib.right.dist)
-    return ul.reshape(-1, 2), ur.reshape(-1, 2)
+    lens = calib._lens
+    if lens is None:
+        ul, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), calib.left.K, calib.left.dist)
+        ur, _ = cv2.projectPoints(X, calib.rvec, calib.T.astype(np.float64), calib.right.K, calib.right.dist)
+        return ul.reshape(-1, 2), ur.reshape(-1, 2)
+    (left, right), (R, T) = lens
+    pts = X.tolist()
+    pts_r = [  # X_r = R X_l + T
+        (R[0][0] * a + R[0][1] * b + R[0][2] * c + T[0], R[1][0] * a + R[1][1] * b + R[1][2] * c + T[1],
+         R[2][0] * a + R[2][1] * b + R[2][2] * c + T[2])
+        for a, b, c in pts
+    ]
+    return _distort(pts, left), _distort(pts_r, right)
+
+
+def _distort(pts: list, lens: tuple) -> np.ndarray:
+    """Camera-frame points (N triples, mm) -> distorted px (Nx2), the model of :func:`project`.
+
+    Plain Python floats: a frame has a handful of points, for which this is cheaper
+    than either numpy's or OpenCV's per-call cost.
+    """
+    fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, k5, k6 = lens
+    rational = bool(k4 or k5 or k6)
+    out = []
+    for X0, X1, X2 in pts:
+        if X2 == 0.0:
+            X2 = 1.0
+        x, y = X0 / X2, X1 / X2
+        r2 = x * x + y * y
+        g = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        if rational:
+            g /= 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        xy2 = 2.0 * x * y
+        xd = x * g + p1 * xy2 + p2 * (r2 + 2.0 * x * x)
+        yd = y * g + p1 * (r2 + 2.0 * y * y) + p2 * xy2
+        out.append((fx * xd + cx, fy * yd + cy))
+    return np.array(out, np.float64).reshape(-1, 2)
 
 
 @dataclass(frozen=True)
@@ -118,6 +161,9 @@ def matchings(cands: Candidates, limit: int) -> list[list[int]]:
     Depth-first over left blobs; a matching is kept when no further candidate
     pair could be added to it.  At most ``limit`` are returned, largest first.
     """
+    lefts_seen = {i for i, _ in cands.pairs}
+    if len(lefts_seen) == len(cands.pairs) == len({j for _, j in cands.pairs}):
+        return [list(range(len(cands.pairs)))] if cands.pairs and limit > 0 else []  # one-to-one already
     by_left: dict[int, list[int]] = {}
     for k, (i, _) in enumerate(cands.pairs):
         by_left.setdefault(i, []).append(k)
