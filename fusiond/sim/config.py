@@ -161,7 +161,8 @@ class DmpConfig:
     yaw_wander_deg: Range = Range(25.0, 10.0, 40.0)  # SENSORS: tens of degrees after start (sign random)
     yaw_settle_s: Range = Range(12.0, 8.0, 15.0)  # SENSORS: wander lasts ~8-15 s (time constant = settle / 3)
     yaw_drift_deg_min: Range = Range(0.3, 0.1, 0.5)  # SENSORS: then ~0.1-0.5 deg/min (sign random)
-    quantize: bool = True  # Q30 -> high 16 bits / 16384, as i2cdevlib dmpGetQuaternion(Quaternion*)
+    quantize: bool = True  # the FIFO's int32 Q30 words, read as `reading` says
+    reading: str = "q30"  # "q30": all 32 bits / 2^30, renormalised (the firmware); "hi16": high 16 bits / 16384 (i2cdevlib)
     noise: bool = True
     read_delay_us: Range = Range(600.0, 300.0, 1500.0)  # (est.) FIFO read + packing before tx
 
@@ -269,6 +270,8 @@ class SimConfig:
         need(self.imu.accel_fs_g in ACCEL_FS_G, "imu.accel_fs_g", f"must be one of {ACCEL_FS_G}")
         need(self.imu.gyro_fs_dps in GYRO_FS_DPS, "imu.gyro_fs_dps", f"must be one of {GYRO_FS_DPS}")
         need(self.dmp.warmup_s >= 0, "dmp.warmup_s", "must be >= 0")
+        need(self.dmp.reading in ("q30", "hi16"), "dmp.reading",
+             f"must be 'q30' (the firmware) or 'hi16' (i2cdevlib's dmpGetQuaternion), got {self.dmp.reading!r}")
         need(self.motion.tremor_components >= 1, "motion.tremor_components", "must be >= 1")
         need(0 < self.motion.reach_T_s[0] <= self.motion.reach_T_s[1], "motion.reach_T_s",
              "durations must be > 0 with lo <= hi")

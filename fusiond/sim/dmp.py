@@ -16,8 +16,12 @@ Model of the quaternion the inertial controller reads at instant ``t`` (its ``ts
   session start (a calibration), so ``e(t) = w(warmup + t) - w(warmup)``; ``warmup_s = 0``
   is a cold start and shows the whole wander.
 * ``n``: white rotation noise, rms ``noise_deg`` per axis.
-* Output quantisation as i2cdevlib ``dmpGetQuaternion(Quaternion*)``: the FIFO holds Q30
-  int32 components, the library keeps the high 16 bits and divides by 16384.
+* Output quantisation as the firmware reads it (``fw::dmp_quaternion``): the FIFO holds
+  the components as int32 in Q30 (``round(q 2^30)``), the firmware divides all 32 bits by
+  2^30 and renormalises (:func:`q30_read`; the datagram then carries float32).  The
+  reading of i2cdevlib's MotionApps 2.0 ``dmpGetQuaternion(Quaternion*)``, the high 16
+  bits over 16384 (:func:`hi16_read`), is what the simulator did before the firmware used
+  the full words; ``DmpConfig.reading = "hi16"`` brings it back.
   The quaternion's sign is kept continuous in time, as the DMP's own state is.
 """
 
@@ -50,10 +54,25 @@ def quat_from_rotvec(v: np.ndarray) -> np.ndarray:
     return np.concatenate([np.cos(half), v * s], axis=-1)
 
 
-def q30_quantize(q: np.ndarray) -> np.ndarray:
-    """i2cdevlib's reading of the DMP's Q30 quaternion: ``(int32(q 2^30) >> 16) / 16384``."""
-    raw = np.clip(np.rint(q * 2.0**30), -(2.0**31), 2.0**31 - 1).astype(np.int64)
-    return (raw >> 16).astype(np.float64) / 16384.0
+def q30_words(q: np.ndarray) -> np.ndarray:
+    """The DMP's FIFO words of quaternions ``q`` [..., 4]: int32 Q30, ``round(q 2^30)`` saturated."""
+    return np.clip(np.rint(q * 2.0**30), -(2.0**31), 2.0**31 - 1).astype(np.int64)
+
+
+def q30_read(q: np.ndarray) -> np.ndarray:
+    """The firmware's reading of the DMP's quaternion (``fw::dmp_quaternion``): all 32 bits.
+
+    ``v = int32(q 2^30) / 2^30``, then ``v / |v|`` (the firmware renormalises; a packet far
+    from unit norm is rejected there, which a simulated one never is).  The error against
+    ``q`` is below 1e-9 per component.
+    """
+    v = q30_words(q).astype(np.float64) / 2.0**30
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def hi16_read(q: np.ndarray) -> np.ndarray:
+    """i2cdevlib's MotionApps 2.0 reading: ``(int32(q 2^30) >> 16) / 16384`` (truncates by up to 6e-5)."""
+    return (q30_words(q) >> 16).astype(np.float64) / 16384.0
 
 
 class Dmp:
@@ -122,5 +141,5 @@ class Dmp:
         q = q * np.cumprod(flips)[:, None]
         self._last = q[-1].copy()
         if self.cfg.quantize:
-            q = q30_quantize(q)
+            q = hi16_read(q) if self.cfg.reading == "hi16" else q30_read(q)
         return q

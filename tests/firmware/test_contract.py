@@ -159,6 +159,16 @@ def test_full_q30_is_finer_than_the_high_16_bits(host):
     assert np.abs(hi16 - want).max() > 1e-5  # what the previous conversion threw away
 
 
+def test_simulator_reads_the_dmp_quaternion_as_the_firmware_does(host):
+    from fusiond.sim.dmp import q30_read, q30_words
+
+    for q_xyzw in Rotation.random(25, random_state=7).as_quat():
+        q = np.roll(q_xyzw, 1)  # (w, x, y, z)
+        pkt = struct.pack(">4i", *q30_words(q).tolist()) + bytes(26)
+        firmware = np.array(host(f"q30 {pkt.hex()}").split(), float)
+        np.testing.assert_allclose(q30_read(q), firmware, rtol=0, atol=2e-7)  # the firmware's float32
+
+
 @pytest.mark.parametrize("packet", [bytes(42), bytes(range(42)), bytes([0x7F, 0xFF, 0, 0]) * 4 + bytes(26)])
 def test_misaligned_fifo_packet_is_rejected(host, packet):
     assert host(f"fifo 0 0 0 0 {packet.hex()}") == "reject"

@@ -8,11 +8,13 @@ import numpy as np
 import pytest
 
 from fusiond.sim import SimConfig, simulate
-from fusiond.sim.config import FAMILIES, GRAVITY, ConfigError, MotionConfig, family_config
+from fusiond.sim.config import FAMILIES, GRAVITY, ConfigError, DmpConfig, MotionConfig, family_config
 from fusiond.sim.session import _Stylus
 
 # sha256 of simulate(...) datagrams (stream, arrival_us, bytes; sensors then truth), computed with
-# SimConfig() on the commit before motion families existed (71eeec5).
+# SimConfig() on the commit before motion families existed (71eeec5).  That simulator read the DMP
+# quaternion as i2cdevlib does (high 16 bits / 16384), today's default reads all 32 bits as the
+# firmware does, so the comparison sets dmp.reading = "hi16"; nothing else changed.
 PRE_FAMILY_SHA256 = {
     (7, 3.0, 2, True): "f7b409cd33889b49c49b6214403dd003ca7316b98254ad7eeccc5747ae795736",
     (1, 3.0, 1, False): "1a8ef21a63b0a653c02c4242b8fbb6987eeb8fb48be9976e813bbe3b8a800239",
@@ -47,7 +49,7 @@ def test_general_family_is_byte_identical_to_the_pre_family_simulator():
     assert FAMILIES == ("general", "palpation", "reach", "tilt")
     assert family_config("general") == SimConfig()
     for (seed, dur, sty, randomize), want in PRE_FAMILY_SHA256.items():
-        base = SimConfig(randomize=randomize)
+        base = SimConfig(randomize=randomize, dmp=DmpConfig(reading="hi16"))
         assert _session_sha256(seed, dur, sty, base) == want
         assert _session_sha256(seed, dur, sty, family_config("general", base)) == want
 

@@ -10,8 +10,8 @@ from scipy import signal
 from scipy.spatial.transform import Rotation
 
 from fusiond.sim import SimConfig, simulate
-from fusiond.sim.config import DLPF_ACCEL, DLPF_GYRO, ClockConfig, Range, fixed
-from fusiond.sim.dmp import q30_quantize
+from fusiond.sim.config import DLPF_ACCEL, DLPF_GYRO, ClockConfig, ConfigError, Range, fixed
+from fusiond.sim.dmp import hi16_read, q30_read, q30_words
 from fusiond.sim.imu import dlpf_design
 from fusiond.sim.session import _Stylus
 
@@ -41,13 +41,31 @@ def test_gyro_output_lags_by_the_dlpf_delay():
     assert int(np.argmin(err)) == 5  # 4.8 ms at 1 kHz
 
 
-def test_dmp_quaternion_is_q30_high_word_over_16384(streams):
+def test_dmp_quaternion_is_the_firmwares_full_q30_reading(streams):
     s = simulate(3, 2.0)
+    q = streams(s)["dmp"]["q"]
+    assert np.all(np.abs(np.linalg.norm(q, axis=1) - 1.0) < 1e-6)  # renormalised, as the firmware does
+    # the high 16 bits over 16384 would put every component on a 1/16384 grid; the full words do not
+    assert (np.abs(q * 16384.0 - np.round(q * 16384.0)) > 1e-3).mean() > 0.9
+    rng = np.random.default_rng(0)
+    qs = rng.normal(size=(2000, 4))
+    qs /= np.linalg.norm(qs, axis=1, keepdims=True)
+    np.testing.assert_allclose(q30_read(qs), qs, rtol=0, atol=2e-9)  # a Q30 step is 2^-30 = 9.3e-10
+    assert np.abs(hi16_read(qs) - qs).max() > 3e-5  # what the 16-bit reading throws away (up to 6.1e-5)
+    np.testing.assert_array_equal(q30_words(np.array([1.0, -0.5, 0.25, -1e-9, 2.0])),
+                                  [2**30, -(2**29), 2**28, -1, 2**31 - 1])  # round, saturate at int32
+
+
+def test_dmp_hi16_reading_is_i2cdevlibs_high_word_over_16384(streams):
+    base = SimConfig()
+    s = simulate(3, 2.0, config=replace(base, dmp=replace(base.dmp, reading="hi16")))
     q = streams(s)["dmp"]["q"]
     np.testing.assert_array_equal(q * 16384.0, np.round(q * 16384.0))
     assert np.all(np.abs(np.linalg.norm(q, axis=1) - 1.0) < 1e-3)
-    np.testing.assert_array_equal(q30_quantize(np.array([[1.0, -0.5, 0.25, -1e-9]])),
+    np.testing.assert_array_equal(hi16_read(np.array([[1.0, -0.5, 0.25, -1e-9]])),
                                   [[1.0, -0.5, 0.25, -1.0 / 16384]])  # int32 >> 16 floors
+    with pytest.raises(ConfigError, match="dmp.reading"):
+        replace(base, dmp=replace(base.dmp, reading="q16"))
 
 
 def test_dmp_reports_truth_from_latency_ago_with_its_misalignment(streams):
