@@ -184,6 +184,8 @@ class VisualController:
         self.track: Track | None = None
         self._t_us = 0  # synthetic clock when process() gets no time
         self._F = calib.fundamental()
+        self._offsets = np.asarray(calib.stylus.marker_offsets_mm, float)
+        self._fx = (float(calib.left.K[0, 0]), float(calib.right.K[0, 0]))
 
     def reset(self) -> None:
         """Forget the track (the next fix must be acquired again)."""
@@ -253,19 +255,19 @@ class VisualController:
         """Search boxes ``(x0, y0, x1, y1)`` in px for both images, or None for the whole frames."""
         calib = self.calib
         dt = (t_us - track.t_us) * 1e-6
-        offs = np.asarray(calib.stylus.marker_offsets_mm, float)
-        X = calib.rig_to_enu.to_rig(track.tip + track.velocity * dt + offs[:, None] * track.axis)  # predicted markers
-        z = [X[:, 2], X @ calib.R[2] + calib.T[2]]
-        if min(z[0].min(), z[1].min()) <= 1.0:
+        tip = track.tip + track.velocity * dt  # predicted tip, ENU mm
+        X = calib.rig_to_enu.to_rig(tip + self._offsets[:, None] * track.axis)  # predicted markers, rig mm
+        z_r = X @ calib.R[2] + calib.T[2]
+        zmin = (float(X[:, 2].min()), float(z_r.min()))
+        if min(zmin) <= 1.0:
             return None
-        uv = project(calib, X)
         h, w = shape[:2]
         out = []
-        for side, (cam, p, depth) in enumerate(zip((calib.left, calib.right), uv, z)):
-            pad = cam.K[0, 0] * self.cfg.window_mm / depth.min() + 4.0  # px = f mm / z
-            x0, y0 = np.floor(p.min(0) - pad).astype(int)
-            x1, y1 = np.ceil(p.max(0) + pad).astype(int)
-            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        for cam, p, depth in zip((calib.left, calib.right), project(calib, X), zmin):
+            pad = self._fx[cam is calib.right] * self.cfg.window_mm / depth + 4.0  # px = f mm / z
+            u, v = p[:, 0].tolist(), p[:, 1].tolist()
+            x0, y0 = max(math.floor(min(u) - pad), 0), max(math.floor(min(v) - pad), 0)
+            x1, y1 = min(math.ceil(max(u) + pad), w), min(math.ceil(max(v) + pad), h)
             if x1 - x0 < 8 or y1 - y0 < 8:
                 return None  # predicted out of view
             out.append((x0, y0, x1, y1))
@@ -336,9 +338,10 @@ class VisualController:
         X_enu = fit.marker_positions(calib.stylus)
         X_rig = calib.rig_to_enu.to_rig(X_enu)  # p_rig = R^T (p_enu - t)
         pl, pr = project(calib, X_rig)
-        dl = pl - uvl[[i for i, _ in used_pairs]]
-        dr = pr - uvr[[j for _, j in used_pairs]]
-        e = float(np.sqrt(np.concatenate([(dl**2).sum(1), (dr**2).sum(1)]).mean()))  # RMS over 2n points
+        ss = 0.0
+        for (i, j), (ul, vl), (ur, vr) in zip(used_pairs, pl.tolist(), pr.tolist()):
+            ss += (ul - bl[i].u) ** 2 + (vl - bl[i].v) ** 2 + (ur - br[j].u) ** 2 + (vr - br[j].v) ** 2
+        e = math.sqrt(ss / (2 * len(used_pairs)))  # RMS over the 2n points
         if e > cfg.max_reprojection_px:
             return Measurement(None, e, 0, "reprojection", bl, br, fit, tracked)
         return Measurement(fit.tip.copy(), e, len(fit.used), "ok", bl, br, fit, tracked, windowed)

@@ -69,19 +69,28 @@ def _line_fit(p: list, d: list) -> tuple[tuple, tuple, float]:
     """
     n = len(d)
     dm = sum(d) / n
-    pm = [sum(q[a] for q in p) / n for a in range(3)]
-    dd = [di - dm for di in d]
-    sdd = sum(x * x for x in dd)
-    us = [sum(w * q[a] for w, q in zip(dd, p)) / sdd for a in range(3)]  # u* = S_dp / S_dd (sum dd = 0)
-    nrm = math.sqrt(us[0] * us[0] + us[1] * us[1] + us[2] * us[2])
-    u = [x / nrm for x in us] if nrm > 0 else us
-    c = [pm[a] - dm * u[a] for a in range(3)]  # c = p_mean - d_mean u
+    sx = sy = sz = 0.0  # sums of p
+    ux = uy = uz = 0.0  # S_dp = sum (d_i - d_mean) p_i
+    sdd = 0.0
+    for (x, y, z), di in zip(p, d):
+        w = di - dm
+        sx += x
+        sy += y
+        sz += z
+        ux += w * x
+        uy += w * y
+        uz += w * z
+        sdd += w * w
+    ux, uy, uz = ux / sdd, uy / sdd, uz / sdd  # u* = S_dp / S_dd
+    nrm = math.sqrt(ux * ux + uy * uy + uz * uz)
+    if nrm > 0:
+        ux, uy, uz = ux / nrm, uy / nrm, uz / nrm
+    cx, cy, cz = sx / n - dm * ux, sy / n - dm * uy, sz / n - dm * uz  # c = p_mean - d_mean u
     ss = 0.0
-    for q, di in zip(p, d):
-        for a in range(3):
-            r = q[a] - c[a] - di * u[a]
-            ss += r * r
-    return tuple(c), tuple(u), math.sqrt(ss / n)
+    for (x, y, z), di in zip(p, d):
+        rx, ry, rz = x - cx - di * ux, y - cy - di * uy, z - cz - di * uz
+        ss += rx * rx + ry * ry + rz * rz
+    return (cx, cy, cz), (ux, uy, uz), math.sqrt(ss / n)
 
 
 def _order_along(p: list) -> list[int]:
@@ -97,12 +106,14 @@ def _order_along(p: list) -> list[int]:
         return [0, 1]
     best, a, b = -1.0, 0, 1
     for i in range(n):
+        xi, yi, zi = p[i]
         for j in range(i + 1, n):
-            d2 = sum((p[i][k] - p[j][k]) ** 2 for k in range(3))
+            xj, yj, zj = p[j]
+            d2 = (xi - xj) ** 2 + (yi - yj) ** 2 + (zi - zj) ** 2
             if d2 > best:
                 best, a, b = d2, i, j
-    w = [p[b][k] - p[a][k] for k in range(3)]
-    return sorted(range(n), key=lambda i: p[i][0] * w[0] + p[i][1] * w[1] + p[i][2] * w[2])
+    wx, wy, wz = p[b][0] - p[a][0], p[b][1] - p[a][1], p[b][2] - p[a][2]
+    return sorted(range(n), key=lambda i: p[i][0] * wx + p[i][1] * wy + p[i][2] * wz)
 
 
 def fit_stylus(

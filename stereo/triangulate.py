@@ -14,6 +14,7 @@ stylus model pick the one it can explain (:mod:`stereo.pipeline`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -51,13 +52,26 @@ def undistort_px(cam: CameraModel, uv: np.ndarray) -> np.ndarray:
 
 
 def epipolar_distances(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Symmetric epipolar distance matrix (len(x1) x len(x2)), px."""
-    l2 = x1 @ F[:, :2].T + F[:, 2]  # l2_i = F x1_i (lines in the right image), x1 homogeneous
-    l1 = x2 @ F[:2] + F[2]  # l1_j = F^T x2_j (lines in the left image)
-    alg = l2[:, :2] @ x2.T + l2[:, 2:]  # alg[i, j] = x2_j^T F x1_i
-    inv2 = 1.0 / np.sqrt((l2[:, :2] ** 2).sum(1))  # 1 / ||l2_i[:2]||
-    inv1 = 1.0 / np.sqrt((l1[:, :2] ** 2).sum(1))
-    return 0.5 * np.abs(alg) * (inv2[:, None] + inv1[None, :])
+    """Symmetric epipolar distance matrix (len(x1) x len(x2)), px.
+
+    Plain Python floats: a frame has a few blobs a side, for which numpy's per-call cost
+    would be most of the time.
+    """
+    (f00, f01, f02), (f10, f11, f12), (f20, f21, f22) = np.asarray(F, np.float64).tolist()
+    l2 = [(f00 * u + f01 * v + f02, f10 * u + f11 * v + f12, f20 * u + f21 * v + f22)
+          for u, v in np.asarray(x1, np.float64).reshape(-1, 2).tolist()]  # l2_i = F x1_i (right image)
+    x2l = np.asarray(x2, np.float64).reshape(-1, 2).tolist()
+    inv1 = []  # 1 / ||l1_j[:2]||, l1_j = F^T x2_j (left image)
+    for u, v in x2l:
+        a, b = f00 * u + f10 * v + f20, f01 * u + f11 * v + f21
+        n = math.sqrt(a * a + b * b)
+        inv1.append(1.0 / n if n > 0.0 else math.inf)  # a line through no point: never a candidate
+    D = []
+    for a, b, c in l2:
+        n = math.sqrt(a * a + b * b)
+        inv2 = 1.0 / n if n > 0.0 else math.inf
+        D.append([0.5 * abs(a * u + b * v + c) * (inv2 + i1) for (u, v), i1 in zip(x2l, inv1)])  # |x2^T F x1|
+    return np.array(D, np.float64).reshape(len(l2), len(x2l))
 
 
 def triangulate(calib: StereoCalibration, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
@@ -151,7 +165,9 @@ def candidate_pairs(
     X = triangulate(calib, x1[ii], x2[jj])
     z_right = X @ calib.R[2] + calib.T[2]  # depth in the right camera
     ok = (X[:, 2] >= cfg.min_depth_mm) & (X[:, 2] <= cfg.max_depth_mm) & (z_right > 0)
-    pairs = [(int(i), int(j)) for i, j, k in zip(ii, jj, ok) if k]
+    if ok.all():
+        return Candidates(list(zip(ii.tolist(), jj.tolist())), X, D[ii, jj])
+    pairs = [(i, j) for i, j, k in zip(ii.tolist(), jj.tolist(), ok.tolist()) if k]
     return Candidates(pairs, X[ok], D[ii, jj][ok])
 
 
