@@ -67,3 +67,54 @@ def test_disc_cut_by_the_image_edge_is_dropped():
     img = _disc_image([(2.0, 120.0), (160.0, 120.0)], 8.0, (178, 230, 220))
     blobs = detect_markers(img)
     assert len(blobs) == 1 and abs(blobs[0].u - 160.0) < 0.1
+
+
+def _whole_image_recipe(bgr, cfg=MarkerDetectorConfig()):
+    """The module docstring's recipe done the plain way: morphology on the whole image, one canvas per blob."""
+    import math
+
+    raw = red_mask(bgr, cfg)
+    k = lambda n: cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (n, n))  # noqa: E731
+    mask = cv2.morphologyEx(cv2.morphologyEx(raw, cv2.MORPH_OPEN, k(cfg.open_px)), cv2.MORPH_CLOSE, k(cfg.close_px))
+    h, w = raw.shape
+    out = []
+    for c in cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0]:
+        area, perim = cv2.contourArea(c), cv2.arcLength(c, True)
+        if not cfg.min_area_px <= area <= cfg.max_area_px or perim <= 0:
+            continue
+        circ = 4 * math.pi * area / perim**2
+        x, y, bw, bh = cv2.boundingRect(c)
+        b = cfg.border_px
+        if circ < cfg.min_circularity or x < b or y < b or x + bw > w - b or y + bh > h - b:
+            continue
+        x0, y0, x1, y1 = max(x - 1, 0), max(y - 1, 0), min(x + bw + 1, w), min(y + bh + 1, h)
+        region = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.drawContours(region, [c - np.array([x0, y0])], -1, 255, thickness=cv2.FILLED)
+        m = cv2.moments(cv2.bitwise_and(raw[y0:y1, x0:x1], cv2.dilate(region, k(3))), binaryImage=True)
+        out.append((x0 + m["m10"] / m["m00"], y0 + m["m01"] / m["m00"], area, min(circ, 1.0)))
+    return sorted(out, key=lambda t: -t[2])[: cfg.max_blobs]
+
+
+def test_detector_equals_the_whole_image_recipe_with_clutter_and_touching_blobs():
+    rng = np.random.default_rng(11)
+    for trial in range(6):
+        centres = rng.uniform([20, 20], [300, 220], size=(6, 2))
+        img = _disc_image(list(centres) + [(centres[0][0] + 13.0, centres[0][1])], 6.0, (178, 230, 220))  # a near pair
+        specks = rng.uniform([0, 0], [320, 240], size=(40, 2)).astype(int)  # single red pixels and 3x3 dots
+        for k, (u, v) in enumerate(specks):
+            img[v:v + 1 + 2 * (k % 2), u:u + 1 + 2 * (k % 2)] = (0, 0, 230)
+        want = _whole_image_recipe(img)
+        got = [(b.u, b.v, b.area, b.circularity) for b in detect_markers(img)]
+        assert len(got) == len(want) >= 3, trial
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+
+
+def test_a_window_finds_the_blobs_inside_it_in_full_image_px():
+    img = _disc_image([(60.3, 50.2), (150.7, 130.1), (250.2, 200.6)], 7.0, (178, 230, 220))
+    whole = detect_markers(img)
+    x0, y0, x1, y1 = 120, 90, 200, 170
+    win = detect_markers(img[y0:y1, x0:x1], origin=(x0, y0))
+    assert len(win) == 1
+    inside = [b for b in whole if x0 < b.u < x1 and y0 < b.v < y1]
+    assert len(inside) == 1
+    assert abs(win[0].u - inside[0].u) < 1e-9 and abs(win[0].v - inside[0].v) < 1e-9
