@@ -99,7 +99,8 @@ def test_detector_equals_the_whole_image_recipe_with_clutter_and_touching_blobs(
     rng = np.random.default_rng(11)
     for trial in range(6):
         centres = rng.uniform([20, 20], [300, 220], size=(6, 2))
-        img = _disc_image(list(centres) + [(centres[0][0] + 13.0, centres[0][1])], 6.0, (178, 230, 220))  # a near pair
+        # a diagonal pair 17 px apart: not merged by the closing, but their region boxes overlap
+        img = _disc_image(list(centres) + [(centres[0][0] + 12.0, centres[0][1] + 12.0)], 6.0, (178, 230, 220))
         specks = rng.uniform([0, 0], [320, 240], size=(40, 2)).astype(int)  # single red pixels and 3x3 dots
         for k, (u, v) in enumerate(specks):
             img[v:v + 1 + 2 * (k % 2), u:u + 1 + 2 * (k % 2)] = (0, 0, 230)
