@@ -193,12 +193,18 @@ class Sub:
 
 @dataclass(frozen=True, slots=True)
 class Unsub:
-    """Ends the sender's lease at once."""
+    """Ends the sender's lease at once.
+
+    ``ck`` (optional bytes): the return-address cookie of the daemon's latest ``ack``; where the
+    daemon requires cookies, an ``unsub`` without a valid one is ignored (else anyone could end
+    another client's lease with a forged source address).
+    """
 
     dev: int | None = None
     seq: int | None = None
     ts: int | None = None
     tx: int | None = None
+    ck: bytes | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -274,8 +280,7 @@ def to_dict(msg: Message) -> dict:
         _opt(d, "seq", msg.seq)
         _opt(d, "ts", msg.ts)
         _opt(d, "tx", msg.tx)
-        if tm is not Unsub:
-            _opt(d, "ck", None if msg.ck is None else bytes(msg.ck))
+        _opt(d, "ck", None if msg.ck is None else bytes(msg.ck))
     else:
         raise TypeError(f"not a protocol message: {msg!r}")
     return d
@@ -528,7 +533,7 @@ def _sub(d: dict, limits: Limits) -> Sub:
 
 
 def _unsub(d: dict, limits: Limits) -> Unsub:
-    return Unsub(_client_dev(d), *_client_tail(d))
+    return Unsub(_client_dev(d), *_client_tail(d), _opt_cookie(d))
 
 
 def _ack(d: dict, limits: Limits) -> Ack:

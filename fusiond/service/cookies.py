@@ -57,7 +57,7 @@ class ReturnCheck:
         self.exempt_loopback = exempt_loopback
         self._key = os.urandom(32) if key is None else key
         self.window_us = window_us
-        self.counts = {"challenged": 0, "validated": 0, "too_short": 0, "bad_cookie": 0}
+        self.counts = {"challenged": 0, "validated": 0, "too_short": 0, "bad_cookie": 0, "unsub_refused": 0}
 
     def cookie(self, addr, now_us: int, window: int | None = None) -> bytes:
         """The cookie of ``addr`` (``(host, port, ...)``) at ``now_us`` (daemon clock, us)."""
@@ -93,5 +93,5 @@ class ReturnCheck:
         return self.counts["too_short"] == 1
 
     def status(self) -> dict:
-        """``{"required", "exempt_loopback", "challenged", "validated", "too_short", "bad_cookie"}``."""
+        """``{"required", "exempt_loopback", "challenged", "validated", "too_short", "bad_cookie", "unsub_refused"}``."""
         return {"required": self.required, "exempt_loopback": self.exempt_loopback, **self.counts}

@@ -145,6 +145,11 @@ class Publisher:
             ck = None if msg.ck is None else cookies.cookie(addr, now)  # a client that echoes gets a fresh one
             self._sendto(self.publish_sock, encode(Ack(LEASE_S, msg.dev, msg.seq, ck=ck)), addr)
         elif tm is Unsub:
+            cookies = self.cookies
+            if cookies.needs_proof(addr[0]) and not cookies.valid(addr, msg.ck, now):
+                # a forged source address must not end someone else's lease: the cookie proves the sender
+                cookies.counts["unsub_refused"] += 1
+                return
             self.leases.unsubscribe(addr, msg.dev)
         else:
             self.rejected["wrong_port"] += 1

@@ -155,3 +155,32 @@ def test_cookie_is_accepted_in_its_window_and_the_next_then_expires():
     assert not check.valid(addr, ck, 12_000_000)
     assert not check.valid(("10.0.0.7", 5001), ck, 10_500_000)  # bound to the port too
     assert not ReturnCheck(window_us=1_000_000).valid(addr, ck, 10_500_000)  # a restarted daemon's key
+
+
+def test_unsub_without_the_cookie_does_not_end_the_lease_and_with_it_does(tmp_path, run, svc):
+    from fusiond.protocol import Unsub
+
+    async def body():
+        d = await svc.start_daemon(_strict(svc, tmp_path))
+        loop = asyncio.get_running_loop()
+        publish = addr_of(d.status_document()["publish"])
+        client = svc.udp_client(VICTIM)
+        try:
+            await loop.sock_sendto(client, sub_datagram(None), publish)
+            challenge = decode(await svc.recv(client))
+            await loop.sock_sendto(client, sub_datagram(None, challenge.ck), publish)
+            ack = decode(await svc.recv(client))
+            assert ack.lease_s == 5 and len(d.leases) == 1
+            # an unsub with the client's source address but no cookie (what a forger can send) is ignored ...
+            await loop.sock_sendto(client, encode(Unsub()), publish)
+            await loop.sock_sendto(client, encode(Unsub(ck=b"\0" * 16)), publish)
+            await svc.settle(d, lambda: d.status_document()["cookies"]["unsub_refused"] == 2)
+            assert len(d.leases) == 1
+            # ... one echoing the daemon's cookie ends the lease at once
+            await loop.sock_sendto(client, encode(Unsub(ck=ack.ck)), publish)
+            await svc.settle(d, lambda: len(d.leases) == 0)
+        finally:
+            client.close()
+            await d.shutdown()
+
+    run(body())
