@@ -21,6 +21,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from fusiond.shared import wrap180_array
+
 
 def wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
     """Reorder quaternions from the protocol's ``(w, x, y, z)`` to scipy's ``(x, y, z, w)``."""
@@ -148,13 +150,13 @@ def orientation_error_deg(est_q: np.ndarray, ref_q: np.ndarray, align: bool | st
 
 
 def ypr_error_deg(est_q: np.ndarray, ref_q: np.ndarray, align: bool = True) -> np.ndarray:
-    """Per-axis Euler error ``[yaw, pitch, roll]`` (deg) after optional alignment, wrapped to (-180, 180]."""
+    """Per-axis Euler error ``[yaw, pitch, roll]`` (deg) after optional alignment, wrapped to [-180, 180)."""
     r_est = rotations(est_q)
     r_ref = rotations(ref_q)
     if align:
         r_ref = rotation_offset(est_q, ref_q) * r_ref
     d = r_est.as_euler("ZYX", degrees=True) - r_ref.as_euler("ZYX", degrees=True)
-    return (d + 180.0) % 360.0 - 180.0
+    return wrap180_array(d)
 
 
 def pose_errors(

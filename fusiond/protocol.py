@@ -25,6 +25,8 @@ from typing import Union
 
 import msgpack
 
+from fusiond.shared import GRAVITY  # m/s^2, standard gravity (Limits.accel_max)
+
 PROTOCOL_VERSION = 1
 MAX_DATAGRAM = 1200  # bytes, one MessagePack map per datagram
 LEASE_S = 5  # subscription lease, seconds
@@ -41,7 +43,6 @@ REASONS = (
     "too_large",
 )
 
-GRAVITY = 9.80665  # m/s^2, standard gravity
 UINT32_MAX = 2**32 - 1
 UINT64_MAX = 2**64 - 1
 

@@ -49,7 +49,7 @@ import math
 import os
 import warnings
 from collections import Counter, defaultdict
-from dataclasses import asdict, dataclass, field, is_dataclass
+from dataclasses import dataclass, field
 from typing import Any, Iterable, Iterator
 
 import msgpack
@@ -67,6 +67,7 @@ from fusiond.protocol import (
     ProtocolError,
     decode,
 )
+from fusiond.shared import jsonable
 
 STREAMS = ("imu", "dmp", "pos", "truth", "pose")
 """Topics a recording may hold, one MCAP channel each."""
@@ -132,7 +133,7 @@ class RecordingWriter:
             self._writer.start(profile=PROFILE, library=f"fusiond {__version__}")
             meta = {"fusiond_version": __version__, "protocol_version": str(PROTOCOL_VERSION)}
             for k, v in (metadata or {}).items():
-                meta[str(k)] = v if isinstance(v, str) else json.dumps(_jsonable(v), sort_keys=True)
+                meta[str(k)] = v if isinstance(v, str) else json.dumps(jsonable(v), sort_keys=True)
             self._writer.add_metadata(METADATA_NAME, meta)
         except BaseException:
             self._file.close()
@@ -207,23 +208,6 @@ class RecordingWriter:
         self.close()
 
 
-def _jsonable(x: Any) -> Any:
-    """Convert dataclasses / numpy values / tuples to JSON-ready objects."""
-    if is_dataclass(x) and not isinstance(x, type):
-        return _jsonable(asdict(x))
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return repr(x)
-    return x
-
-
 def session_metadata(session: Any) -> dict[str, str]:
     """File metadata describing a simulated session (seed, config, drawn parameters).
 
@@ -233,11 +217,11 @@ def session_metadata(session: Any) -> dict[str, str]:
     meta: dict[str, str] = {"source": "fusiond.sim"}
     for key in ("seed", "duration_s", "styluses", "t0_us"):
         if hasattr(session, key):
-            meta[key] = json.dumps(_jsonable(getattr(session, key)))
+            meta[key] = json.dumps(jsonable(getattr(session, key)))
     if hasattr(session, "config"):
-        meta["sim_config"] = json.dumps(_jsonable(session.config), sort_keys=True)
+        meta["sim_config"] = json.dumps(jsonable(session.config), sort_keys=True)
     if hasattr(session, "params"):
-        meta["sim_params"] = json.dumps(_jsonable(session.params), sort_keys=True)
+        meta["sim_params"] = json.dumps(jsonable(session.params), sort_keys=True)
     return meta
 
 
@@ -458,12 +442,13 @@ def inspect_recording(path: str | os.PathLike) -> RecordingInfo:
             first = t if first is None else min(first, t)
             last = t if last is None else max(last, t)
     if not scan["truncated"]:  # whole, though written without a summary section
-        return RecordingInfo(path, size, False, messages)
+        return RecordingInfo(path, size, truncated=False, messages=messages)
     if messages == 0:
         raise RecordingError(f"{path}: truncated at byte {scan['end']} of {size} before its first complete "
                              "message: nothing to read")
     span = 0.0 if first is None else (last - first) / 1e6
-    return RecordingInfo(path, size, True, messages, sensor, span, scan["end"])
+    return RecordingInfo(path, size, truncated=True, messages=messages, sensor_datagrams=sensor, sensor_span_s=span,
+                         cut_at_byte=scan["end"])
 
 
 def read_datagrams(path: str | os.PathLike, streams: Iterable[str] | None = None) -> Iterator[RecordedDatagram]:

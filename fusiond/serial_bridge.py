@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from fusiond.protocol import DEFAULT_LIMITS, MAX_DATAGRAM, Limits, ProtocolError, decode
+from fusiond.validate import hostport_arg
 
 LOG_FRAME = 0x00  # first body byte of a log line (a datagram starts with a MessagePack fixmap, 0x80-0x8F)
 CRC_SIZE = 2
@@ -194,17 +195,10 @@ class SerialBridge:
         return self.stats
 
 
-def _hostport(text: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep or not port.isdigit() or not 0 < int(port) < 65536:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
-    return host or "127.0.0.1", int(port)
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", required=True, help="serial device (/dev/ttyUSB0, COM3) or pyserial URL (loop://)")
     parser.add_argument("--baud", type=int, default=921600, help="baud rate (firmware default 921600)")
-    parser.add_argument("--to", type=_hostport, default="127.0.0.1:47800", help="daemon ingest HOST:PORT")
+    parser.add_argument("--to", type=hostport_arg, default="127.0.0.1:47800", help="daemon ingest HOST:PORT")
     parser.add_argument("--forward-invalid", action="store_true", help="forward frames that fail validation too")
     parser.add_argument("--stats-s", type=float, default=5.0, help="print counters every this many s (0: never)")
     parser.add_argument("--seconds", type=float, default=None, help="stop after this long (default: run until Ctrl-C)")

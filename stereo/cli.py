@@ -11,12 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-def _hostport(text: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep or not port.isdigit() or not 0 < int(port) < 65536:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
-    return host or "127.0.0.1", int(port)
+from fusiond.validate import hostport_arg
 
 
 def _markers(text: str) -> tuple[float, ...]:
@@ -86,7 +81,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     r = sub.add_parser("run", formatter_class=fmt, help="track the stylus and send pos datagrams")
     cams(r)
-    r.add_argument("--to", type=_hostport, default="127.0.0.1:47800", help="daemon ingest HOST:PORT")
+    r.add_argument("--to", type=hostport_arg, default="127.0.0.1:47800", help="daemon ingest HOST:PORT")
     r.add_argument("--dev", type=int, default=0, help="stylus id 0..255")
     r.add_argument("--rate", type=float, default=20.0, help="frame-pair rate, Hz")
     r.add_argument("--latency-us", type=int, default=0, help="exposure -> grab delay to subtract, µs")

@@ -417,3 +417,14 @@ def test_stereo_gaps_counts_runs_of_fixless_frames_and_their_length():
     n, total = stereo_gaps({"ts": ts, "p": p})
     assert n == 3
     assert total == pytest.approx(0.10 + 0.05 + 0.0)  # the last gap is still open at the last frame
+
+
+def test_a_recording_without_a_clock_config_replays_with_the_default_clock_alignment():
+    from fusiond.core.clock import ClockConfig
+    from fusiond.replay import clock_config_from_metadata
+
+    assert clock_config_from_metadata({}) == ClockConfig()
+    assert clock_config_from_metadata({"fusion_config": "{}"}) == ClockConfig()
+    assert clock_config_from_metadata({"clock_config": '{"jump_count": 9, "newer_key": 1}'}) == ClockConfig(jump_count=9)
+    with pytest.raises(ValueError, match="ClockConfig.jump_count"):
+        clock_config_from_metadata({"clock_config": '{"jump_count": 0}'})

@@ -235,7 +235,7 @@ class CascadeEngine:
         self.history.clear()
         self._t_fix_p = None
         self._t_cur = int(ts[-1])
-        self.history.push(int(ts[-1]), self.p, self.ypr, self.aux.last(), self._dypr_last, False, False)
+        self.history.push(int(ts[-1]), self.p, self.ypr, self.aux.last(), self._dypr_last, anch_p=False, anch_o=False)
         self._pend[0].clear()
         self._pend[1].clear()
         self.flag = 0
@@ -304,7 +304,8 @@ class CascadeEngine:
                 aux.push(dp)
             p[:] = take_p  # the paper: the fix is the position
             self._note_fix(t)
-        self.history.push(t, p, self.ypr, aux.last(), self._dypr_last, take_p is not None, take_o is not None)
+        self.history.push(t, p, self.ypr, aux.last(), self._dypr_last, anch_p=take_p is not None,
+                          anch_o=take_o is not None)
         if self._late:
             late = self._late
             self._late = []

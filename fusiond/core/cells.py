@@ -25,7 +25,6 @@ The cells are stateless: the same cell serves every stylus, and a batch
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from dataclasses import dataclass
@@ -34,10 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from fusiond.core.features import feature_row, feature_size
+from fusiond.shared import GAMMA_ALIASES, GAMMA_KINDS, sha256_file  # noqa: F401  (re-exported: cells' names)
 
 SIDECAR_FORMAT = "fusiond-cells-1"
-GAMMA_KINDS = ("uniform_velocity", "uniform_acceleration", "random")
-GAMMA_ALIASES = {"u": "uniform_velocity", "ua": "uniform_acceleration", "r": "random"}
 
 _TRAIN_HINT = (
     "train and export one: `fusiond train {kind} --data REC.mcap --ratio {n} --out {dir}/{kind}.pt` "
@@ -47,15 +45,6 @@ _TRAIN_HINT = (
 
 class ModelNotFoundError(FileNotFoundError):
     """No usable model of a kind in the model directory; the message says how to make one."""
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 # ----------------------------------------------------------------------------

@@ -56,11 +56,15 @@ from __future__ import annotations
 
 import bisect
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from fusiond.validate import check, check_fields, integer, number, require
+
 __all__ = ["ClockConfig", "ClockAligner", "ClockFit", "fit_clock"]
+
+_POS = number(gt=0)  # the checks of ClockConfig's fields (fusiond.validate)
 
 
 @dataclass(frozen=True)
@@ -88,35 +92,25 @@ class ClockConfig:
         Sender-time span those packets must cover before ``ready``, s.
     """
 
-    window_s: float = 4.0
-    bin_s: float = 0.1
-    drift_span_s: float = 1.0
-    max_drift_ppm: float = 2000.0
-    jump_us: int = 50_000
-    jump_count: int = 5
-    ready_samples: int = 5
-    ready_span_s: float = 0.2
+    window_s: float = field(default=4.0, metadata=check(_POS))
+    bin_s: float = field(default=0.1, metadata=check(_POS))
+    drift_span_s: float = field(default=1.0, metadata=check(_POS))
+    max_drift_ppm: float = field(default=2000.0, metadata=check(number(ge=0)))
+    jump_us: int = field(default=50_000, metadata=check(integer(1)))
+    jump_count: int = field(default=5, metadata=check(integer(1)))
+    ready_samples: int = field(default=5, metadata=check(integer(1)))
+    ready_span_s: float = field(default=0.2, metadata=check(number(ge=0)))
 
     def __post_init__(self) -> None:
-        def bad(key: str, why: str) -> None:
-            raise ValueError(f"ClockConfig.{key}: {why} (got {getattr(self, key)!r})")
+        check_fields(self)  # each field's check, beside the field
+        require(self.window_s >= 2 * self.bin_s, "window_s",
+                f"must be at least two bins (2 * bin_s) (got {self.window_s!r})", owner="ClockConfig")
+        require(self.drift_span_s <= self.window_s, "drift_span_s",
+                f"must be in (0, window_s] (got {self.drift_span_s!r})", owner="ClockConfig")
 
-        if not self.bin_s > 0:
-            bad("bin_s", "must be > 0")
-        if not self.window_s >= 2 * self.bin_s:
-            bad("window_s", "must be at least two bins (2 * bin_s)")
-        if not 0 < self.drift_span_s <= self.window_s:
-            bad("drift_span_s", "must be in (0, window_s]")
-        if not self.max_drift_ppm >= 0:
-            bad("max_drift_ppm", "must be >= 0")
-        if not (isinstance(self.jump_us, int) and self.jump_us > 0):
-            bad("jump_us", "must be a positive integer (microseconds)")
-        if not (isinstance(self.jump_count, int) and self.jump_count >= 1):
-            bad("jump_count", "must be an integer >= 1")
-        if not (isinstance(self.ready_samples, int) and self.ready_samples >= 1):
-            bad("ready_samples", "must be an integer >= 1")
-        if not self.ready_span_s >= 0:
-            bad("ready_span_s", "must be >= 0")
+    def to_dict(self) -> dict:
+        """The fields as a plain dict (for JSON metadata: recordings store them)."""
+        return asdict(self)
 
 
 # ----------------------------------------------------------------------------

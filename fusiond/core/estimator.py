@@ -94,6 +94,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fusiond.core.poses import qexp, qlog, qmul, qrot_matrix
+from fusiond.shared import GRAVITY  # m/s^2, standard gravity
 
 try:  # the covariance step and the Kalman update compiled (setup.py); the methods below are the reference
     from fusiond.core import _ekf
@@ -105,8 +106,6 @@ if os.environ.get("FUSIOND_PURE_PYTHON"):  # for comparing the two paths, and a 
 __all__ = ["NoiseModel", "Estimator", "N_ERR", "GRAVITY", "M_LEVER", "M_DTS", "KERNEL"]
 
 KERNEL = "c" if _ekf is not None else "python"  # which hot path this process runs (status, start-up log)
-
-GRAVITY = 9.80665  # m/s^2, standard gravity
 
 # error-state layout: the states with dynamics first (attitude, position, velocity), then those the
 # measurements see (yaw offset, lever arm, stereo time offset), then the calibration random walks

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import numpy as np
 
-GRAVITY = 9.80665  # m/s^2, standard gravity (the same as fusiond.protocol.GRAVITY)
+from fusiond.shared import GRAVITY  # m/s^2, standard gravity
 
 LAYOUTS: dict[str, tuple[str, ...]] = {
     "ag": ("a_x", "a_y", "a_z", "g_x", "g_y", "g_z"),

@@ -27,16 +27,18 @@ grouped per round, so the order across styluses may differ).
 
 from __future__ import annotations
 
-import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 from fusiond.core.clock import ClockConfig
 from fusiond.core.tracker import DEGRADED, INITIALIZING, TICK, TRACKING, PoseEstimate, Tracker, run_ticks
 from fusiond.protocol import Dmp, Imu, Pos
+from fusiond.validate import boolean, check, check_fields, finite_vector, integer, number, one_of, require
 
 __all__ = ["FusionConfig", "Fusion", "PoseEstimate", "ESTIMATORS"]
 
 ESTIMATORS = ("filter", "cascade")
+_POS = number(gt=0)  # the checks of FusionConfig's fields (fusiond.validate)
+_NONNEG = number(ge=0)
 
 
 @dataclass(frozen=True)
@@ -80,10 +82,8 @@ class FusionConfig:
         steps and fixes).  False: it is applied at the newest tick, bridged back to its
         instant by the strapdown rotation of the ticks since (the gyro increments the
         history holds), re-running at most the ticks since the last covariance step.
-        Measured (docs/LEARNING.md, *Cost*): False costs 27 % less core CPU at 200 Hz and
-        15 % less at 1 kHz, with the same accuracy in motion but a worse accelerometer-bias
-        estimate at rest (one still session of four drifted 5.2 instead of 3.0 mm in an
-        occlusion), so it is not the default.
+        Cheaper, as accurate in motion, but a worse accelerometer-bias estimate at rest, so not
+        the default: the figures are in docs/LEARNING.md (*Cost*, ``rewind_dmp = false``).
     init_max_fix_age_s : float
         Fixes used for initialisation must be at most this old at the tick, s.
     init_min_pos_fixes : int
@@ -174,108 +174,54 @@ class FusionConfig:
         stereo fix triggers with ``reinit_on_fix`` (0.3-0.9 ms) is run, after
         the pose of the stylus's next IMU tick, in :meth:`Fusion.settle`
         (which the daemon calls after publishing).  A stereo fix still
-        re-anchors the track at once.  Measured: the refresh no longer delays
-        IMU datagrams that arrive meanwhile (live lat p99 1.4 ms -> 0.6 ms),
-        and DMP work runs with warm caches right after a tick; cost about
-        0.005 mm of position MAE.  Recordings made before this key existed
-        replay with False.
+        re-anchors the track at once.  The refresh then no longer delays IMU
+        datagrams that arrive meanwhile, and DMP work runs with warm caches
+        right after a tick, at a small cost in position accuracy: the figures
+        are in docs/LEARNING.md (the ``defer_fix_work`` row of the deviations'
+        table).  Recordings made before this key existed replay with False.
     seed : int
         Seed of the Gamma ``random`` initialisation (per stylus: seed + dev).
     """
 
-    degraded_after_s: float = 0.5
-    history_s: float = 0.5
-    max_imu_rate_hz: float = 1000.0
-    nominal_imu_rate_hz: float = 200.0
-    max_bridge_samples: int = 4
-    imu_timeout_s: float = 0.5
-    restart_seq_back: int = 256
-    rewind: bool = True
-    rewind_dmp: bool = True
-    init_max_fix_age_s: float = 0.5
-    init_min_pos_fixes: int = 2
-    time_jump_us: int = 20_000
-    max_future_s: float = 1.0
-    adaptive_fix_gain: bool = True
-    fix_gain_min: float = 0.2
-    fix_noise_fixes: int = 40
-    coast_tau_s: float = 0.01
-    coast_after_s: float = 0.08
-    reinit_on_fix: bool = True
-    gamma_smooth_s: float = 0.4
-    velocity_bias_gain: float = 0.1
-    dmp_lag_estimate: bool = True
-    dmp_lag_prior_ms: float = 5.0
-    gyro_delay_ms: float = 4.8
-    defer_fix_work: bool = True
-    seed: int = 0
-    estimator: str = "filter"
-    imu_link_latency_ms: float = 0.5
-    lever_arm_mm: tuple = (0.0, 0.0, -90.0)
-    stereo_sigma_mm: float = 0.6
-    gate_chi2: float = 16.27
-    residual_cells: bool = False
-    hold_blend_after_s: float = 0.15
-    hold_blend_speed_mm_s: float = 5.0
+    degraded_after_s: float = field(default=0.5, metadata=check(_POS))
+    history_s: float = field(default=0.5, metadata=check(_POS))
+    max_imu_rate_hz: float = field(default=1000.0, metadata=check(_POS))
+    nominal_imu_rate_hz: float = field(default=200.0, metadata=check(_POS))
+    max_bridge_samples: int = field(default=4, metadata=check(integer(0)))
+    imu_timeout_s: float = field(default=0.5, metadata=check(_POS))
+    restart_seq_back: int = field(default=256, metadata=check(integer(1)))
+    rewind: bool = field(default=True, metadata=check(boolean))
+    rewind_dmp: bool = field(default=True, metadata=check(boolean))
+    init_max_fix_age_s: float = field(default=0.5, metadata=check(_POS))
+    init_min_pos_fixes: int = field(default=2, metadata=check(integer(1)))
+    time_jump_us: int = field(default=20_000, metadata=check(integer(1)))
+    max_future_s: float = field(default=1.0, metadata=check(_POS))
+    adaptive_fix_gain: bool = field(default=True, metadata=check(boolean))
+    fix_gain_min: float = field(default=0.2, metadata=check(number(gt=0, le=1)))
+    fix_noise_fixes: int = field(default=40, metadata=check(integer(1)))
+    coast_tau_s: float = field(default=0.01, metadata=check(_NONNEG))
+    coast_after_s: float = field(default=0.08, metadata=check(_NONNEG))
+    reinit_on_fix: bool = field(default=True, metadata=check(boolean))
+    gamma_smooth_s: float = field(default=0.4, metadata=check(_NONNEG))
+    velocity_bias_gain: float = field(default=0.1, metadata=check(_NONNEG))
+    dmp_lag_estimate: bool = field(default=True, metadata=check(boolean))
+    dmp_lag_prior_ms: float = field(default=5.0, metadata=check(number(ge=-50, le=100, unit="ms")))
+    gyro_delay_ms: float = field(default=4.8, metadata=check(number(ge=0, le=50, unit="ms")))
+    defer_fix_work: bool = field(default=True, metadata=check(boolean))
+    seed: int = field(default=0, metadata=check(integer(0)))
+    estimator: str = field(default="filter", metadata=check(one_of(ESTIMATORS)))
+    imu_link_latency_ms: float = field(default=0.5, metadata=check(number(ge=0, le=50, unit="ms")))
+    lever_arm_mm: tuple = field(default=(0.0, 0.0, -90.0), metadata=check(finite_vector(3, 500, "mm")))
+    stereo_sigma_mm: float = field(default=0.6, metadata=check(number(gt=0, le=50, unit="mm")))
+    gate_chi2: float = field(default=16.27, metadata=check(_NONNEG))
+    residual_cells: bool = field(default=False, metadata=check(boolean))
+    hold_blend_after_s: float = field(default=0.15, metadata=check(_NONNEG))
+    hold_blend_speed_mm_s: float = field(default=5.0, metadata=check(_NONNEG))
 
     def __post_init__(self) -> None:
-        def bad(key: str, why: str) -> None:
-            raise ValueError(f"FusionConfig.{key}: {why} (got {getattr(self, key)!r})")
-
-        for key in ("degraded_after_s", "history_s", "max_imu_rate_hz", "nominal_imu_rate_hz", "imu_timeout_s",
-                    "init_max_fix_age_s", "max_future_s"):
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
-                bad(key, "must be a number > 0")
-        for key, lo in (("max_bridge_samples", 0), ("init_min_pos_fixes", 1), ("restart_seq_back", 1), ("time_jump_us", 1), ("seed", 0)):
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-                bad(key, f"must be an integer >= {lo}")
-        for key in ("coast_tau_s", "coast_after_s", "gamma_smooth_s", "velocity_bias_gain", "gate_chi2",
-                    "hold_blend_after_s", "hold_blend_speed_mm_s"):
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
-                bad(key, "must be a number >= 0")
-        if self.estimator not in ESTIMATORS:
-            bad("estimator", f"must be one of {', '.join(ESTIMATORS)}")
-        if isinstance(self.stereo_sigma_mm, bool) or not isinstance(self.stereo_sigma_mm, (int, float)) \
-                or not 0.0 < self.stereo_sigma_mm <= 50.0:
-            bad("stereo_sigma_mm", "must be a number in (0, 50] mm")
-        if isinstance(self.imu_link_latency_ms, bool) or not isinstance(self.imu_link_latency_ms, (int, float)) \
-                or not 0.0 <= self.imu_link_latency_ms <= 50.0:
-            bad("imu_link_latency_ms", "must be a number in [0, 50] ms")
-        lev = self.lever_arm_mm
-        if not isinstance(lev, (tuple, list)) or len(lev) != 3 or any(
-                isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) or abs(x) > 500 for x in lev):
-            bad("lever_arm_mm", "must be three numbers, mm, each within +-500")
-        if not isinstance(self.adaptive_fix_gain, bool):
-            bad("adaptive_fix_gain", "must be true or false")
-        if isinstance(self.fix_gain_min, bool) or not isinstance(self.fix_gain_min, (int, float)) \
-                or not 0.0 < self.fix_gain_min <= 1.0:
-            bad("fix_gain_min", "must be a number in (0, 1]")
-        if isinstance(self.fix_noise_fixes, bool) or not isinstance(self.fix_noise_fixes, int) \
-                or self.fix_noise_fixes < 1:
-            bad("fix_noise_fixes", "must be an integer >= 1")
-        if not isinstance(self.dmp_lag_estimate, bool):
-            bad("dmp_lag_estimate", "must be true or false")
-        if isinstance(self.dmp_lag_prior_ms, bool) or not isinstance(self.dmp_lag_prior_ms, (int, float)) \
-                or not -50.0 <= self.dmp_lag_prior_ms <= 100.0:
-            bad("dmp_lag_prior_ms", "must be a number in [-50, 100] ms")
-        if isinstance(self.gyro_delay_ms, bool) or not isinstance(self.gyro_delay_ms, (int, float)) \
-                or not 0.0 <= self.gyro_delay_ms <= 50.0:
-            bad("gyro_delay_ms", "must be a number in [0, 50] ms")
-        if not isinstance(self.reinit_on_fix, bool):
-            bad("reinit_on_fix", "must be true or false")
-        if not isinstance(self.rewind, bool):
-            bad("rewind", "must be true or false")
-        if not isinstance(self.rewind_dmp, bool):
-            bad("rewind_dmp", "must be true or false")
-        if not isinstance(self.residual_cells, bool):
-            bad("residual_cells", "must be true or false")
-        if not isinstance(self.defer_fix_work, bool):
-            bad("defer_fix_work", "must be true or false")
-        if self.nominal_imu_rate_hz > self.max_imu_rate_hz:
-            bad("nominal_imu_rate_hz", "must not exceed max_imu_rate_hz")
+        check_fields(self)  # each field's check, beside the field
+        require(self.nominal_imu_rate_hz <= self.max_imu_rate_hz, "nominal_imu_rate_hz",
+                f"must not exceed max_imu_rate_hz (got {self.nominal_imu_rate_hz!r})", owner="FusionConfig")
 
     @classmethod
     def paper(cls, **kw) -> "FusionConfig":
@@ -319,7 +265,7 @@ class Fusion:
         self.config = config
         self.cells = cells
         self._gamma_fn = gamma_fn
-        self._clock_config = clock_config or ClockConfig()
+        self.clock_config = clock_config or ClockConfig()  # recorded by the daemon (replay uses the same)
         self._trackers: dict[int, Tracker] = {}
         self.events: list[dict] = []  # reported by the trackers, oldest first; see take_events
 
@@ -327,7 +273,7 @@ class Fusion:
         """The tracker of ``dev``, created on first use."""
         tr = self._trackers.get(dev)
         if tr is None:
-            tr = Tracker(dev, self.config, self.cells, self._gamma_fn, self._clock_config)
+            tr = Tracker(dev, self.config, self.cells, self._gamma_fn, self.clock_config)
             tr.events = self.events  # one list for all styluses: the shell checks it in O(1)
             self._trackers[dev] = tr
         return tr

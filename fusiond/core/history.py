@@ -35,6 +35,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from fusiond.shared import wrap180
+
 __all__ = ["TickHistory", "TOO_OLD", "STOPPED"]
 
 TOO_OLD = -1  # reanchor result: the fix is older than the history
@@ -77,7 +79,7 @@ class TickHistory:
             raise IndexError("empty TickHistory")
         return int(self.t[self.n - 1])
 
-    def push(self, t_us: int, p, ypr, dp, dypr, anch_p: bool, anch_o: bool) -> None:
+    def push(self, t_us: int, p, ypr, dp, dypr, *, anch_p: bool, anch_o: bool) -> None:
         """Append one tick (time order is the caller's: ticks only move forward)."""
         n = self.n
         if n == self.t.shape[0]:
@@ -149,7 +151,7 @@ class TickHistory:
             track = val[j - 1] + alpha * step[j]  # y_track(t_f) = y[j-1] + alpha dy[j]
         c = fix - track  # c = y_f - y_track(t_f)
         if wrap_yaw:
-            c[0] = (c[0] + 180.0) % 360.0 - 180.0
+            c[0] = wrap180(c[0])
         later = self.anch[kind, j + 1 : n]
         stop = n
         if later.any():

@@ -2,7 +2,8 @@
 
 Conventions (docs/DEVELOPING.md): quaternions ``(w, x, y, z)`` rotate body vectors into the
 ENU fusion frame; Euler angles are ``[yaw, pitch, roll]`` in degrees, intrinsic Z-Y'-X''; an
-angle is wrapped into ``[-180, 180)`` (:func:`wrap180`, the one wrap of the project).
+angle is wrapped into ``[-180, 180)`` (:func:`wrap180`, the one wrap of the project, defined in
+:mod:`fusiond.shared`).
 """
 
 from __future__ import annotations
@@ -10,9 +11,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
 
 from fusiond.protocol import encode_pose
+from fusiond.shared import wrap180, wrap180_array  # noqa: F401  (the one angle wrap, re-exported)
 
 __all__ = ["PoseEstimate", "pose_message", "ypr_to_quat", "wrap180", "wrap180_array", "CASES", "cases_of", "qmul",
            "qexp", "qlog", "qrot_matrix"]
@@ -91,18 +92,6 @@ def ypr_to_quat(yaw: float, pitch: float, roll: float) -> tuple[float, float, fl
         cr * sp * cy + sr * cp * sy,  # y
         cr * cp * sy - sr * sp * cy,  # z
     )
-
-
-def wrap180(x: float) -> float:
-    """Angle in degrees wrapped into [-180, 180)."""
-    return (x + 180.0) % 360.0 - 180.0
-
-
-
-
-def wrap180_array(x):
-    """:func:`wrap180` for arrays (degrees into ``[-180, 180)``)."""
-    return (np.asarray(x, dtype=np.float64) + 180.0) % 360.0 - 180.0
 
 
 def pose_datagram(pe: "PoseEstimate", seq: int, lat_us: int) -> bytes:

@@ -522,7 +522,7 @@ class Tracker:
             self._try_init(seq, arrival_us, out)
             return NONE
         self.span, self.merged = span, merged
-        self._start_tick(t, seq, arrival_us, a, g, True)
+        self._start_tick(t, seq, arrival_us, a, g, publish=True)
         return TICK
 
     def _tick_time(self, t_map: int, step: int, dt: float) -> int:
@@ -587,10 +587,10 @@ class Tracker:
     def _internal_tick(self, t: int, a, g, span: int) -> None:
         """A tick that publishes nothing (a bridged or merged sample), integrating ``span`` IMU periods."""
         self.span = span
-        self._start_tick(t, self._seq_cur, self._arr_cur, a, g, False)
+        self._start_tick(t, self._seq_cur, self._arr_cur, a, g, publish=False)
         run_ticks([self])
 
-    def _start_tick(self, t: int, seq: int, arrival_us: int, a, g, publish: bool) -> None:
+    def _start_tick(self, t: int, seq: int, arrival_us: int, a, g, *, publish: bool) -> None:
         self._t_cur = t
         self._seq_cur = seq
         self._arr_cur = arrival_us

@@ -29,7 +29,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from fusiond.core.features import GRAVITY, rotation_matrices
+from fusiond.core.features import rotation_matrices
+from fusiond.shared import GRAVITY
+from fusiond.shared import wrap180_array as wrap_deg  # the one angle wrap, [-180, 180)
 
 __all__ = [
     "zero_order_hold",
@@ -39,11 +41,6 @@ __all__ = [
     "gamma_velocity",
     "wrap_deg",
 ]
-
-
-def wrap_deg(x: np.ndarray) -> np.ndarray:
-    """Angles wrapped to (-180, 180] deg."""
-    return 180.0 - np.mod(180.0 - np.asarray(x, dtype=np.float64), 360.0)
 
 
 def _check(imu: np.ndarray, q: np.ndarray | None, m: int, n: int) -> None:
@@ -104,7 +101,7 @@ def strapdown_orientation(imu: np.ndarray, q: np.ndarray, m: int, n: int, dt: fl
     Returns
     -------
     ndarray float64 [W, 3]
-        ``[dyaw, dpitch, droll]`` deg, wrapped to (-180, 180].
+        ``[dyaw, dpitch, droll]`` deg, wrapped to [-180, 180).
     """
     imu = np.asarray(imu, dtype=np.float64)
     q = np.asarray(q, dtype=np.float64)

@@ -7,19 +7,17 @@ has to train in under 20 minutes together (see ``fusiond/learn/train.py``).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass, fields
 
 from fusiond.learn import recipes as _r
+from fusiond.shared import GAMMA_ALIASES, GAMMA_KINDS  # noqa: F401  (imported from here by the learning code)
+from fusiond.validate import require
 
-GAMMA_KINDS = ("uniform_velocity", "uniform_acceleration", "random")
-GAMMA_ALIASES = {"u": "uniform_velocity", "ua": "uniform_acceleration", "r": "random"}
 TARGETS = ("orientation", "position")
 
-
-def _check(cond: bool, key: str, reason: str) -> None:
-    if not cond:
-        raise ValueError(f"bad config: {key}: {reason}")
+_check = functools.partial(require, source="bad config")  # (ok, key, reason): "bad config: key: reason"
 
 
 @dataclass(frozen=True)

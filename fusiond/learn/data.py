@@ -19,7 +19,7 @@ recording and stylus:
    cubic in the rotation vector, per run of DMP samples without a gap) and
    converted to ``[yaw, pitch, roll]`` degrees, intrinsic Z-Y'-X''; yaw and
    roll are unwrapped along each run, and increments are wrapped to
-   (-180, 180].  Position: the stereo fixes are interpolated with a cubic
+   [-180, 180) (:func:`fusiond.shared.wrap180_array`, the published poses' wrap).  Position: the stereo fixes are interpolated with a cubic
    spline per run of consecutive fixes (optionally a GCV smoothing spline,
    ``pos_spline="smoothing"``); a run ends at an occlusion (``nil``) or a
    stereo gap, so no label interval touches either.  The DMP
@@ -53,7 +53,6 @@ times int64 microseconds on the daemon clock.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import sys
 from dataclasses import dataclass, field, fields, replace
@@ -64,6 +63,8 @@ from scipy.interpolate import CubicSpline, make_smoothing_spline
 from scipy.spatial.transform import Rotation, RotationSpline
 
 from fusiond.core.clock import fit_clock
+from fusiond.shared import sha256_file as file_sha256  # noqa: F401  (this module's name for it)
+from fusiond.shared import wrap180_array as wrap_deg  # noqa: F401  (the one angle wrap, [-180, 180))
 
 __all__ = [
     "WindowConfig",
@@ -280,20 +281,6 @@ class DatasetSplits:
 
 # ----------------------------------------------------------------------------
 # helpers
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    """SHA-256 of a file's bytes, hex."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def wrap_deg(x: np.ndarray) -> np.ndarray:
-    """Wrap angles to (-180, 180] deg."""
-    return 180.0 - np.mod(180.0 - x, 360.0)
 
 
 def quat_wxyz_to_ypr_deg(q: np.ndarray) -> np.ndarray:

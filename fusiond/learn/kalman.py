@@ -33,7 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from fusiond.core.features import GRAVITY, rotation_matrices
+from fusiond.core.features import rotation_matrices
+from fusiond.shared import GRAVITY, wrap180_array
 
 __all__ = ["KalmanConfig", "KalmanTrack", "run_kalman", "open_loop_increments"]
 
@@ -405,7 +406,7 @@ def open_loop_increments(track: KalmanTrack, t_imu: np.ndarray, imu: np.ndarray,
             k = s0 + j
             rot = rot * Rotation.from_rotvec((imu[k, 3:] - bg) * dt[k - 1][:, None])  # q <- q Exp((g - b_g) dt)
         d = rot.as_euler("ZYX", degrees=True) - start.as_euler("ZYX", degrees=True)
-        return 180.0 - np.mod(180.0 - d, 360.0)
+        return wrap180_array(d)
     x = track.x[s0]
     p, v, ba, phi, r = x[:, 0:3].copy(), x[:, 3:6].copy(), x[:, 6:9], x[:, 9:12], x[:, 12:15]
     for j in range(1, n + 1):

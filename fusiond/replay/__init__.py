@@ -36,6 +36,7 @@ from fusiond.replay.metadata import (
     PRE_KEY_VALUES,
     ReplayError,
     check_recording,
+    clock_config_from_metadata,
     default_model_dir,
     fusion_config_from_metadata,
     limits_from_metadata,
@@ -52,7 +53,7 @@ from fusiond.replay.scoring import (
 )
 
 __all__ = ["replay", "replay_datagrams", "ReplayResult", "ReplayError", "PROGRESS_MIN_MESSAGES", "PRE_KEY_VALUES",
-           "check_recording", "default_model_dir", "fusion_config_from_metadata", "limits_from_metadata",
+           "check_recording", "clock_config_from_metadata", "default_model_dir", "fusion_config_from_metadata", "limits_from_metadata",
            "message_count", "missing_config_keys", "CSV_HEADER", "check_out_path", "poses_to_arrays", "read_poses_csv",
            "write_poses", "METRIC_NOTE", "accuracy_against_truth", "compare_with_recorded", "session_conditions",
            "stereo_gaps", "add_arguments", "main"]

@@ -10,8 +10,8 @@ from pathlib import Path
 
 from fusiond import protocol
 from fusiond.recording import SENSOR_STREAMS
-from fusiond.replay.metadata import (ReplayError, check_recording, default_model_dir, fusion_config_from_metadata,
-                                     limits_from_metadata, message_count)
+from fusiond.replay.metadata import (ReplayError, check_recording, clock_config_from_metadata, default_model_dir,
+                                     fusion_config_from_metadata, limits_from_metadata, message_count)
 
 PROGRESS_MIN_MESSAGES = 20_000  # auto progress bar from this many messages (~30 s of one stylus with truth)
 _PROGRESS_EVERY = 512  # datagrams between progress-bar updates (tqdm costs ~1 us a call)
@@ -57,7 +57,7 @@ class ReplayResult:
 
 def replay_datagrams(datagrams, cells, fusion_config=None, limits: protocol.Limits = protocol.DEFAULT_LIMITS,
                      speed: float | None = None, on_pose=None, progress=None,
-                     clock=None, sleep=None) -> ReplayResult:
+                     clock=None, sleep=None, clock_config=None) -> ReplayResult:
     """Run a fresh fusion core over recorded datagrams, in the order given.
 
     Parameters
@@ -82,6 +82,8 @@ def replay_datagrams(datagrams, cells, fusion_config=None, limits: protocol.Limi
     clock, sleep : callables, optional
         Seconds clock and sleep for pacing and timing; default ``time.perf_counter``
         and ``time.sleep`` (looked up at call time, so tests can substitute them).
+    clock_config : ClockConfig, optional
+        The core's clock alignment settings (:class:`fusiond.core.clock.ClockConfig`); default ``ClockConfig()``.
 
     Returns
     -------
@@ -92,7 +94,7 @@ def replay_datagrams(datagrams, cells, fusion_config=None, limits: protocol.Limi
 
     clock = time.perf_counter if clock is None else clock
     sleep = time.sleep if sleep is None else sleep
-    fusion = Fusion(FusionConfig() if fusion_config is None else fusion_config, cells)
+    fusion = Fusion(FusionConfig() if fusion_config is None else fusion_config, cells, clock_config=clock_config)
     driver = Driver(fusion, limits)  # the daemon's path: decode, classify and count, ingest, settle
     admit = driver.admit
     ingest = fusion.ingest
@@ -140,7 +142,7 @@ def replay_datagrams(datagrams, cells, fusion_config=None, limits: protocol.Limi
 
 def replay(path: str | Path, model_dir: str | Path | None = None, fusion_config=None, speed: float | None = None,
            limits: protocol.Limits | None = None, on_pose=None, *, cells=None, progress: bool = False,
-           clock=None, sleep=None) -> ReplayResult:
+           clock=None, sleep=None, clock_config=None) -> ReplayResult:
     """Run the fusion core over the sensor datagrams of a recording.
 
     Parameters
@@ -164,6 +166,8 @@ def replay(path: str | Path, model_dir: str | Path | None = None, fusion_config=
         Show a tqdm progress bar (messages read) on stderr.
     clock, sleep : callables
         See :func:`replay_datagrams`.
+    clock_config : ClockConfig, optional
+        The clock alignment settings; default: the ones recorded in the metadata, else ``ClockConfig()``.
 
     Raises
     ------
@@ -186,6 +190,11 @@ def replay(path: str | Path, model_dir: str | Path | None = None, fusion_config=
             fusion_config = fusion_config_from_metadata(metadata)
         except (ValueError, TypeError) as exc:
             raise ReplayError(f"{path}: recorded fusion_config cannot be used: {exc}") from None
+    if clock_config is None:
+        try:
+            clock_config = clock_config_from_metadata(metadata)
+        except (ValueError, TypeError) as exc:
+            raise ReplayError(f"{path}: recorded clock_config cannot be used: {exc}") from None
     if limits is None:
         try:
             limits = limits_from_metadata(metadata)
@@ -203,7 +212,7 @@ def replay(path: str | Path, model_dir: str | Path | None = None, fusion_config=
                    mininterval=0.5)
     try:
         return replay_datagrams(read_datagrams(path), cells, fusion_config, limits, speed, on_pose, bar,
-                                clock=clock, sleep=sleep)
+                                clock=clock, sleep=sleep, clock_config=clock_config)
     except RecordingError as exc:
         raise ReplayError(str(exc)) from None
     finally:

@@ -53,6 +53,23 @@ def fusion_config_from_metadata(metadata: dict):
     return FusionConfig(**values)
 
 
+def clock_config_from_metadata(metadata: dict):
+    """The clock alignment settings a live run recorded (metadata ``clock_config`` as JSON), else the defaults.
+
+    Recordings made before the daemon recorded them (and simulated sessions) replay with ``ClockConfig()``, the
+    values those runs used.  Keys this version does not know are ignored; a bad value raises ``ValueError``
+    naming it (from ``ClockConfig``).
+    """
+    from fusiond.core.clock import ClockConfig
+
+    raw = metadata.get("clock_config") if metadata else None
+    if not raw:
+        return ClockConfig()
+    values = json.loads(raw)
+    known = set(ClockConfig.__dataclass_fields__)
+    return ClockConfig(**{k: v for k, v in values.items() if k in known})
+
+
 def limits_from_metadata(metadata: dict) -> protocol.Limits:
     """The decode limits a live run recorded (metadata ``limits`` as JSON), else the defaults.
 

@@ -6,10 +6,12 @@ strict: an unknown key, a value of the wrong type or a bad value raises
 :class:`ConfigError`, which names the file, the dotted key and the reason; ``fusiond
 run`` prints it and exits with status 2.
 
-The ``[fusion]`` and ``[limits]`` tables are passed through to the core's
-``FusionConfig`` and to :class:`fusiond.protocol.Limits`: their keys are checked
-against those dataclasses' fields, so the daemon's file follows the core without
-this module repeating its parameters.
+The ``[fusion]``, ``[clock]`` and ``[limits]`` tables are passed through to the core's
+``FusionConfig`` and ``ClockConfig`` (:mod:`fusiond.core.clock`, the alignment of the
+controllers' clocks) and to :class:`fusiond.protocol.Limits`: their keys are checked
+against those dataclasses' fields and their values by the dataclasses' own checks
+(:mod:`fusiond.validate`), so the daemon's file follows the core without this module
+repeating its parameters.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fusiond.validate import ConfigError, check, parse_hostport  # noqa: F401  (ConfigError, parse_hostport: this module's names too)
+
 DEFAULT_CONFIG_PATH = "/etc/fusiond/fusiond.toml"
 DEFAULT_INGEST = "0.0.0.0:47800"
 DEFAULT_PUBLISH = "0.0.0.0:47810"
@@ -32,63 +36,8 @@ LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
 MiB = 1 << 20
 
 
-class ConfigError(ValueError):
-    """A configuration value that cannot be used.
-
-    Parameters
-    ----------
-    source : str
-        The file (or ``"command line"``) the value came from.
-    key : str
-        Dotted key (``publish.max_subscribers``) or flag (``--ingest``).
-    reason : str
-        What is wrong with it, in words a user can act on.
-    """
-
-    def __init__(self, source: str, key: str, reason: str) -> None:
-        super().__init__(f"{source}: {key}: {reason}")
-        self.source = source
-        self.key = key
-        self.reason = reason
-
-
 # ----------------------------------------------------------------------------
 # value parsers (raise ValueError with the reason)
-
-
-def parse_hostport(text: str) -> tuple[str, int]:
-    """Split ``HOST:PORT`` (``[v6]:PORT`` for IPv6) into ``(host, port)``.
-
-    Parameters
-    ----------
-    text : str
-        ``"0.0.0.0:47800"``, ``"localhost:47810"``, ``"[::1]:47800"``.
-
-    Returns
-    -------
-    tuple of (str, int)
-        Host (without brackets) and port in 0..65535.
-
-    Raises
-    ------
-    ValueError
-        When the text is not of that form.
-    """
-    if not isinstance(text, str) or not text:
-        raise ValueError("expected 'HOST:PORT'")
-    if text.startswith("["):
-        host, sep, port = text[1:].partition("]:")
-        if not sep:
-            raise ValueError(f"expected '[IPv6]:PORT', got {text!r}")
-    else:
-        host, sep, port = text.rpartition(":")
-        if not sep or ":" in host:
-            raise ValueError(f"expected 'HOST:PORT' (IPv6 as '[addr]:PORT'), got {text!r}")
-    if not host:
-        raise ValueError(f"missing host in {text!r}")
-    if not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise ValueError(f"port must be an integer in 0..65535, got {port!r}")
-    return host, int(port)
 
 
 def parse_network(text: str) -> ipaddress.IPv4Network | ipaddress.IPv6Network:
@@ -158,10 +107,6 @@ def _dev(value: int | None) -> int | None:
 # the tree
 
 
-def _check(fn):
-    return {"check": fn}
-
-
 @dataclass(frozen=True)
 class AllowConfig:
     """Controllers allowed to send each sensor stream (addresses or networks; ``"any"``).
@@ -170,9 +115,9 @@ class AllowConfig:
     listens on a non-loopback address with no allowlist at all.
     """
 
-    imu: tuple[str, ...] | None = field(default=None, metadata=_check(_networks))
-    dmp: tuple[str, ...] | None = field(default=None, metadata=_check(_networks))
-    pos: tuple[str, ...] | None = field(default=None, metadata=_check(_networks))
+    imu: tuple[str, ...] | None = field(default=None, metadata=check(_networks))
+    dmp: tuple[str, ...] | None = field(default=None, metadata=check(_networks))
+    pos: tuple[str, ...] | None = field(default=None, metadata=check(_networks))
 
     @property
     def configured(self) -> bool:
@@ -199,9 +144,8 @@ class IngestConfig:
         Most datagrams handled in one core call: when datagrams are already waiting in
         the socket, up to this many are taken at once and their cell calls batched
         across styluses (1: one datagram per call).  The first datagram's pose waits
-        for the whole batch, so this bounds the added latency: at 4 styluses x 1 kHz,
-        32 gave lat p99 4.9 ms, 8 gave 1.4 ms, 4 gave 0.94 ms at the same CPU
-        (bench/daemon.py, medians of 3 runs).
+        for the whole batch, so this bounds the added latency (measured against the
+        batch size in docs/LEARNING.md, ``bench/daemon.py`` with ``[ingest] batch_max``).
     max_imu_age_ms : float
         Graceful overload: when a batch fills up, everything waiting in the socket (up to
         ``drain_max`` datagrams) is taken, and a stylus whose oldest waiting IMU sample
@@ -215,11 +159,11 @@ class IngestConfig:
         Per-stream sender allowlists.
     """
 
-    listen: str = field(default=DEFAULT_INGEST, metadata=_check(_hostport))
-    rcvbuf_bytes: int = field(default=4 * MiB, metadata=_check(_positive))
-    batch_max: int = field(default=4, metadata=_check(_positive))
-    max_imu_age_ms: float = field(default=5.0, metadata=_check(_non_negative))
-    drain_max: int = field(default=1024, metadata=_check(_positive))
+    listen: str = field(default=DEFAULT_INGEST, metadata=check(_hostport))
+    rcvbuf_bytes: int = field(default=4 * MiB, metadata=check(_positive))
+    batch_max: int = field(default=4, metadata=check(_positive))
+    max_imu_age_ms: float = field(default=5.0, metadata=check(_non_negative))
+    drain_max: int = field(default=1024, metadata=check(_positive))
     allow: AllowConfig = AllowConfig()
 
 
@@ -235,8 +179,8 @@ class StaticDestination:
         Only this stylus, or all styluses when None.
     """
 
-    address: str = field(default="", metadata=_check(_hostport))
-    dev: int | None = field(default=None, metadata=_check(_dev))
+    address: str = field(default="", metadata=check(_hostport))
+    dev: int | None = field(default=None, metadata=check(_dev))
 
 
 @dataclass(frozen=True)
@@ -262,9 +206,9 @@ class PublishConfig:
         Clients on loopback need no cookie (they cannot be forged from the network).
     """
 
-    listen: str = field(default=DEFAULT_PUBLISH, metadata=_check(_hostport))
-    clients: tuple[str, ...] = field(default=LOOPBACK_NETS, metadata=_check(_networks))
-    max_subscribers: int = field(default=16, metadata=_check(_positive))
+    listen: str = field(default=DEFAULT_PUBLISH, metadata=check(_hostport))
+    clients: tuple[str, ...] = field(default=LOOPBACK_NETS, metadata=check(_networks))
+    max_subscribers: int = field(default=16, metadata=check(_positive))
     static: tuple[StaticDestination, ...] = ()
     require_cookie: bool = True
     cookie_exempt_loopback: bool = True
@@ -278,8 +222,11 @@ class StatusConfig:
 
 
 @dataclass(frozen=True)
-class ModelConfig:
-    """Where the ONNX cells are; ``dir`` None: the repository's ``models/``."""
+class ModelDirConfig:
+    """``[model]``: where the ONNX cells are; ``dir`` None: the repository's ``models/``.
+
+    (The shape of a cell is :class:`fusiond.learn.config.ModelConfig`.)
+    """
 
     dir: str | None = None
 
@@ -300,8 +247,8 @@ class CoreConfig:
         (overload tests and benchmarks); 0 in service.
     """
 
-    kind: str = field(default="fusion", metadata=_check(_core_kind))
-    slow_tick_us: int = field(default=0, metadata=_check(_non_negative))
+    kind: str = field(default="fusion", metadata=check(_core_kind))
+    slow_tick_us: int = field(default=0, metadata=check(_non_negative))
 
 
 @dataclass(frozen=True)
@@ -343,8 +290,8 @@ class FoxgloveConfig:
         are taken from it (beside ``cameras_mm``).
     """
 
-    listen: str | None = field(default=None, metadata=_check(_view_listen))
-    view_hz: float = field(default=50.0, metadata=_check(_view_hz))
+    listen: str | None = field(default=None, metadata=check(_view_listen))
+    view_hz: float = field(default=50.0, metadata=check(_view_hz))
     cameras_mm: tuple[tuple[float, ...], ...] = ()
     registration: str | None = None
 
@@ -353,27 +300,28 @@ class FoxgloveConfig:
 class LogConfig:
     """``level``: one of debug, info, warning, error, critical."""
 
-    level: str = field(default="info", metadata=_check(_log_level))
+    level: str = field(default="info", metadata=check(_log_level))
 
 
 @dataclass(frozen=True)
 class DaemonConfig:
     """Everything ``fusiond run`` needs, one frozen tree.
 
-    ``fusion`` and ``limits`` hold validated ``(key, value)`` pairs for the core's
-    ``FusionConfig`` and for :class:`fusiond.protocol.Limits`; build them with
-    :meth:`fusion_config` and :meth:`limits_config`.
+    ``fusion``, ``clock`` and ``limits`` hold validated ``(key, value)`` pairs for the core's
+    ``FusionConfig`` and ``ClockConfig`` and for :class:`fusiond.protocol.Limits`; build them with
+    :meth:`fusion_config`, :meth:`clock_config` and :meth:`limits_config`.
     """
 
     ingest: IngestConfig = IngestConfig()
     publish: PublishConfig = PublishConfig()
     status: StatusConfig = StatusConfig()
-    model: ModelConfig = ModelConfig()
+    model: ModelDirConfig = ModelDirConfig()
     core: CoreConfig = CoreConfig()
     record: RecordConfig = RecordConfig()
     foxglove: FoxgloveConfig = FoxgloveConfig()
     log: LogConfig = LogConfig()
     fusion: tuple[tuple[str, Any], ...] = ()
+    clock: tuple[tuple[str, Any], ...] = ()
     limits: tuple[tuple[str, Any], ...] = ()
     source: str = "defaults"
 
@@ -382,6 +330,12 @@ class DaemonConfig:
         from fusiond.core.fusion import FusionConfig
 
         return FusionConfig(**dict(self.fusion))
+
+    def clock_config(self):
+        """The core's clock alignment settings (:class:`fusiond.core.clock.ClockConfig`) with this file's overrides."""
+        from fusiond.core.clock import ClockConfig
+
+        return ClockConfig(**dict(self.clock))
 
     def limits_config(self):
         """:class:`fusiond.protocol.Limits` with this file's overrides."""
@@ -476,7 +430,7 @@ def _build(cls, table: dict, prefix: str, source: str):
         f = fields.get(k)
         if f is None:
             raise ConfigError(source, key, f"unknown key (expected one of: {', '.join(fields)})")
-        if k in ("fusion", "limits") and cls is DaemonConfig:
+        if k in _PASSTHROUGH and cls is DaemonConfig:
             kwargs[k] = _passthrough(k, v, source)
             continue
         value = _convert(hints[k], v, key, source)
@@ -493,17 +447,24 @@ def _build(cls, table: dict, prefix: str, source: str):
         raise ConfigError(source, prefix or "(top level)", str(exc)) from None
 
 
+_PASSTHROUGH = {  # table -> (module, dataclass) it is passed to, imported when a file has the table
+    "fusion": ("fusiond.core.fusion", "FusionConfig"),
+    "clock": ("fusiond.core.clock", "ClockConfig"),
+    "limits": ("fusiond.protocol", "Limits"),
+}
+
+
 def _passthrough(name: str, table, source: str) -> tuple[tuple[str, Any], ...]:
-    """Validate ``[fusion]`` / ``[limits]`` against the target dataclass; return sorted pairs."""
+    """Validate ``[fusion]`` / ``[clock]`` / ``[limits]`` against the target dataclass; return sorted pairs."""
+    import importlib
+
     if not isinstance(table, dict):
         raise ConfigError(source, name, f"must be a table, got {type(table).__name__}")
-    if name == "limits":
-        from fusiond.protocol import Limits as target
-    else:
-        try:
-            from fusiond.core.fusion import FusionConfig as target
-        except ImportError as exc:
-            raise ConfigError(source, name, f"the fusion core is not available ({exc})") from None
+    module, cls_name = _PASSTHROUGH[name]
+    try:
+        target = getattr(importlib.import_module(module), cls_name)
+    except ImportError as exc:
+        raise ConfigError(source, name, f"the fusion core is not available ({exc})") from None
     hints = typing.get_type_hints(target)
     names = [f.name for f in dataclasses.fields(target)]
     pairs = []

@@ -117,13 +117,17 @@ def _load_fusion(cfg: DaemonConfig):
         fcfg = cfg.fusion_config()
     except (TypeError, ValueError) as exc:
         raise StartupError(EXIT_CONFIG, f"{cfg.source}: fusion: {exc}") from None
+    try:
+        ccfg = cfg.clock_config()
+    except (TypeError, ValueError) as exc:
+        raise StartupError(EXIT_CONFIG, f"{cfg.source}: clock: {exc}") from None
     if fcfg.estimator == "filter" and not fcfg.residual_cells:
         # the physics-first filter learns nothing offline: no cells to load (no ONNX Runtime, ~35 MB
         # and ~0.1 s less at start); the model it runs is its noise model, named by a digest
         if cfg.model.dir and not os.path.isdir(cfg.model.dir):
             log.warning("model directory %s %s; the filter engine loads no cells, so it is not used", cfg.model.dir,
                         "is not a directory" if os.path.exists(cfg.model.dir) else "does not exist")
-        return Fusion(fcfg, None), filter_model_info(fcfg)
+        return Fusion(fcfg, None, clock_config=ccfg), filter_model_info(fcfg)
     from fusiond.core.cells import ModelNotFoundError, load_cells
 
     try:
@@ -137,7 +141,7 @@ def _load_fusion(cfg: DaemonConfig):
     for msg in recipe_mismatches(cfg.model_dir(), fcfg):  # the cells' training recipe vs this fusion config
         log.warning("model %s: %s", cfg.model_dir(), msg)
     try:
-        fusion = Fusion(fcfg, cells)
+        fusion = Fusion(fcfg, cells, clock_config=ccfg)
     except (TypeError, ValueError) as exc:
         raise StartupError(EXIT_CONFIG, f"{cfg.source}: fusion: {exc}") from None
     return fusion, model_info(cells)

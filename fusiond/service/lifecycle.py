@@ -21,7 +21,7 @@ from fusiond.service.engine import EXIT_CONFIG, EXIT_FAILURE, EXIT_OK, StartupEr
 from fusiond.service.net import _Reader, _bind_udp, _is_loopback_host, _sockname
 from fusiond.service.publisher import _PublishProtocol
 from fusiond.service.recorder import Recorder
-from fusiond.service.status import _jsonable
+from fusiond.shared import jsonable, nan_to_none
 
 log = logging.getLogger("fusiond")
 
@@ -144,12 +144,12 @@ class Lifecycle:
                  f"every {self.notifier.ping_every_us / 1e6:g} s" if self.notifier.ping_every_us else "off")
 
     def _recording_metadata(self) -> dict[str, str]:
-        """What a replay needs to reproduce this run: model, fusion config, decode limits."""
+        """What a replay needs to reproduce this run: model, fusion config, clock alignment config, decode limits."""
         import dataclasses
 
         def as_json(obj) -> str:
             try:
-                return json.dumps(_jsonable(dataclasses.asdict(obj)))
+                return json.dumps(jsonable(dataclasses.asdict(obj), nonfinite=nan_to_none))
             except (TypeError, ValueError):
                 return "{}"
 
@@ -159,6 +159,12 @@ class Lifecycle:
                 fusion_cfg = self.cfg.fusion_config()
             except Exception:
                 fusion_cfg = None
+        clock_cfg = getattr(self.fusion, "clock_config", None)  # the hold core aligns no clock: the configured one
+        if clock_cfg is None or not dataclasses.is_dataclass(clock_cfg):
+            try:
+                clock_cfg = self.cfg.clock_config()
+            except Exception:
+                clock_cfg = None
         return {
             "source": "fusiond run",
             "fusiond_version": fusiond.__version__,
@@ -166,6 +172,7 @@ class Lifecycle:
             "model_sha256": str(self.model.get("sha256")),
             "model_dir": self.cfg.model_dir(),
             "fusion_config": as_json(fusion_cfg) if fusion_cfg is not None else "{}",
+            "clock_config": as_json(clock_cfg) if clock_cfg is not None else "{}",
             "limits": as_json(self.limits),
             "ingest": self.cfg.ingest.listen,
         }
@@ -219,6 +226,7 @@ class Lifecycle:
             ("status.socket", old.status_socket_path(self.env), new.status_socket_path(self.env)),
             ("record.path", old.record.path, new.record.path),
             ("fusion", old.fusion, new.fusion),
+            ("clock", old.clock, new.clock),
             ("foxglove", old.foxglove, new.foxglove),
         ) if a != b]
         keep_static, keep_static_cfg = self._static, self.static_cfg

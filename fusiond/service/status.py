@@ -14,6 +14,7 @@ import time
 import fusiond
 from fusiond.service.net import _sockname
 from fusiond.service.stats import SourceStats
+from fusiond.shared import jsonable, nan_to_none
 
 log = logging.getLogger("fusiond")
 
@@ -47,8 +48,8 @@ class Status:
             "model": self.model,
             "model_loaded_at": self.model_loaded_at,
             "warnings": list(self.warnings.values()),
-            "styluses": _jsonable(styluses),
-            "core": _jsonable({k: v for k, v in core.items() if k != "styluses"}),
+            "styluses": jsonable(styluses, nonfinite=nan_to_none),
+            "core": jsonable({k: v for k, v in core.items() if k != "styluses"}, nonfinite=nan_to_none),
             "datagrams_sent": self.datagrams_sent,
             "batches": {"count": self.batches, "datagrams": self.batched},
             "overload": {**self.overload, "max_imu_age_ms": self.max_age_us / 1000,
@@ -180,18 +181,5 @@ def state_reason(per_dev: dict, sources: dict, now_us: int, stale_us: int = 1_00
     if not parts:
         return None if per_dev else "no stylus seen yet"
     return "; ".join(parts)
-
-
-def _jsonable(x):
-    """Plain JSON types from the core's status (numpy scalars/arrays, int keys)."""
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if hasattr(x, "tolist"):
-        return _jsonable(x.tolist())
-    if isinstance(x, float) and x != x:
-        return None
-    return x
 
 

@@ -15,8 +15,8 @@ README's headline figures, which ``fusiond simulate`` and the demo use by defaul
 
 from fusiond.sim.config import (
     FAMILIES,
-    ClockConfig,
     ConfigError,
+    ControllerClockConfig,
     DmpConfig,
     ImuConfig,
     MotionConfig,
@@ -41,7 +41,7 @@ from fusiond.sim.session import (
 
 __all__ = [
     "FAMILIES", "family_config", "lab_timing", "timing_summary",
-    "ClockConfig", "ConfigError", "DmpConfig", "ImuConfig", "MotionConfig", "NetworkConfig", "Range",
+    "ControllerClockConfig", "ConfigError", "DmpConfig", "ImuConfig", "MotionConfig", "NetworkConfig", "Range",
     "SimConfig", "StereoConfig", "Workspace", "DEFAULT_T0_US", "STREAMS", "SimDatagram", "SimSession",
     "encode_truth", "iter_datagrams", "simulate",
 ]

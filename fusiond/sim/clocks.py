@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fusiond.sim.config import ClockConfig, NetworkConfig
+from fusiond.sim.config import ControllerClockConfig, NetworkConfig
 
 _U32 = 1 << 32
 
@@ -33,7 +33,7 @@ class ControllerClock:
 
     Parameters
     ----------
-    cfg : ClockConfig
+    cfg : ControllerClockConfig
         Ranges for the boot offset and drift; optional restart event.
     rng : numpy.random.Generator
         Draws the offset and the drift.
@@ -41,7 +41,7 @@ class ControllerClock:
         Draw from the ranges (else nominal).
     """
 
-    def __init__(self, cfg: ClockConfig, rng: np.random.Generator, randomize: bool) -> None:
+    def __init__(self, cfg: ControllerClockConfig, rng: np.random.Generator, randomize: bool) -> None:
         self.boot_us = float(round(cfg.boot_s.draw(rng, randomize) * 1e6))
         self.drift = cfg.drift_ppm.draw(rng, randomize) * 1e-6  # fractional rate error
         self.restart_at = cfg.restart_at_s

@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-GRAVITY = 9.80665  # m/s^2, standard gravity (same constant as fusiond.protocol)
+from fusiond.shared import GRAVITY  # noqa: F401  (m/s^2; the simulator's IMU model imports it from here)
+from fusiond.validate import ConfigError, require  # noqa: F401  (ConfigError: the simulator's errors)
 
 # DLPF_CFG 0..6: (bandwidth Hz, delay ms), DS register 26 table.
 DLPF_ACCEL = ((260.0, 0.0), (184.0, 2.0), (94.0, 3.0), (44.0, 4.9), (21.0, 8.5), (10.0, 13.8), (5.0, 19.0))
@@ -29,10 +30,6 @@ DLPF_GYRO = ((256.0, 0.98), (188.0, 1.9), (98.0, 2.8), (42.0, 4.8), (20.0, 8.3),
 ACCEL_FS_G = (2, 4, 8, 16)  # DS: +-2/4/8/16 g -> 16384/8192/4096/2048 LSB/g
 GYRO_FS_DPS = (250, 500, 1000, 2000)  # DS: +-250..2000 deg/s -> 131/65.5/32.8/16.4 LSB/(deg/s)
 GYRO_LSB_PER_DPS = {250: 131.0, 500: 65.5, 1000: 32.8, 2000: 16.4}
-
-
-class ConfigError(ValueError):
-    """A simulator configuration value that cannot be used (names the key and why)."""
 
 
 @dataclass(frozen=True)
@@ -187,7 +184,7 @@ class StereoConfig:
 
 
 @dataclass(frozen=True)
-class ClockConfig:
+class ControllerClockConfig:
     """One controller's clock: ``c(t) = boot + (t - t0) (1 + drift)``, microseconds."""
 
     boot_s: Range = Range(600.0, 10.0, 14400.0)  # (est.) controller uptime at session start, s
@@ -241,15 +238,14 @@ class SimConfig:
     imu: ImuConfig = field(default_factory=ImuConfig)
     dmp: DmpConfig = field(default_factory=DmpConfig)
     stereo: StereoConfig = field(default_factory=StereoConfig)
-    inertial_clock: ClockConfig = field(default_factory=ClockConfig)
-    visual_clock: ClockConfig = field(default_factory=ClockConfig)
+    inertial_clock: ControllerClockConfig = field(default_factory=ControllerClockConfig)
+    visual_clock: ControllerClockConfig = field(default_factory=ControllerClockConfig)
     inertial_net: NetworkConfig = field(default_factory=NetworkConfig)
     visual_net: NetworkConfig = field(default_factory=NetworkConfig)
 
     def __post_init__(self) -> None:
         def need(ok: bool, key: str, why: str) -> None:
-            if not ok:
-                raise ConfigError(f"SimConfig.{key}: {why}")
+            require(ok, key, why, owner="SimConfig")
 
         div = 1000.0 / self.imu_rate_hz if self.imu_rate_hz > 0 else 0.0
         need(0 < self.imu_rate_hz <= 1000.0 and abs(div - round(div)) < 1e-9, "imu_rate_hz",
@@ -382,7 +378,7 @@ def family_config(name: str, base: SimConfig | None = None) -> SimConfig:
         ``name`` is not a family (the message names the valid ones).
     """
     if name not in _FAMILY_MOTION:
-        raise ConfigError(f"motion family {name!r} unknown; valid: {', '.join(FAMILIES)}")
+        raise ConfigError(None, "family", f"motion family {name!r} unknown; valid: {', '.join(FAMILIES)}")
     base = SimConfig() if base is None else base
     general = MotionConfig()
     values = {k: getattr(general, k) for k in _FAMILY_KNOBS}
@@ -425,9 +421,9 @@ def lab_timing(base: SimConfig | None = None, stereo_latency_ms: float = LAB_STE
         A negative latency or rate (the message names it).
     """
     if not stereo_latency_ms >= 0:
-        raise ConfigError(f"stereo latency must be >= 0 ms, got {stereo_latency_ms}")
+        raise ConfigError(None, "stereo_latency_ms", f"stereo latency must be >= 0 ms, got {stereo_latency_ms}")
     if not occlusions_per_min >= 0:
-        raise ConfigError(f"occlusions per minute must be >= 0, got {occlusions_per_min}")
+        raise ConfigError(None, "occlusions_per_min", f"occlusions per minute must be >= 0, got {occlusions_per_min}")
     base = SimConfig() if base is None else base
     return replace(base, stereo=replace(base.stereo, latency_ms=fixed(float(stereo_latency_ms)),
                                         occlusions_per_min=fixed(float(occlusions_per_min))))

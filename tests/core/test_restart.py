@@ -1,6 +1,6 @@
 """A controller reboot mid-session (its clock back near zero, its seq from 0) is survived.
 
-The sessions come from the simulator (``ClockConfig.restart_at_s`` / ``restart_silent_s`` /
+The sessions come from the simulator (``ControllerClockConfig.restart_at_s`` / ``restart_silent_s`` /
 ``restart_seq``) and run through the core with the default filter.  Seeds 2410+ (never trained
 on, not used by the benches).  Seed 2410 (not used here) shows a 2-9 mm excursion 2-2.5 s after
 its inertial reboot before it settles below 1 mm; a plain 0.5 s IMU gap in that session (no
@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 
 from fusiond import protocol
-from fusiond.core.clock import ClockConfig as CoreClockConfig
+from fusiond.core.clock import ClockConfig
 from fusiond.core.fusion import Fusion, FusionConfig
 from fusiond.core.tracker import Tracker
 from fusiond.metrics import pose_errors
 from fusiond.protocol import Imu
 from fusiond.sim import SimConfig, simulate
-from fusiond.sim.config import ClockConfig
+from fusiond.sim.config import ControllerClockConfig
 
 REBOOT_S = 5.0  # session time of the reboot: silent 0.5 s before it, then the clock at 0.1 s, seq 0
 DURATION_S = 8.0
@@ -34,7 +34,7 @@ class _NoCells:
 
 
 def _reboot_session(which: str, seed: int):
-    ck = ClockConfig(restart_at_s=REBOOT_S, restart_to_s=0.1, restart_silent_s=0.5, restart_seq=0)
+    ck = ControllerClockConfig(restart_at_s=REBOOT_S, restart_to_s=0.1, restart_silent_s=0.5, restart_seq=0)
     return simulate(seed, DURATION_S, config=replace(SimConfig(), **{f"{which}_clock": ck}))
 
 
@@ -114,7 +114,7 @@ def test_controller_reboot_uses_every_fix_within_a_second_and_recovers_the_error
 
 
 def test_imu_time_fixups_run_for_at_most_one_and_a_half_seconds_at_the_measured_rate():
-    tr = Tracker(0, FusionConfig(), _NoCells(), None, CoreClockConfig())
+    tr = Tracker(0, FusionConfig(), _NoCells(), None, ClockConfig())
     runs, run, seq, ts, arr = [], 0, 0, 1_000_000, 10_000_000_000
     for k in range(1200):  # 6 s at 200 Hz; the sender clock steps back 30 ms at 2 s (inside the aligner's envelope)
         if k == 400:

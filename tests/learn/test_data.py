@@ -280,7 +280,8 @@ def test_bad_config_and_missing_files_fail_clearly(tmp_path):
 
 
 def test_wrap_and_euler_helpers():
-    np.testing.assert_allclose(wrap_deg(np.array([190.0, -190.0, 180.0, 540.0])), [-170.0, 170.0, 180.0, 180.0])
+    # [-180, 180), the published poses' wrap (fusiond.shared.wrap180_array)
+    np.testing.assert_allclose(wrap_deg(np.array([190.0, -190.0, 180.0, 540.0])), [-170.0, 170.0, -180.0, -180.0])
     q = Rotation.from_euler("ZYX", [[30.0, 10.0, -5.0]], degrees=True).as_quat()[:, [3, 0, 1, 2]]
     np.testing.assert_allclose(quat_wxyz_to_ypr_deg(q), [[30.0, 10.0, -5.0]], atol=1e-9)
 

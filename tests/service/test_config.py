@@ -92,6 +92,10 @@ def test_wrong_type_is_refused_with_the_expected_type(tmp_path):
     ('[log]\nlevel = "loud"\n', "log.level", "one of"),
     ('[limits]\nquat_norm_tol = "x"\n', "limits.quat_norm_tol", "number"),
     ('[limits]\nno_such = 1\n', "limits.no_such", "unknown key"),
+    ('[clock]\nno_such = 1\n', "clock.no_such", "unknown key"),
+    ('[clock]\njump_count = 1.5\n', "clock.jump_count", "integer"),
+    ('[clock]\nbin_s = -0.1\n', "clock", "ClockConfig.bin_s: must be a number > 0"),
+    ('[clock]\nwindow_s = 0.1\n', "clock", "ClockConfig.window_s: must be at least two bins"),
 ])
 def test_bad_values_name_the_key_and_the_reason(tmp_path, text, key, words):
     with pytest.raises(ConfigError) as e:
@@ -170,3 +174,26 @@ def test_run_exits_2_naming_the_clash_of_ingest_and_publish(capsys):
     assert cli.main(_run_args(ingest="127.0.0.1:47855", publish="127.0.0.1:47855")) == 2
     err = capsys.readouterr().err
     assert "bad configuration" in err and "--publish" in err and "same UDP port 47855" in err
+
+
+def test_clock_table_sets_the_core_clock_alignment_and_the_engine_uses_it(tmp_path):
+    from fusiond.core.clock import ClockConfig
+    from fusiond.service.engine import load_engine
+
+    cfg = load_config(_write(tmp_path, "[clock]\nwindow_s = 2\nready_samples = 12\n"))
+    assert cfg.clock_config() == ClockConfig(window_s=2.0, ready_samples=12)
+    assert isinstance(cfg.clock_config().window_s, float)  # a TOML integer given for a float key is a float
+    fusion, _ = load_engine(cfg)  # the filter: no cells to load
+    assert fusion.clock_config == ClockConfig(window_s=2.0, ready_samples=12)
+    assert load_config(None).clock_config() == ClockConfig()
+
+
+def test_shipped_sample_clock_table_once_uncommented_holds_the_defaults(tmp_path):
+    from fusiond.core.clock import ClockConfig
+
+    text = (REPO / "deploy" / "fusiond.toml").read_text()
+    block = text[text.index("# [clock]"):]
+    lines = [line.removeprefix("# ") for line in block.splitlines() if line.startswith("# [clock]") or "=" in line]
+    cfg = load_config(_write(tmp_path, text.replace(block, "\n".join(lines) + "\n")))
+    assert len(cfg.clock) == len(ClockConfig.__dataclass_fields__)  # every key is in the sample
+    assert cfg.clock_config() == ClockConfig()  # with the values the code uses

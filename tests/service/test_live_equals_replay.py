@@ -82,3 +82,41 @@ def test_live_batched_daemon_and_replay_agree_on_every_pose_field_and_every_stat
     assert res.rejected["wrong_port"] == 1
     assert {k: v for k, v in res.rejected.items() if k != "wrong_port"} == {k: v for k, v in injected.items()}
     assert all(v == 0 for k, v in d.rejected.items() if k not in res.rejected)
+
+
+def test_the_clock_alignment_a_live_run_used_is_recorded_and_replayed(tmp_path, run, svc):
+    from fusiond.core.clock import ClockConfig
+    from fusiond.replay import clock_config_from_metadata, replay
+
+    rec_path = tmp_path / "live.mcap"
+    clock = ClockConfig(window_s=2.0, ready_samples=40, jump_count=7)  # not the defaults: replay must use these
+    session = simulate(seed=22, duration_s=1.2, styluses=1)
+
+    async def body():
+        cfg = svc.loopback_config(tmp_path, record={"path": str(rec_path)})
+        d = await svc.start_daemon(cfg, Fusion(FusionConfig(), None, clock_config=clock))
+        ingest = d.ingest_sock.getsockname()[:2]
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            for k, dg in enumerate(session.datagrams):
+                tx.sendto(dg.data, ingest)
+                if k % 8 == 7:
+                    await asyncio.sleep(0.002)
+            await svc.settle(d, lambda: sum(d.sources[s].packets for s in ("imu", "dmp", "pos"))
+                             + sum(d.rejected.values()) >= len(session.datagrams), timeout=5.0)
+        finally:
+            tx.close()
+            await d.shutdown()
+        return d
+
+    run(body())
+    meta = read_metadata(rec_path)
+    assert clock_config_from_metadata(meta) == clock
+    published = [protocol.decode(r.data) for r in read_datagrams(rec_path, streams=["pose"])]
+    assert len(published) > 50
+    res = replay(rec_path)  # the fusion config, the clock alignment and the limits from the recording
+    assert [pose_message(pe, live.seq, live.lat) for pe, live in zip(res.poses, published)] == published
+    assert len(res.poses) == len(published)
+    # the recorded values matter: with the defaults the same recording gives other poses
+    other = replay(rec_path, clock_config=ClockConfig())
+    assert [(p.ts_us, p.p) for p in other.poses] != [(p.ts_us, p.p) for p in res.poses]

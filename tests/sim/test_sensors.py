@@ -10,7 +10,7 @@ from scipy import signal
 from scipy.spatial.transform import Rotation
 
 from fusiond.sim import SimConfig, simulate
-from fusiond.sim.config import DLPF_ACCEL, DLPF_GYRO, ClockConfig, Range, fixed
+from fusiond.sim.config import DLPF_ACCEL, DLPF_GYRO, ControllerClockConfig, Range, fixed
 from fusiond.sim.dmp import q30_quantize
 from fusiond.sim.imu import dlpf_design
 from fusiond.sim.session import _Stylus
@@ -137,7 +137,7 @@ def test_controllers_have_different_clocks(streams):
 
 
 def test_clock_restart_steps_ts_back_and_keeps_seq(streams):
-    cfg = replace(SimConfig(), inertial_clock=ClockConfig(restart_at_s=2.0, restart_to_s=1.0))
+    cfg = replace(SimConfig(), inertial_clock=ControllerClockConfig(restart_at_s=2.0, restart_to_s=1.0))
     s = simulate(1, 4.0, config=cfg)
     imu = streams(s)["imu"]
     jumps = np.flatnonzero(np.diff(imu["ts"]) < 0)
@@ -153,7 +153,7 @@ def test_clock_restart_steps_ts_back_and_keeps_seq(streams):
 def test_controller_reboot_goes_silent_then_restarts_its_clock_and_seq(which):
     from fusiond import protocol
 
-    ck = ClockConfig(restart_at_s=2.0, restart_to_s=0.1, restart_silent_s=0.5, restart_seq=0)
+    ck = ControllerClockConfig(restart_at_s=2.0, restart_to_s=0.1, restart_silent_s=0.5, restart_seq=0)
     cfg = replace(SimConfig(), **{f"{which}_clock": ck})
     s = simulate(1, 4.0, config=cfg)
     mine = ("imu", "dmp") if which == "inertial" else ("pos",)

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-
 from fusiond.learn import recipes as _recipes
 from fusiond.learn.data import POS_LABELS
+from fusiond.shared import GAMMA_KINDS
+from fusiond.validate import require
 
-
-GAMMA_KINDS = ("uniform_velocity", "uniform_acceleration", "random")
 AXES = {"orientation": ("yaw", "pitch", "roll"), "position": ("x", "y", "z")}
 UNITS = {"orientation": "deg", "position": "mm"}
 BASELINES = ("zero_order_hold", "constant_velocity", "strapdown", "strapdown_lever", "kalman", "kalman_open_loop")
@@ -131,7 +130,7 @@ class ProtocolConfig:
 
     def __post_init__(self) -> None:
         def bad(key: str, why: str) -> None:
-            raise ValueError(f"ProtocolConfig.{key}: {why} (got {getattr(self, key)!r})")
+            require(False, key, f"{why} (got {getattr(self, key)!r})", owner="ProtocolConfig")
 
         if not self.ratios or any(int(n) < 1 for n in self.ratios):
             bad("ratios", "needs one or more ratios >= 1")

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 
 import numpy as np
+
+from fusiond.shared import jsonable
 
 
 def capped_models(res: dict) -> list[str]:
@@ -373,14 +374,9 @@ def write_report(res: dict, out: str | Path, figures: dict[str, str], command: s
 
 
 def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items() if not str(k).startswith("_")}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
+    """The results as JSON values: private (``_``) keys left out, NaN and infinities as ``null``."""
+    return jsonable(x, nonfinite=_none, skip_private=True)
+
+
+def _none(_x: float) -> None:
+    return None

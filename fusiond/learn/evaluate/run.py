@@ -173,8 +173,8 @@ def run_protocol(cfg: ProtocolConfig, data: list[str] | None = None, workdir: st
             "windows": {"train": len(splits.train), "val": len(splits.val), "test": len(te)},
             "ocaslstm": score(pred, te, "orientation"),
             "baselines": {k: score(v, te, "orientation") for k, v in base.items()},
-            "mean_abs_increment": mae(np.zeros_like(te.y), te.y, True),
-            "label_vs_truth": mae(te.y, te.y_truth, True),  # how far the labels' increments are from the truth
+            "mean_abs_increment": mae(np.zeros_like(te.y), te.y, wrap=True),
+            "label_vs_truth": mae(te.y, te.y_truth, wrap=True),  # how far the labels' increments are from the truth
         }
         timings[f"OCasLSTM n={n}"] = secs
         log(f"  trained {len(history)} of {tcfg.epochs} epochs ({_STOP[history[-1]['stop']]}) in {secs:.0f} s; "
@@ -225,9 +225,9 @@ def run_protocol(cfg: ProtocolConfig, data: list[str] | None = None, workdir: st
         te_o = datasets[("orientation", nn)][1].test
         for name, ol in (("kalman", False), ("kalman_open_loop", True)):
             res["orientation"][str(nn)]["baselines"][name] = score(
-                kalman_increments(tracks, te_o, "orientation", int(nn), ol), te_o, "orientation")
+                kalman_increments(tracks, te_o, "orientation", int(nn), open_loop=ol), te_o, "orientation")
     k_pos = score(kalman_increments(tracks, te, "position", n), te, "position")
-    k_pos_ol = score(kalman_increments(tracks, te, "position", n, True), te, "position")
+    k_pos_ol = score(kalman_increments(tracks, te, "position", n, open_loop=True), te, "position")
     for init in cfg.inits:
         res["position"][init]["baselines"]["kalman"] = k_pos
         res["position"][init]["baselines"]["kalman_open_loop"] = k_pos_ol
