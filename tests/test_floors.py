@@ -36,7 +36,7 @@ def test_a_clock_read_in_the_core_and_an_upward_import_break_the_contracts(tmp_p
     _copy_packages(tmp_path)
     with open(tmp_path / "fusiond" / "core" / "poses.py", "a") as fh:
         fh.write("\nimport time  # noqa: E402\n")
-    with open(tmp_path / "fusiond" / "recording.py", "a") as fh:
+    with open(tmp_path / "fusiond" / "recording" / "__init__.py", "a") as fh:
         fh.write("\nfrom fusiond.service import config  # noqa: E402\n")
     res = _lint_imports(tmp_path)
     assert res.returncode == 1, res.stdout + res.stderr
