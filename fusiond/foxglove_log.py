@@ -89,6 +89,10 @@ def _rotate_z(q, length: float):
 class FoxgloveLog:
     """Log fusiond data to Foxglove channels (an MCAP file, or a WebSocket server, or both: the context's sinks).
 
+    The messages are the SDK's own (``foxglove.messages``) on its typed channels; a channel
+    nobody listens to (the live view without a client) costs a ``has_sinks`` call and builds
+    nothing.  (Encoding them by hand with struct was tried: 16 us a pose against the SDK's 9.)
+
     Parameters
     ----------
     context : foxglove.Context, optional
@@ -111,8 +115,34 @@ class FoxgloveLog:
         self._ch: dict[str, object] = {}
         self.last: dict[int, tuple] = {}  # dev -> (ts_us, p mm, q) of the newest fused pose
         self.counts: dict[str, int] = {}
+        self._pending: list | None = None  # messages held by begin() until commit()
+
+    def begin(self) -> None:
+        """Hold the messages logged from now on until :meth:`commit`.
+
+        The SDK's first message after an idle spell wakes its server's threads, which costs ~60 us
+        of the caller's CPU on the lab VM (the next ones ~5 us each): a burst logged back to back
+        pays that once.
+        """
+        if self._pending is None:
+            self._pending = []
+
+    def commit(self) -> int:
+        """Log the messages held since :meth:`begin`, back to back; how many."""
+        pending, self._pending = self._pending, None
+        for log, data, log_ns in pending or ():
+            log(data, log_time=log_ns)
+        return len(pending or ())
+
+    def _emit(self, ch, data, log_ns: int) -> None:
+        if self._pending is None:
+            ch.log(data, log_time=log_ns)
+        else:
+            self._pending.append((ch.log, data, log_ns))
 
     def _channel(self, topic: str, kind: str):
+        """The channel of ``topic`` (``kind``: an SDK typed channel's class name, or ``json``), or
+        ``_NOBODY`` while it has no sink."""
         ch = self._ch.get(topic)
         if ch is None:
             if kind == "json":
@@ -139,43 +169,39 @@ class FoxgloveLog:
         self.last[dev] = (ts_us, tuple(p), tuple(q))
         ch = self._channel(f"/stylus/{dev}/pose", "PoseInFrameChannel")
         if ch is not _NOBODY:
-            ch.log(
-                M.PoseInFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
-                              pose=M.Pose(position=_vec_m(M, p), orientation=_quat(M, q))), log_time=log_ns)
+            self._emit(ch, M.PoseInFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
+                                         pose=M.Pose(position=_vec_m(M, p), orientation=_quat(M, q))), log_ns)
         ch = self._channel(f"/stylus/{dev}/sigma", "json")
         if ch is not _NOBODY:
-            ch.log(
-                {"ts_us": int(ts_us), "p_mm": [float(c) for c in p], "ps_mm": _num(ps), "qs_deg": _num(qs),
-                 "m": int(m), "lat_us": None if lat_us is None else int(lat_us)}, log_time=log_ns)
+            self._emit(ch, {"ts_us": int(ts_us), "p_mm": [float(c) for c in p], "ps_mm": _num(ps),
+                            "qs_deg": _num(qs), "m": int(m), "lat_us": None if lat_us is None else int(lat_us)},
+                       log_ns)
 
     def stereo(self, dev: int, ts_us: int, p, log_us: int) -> None:
         """A stereo position fix (mm) as it arrived at ``log_us``."""
         M = self.M
         ch = self._channel(f"/stylus/{dev}/stereo", "Point3InFrameChannel")
         if ch is not _NOBODY:
-            ch.log(
-                M.Point3InFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
-                                point=M.Point3(x=p[0] * M_PER_MM, y=p[1] * M_PER_MM, z=p[2] * M_PER_MM)),
-                log_time=log_us * 1000)
+            self._emit(ch, M.Point3InFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
+                                           point=M.Point3(x=p[0] * M_PER_MM, y=p[1] * M_PER_MM, z=p[2] * M_PER_MM)),
+                       log_us * 1000)
 
     def dmp(self, dev: int, ts_us: int, q, log_us: int) -> None:
         """A DMP orientation as it arrived at ``log_us``, placed at the stylus's newest fused tip."""
         M = self.M
-        p = self.last.get(dev, (0, (0.0, 0.0, 0.0), None))[1]
         ch = self._channel(f"/stylus/{dev}/dmp", "PoseInFrameChannel")
         if ch is not _NOBODY:
-            ch.log(
-                M.PoseInFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
-                              pose=M.Pose(position=_vec_m(M, p), orientation=_quat(M, q))), log_time=log_us * 1000)
+            p = self.last.get(dev, (0, (0.0, 0.0, 0.0), None))[1]
+            self._emit(ch, M.PoseInFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
+                                         pose=M.Pose(position=_vec_m(M, p), orientation=_quat(M, q))), log_us * 1000)
 
     def truth(self, dev: int, ts_us: int, p, q, log_us: int) -> None:
         """Simulator ground truth (p mm, q)."""
         M = self.M
         ch = self._channel(f"/stylus/{dev}/truth", "PoseInFrameChannel")
         if ch is not _NOBODY:
-            ch.log(
-                M.PoseInFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
-                              pose=M.Pose(position=_vec_m(M, p), orientation=_quat(M, q))), log_time=log_us * 1000)
+            self._emit(ch, M.PoseInFrame(timestamp=_stamp(M, ts_us), frame_id=FRAME,
+                                         pose=M.Pose(position=_vec_m(M, p), orientation=_quat(M, q))), log_us * 1000)
 
     def scene(self, ts_us: int, log_us: int | None = None) -> None:
         """The scene at ``ts_us``: workspace box, one cylinder per stylus (its newest fused pose), cameras."""
@@ -214,13 +240,13 @@ class FoxgloveLog:
                 spheres=[M.SpherePrimitive(pose=M.Pose(position=_vec_m(M, c), orientation=ident),
                                            size=M.Vector3(x=0.03, y=0.03, z=0.03),
                                            color=M.Color(r=0.2, g=0.9, b=0.3, a=1.0))]))
-        ch.log(M.SceneUpdate(entities=entities), log_time=(ts_us if log_us is None else log_us) * 1000)
+        self._emit(ch, M.SceneUpdate(entities=entities), (ts_us if log_us is None else log_us) * 1000)
 
     def status(self, doc: dict, log_us: int) -> None:
         """The status document (JSON)."""
         ch = self._channel("/status", "json")
         if ch is not _NOBODY:
-            ch.log(json.dumps(doc, default=str).encode(), log_time=log_us * 1000)
+            self._emit(ch, json.dumps(doc, default=str).encode(), log_us * 1000)
 
     def close(self) -> None:
         """Close the channels."""

@@ -155,6 +155,14 @@ class IngestConfig:
         near twice this.  0 turns it off.
     drain_max : int
         Most datagrams taken in one go when overloaded.
+    coalesce_us : int
+        Dense traffic only: when the previous wakeup emptied the socket less than
+        ``2 coalesce_us`` ago, the loop waits this long before reading, so that one wakeup
+        takes the datagrams of several styluses (a batch) instead of one each.  A wakeup has a
+        fixed cost (on a virtual machine, much of a datagram's); this trades it for at most
+        ``coalesce_us`` of added latency, and only when datagrams come faster than one every
+        ``2 coalesce_us`` (1 stylus at 200 Hz never waits).  0 turns it off.  Measured in
+        bench/daemon.py (docs/DEPLOY.md, "Ingest").
     allow : AllowConfig
         Per-stream sender allowlists.
     """
@@ -164,6 +172,7 @@ class IngestConfig:
     batch_max: int = field(default=4, metadata=check(_positive))
     max_imu_age_ms: float = field(default=5.0, metadata=check(_non_negative))
     drain_max: int = field(default=1024, metadata=check(_positive))
+    coalesce_us: int = field(default=0, metadata=check(_non_negative))
     allow: AllowConfig = AllowConfig()
 
 
@@ -273,6 +282,12 @@ def _view_hz(value: float) -> float:
     return value
 
 
+def _view_fixes(value: str) -> str:
+    if value not in ("newest", "all"):
+        raise ValueError(f"must be 'newest' or 'all', got {value!r}")
+    return value
+
+
 @dataclass(frozen=True)
 class FoxgloveConfig:
     """The Foxglove live view (``fusiond run --foxglove [HOST:]PORT``; off by default).
@@ -282,7 +297,12 @@ class FoxgloveConfig:
     listen : str or None
         ``HOST:PORT`` of its WebSocket server (Foxglove's protocol; ``PORT`` alone: 127.0.0.1), None: off.
     view_hz : float
-        Rate the fused poses and the scene are handed to the view, Hz (decimated from the tick rate).
+        Rate the view hands messages to the Foxglove SDK, Hz: each stylus's newest fused pose and its sigma
+        record per view tick (decimated from the tick rate); the scene at ``min(view_hz, 10)`` Hz.
+    fixes : str
+        ``"newest"``: per view tick, each stylus's newest stereo fix and newest DMP orientation (a fix
+        stream slower than ``view_hz`` keeps every fix); ``"all"``: every fix as it arrived (each is one
+        message, and a message is what the view's CPU goes into).
     cameras_mm : tuple of (x, y, z)
         Camera positions in the fusion frame, mm, shown in the scene.
     registration : str or None
@@ -291,7 +311,8 @@ class FoxgloveConfig:
     """
 
     listen: str | None = field(default=None, metadata=check(_view_listen))
-    view_hz: float = field(default=50.0, metadata=check(_view_hz))
+    view_hz: float = field(default=20.0, metadata=check(_view_hz))
+    fixes: str = field(default="newest", metadata=check(_view_fixes))
     cameras_mm: tuple[tuple[float, ...], ...] = ()
     registration: str | None = None
 

@@ -51,7 +51,7 @@ class Status:
             "styluses": jsonable(styluses, nonfinite=nan_to_none),
             "core": jsonable({k: v for k, v in core.items() if k != "styluses"}, nonfinite=nan_to_none),
             "datagrams_sent": self.datagrams_sent,
-            "batches": {"count": self.batches, "datagrams": self.batched},
+            "batches": {"count": self.batches, "datagrams": self.batched, "coalesced_wakeups": self.coalesced},
             "overload": {**self.overload, "max_imu_age_ms": self.max_age_us / 1000,
                          "reason": ("the core fell behind the sensors: stale IMU samples were merged"
                                     if self.overload["events"] else None)},
