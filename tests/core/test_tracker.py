@@ -48,7 +48,7 @@ def test_fixes_interpolate_and_extrapolate_linearly():
 def _history_line(n=10, dt=5000):
     h = TickHistory(64)
     for k in range(n):
-        h.push(k * dt, (k * 1.0, 0, 0), (0, 0, 0), (1.0, 0, 0), (0, 0, 0), False, False)
+        h.push(k * dt, (k * 1.0, 0, 0), (0, 0, 0), (1.0, 0, 0), (0, 0, 0), anch_p=False, anch_o=False)
     return h
 
 
@@ -84,7 +84,7 @@ def test_reanchor_refuses_fixes_older_than_history():
 def test_reanchor_wraps_the_yaw_correction():
     h = TickHistory(8)
     for k in range(4):
-        h.push(k * 5000, (0, 0, 0), (179.0 + k, 0, 0), (0, 0, 0), (1.0, 0, 0), False, False)
+        h.push(k * 5000, (0, 0, 0), (179.0 + k, 0, 0), (0, 0, 0), (1.0, 0, 0), anch_p=False, anch_o=False)
     # track yaw at tick 2 is 181 (unwrapped); a fix of -178 is 182: correction +1, not -359
     code, c, _ = h.reanchor(1, 10_000, np.array([-178.0, 0, 0]), 2500, wrap_yaw=True)
     assert code == APPLIED and c[0] == pytest.approx(1.0)
@@ -93,7 +93,7 @@ def test_reanchor_wraps_the_yaw_correction():
 def test_history_compacts_and_stays_time_ordered():
     h = TickHistory(4)
     for k in range(30):
-        h.push(k, (k, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), False, False)
+        h.push(k, (k, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), anch_p=False, anch_o=False)
     assert 4 <= h.n <= 8
     t = h.t[: h.n]
     assert np.all(np.diff(t) == 1) and t[-1] == 29
