@@ -1,91 +1,483 @@
-"""Accuracy vs minutes recorded, from scratch and fine-tuned from the shipped cells (NOT run: long).
+"""Train on your own rig, measured end to end: record through the live daemon, ``train all``, score through the daemon.
 
-For each length in ``--minutes`` (default 2 5 10 20 40), the first that many minutes of simulated
-"rig" sessions (seeds 3000+, 10 min each, disjoint from the shipped training seeds 1000-1005 and
-the evaluation seeds 2000-2004) are trained on with ``fusiond train all``'s recipe twice: from
-scratch and ``--from models/``.  Every model, and the shipped one, is scored on the same held-out
-session (seed 3999, never trained on): the MAE of the n-step increment against its labels and
-against the truth, over its last 98 % in time (the WindowConfig split needs a training part).  Output: one JSON (``--json``) and a table.
+Issue 15's targets, on simulated recordings of a motion family the shipped cells never trained on
+(``tilt``: the shipped cascade cells trained on ``general`` only, the residual cells on general,
+palpation and reach; their sidecars and ``bench/accuracy.py`` say so):
 
-Cost: a full recipe training per point and variant (4-5 min each on the shared 2-core machine for
-the 12 min of the shipped training data; more for longer recordings), about 1.5-3 h for the
-default lengths.  Do not run it on the shared machine during the day.
+* models from ``fusiond train all`` on 5 minutes beat the shipped ones through the daemon, on unseen
+  sessions of that family;
+* fine-tuning (``--from models/``) reaches the from-scratch accuracy with at most half the data.
+
+Four phases, each resumable (an artefact that exists is not made again; rerun the same command after
+an interruption):
+
+1. **record**: every session is simulated (:func:`fusiond.sim.iter_datagrams`, ``family_config(FAMILY,
+   lab_timing())``, one stylus, fixed seeds) and streamed over UDP at real-time pace to a fresh ``fusiond
+   run --record`` daemon (``[fusion] estimator = "cascade"``, the shipped ``models/``); the daemon's own
+   recording is what the later phases read (``live-SEED.mcap``).  The simulator's session with the same
+   seed and start instant (so its truth is on the daemon's clock) is written beside it
+   (``live-SEED.truth.mcap``) and used for nothing but the truth.  Training sessions: seeds 3000-3003 of
+   1, 1.5, 2.5 and 5 min (cumulative 1, 2.5, 5, 10 min); unseen sessions: seeds 3990-3992, 60 s each.
+2. **train**: per point of ``--minutes`` (a cumulative length: 1, 2.5, 5 or 10) and per variant,
+   ``fusiond train all --data live-3000.mcap ... --out models-Nmin-VARIANT/`` (``scratch``, and
+   ``fine-tuned`` with ``--from`` the shipped ``models/``), as a subprocess, its output in ``logs/``.
+3. **score**: every unseen recording is replayed through the daemon's core (:func:`fusiond.replay.replay`,
+   what ``fusiond replay --model DIR`` runs) with the cascade and each model directory (the shipped
+   one and every trained one), and with the default filter (no cells); the poses are scored against
+   the simulator truth beside the baselines on the same poses: ``cv`` (constant velocity from the last
+   two fixes that had arrived), ``hold`` (the newest fix) and ``kalman`` (``bench/kalman_reference.py``).
+   The metrics are ``bench/accuracy.py``'s: position MAE (mm, mean |e| over x, y, z) overall and in
+   vision, orientation MAE (deg, both constant rotations fitted out).  The replayed poses are cached
+   (``poses/``).  The replay of each unseen recording with the shipped cells is checked against the
+   poses the live daemon published (``identical``).
+4. **report**: a table per model directory (medians over the unseen sessions, and per session), the
+   JSON (``--json``) and the curve as a PNG (``--png``).
+
+Cost on the shared 2-core machine: ~13 min of real-time recording, then one full ``train all`` per
+point and variant (about 1-8 min each, longer for more minutes), then ~30 s of replay per unseen
+session and model directory.  Run it under ``nice``; one training at a time, one torch thread.
 
 Usage::
 
-    .venv/bin/python tools/learning_curve.py --work /tmp/lc --json out/learning-curve.json
-    .venv/bin/python tools/learning_curve.py --minutes 1 --quick --work /tmp/lc   # a smoke run of the script
+    nice -n 15 .venv/bin/python tools/learning_curve.py --work out/lc --json out/lc/curve.json \\
+        --png docs/figures/learning-curve.png
+    nice -n 15 .venv/bin/python tools/learning_curve.py --work out/lc --minutes 5       # the 5-minute point only
+    .venv/bin/python tools/learning_curve.py --work out/lc --report-only --json out/lc/curve.json   # re-print
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import queue
+import signal
+import socket
+import statistics
+import subprocess
 import sys
+import tempfile
+import threading
+import time
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
-RIG_SEEDS = tuple(range(3000, 3010))
-HELD_OUT_SEED = 3999
-SESSION_MIN = 10.0
+FAMILY = "tilt"
+#: (seed, seconds): the training sessions, in the order they are pooled (cumulative 1, 2.5, 5, 10 min)
+TRAIN_SESSIONS = ((3000, 60.0), (3001, 90.0), (3002, 150.0), (3003, 300.0))
+#: (seed, seconds): the unseen sessions every model is scored on (never trained on)
+UNSEEN_SESSIONS = ((3990, 60.0), (3991, 60.0), (3992, 60.0))
+VARIANTS = ("scratch", "fine-tuned")
+
+
+def log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+# ----------------------------------------------------------------------------
+# 1. record through the live daemon
+
+
+def sim_config(family: str = FAMILY):
+    """The simulator configuration of every session: ``fusiond simulate --family FAMILY`` (lab timing)."""
+    from fusiond.sim import SimConfig, family_config, lab_timing
+
+    return family_config(family, lab_timing(SimConfig()))
+
+
+def _status(path: str):
+    from fusiond.service.status_cli import StatusUnavailable, query
+
+    try:
+        return query(path)
+    except StatusUnavailable:
+        return None
+
+
+def _wait(pred, timeout_s: float, what: str):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise RuntimeError(f"timed out waiting for {what}")
+
+
+def record_live(out: Path, seed: int, duration_s: float, work: Path, model_dir: Path) -> dict:
+    """Stream one simulated session to a fresh ``fusiond run --record`` daemon; write its recording to ``out``.
+
+    Returns the session's figures (datagrams sent, sent late, the daemon's final status counters).
+    Also writes ``out`` with suffix ``.truth.mcap``: the simulator's session with the same seed and start
+    instant (its truth on the daemon clock).
+    """
+    from fusiond.recording import write_session
+    from fusiond.sim import iter_datagrams, simulate
+
+    cfg = sim_config()
+    toml = work / "cascade.toml"
+    toml.write_text('[fusion]\nestimator = "cascade"\n')
+    partial = out.with_name(out.stem + ".partial.mcap")
+    partial.unlink(missing_ok=True)
+    logs = work / "logs"
+    logs.mkdir(exist_ok=True)
+    env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+    for k in ("RUNTIME_DIRECTORY", "NOTIFY_SOCKET", "WATCHDOG_USEC"):
+        env.pop(k, None)
+    with tempfile.TemporaryDirectory(prefix="fusiond-lc-") as tmp:
+        status_path = str(Path(tmp) / "status.sock")
+        err = open(logs / f"daemon-{out.stem}.log", "w")
+        proc = subprocess.Popen([sys.executable, "-m", "fusiond", "run", "--config", str(toml), "--ingest",
+                                 "127.0.0.1:0", "--publish", "127.0.0.1:0", "--status-socket", status_path,
+                                 "--model", str(model_dir), "--record", str(partial), "--log-level", "warning"],
+                                env=env, stdout=err, stderr=subprocess.STDOUT, cwd=str(work))
+        try:
+            before = _wait(lambda: _status(status_path) or proc.poll() is not None, 60, "the daemon's status")
+            if proc.poll() is not None:
+                raise RuntimeError(f"the daemon exited {proc.returncode}; see {err.name}")
+            host, port = before["ingest"].rsplit(":", 1)
+            ingest = (host, int(port))
+            t0_us = time.time_ns() // 1000 + 1_000_000  # 1 s lead: the first chunk is generated before it is due
+            q: queue.Queue = queue.Queue(maxsize=50_000)
+
+            def produce() -> None:
+                try:
+                    for d in iter_datagrams(seed, 1, cfg, t0_us, duration_s):
+                        if d.stream != "truth":
+                            q.put(d)
+                finally:
+                    q.put(None)
+
+            sys.setswitchinterval(0.0005)
+            threading.Thread(target=produce, daemon=True).start()
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sent = {"imu": 0, "dmp": 0, "pos": 0}
+            late = 0
+            next_report = time.monotonic() + 30.0
+            while (d := q.get()) is not None:
+                wait = d.arrival_us * 1e-6 - time.time()
+                if wait > 0:
+                    time.sleep(wait)
+                elif wait < -0.005:
+                    late += 1
+                sock.sendto(d.data, ingest)
+                sent[d.stream] += 1
+                if time.monotonic() > next_report:
+                    next_report += 30.0
+                    log(f"  {out.name}: {(d.arrival_us - t0_us) / 1e6:5.0f} / {duration_s:g} s streamed")
+            sock.close()
+
+            def handled():
+                doc = _status(status_path)
+                return doc if doc and all(doc["sources"][k]["packets"] == sent[k] for k in sent) else None
+
+            doc = _wait(handled, 30, "every datagram handled")
+            proc.send_signal(signal.SIGTERM)
+            rc = proc.wait(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            err.close()
+    if rc != 0:
+        raise RuntimeError(f"the daemon exited {rc} after the session; see {err.name}")
+    truth = out.with_name(out.stem + ".truth.mcap")
+    sess = simulate(seed, duration_s, 1, cfg, t0_us=t0_us)
+    if sess.counts["imu"] != sent["imu"]:
+        raise RuntimeError(f"the regenerated session has {sess.counts['imu']} IMU samples, {sent['imu']} were sent")
+    write_session(str(truth), sess)
+    partial.rename(out)
+    return {"seed": seed, "duration_s": duration_s, "t0_us": t0_us, "sent": sent, "sent_late_5ms": late,
+            "status": {k: doc.get(k) for k in ("ticks", "published", "rejected", "merged", "overload", "dropped",
+                                               "lost", "estimator") if k in doc}}
+
+
+def ensure_recordings(work: Path, model_dir: Path) -> dict:
+    """Record every session not recorded yet; returns ``{seed: path}``."""
+    meta_path = work / "recordings.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    paths = {}
+    for seed, dur in TRAIN_SESSIONS + UNSEEN_SESSIONS:
+        p = work / f"live-{seed}.mcap"
+        if not p.exists():
+            log(f"record: seed {seed}, {dur:g} s of {FAMILY} through a live fusiond run --record ...")
+            t = time.monotonic()
+            meta[str(seed)] = record_live(p, seed, dur, work, model_dir)
+            meta_path.write_text(json.dumps(meta, indent=2) + "\n")
+            log(f"record: {p.name} in {time.monotonic() - t:.0f} s: {meta[str(seed)]}")
+        paths[seed] = p
+    return paths
+
+
+# ----------------------------------------------------------------------------
+# 2. train all
+
+
+def train_sessions_for(minutes: float) -> list[int]:
+    """The training seeds whose cumulative length is ``minutes`` (one of 1, 2.5, 5, 10)."""
+    total = 0.0
+    for i, (_, dur) in enumerate(TRAIN_SESSIONS):
+        total += dur / 60.0
+        if abs(total - minutes) < 1e-6:
+            return [s for s, _ in TRAIN_SESSIONS[: i + 1]]
+    cum = np.cumsum([d / 60.0 for _, d in TRAIN_SESSIONS])
+    raise SystemExit(f"--minutes {minutes:g}: one of {', '.join(f'{c:g}' for c in cum)} (cumulative session lengths)")
+
+
+def ensure_model(work: Path, paths: dict, minutes: float, variant: str, shipped: Path) -> Path:
+    """``fusiond train all`` on the first ``minutes`` of training recordings (skipped when already done)."""
+    out = work / f"models-{minutes:g}min-{variant}"
+    if (out / "comparison.json").exists():
+        return out
+    data = [str(paths[s]) for s in train_sessions_for(minutes)]
+    cmd = [sys.executable, "-m", "fusiond", "train", "all", "--data", *data, "--out", str(out), "--shipped",
+           str(shipped)]
+    if variant == "fine-tuned":
+        cmd += ["--from", str(shipped)]
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    logf = work / "logs" / f"train-{minutes:g}min-{variant}.log"
+    logf.parent.mkdir(exist_ok=True)
+    log(f"train: {minutes:g} min {variant} ({len(data)} recording(s)) -> {out.name} (log {logf})")
+    t = time.monotonic()
+    with open(logf, "w") as f:
+        rc = subprocess.run(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, cwd=str(ROOT)).returncode
+    if rc != 0:
+        raise SystemExit(f"fusiond train all exited {rc}; see {logf}")
+    secs = time.monotonic() - t
+    (out / "train_seconds.txt").write_text(f"{secs:.1f}\n")
+    log(f"train: {out.name} in {secs:.0f} s")
+    return out
+
+
+# ----------------------------------------------------------------------------
+# 3. score through the daemon's core
+
+
+def _pose_cols(poses) -> dict:
+    from fusiond.replay import poses_to_arrays
+
+    c = poses_to_arrays([p for p in poses if p.dev == 0])
+    return {"seq": c["imu_seq"], "ts": c["ts"], "arr": c["arrival"], "p": c["p"], "q": c["q"]}
+
+
+def replayed(work: Path, rec_path: Path, name: str, fusion_config, model_dir: Path | None) -> dict:
+    """The poses of stylus 0 of a replay of ``rec_path`` (cached in ``poses/``)."""
+    from fusiond.core.cells import load_cells
+    from fusiond.replay import replay
+
+    cache = work / "poses" / f"{rec_path.stem}--{name}.npz"
+    if cache.exists():
+        with np.load(cache) as z:
+            return {k: z[k] for k in z.files}
+    cells = load_cells(model_dir) if model_dir is not None else None
+    res = replay(rec_path, cells=cells, fusion_config=fusion_config)
+    cols = _pose_cols(res.poses)
+    cache.parent.mkdir(exist_ok=True)
+    np.savez(cache, **cols)
+    return cols
+
+
+def score_session(work: Path, rec_path: Path, model_dirs: dict) -> dict:
+    """Every model directory (cascade), the filter and the baselines on one unseen recording, on shared poses."""
+    from accuracy import VISION_MS, _scores
+    from fusiond.core.fusion import FusionConfig
+    from fusiond.learn.data import _map_stream
+    from fusiond.metrics import constant_velocity, hold_newest, interpolate_reference, newest_before, rotations, \
+        two_sided_offsets
+    from fusiond.recording import load_recording
+    from fusiond.replay import compare_with_recorded, replay
+
+    rec = load_recording(rec_path)
+    truth = load_recording(rec_path.with_name(rec_path.stem + ".truth.mcap")).truth[0]
+    per = {"filter": replayed(work, rec_path, "filter", FusionConfig(), None)}
+    cascade = FusionConfig(estimator="cascade")
+    for name, d in model_dirs.items():
+        per[name] = replayed(work, rec_path, name, cascade, d)
+    check_path = work / "poses" / f"{rec_path.stem}--live-check.json"
+    if not check_path.exists():  # the live daemon ran the cascade with the shipped cells: replay must reproduce it
+        res = replay(rec_path, model_dir=model_dirs["shipped"])
+        check_path.write_text(json.dumps(compare_with_recorded(rec, res.poses)) + "\n")
+    live_check = json.loads(check_path.read_text())
+    seqs = None
+    for c in per.values():
+        seqs = set(c["seq"].tolist()) if seqs is None else seqs & set(c["seq"].tolist())
+    kal = None
+    kal_cache = work / "poses" / f"{rec_path.stem}--kalman.npz"
+    if kal_cache.exists():
+        with np.load(kal_cache) as z:
+            kal = {k: z[k] for k in z.files}
+    else:
+        from kalman_reference import kalman_estimates
+
+        kal = kalman_estimates(load_recording(rec_path))
+        np.savez(kal_cache, imu_seq=kal["imu_seq"], p=kal["p"])
+    kp = {int(s): p for s, p in zip(kal["imu_seq"], kal["p"]) if np.all(np.isfinite(p))}
+    seqs = np.array(sorted(seqs & set(kp)), dtype=np.int64)
+    ref = per["filter"]
+    idx = {name: {int(s): i for i, s in enumerate(c["seq"])} for name, c in per.items()}
+    ri = np.array([idx["filter"][s] for s in seqs])
+    ts, arr = ref["ts"][ri], ref["arr"][ri]
+    tp, tq, valid = interpolate_reference(truth["ts"], truth["p"], truth["q"], ts)
+    seqs, ts, arr, tp, tq = seqs[valid], ts[valid], arr[valid], tp[valid], tq[valid]
+    pos = rec.pos[0]
+    t_fix = _map_stream(pos)
+    ok = np.all(np.isfinite(pos["p"]), axis=1)
+    order = np.argsort(pos["arrival"], kind="stable")
+    j = newest_before(arr, pos["arrival"][order], ok[order])
+    age_ms = np.where(j >= 0, (ts - t_fix[order][np.maximum(j, 0)]) / 1000.0, np.inf)
+    vis = age_ms <= VISION_MS
+    none = np.zeros(len(seqs), bool)
+    out = {"n": int(len(seqs)), "vision_share": float(vis.mean()), "live_replay_identical": live_check,
+           "estimators": {}, "baselines": {}}
+    for name, c in per.items():
+        ii = np.array([idx[name][s] for s in seqs])
+        P, Q = c["p"][ii], c["q"][ii]
+        sc = _scores(P - tp, vis, none)
+        cw, cb = two_sided_offsets(Q, tq)
+        sc["ori"] = float(np.degrees(((cw * rotations(tq) * cb).inv() * rotations(Q)).magnitude()).mean())
+        out["estimators"][name] = {k: sc[k] for k in ("all", "vis", "ori")}
+    hp, vh = hold_newest(arr, pos["arrival"][order], pos["p"][order])
+    cp, vc = constant_velocity(arr, ts, pos["arrival"][order], t_fix[order], pos["p"][order])
+    kp_arr = np.array([kp[int(s)] for s in seqs])
+    for name, (p, v) in {"cv": (cp, vc), "hold": (hp, vh), "kalman": (kp_arr, np.ones(len(seqs), bool))}.items():
+        e = p - tp
+        good = v & np.all(np.isfinite(e), axis=1)
+        sc = _scores(e[good], vis[good], none[good])
+        out["baselines"][name] = {"all": sc["all"], "vis": sc["vis"]}
+    dm = rec.dmp[0]
+    hq, vq = hold_newest(arr, dm["arrival"], dm["q"])
+    cw, cb = two_sided_offsets(hq[vq], tq[vq])
+    out["baselines"]["hold"]["ori"] = float(np.degrees(((cw * rotations(tq[vq]) * cb).inv()
+                                                         * rotations(hq[vq])).magnitude()).mean())
+    return out
+
+
+# ----------------------------------------------------------------------------
+# 4. report
+
+
+def _med(xs):
+    xs = [x for x in xs if x is not None and np.isfinite(x)]
+    return statistics.median(xs) if xs else float("nan")
+
+
+def report(result: dict) -> list[str]:
+    """The tables: per estimator, medians over the unseen sessions, then per session."""
+    sessions = result["sessions"]
+    names = list(next(iter(sessions.values()))["estimators"])
+    lines = [f"unseen {FAMILY} sessions (seeds {', '.join(sessions)}), recorded through fusiond run --record; "
+             "replayed through the daemon's core; medians over the sessions (per session in brackets)",
+             f"{'estimator':<28} {'pos all mm':>22} {'pos in vision mm':>22} {'ori deg':>22}"]
+
+    def row(label, get):
+        vals = {k: [get(s, k) for s in sessions.values()] for k in ("all", "vis", "ori")}
+        cells = []
+        for k in ("all", "vis", "ori"):
+            v = vals[k]
+            if all(x is None for x in v):
+                cells.append(f"{'-':>22}")
+            else:
+                cells.append(f"{_med(v):7.3f} ({'/'.join(f'{x:.3f}' for x in v)})".rjust(22))
+        lines.append(f"{label:<28} " + " ".join(cells))
+
+    for n in names:
+        row(f"cascade {n}" if n != "filter" else "filter (default, no cells)",
+            lambda s, k, n=n: s["estimators"][n].get(k))
+    for b in ("kalman", "cv", "hold"):
+        row({"kalman": "Kalman reference", "cv": "constant velocity", "hold": "hold newest fix"}[b],
+            lambda s, k, b=b: s["baselines"][b].get(k))
+    checks = {seed: s["live_replay_identical"] for seed, s in sessions.items()}
+    lines.append(f"replay of the live recordings with the shipped cells equals the poses the daemon published: {checks}")
+    return lines
+
+
+def plot(result: dict, png: Path) -> None:
+    """The learning curve: position and orientation MAE against minutes recorded, scratch / fine-tuned / shipped."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sessions = result["sessions"].values()
+    med = {n: {k: _med([s["estimators"][n][k] for s in sessions]) for k in ("all", "ori")}
+           for n in next(iter(sessions))["estimators"]}
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, k, unit in ((axes[0], "all", "position MAE, mm"), (axes[1], "ori", "orientation MAE, deg")):
+        for variant, style in (("scratch", "o-"), ("fine-tuned", "s-")):
+            pts = sorted((float(n.split("min")[0]), v[k]) for n, v in med.items() if n.endswith(f"min {variant}"))
+            if pts:
+                ax.plot([p[0] for p in pts], [p[1] for p in pts], style, label=f"train all, {variant}")
+        for n, ls, lab in (("shipped", "--", "shipped cells (general motion)"),
+                           ("filter", ":", "filter (default engine, no cells)")):
+            if n in med:
+                ax.axhline(med[n][k], ls=ls, color="gray" if n == "shipped" else "k", label=lab)
+        ax.set_xlabel(f"minutes of {FAMILY} recorded (fusiond run --record)")
+        ax.set_ylabel(unit)
+        ax.set_xscale("log")
+        xs = sorted({float(n.split("min")[0]) for n in med if "min " in n})
+        if xs:
+            ax.set_xticks(xs)
+            ax.set_xticklabels([f"{x:g}" for x in xs])
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"Cascade cells trained on a never-trained family ({FAMILY}): median over "
+                 f"{len(result['sessions'])} unseen sessions, through the daemon's core", fontsize=10)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--minutes", type=float, nargs="+", default=[2, 5, 10, 20, 40])
-    ap.add_argument("--work", required=True, help="directory for the sessions and the models")
+    ap.add_argument("--minutes", type=float, nargs="+", default=[1, 2.5, 5, 10],
+                    help="cumulative training minutes (of 1, 2.5, 5, 10)")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    ap.add_argument("--work", required=True, help="directory for the recordings, models, logs and caches")
+    ap.add_argument("--shipped", default=str(ROOT / "models"), help="the shipped models (default models/)")
     ap.add_argument("--json", default=None)
-    ap.add_argument("--quick", action="store_true", help="the --quick recipe (smoke run of the script only)")
+    ap.add_argument("--png", default=None)
+    ap.add_argument("--record-only", action="store_true", help="phase 1 only")
+    ap.add_argument("--report-only", action="store_true", help="score what is trained, train nothing")
     args = ap.parse_args(argv)
 
-    import dataclasses
-
-    from fusiond.core.cells import default_model_dir
-    from fusiond.learn.checkpoint import load_checkpoint
-    from fusiond.learn.data import WindowConfig, build_dataset
-    from fusiond.learn.train_all import TARGETS, configs, score, train_all
-    from fusiond.recording import write_session
-    from fusiond.sim import simulate
-
-    work = Path(args.work)
+    work = Path(args.work).resolve()
     work.mkdir(parents=True, exist_ok=True)
-
-    def session(seed: int, minutes: float) -> Path:
-        p = work / f"rig-seed{seed}-{minutes:g}min.mcap"
-        if not p.exists():
-            write_session(str(p), simulate(seed=seed, duration_s=minutes * 60.0))
-        return p
-
-    held = session(HELD_OUT_SEED, 5.0)
-    held_windows = {}
-    for kind in TARGETS:
-        _, _, wcfg = configs(kind, quick=args.quick)
-        ds = build_dataset([str(held)], dataclasses.replace(wcfg, split=(1, 1, 98), samples=None), progress=False)
-        held_windows[kind] = ds.test
-    shipped = {k: score(load_checkpoint(default_model_dir() / f"{k}.pt"), held_windows[k]) for k in TARGETS}
-    rows = []
-    for minutes in args.minutes:
-        full, rest = int(minutes // SESSION_MIN), minutes % SESSION_MIN
-        paths = [session(s, SESSION_MIN) for s in RIG_SEEDS[:full]]
-        if rest > 0:
-            paths.append(session(RIG_SEEDS[full], rest))
-        for variant, init in (("scratch", None), ("fine-tuned", default_model_dir())):
-            out = work / f"models-{minutes:g}min-{variant}"
-            train_all(paths, out, quick=args.quick, init_dir=init, progress=True)
-            for kind in TARGETS:
-                m = score(load_checkpoint(out / f"{kind}.pt"), held_windows[kind])
-                rows.append({"minutes": minutes, "variant": variant, "target": kind, "mae_label": m["mae_label"],
-                             "mae_truth": m["mae_truth"], "shipped_mae_label": shipped[kind]["mae_label"],
-                             "shipped_mae_truth": shipped[kind]["mae_truth"]})
-                print(f"{minutes:6g} min {variant:<10} {kind:<11} vs truth "
-                      + " ".join(f"{x:.4f}" for x in m["mae_truth"])
-                      + "   shipped " + " ".join(f"{x:.4f}" for x in shipped[kind]["mae_truth"]))
+    shipped = Path(args.shipped).resolve()
+    paths = ensure_recordings(work, shipped)
+    if args.record_only:
+        return 0
+    model_dirs = {"shipped": shipped}
+    points = [(m, v) for m in args.minutes for v in args.variants]
+    for i, (m, v) in enumerate(points):
+        out = work / f"models-{m:g}min-{v}"
+        if args.report_only:
+            if (out / "comparison.json").exists():
+                model_dirs[f"{m:g}min {v}"] = out
+            continue
+        log(f"[{i + 1}/{len(points)}] {m:g} min {v}")
+        model_dirs[f"{m:g}min {v}"] = ensure_model(work, paths, m, v, shipped)
+    result = {"family": FAMILY, "train_sessions": TRAIN_SESSIONS, "unseen_sessions": UNSEEN_SESSIONS,
+              "recordings": json.loads((work / "recordings.json").read_text()), "sessions": {},
+              "train_seconds": {n: float((d / "train_seconds.txt").read_text()) for n, d in model_dirs.items()
+                                if (d / "train_seconds.txt").exists()}}
+    for seed, _ in UNSEEN_SESSIONS:
+        log(f"score: live-{seed}.mcap, {len(model_dirs)} model dir(s) + filter + baselines")
+        result["sessions"][str(seed)] = score_session(work, paths[seed], model_dirs)
+    for line in report(result):
+        print(line)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"held_out_seed": HELD_OUT_SEED, "rig_seeds": RIG_SEEDS,
-                                               "quick": args.quick, "rows": rows}, indent=2) + "\n")
+        Path(args.json).write_text(json.dumps(result, indent=2, default=str) + "\n")
+    if args.png:
+        plot(result, Path(args.png))
+        log(f"wrote {args.png}")
     return 0
 
 
