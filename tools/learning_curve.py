@@ -28,7 +28,8 @@ an interruption):
    two fixes that had arrived), ``hold`` (the newest fix) and ``kalman`` (``bench/kalman_reference.py``).
    The metrics are ``bench/accuracy.py``'s: position MAE (mm, mean |e| over x, y, z) overall and in
    vision, orientation MAE (deg, both constant rotations fitted out).  The replayed poses are cached
-   (``poses/``).  The replay of each unseen recording with the shipped cells is checked against the
+   (``poses/``).  Informative, for every estimator alike: the position MAE from 10 s after the first
+   scored pose ("after 10 s", the start-up transient left out).  The replay of each unseen recording with the shipped cells is checked against the
    poses the live daemon published (``identical``).
 4. **report**: a table per model directory (medians over the unseen sessions, and per session), the
    JSON (``--json``) and the curve as a PNG (``--png``).
@@ -73,6 +74,7 @@ TRAIN_SESSIONS = ((3000, 60.0), (3001, 90.0), (3002, 150.0), (3003, 300.0))
 #: (seed, seconds): the unseen sessions every model is scored on (never trained on)
 UNSEEN_SESSIONS = ((3990, 60.0), (3991, 60.0), (3992, 60.0))
 VARIANTS = ("scratch", "fine-tuned")
+SETTLE_US = 10_000_000  # "settled" position MAE: the poses from 10 s after the first scored one
 
 
 def log(msg: str) -> None:
@@ -332,6 +334,7 @@ def score_session(work: Path, rec_path: Path, model_dirs: dict) -> dict:
     age_ms = np.where(j >= 0, (ts - t_fix[order][np.maximum(j, 0)]) / 1000.0, np.inf)
     vis = age_ms <= VISION_MS
     none = np.zeros(len(seqs), bool)
+    settled = ts >= ts[0] + SETTLE_US  # informative: the start-up transient left out, for every estimator alike
     out = {"n": int(len(seqs)), "vision_share": float(vis.mean()), "live_replay_identical": live_check,
            "estimators": {}, "baselines": {}}
     for name, c in per.items():
@@ -341,6 +344,7 @@ def score_session(work: Path, rec_path: Path, model_dirs: dict) -> dict:
         cw, cb = two_sided_offsets(Q, tq)
         sc["ori"] = float(np.degrees(((cw * rotations(tq) * cb).inv() * rotations(Q)).magnitude()).mean())
         out["estimators"][name] = {k: sc[k] for k in ("all", "vis", "ori")}
+        out["estimators"][name]["settled"] = float(np.abs(P - tp)[settled].mean(axis=1).mean())
     hp, vh = hold_newest(arr, pos["arrival"][order], pos["p"][order])
     cp, vc = constant_velocity(arr, ts, pos["arrival"][order], t_fix[order], pos["p"][order])
     kp_arr = np.array([kp[int(s)] for s in seqs])
@@ -348,7 +352,8 @@ def score_session(work: Path, rec_path: Path, model_dirs: dict) -> dict:
         e = p - tp
         good = v & np.all(np.isfinite(e), axis=1)
         sc = _scores(e[good], vis[good], none[good])
-        out["baselines"][name] = {"all": sc["all"], "vis": sc["vis"]}
+        out["baselines"][name] = {"all": sc["all"], "vis": sc["vis"],
+                                  "settled": float(np.abs(e[good & settled]).mean(axis=1).mean())}
     dm = rec.dmp[0]
     hq, vq = hold_newest(arr, dm["arrival"], dm["q"])
     cw, cb = two_sided_offsets(hq[vq], tq[vq])
@@ -372,12 +377,14 @@ def report(result: dict) -> list[str]:
     names = list(next(iter(sessions.values()))["estimators"])
     lines = [f"unseen {FAMILY} sessions (seeds {', '.join(sessions)}), recorded through fusiond run --record; "
              "replayed through the daemon's core; medians over the sessions (per session in brackets)",
-             f"{'estimator':<28} {'pos all mm':>22} {'pos in vision mm':>22} {'ori deg':>22}"]
+             f"{'estimator':<28} {'pos all mm':>22} {'pos in vision mm':>22} {'pos after 10 s mm':>22} "
+             f"{'ori deg':>22}"]
 
     def row(label, get):
-        vals = {k: [get(s, k) for s in sessions.values()] for k in ("all", "vis", "ori")}
+        keys = ("all", "vis", "settled", "ori")
+        vals = {k: [get(s, k) for s in sessions.values()] for k in keys}
         cells = []
-        for k in ("all", "vis", "ori"):
+        for k in keys:
             v = vals[k]
             if all(x is None for x in v):
                 cells.append(f"{'-':>22}")
@@ -391,6 +398,28 @@ def report(result: dict) -> list[str]:
     for b in ("kalman", "cv", "hold"):
         row({"kalman": "Kalman reference", "cv": "constant velocity", "hold": "hold newest fix"}[b],
             lambda s, k, b=b: s["baselines"][b].get(k))
+    med = {n: {k: _med([s["estimators"][n][k] for s in sessions.values()]) for k in ("all", "ori")} for n in names}
+    lines.append("targets (medians over the unseen sessions; position overall mm / orientation deg):")
+    for v in VARIANTS:
+        n = f"5min {v}"
+        if n in med:
+            lines.append(f"  train all on 5 min ({v}) beats the shipped cells: position {med[n]['all']:.3f} vs "
+                         f"{med['shipped']['all']:.3f} ({'yes' if med[n]['all'] < med['shipped']['all'] else 'NO'}), "
+                         f"orientation {med[n]['ori']:.3f} vs {med['shipped']['ori']:.3f} "
+                         f"({'yes' if med[n]['ori'] < med['shipped']['ori'] else 'NO'})")
+    mins = sorted({float(n.split("min")[0]) for n in med if "min " in n})
+    for big in mins:
+        for small in mins:
+            ft, sc = f"{small:g}min fine-tuned", f"{big:g}min scratch"
+            if small <= big / 2 and ft in med and sc in med:
+                lines.append(f"  fine-tuned on {small:g} min reaches scratch on {big:g} min: position "
+                             f"{med[ft]['all']:.3f} vs {med[sc]['all']:.3f} "
+                             f"({'yes' if med[ft]['all'] <= med[sc]['all'] else 'NO'}), orientation "
+                             f"{med[ft]['ori']:.3f} vs {med[sc]['ori']:.3f} "
+                             f"({'yes' if med[ft]['ori'] <= med[sc]['ori'] else 'NO'})")
+    if result.get("train_seconds"):
+        lines.append("train all wall time, s (nice 15, shared machine): "
+                     + ", ".join(f"{n} {t:.0f}" for n, t in result["train_seconds"].items()))
     checks = {seed: s["live_replay_identical"] for seed, s in sessions.items()}
     lines.append(f"replay of the live recordings with the shipped cells equals the poses the daemon published: {checks}")
     return lines
