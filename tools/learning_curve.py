@@ -231,9 +231,14 @@ def train_sessions_for(minutes: float) -> list[int]:
     raise SystemExit(f"--minutes {minutes:g}: one of {', '.join(f'{c:g}' for c in cum)} (cumulative session lengths)")
 
 
+def model_dir(work: Path, minutes: float, variant: str) -> Path:
+    """``work/models-5min-scratch``, ``work/models-2p5min-fine-tuned`` (``train all --out`` takes no dot)."""
+    return work / f"models-{minutes:g}min-{variant}".replace(".", "p")
+
+
 def ensure_model(work: Path, paths: dict, minutes: float, variant: str, shipped: Path) -> Path:
     """``fusiond train all`` on the first ``minutes`` of training recordings (skipped when already done)."""
-    out = work / f"models-{minutes:g}min-{variant}"
+    out = model_dir(work, minutes, variant)
     if (out / "comparison.json").exists():
         return out
     data = [str(paths[s]) for s in train_sessions_for(minutes)]
@@ -485,7 +490,7 @@ def main(argv=None) -> int:
     model_dirs = {"shipped": shipped}
     points = [(m, v) for m in args.minutes for v in args.variants]
     for i, (m, v) in enumerate(points):
-        out = work / f"models-{m:g}min-{v}"
+        out = model_dir(work, m, v)
         if args.report_only:
             if (out / "comparison.json").exists():
                 model_dirs[f"{m:g}min {v}"] = out
