@@ -425,6 +425,12 @@ def report(result: dict) -> list[str]:
     if result.get("train_seconds"):
         lines.append("train all wall time, s (nice 15, shared machine): "
                      + ", ".join(f"{n} {t:.0f}" for n, t in result["train_seconds"].items()))
+    recs = result.get("recordings", {})
+    if recs:
+        lines.append("the live daemon's overload while recording (share of IMU samples merged / DMP fixes dropped): "
+                     + ", ".join(f"{seed} {100 * r['status'].get('overload', {}).get('merged_imu', 0) / r['sent']['imu']:.1f}"
+                                 f"/{100 * r['status'].get('overload', {}).get('dropped_dmp', 0) / r['sent']['dmp']:.1f} %"
+                                 for seed, r in recs.items()))
     checks = {seed: s["live_replay_identical"] for seed, s in sessions.items()}
     lines.append(f"replay of the live recordings with the shipped cells equals the poses the daemon published: {checks}")
     return lines
