@@ -29,8 +29,9 @@ an interruption):
    The metrics are ``bench/accuracy.py``'s: position MAE (mm, mean |e| over x, y, z) overall and in
    vision, orientation MAE (deg, both constant rotations fitted out).  The replayed poses are cached
    (``poses/``).  Informative, for every estimator alike: the position MAE from 10 s after the first
-   scored pose ("after 10 s", the start-up transient left out).  The replay of each unseen recording with the shipped cells is checked against the
-   poses the live daemon published (``identical``).
+   scored pose ("after 10 s", the start-up transient left out).  The replay of each unseen recording with
+   the shipped cells is checked against the poses the live
+   daemon published (``identical``).
 4. **report**: a table per model directory (medians over the unseen sessions, and per session), the
    JSON (``--json``) and the curve as a PNG (``--png``).
 
@@ -427,12 +428,15 @@ def report(result: dict) -> list[str]:
                      + ", ".join(f"{n} {t:.0f}" for n, t in result["train_seconds"].items()))
     recs = result.get("recordings", {})
     if recs:
+        def share(r, key, stream):
+            return 100 * r["status"].get("overload", {}).get(key, 0) / r["sent"][stream]
+
         lines.append("the live daemon's overload while recording (share of IMU samples merged / DMP fixes dropped): "
-                     + ", ".join(f"{seed} {100 * r['status'].get('overload', {}).get('merged_imu', 0) / r['sent']['imu']:.1f}"
-                                 f"/{100 * r['status'].get('overload', {}).get('dropped_dmp', 0) / r['sent']['dmp']:.1f} %"
+                     + ", ".join(f"{seed} {share(r, 'merged_imu', 'imu'):.1f}/{share(r, 'dropped_dmp', 'dmp'):.1f} %"
                                  for seed, r in recs.items()))
     checks = {seed: s["live_replay_identical"] for seed, s in sessions.items()}
-    lines.append(f"replay of the live recordings with the shipped cells equals the poses the daemon published: {checks}")
+    lines.append(f"replay of the live recordings with the shipped cells equals the poses the daemon published: "
+                 f"{checks}")
     return lines
 
 
@@ -456,6 +460,10 @@ def plot(result: dict, png: Path) -> None:
                            ("filter", ":", "filter (default engine, no cells)")):
             if n in med:
                 ax.axhline(med[n][k], ls=ls, color="gray" if n == "shipped" else "k", label=lab)
+        if k == "all":
+            for b, ls, col, lab in (("cv", "-.", "tab:red", "constant velocity"),
+                                    ("hold", (0, (1, 3)), "tab:green", "hold newest fix")):
+                ax.axhline(_med([s["baselines"][b][k] for s in sessions]), ls=ls, color=col, label=lab)
         ax.set_xlabel(f"minutes of {FAMILY} recorded (fusiond run --record)")
         ax.set_ylabel(unit)
         ax.set_xscale("log")
