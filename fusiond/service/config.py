@@ -161,8 +161,8 @@ class IngestConfig:
         takes the datagrams of several styluses (a batch) instead of one each.  A wakeup has a
         fixed cost (on a virtual machine, much of a datagram's); this trades it for at most
         ``coalesce_us`` of added latency, and only when datagrams come faster than one every
-        ``2 coalesce_us`` (1 stylus at 200 Hz never waits).  0 turns it off.  Measured in
-        bench/daemon.py (docs/DEPLOY.md, "Ingest").
+        ``2 coalesce_us`` (1 stylus at 200 Hz never waits).  0 turns it off.  Measured:
+        docs/DEPLOY.md, "Ingest: batching and coalescing".
     allow : AllowConfig
         Per-stream sender allowlists.
     """
@@ -172,7 +172,7 @@ class IngestConfig:
     batch_max: int = field(default=4, metadata=check(_positive))
     max_imu_age_ms: float = field(default=5.0, metadata=check(_non_negative))
     drain_max: int = field(default=1024, metadata=check(_positive))
-    coalesce_us: int = field(default=0, metadata=check(_non_negative))
+    coalesce_us: int = field(default=300, metadata=check(_non_negative))
     allow: AllowConfig = AllowConfig()
 
 

@@ -62,7 +62,9 @@ MODEL = {"name": "fake", "sha256": "0" * 64}
 
 def loopback_config(tmp_path, **tables) -> DaemonConfig:
     # merging stale samples (overload) off unless a test asks: the tests send bursts of samples 5 ms apart
-    base = {"ingest": {"listen": "127.0.0.1:0", "max_imu_age_ms": 0}, "publish": {"listen": "127.0.0.1:0"},
+    # and no coalescing wait (the tests' datagrams come in bursts, their batches are asserted)
+    base = {"ingest": {"listen": "127.0.0.1:0", "max_imu_age_ms": 0, "coalesce_us": 0},
+            "publish": {"listen": "127.0.0.1:0"},
             "status": {"socket": str(tmp_path / "status.sock")}}
     for k, v in tables.items():
         base.setdefault(k, {}).update(v)
