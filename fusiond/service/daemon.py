@@ -194,7 +194,8 @@ class Daemon(Publisher, Status, Lifecycle):
         """Record what the core is given: each datagram as received, a merged IMU sample as encoded."""
         rec = self.recorder
         for msg, t in items:
-            data = raw.get(id(msg))
+            e = raw.get(id(msg))
+            data = e[1] if e is not None and e[0] is msg else None
             rec.add((_STREAM[type(msg)], encode(msg) if data is None else data, t, msg.ts))
 
     def _on_ingest_readable(self) -> None:
@@ -229,7 +230,7 @@ class Daemon(Publisher, Status, Lifecycle):
         rec = self.recorder
         raw = {}
         if rec is not None and msg is not None:
-            raw[id(msg)] = data
+            raw[id(msg)] = (msg, data)  # the message kept alive with it: a merged sample made later cannot reuse its id
         batch = None
         kernel = [now if received is None else received] if msg is not None else []
         if self.batch_max > 1:
@@ -258,7 +259,7 @@ class Daemon(Publisher, Status, Lifecycle):
                 m = self._admit(data, addr, t)
                 if m is not None:
                     if rec is not None:
-                        raw[id(m)] = data
+                        raw[id(m)] = (m, data)
                     if batch is None:
                         batch = [] if msg is None else [(msg, now)]
                     batch.append((m, t))

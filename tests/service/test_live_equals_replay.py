@@ -162,3 +162,50 @@ def test_coalesced_wakeups_take_dense_datagrams_together_and_replay_alike(tmp_pa
     res = replay_datagrams(read_datagrams(rec_path), None, fusion_config_from_metadata(meta),
                            limits_from_metadata(meta))
     assert [pose_message(pe, live.seq, live.lat) for pe, live in zip(res.poses, published)] == published
+
+
+def test_samples_merged_under_overload_are_recorded_as_given_and_replay_alike(tmp_path, run, svc, acc):
+    rec_path = tmp_path / "merged.mcap"
+    session = simulate(seed=23, duration_s=1.5, styluses=1)
+    items = [it for it in acc.session_items(session) if it.stream in ("imu", "dmp", "pos")]
+    t_first = items[0].log_time_us
+    bursts: list[list[bytes]] = [[]]
+    for it in items:  # 40 ms of the session per burst
+        k = (it.log_time_us - t_first) // 40_000
+        while len(bursts) <= k:
+            bursts.append([])
+        bursts[k].append(it.data)
+
+    async def body():
+        cfg = svc.loopback_config(tmp_path, ingest={"batch_max": 4, "max_imu_age_ms": 2},
+                                  record={"path": str(rec_path)})
+        d = await svc.start_daemon(cfg, Fusion(FusionConfig(), None))
+        ingest = d.ingest_sock.getsockname()[:2]
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sent = 0
+        try:
+            for burst in bursts:
+                for data in burst:
+                    tx.sendto(data, ingest)
+                sent += len(burst)
+                time.sleep(0.006)  # the loop blocked: the burst waits in the kernel past max_imu_age_ms
+                await asyncio.sleep(0.03)
+            await svc.settle(d, lambda: d.recorder is None or d.ticks > 0, timeout=5.0)
+            await asyncio.sleep(0.2)
+        finally:
+            tx.close()
+            await d.shutdown()
+        return d
+
+    d = run(body())
+    assert d.overload["merged_imu"] > 0  # the overload path ran
+    imu = [protocol.decode(r.data) for r in read_datagrams(rec_path, streams=["imu"])]
+    # each recorded IMU sample is what the core was given: a merged one as encoded, standing for its n samples
+    assert any((m.n or 1) > 1 for m in imu)
+    assert all(b.seq > a.seq for a, b in zip(imu, imu[1:]))
+    published = [protocol.decode(r.data) for r in read_datagrams(rec_path, streams=["pose"])]
+    meta = read_metadata(rec_path)
+    res = replay_datagrams(read_datagrams(rec_path), None, fusion_config_from_metadata(meta),
+                           limits_from_metadata(meta))
+    assert len(published) == d.ticks > 20
+    assert [pose_message(pe, live.seq, live.lat) for pe, live in zip(res.poses, published)] == published
