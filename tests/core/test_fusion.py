@@ -556,3 +556,49 @@ def test_imu_period_is_measured_on_the_sender_clock_while_the_clock_aligner_conv
         fusion.ingest(Imu(0, k, ts, (0.0, 0.0, 9.81), (0.0, 0.0, 0.0), ts + 50), arrival)
     period = fusion.tracker(0).imu_period_us
     assert period == pytest.approx(1000.0, rel=0.01)
+
+
+def test_cascade_with_shipped_cells_gives_the_same_poses_batched_and_one_by_one():
+    """Batches of 2-40 datagrams holding e.g. [pos, imu, ..., pos, dmp], as a loaded daemon takes them: the work the first stereo fix
+    deferred (the cascade's refresh) is due once the IMU tick is in, and must run before the second fix
+    re-anchors, as it does one by one (live under overload, seen 1.46 mm apart before that was so)."""
+    from fusiond import protocol
+    from fusiond.core.cells import load_cells
+    from fusiond.sim import simulate
+
+    sess = simulate(seed=31, duration_s=4.0, styluses=1)
+    items = [(protocol.decode(d.data), d.arrival_us)
+             for d in sorted((d for d in sess.datagrams if d.stream in ("imu", "dmp", "pos")),
+                             key=lambda d: d.arrival_us)]
+    cells = load_cells(None)
+    cfg = FusionConfig(estimator="cascade")
+    from fusiond.core.overload import merge_stale
+
+    # the batches an overloaded daemon forms: everything that waited 20-60 ms, its stale IMU samples merged
+    rng = np.random.default_rng(4)
+    batches, k = [], 0
+    while k < len(items):
+        end = items[k][1] + int(rng.integers(20_000, 60_000))
+        j = k
+        while j < len(items) and items[j][1] < end:
+            j += 1
+        batches.append(merge_stale(items[k:max(j, k + 1)], 5000, end)[0])
+        k = max(j, k + 1)
+    flat = [it for b in batches for it in b]
+    def pos_after_imu(b) -> bool:
+        kinds = [type(m).__name__ for m, _ in b]
+        return "Imu" in kinds and "Pos" in kinds[kinds.index("Imu"):]
+
+    assert any((m.n or 1) > 1 for m, _ in flat) and sum(map(pos_after_imu, batches)) > 5
+    ref = Fusion(cfg, cells)
+    one_by_one = []
+    for msg, t in flat:
+        one_by_one += ref.ingest(msg, t)
+        ref.settle()
+    fusion = Fusion(cfg, cells)
+    batched = []
+    for b in batches:
+        batched += fusion.ingest_many(b)
+        fusion.settle()
+    assert fusion.tracker(0).counts["refreshes"] > 20
+    assert len(batched) == len(one_by_one) > 50 and batched == one_by_one  # every field of every pose
