@@ -565,8 +565,8 @@ def main(args: argparse.Namespace) -> int:
         print("  ingest per stream: " + ", ".join(
             f"{k} {src.get(k, {}).get('packets', 0)} packets" for k in ("imu", "dmp", "pos")))
         reason = status.get("state_reason")
-        if reason and reason.startswith("no sensor data"):
-            reason += " (the demo's senders stop at its end)"
+        if reason and (reason.startswith("no sensor data") or "no IMU sample for" in reason):
+            reason += "; expected: the demo's senders stop at its end"  # data that stopped, not a fault
         print(f"  daemon (read after the simulator stopped): state {status.get('state')}"
               + (f" ({reason})" if reason else "")
               + f", ticks {status.get('ticks')}, published {status.get('published')}, "
