@@ -315,8 +315,7 @@ class Tracker:
 
     def on_dmp(self, msg, arrival_us: int) -> None:
         """Ingest one DMP orientation (an orientation fix); with ``defer_fix_work``, after the next pose."""
-        if self.work and self.work[0].after < self.counts["imu_packets"]:
-            self.settle()  # work already due (batched: not settled since the last tick) runs first, as one by one
+        self.settle()  # work already due (batched: not settled since the last tick) runs first, as one by one
         if self._defer:
             self._defer_work(Deferred(self.counts["imu_packets"], "dmp", msg, arrival_us))
         else:
@@ -328,8 +327,7 @@ class Tracker:
         The filter engine's stereo datagrams are deferred like DMP ones (their rewind runs
         after the next pose); the cascade's re-anchor at once (their refresh is deferred).
         """
-        if self.work and self.work[0].after < self.counts["imu_packets"]:
-            self.settle()  # work already due (batched: not settled since the last tick) runs first, as one by one
+        self.settle()  # work already due (batched: not settled since the last tick) runs first, as one by one
         if self._defer and self.cfg.estimator != "cascade":
             self._defer_work(Deferred(self.counts["imu_packets"], "pos", msg, arrival_us))
         else:
