@@ -27,6 +27,26 @@ def _state(seed: int) -> E.Estimator:
     return est
 
 
+def _sensor_messages(sess) -> list:
+    """A simulated session's sensor datagrams, decoded, with their arrivals, in arrival order."""
+    from fusiond import protocol
+
+    items = sorted((d for d in sess.datagrams if d.stream in ("imu", "dmp", "pos")), key=lambda d: d.arrival_us)
+    return [(protocol.decode(d.data), d.arrival_us) for d in items]
+
+
+def _filter_poses(msgs) -> list:
+    """The default filter's poses, one datagram at a time, settled after each (as the daemon and replay do)."""
+    from fusiond.core.fusion import Fusion, FusionConfig
+
+    fusion = Fusion(FusionConfig(), None)
+    out = []
+    for msg, t in msgs:
+        out += fusion.ingest(msg, t)
+        fusion.settle()
+    return out
+
+
 def _twin(est: E.Estimator) -> E.Estimator:
     e2 = E.Estimator(E.NoiseModel(), (0.0, 0.0, -90.0), 0.3, est.gate)
     e2.restore(est.snapshot())
@@ -76,21 +96,12 @@ def test_compiled_kernel_rejects_wrong_arrays_by_name():
 
 
 def test_a_session_gives_the_same_poses_compiled_and_pure_python(monkeypatch):
-    from fusiond import protocol
-    from fusiond.core.fusion import Fusion, FusionConfig
     from fusiond.sim import simulate
 
-    sess = simulate(seed=3, duration_s=4.0)
-    items = sorted((d for d in sess.datagrams if d.stream in ("imu", "dmp", "pos")), key=lambda d: d.arrival_us)
-    msgs = [(protocol.decode(d.data), d.arrival_us) for d in items]
+    msgs = _sensor_messages(simulate(seed=3, duration_s=4.0))
 
     def run():
-        fusion = Fusion(FusionConfig(), None)
-        out = []
-        for msg, t in msgs:
-            out += fusion.ingest(msg, t)
-            fusion.settle()
-        return np.array([list(p.p) + list(p.q) for p in out])
+        return np.array([list(p.p) + list(p.q) for p in _filter_poses(msgs)])
 
     compiled = run()
     monkeypatch.setattr(E, "_ekf", None)
@@ -194,24 +205,11 @@ def test_compiled_strapdown_span_equals_steps_one_by_one(seed):
 
 @pytest.mark.parametrize("rate", [200, 1000])
 def test_span_rewinds_give_the_same_poses_as_tick_by_tick_rewinds(monkeypatch, rate):
-    from fusiond import protocol
-    from fusiond.core.fusion import Fusion, FusionConfig
     from fusiond.core.timeline import Timeline
     from fusiond.sim import SimConfig, simulate
 
-    sess = simulate(seed=5, duration_s=3.0, config=SimConfig(imu_rate_hz=rate))
-    items = sorted((d for d in sess.datagrams if d.stream in ("imu", "dmp", "pos")), key=lambda d: d.arrival_us)
-    msgs = [(protocol.decode(d.data), d.arrival_us) for d in items]
-
-    def run():
-        fusion = Fusion(FusionConfig(), None)
-        out = []
-        for msg, t in msgs:
-            out += fusion.ingest(msg, t)
-            fusion.settle()
-        return out
-
-    spans = run()
+    msgs = _sensor_messages(simulate(seed=5, duration_s=3.0, config=SimConfig(imu_rate_hz=rate)))
+    spans = _filter_poses(msgs)
     monkeypatch.setattr(Timeline, "span_rewinds", False)
-    one_by_one = run()
+    one_by_one = _filter_poses(msgs)
     assert len(spans) > rate * 2 and spans == one_by_one  # every field of every pose (PoseEstimate equality)

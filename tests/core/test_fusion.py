@@ -590,11 +590,7 @@ def test_cascade_with_shipped_cells_gives_the_same_poses_batched_and_one_by_one(
         return "Imu" in kinds and "Pos" in kinds[kinds.index("Imu"):]
 
     assert any((m.n or 1) > 1 for m, _ in flat) and sum(map(pos_after_imu, batches)) > 5
-    ref = Fusion(cfg, cells)
-    one_by_one = []
-    for msg, t in flat:
-        one_by_one += ref.ingest(msg, t)
-        ref.settle()
+    one_by_one = run_settled(Fusion(cfg, cells), flat)
     fusion = Fusion(cfg, cells)
     batched = []
     for b in batches:
