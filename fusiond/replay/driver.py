@@ -185,21 +185,18 @@ def replay(path: str | Path, model_dir: str | Path | None = None, fusion_config=
         metadata = read_metadata(path)
     except RecordingError as exc:
         raise ReplayError(str(exc)) from None
+    def recorded(what: str, parse):
+        try:
+            return parse(metadata)
+        except (ValueError, TypeError) as exc:
+            raise ReplayError(f"{path}: recorded {what} cannot be used: {exc}") from None
+
     if fusion_config is None:
-        try:
-            fusion_config = fusion_config_from_metadata(metadata)
-        except (ValueError, TypeError) as exc:
-            raise ReplayError(f"{path}: recorded fusion_config cannot be used: {exc}") from None
+        fusion_config = recorded("fusion_config", fusion_config_from_metadata)
     if clock_config is None:
-        try:
-            clock_config = clock_config_from_metadata(metadata)
-        except (ValueError, TypeError) as exc:
-            raise ReplayError(f"{path}: recorded clock_config cannot be used: {exc}") from None
+        clock_config = recorded("clock_config", clock_config_from_metadata)
     if limits is None:
-        try:
-            limits = limits_from_metadata(metadata)
-        except (ValueError, TypeError) as exc:
-            raise ReplayError(f"{path}: recorded limits cannot be used: {exc}") from None
+        limits = recorded("limits", limits_from_metadata)
     if cells is None:
         from fusiond.core.cells import load_cells
 
