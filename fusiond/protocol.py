@@ -93,7 +93,9 @@ DEFAULT_LIMITS = Limits()
 
 # The datagram types below are never changed once made, yet not ``frozen``: a frozen slotted
 # dataclass's __init__ sets each field through object.__setattr__, about 4x the cost of a plain
-# one (9 against 2 us for an 11-field pose on the 2-core Xeon), paid per datagram on the tick path.
+# one (9 against 2 us for an 11-field pose on the 2-core Xeon, timeit in one process), paid per datagram
+# on the tick path.  Rerun: python -m timeit -s "from fusiond.core.poses import PoseEstimate as P"
+# "P(0, 0, 0, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, 0)", beside the same with frozen=True.
 # ``unsafe_hash`` keeps them hashable as the frozen ones were.
 _NOT_FROZEN = True
 
