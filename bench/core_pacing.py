@@ -4,10 +4,10 @@
 The live daemon sleeps between datagrams (5 ms between IMU samples at 200 Hz)
 and wakes to cold caches; a replay loop runs the same code back to back.  This
 script runs one simulated session (default ``FusionConfig``, or ``--set`` overrides; the
-filter needs no models, the cascade the shipped ones)
-through ``Fusion.ingest`` + ``Fusion.settle`` twice: as fast as possible, and
-paced at the datagrams' arrival times (sleeping in between, as the daemon
-does), and prints the median and p99 of ``ingest`` per stream and of the
+filter needs no models, the cascade the shipped ones) through the daemon's own path,
+:class:`fusiond.core.driver.Driver` (the datagram's bytes decoded, classified and ingested, then
+``settle``), twice: as fast as possible, and paced at the datagrams' arrival times (sleeping in
+between, as the daemon does), and prints the median and p99 of decode + ingest per stream and of the
 ``settle`` calls that had deferred work to do.
 
 Usage::
@@ -28,8 +28,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fusiond import protocol  # noqa: E402
 from fusiond.core.cells import load_cells  # noqa: E402
+from fusiond.core.driver import Driver  # noqa: E402
 from fusiond.core.fusion import Fusion, FusionConfig  # noqa: E402
 from fusiond.sim import simulate  # noqa: E402
 
@@ -38,27 +38,36 @@ CONFIG = FusionConfig()  # main() applies --set
 
 
 def run(items, cells, paced: bool) -> dict:
-    """Per-stream ingest times and settle-with-work times (us) of one pass."""
+    """Per-stream decode + ingest times and settle-with-work times (us) of one pass.
+
+    ``items`` are ``(stream, datagram bytes, arrival_us)`` in arrival order.
+    """
     fusion = Fusion(CONFIG, cells)
+    driver = Driver(fusion)
     times = {s: [] for s in STREAMS}
     times["settle (with work)"] = []
     clock = time.perf_counter_ns
     t_start = time.perf_counter()
     first = items[0][2]
-    for stream, msg, arrival in items:
+    for stream, data, arrival in items:
         if paced:
             lag = (arrival - first) / 1e6 - (time.perf_counter() - t_start)
             if lag > 0:
                 time.sleep(lag)
         t0 = clock()
-        fusion.ingest(msg, arrival)
+        msg = driver.admit(data)
+        if msg is not None:
+            driver.ingest([(msg, arrival)])
         t1 = clock()
         work = any(tr.work for tr in (fusion.tracker(d) for d in fusion.devs))
-        fusion.settle()
+        driver.settle()
         t2 = clock()
         times[stream].append((t1 - t0) / 1e3)
         if work:
             times["settle (with work)"].append((t2 - t1) / 1e3)
+    refused = {k: v for k, v in driver.rejected.items() if v}
+    if refused:  # a simulated session should decode whole; say so rather than time a shorter run
+        print(f"  (the driver refused datagrams: {refused})")
     return times
 
 
@@ -78,7 +87,7 @@ def main(argv=None) -> int:
     from fusiond.sim import SimConfig
 
     sess = simulate(seed=args.seed, duration_s=args.duration, config=SimConfig(imu_rate_hz=args.rate))
-    items = [(d.stream, protocol.decode(d.data), d.arrival_us) for d in session_datagrams(sess)]
+    items = [(d.stream, d.data, d.arrival_us) for d in session_datagrams(sess)]
     cells = load_cells(args.model) if CONFIG.estimator != "filter" or CONFIG.residual_cells else None
     run(items[:2000], cells, paced=False)  # warm-up
     for paced in (False, True):
