@@ -14,6 +14,8 @@ $(STAMP): pyproject.toml setup.py fusiond/core/_ekf.c
 	@# torch first and pinned: an unpinned torch would pull a CUDA build of several GB
 	$(PY) -m pip install --quiet torch==2.13.0
 	$(PY) -m pip install --quiet -e '.[train,stereo,serial,test,foxglove]'
+	@# the bytecode cache, as an install writes it (docs/DEPLOY.md): start-up without it compiles every module
+	$(PY) -m compileall -q fusiond stereo >/dev/null
 	@touch $(STAMP)
 
 venv: $(STAMP)

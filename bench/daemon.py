@@ -93,6 +93,19 @@ def cpu_model() -> str:
     return platform.processor() or "unknown CPU"
 
 
+def _compile_bytecode() -> None:
+    """Write the package's bytecode cache first, as an install does (docs/DEPLOY.md, step 2).
+
+    Without it every daemon start compiles its ~30 modules from source (0.2-0.3 s on the 2-core Xeon), and
+    with ``PYTHONDONTWRITEBYTECODE`` set, or a source tree the service cannot write, it does so at every start:
+    the start-up figure would measure the compiler, not the daemon.
+    """
+    import compileall
+
+    for pkg in ("fusiond", "stereo"):
+        compileall.compile_dir(str(ROOT / pkg), quiet=1)
+
+
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -434,6 +447,7 @@ def main() -> int:
                     help="compare fusiond with the live view on (one Foxglove client connected) against off, "
                          "instead of fusiond against its floor")
     args = ap.parse_args()
+    _compile_bytecode()
     rt = _realtime(20)  # the receiver thread outranks the daemon and the hogs (the sender child: nice -20)
     if args.foxglove:
         return main_foxglove(args)

@@ -30,6 +30,29 @@ STATUS_LINE_S = 5.0  # sd_notify STATUS= refresh
 _time_ns = time.time_ns
 
 
+def _modules_without_bytecode() -> list[str]:
+    """The loaded ``fusiond``/``stereo`` modules whose ``__pycache__`` file is missing or older than the source.
+
+    Such a module was compiled from source at import: a service whose source tree it cannot write
+    (``ProtectSystem=strict``, another owner) or run with ``PYTHONDONTWRITEBYTECODE`` pays that at every start.
+    """
+    import importlib.util
+    import sys
+
+    out = []
+    for name, mod in list(sys.modules.items()):
+        src = getattr(mod, "__file__", None)
+        if name.partition(".")[0] not in ("fusiond", "stereo") or not src or not src.endswith(".py"):
+            continue
+        try:
+            if os.stat(importlib.util.cache_from_source(src)).st_mtime >= os.stat(src).st_mtime:
+                continue
+        except OSError:
+            pass
+        out.append(name)
+    return sorted(out)
+
+
 class Lifecycle:
     """Start, serve, reload and stop the daemon."""
 
@@ -142,6 +165,12 @@ class Lifecycle:
         self.notifier.ready(self._status_line())
         log.info("ready: status on %s, watchdog %s", self.status_path,
                  f"every {self.notifier.ping_every_us / 1e6:g} s" if self.notifier.ping_every_us else "off")
+        uncached = _modules_without_bytecode()
+        if uncached:
+            log.warning("%d of the daemon's modules had no bytecode cache and were compiled at start-up (e.g. %s), "
+                        "which slows every start by a few tenths of a second; write the cache once with "
+                        "`python -m compileall -q %s` (docs/DEPLOY.md, Install)", len(uncached), uncached[0],
+                        os.path.dirname(os.path.dirname(fusiond.__file__)))
 
     def _recording_metadata(self) -> dict[str, str]:
         """What a replay needs to reproduce this run: model, fusion config, clock alignment config, decode limits."""
