@@ -110,7 +110,8 @@ _U32 = 0xFFFFFFFF
 _HALF_U32 = 1 << 31
 _PERIOD_MEAN_N = 20  # IMU steps averaged for the first period estimate; an EMA follows
 _SEQ_KEEP = 16  # recent fix seqs kept per source (duplicate detection)
-_SUBSTEP_US = 5000  # a merged sample's internal ticks integrate at most this much (the 200 Hz step)
+_SUBSTEP_US = 5000  # a merged sample's internal ticks integrate at most this much (the 200 Hz step) ...
+_MAX_SUBSTEPS = 4  # ... up to this many internal ticks: past that, longer ones (a tick's cost stays bounded)
 _WORK_MAX = 64  # deferred items at most (IMU stream stopped): beyond, the oldest runs at once
 _EVENTS_MAX = 64  # restart events kept until the shell takes them (replay never does)
 _DMP_FOLLOW = 16  # DMP datagrams after an IMU restart checked for its clock restart (those queued before come first)
@@ -573,11 +574,17 @@ class Tracker:
     def _substeps(self, step: int, t: int, a, g) -> int:
         """Run the ``step`` samples a merged one stands for but the last chunk as internal ticks of its means.
 
-        Each internal tick integrates at most ``_SUBSTEP_US`` of samples (one period at 200 Hz, five at
-        1 kHz), so the attitude moves on between them; returns the samples left to the published tick.
+        Each internal tick integrates ``_SUBSTEP_US`` of samples (one period at 200 Hz, five at 1 kHz), so
+        the attitude moves on between them; returns the samples left to the published tick.  A step longer
+        than ``_MAX_SUBSTEPS + 1`` such chunks runs as ``_MAX_SUBSTEPS`` internal ticks of ``ceil(step /
+        (_MAX_SUBSTEPS + 1))`` samples and the published one: a merged sample exists because the core is
+        behind, and internal ticks in proportion to the backlog would make the next wakeup's backlog longer
+        still (under a core twice too slow, wakeups of 150-350 ms merging ~900 samples, poses 1 s old).
         """
         t0 = self.t_last
         chunk = max(1, int(_SUBSTEP_US / self.period))
+        if step > (_MAX_SUBSTEPS + 1) * chunk:
+            chunk = -(-step // (_MAX_SUBSTEPS + 1))  # ceil(step / (_MAX_SUBSTEPS + 1))
         done = 0
         while step - done > chunk:
             done += chunk

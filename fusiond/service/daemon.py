@@ -221,18 +221,23 @@ class Daemon(Publisher, Status, Lifecycle):
     def _on_sensor_datagram(self, data: bytes, addr, received: int | None = None) -> None:
         """One ingest datagram (that reached the host at ``received``, us), with those waiting behind it.
 
-        The core gets each datagram's arrival as the time it is read (one clock read per
-        datagram: what the clock alignment is tuned on); the kernel's receive time only
-        decides whether a stylus is behind (graceful overload).
+        The core gets each datagram's arrival as the kernel's receive time (SO_TIMESTAMPNS), the
+        time it is read only where the kernel gives none.  The two differ by the time a datagram
+        waited in the socket: tens of microseconds when the loop keeps up, up to the whole backlog
+        when it does not; the clock alignment (a lower hull of arrival - stamp) must not see that
+        wait, or a backlog that grows reads as clock drift (under overload the alignment ran to its
+        2000 ppm bound and reset every few seconds).  The receive time also decides whether a stylus
+        is behind (graceful overload).
         """
-        now = _time_ns() // 1000  # arrival on the daemon clock, us: read once per datagram
+        now = _time_ns() // 1000  # the daemon clock, us
+        if received is not None:
+            now = received  # arrival: when it reached the host
         msg = self._admit(data, addr, now)
         rec = self.recorder
         raw = {}
         if rec is not None and msg is not None:
             raw[id(msg)] = (msg, data)  # the message kept alive with it: a merged sample made later cannot reuse its id
         batch = None
-        kernel = [now if received is None else received] if msg is not None else []
         if self.batch_max > 1:
             # Datagrams already waiting in the kernel (the loop fell behind, or several
             # styluses ticked together) are taken now and run through the core as one
@@ -255,7 +260,9 @@ class Daemon(Publisher, Status, Lifecycle):
                 taken += 1
                 if taken == limit and self.max_age_us:
                     limit = self.drain_max - 1  # full: drain what waits (bounded), then shed
-                t = _time_ns() // 1000
+                t = _kernel_us(anc, None)  # when it reached the host (SO_TIMESTAMPNS)
+                if t is None:
+                    t = _time_ns() // 1000
                 m = self._admit(data, addr, t)
                 if m is not None:
                     if rec is not None:
@@ -263,11 +270,10 @@ class Daemon(Publisher, Status, Lifecycle):
                     if batch is None:
                         batch = [] if msg is None else [(msg, now)]
                     batch.append((m, t))
-                    kernel.append(_kernel_us(anc, t))  # when it reached the host (SO_TIMESTAMPNS)
             self._drained = drained
             if batch is not None and taken >= self.batch_max - 1 and self.max_age_us:
                 n_in = len(batch)
-                batch, merged, dropped = merge_stale(batch, self.max_age_us, _time_ns() // 1000, kernel)
+                batch, merged, dropped = merge_stale(batch, self.max_age_us, _time_ns() // 1000)
                 self.overload["backlog_max"] = max(self.overload["backlog_max"], n_in)
                 if merged or dropped:
                     self._overloaded(merged, dropped)

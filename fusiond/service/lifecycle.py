@@ -13,6 +13,7 @@ import os
 import signal
 import socket
 import stat
+import sys
 import time
 
 import fusiond
@@ -37,7 +38,6 @@ def _modules_without_bytecode() -> list[str]:
     (``ProtectSystem=strict``, another owner) or run with ``PYTHONDONTWRITEBYTECODE`` pays that at every start.
     """
     import importlib.util
-    import sys
 
     out = []
     for name, mod in list(sys.modules.items()):
@@ -170,7 +170,8 @@ class Lifecycle:
             log.warning("%d of the daemon's modules had no bytecode cache and were compiled at start-up (e.g. %s), "
                         "which slows every start by a few tenths of a second; write the cache once with "
                         "`python -m compileall -q %s` (docs/DEPLOY.md, Install)", len(uncached), uncached[0],
-                        os.path.dirname(os.path.dirname(fusiond.__file__)))
+                        " ".join(sorted({os.path.dirname(sys.modules[m.partition(".")[0]].__file__)
+                                         for m in uncached})))
 
     def _recording_metadata(self) -> dict[str, str]:
         """What a replay needs to reproduce this run: model, fusion config, clock alignment config, decode limits."""

@@ -91,7 +91,9 @@ def test_the_clock_alignment_a_live_run_used_is_recorded_and_replayed(tmp_path, 
     from fusiond.replay import clock_config_from_metadata, replay
 
     rec_path = tmp_path / "live.mcap"
-    clock = ClockConfig(window_s=2.0, ready_samples=40, jump_count=7)  # not the defaults: replay must use these
+    # not the defaults: replay must use these.  The datagrams go in bursts, far faster than real time, so the
+    # drift estimate runs into its bound: a bound other than the default's moves every stamp
+    clock = ClockConfig(window_s=2.0, ready_samples=40, jump_count=7, max_drift_ppm=500.0)
     session = simulate(seed=22, duration_s=1.2, styluses=1)
 
     async def body():
