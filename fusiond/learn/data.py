@@ -4,9 +4,9 @@ One target at a time (``"orientation"`` or ``"position"``).  For each
 recording and stylus:
 
 1. **Clocks.**  Every stream's ``ts`` is mapped onto the daemon clock with
-   :func:`fusiond.core.clock.fit_clock`, fitted on that stream's own
+   :func:`fusiond.core.clock_fit.fit_clock`, fitted on that stream's own
    ``tx`` (``ts`` where absent) against its arrivals (a sender clock jump
-   splits the fit into segments, see :func:`fusiond.core.clock.fit_clock`).  IMU and DMP come from the
+   splits the fit into segments, see :func:`fusiond.core.clock_fit.fit_clock`).  IMU and DMP come from the
    inertial controller's clock, ``pos`` from the visual controller's.
 2. **IMU series.**  Samples sorted by mapped time, duplicates (same ``seq``
    and ``ts``) dropped, the first ``samples`` kept.  A *gap* sits before sample ``j``
@@ -62,7 +62,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline, make_smoothing_spline
 from scipy.spatial.transform import Rotation, RotationSpline
 
-from fusiond.core.clock import fit_clock
+from fusiond.core.clock_fit import fit_clock
 from fusiond.shared import sha256_file as file_sha256  # noqa: F401  (this module's name for it)
 from fusiond.shared import wrap180_array as wrap_deg  # noqa: F401  (the one angle wrap, [-180, 180))
 

@@ -10,7 +10,7 @@ Estimate, per stylus series (the same estimator the daemon runs online,
 time order with no forgetting):
 
 1. Both streams' ``ts`` are mapped onto the daemon clock (the dataset's clock
-   fit, :func:`fusiond.core.clock.fit_clock` on ``tx`` against ``arrival``).
+   fit, :func:`fusiond.core.clock_fit.fit_clock` on ``tx`` against ``arrival``).
 2. The raw gyro is integrated, ``G(t) = sum (g_{j-1} + g_j) dt_j / 2`` (rad,
    body frame, trapezoid per IMU step).
 3. For every 5th DMP fix, the body-frame rotation over the last 5 fix
@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from fusiond.core.clock import fit_clock
+from fusiond.core.clock_fit import fit_clock
 
 __all__ = ["DEFAULT_GYRO_DELAY_MS", "estimate_dmp_lag_us", "dmp_shift_us", "shift_dmp_stamps"]
 

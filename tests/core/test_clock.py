@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fusiond.core.clock import ClockAligner, ClockConfig, fit_clock
+from fusiond.core.clock import ClockAligner, ClockConfig
+from fusiond.core.clock_fit import fit_clock
 
 T0 = 1_700_000_000_000_000  # daemon clock at the start, us
 MIN_DELAY = 300  # us, constant part of the latency (not separable from the offset)

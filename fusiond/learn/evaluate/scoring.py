@@ -67,7 +67,7 @@ def baseline_predictions(windows, target: str, m: int, n: int, dt: float, init: 
 
 def _mapped_times(stream: dict) -> np.ndarray:
     """A stream's sample instants on the daemon clock (the same clock fit :mod:`fusiond.learn.data` uses)."""
-    from fusiond.core.clock import fit_clock
+    from fusiond.core.clock_fit import fit_clock
 
     fit = fit_clock(stream["tx"], stream["arrival"])
     return np.asarray(fit.to_local(stream["ts"], index=np.arange(stream["ts"].size)), dtype=np.int64)
