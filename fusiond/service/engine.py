@@ -152,7 +152,7 @@ def filter_model_info(fcfg) -> dict:
     import dataclasses
     import hashlib
 
-    from fusiond.core.estimator import NoiseModel
+    from fusiond.core.noise import NoiseModel
 
     blob = json.dumps({"fusion": fcfg.to_dict(), "noise": dataclasses.asdict(NoiseModel())}, sort_keys=True)
     return {"name": "filter", "sha256": hashlib.sha256(blob.encode()).hexdigest(), "estimator": "filter"}

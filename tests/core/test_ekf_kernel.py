@@ -8,6 +8,7 @@ import pytest
 
 from fusiond.core import estimator as E
 from fusiond.core import poses as Q
+from fusiond.core.noise import NoiseModel
 
 _ekf = E._ekf
 pytestmark = pytest.mark.skipif(_ekf is None, reason="the compiled kernel is not built (setup.py); test_estimator checks it is where it can be")
@@ -16,7 +17,7 @@ pytestmark = pytest.mark.skipif(_ekf is None, reason="the compiled kernel is not
 def _state(seed: int) -> E.Estimator:
     """An estimator with a non-zero calibration, a turning and accelerating step, and a full covariance."""
     rng = np.random.default_rng(seed)
-    est = E.Estimator(E.NoiseModel(), (1.0, -2.0, -90.0), 0.3, 16.27)
+    est = E.Estimator(NoiseModel(), (1.0, -2.0, -90.0), 0.3, 16.27)
     est.start(Q.qexp(*rng.normal(size=3)), tuple(rng.normal(size=3) * 10), tuple(rng.normal(size=3) * 50),
               (0.5, -1.0, 9.6), (0.3, -0.2, 0.5))
     for k in range(E.N_ERR - 3):
@@ -48,7 +49,7 @@ def _filter_poses(msgs) -> list:
 
 
 def _twin(est: E.Estimator) -> E.Estimator:
-    e2 = E.Estimator(E.NoiseModel(), (0.0, 0.0, -90.0), 0.3, est.gate)
+    e2 = E.Estimator(NoiseModel(), (0.0, 0.0, -90.0), 0.3, est.gate)
     e2.restore(est.snapshot())
     return e2
 

@@ -10,6 +10,7 @@ import pytest
 
 from fusiond.core import estimator as E
 from fusiond.core import poses as Q
+from fusiond.core.noise import NoiseModel
 from fusiond.core.timeline import APPLIED, ORI, PENDING, POS, REJECTED, TOO_OLD, Timeline
 
 F_B = (0.8, -1.2, 9.5)  # m/s^2, body
@@ -18,7 +19,7 @@ G_B = (1.0, -2.0, 3.0)  # rad/s, body
 
 def _estimator(gate: float = 0.0) -> E.Estimator:
     rng = np.random.default_rng(1)
-    est = E.Estimator(E.NoiseModel(), (1.0, -2.0, -90.0), 0.3, gate)
+    est = E.Estimator(NoiseModel(), (1.0, -2.0, -90.0), 0.3, gate)
     est.start(Q.qexp(0.2, -0.3, 0.5), (1.0, 2.0, 20.0), (50.0, -30.0, 10.0), (0.5, -1.0, 9.6), (0.3, -0.2, 0.5))
     for k in range(E.N_ERR - 3):  # a calibration that is not zero, so every Jacobian block is exercised
         est.m[4 + k] += rng.normal() * 0.01
@@ -29,7 +30,7 @@ def _estimator(gate: float = 0.0) -> E.Estimator:
 
 
 def _copy(est: E.Estimator, dx=None) -> E.Estimator:
-    e2 = E.Estimator(E.NoiseModel(), (0.0, 0.0, -90.0), 0.3, est.gate)
+    e2 = E.Estimator(NoiseModel(), (0.0, 0.0, -90.0), 0.3, est.gate)
     e2.restore(est.snapshot())
     if dx is not None:
         e2._inject(np.asarray(dx, dtype=float))
@@ -130,7 +131,7 @@ def test_covariance_step_matches_the_mean_propagated_from_perturbed_states():
 
 
 def test_start_ties_the_accelerometer_position_to_the_lever_arm():
-    est = E.Estimator(E.NoiseModel(), (0.0, 0.0, -90.0), 0.3, 0.0)
+    est = E.Estimator(NoiseModel(), (0.0, 0.0, -90.0), 0.3, 0.0)
     est.start((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 20.0), (0.0, 0.0, 0.0), (0.0, 0.0, 9.8), (0.0, 0.0, 0.0))
     P = est.P
     # tip = p + R r is known to pos0; p alone is as uncertain as the lever arm (40 mm along the stylus)
@@ -138,7 +139,7 @@ def test_start_ties_the_accelerometer_position_to_the_lever_arm():
     J[:, E.XP] = np.eye(3)
     J[:, E.XLR] = np.eye(3)
     tip_sd = np.sqrt(np.diag(J @ P @ J.T))
-    assert np.all(tip_sd < 1.5 * E.NoiseModel().pos0_mm)
+    assert np.all(tip_sd < 1.5 * NoiseModel().pos0_mm)
     assert math.sqrt(P[5, 5]) > 30.0  # z of the accelerometer
 
 
@@ -165,7 +166,7 @@ def test_outlier_outside_the_gate_is_rejected_and_changes_nothing():
 
 
 def _timeline(ori_at_newest=False):
-    est = E.Estimator(E.NoiseModel(), (0.0, 0.0, -90.0), 0.3, 16.27)
+    est = E.Estimator(NoiseModel(), (0.0, 0.0, -90.0), 0.3, 16.27)
     est.start((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 20.0), (0.0, 0.0, 0.0), (0.0, 0.0, 9.80665), (0.0, 0.0, 0.0))
     tl = Timeline(est, 200, 10_000, ori_at_newest=ori_at_newest)
     tl.start(0)
