@@ -11,7 +11,8 @@ short history.
 
 The per-stylus rules (states, the paper's four cases per IMU tick, fixes
 placed by sample time, gap / duplicate handling) are in
-:mod:`fusiond.core.tracker`; the rewind in :mod:`fusiond.core.history`.
+:mod:`fusiond.core.tracker` (the fixes: :mod:`fusiond.core.fix_intake`; controller
+restarts: :mod:`fusiond.core.restarts`); the rewind in :mod:`fusiond.core.history`.
 
 Fix work off the tick path (``FusionConfig.defer_fix_work``, the default):
 a DMP datagram, and the whole-cascade refresh a stereo fix triggers, are
@@ -30,7 +31,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from fusiond.core.clock import ClockConfig
-from fusiond.core.tracker import DEGRADED, INITIALIZING, TICK, TRACKING, PoseEstimate, Tracker, run_ticks
+from fusiond.core.states import DEGRADED, INITIALIZING, TRACKING
+from fusiond.core.tracker import TICK, PoseEstimate, Tracker, run_ticks
 from fusiond.protocol import Dmp, Imu, Pos
 from fusiond.validate import boolean, check, check_fields, finite_vector, integer, number, one_of, require
 
@@ -66,7 +68,7 @@ class FusionConfig:
         restart (re-initialise); closer behind, a late packet (dropped).  A DMP
         or stereo ``seq`` this far behind is a restart of its controller too;
         either way the source's clock is re-aligned at once when it jumped
-        (:mod:`fusiond.core.tracker`, *Controller restarts*).
+        (:mod:`fusiond.core.restarts`).
     estimator : str
         ``"filter"``: the physics-first strapdown Kalman filter
         (:mod:`fusiond.core.estimator`, :mod:`fusiond.core.filter_engine`), no cells;
@@ -129,7 +131,7 @@ class FusionConfig:
         cascade's window; 0 disables.
     dmp_lag_estimate : bool
         Estimate the DMP's lag behind the raw gyroscope online
-        (:class:`~fusiond.core.tracker.DmpLagEstimator`) and place every DMP
+        (:class:`~fusiond.core.dmplag.DmpLagEstimator`) and place every DMP
         fix at its stamp minus that lag.  The shipped orientation cell is
         trained on labels moved the same way (tools/train_shipped.py).
     dmp_lag_prior_ms : float

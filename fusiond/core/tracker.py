@@ -1,4 +1,4 @@
-"""One stylus's tracker: stream rules, clocks and fixes by sample time, around a pose engine.
+"""One stylus's tracker: the IMU stream and its ticks, the state and the status, around a pose engine.
 
 A :class:`Tracker` owns everything about one stylus ``dev`` that does not depend on how the
 pose is estimated: a clock aligner per source (imu, dmp, pos), the IMU stream rules, the
@@ -9,6 +9,16 @@ the state and the status.  The pose itself comes from its *engine*:
   the default): the physics-first strapdown Kalman filter;
 * :class:`~fusiond.core.cascade.CascadeEngine` (``estimator="cascade"``, and
   :meth:`FusionConfig.paper`): the paper's cascade-LSTM cells and four-case tick.
+
+This module holds the tracker's IMU side, its state and its status.  Two parts of it are
+written in their own modules, as the classes it is built from (their state is the tracker's,
+set in :meth:`Tracker.__init__`):
+
+* :class:`~fusiond.core.fix_intake.FixIntake`: DMP and stereo datagrams as fixes at their
+  sample instants, duplicates, the deferred fix work (``defer_fix_work``, ``settle``);
+* :class:`~fusiond.core.restarts.Restarts`: controller restarts, told by ``seq`` and the clock.
+
+The state names are :mod:`fusiond.core.states`.
 
 An IMU tick runs in three stages so that :class:`~fusiond.core.fusion.Fusion` can batch the
 cell calls of several styluses (:func:`run_ticks` is the one place the stages are written):
@@ -32,26 +42,13 @@ States
     fix for ``degraded_after_s`` before ``now_us``, so a stylus whose streams went quiet is
     not shown ``tracking``.
 
-Fixes and sample time
----------------------
-Every message is placed at its ``ts`` mapped onto the daemon clock by its source's
-:class:`~fusiond.core.clock.ClockAligner` (fed ``tx`` when present, else ``ts``, with the
-arrival).  A DMP fix's instant is then moved back by the DMP's lag behind the gyro
-(:class:`~fusiond.core.dmplag.DmpLagEstimator`, ``dmp_lag_estimate``) and the gyro's own
-filter delay (``gyro_delay_ms``): the instant of the motion it shows.  The engine places
-each fix at that instant, whether it lies before the newest tick (late: the usual case for
-vision, by rewind) or after it (pending).
-
+Pose flags
+----------
 Pose flags ``m`` (:data:`~fusiond.protocol.M_POS`, :data:`~fusiond.protocol.M_ORI`): a fix
 that took effect since the previous pose of this stylus, at this tick or by a rewind (counted
 in the status as ``applied``); an internal (bridged) tick owes its flags to the next published
 pose.  ``cases`` in the status counts the published poses by these flags
 (:data:`~fusiond.core.poses.CASES`), so late fixes count where they took effect.
-
-With ``defer_fix_work`` a DMP datagram (and, for the filter, a stereo datagram; for the
-cascade, the refresh a stereo fix triggers) is handled after the pose of the stylus's next
-IMU datagram (:meth:`Tracker.settle`), off the path from an IMU datagram's arrival to its
-pose.
 
 IMU stream rules
 ----------------
@@ -66,76 +63,32 @@ unless it departs from the previous tick + seq step * period by more than ``time
 sender clock jump the aligner has not yet re-converged on): then the expected time is used
 (``imu_time_fixups``), for at most ~1.5 s in a row (of samples at the measured period).
 
-Controller restarts
--------------------
-A source whose ``seq`` falls more than ``restart_seq_back`` behind its newest is a restarted
-controller (a reboot: its sequence numbers start again); so is an IMU whose ``seq`` leaps
-ahead further than a bridgeable gap while its clock jumps out of the aligner's envelope (the
-track re-initialises either way; the clock must not keep mapping the old one).  A fix source
-whose ``seq`` leaps ahead is left to the aligner's own jump detection (``jump_count``
-packets).  Its clock is re-aligned at once when
-the packet lies outside that clock's envelope (the controller's clock restarted too:
-:meth:`~fusiond.core.clock.ClockAligner.realign`), instead of after the aligner's run of
-``jump_count`` out-of-envelope packets, during which every fix would be mapped to a wrong
-instant.  An IMU restart re-initialises the stylus (its state integrated a stream that
-broke off); a DMP or stereo restart keeps the track.  Each restart is counted per source
-(``restarts`` in the status) and reported as an event (:attr:`Tracker.events`: the shell
-logs them).
+That restart, and an IMU ``seq`` leaping ahead while its clock jumps out of the aligner's
+envelope, are controller restarts (:mod:`fusiond.core.restarts`).
 """
 
 from __future__ import annotations
-
-import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from fusiond.core.buffers import RecentFixes
 from fusiond.core.clock import ClockAligner
 from fusiond.core.dmplag import DmpLagEstimator
+from fusiond.core.fix_intake import Deferred, FixIntake
 from fusiond.core.poses import CASES, PoseEstimate, cases_of, ypr_to_quat  # noqa: F401 (ypr_to_quat re-exported)
-from fusiond.protocol import M_ORI, M_POS, quat_to_ypr_deg
+from fusiond.core.restarts import HALF_U32, U32, Restarts
+from fusiond.core.states import DEGRADED, INITIALIZING, TRACKING
+from fusiond.protocol import M_ORI, M_POS
 
-__all__ = ["Tracker", "PoseEstimate", "run_ticks", "INITIALIZING", "TRACKING", "DEGRADED", "CASES", "Deferred"]
-
-INITIALIZING = "initializing"
-TRACKING = "tracking"
-DEGRADED = "degraded"
+__all__ = ["Tracker", "PoseEstimate", "run_ticks", "CASES"]
 
 # begin() results
 NONE = 0  # nothing more to do for this datagram
 TICK = 1  # a tick is in progress: run_ticks() finishes it
 
-_U32 = 0xFFFFFFFF
-_HALF_U32 = 1 << 31
 _PERIOD_MEAN_N = 20  # IMU steps averaged for the first period estimate; an EMA follows
-_SEQ_KEEP = 16  # recent fix seqs kept per source (duplicate detection)
 _SUBSTEP_US = 5000  # a merged sample's internal ticks integrate at most this much (the 200 Hz step)
-_WORK_MAX = 64  # deferred items at most (IMU stream stopped): beyond, the oldest runs at once
-_EVENTS_MAX = 64  # restart events kept until the shell takes them (replay never does)
-_DMP_FOLLOW = 16  # DMP datagrams after an IMU restart checked for its clock restart (those queued before come first)
-_FORGET_ON_RESTART = ("yaw_offset", "gyro_bias", "accel_bias")  # re-learnt after an inertial controller restart
 _FIXUP_S = 1.5  # longest run of IMU time fix-ups, s of samples at the measured period
-
-
-@dataclass(slots=True)
-class Deferred:
-    """Fix work held back until the stylus's next IMU datagram has been ingested (``defer_fix_work``).
-
-    Attributes
-    ----------
-    after : int
-        Runs once more than this many IMU datagrams of the stylus were ingested.
-    kind : str
-        ``"dmp"`` / ``"pos"`` (a datagram: ``msg``, ``arrival_us``) or ``"refresh"`` (the
-        cascade's re-run after the stereo fix at ``t_us``).
-    """
-
-    after: int
-    kind: str
-    msg: object = None
-    arrival_us: int = 0
-    t_us: int = 0
 
 
 def run_ticks(trackers: list) -> list:
@@ -156,8 +109,12 @@ def run_ticks(trackers: list) -> list:
     return [tr.finish(next(res) if tr.engine.need_p else None) for tr in trackers]
 
 
-class Tracker:
+class Tracker(FixIntake, Restarts):
     """Tracker of one stylus (see the module docstring for the rules).
+
+    Built from :class:`~fusiond.core.fix_intake.FixIntake` (``on_dmp``, ``on_pos``,
+    ``settle``, ``defer_refresh``) and :class:`~fusiond.core.restarts.Restarts`; the state of
+    all three is set here, in one place (the engines read it too).
 
     Parameters
     ----------
@@ -250,172 +207,7 @@ class Tracker:
         return self.period if self._period_n >= _PERIOD_MEAN_N else None
 
     # ------------------------------------------------------------------
-    # fixes
-
-    def _dup(self, source: str, seq: int) -> bool:
-        recent = self._recent_seq[source]
-        if seq in recent:
-            return True
-        recent.append(seq)
-        if len(recent) > _SEQ_KEEP:
-            del recent[0]
-        return False
-
-    def _restart(self, source: str, clk: ClockAligner, s: int, arrival_us: int, seq: int, prev_seq: int) -> None:
-        """A controller restart seen on ``source``: re-align its clock when it jumped, count it, report it."""
-        r = clk.residual_us(s, arrival_us)
-        realigned = r is not None and abs(r) > self._clock_jump_us
-        if realigned:
-            clk.realign(s, arrival_us)
-        else:
-            clk.update(s, arrival_us)
-        self.restarts[source] += 1
-        if source == "imu":
-            # the DMP is the same controller: its fixes are the old run's, and its clock restarted with
-            # the IMU's (re-aligned at its first packet off the old envelope, however its seq moved)
-            self.ori_fixes = RecentFixes()
-            self.dmp_newest = None
-            self._dmp_follow = _DMP_FOLLOW
-            self.forget_calibration = _FORGET_ON_RESTART
-        ev = self.events
-        ev.append({"event": "restart", "dev": self.dev, "source": source, "seq": seq, "prev_seq": prev_seq,
-                   "clock_jump_ms": None if r is None else round(r / 1000.0, 1), "realigned": realigned,
-                   "arrival_us": arrival_us})
-        if len(ev) > _EVENTS_MAX:
-            del ev[0]
-
-    def _fix_clock(self, source: str, clk: ClockAligner, msg, arrival_us: int) -> None:
-        """Feed a fix's clock observation; a seq far behind the newest is a controller restart."""
-        s = msg.ts if msg.tx is None else msg.tx
-        seq = msg.seq
-        prev = self._newest_seq[source]
-        if source == "dmp" and self._dmp_follow:
-            r = clk.residual_us(s, arrival_us)
-            if r is not None and abs(r) > self._clock_jump_us:  # the inertial controller restarted (seen on the IMU)
-                self._dmp_follow = 0
-                self._newest_seq[source] = seq
-                self._recent_seq[source].clear()
-                self._restart(source, clk, s, arrival_us, seq, prev)
-                return
-            self._dmp_follow -= 1  # DMP datagrams queued before the restart come first
-        if prev is not None:
-            d = (seq - prev) & _U32
-            # far behind: a restart (far ahead is left to the aligner's jump detection: a single stray
-            # packet must not move the clock, and a fix source has no gap rule that needs it at once)
-            if d >= _HALF_U32 and (1 << 32) - d > self._restart_back:
-                self._newest_seq[source] = seq
-                self._recent_seq[source].clear()  # the new run's seqs are not duplicates of the old run's
-                self._restart(source, clk, s, arrival_us, seq, prev)
-                return
-            if d and d < _HALF_U32:
-                self._newest_seq[source] = seq
-        else:
-            self._newest_seq[source] = seq
-        clk.update(s, arrival_us)
-
-    def on_dmp(self, msg, arrival_us: int) -> None:
-        """Ingest one DMP orientation (an orientation fix); with ``defer_fix_work``, after the next pose."""
-        self.settle()  # work already due (batched: not settled since the last tick) runs first, as one by one
-        if self._defer:
-            self._defer_work(Deferred(self.counts["imu_packets"], "dmp", msg, arrival_us))
-        else:
-            self._on_dmp(msg, arrival_us)
-
-    def on_pos(self, msg, arrival_us: int) -> None:
-        """Ingest one stereo position (a position fix, or an occlusion when ``p`` is nil).
-
-        The filter engine's stereo datagrams are deferred like DMP ones (their rewind runs
-        after the next pose); the cascade's re-anchor at once (their refresh is deferred).
-        """
-        self.settle()  # work already due (batched: not settled since the last tick) runs first, as one by one
-        if self._defer and self.cfg.estimator != "cascade":
-            self._defer_work(Deferred(self.counts["imu_packets"], "pos", msg, arrival_us))
-        else:
-            self._on_pos(msg, arrival_us)
-
-    def _on_dmp(self, msg, arrival_us: int) -> None:
-        c = self.counts
-        c["dmp_packets"] += 1
-        clk = self.clk_dmp
-        self._fix_clock("dmp", clk, msg, arrival_us)
-        if self._dup("dmp", msg.seq):
-            c["dmp_duplicate"] += 1
-            return
-        t = clk.to_local(msg.ts)
-        lag = self.lag
-        if lag is not None:
-            lag.dmp(t, msg.q)
-            t = int(t - lag.lag_us - self._gdelay_us)  # the DMP content describes the motion this long before its stamp
-        y, pi, r = quat_to_ypr_deg(msg.q)
-        v = np.array((y, pi, r))
-        self.ori_fixes.add(t, v)
-        if self.dmp_newest is None or t > self.dmp_newest[0]:
-            self.dmp_newest = (t, msg.q)
-        if self.last_t["dmp"] is None or t > self.last_t["dmp"]:
-            self.last_t["dmp"] = t
-        if self.state != INITIALIZING:
-            self.engine.place(1, t, msg.q if self.cfg.estimator != "cascade" else v, msg.seq)
-
-    def _on_pos(self, msg, arrival_us: int) -> None:
-        c = self.counts
-        c["pos_packets"] += 1
-        clk = self.clk_pos
-        self._fix_clock("pos", clk, msg, arrival_us)
-        if self._dup("pos", msg.seq):
-            c["pos_duplicate"] += 1
-            return
-        if msg.p is None:
-            c["pos_nil"] += 1
-            return
-        t = clk.to_local(msg.ts)
-        v = np.array(msg.p, dtype=np.float64)
-        self.pos_fixes.add(t, v)
-        if self.last_t["pos"] is None or t > self.last_t["pos"]:
-            self.last_t["pos"] = t
-        if self.state != INITIALIZING:
-            self.engine.place(0, t, v, msg.seq)
-
-    # ------------------------------------------------------------------
-    # deferred fix work
-
-    def _defer_work(self, item: Deferred) -> None:
-        w = self.work
-        w.append(item)
-        if len(w) > _WORK_MAX:
-            self._run_work(w.pop(0))
-
-    def defer_refresh(self, t_us: int) -> None:
-        """Hold the cascade's refresh after a stereo fix at ``t_us`` (one refresh per datagram covers both)."""
-        w, n = self.work, self.counts["imu_packets"]
-        if w and w[-1].after == n and w[-1].kind == "refresh":
-            w[-1].t_us = max(w[-1].t_us, t_us)  # the newer fix's, as on arrival
-        else:
-            self._defer_work(Deferred(n, "refresh", t_us=t_us))
-
-    def _run_work(self, item: Deferred) -> None:
-        if item.kind == "dmp":
-            self._on_dmp(item.msg, item.arrival_us)
-        elif item.kind == "pos":
-            self._on_pos(item.msg, item.arrival_us)
-        elif self.state != INITIALIZING:
-            self.engine.refresh(item.t_us)
-
-    def settle(self) -> None:
-        """Run the deferred fix work (``defer_fix_work``) whose next IMU datagram has come.
-
-        Rule: work deferred after the stylus's c-th IMU datagram runs once the
-        (c+1)-th has been ingested: here, right after that tick's pose, or at
-        the start of the next IMU datagram.  It depends only on the order of
-        the datagrams, so one-by-one ingest + settle and batched ingest +
-        settle give the same poses.
-        """
-        w = self.work
-        n = self.counts["imu_packets"]
-        while w and w[0].after < n:
-            self._run_work(w.pop(0))
-
-    # ------------------------------------------------------------------
-    # IMU tick, stage 1
+    # IMU tick, stage 1 (the fixes: FixIntake; restarts: Restarts)
 
     def _reinit(self) -> None:
         self.state = INITIALIZING
@@ -442,10 +234,10 @@ class Tracker:
         clk = self.clk_imu
         seq = msg.seq
         prev = self._seq
-        d = 0 if prev is None else (seq - prev) & _U32
+        d = 0 if prev is None else (seq - prev) & U32
         s_clk = msg.ts if msg.tx is None else msg.tx
         restart = False
-        if d >= _HALF_U32:
+        if d >= HALF_U32:
             restart = (1 << 32) - d > self._restart_back  # far behind: the sender restarted
         elif d > self._max_step or d - (msg.n or 1) > self.cfg.max_bridge_samples:
             r = clk.residual_us(s_clk, arrival_us)  # far ahead: a gap, or a restart if its clock jumped too
@@ -464,7 +256,7 @@ class Tracker:
             if restart:
                 self._reinit()  # the sender restarted (its clock re-aligned above)
                 prev = None
-            elif d >= _HALF_U32:
+            elif d >= HALF_U32:
                 c["imu_out_of_order"] += 1
                 return NONE
             elif d - (msg.n or 1) > self.cfg.max_bridge_samples or d > self._max_step:
