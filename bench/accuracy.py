@@ -166,7 +166,7 @@ def _pooled(counts) -> float:
 
 def score_session(path: Path, configs: dict, cells, with_kalman: bool = True) -> dict:
     """Replay ``path`` with every variant and score it and the baselines on the poses they share."""
-    from fusiond.learn.data import _map_stream
+    from fusiond.learn.labels import _map_stream
     from fusiond.metrics import (constant_velocity, heading_detrended_error_deg, hold_newest, interpolate_reference,
                                  newest_before, rotations, sigma_coverage, two_sided_offsets)
     from fusiond.recording import load_recording

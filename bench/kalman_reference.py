@@ -61,9 +61,10 @@ def kalman_estimates(rec, dev: int = 0) -> dict:
         IMU steps past the newest fix that had arrived (-1 where none had), ``lever_mm`` the
         filter's final lever-arm estimate.
     """
-    from fusiond.learn.data import WindowConfig, _map_stream, stylus_series
     from fusiond.learn.kalman import open_loop_increments, run_kalman
+    from fusiond.learn.labels import _map_stream, stylus_series
     from fusiond.learn.lag import shift_dmp_stamps
+    from fusiond.learn.windows import WindowConfig
 
     shift_dmp_stamps(rec)
     series = stylus_series(rec, dev, WindowConfig(target="orientation", m=10, n=2))

@@ -27,7 +27,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fusiond.learn.data import POS_LABELS, WindowConfig, stylus_series  # noqa: E402
+from fusiond.learn.labels import stylus_series  # noqa: E402
+from fusiond.learn.windows import POS_LABELS, WindowConfig  # noqa: E402
 from fusiond.recording import load_recording, write_session  # noqa: E402
 from fusiond.sim import simulate  # noqa: E402
 

@@ -294,7 +294,7 @@ def score_session(work: Path, rec_path: Path, model_dirs: dict) -> dict:
     """Every model directory (cascade), the filter and the baselines on one unseen recording, on shared poses."""
     from accuracy import VISION_MS, _scores
     from fusiond.core.fusion import FusionConfig
-    from fusiond.learn.data import _map_stream
+    from fusiond.learn.labels import _map_stream
     from fusiond.metrics import constant_velocity, hold_newest, interpolate_reference, newest_before, rotations, \
         two_sided_offsets
     from fusiond.recording import load_recording

@@ -172,7 +172,7 @@ def main(argv=None) -> int:
 
     ap.add_argument("--position-features", default=None, choices=sorted(LAYOUTS),
                     help="feature layout of the position model (default: the recipe's; see fusiond.core.features)")
-    from fusiond.learn.data import POS_LABELS
+    from fusiond.learn.windows import POS_LABELS
 
     ap.add_argument("--position-labels", default=None, choices=POS_LABELS,
                     help="how the stereo fixes become the position model's labels (WindowConfig.pos_spline; "

@@ -23,7 +23,7 @@ The shared values
 The shipped recipe (:data:`RECIPES`)
 ------------------------------------
 Per target: the model shape, the window (label kinds: ``dmp_lag`` and ``pos_spline``, see
-:class:`fusiond.learn.data.WindowConfig`) and the optimiser settings; with the simulated
+:class:`fusiond.learn.windows.WindowConfig`) and the optimiser settings; with the simulated
 training data (:data:`SIM`) it reproduces ``models/orientation.*`` and ``models/position.*``.
 """
 

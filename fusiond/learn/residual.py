@@ -81,7 +81,8 @@ def _labels(rec, dev: int, t_state: np.ndarray, target: str) -> np.ndarray:
 
     ``rec``'s DMP stamps must already be at their motion instants (:func:`fusiond.learn.lag.shift_dmp_stamps`).
     """
-    from fusiond.learn.data import WindowConfig, stylus_series
+    from fusiond.learn.labels import stylus_series
+    from fusiond.learn.windows import WindowConfig
 
     cfg = WindowConfig(target="position" if target == "position" else "orientation", m=2, n=1, samples=None,
                        pos_spline="kalman", dmp_lag="estimate")

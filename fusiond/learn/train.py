@@ -322,7 +322,7 @@ def train(splits, mcfg: ModelConfig, tcfg: TrainConfig, out: str | Path, window:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``fusiond train``; the defaults shown are read from the config dataclasses that hold them."""
-    from fusiond.learn.data import WindowConfig
+    from fusiond.learn.windows import WindowConfig
 
     t = TrainConfig()
     o, p = default_model_config("orientation", 2), default_model_config("position", 10)
@@ -331,7 +331,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         return f"default {getattr(o, key)} orientation, {getattr(p, key)} position"
 
     from fusiond.learn import recipes
-    from fusiond.learn.data import POS_LABELS
+    from fusiond.learn.windows import POS_LABELS
 
     parser.add_argument("target", choices=["orientation", "position", "all"],
                         help="one cell, or `all`: both cells with the shipped recipe, exported, scored beside the "
@@ -373,7 +373,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args) -> int:
-    from fusiond.learn.data import WindowConfig, build_dataset
+    from fusiond.learn.data import build_dataset
+    from fusiond.learn.windows import WindowConfig
 
     if args.target == "all":
         from fusiond.learn.train_all import main_all

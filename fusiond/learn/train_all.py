@@ -35,7 +35,7 @@ def configs(kind: str, quick: bool = False, samples: int | None = None, dmp_lag:
             pos_spline: str = recipes.POS_SPLINE):
     """``(ModelConfig, TrainConfig, WindowConfig)`` of the recipe for ``kind`` (``quick``: a short run)."""
     from fusiond.learn.config import TrainConfig, default_model_config
-    from fusiond.learn.data import WindowConfig
+    from fusiond.learn.windows import WindowConfig
 
     r = recipes.recipe(kind, quick=quick)
     mk = dict(r["model"])

@@ -16,16 +16,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fusiond.learn.data import (
-    WindowConfig,
-    build_dataset,
-    quat_wxyz_to_ypr_deg,
-    series_windows,
-    stylus_series,
-    wrap_deg,
-)
+from fusiond.learn.data import build_dataset
+from fusiond.learn.labels import quat_wxyz_to_ypr_deg, stylus_series
+from fusiond.learn.windows import WindowConfig, series_windows
 from fusiond.protocol import Dmp, Imu, Pos, encode
 from fusiond.recording import RecordingWriter, load_recording
+from fusiond.shared import wrap180_array as wrap_deg
 
 T0 = 1_700_000_000_000_000
 IMU_HZ = 200

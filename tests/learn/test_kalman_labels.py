@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from fusiond.learn.data import WindowConfig, stylus_series
+from fusiond.learn.labels import stylus_series
+from fusiond.learn.windows import WindowConfig
 from fusiond.recording import load_recording, write_session
 from fusiond.sim import simulate
 

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from fusiond.learn.data import WindowConfig, build_dataset
+from fusiond.learn.data import build_dataset
+from fusiond.learn.windows import WindowConfig
 from fusiond.learn.lag import DEFAULT_GYRO_DELAY_MS, dmp_shift_us, estimate_dmp_lag_us, shift_dmp_stamps
 
 

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 
-from fusiond.learn.data import POS_LABELS
+from fusiond.learn.windows import POS_LABELS
 from fusiond.learn.evaluate.config import ProtocolConfig, quick_config
 from fusiond.learn.evaluate.figures import make_figures
 from fusiond.learn.evaluate.report import _jsonable, capped_models, target_checks, write_report

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from fusiond.learn import recipes as _recipes
-from fusiond.learn.data import POS_LABELS
+from fusiond.learn.windows import POS_LABELS
 from fusiond.shared import GAMMA_KINDS
 from fusiond.validate import require
 

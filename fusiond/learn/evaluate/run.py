@@ -98,7 +98,8 @@ def run_protocol(cfg: ProtocolConfig, data: list[str] | None = None, workdir: st
     import torch
 
     from fusiond.learn.config import ModelConfig, TrainConfig, default_model_config
-    from fusiond.learn.data import WindowConfig, build_dataset
+    from fusiond.learn.data import build_dataset
+    from fusiond.learn.windows import WindowConfig
 
     t_all = time.monotonic()
     timings: dict[str, float] = {}
@@ -148,7 +149,7 @@ def run_protocol(cfg: ProtocolConfig, data: list[str] | None = None, workdir: st
         wcfg = WindowConfig(target=target, m=cfg.m, n=n, samples=cfg.samples, dmp_lag=cfg.dmp_lag,
                             pos_spline=cfg.pos_spline)
         sp = build_dataset(gen_paths, wcfg, progress=False)
-        from fusiond.learn.data import Windows
+        from fusiond.learn.windows import Windows
 
         gen_cache[(target, n)] = Windows.concat([sp.train, sp.val, sp.test], wcfg.N)
         return gen_cache[(target, n)]

@@ -66,7 +66,7 @@ def baseline_predictions(windows, target: str, m: int, n: int, dt: float, init: 
 
 
 def _mapped_times(stream: dict) -> np.ndarray:
-    """A stream's sample instants on the daemon clock (the same clock fit :mod:`fusiond.learn.data` uses)."""
+    """A stream's sample instants on the daemon clock (the same clock fit :mod:`fusiond.learn.labels` uses)."""
     from fusiond.core.clock import fit_clock
 
     fit = fit_clock(stream["tx"], stream["arrival"])
@@ -96,7 +96,7 @@ def kalman_tracks(paths: list[str], test_windows, cfg: ProtocolConfig, wcfg, kcf
     dict of (int, int) to dict
         ``(recording, dev) -> {"t": int64 [K], "p": [K, 3], "ypr": [K, 3], "seconds": float}``.
     """
-    from fusiond.learn.data import stylus_series
+    from fusiond.learn.labels import stylus_series
     from fusiond.learn.kalman import KalmanConfig, run_kalman
     from fusiond.recording import load_recording
 
