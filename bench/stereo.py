@@ -36,7 +36,7 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirna
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from stereo.calibration import calibrate_stereo  # noqa: E402
+from stereo.calibrate import calibrate_stereo  # noqa: E402
 from stereo.pipeline import VisualController, VisualControllerConfig  # noqa: E402
 from stereo.synthetic import SyntheticRig, chessboard_pairs, render_markers  # noqa: E402
 

@@ -15,10 +15,12 @@ Pipeline, one stereo frame pair at a time (20 Hz):
    two frames are too far apart, and sends protocol ``pos`` datagrams through
    :func:`fusiond.protocol.encode`.
 
-:mod:`stereo.calibration` holds the rig calibration (chessboard or ChArUco stereo
-calibration, rig -> ENU rigid transform, stylus marker layout) and its JSON
-file; :mod:`stereo.synthetic` renders test images with a pinhole model and
-lens distortion (markers, distractors, skewed pairs, boards).
+:mod:`stereo.calibration` holds the rig calibration (cameras, stereo extrinsics,
+rig -> ENU rigid transform, stylus marker layout) and its JSON file;
+:mod:`stereo.board` the chessboard and ChArUco boards and their detection;
+:mod:`stereo.calibrate` the chessboard or ChArUco stereo calibration and the
+rig -> ENU fit; :mod:`stereo.synthetic` renders test images with a pinhole
+model and lens distortion (markers, distractors, skewed pairs, boards).
 """
 
 from stereo.calibration import CameraModel, RigToEnu, StereoCalibration, StylusGeometry

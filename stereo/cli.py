@@ -150,7 +150,9 @@ def _open(src: str, width: int | None, height: int | None):
 
 
 def _calibrate(args) -> int:
-    from stereo.calibration import StylusGeometry, calibrate_stereo, load_image_pairs, parse_board_spec
+    from stereo.board import parse_board_spec
+    from stereo.calibrate import calibrate_stereo, load_image_pairs
+    from stereo.calibration import StylusGeometry
 
     spec = parse_board_spec(args.board, args.square_mm, args.marker_mm, args.dict)
     pairs = load_image_pairs(args.left, args.right)
@@ -312,7 +314,8 @@ def _locate(args) -> int:
 
 
 def _register(args) -> int:
-    from stereo.calibration import StereoCalibration, fit_rig_to_enu
+    from stereo.calibrate import fit_rig_to_enu
+    from stereo.calibration import StereoCalibration
 
     calib = StereoCalibration.load(args.calib)
     cols = ("x_rig", "y_rig", "z_rig", "x_enu", "y_enu", "z_enu")
@@ -335,7 +338,7 @@ def _capture(args) -> int:
 
     import cv2
 
-    from stereo.calibration import parse_board_spec
+    from stereo.board import parse_board_spec
 
     spec = parse_board_spec(args.board, args.square_mm, args.marker_mm, args.dict)
     out_l, out_r = Path(args.out) / "left", Path(args.out) / "right"
@@ -385,7 +388,7 @@ def _measure(args) -> int:
 def _render(args) -> int:
     import cv2
 
-    from stereo.calibration import parse_board_spec
+    from stereo.board import parse_board_spec
     from stereo.synthetic import SyntheticRig, board_pairs, distractor_pair, render_markers
 
     if args.count < 1:

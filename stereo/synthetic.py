@@ -317,7 +317,7 @@ def render_charuco(
     seed: int = 0,
     noise_sigma: float = 2.0,
 ) -> np.ndarray:
-    """Render a ChArUco board (:class:`stereo.calibration.BoardSpec`) seen by ``cam``, distortion included.
+    """Render a ChArUco board (:class:`stereo.board.BoardSpec`) seen by ``cam``, distortion included.
 
     The board frame is OpenCV's: origin at the outer top-left corner, x along
     the columns, z = 0 on the board.
@@ -332,7 +332,7 @@ def render_charuco(
 
 
 def board_pairs(rig: SyntheticRig, spec, n: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``n`` stereo views of a board (:class:`stereo.calibration.BoardSpec`) at random poses, fully visible in both
+    """``n`` stereo views of a board (:class:`stereo.board.BoardSpec`) at random poses, fully visible in both
     cameras, rendered with the rig's lens distortion."""
     import cv2 as _cv2
 
@@ -372,6 +372,6 @@ def chessboard_pairs(
     rig: SyntheticRig, board: tuple[int, int], square_mm: float, n: int, seed: int = 0
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """``n`` stereo views of a chessboard (inner corners ``board``) at random poses fully visible in both cameras."""
-    from stereo.calibration import BoardSpec
+    from stereo.board import BoardSpec
 
     return board_pairs(rig, BoardSpec("chessboard", board[0], board[1], square_mm), n, seed)

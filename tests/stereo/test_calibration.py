@@ -6,16 +6,9 @@ from scipy.spatial.transform import Rotation
 
 import cv2
 
-from stereo.calibration import (
-    BoardSpec,
-    RigToEnu,
-    StereoCalibration,
-    StylusGeometry,
-    calibrate_stereo,
-    fit_rig_to_enu,
-    parse_board,
-    parse_board_spec,
-)
+from stereo.board import BoardSpec, parse_board, parse_board_spec
+from stereo.calibrate import calibrate_stereo, fit_rig_to_enu
+from stereo.calibration import RigToEnu, StereoCalibration, StylusGeometry
 from stereo.synthetic import board_pairs as render_board_pairs, chessboard_pairs
 
 

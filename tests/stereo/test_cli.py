@@ -187,7 +187,7 @@ def test_locate_before_register_uses_the_camera_up_in_the_rig_frame(tmp_path, ca
 
 
 def test_calibrate_command_takes_a_charuco_board(tmp_path, capsys):
-    from stereo.calibration import BoardSpec
+    from stereo.board import BoardSpec
     from stereo.synthetic import board_pairs
 
     rig = SyntheticRig(dist=(-0.08, 0.02, 0.0, 0.0, 0.0))
