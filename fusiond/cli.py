@@ -26,7 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("fusiond.learn.train", "train OCasLSTM / PCasLSTM on recordings"),
     "evaluate": ("fusiond.learn.evaluate", "Table 1 / Fig. 5 and baselines on the test split"),
     "export": ("fusiond.learn.export", "export trained checkpoints to ONNX"),
-    "demo": ("fusiond.demo", "simulated controllers -> daemon -> client, with live figures"),
+    "demo": ("fusiond.demo.cli", "simulated controllers -> daemon -> client, with live figures"),
     "stereo": ("stereo.cli", "the visual controller: calibrate, track markers, send positions"),
     "serial-bridge": ("fusiond.serial_bridge", "forward an inertial controller's serial link to UDP"),
 }

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 from fusiond import protocol
-from fusiond.demo import STREAMS, _IngestRates, _live_line, _Simulator, build_figure
+from fusiond.demo.live import STREAMS, _IngestRates, _live_line
+from fusiond.demo.session import _Simulator
+from fusiond.demo.summary import build_figure
 
 REPO = Path(__file__).resolve().parent.parent
 
