@@ -21,7 +21,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fusiond.protocol import decode, encode_pose  # noqa: E402
+from fusiond.protocol.codec import decode, encode_pose  # noqa: E402
 
 TARGET_NS = 2000.0
 
@@ -45,7 +45,7 @@ def main() -> int:
     print(f"pose datagram: {len(data)} bytes")
     print(f"C fdc_decode_pose: median {med:.0f} ns (min {min(ns):.0f}, max {max(ns):.0f}) over {args.repeats} x "
           f"{args.n}; target {TARGET_NS:.0f} ns: {med / TARGET_NS:.3f} of it")
-    print(f"Python fusiond.protocol.decode: median {py_med:.0f} ns; C is {py_med / med:.0f}x faster")
+    print(f"Python fusiond.protocol.codec.decode: median {py_med:.0f} ns; C is {py_med / med:.0f}x faster")
     return 0 if med <= TARGET_NS else 1
 
 

@@ -21,7 +21,8 @@ import time
 
 import msgpack
 
-from fusiond.protocol import Ack, Dmp, Imu, Pos, Pose, Sub, decode, encode, to_dict
+from fusiond.protocol.codec import decode, encode, to_dict
+from fusiond.protocol.messages import Ack, Dmp, Imu, Pos, Pose, Sub
 
 TARGET_US = 10.0
 TARGET_BYTES = 200  # the target is stated for a datagram of about this size

@@ -28,9 +28,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fusiond import protocol  # noqa: E402
 from fusiond.core.cells import load_cells  # noqa: E402
 from fusiond.core.fusion import Fusion, FusionConfig  # noqa: E402
+from fusiond.protocol.codec import decode  # noqa: E402
 from fusiond.sim import simulate  # noqa: E402
 
 STREAMS = ("imu", "dmp", "pos")
@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     from fusiond.sim import SimConfig
 
     sess = simulate(seed=args.seed, duration_s=args.duration, config=SimConfig(imu_rate_hz=args.rate))
-    items = [(d.stream, protocol.decode(d.data), d.arrival_us) for d in session_datagrams(sess)]
+    items = [(d.stream, decode(d.data), d.arrival_us) for d in session_datagrams(sess)]
     cells = load_cells(args.model) if CONFIG.estimator != "filter" or CONFIG.residual_cells else None
     run(items[:2000], cells, paced=False)  # warm-up
     for paced in (False, True):

@@ -66,8 +66,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fusiond import protocol  # noqa: E402
 from fusiond.client import sub_datagram  # noqa: E402
+from fusiond.protocol.codec import decode  # noqa: E402
+from fusiond.protocol.limits import ProtocolError  # noqa: E402
+from fusiond.protocol.messages import Pose  # noqa: E402
 from fusiond.service.status_cli import StatusUnavailable, query  # noqa: E402
 from fusiond.sim import SimConfig, simulate  # noqa: E402
 
@@ -279,8 +281,8 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
                 received.append((clock() // 1000, data))
                 if len(data) < 100 and b"ack" in data:  # an ack (poses are longer): keep its cookie
                     try:
-                        cookie[0] = getattr(protocol.decode(data), "ck", None) or cookie[0]
-                    except protocol.ProtocolError:
+                        cookie[0] = getattr(decode(data), "ck", None) or cookie[0]
+                    except ProtocolError:
                         pass
 
         rx = threading.Thread(target=receive, daemon=True)
@@ -335,12 +337,12 @@ def _score(received, session, styluses, shift_us, late, startup_s, cpu, rss_peak
     poses = []
     for t_rx, b in received:
         try:
-            m = protocol.decode(b)
-        except protocol.ProtocolError:
+            m = decode(b)
+        except ProtocolError:
             continue
-        if isinstance(m, protocol.Pose):
+        if isinstance(m, Pose):
             poses.append((t_rx, m))
-    sent = [(d.dev, protocol.decode(d.data).seq) for d in session.datagrams if d.stream == "imu"]
+    sent = [(d.dev, decode(d.data).seq) for d in session.datagrams if d.stream == "imu"]
     covered = set()
     first: dict = {}
     for _, p in poses:

@@ -35,7 +35,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from fusiond.core.poses import PoseEstimate  # noqa: E402
-from fusiond.protocol import DEFAULT_LIMITS, Dmp, Imu, Pos  # noqa: E402
+from fusiond.protocol.limits import DEFAULT_LIMITS  # noqa: E402
+from fusiond.protocol.messages import Dmp, Imu, Pos  # noqa: E402
 from fusiond.service.config import FoxgloveConfig  # noqa: E402
 
 T0_US = 1_700_000_000_000_000

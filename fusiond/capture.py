@@ -88,7 +88,8 @@ def capture(ref: dict, minutes: float, every_s: float = 5.0, listen: str | None 
     last_prompts: list[str] = []
     sock = writer = live = None
     if follow is None:
-        from fusiond.protocol import ProtocolError, decode
+        from fusiond.protocol.codec import decode
+        from fusiond.protocol.limits import ProtocolError
         from fusiond.recording import RecordingWriter
         from fusiond.service.config import DEFAULT_INGEST, parse_hostport
 

@@ -30,7 +30,9 @@ from dataclasses import dataclass
 
 import msgpack
 
-from fusiond.protocol import Ack, Pose, ProtocolError, Sub, decode, to_dict
+from fusiond.protocol.codec import decode, to_dict
+from fusiond.protocol.limits import ProtocolError
+from fusiond.protocol.messages import Ack, Pose, Sub
 
 DEFAULT_PUBLISH = ("127.0.0.1", 47810)
 RENEW_S = 1.0  # sub period, s (the lease is 5 s)
@@ -65,7 +67,7 @@ class PoseSample:
 
     Attributes
     ----------
-    pose : fusiond.protocol.Pose
+    pose : fusiond.protocol.messages.Pose
         The decoded pose (``p`` mm, ``q`` ``[w, x, y, z]``, ``ps`` / ``qs`` sigmas when sent).
     rx_us : int
         Wall clock at reception, us.

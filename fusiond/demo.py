@@ -36,8 +36,10 @@ from types import SimpleNamespace
 import msgpack
 import numpy as np
 
-from fusiond import protocol
 from fusiond.client import sub_datagram
+from fusiond.protocol.codec import decode, encode
+from fusiond.protocol.limits import ProtocolError
+from fusiond.protocol.messages import Ack, Pose, Unsub
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -112,13 +114,13 @@ class _Simulator(threading.Thread):
             self.started.set()
             self.sent[d.stream] += 1
             if d.stream == "pos":
-                msg = protocol.decode(d.data)
+                msg = decode(d.data)
                 if msg.p is not None:
                     self.fixes.append((msg.dev, d.arrival_us, msg.p))
                 else:
                     self.gaps.append((msg.dev, d.arrival_us))
             elif d.stream == "dmp":
-                msg = protocol.decode(d.data)
+                msg = decode(d.data)
                 self.dmp.append((msg.dev, d.arrival_us, msg.q))
         self.started.set()
         sock.close()
@@ -132,7 +134,7 @@ class _Client:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(0.05)
-        self.poses: list[protocol.Pose] = []
+        self.poses: list[Pose] = []
         self.acked = False
         self.ck = None  # the daemon's return-address cookie, echoed in every sub
         self.last_sub = 0.0
@@ -150,12 +152,12 @@ class _Client:
             except OSError:
                 continue
             try:
-                msg = protocol.decode(data)
-            except protocol.ProtocolError:
+                msg = decode(data)
+            except ProtocolError:
                 continue
-            if isinstance(msg, protocol.Pose):
+            if isinstance(msg, Pose):
                 self.poses.append(msg)
-            elif isinstance(msg, protocol.Ack):
+            elif isinstance(msg, Ack):
                 self.acked = msg.lease_s > 0
                 if msg.ck is not None:
                     self.ck = msg.ck
@@ -164,7 +166,7 @@ class _Client:
 
     def close(self) -> None:
         try:
-            self.sock.sendto(protocol.encode(protocol.Unsub()), self.publish)
+            self.sock.sendto(encode(Unsub()), self.publish)
         finally:
             self.sock.close()
 
@@ -187,7 +189,7 @@ class _Scorer:
         self.truth = truth
         self.offset: dict = {}  # dev -> (C_w, C_b, poses fitted on)
 
-    def errors(self, poses: list[protocol.Pose]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def errors(self, poses: list[Pose]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position error norms (mm), orientation error angles (deg, offsets removed) and ts of matched poses."""
         from fusiond.metrics import rotations, two_sided_offsets
 
@@ -300,7 +302,7 @@ def tracks(client_poses: list, sim: _Simulator, dev: int = 0) -> SimpleNamespace
 
     Parameters
     ----------
-    client_poses : list of protocol.Pose
+    client_poses : list of Pose
         The poses the client received.
     sim : _Simulator
         Its truth, stereo fixes, fixless frames and DMP fixes (arrival on the daemon clock).

@@ -23,10 +23,12 @@ SCENE_PERIOD_US = 50_000  # the scene at 20 Hz of log time
 
 def _events(path: Path, poses=None, limits=None):
     """``(log_us, order, kind, args)`` of everything the output holds, from the recording (and ``poses``)."""
-    from fusiond import protocol
+    from fusiond.protocol.codec import decode
+    from fusiond.protocol.limits import DEFAULT_LIMITS, ProtocolError
+    from fusiond.protocol.messages import Dmp, Pos, Pose
     from fusiond.recording import read_datagrams
 
-    limits = limits or protocol.DEFAULT_LIMITS
+    limits = limits or DEFAULT_LIMITS
     out = []
     has_pose = False
     for i, d in enumerate(read_datagrams(path)):
@@ -38,15 +40,15 @@ def _events(path: Path, poses=None, limits=None):
                 continue
             continue
         try:
-            msg = protocol.decode(d.data, limits)
-        except protocol.ProtocolError:
+            msg = decode(d.data, limits)
+        except ProtocolError:
             continue
         tm = type(msg)
-        if tm is protocol.Pos and msg.p is not None:
+        if tm is Pos and msg.p is not None:
             out.append((d.log_time_us, i, "stereo", (msg.dev, msg.ts, msg.p)))
-        elif tm is protocol.Dmp:
+        elif tm is Dmp:
             out.append((d.log_time_us, i, "dmp", (msg.dev, msg.ts, msg.q)))
-        elif tm is protocol.Pose:
+        elif tm is Pose:
             has_pose = True
             out.append((d.log_time_us, i, "pose", (msg.dev, msg.ts, msg.p, msg.q, msg.p_sigma, msg.q_sigma, msg.m,
                                                  msg.lat)))
@@ -116,9 +118,9 @@ def convert(path, out_path, poses=None) -> dict:
 
 def write_foxglove_poses(out_path, poses, limits=None) -> dict:
     """The fused track alone (``fusiond replay --out X.mcap --foxglove``), with the scene."""
-    from fusiond import protocol
+    from fusiond.protocol.limits import DEFAULT_LIMITS
 
-    limits = limits or protocol.DEFAULT_LIMITS
+    limits = limits or DEFAULT_LIMITS
     events = sorted(((pe.arrival_us, i, "pose", (pe.dev, pe.ts_us, pe.p, pe.q, pe.p_sigma_mm, pe.q_sigma_deg,
                                                   pe.m, None)) for i, pe in enumerate(poses)),
                     key=lambda e: (e[0], e[1]))

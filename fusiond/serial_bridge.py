@@ -9,7 +9,7 @@ and health lines, which never reach the daemon).  The bridge splits the byte
 stream into frames and checks the CRC first: a frame whose CRC is wrong (a
 flipped bit on the wire, line noise, a frame cut off by a reset) is dropped and
 counted under ``bad_crc``.  It then validates each datagram with
-:func:`fusiond.protocol.decode` and forwards the valid ones *unchanged* (same
+:func:`fusiond.protocol.codec.decode` and forwards the valid ones *unchanged* (same
 bytes, without the CRC) to the ingest port; invalid ones are counted under the
 protocol's rejection reason and dropped, unless ``--forward-invalid`` asks to
 let the daemon count them instead.  pyserial is imported only when the command
@@ -27,7 +27,8 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Callable
 
-from fusiond.protocol import DEFAULT_LIMITS, MAX_DATAGRAM, Limits, ProtocolError, decode
+from fusiond.protocol.codec import decode
+from fusiond.protocol.limits import DEFAULT_LIMITS, MAX_DATAGRAM, Limits, ProtocolError
 from fusiond.validate import hostport_arg
 
 LOG_FRAME = 0x00  # first body byte of a log line (a datagram starts with a MessagePack fixmap, 0x80-0x8F)
@@ -138,7 +139,7 @@ class SerialBridge:
     addr : (str, int)
         The daemon's ingest address.
     limits : Limits
-        Validation ranges passed to :func:`fusiond.protocol.decode`.
+        Validation ranges passed to :func:`fusiond.protocol.codec.decode`.
     forward_invalid : bool
         Forward datagrams that fail validation too (still counted); a bad CRC is always dropped.
     on_log : callable, optional

@@ -13,7 +13,7 @@ Pipeline, one stereo frame pair at a time (20 Hz):
    around it.
 4. :mod:`stereo.sender` stamps each frame's capture time, drops pairs whose
    two frames are too far apart, and sends protocol ``pos`` datagrams through
-   :func:`fusiond.protocol.encode`.
+   :func:`fusiond.protocol.codec.encode`.
 
 :mod:`stereo.calibration` holds the rig calibration (chessboard or ChArUco stereo
 calibration, rig -> ENU rigid transform, stylus marker layout) and its JSON

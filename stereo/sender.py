@@ -34,7 +34,9 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from fusiond.protocol import DEFAULT_LIMITS, UINT32_MAX, Limits, Pos, encode
+from fusiond.protocol.codec import encode
+from fusiond.protocol.limits import DEFAULT_LIMITS, UINT32_MAX, Limits
+from fusiond.protocol.messages import Pos
 from stereo.pipeline import Measurement, VisualController
 
 

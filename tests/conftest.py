@@ -15,7 +15,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from fusiond import protocol
+from fusiond.protocol.codec import decode
+from fusiond.protocol.limits import MAX_DATAGRAM, REASONS, UINT32_MAX, ProtocolError
 
 REPO = Path(__file__).resolve().parent.parent
 SHIPPED_MODELS = REPO / "models"
@@ -87,7 +88,7 @@ def corrupt(data: bytes, reason: str, dev: int | None = None, seq_step: int = 1)
     data : bytes
         A valid imu / dmp / pos datagram.
     reason : str
-        One of :data:`fusiond.protocol.REASONS`.
+        One of :data:`fusiond.protocol.limits.REASONS`.
     dev : int, optional
         Stylus id to claim (default: the original's).
     seq_step : int
@@ -96,14 +97,14 @@ def corrupt(data: bytes, reason: str, dev: int | None = None, seq_step: int = 1)
     Returns
     -------
     bytes
-        The malformed datagram; checked against :func:`fusiond.protocol.decode`.
+        The malformed datagram; checked against :func:`fusiond.protocol.codec.decode`.
     """
     d = msgpack.unpackb(data, raw=False, strict_map_key=False)
     t = d["t"]
     key = _PAYLOAD[t]
     if dev is not None:
         d["dev"] = dev
-    d["seq"] = (d["seq"] + seq_step) & protocol.UINT32_MAX
+    d["seq"] = (d["seq"] + seq_step) & UINT32_MAX
     d["ts"] = d["ts"] + 5_000  # us
     good = list(d[key]) if d.get(key) is not None else [0.0, 0.0, 0.0]
     if reason == "bad_msgpack":
@@ -124,12 +125,12 @@ def corrupt(data: bytes, reason: str, dev: int | None = None, seq_step: int = 1)
         bad = {"imu": [1.0e4, 0.0, 0.0], "dmp": [2.0, 0.0, 0.0, 0.0], "pos": [5.0e3, 0.0, 0.0]}[t]
         out = msgpack.packb({**d, key: bad})
     elif reason == "too_large":
-        out = msgpack.packb({**d, "pad": "x" * (protocol.MAX_DATAGRAM + 100)})
+        out = msgpack.packb({**d, "pad": "x" * (MAX_DATAGRAM + 100)})
     else:
-        raise ValueError(f"unknown rejection reason {reason!r}; expected one of {protocol.REASONS}")
+        raise ValueError(f"unknown rejection reason {reason!r}; expected one of {REASONS}")
     try:
-        protocol.decode(out)
-    except protocol.ProtocolError as exc:
+        decode(out)
+    except ProtocolError as exc:
         assert exc.reason == reason, f"corrupt({reason!r}) made a {exc.reason!r} datagram"
         return out
     raise AssertionError(f"corrupt({reason!r}) made a datagram that decodes")
@@ -174,13 +175,13 @@ def interleave_malformed(items, fraction: float = 0.1, seed: int = 0, dev: int |
            and (from_dev is None or msgpack.unpackb(it.data, raw=False)["dev"] == from_dev)]
     n_bad = int(round(fraction * sum(1 for it in items if it.stream in _PAYLOAD)))
     chosen = sorted(rng.choice(idx, size=n_bad, replace=False).tolist())
-    counts = dict.fromkeys(protocol.REASONS, 0)
+    counts = dict.fromkeys(REASONS, 0)
     out: list[Item] = []
     j = 0
     for i, it in enumerate(items):
         out.append(it)
         while j < len(chosen) and chosen[j] == i:
-            reason = protocol.REASONS[j % len(protocol.REASONS)]
+            reason = REASONS[j % len(REASONS)]
             counts[reason] += 1
             out.append(Item(it.stream, it.log_time_us, it.publish_time_us, corrupt(it.data, reason, dev)))
             j += 1

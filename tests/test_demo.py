@@ -10,8 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fusiond import protocol
 from fusiond.demo import STREAMS, _IngestRates, _live_line, _Simulator, build_figure
+from fusiond.protocol.codec import decode
+from fusiond.protocol.messages import Pose
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -63,20 +64,20 @@ def _fake_session(seed: int = 3, duration_s: float = 4.0, occlusion=(1.5, 2.3)):
     rng = np.random.default_rng(0)
     for d in sess.datagrams:
         if d.stream == "pos":
-            msg = protocol.decode(d.data)
+            msg = decode(d.data)
             in_gap = occlusion[0] <= (d.arrival_us - t0) / 1e6 < occlusion[1]
             if msg.p is None or in_gap:
                 sim.gaps.append((msg.dev, d.arrival_us))
             else:
                 sim.fixes.append((msg.dev, d.arrival_us, msg.p))
         elif d.stream == "dmp":
-            msg = protocol.decode(d.data)
+            msg = decode(d.data)
             sim.dmp.append((msg.dev, d.arrival_us, msg.q))
     for tr in sess.truth:
         r = msgpack.unpackb(tr.data)
         sim.truth[(r["dev"], r["imu_seq"])] = (r["ts"], tuple(r["p"]), tuple(r["q"]))
         p = tuple(np.asarray(r["p"]) + rng.normal(0, 0.2, 3))
-        poses.append(protocol.Pose(dev=r["dev"], seq=len(poses), ts=r["ts"], imu_seq=r["imu_seq"], p=p,
+        poses.append(Pose(dev=r["dev"], seq=len(poses), ts=r["ts"], imu_seq=r["imu_seq"], p=p,
                                    q=tuple(r["q"]), ypr=(0.0, 0.0, 0.0), m=0, lat=300))
     return sim, poses
 

@@ -14,26 +14,9 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from fusiond.protocol import (
-    DEFAULT_LIMITS,
-    MAX_DATAGRAM,
-    REASONS,
-    UINT32_MAX,
-    UINT64_MAX,
-    Ack,
-    Dmp,
-    Imu,
-    Limits,
-    Pos,
-    Pose,
-    ProtocolError,
-    Sub,
-    Unsub,
-    decode,
-    encode,
-    quat_to_ypr_deg,
-    to_dict,
-)
+from fusiond.protocol.codec import decode, encode, to_dict
+from fusiond.protocol.limits import DEFAULT_LIMITS, MAX_DATAGRAM, REASONS, UINT32_MAX, UINT64_MAX, Limits, ProtocolError
+from fusiond.protocol.messages import Ack, Dmp, Imu, Pos, Pose, Sub, Unsub, quat_to_ypr_deg
 
 MESSAGE_TYPES = (Imu, Dmp, Pos, Pose, Sub, Unsub, Ack)
 
@@ -397,7 +380,9 @@ def test_quat_to_ypr_matches_scipy_intrinsic_zyx(q):
 
 
 def test_pose_sigma_keys_are_optional_and_round_trip():
-    from fusiond.protocol import Pose, ProtocolError, decode, encode
+    from fusiond.protocol.codec import decode, encode
+    from fusiond.protocol.limits import ProtocolError
+    from fusiond.protocol.messages import Pose
 
     p = Pose(1, 7, 1_700_000_000_000_000, 42, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1, 250,
              None, 0.21, 0.012)
@@ -418,7 +403,9 @@ def test_pose_sigma_keys_are_optional_and_round_trip():
                                            ("3", "bad_type")])
 def test_merged_sample_keys_round_trip_and_a_bad_one_is_rejected_by_name(value, reason):
     """``n`` on imu (samples a merged one stands for) and ``ov`` on pose (the overload flag) are optional keys."""
-    from fusiond.protocol import Imu, Pose, ProtocolError, decode, encode
+    from fusiond.protocol.codec import decode, encode
+    from fusiond.protocol.limits import ProtocolError
+    from fusiond.protocol.messages import Imu, Pose
 
     imu = Imu(1, 9, 1_000_000, (0.0, 0.0, 9.8), (0.0, 0.1, 0.0), None, 7)
     pose = Pose(1, 7, 1_700_000_000_000_000, 9, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, 250,
@@ -438,7 +425,7 @@ def test_merged_sample_keys_round_trip_and_a_bad_one_is_rejected_by_name(value, 
 
 @pytest.mark.parametrize("extra", [{}, {"tx": 99}, {"n": 3}, {"tx": 5, "n": 1}])
 def test_imu_fast_path_decodes_what_the_checked_path_decodes(extra):
-    from fusiond.protocol import _imu_checked
+    from fusiond.protocol.codec import _imu_checked
     d = {"v": 1, "t": "imu", "dev": 2, "seq": 7, "ts": 123456, "a": (0.1, -0.2, 9.8), "g": (0.01, 0.0, -3.0), **extra}
     data = msgpack.packb(d)
     assert decode(data) == _imu_checked(msgpack.unpackb(data, use_list=False), DEFAULT_LIMITS)

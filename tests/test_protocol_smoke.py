@@ -1,4 +1,5 @@
-from fusiond.protocol import Imu, decode, encode
+from fusiond.protocol.codec import decode, encode
+from fusiond.protocol.messages import Imu
 
 
 def test_imu_message_survives_encode_decode():

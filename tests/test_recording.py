@@ -15,7 +15,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from fusiond import recording_cli
-from fusiond.protocol import Dmp, Imu, Pos, Pose, encode
+from fusiond.protocol.codec import encode
+from fusiond.protocol.messages import Dmp, Imu, Pos, Pose
 from fusiond.recording import (
     STREAMS,
     RecordedDatagram,

@@ -15,8 +15,9 @@ import sys
 import numpy as np
 import pytest
 
-from fusiond import protocol
 from fusiond.cli import main as cli
+from fusiond.protocol.codec import decode
+from fusiond.protocol.limits import DEFAULT_LIMITS, REASONS
 from fusiond.recording import load_recording, read_datagrams, write_session
 from fusiond.replay import check_recording, read_poses_csv, replay
 
@@ -62,7 +63,7 @@ def test_malformed_datagrams_of_every_reason_change_no_replayed_pose_and_are_cou
     dirty_items, injected = acc.interleave_malformed(items, fraction=0.1, seed=1)
     n_clean = sum(1 for it in items if it.stream in ("imu", "dmp", "pos"))
     assert sum(injected.values()) == round(0.1 * n_clean)
-    assert set(injected) == set(protocol.REASONS) and min(injected.values()) > 0
+    assert set(injected) == set(REASONS) and min(injected.values()) > 0
     dirty = acc.write_items(tmp_path / "dirty.mcap", dirty_items)
 
     clean_res = replay(path, cells=cells)
@@ -70,7 +71,7 @@ def test_malformed_datagrams_of_every_reason_change_no_replayed_pose_and_are_cou
 
     assert len(clean_res.poses) > 0.8 * 2 * DURATION_S * 200  # both styluses tracked most of the session
     assert_same_poses(dirty_res.poses, clean_res.poses)
-    assert {k: dirty_res.rejected[k] for k in protocol.REASONS} == injected
+    assert {k: dirty_res.rejected[k] for k in REASONS} == injected
     assert dirty_res.rejected["wrong_port"] == 0
     assert not any(clean_res.rejected.values())
     assert dirty_res.datagrams == clean_res.datagrams + sum(injected.values())
@@ -91,14 +92,14 @@ def test_malformed_datagrams_claiming_another_stylus_create_no_track_and_change_
 
     assert_same_poses(b.poses, a.poses)
     assert set(b.status["styluses"]) == {"0"}, "a rejected datagram created a tracker"
-    assert {k: b.rejected[k] for k in protocol.REASONS} == injected
+    assert {k: b.rejected[k] for k in REASONS} == injected
 
 
 def test_two_styluses_replay_exactly_as_each_stylus_alone(tmp_path, two_stylus, cells, acc):
     path, items = two_stylus
     both = replay(path, cells=cells)
     for dev in (0, 1):
-        mine = [it for it in items if protocol.decode(it.data).dev == dev]
+        mine = [it for it in items if decode(it.data).dev == dev]
         alone = replay(acc.write_items(tmp_path / f"dev{dev}.mcap", mine), cells=cells)
         assert alone.poses, f"stylus {dev} produced no pose alone"
         assert_same_poses([p for p in both.poses if p.dev == dev], alone.poses)
@@ -274,15 +275,15 @@ def test_replay_decodes_with_the_limits_the_live_run_recorded(tmp_path, cells, a
 
     sess = simulate(seed=6, duration_s=DURATION_S)
     items = acc.session_items(sess)
-    xs = [protocol.decode(it.data).p[0] for it in items if it.stream == "pos" and protocol.decode(it.data).p]
+    xs = [decode(it.data).p[0] for it in items if it.stream == "pos" and decode(it.data).p]
     cut = float(np.median(xs))  # half the fixes lie beyond x = cut
-    narrow = dataclasses.replace(protocol.DEFAULT_LIMITS, workspace_max=(cut, 1000.0, 1000.0))
+    narrow = dataclasses.replace(DEFAULT_LIMITS, workspace_max=(cut, 1000.0, 1000.0))
     meta = {"limits": json.dumps(dataclasses.asdict(narrow))}
     path = acc.write_items(tmp_path / "narrow.mcap", items, meta)
     res = replay(path, cells=cells)
     beyond = sum(1 for x in xs if x > cut)
     assert beyond > 0 and res.rejected["out_of_range"] == beyond
-    assert replay(path, cells=cells, limits=protocol.DEFAULT_LIMITS).rejected["out_of_range"] == 0
+    assert replay(path, cells=cells, limits=DEFAULT_LIMITS).rejected["out_of_range"] == 0
 
 
 def test_cli_defaults_to_the_shipped_models(one_stylus_file, shipped_model_dir, capsys):

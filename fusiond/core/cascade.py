@@ -47,7 +47,7 @@ import numpy as np
 from fusiond.core.buffers import FIX_KEEP, RecentFixes, Ring
 from fusiond.core.history import APPLIED, TOO_OLD, TickHistory
 from fusiond.core.poses import wrap180, ypr_to_quat
-from fusiond.protocol import M_ORI, M_POS
+from fusiond.protocol.messages import M_ORI, M_POS
 
 __all__ = ["CascadeEngine"]
 

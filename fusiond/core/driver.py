@@ -2,7 +2,7 @@
 
 Per ingest datagram (or batch of datagrams), every driver of the core does the same steps, written once here:
 
-1. **decode and classify** (:meth:`Driver.admit`): the bytes through :func:`fusiond.protocol.decode` with the
+1. **decode and classify** (:meth:`Driver.admit`): the bytes through :func:`fusiond.protocol.codec.decode` with the
    run's decode limits; a datagram the codec rejects is counted under its reason, a valid message that is not a
    sensor message (a pose, sub, ack sent to the ingest port) under ``wrong_port``; the one place rejections
    before the core are counted;
@@ -21,7 +21,9 @@ merging, its error policy); replay adds pacing.  Pure: no clock is read, every t
 
 from __future__ import annotations
 
-from fusiond.protocol import DEFAULT_LIMITS, REASONS, Dmp, Imu, Limits, Pos, ProtocolError, decode
+from fusiond.protocol.codec import decode
+from fusiond.protocol.limits import DEFAULT_LIMITS, REASONS, Limits, ProtocolError
+from fusiond.protocol.messages import Dmp, Imu, Pos
 
 __all__ = ["Driver", "SENSOR_STREAMS", "new_rejection_counts", "order_like_one_by_one"]
 

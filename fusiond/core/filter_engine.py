@@ -31,7 +31,7 @@ import numpy as np
 from fusiond.core import estimator as _estimator
 from fusiond.core.estimator import M_DTS, M_LEVER, XLR, XTH, Estimator, NoiseModel, _skew
 from fusiond.core.timeline import APPLIED, ORI, POS, REJECTED, TOO_OLD, Timeline
-from fusiond.protocol import M_ORI, M_POS, quat_to_ypr_deg
+from fusiond.protocol.messages import M_ORI, M_POS, quat_to_ypr_deg
 from fusiond.core.poses import wrap180
 
 __all__ = ["FilterEngine"]

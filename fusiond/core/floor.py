@@ -15,7 +15,7 @@ Pure: times are integers given by the caller; no clock is read.
 from __future__ import annotations
 
 from fusiond.core.poses import PoseEstimate
-from fusiond.protocol import M_ORI, M_POS, Dmp, Imu, Pos, quat_to_ypr_deg
+from fusiond.protocol.messages import M_ORI, M_POS, Dmp, Imu, Pos, quat_to_ypr_deg
 
 __all__ = ["HoldFusion"]
 

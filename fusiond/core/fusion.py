@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass, field
 
 from fusiond.core.clock import ClockConfig
 from fusiond.core.tracker import DEGRADED, INITIALIZING, TICK, TRACKING, PoseEstimate, Tracker, run_ticks
-from fusiond.protocol import Dmp, Imu, Pos
+from fusiond.protocol.messages import Dmp, Imu, Pos
 from fusiond.validate import boolean, check, check_fields, finite_vector, integer, number, one_of, require
 
 __all__ = ["FusionConfig", "Fusion", "PoseEstimate", "ESTIMATORS"]

@@ -29,7 +29,7 @@ replays to the same poses.  Pure: times are arguments; no clock, no socket.
 
 from __future__ import annotations
 
-from fusiond.protocol import Dmp, Imu
+from fusiond.protocol.messages import Dmp, Imu
 
 __all__ = ["merge_stale"]
 

@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 
 
-from fusiond.protocol import encode_pose
+from fusiond.protocol.codec import encode_pose
 from fusiond.shared import wrap180, wrap180_array  # noqa: F401  (the one angle wrap, re-exported)
 
 __all__ = ["PoseEstimate", "pose_message", "ypr_to_quat", "wrap180", "wrap180_array", "CASES", "cases_of", "qmul",
@@ -29,7 +29,7 @@ def cases_of(m: int) -> str:
     return CASES[m & 3]
 
 
-@dataclass(slots=True, unsafe_hash=True)  # immutable by contract, not frozen: see protocol._NOT_FROZEN
+@dataclass(slots=True, unsafe_hash=True)  # immutable by contract, not frozen: see fusiond.protocol.messages._NOT_FROZEN
 class PoseEstimate:
     """One fused pose, produced per processed IMU tick (re-exported by :mod:`fusiond.core.fusion`).
 
@@ -48,8 +48,8 @@ class PoseEstimate:
     ypr : tuple of 3 float
         ``[yaw, pitch, roll]`` deg, intrinsic Z-Y'-X'', yaw in [-180, 180).
     m : int
-        Flags: :data:`~fusiond.protocol.M_POS` (1) position from a stereo fix
-        at this tick, :data:`~fusiond.protocol.M_ORI` (2) orientation from a
+        Flags: :data:`~fusiond.protocol.messages.M_POS` (1) position from a stereo fix
+        at this tick, :data:`~fusiond.protocol.messages.M_ORI` (2) orientation from a
         DMP fix (see the module docstring for late fixes).
     arrival_us : int
         Arrival of the IMU datagram on the daemon clock, us.
@@ -80,7 +80,7 @@ def ypr_to_quat(yaw: float, pitch: float, roll: float) -> tuple[float, float, fl
     """Unit quaternion (w, x, y, z) of intrinsic Z-Y'-X'' Euler angles in degrees.
 
     q = q_z(yaw) * q_y(pitch) * q_x(roll), the inverse of
-    :func:`fusiond.protocol.quat_to_ypr_deg`.
+    :func:`fusiond.protocol.messages.quat_to_ypr_deg`.
     """
     hy, hp, hr = 0.5 * yaw * _RAD, 0.5 * pitch * _RAD, 0.5 * roll * _RAD
     cy, sy = math.cos(hy), math.sin(hy)
@@ -105,7 +105,7 @@ def pose_message(pe: "PoseEstimate", seq: int, lat_us: int):
 
     ``seq`` counts the stylus's published poses; ``lat_us`` is arrival -> send, us (0 in replay).
     """
-    from fusiond.protocol import Pose
+    from fusiond.protocol.messages import Pose
 
     p, q, y = pe.p, pe.q, pe.ypr
     return Pose(pe.dev, seq, pe.ts_us, pe.imu_seq, (float(p[0]), float(p[1]), float(p[2])),

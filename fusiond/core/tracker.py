@@ -42,7 +42,7 @@ filter delay (``gyro_delay_ms``): the instant of the motion it shows.  The engin
 each fix at that instant, whether it lies before the newest tick (late: the usual case for
 vision, by rewind) or after it (pending).
 
-Pose flags ``m`` (:data:`~fusiond.protocol.M_POS`, :data:`~fusiond.protocol.M_ORI`): a fix
+Pose flags ``m`` (:data:`~fusiond.protocol.messages.M_POS`, :data:`~fusiond.protocol.messages.M_ORI`): a fix
 that took effect since the previous pose of this stylus, at this tick or by a rewind (counted
 in the status as ``applied``); an internal (bridged) tick owes its flags to the next published
 pose.  ``cases`` in the status counts the published poses by these flags
@@ -94,7 +94,7 @@ from fusiond.core.buffers import RecentFixes
 from fusiond.core.clock import ClockAligner
 from fusiond.core.dmplag import DmpLagEstimator
 from fusiond.core.poses import CASES, PoseEstimate, cases_of, ypr_to_quat  # noqa: F401 (ypr_to_quat re-exported)
-from fusiond.protocol import M_ORI, M_POS, quat_to_ypr_deg
+from fusiond.protocol.messages import M_ORI, M_POS, quat_to_ypr_deg
 
 __all__ = ["Tracker", "PoseEstimate", "run_ticks", "INITIALIZING", "TRACKING", "DEGRADED", "CASES", "Deferred"]
 

@@ -48,8 +48,9 @@ def capture(path, config=None) -> dict:
     dict
         ``{dev: {"t": int64 [K] tick instants (us), "o": float32 [K, 9], "p": float32 [K, 9]}}``.
     """
-    from fusiond import protocol
     from fusiond.core.fusion import Fusion, FusionConfig
+    from fusiond.protocol.codec import decode
+    from fusiond.protocol.limits import ProtocolError
     from fusiond.recording import read_datagrams
 
     class _NoCells:
@@ -59,8 +60,8 @@ def capture(path, config=None) -> dict:
     logs: dict[int, list] = {}
     for d in read_datagrams(path, ("imu", "dmp", "pos")):
         try:
-            msg = protocol.decode(d.data)
-        except protocol.ProtocolError:
+            msg = decode(d.data)
+        except ProtocolError:
             continue
         dev = getattr(msg, "dev", None)
         if dev is not None and dev not in logs:

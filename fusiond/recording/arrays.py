@@ -12,7 +12,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from fusiond.protocol import DEFAULT_LIMITS, PROTOCOL_VERSION, Limits, ProtocolError, decode
+from fusiond.protocol.codec import decode
+from fusiond.protocol.limits import DEFAULT_LIMITS, PROTOCOL_VERSION, Limits, ProtocolError
 from fusiond.recording.format import LOADER_REASONS, STREAMS, _INT64_MAX, _TYPE_OF_STREAM
 from fusiond.recording.reader import read_datagrams, read_metadata
 
@@ -113,7 +114,7 @@ def decode_truth(data: bytes) -> dict[str, Any]:
     Raises
     ------
     ProtocolError
-        With a reason of :data:`fusiond.protocol.REASONS`.
+        With a reason of :data:`fusiond.protocol.limits.REASONS`.
     """
     try:
         d = msgpack.unpackb(data, raw=False, use_list=False, strict_map_key=False)
@@ -194,7 +195,7 @@ _NAN3 = (math.nan, math.nan, math.nan)
 def load_recording(path: str | os.PathLike, limits: Limits = DEFAULT_LIMITS) -> Recording:
     """Decode a recording into per-stream, per-stylus numpy arrays.
 
-    Every datagram goes through :func:`fusiond.protocol.decode` (truth through
+    Every datagram goes through :func:`fusiond.protocol.codec.decode` (truth through
     :func:`decode_truth`); one that does not decode, or that is a valid message
     of another type than its topic, is skipped and counted in
     ``Recording.rejected`` under its reason.
@@ -204,7 +205,7 @@ def load_recording(path: str | os.PathLike, limits: Limits = DEFAULT_LIMITS) -> 
     path : str or os.PathLike
         MCAP recording.
     limits : Limits
-        Physical ranges for :func:`fusiond.protocol.decode`.
+        Physical ranges for :func:`fusiond.protocol.codec.decode`.
 
     Returns
     -------

@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from fusiond.protocol import Dmp, Imu, Pos, Pose
+from fusiond.protocol.messages import Dmp, Imu, Pos, Pose
 
 STREAMS = ("imu", "dmp", "pos", "truth", "pose")
 """Topics a recording may hold, one MCAP channel each."""

@@ -9,7 +9,8 @@ import os
 from typing import Any
 
 from fusiond import __version__
-from fusiond.protocol import PROTOCOL_VERSION, decode
+from fusiond.protocol.codec import decode
+from fusiond.protocol.limits import PROTOCOL_VERSION
 from fusiond.recording.format import MESSAGE_ENCODING, METADATA_NAME, NS_PER_US, PROFILE, STREAMS, _MAX_US
 from fusiond.shared import jsonable
 

@@ -8,7 +8,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from fusiond import protocol
+from fusiond.protocol.limits import DEFAULT_LIMITS, Limits
 from fusiond.recording import SENSOR_STREAMS
 from fusiond.replay.metadata import (ReplayError, check_recording, clock_config_from_metadata, default_model_dir,
                                      fusion_config_from_metadata, limits_from_metadata, message_count)
@@ -27,7 +27,7 @@ class ReplayResult:
         In output order (per stylus in IMU order).
     rejected : dict of str to int
         Datagrams dropped before the core, by reason: every one of
-        :data:`fusiond.protocol.REASONS` (0 when none), and ``wrong_port``
+        :data:`fusiond.protocol.limits.REASONS` (0 when none), and ``wrong_port``
         for a valid message that is not a sensor message (the daemon's name).
     datagrams : int
         Sensor-topic datagrams read (valid or not).
@@ -55,7 +55,7 @@ class ReplayResult:
         return len(self.poses) / self.wall_s if self.wall_s > 0 else 0.0
 
 
-def replay_datagrams(datagrams, cells, fusion_config=None, limits: protocol.Limits = protocol.DEFAULT_LIMITS,
+def replay_datagrams(datagrams, cells, fusion_config=None, limits: Limits = DEFAULT_LIMITS,
                      speed: float | None = None, on_pose=None, progress=None,
                      clock=None, sleep=None, clock_config=None) -> ReplayResult:
     """Run a fresh fusion core over recorded datagrams, in the order given.
@@ -141,7 +141,7 @@ def replay_datagrams(datagrams, cells, fusion_config=None, limits: protocol.Limi
 
 
 def replay(path: str | Path, model_dir: str | Path | None = None, fusion_config=None, speed: float | None = None,
-           limits: protocol.Limits | None = None, on_pose=None, *, cells=None, progress: bool = False,
+           limits: Limits | None = None, on_pose=None, *, cells=None, progress: bool = False,
            clock=None, sleep=None, clock_config=None) -> ReplayResult:
     """Run the fusion core over the sensor datagrams of a recording.
 

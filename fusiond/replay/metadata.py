@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from fusiond import protocol
+from fusiond.protocol.limits import DEFAULT_LIMITS, Limits
 
 
 class ReplayError(RuntimeError):
@@ -70,7 +70,7 @@ def clock_config_from_metadata(metadata: dict):
     return ClockConfig(**{k: v for k, v in values.items() if k in known})
 
 
-def limits_from_metadata(metadata: dict) -> protocol.Limits:
+def limits_from_metadata(metadata: dict) -> Limits:
     """The decode limits a live run recorded (metadata ``limits`` as JSON), else the defaults.
 
     The daemon rejects what is outside its limits; replaying with the same
@@ -78,10 +78,10 @@ def limits_from_metadata(metadata: dict) -> protocol.Limits:
     """
     raw = metadata.get("limits") if metadata else None
     if not raw:
-        return protocol.DEFAULT_LIMITS
+        return DEFAULT_LIMITS
     values = json.loads(raw)
-    known = set(protocol.Limits.__dataclass_fields__)
-    return protocol.Limits(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items() if k in known})
+    known = set(Limits.__dataclass_fields__)
+    return Limits(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items() if k in known})
 
 
 def default_model_dir() -> Path:

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fusiond import protocol
+from fusiond.protocol.codec import encode
+from fusiond.protocol.limits import UINT32_MAX
 
 
 def poses_to_arrays(poses) -> dict:
@@ -62,9 +63,9 @@ def write_poses(path: str | Path, poses, metadata: dict | None = None) -> None:
     with RecordingWriter(path, metadata=meta) as rw:
         for p in poses:
             seq = seqs.get(p.dev, 0)
-            seqs[p.dev] = (seq + 1) & protocol.UINT32_MAX
+            seqs[p.dev] = (seq + 1) & UINT32_MAX
             msg = pose_message(p, seq, 0)
-            rw.write("pose", protocol.encode(msg), p.arrival_us, p.ts_us)
+            rw.write("pose", encode(msg), p.arrival_us, p.ts_us)
 
 
 def read_poses_csv(path: str | Path) -> dict:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import ipaddress
 from dataclasses import dataclass
 
-from fusiond.protocol import LEASE_S
+from fusiond.protocol.limits import LEASE_S
 
 Address = tuple  # (host, port) or (host, port, flowinfo, scope_id)
 
@@ -96,7 +96,7 @@ class LeaseTable:
     """Subscriptions with a lease, capped in number; pure (every call takes ``now_us``).
 
     A client (one source address) may hold one lease per ``dev`` filter (``None`` for
-    all styluses); a ``sub`` renews it for :data:`fusiond.protocol.LEASE_S` s, an
+    all styluses); a ``sub`` renews it for :data:`fusiond.protocol.limits.LEASE_S` s, an
     ``unsub`` ends the sender's leases at once (all of them when its ``dev`` is nil,
     else the one for that ``dev``).  The cap counts distinct client addresses.
 

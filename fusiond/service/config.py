@@ -8,7 +8,7 @@ run`` prints it and exits with status 2.
 
 The ``[fusion]``, ``[clock]`` and ``[limits]`` tables are passed through to the core's
 ``FusionConfig`` and ``ClockConfig`` (:mod:`fusiond.core.clock`, the alignment of the
-controllers' clocks) and to :class:`fusiond.protocol.Limits`: their keys are checked
+controllers' clocks) and to :class:`fusiond.protocol.limits.Limits`: their keys are checked
 against those dataclasses' fields and their values by the dataclasses' own checks
 (:mod:`fusiond.validate`), so the daemon's file follows the core without this module
 repeating its parameters.
@@ -329,7 +329,7 @@ class DaemonConfig:
     """Everything ``fusiond run`` needs, one frozen tree.
 
     ``fusion``, ``clock`` and ``limits`` hold validated ``(key, value)`` pairs for the core's
-    ``FusionConfig`` and ``ClockConfig`` and for :class:`fusiond.protocol.Limits`; build them with
+    ``FusionConfig`` and ``ClockConfig`` and for :class:`fusiond.protocol.limits.Limits`; build them with
     :meth:`fusion_config`, :meth:`clock_config` and :meth:`limits_config`.
     """
 
@@ -359,8 +359,8 @@ class DaemonConfig:
         return ClockConfig(**dict(self.clock))
 
     def limits_config(self):
-        """:class:`fusiond.protocol.Limits` with this file's overrides."""
-        from fusiond.protocol import Limits
+        """:class:`fusiond.protocol.limits.Limits` with this file's overrides."""
+        from fusiond.protocol.limits import Limits
 
         return Limits(**dict(self.limits))
 
@@ -471,7 +471,7 @@ def _build(cls, table: dict, prefix: str, source: str):
 _PASSTHROUGH = {  # table -> (module, dataclass) it is passed to, imported when a file has the table
     "fusion": ("fusiond.core.fusion", "FusionConfig"),
     "clock": ("fusiond.core.clock", "ClockConfig"),
-    "limits": ("fusiond.protocol", "Limits"),
+    "limits": ("fusiond.protocol.limits", "Limits"),
 }
 
 

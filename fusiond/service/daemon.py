@@ -46,7 +46,9 @@ from collections.abc import Callable
 from fusiond.core.driver import SENSOR_STREAMS as _STREAM
 from fusiond.core.driver import Driver
 from fusiond.core.overload import merge_stale
-from fusiond.protocol import LEASE_S, SENSOR_TYPES, encode
+from fusiond.protocol.codec import encode
+from fusiond.protocol.limits import LEASE_S
+from fusiond.protocol.messages import SENSOR_TYPES
 from fusiond.service.access import AllowList, LeaseTable, SenderPolicy
 from fusiond.service.config import DaemonConfig
 from fusiond.service.cookies import ReturnCheck

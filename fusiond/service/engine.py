@@ -12,7 +12,7 @@ import os
 import time
 from typing import Any
 
-from fusiond.protocol import Imu
+from fusiond.protocol.messages import Imu
 from fusiond.service.config import DaemonConfig
 
 log = logging.getLogger("fusiond")

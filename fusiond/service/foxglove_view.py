@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 import time
 
-from fusiond.protocol import Dmp, Pos
+from fusiond.protocol.messages import Dmp, Pos
 
 log = logging.getLogger("fusiond")
 

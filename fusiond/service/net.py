@@ -6,7 +6,7 @@ import errno
 import socket
 import struct
 
-from fusiond.protocol import MAX_DATAGRAM
+from fusiond.protocol.limits import MAX_DATAGRAM
 from fusiond.service.config import parse_hostport
 
 _RECV_BYTES = MAX_DATAGRAM + 1  # a longer datagram is still seen (and rejected) as too_large

@@ -11,7 +11,9 @@ import socket
 import time
 
 from fusiond.core.poses import pose_datagram
-from fusiond.protocol import LEASE_S, Ack, ProtocolError, Sub, Unsub, decode, encode
+from fusiond.protocol.codec import decode, encode
+from fusiond.protocol.limits import LEASE_S, ProtocolError
+from fusiond.protocol.messages import Ack, Sub, Unsub
 from fusiond.service.config import ConfigError, parse_hostport
 from fusiond.service.net import _errname
 

@@ -7,7 +7,7 @@ import threading
 
 import msgpack
 
-from fusiond.protocol import SENSOR_TYPES
+from fusiond.protocol.messages import SENSOR_TYPES
 
 
 class Recorder:

@@ -10,7 +10,7 @@ from collections import deque
 
 import numpy as np
 
-from fusiond.protocol import REASONS
+from fusiond.protocol.limits import REASONS
 
 # rejection reasons of the shell, beside the codec's REASONS
 SERVICE_REASONS = (

@@ -21,7 +21,8 @@ from typing import Iterator
 import msgpack
 import numpy as np
 
-from fusiond.protocol import Dmp, Imu, Pos, encode
+from fusiond.protocol.codec import encode
+from fusiond.protocol.messages import Dmp, Imu, Pos
 from fusiond.sim.clocks import ControllerClock, Link
 from fusiond.sim.config import SimConfig
 from fusiond.sim.dmp import Dmp as DmpModel
@@ -52,7 +53,7 @@ class SimDatagram:
         The message's ``ts`` (sender clock, us); for truth, the true sampling instant on
         the daemon clock.
     data : bytes
-        The exact datagram (:func:`fusiond.protocol.encode`), or the truth record.
+        The exact datagram (:func:`fusiond.protocol.codec.encode`), or the truth record.
     """
 
     arrival_us: int

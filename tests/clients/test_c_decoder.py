@@ -15,7 +15,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from fusiond.protocol import Ack, decode, encode, encode_pose
+from fusiond.protocol.codec import decode, encode, encode_pose
+from fusiond.protocol.messages import Ack
 
 REPO = Path(__file__).resolve().parents[2]
 C_DIR = REPO / "clients" / "c"

@@ -130,7 +130,8 @@ def test_python_client_resubscribes_when_the_daemon_restarts(tmp_path):
         return got
 
     def feed(ingest, stop: threading.Event, dev: int = 0) -> None:
-        from fusiond.protocol import Dmp, Imu, Pos, encode
+        from fusiond.protocol.codec import encode
+        from fusiond.protocol.messages import Dmp, Imu, Pos
 
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         k = 0

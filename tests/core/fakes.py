@@ -28,7 +28,8 @@ import numpy as np
 
 from fusiond.core.features import feature_row
 from fusiond.core.tracker import ypr_to_quat
-from fusiond.protocol import GRAVITY, Dmp, Imu, Pos
+from fusiond.protocol.messages import Dmp, Imu, Pos
+from fusiond.shared import GRAVITY
 
 T0 = 1_700_000_000_000_000  # daemon clock at the session start, us
 

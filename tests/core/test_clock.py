@@ -184,7 +184,7 @@ def test_aligner_maps_simulated_controller_traffic_to_true_sample_instants():
     # the simulator's LAN model (base delay + exponential jitter, loss, duplicates) and clocks
     import msgpack
 
-    from fusiond.protocol import decode
+    from fusiond.protocol.codec import decode
     from fusiond.sim import simulate
 
     s = simulate(21, 6.0)

@@ -29,10 +29,10 @@ def _state(seed: int) -> E.Estimator:
 
 def _sensor_messages(sess) -> list:
     """A simulated session's sensor datagrams, decoded, with their arrivals, in arrival order."""
-    from fusiond import protocol
+    from fusiond.protocol.codec import decode
 
     items = sorted((d for d in sess.datagrams if d.stream in ("imu", "dmp", "pos")), key=lambda d: d.arrival_us)
-    return [(protocol.decode(d.data), d.arrival_us) for d in items]
+    return [(decode(d.data), d.arrival_us) for d in items]
 
 
 def _filter_poses(msgs) -> list:

@@ -12,10 +12,10 @@ import math
 import numpy as np
 import pytest
 
-from fusiond import protocol
 from fusiond.core.fusion import Fusion, FusionConfig
 from fusiond.metrics import interpolate_reference
-from fusiond.protocol import M_POS, Pos
+from fusiond.protocol.codec import decode
+from fusiond.protocol.messages import M_POS, Pos
 from fusiond.sim import SimConfig, simulate
 
 
@@ -27,7 +27,7 @@ class _NoCells:
 
 
 def _items(sess):
-    return [(protocol.decode(d.data), d.arrival_us) for d in sess.datagrams]
+    return [(decode(d.data), d.arrival_us) for d in sess.datagrams]
 
 
 def _run(items, config=FusionConfig()):
@@ -67,7 +67,7 @@ def test_gyro_bias_converges_on_a_still_period():
     ts, tp, _ = _truth(sess)
     late = [p for p in poses if p.ts_us > ts[0] + 10_000_000]
     e = np.array([p.p for p in late]) - tp[0]
-    fixes = np.array([m.p for m in (protocol.decode(d.data) for d in sess.datagrams if d.stream == "pos")
+    fixes = np.array([m.p for m in (decode(d.data) for d in sess.datagrams if d.stream == "pos")
                       if m.p is not None])
     assert np.abs(e).mean() < 0.8 * np.abs(fixes - tp[0]).mean(), (np.abs(e).mean(), np.abs(fixes - tp[0]).mean())
     assert np.abs(e.mean(axis=0)).max() < 0.1  # no drift: measured 0.02 mm

@@ -14,7 +14,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from fakes import Motion, fake_cells, merge, synth_session  # noqa: E402
 
 from fusiond.core.fusion import Fusion, FusionConfig, PoseEstimate  # noqa: E402
-from fusiond.protocol import M_ORI, M_POS, Dmp, Imu, Pos  # noqa: E402
+from fusiond.protocol.messages import M_ORI, M_POS, Dmp, Imu, Pos  # noqa: E402
 
 M = 4  # fake cells: m = n = 4 -> N = 7 samples
 
@@ -417,7 +417,7 @@ def test_config_errors_name_the_key():
 
 
 def test_ingest_rejects_non_sensor_messages():
-    from fusiond.protocol import Sub
+    from fusiond.protocol.messages import Sub
 
     with pytest.raises(TypeError, match="Imu, Dmp or Pos"):
         Fusion(FusionConfig.paper(), fake_cells(M, M)).ingest(Sub(None), 0)
@@ -426,7 +426,8 @@ def test_ingest_rejects_non_sensor_messages():
 def test_simulated_session_is_tracked_with_a_pose_per_imu_sample():
     import msgpack
 
-    from fusiond.protocol import decode, quat_to_ypr_deg
+    from fusiond.protocol.codec import decode
+    from fusiond.protocol.messages import quat_to_ypr_deg
     from fusiond.sim import simulate
 
     sim = simulate(3, 6.0)
@@ -562,12 +563,12 @@ def test_cascade_with_shipped_cells_gives_the_same_poses_batched_and_one_by_one(
     """Batches of 2-40 datagrams holding e.g. [pos, imu, ..., pos, dmp], as a loaded daemon takes them: the work the first stereo fix
     deferred (the cascade's refresh) is due once the IMU tick is in, and must run before the second fix
     re-anchors, as it does one by one (live under overload, seen 1.46 mm apart before that was so)."""
-    from fusiond import protocol
+    from fusiond.protocol.codec import decode
     from fusiond.core.cells import load_cells
     from fusiond.sim import simulate
 
     sess = simulate(seed=31, duration_s=4.0, styluses=1)
-    items = [(protocol.decode(d.data), d.arrival_us)
+    items = [(decode(d.data), d.arrival_us)
              for d in sorted((d for d in sess.datagrams if d.stream in ("imu", "dmp", "pos")),
                              key=lambda d: d.arrival_us)]
     cells = load_cells(None)

@@ -8,10 +8,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fusiond import protocol
 from fusiond.core.fusion import Fusion, FusionConfig
 from fusiond.core.overload import merge_stale
-from fusiond.protocol import Dmp, Imu
+from fusiond.protocol.codec import decode, encode
+from fusiond.protocol.messages import Dmp, Imu
 from fusiond.sim import SimConfig, simulate
 
 
@@ -21,7 +21,7 @@ class _NoCells:
 
 
 def _items(sess):
-    return [(protocol.decode(d.data), d.arrival_us) for d in sess.datagrams]
+    return [(decode(d.data), d.arrival_us) for d in sess.datagrams]
 
 
 def _imu(dev, seq, period_us=1000):
@@ -49,7 +49,7 @@ def test_a_stylus_that_is_behind_gets_its_samples_merged_into_the_newest():
     assert m.g == pytest.approx((0.0, 0.01 * 5.5, 0.0))
     assert [x for x, _ in out[2:]] == [_imu(1, k) for k in range(3)]
     # the merged sample goes on the wire (recordings) and comes back the same
-    assert protocol.decode(protocol.encode(m)) == m
+    assert decode(encode(m)) == m
 
 
 def test_merging_stops_at_a_seq_gap_and_counts_merged_samples_at_their_weight():

@@ -15,12 +15,12 @@ import msgpack
 import numpy as np
 import pytest
 
-from fusiond import protocol
 from fusiond.core.clock import ClockConfig
 from fusiond.core.fusion import Fusion, FusionConfig
 from fusiond.core.tracker import Tracker
 from fusiond.metrics import pose_errors
-from fusiond.protocol import Imu
+from fusiond.protocol.codec import decode
+from fusiond.protocol.messages import Imu
 from fusiond.sim import SimConfig, simulate
 from fusiond.sim.config import ControllerClockConfig
 
@@ -47,7 +47,7 @@ def _run(sess):
     seen = {"pos": set(), "dmp": set()}
     imu_age_ms = []  # the status's IMU fix age at every 20th IMU datagram from 0.1 s after the reboot
     for d in sess.datagrams:
-        msg = protocol.decode(d.data)
+        msg = decode(d.data)
         if d.stream == "imu" and d.arrival_us > sess.t0_us + (REBOOT_S + 0.1) * 1e6 and msg.seq % 20 == 0:
             imu_age_ms.append(fusion.status(d.arrival_us)["styluses"]["0"]["last_fix_age_ms"]["imu"])
         if snap is None and d.arrival_us >= one_s_after:
@@ -139,7 +139,7 @@ def test_a_second_simulator_run_is_a_restart_of_both_controllers_and_is_tracked_
     one_s_after = second.t0_us + 1_000_000
     poses, snap, fixes = [], None, 0
     for d in first.datagrams + second.datagrams:
-        msg = protocol.decode(d.data)
+        msg = decode(d.data)
         if snap is None and d.arrival_us >= one_s_after:
             snap, snap_gated = dict(tr.counts), dict(tr.engine.status()["gated"])
         if snap is not None and d.stream == "pos" and msg.p is not None:

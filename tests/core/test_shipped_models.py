@@ -18,7 +18,8 @@ import pytest
 
 from fusiond.core.cells import default_model_dir, load_cells
 from fusiond.core.fusion import Fusion, FusionConfig
-from fusiond.protocol import Imu, decode
+from fusiond.protocol.codec import decode
+from fusiond.protocol.messages import Imu
 from fusiond.replay import accuracy_against_truth, replay
 
 SEED = 2100

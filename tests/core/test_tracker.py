@@ -8,7 +8,7 @@ import pytest
 from fusiond.core.history import APPLIED, STOPPED, TOO_OLD, TickHistory
 from fusiond.core.buffers import RecentFixes, Ring
 from fusiond.core.poses import ypr_to_quat
-from fusiond.protocol import quat_to_ypr_deg
+from fusiond.protocol.messages import quat_to_ypr_deg
 
 
 @pytest.mark.parametrize("ypr", [(0, 0, 0), (30, 10, -5), (-170, -40, 60), (179.5, 5, 0), (90, 0, 90)])

@@ -14,8 +14,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fusiond.protocol import GRAVITY, MAX_DATAGRAM, Dmp, Imu, decode
+from fusiond.protocol.codec import decode
+from fusiond.protocol.limits import MAX_DATAGRAM
+from fusiond.protocol.messages import Dmp, Imu
 from fusiond.serial_bridge import SerialBridge, SlipDecoder, serial_frame, serial_log_frame, slip_encode
+from fusiond.shared import GRAVITY
 
 FW = Path(__file__).resolve().parents[2] / "firmware" / "mpu6050_dmp"
 ACCEL_LSB = [16384.0, 8192.0, 4096.0, 2048.0]  # LSB/g per AFS_SEL

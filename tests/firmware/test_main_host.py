@@ -20,8 +20,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fusiond.protocol import GRAVITY, Dmp, Imu, decode
+from fusiond.protocol.codec import decode
+from fusiond.protocol.messages import Dmp, Imu
 from fusiond.serial_bridge import SerialBridge
+from fusiond.shared import GRAVITY
 
 FW = Path(__file__).resolve().parents[2] / "firmware" / "mpu6050_dmp"
 ENVS = {"wifi": "esp32-wifi", "ethernet": "wt32-eth01", "serial": "esp32-serial"}

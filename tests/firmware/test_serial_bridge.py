@@ -7,7 +7,8 @@ import time
 import pytest
 
 from fusiond.cli import main
-from fusiond.protocol import Dmp, Imu, encode
+from fusiond.protocol.codec import encode
+from fusiond.protocol.messages import Dmp, Imu
 from fusiond.serial_bridge import (SerialBridge, SlipDecoder, check_frame, crc16_ccitt, serial_frame,
                                    serial_log_frame, slip_encode)
 

@@ -10,7 +10,8 @@ import threading
 import time
 
 from fusiond.client import sub_datagram
-from fusiond.protocol import Pose, decode
+from fusiond.protocol.codec import decode
+from fusiond.protocol.messages import Pose
 from fusiond.service.status_cli import StatusUnavailable, query
 
 SYSTEMD_VARS = ("RUNTIME_DIRECTORY", "NOTIFY_SOCKET", "WATCHDOG_USEC")

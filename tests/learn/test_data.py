@@ -24,7 +24,8 @@ from fusiond.learn.data import (
     stylus_series,
     wrap_deg,
 )
-from fusiond.protocol import Dmp, Imu, Pos, encode
+from fusiond.protocol.codec import encode
+from fusiond.protocol.messages import Dmp, Imu, Pos
 from fusiond.recording import RecordingWriter, load_recording
 
 T0 = 1_700_000_000_000_000

@@ -7,7 +7,7 @@ import socket
 
 import pytest
 
-from fusiond.protocol import Imu
+from fusiond.protocol.messages import Imu
 from fusiond.service.config import DaemonConfig, parse_config
 from fusiond.service.daemon import Daemon
 

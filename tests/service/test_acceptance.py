@@ -34,8 +34,9 @@ import pytest
 # the core imported at collection, close to the daemons' start, so the replays here run the code they ran
 import fusiond.core.cells  # noqa: F401
 import fusiond.core.fusion  # noqa: F401
-from fusiond import protocol
-from fusiond.protocol import M_ORI, M_POS, decode
+from fusiond.protocol.codec import decode
+from fusiond.protocol.limits import REASONS, ProtocolError
+from fusiond.protocol.messages import M_ORI, M_POS
 from helpers.live import PoseReceiver, addr_of, start_daemon, status_or_none, stop_all
 from helpers.live import wait_for as _wait
 
@@ -107,7 +108,7 @@ def live_run(tmp_path, model_dir, items, n_bad: int) -> LiveRun:
         for it in items:
             try:
                 m = decode(it.data)
-            except protocol.ProtocolError:
+            except ProtocolError:
                 continue
             sent[it.stream] += 1
             if it.stream == "imu":
@@ -352,7 +353,7 @@ def test_status_document_has_the_required_keys(clean):
             assert {"packets", "rate_hz", "last_age_ms"} <= set(src)
         assert {"p50", "p99", "max"} <= set(doc["tick_latency_us"])
         assert doc["model"]["name"] and len(doc["model"]["sha256"]) == 64
-        assert set(protocol.REASONS) <= set(doc["rejected"])
+        assert set(REASONS) <= set(doc["rejected"])
     assert clean.status_before["state"] == "initializing" and clean.status_before["ticks"] == 0
     doc = clean.status
     assert doc["state"] in ("tracking", "degraded")  # degraded once the streams have stopped
@@ -401,8 +402,8 @@ def test_replay_of_the_live_recording_gives_every_published_pose_field_for_field
 def test_live_daemon_counts_each_malformed_reason_exactly_as_injected(dirty):
     run, injected = dirty
     assert min(injected.values()) > 0
-    assert {k: run.status["rejected"][k] for k in protocol.REASONS} == injected
-    others = {k: v for k, v in run.status["rejected"].items() if k not in protocol.REASONS and v}
+    assert {k: run.status["rejected"][k] for k in REASONS} == injected
+    others = {k: v for k, v in run.status["rejected"].items() if k not in REASONS and v}
     assert not others, others
     assert run.rc == 0, run.stderr
 
@@ -419,7 +420,7 @@ def test_live_malformed_datagrams_change_no_published_pose(dirty, model_set, tmp
         try:
             decode(d.data)
             return True
-        except protocol.ProtocolError:
+        except ProtocolError:
             return False
 
     kept = [d for d in recorded if valid(d)]

@@ -15,7 +15,7 @@ import time
 
 import pytest
 
-from fusiond import protocol
+from fusiond.protocol.codec import decode
 from fusiond.recording import read_datagrams
 from fusiond.replay import replay
 from fusiond.sim import SimConfig, simulate
@@ -62,7 +62,7 @@ def test_replay_of_a_batched_four_stylus_run_gives_the_published_stream_in_order
     finally:
         daemon.terminate()
         assert daemon.wait(timeout=5) == 0
-    published = [protocol.decode(d.data) for d in read_datagrams(rec, streams=["pose"])]
+    published = [decode(d.data) for d in read_datagrams(rec, streams=["pose"])]
     res = replay(rec, shipped_model_dir)
     # How much of the session a loaded machine keeps up with is not the point (no test may depend on the
     # machine's speed): every stylus published, and the replay gives back exactly what was published.

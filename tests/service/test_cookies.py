@@ -10,7 +10,8 @@ import struct
 import pytest
 
 from fusiond.client import sub_datagram
-from fusiond.protocol import Ack, Imu, Pose, Sub, decode, encode
+from fusiond.protocol.codec import decode, encode
+from fusiond.protocol.messages import Ack, Imu, Pose, Sub
 from fusiond.service.cookies import ReturnCheck
 
 VICTIM = "127.0.0.9"  # a loopback address nobody uses: the forged source (loopback not exempt here)
@@ -158,7 +159,7 @@ def test_cookie_is_accepted_in_its_window_and_the_next_then_expires():
 
 
 def test_unsub_without_the_cookie_does_not_end_the_lease_and_with_it_does(tmp_path, run, svc):
-    from fusiond.protocol import Unsub
+    from fusiond.protocol.messages import Unsub
 
     async def body():
         d = await svc.start_daemon(_strict(svc, tmp_path))

@@ -8,8 +8,9 @@ import sys
 import msgpack
 import pytest
 
-from fusiond.protocol import Dmp, Imu, Pos, Sub, Unsub, decode, encode
-from fusiond.protocol import Pose as PoseMsg
+from fusiond.protocol.codec import decode, encode
+from fusiond.protocol.messages import Dmp, Imu, Pos, Sub, Unsub
+from fusiond.protocol.messages import Pose as PoseMsg
 
 
 def imu(seq, dev=0):

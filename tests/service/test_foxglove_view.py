@@ -118,7 +118,7 @@ class _Recorder:
 def _view(fixes: str, view_hz: float = 20.0):
     import types
 
-    from fusiond.protocol import DEFAULT_LIMITS
+    from fusiond.protocol.limits import DEFAULT_LIMITS
     from fusiond.service.config import FoxgloveConfig
     from fusiond.service.foxglove_view import LiveView
 
@@ -136,7 +136,7 @@ def _feed(d, n: int) -> None:
     """``n`` ticks of one stylus at 200 Hz: an IMU sample and a pose each, a DMP orientation every 2nd, a stereo
     fix every 10th (a nil one between)."""
     from fusiond.core.poses import PoseEstimate
-    from fusiond.protocol import Dmp, Imu, Pos
+    from fusiond.protocol.messages import Dmp, Imu, Pos
 
     t0 = 1_700_000_000_000_000
     for i in range(1, n + 1):

@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from fusiond.protocol import decode
+from fusiond.protocol.codec import decode
 from helpers.live import PoseReceiver, addr_of, stop_all
 from helpers.live import wait_for as _wait
 from fusiond.service.status_cli import query, render
@@ -175,12 +175,12 @@ def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path,
     topics = [d.stream for d in recorded]
     # every IMU datagram, + the rejected one; samples the daemon merged because it fell behind (a loaded
     # machine) are recorded as the one merged sample the core was given, which says how many it stands for
-    from fusiond import protocol as _proto
+    from fusiond.protocol.limits import ProtocolError
 
     def n_of(d):
         try:
-            return _proto.decode(d.data).n or 1
-        except _proto.ProtocolError:
+            return decode(d.data).n or 1
+        except ProtocolError:
             return 1
 
     assert sum(n_of(d) for d in recorded if d.stream == "imu") == sent["imu"] + 1

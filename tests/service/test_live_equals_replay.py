@@ -15,9 +15,10 @@ import time
 
 import pytest
 
-from fusiond import protocol
 from fusiond.core.fusion import Fusion, FusionConfig
 from fusiond.core.poses import pose_message
+from fusiond.protocol.codec import decode, encode
+from fusiond.protocol.messages import Sub
 from fusiond.recording import read_datagrams, read_metadata
 from fusiond.replay import fusion_config_from_metadata, limits_from_metadata, replay_datagrams
 from fusiond.sim import simulate
@@ -30,7 +31,7 @@ def test_live_batched_daemon_and_replay_agree_on_every_pose_field_and_every_stat
     rec_path = tmp_path / "live.mcap"
     session = simulate(seed=21, duration_s=1.5, styluses=2)
     items, injected = acc.interleave_malformed(acc.session_items(session), fraction=0.05, seed=3)
-    sub = protocol.encode(protocol.Sub(None))  # valid, but not a sensor message: wrong_port on the ingest socket
+    sub = encode(Sub(None))  # valid, but not a sensor message: wrong_port on the ingest socket
     t_first = items[0].log_time_us
     bursts: list[list[bytes]] = [[]]
     for it in items:  # 10 ms of the session per burst: 4-8 datagrams of two styluses wait together
@@ -65,7 +66,7 @@ def test_live_batched_daemon_and_replay_agree_on_every_pose_field_and_every_stat
 
     d = run(body())
     assert d.batches > 0 and d.batched > d.batches  # the core was given batches, not only single datagrams
-    published = [protocol.decode(r.data) for r in read_datagrams(rec_path, streams=["pose"])]
+    published = [decode(r.data) for r in read_datagrams(rec_path, streams=["pose"])]
     assert len(published) == d.ticks > 100
 
     meta = read_metadata(rec_path)
@@ -114,7 +115,7 @@ def test_the_clock_alignment_a_live_run_used_is_recorded_and_replayed(tmp_path, 
     run(body())
     meta = read_metadata(rec_path)
     assert clock_config_from_metadata(meta) == clock
-    published = [protocol.decode(r.data) for r in read_datagrams(rec_path, streams=["pose"])]
+    published = [decode(r.data) for r in read_datagrams(rec_path, streams=["pose"])]
     assert len(published) > 50
     res = replay(rec_path)  # the fusion config, the clock alignment and the limits from the recording
     assert [pose_message(pe, live.seq, live.lat) for pe, live in zip(res.poses, published)] == published
@@ -156,7 +157,7 @@ def test_coalesced_wakeups_take_dense_datagrams_together_and_replay_alike(tmp_pa
     d = run(body())
     assert d.coalesced > 0 and d.batches > 0 and d.batched > d.batches
     assert d.status_document()["batches"]["coalesced_wakeups"] == d.coalesced
-    published = [protocol.decode(r.data) for r in read_datagrams(rec_path, streams=["pose"])]
+    published = [decode(r.data) for r in read_datagrams(rec_path, streams=["pose"])]
     assert len(published) == d.ticks > 100
     meta = read_metadata(rec_path)
     res = replay_datagrams(read_datagrams(rec_path), None, fusion_config_from_metadata(meta),
@@ -199,11 +200,11 @@ def test_samples_merged_under_overload_are_recorded_as_given_and_replay_alike(tm
 
     d = run(body())
     assert d.overload["merged_imu"] > 0  # the overload path ran
-    imu = [protocol.decode(r.data) for r in read_datagrams(rec_path, streams=["imu"])]
+    imu = [decode(r.data) for r in read_datagrams(rec_path, streams=["imu"])]
     # each recorded IMU sample is what the core was given: a merged one as encoded, standing for its n samples
     assert any((m.n or 1) > 1 for m in imu)
     assert all(b.seq > a.seq for a, b in zip(imu, imu[1:]))
-    published = [protocol.decode(r.data) for r in read_datagrams(rec_path, streams=["pose"])]
+    published = [decode(r.data) for r in read_datagrams(rec_path, streams=["pose"])]
     meta = read_metadata(rec_path)
     res = replay_datagrams(read_datagrams(rec_path), None, fusion_config_from_metadata(meta),
                            limits_from_metadata(meta))

@@ -4,7 +4,8 @@ import asyncio
 
 import pytest
 
-from fusiond.protocol import Imu, encode
+from fusiond.protocol.codec import encode
+from fusiond.protocol.messages import Imu
 
 
 def imu(seq, dev=0):
@@ -127,7 +128,7 @@ def test_record_train_all_quick_sighup_and_the_new_models_publish(tmp_path):
     from pathlib import Path
 
     from fusiond.core.cells import load_cells
-    from fusiond.protocol import decode
+    from fusiond.protocol.codec import decode
     from fusiond.service.daemon import model_info
     from fusiond.service.status_cli import query
     from fusiond.sim import simulate

@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from fusiond import protocol
+from fusiond.protocol.codec import decode
 from helpers.live import PoseReceiver, addr_of, start_daemon, status_or_none, stop_all
 from helpers.live import wait_for as _wait
 
@@ -67,7 +67,7 @@ def overloaded(tmp_path_factory):
         rc = proc.wait(timeout=15)
     finally:
         stop_all(proc, receiver)
-    sent = [(d.dev, protocol.decode(d.data).seq) for d in sess.datagrams if d.stream == "imu"]
+    sent = [(d.dev, decode(d.data).seq) for d in sess.datagrams if d.stream == "imu"]
     return dict(poses=list(receiver.poses), rx_us=list(receiver.rx_us), status=doc, rc=rc, record=rec, sent=sent,
                 stderr=proc.stderr.read(), t_end_us=start + (sess.datagrams[-1].arrival_us - t0))
 

@@ -17,8 +17,8 @@ import time
 
 import pytest
 
-from fusiond import protocol
-from fusiond.protocol import M_ORI, M_POS
+from fusiond.protocol.codec import decode
+from fusiond.protocol.messages import M_ORI, M_POS
 from helpers.live import PoseReceiver, addr_of, start_daemon, status_or_none, stop_all
 from helpers.live import wait_for as _wait
 
@@ -128,7 +128,7 @@ def test_a_second_simulator_run_is_logged_as_a_restart_and_its_fixes_are_used(li
     assert st["state"] == "tracking"
     # the second run's poses carry stereo fixes at about their rate once it is 1 s in
     sess = live["sessions"][1]
-    n_fix = sum(1 for d in sess.datagrams if d.stream == "pos" and protocol.decode(d.data).p is not None)
+    n_fix = sum(1 for d in sess.datagrams if d.stream == "pos" and decode(d.data).p is not None)
     second = [p for p in live["poses"][len(live["poses_first"]):] if p.dev == 0]
     assert len(second) > 400
     t_end = second[-1].ts

@@ -6,7 +6,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from fusiond import protocol
+from fusiond.protocol.codec import decode
 
 
 def decode_streams(session, dev: int = 0, unique: bool = True) -> dict:
@@ -16,7 +16,7 @@ def decode_streams(session, dev: int = 0, unique: bool = True) -> dict:
     """
     out = {"imu": [], "dmp": [], "pos": [], "truth": []}
     for d in session.datagrams:
-        m = protocol.decode(d.data)
+        m = decode(d.data)
         if m.dev != dev:
             continue
         out[d.stream].append((d, m))

@@ -6,8 +6,9 @@ import socket
 
 import pytest
 
-from fusiond import protocol
 from fusiond.cli import main
+from fusiond.protocol.codec import decode
+from fusiond.protocol.messages import TYPE_NAMES
 
 
 def test_simulate_out_writes_a_recording_with_truth(tmp_path, capsys):
@@ -38,7 +39,7 @@ def test_simulate_to_sends_decodable_datagrams_over_udp(capsys):
             data = rx.recv(2048)
         except BlockingIOError:
             break
-        got[protocol.TYPE_NAMES[type(protocol.decode(data))]] += 1
+        got[TYPE_NAMES[type(decode(data))]] += 1
     rx.close()
     out = capsys.readouterr().out
     assert f"imu={got['imu']}" in out and f"pos={got['pos']}" in out

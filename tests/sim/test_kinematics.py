@@ -108,10 +108,10 @@ def test_accelerometer_at_the_lever_arm_sees_rotation_terms():
     cfg = SimConfig(imu_rate_hz=1000.0).noise_free()
     seed = 12
     s = simulate(seed, 4.0, config=cfg)
-    from fusiond import protocol
+    from fusiond.protocol.codec import decode
 
-    a = np.array([protocol.decode(d.data).a for d in s.datagrams if d.stream == "imu"])
-    seqs = [protocol.decode(d.data).seq for d in s.datagrams if d.stream == "imu"]
+    a = np.array([decode(d.data).a for d in s.datagrams if d.stream == "imu"])
+    seqs = [decode(d.data).seq for d in s.datagrams if d.stream == "imu"]
     sty = _Stylus(seed, 0, cfg)  # same draws: the motion plan is a pure function of the seed
     k = np.array(seqs) - sty.seq0[0]
     kin = sty.motion.evaluate(sty.instants(0, k))

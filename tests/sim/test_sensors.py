@@ -30,9 +30,9 @@ def test_gyro_output_lags_by_the_dlpf_delay():
     base = SimConfig(imu_rate_hz=1000.0).noise_free()
     cfg = replace(base, imu=replace(base.imu, dlpf_cfg=3))
     s = simulate(21, 4.0, config=cfg)
-    from fusiond import protocol
+    from fusiond.protocol.codec import decode
 
-    g = np.array([protocol.decode(d.data).g for d in s.datagrams if d.stream == "imu"])
+    g = np.array([decode(d.data).g for d in s.datagrams if d.stream == "imu"])
     import msgpack
 
     w = np.array([msgpack.unpackb(d.data)["w"] for d in s.truth])
@@ -169,14 +169,14 @@ def test_clock_restart_steps_ts_back_and_keeps_seq(streams):
 
 @pytest.mark.parametrize("which", ["inertial", "visual"])
 def test_controller_reboot_goes_silent_then_restarts_its_clock_and_seq(which):
-    from fusiond import protocol
+    from fusiond.protocol.codec import decode
 
     ck = ControllerClockConfig(restart_at_s=2.0, restart_to_s=0.1, restart_silent_s=0.5, restart_seq=0)
     cfg = replace(SimConfig(), **{f"{which}_clock": ck})
     s = simulate(1, 4.0, config=cfg)
     mine = ("imu", "dmp") if which == "inertial" else ("pos",)
     for stream in ("imu", "dmp", "pos"):
-        ms = [(d.arrival_us, protocol.decode(d.data)) for d in s.datagrams if d.stream == stream]
+        ms = [(d.arrival_us, decode(d.data)) for d in s.datagrams if d.stream == stream]
         t = np.array([(m.ts if stream in mine else 0) for _, m in ms])
         seq = np.array([m.seq for _, m in ms])
         arr = (np.array([a for a, _ in ms]) - s.t0_us) / 1e6

@@ -8,7 +8,9 @@ from itertools import islice
 import numpy as np
 import pytest
 
-from fusiond import protocol
+from fusiond.protocol.codec import decode
+from fusiond.protocol.limits import MAX_DATAGRAM
+from fusiond.protocol.messages import Dmp, Imu, Pos
 from fusiond.sim import SimConfig, iter_datagrams, simulate
 from fusiond.sim.config import ConfigError, Range
 
@@ -43,12 +45,12 @@ def test_every_datagram_decodes_and_is_in_arrival_order():
     arrivals = [d.arrival_us for d in s.datagrams]
     assert arrivals == sorted(arrivals)
     assert [d.ts for d in s.truth] == sorted(d.ts for d in s.truth)
-    kinds = {"imu": protocol.Imu, "dmp": protocol.Dmp, "pos": protocol.Pos}
+    kinds = {"imu": Imu, "dmp": Dmp, "pos": Pos}
     for d in s.datagrams:
-        m = protocol.decode(d.data)
+        m = decode(d.data)
         assert isinstance(m, kinds[d.stream]) and m.dev == d.dev and m.ts == d.ts
         assert m.tx is not None and m.tx >= m.ts
-        assert len(d.data) <= protocol.MAX_DATAGRAM
+        assert len(d.data) <= MAX_DATAGRAM
 
 
 def test_iter_datagrams_matches_simulate_and_merges_truth():
@@ -87,7 +89,7 @@ def test_duplicates_are_exact_copies_arriving_later(streams):
     seqs, counts = np.unique(raw["seq"], return_counts=True)
     assert counts.max() == 2 and (counts == 2).sum() > 5
     dup = seqs[counts == 2][0]
-    copies = [d for d in s.datagrams if d.stream == "imu" and protocol.decode(d.data).seq == dup]
+    copies = [d for d in s.datagrams if d.stream == "imu" and decode(d.data).seq == dup]
     assert copies[0].data == copies[1].data and copies[0].arrival_us <= copies[1].arrival_us
 
 

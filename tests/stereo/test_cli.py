@@ -81,7 +81,7 @@ def _write_sequence(folder, images):
 def test_run_command_sends_decodable_pos_datagrams_from_real_videocaptures(tmp_path, capsys):
     import socket
 
-    from fusiond.protocol import decode
+    from fusiond.protocol.codec import decode
 
     rig = SyntheticRig()
     calib = rig.calibration()
@@ -246,7 +246,7 @@ def test_run_command_gives_up_after_max_reopens(tmp_path, capsys):
 def test_render_scene_then_run_on_the_rendered_pairs(tmp_path, capsys):
     import socket
 
-    from fusiond.protocol import decode
+    from fusiond.protocol.codec import decode
 
     assert main(["stereo", "render", "scene", "--out", str(tmp_path / "s"), "--count", "3", "--distractors"]) == 0
     assert "3 scene pairs" in capsys.readouterr().out

@@ -5,7 +5,8 @@ import socket
 import numpy as np
 import pytest
 
-from fusiond.protocol import Pos, decode
+from fusiond.protocol.codec import decode
+from fusiond.protocol.messages import Pos
 from stereo.calibration import RigToEnu
 from stereo.pipeline import VisualController
 from stereo.sender import GrabError, SenderConfig, StereoSender

@@ -1,6 +1,6 @@
 // Host contract program: drives fusion_wire from stdin commands, prints results on stdout.
 // Built and run by tests/firmware/test_contract.py, which decodes the output with
-// fusiond.protocol.decode.  One command per line; every answer is one line.
+// fusiond.protocol.codec.decode.  One command per line; every answer is one line.
 //
 //   imu  DEV SEQ TS TX ax ay az gx gy gz          -> datagram hex
 //   dmpq DEV SEQ TS TX w x y z                    -> datagram hex

@@ -14,7 +14,7 @@
 
 namespace fw {
 
-constexpr double kGravity = 9.80665;          // m/s^2, standard gravity (as fusiond.protocol.GRAVITY)
+constexpr double kGravity = 9.80665;          // m/s^2, standard gravity (as fusiond.shared.GRAVITY)
 constexpr double kPi = 3.14159265358979323846;
 constexpr size_t kMaxDatagram = 1200;         // bytes, protocol limit
 constexpr uint8_t kProtocolVersion = 1;
