@@ -91,7 +91,8 @@ def capture(ref: dict, minutes: float, every_s: float = 5.0, listen: str | None 
         from fusiond.protocol.codec import decode
         from fusiond.protocol.limits import ProtocolError
         from fusiond.recording import RecordingWriter
-        from fusiond.service.config import DEFAULT_INGEST, parse_hostport
+        from fusiond.service.config import DEFAULT_INGEST
+        from fusiond.validate import parse_hostport
 
         host, port = parse_hostport(listen or DEFAULT_INGEST)
         sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_DGRAM)

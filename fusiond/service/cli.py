@@ -13,15 +13,9 @@ import argparse
 import logging
 import sys
 
-from fusiond.service.config import (
-    DEFAULT_CONFIG_PATH,
-    LOG_LEVELS,
-    ConfigError,
-    DaemonConfig,
-    apply_overrides,
-    load_config,
-    resolve_config_path,
-)
+from fusiond.service.config import LOG_LEVELS, DaemonConfig
+from fusiond.service.config_load import DEFAULT_CONFIG_PATH, apply_overrides, load_config, resolve_config_path
+from fusiond.validate import ConfigError
 
 EXIT_CONFIG = 2
 

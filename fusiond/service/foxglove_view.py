@@ -43,7 +43,7 @@ class LiveView:
         import foxglove
 
         from fusiond.foxglove_log import FoxgloveLog
-        from fusiond.service.config import parse_hostport
+        from fusiond.validate import parse_hostport
 
         host, port = parse_hostport(cfg.listen)
         self.daemon = daemon

@@ -16,12 +16,13 @@ import stat
 import time
 
 import fusiond
-from fusiond.service.config import ConfigError, DaemonConfig, parse_hostport
+from fusiond.service.config import DaemonConfig
 from fusiond.service.engine import EXIT_CONFIG, EXIT_FAILURE, EXIT_OK, StartupError, _model_fingerprint, _utc_now
 from fusiond.service.net import _Reader, _bind_udp, _is_loopback_host, _sockname
 from fusiond.service.publisher import _PublishProtocol
 from fusiond.service.recorder import Recorder
 from fusiond.shared import jsonable, nan_to_none
+from fusiond.validate import ConfigError, parse_hostport
 
 log = logging.getLogger("fusiond")
 

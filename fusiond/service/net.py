@@ -7,7 +7,7 @@ import socket
 import struct
 
 from fusiond.protocol.limits import MAX_DATAGRAM
-from fusiond.service.config import parse_hostport
+from fusiond.validate import parse_hostport
 
 _RECV_BYTES = MAX_DATAGRAM + 1  # a longer datagram is still seen (and rejected) as too_large
 

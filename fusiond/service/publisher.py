@@ -14,8 +14,8 @@ from fusiond.core.poses import pose_datagram
 from fusiond.protocol.codec import decode, encode
 from fusiond.protocol.limits import LEASE_S, ProtocolError
 from fusiond.protocol.messages import Ack, Sub, Unsub
-from fusiond.service.config import ConfigError, parse_hostport
 from fusiond.service.net import _errname
+from fusiond.validate import ConfigError, parse_hostport
 
 log = logging.getLogger("fusiond")
 

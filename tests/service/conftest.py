@@ -8,7 +8,8 @@ import socket
 import pytest
 
 from fusiond.protocol.messages import Imu
-from fusiond.service.config import DaemonConfig, parse_config
+from fusiond.service.config import DaemonConfig
+from fusiond.service.config_load import parse_config
 from fusiond.service.daemon import Daemon
 
 try:

@@ -45,7 +45,7 @@ def test_check_config_checks_the_model_directory_when_run_would_load_cells(tmp_p
 
 
 def test_filter_engine_warns_that_a_missing_model_directory_is_not_used(tmp_path, caplog):
-    from fusiond.service.config import parse_config
+    from fusiond.service.config_load import parse_config
     from fusiond.service.daemon import load_engine
 
     cfg = parse_config({"model": {"dir": str(tmp_path / "nowhere")}}, "f.toml")

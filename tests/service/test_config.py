@@ -6,16 +6,9 @@ from pathlib import Path
 import pytest
 
 from fusiond.service import cli
-from fusiond.service.config import (
-    LOOPBACK_NETS,
-    ConfigError,
-    DaemonConfig,
-    apply_overrides,
-    default_status_socket,
-    load_config,
-    parse_config,
-    parse_hostport,
-)
+from fusiond.service.config import LOOPBACK_NETS, DaemonConfig, default_status_socket
+from fusiond.service.config_load import apply_overrides, load_config, parse_config
+from fusiond.validate import ConfigError, parse_hostport
 
 REPO = Path(__file__).resolve().parents[2]
 

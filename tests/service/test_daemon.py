@@ -257,7 +257,7 @@ def test_second_daemon_on_the_same_status_socket_refuses_to_start(tmp_path, run,
 
 
 def test_sighup_reload_applies_allowlists_and_reports_what_needs_a_restart(tmp_path, run, svc, caplog):
-    from fusiond.service.config import parse_config
+    from fusiond.service.config_load import parse_config
 
     async def body():
         cfg = svc.loopback_config(tmp_path)
@@ -279,7 +279,7 @@ def test_sighup_reload_applies_allowlists_and_reports_what_needs_a_restart(tmp_p
 
 
 def test_reload_with_a_bad_file_keeps_the_running_config(tmp_path, run, svc, caplog):
-    from fusiond.service.config import ConfigError
+    from fusiond.validate import ConfigError
 
     def bad():
         raise ConfigError("test.toml", "publish.max_subscribers", "must be >= 1, got 0")
