@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fusiond.core.states import INITIALIZING
-from fusiond.protocol import quat_to_ypr_deg
+from fusiond.protocol.messages import quat_to_ypr_deg
 
 __all__ = ["FixIntake", "Deferred"]
 

@@ -44,7 +44,7 @@ States
 
 Pose flags
 ----------
-Pose flags ``m`` (:data:`~fusiond.protocol.M_POS`, :data:`~fusiond.protocol.M_ORI`): a fix
+Pose flags ``m`` (:data:`~fusiond.protocol.messages.M_POS`, :data:`~fusiond.protocol.messages.M_ORI`): a fix
 that took effect since the previous pose of this stylus, at this tick or by a rewind (counted
 in the status as ``applied``); an internal (bridged) tick owes its flags to the next published
 pose.  ``cases`` in the status counts the published poses by these flags
@@ -78,7 +78,7 @@ from fusiond.core.fix_intake import Deferred, FixIntake
 from fusiond.core.poses import CASES, PoseEstimate, cases_of, ypr_to_quat  # noqa: F401 (ypr_to_quat re-exported)
 from fusiond.core.restarts import HALF_U32, U32, Restarts
 from fusiond.core.states import DEGRADED, INITIALIZING, TRACKING
-from fusiond.protocol import M_ORI, M_POS
+from fusiond.protocol.messages import M_ORI, M_POS
 
 __all__ = ["Tracker", "PoseEstimate", "run_ticks", "CASES"]
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fusiond import protocol
+from fusiond.protocol.messages import Pose
 
 
 class _Scorer:
@@ -31,7 +31,7 @@ class _Scorer:
         self.truth = truth
         self.offset: dict = {}  # dev -> (C_w, C_b, poses fitted on)
 
-    def errors(self, poses: list[protocol.Pose]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def errors(self, poses: list[Pose]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position error norms (mm), orientation error angles (deg, offsets removed) and ts of matched poses."""
         from fusiond.metrics import rotations, two_sided_offsets
 

@@ -16,7 +16,9 @@ import time
 
 import msgpack
 
-from fusiond import protocol
+from fusiond.protocol.codec import decode, encode
+from fusiond.protocol.limits import ProtocolError
+from fusiond.protocol.messages import Ack, Pose, Unsub
 from fusiond.client import sub_datagram
 
 
@@ -65,13 +67,13 @@ class _Simulator(threading.Thread):
             self.started.set()
             self.sent[d.stream] += 1
             if d.stream == "pos":
-                msg = protocol.decode(d.data)
+                msg = decode(d.data)
                 if msg.p is not None:
                     self.fixes.append((msg.dev, d.arrival_us, msg.p))
                 else:
                     self.gaps.append((msg.dev, d.arrival_us))
             elif d.stream == "dmp":
-                msg = protocol.decode(d.data)
+                msg = decode(d.data)
                 self.dmp.append((msg.dev, d.arrival_us, msg.q))
         self.started.set()
         sock.close()
@@ -85,7 +87,7 @@ class _Client:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(0.05)
-        self.poses: list[protocol.Pose] = []
+        self.poses: list[Pose] = []
         self.acked = False
         self.ck = None  # the daemon's return-address cookie, echoed in every sub
         self.last_sub = 0.0
@@ -103,12 +105,12 @@ class _Client:
             except OSError:
                 continue
             try:
-                msg = protocol.decode(data)
-            except protocol.ProtocolError:
+                msg = decode(data)
+            except ProtocolError:
                 continue
-            if isinstance(msg, protocol.Pose):
+            if isinstance(msg, Pose):
                 self.poses.append(msg)
-            elif isinstance(msg, protocol.Ack):
+            elif isinstance(msg, Ack):
                 self.acked = msg.lease_s > 0
                 if msg.ck is not None:
                     self.ck = msg.ck
@@ -117,6 +119,6 @@ class _Client:
 
     def close(self) -> None:
         try:
-            self.sock.sendto(protocol.encode(protocol.Unsub()), self.publish)
+            self.sock.sendto(encode(Unsub()), self.publish)
         finally:
             self.sock.close()

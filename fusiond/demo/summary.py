@@ -50,7 +50,7 @@ def tracks(client_poses: list, sim: _Simulator, dev: int = 0) -> SimpleNamespace
 
     Parameters
     ----------
-    client_poses : list of protocol.Pose
+    client_poses : list of fusiond.protocol.messages.Pose
         The poses the client received.
     sim : _Simulator
         Its truth, stereo fixes, fixless frames and DMP fixes (arrival on the daemon clock).

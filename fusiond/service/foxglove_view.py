@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 import time
 
-from fusiond.protocol import Dmp, Pos
+from fusiond.protocol.messages import Dmp, Pos
 
 log = logging.getLogger("fusiond")
 
@@ -43,7 +43,7 @@ class LiveView:
         import foxglove
 
         from fusiond.foxglove_log import FoxgloveLog
-        from fusiond.service.config import parse_hostport
+        from fusiond.validate import parse_hostport
 
         host, port = parse_hostport(cfg.listen)
         self.daemon = daemon

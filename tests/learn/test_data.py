@@ -19,7 +19,8 @@ from scipy.spatial.transform import Rotation
 from fusiond.learn.data import build_dataset
 from fusiond.learn.labels import quat_wxyz_to_ypr_deg, stylus_series
 from fusiond.learn.windows import WindowConfig, series_windows
-from fusiond.protocol import Dmp, Imu, Pos, encode
+from fusiond.protocol.codec import encode
+from fusiond.protocol.messages import Dmp, Imu, Pos
 from fusiond.recording import RecordingWriter, load_recording
 from fusiond.shared import wrap180_array as wrap_deg
 
