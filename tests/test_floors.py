@@ -43,3 +43,16 @@ def test_a_clock_read_in_the_core_and_an_upward_import_break_the_contracts(tmp_p
     assert "fusiond.core is pure: no asyncio, sockets, torch or clock BROKEN" in res.stdout
     assert "fusiond.core.poses -> time" in res.stdout
     assert "fusiond.recording is not allowed to import fusiond.service" in res.stdout
+
+
+def test_docs_developing_names_every_module_on_a_floor():
+    """Every top-level module and package of fusiond/ sits on a floor of docs/DEVELOPING.md, and every module of
+    the pure core has its line in the core's table."""
+    doc = (REPO / "docs" / "DEVELOPING.md").read_text()
+    top = sorted(p.name + ("/" if p.is_dir() else "") for p in (REPO / "fusiond").iterdir()
+                 if (p.suffix == ".py" and p.name != "__init__.py") or (p / "__init__.py").exists())
+    missing = [name for name in top if f"fusiond/{name}" not in doc]
+    assert not missing, f"not on a floor in docs/DEVELOPING.md: {missing}"
+    core = sorted(p.name for p in (REPO / "fusiond" / "core").glob("*.py") if p.name != "__init__.py")
+    missing = [name for name in core if f"| `{name}` |" not in doc]
+    assert not missing, f"no line in docs/DEVELOPING.md's core table: {missing}"
