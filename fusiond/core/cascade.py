@@ -39,7 +39,6 @@ stay in docs/LEARNING.md.)
 from __future__ import annotations
 
 import bisect
-import inspect
 import math
 
 import numpy as np
@@ -53,13 +52,6 @@ __all__ = ["CascadeEngine"]
 
 _DEG = 180.0 / math.pi
 _RAD = math.pi / 180.0
-
-
-def _accepts_out(fn) -> bool:
-    try:
-        return "out" in inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return False
 
 
 class CascadeEngine:
@@ -95,8 +87,6 @@ class CascadeEngine:
         probe = ((0.0, 0.0, 9.80665), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))
         f_o = int(np.asarray(self._ocell.features(*probe)).shape[-1])
         f_p = int(np.asarray(self._pcell.features(*probe)).shape[-1])
-        self._o_out = _accepts_out(self._ocell.features)
-        self._p_out = _accepts_out(self._pcell.features)
         self._orow = np.zeros(f_o, dtype=np.float32)
         self._prow = np.zeros(f_p, dtype=np.float32)
         self.o_ring = Ring(self.m_o, f_o)
@@ -258,10 +248,7 @@ class CascadeEngine:
                     take[kind] = v
                 else:
                     self._late.append((kind, tf, v))
-        if self._o_out:
-            row = self._ocell.features(a, g, self.q, out=self._orow)
-        else:
-            row = self._ocell.features(a, g, self.q)
+        row = self._ocell.features(a, g, self.q, out=self._orow)
         self.o_ring.push(row)
         self.need_o = take[1] is None
 
@@ -277,10 +264,7 @@ class CascadeEngine:
             ypr[1] = v[1]
             ypr[2] = v[2]
         self.q = ypr_to_quat(ypr[0], ypr[1], ypr[2])
-        if self._p_out:
-            row = self._pcell.features(self._a, self._g, self.q, out=self._prow)
-        else:
-            row = self._pcell.features(self._a, self._g, self.q)
+        row = self._pcell.features(self._a, self._g, self.q, out=self._prow)
         self.p_ring.push(row)
         self.pN_ring.push(row)
         self.need_p = self._take[0] is None

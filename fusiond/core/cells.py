@@ -17,7 +17,7 @@ What the caller (the tracker) keeps between ticks, per stylus (see
   the auxiliary input.  ``initialize`` fills the latter once from the last
   N = m + n - 1 feature rows and Gamma; afterwards each tick is
   ``dy = predict(feat, aux)``, then ``aux`` drops its oldest row and appends
-  ``dy`` (:class:`RollingWindow` does this without allocating).
+  ``dy`` (:class:`fusiond.core.buffers.Ring` does this without allocating).
 
 The cells are stateless: the same cell serves every stylus, and a batch
 ``[B, ...]`` computes B styluses in one ORT call.
@@ -136,25 +136,6 @@ def _as_input(x, shape_tail: tuple[int, ...], name: str) -> np.ndarray:
     if x.ndim != len(shape_tail) + 1 or x.shape[1:] != shape_tail:
         raise ValueError(f"{name} must have shape [B, {', '.join(map(str, shape_tail))}], got {x.shape}")
     return x
-
-
-class RollingWindow:
-    """A fixed-size window of the last ``size`` rows, updated in place (no allocation per push).
-
-    ``.array`` is ``[size, width]`` float32, oldest row first.
-    """
-
-    __slots__ = ("array",)
-
-    def __init__(self, size: int, width: int, fill: np.ndarray | None = None) -> None:
-        self.array = np.zeros((size, width), dtype=np.float32)
-        if fill is not None:
-            self.array[:] = fill
-
-    def push(self, row) -> None:
-        a = self.array
-        a[:-1] = a[1:]  # overlapping copy is safe in numpy (memmove)
-        a[-1] = row
 
 
 @dataclass(frozen=True)

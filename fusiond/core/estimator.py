@@ -139,15 +139,6 @@ def _inv3(S: np.ndarray) -> np.ndarray:
                      (C * k, (b * g - a * h) * k, (a * e - b * d) * k)))
 
 
-def _U(x) -> np.ndarray:
-    """The 3x9 matrix with ``U(x) vec(M) = M x`` (``vec`` row-major)."""
-    u = np.zeros((3, 9))
-    u[0, 0:3] = x
-    u[1, 3:6] = x
-    u[2, 6:9] = x
-    return u
-
-
 # ----------------------------------------------------------------------------
 # the filter
 
@@ -242,7 +233,6 @@ class Estimator:
         self._q3 = np.zeros(N_ERR + 6)
         self._q3[3:6] = qc[6]
         self._B = np.zeros((_NDYN, N_ERR))  # A T, the attitude, position and velocity rows
-        self._I = np.eye(N_ERR)
         self.R = qrot_matrix((1.0, 0.0, 0.0, 0.0))
         self.w = (0.0, 0.0, 0.0)
         self.u = (0.0, 0.0, 0.0)

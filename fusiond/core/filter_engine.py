@@ -29,7 +29,7 @@ import math
 import numpy as np
 
 from fusiond.core import estimator as _estimator
-from fusiond.core.estimator import M_DTS, M_LEVER, XLR, XTH, Estimator, _skew
+from fusiond.core.estimator import M_DTS, M_LEVER, XLR, Estimator, _skew
 from fusiond.core.noise import NoiseModel
 from fusiond.core.timeline import APPLIED, ORI, POS, REJECTED, TOO_OLD, Timeline
 from fusiond.protocol.messages import M_ORI, M_POS, quat_to_ypr_deg

@@ -31,8 +31,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from fusiond.core.clock import ClockConfig
+from fusiond.core.poses import PoseEstimate
 from fusiond.core.states import DEGRADED, INITIALIZING, TRACKING
-from fusiond.core.tracker import TICK, PoseEstimate, Tracker, run_ticks
+from fusiond.core.tracker import TICK, Tracker, run_ticks
 from fusiond.protocol.messages import Dmp, Imu, Pos
 from fusiond.validate import boolean, check, check_fields, finite_vector, integer, number, one_of, require
 

@@ -75,12 +75,12 @@ from fusiond.core.buffers import RecentFixes
 from fusiond.core.clock import ClockAligner
 from fusiond.core.dmplag import DmpLagEstimator
 from fusiond.core.fix_intake import Deferred, FixIntake
-from fusiond.core.poses import CASES, PoseEstimate, cases_of, ypr_to_quat  # noqa: F401 (ypr_to_quat re-exported)
+from fusiond.core.poses import CASES, PoseEstimate, cases_of
 from fusiond.core.restarts import HALF_U32, U32, Restarts
 from fusiond.core.states import DEGRADED, INITIALIZING, TRACKING
 from fusiond.protocol.messages import M_ORI, M_POS
 
-__all__ = ["Tracker", "PoseEstimate", "run_ticks", "CASES"]
+__all__ = ["Tracker", "run_ticks"]
 
 # begin() results
 NONE = 0  # nothing more to do for this datagram

@@ -117,7 +117,7 @@ def encode_pose(dev: int, seq: int, ts: int, imu_seq: int, p, q, ypr, m: int, la
     """The ``pose`` datagram of these fields: the bytes ``encode(Pose(...))`` gives (without ``tx``).
 
     The daemon's publishing path (once per pose), written without the intermediate
-    :class:`Pose` (whose frozen construction costs more than the packing).
+    :class:`Pose` (building one per pose, then its dict, would cost more than the packing itself).
     """
     d = _pose_map(dev, seq, ts, None, imu_seq, p, q, ypr, m, lat, ps, qs, ov)
     data = _packer.pack(d)

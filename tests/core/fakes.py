@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fusiond.core.features import feature_row
-from fusiond.core.tracker import ypr_to_quat
+from fusiond.core.poses import ypr_to_quat
 from fusiond.protocol.messages import Dmp, Imu, Pos
 from fusiond.shared import GRAVITY
 

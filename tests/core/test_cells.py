@@ -12,7 +12,6 @@ from fusiond.core.cells import (
     ModelNotFoundError,
     OrientationCell,
     PositionModel,
-    RollingWindow,
     gamma_steps,
     imu_rate_mismatch,
     load_cells,
@@ -212,13 +211,6 @@ def test_enu_features_remove_gravity_whatever_the_tilt():
     w_body = r.inv().apply([0.0, 0.0, 1.5])  # spinning about ENU up at 1.5 rad/s
     row = feature_row("enu", a_body, w_body, q)
     np.testing.assert_allclose(row, [0, 0, 0, 0, 0, 1.5], atol=1e-5)
-
-
-def test_rolling_window_drops_the_oldest_row():
-    w = RollingWindow(3, 2)
-    for i in range(5):
-        w.push([i, -i])
-    np.testing.assert_array_equal(w.array, [[2, -2], [3, -3], [4, -4]])
 
 
 def test_imu_rate_far_from_the_models_training_rate_is_flagged():
