@@ -166,9 +166,9 @@ def _pooled(counts) -> float:
 
 def score_session(path: Path, configs: dict, cells, with_kalman: bool = True) -> dict:
     """Replay ``path`` with every variant and score it and the baselines on the poses they share."""
-    from fusiond.learn.labels import _map_stream
+    from fusiond.learn.labels import arrived_fixes, newest_fix_age_ms
     from fusiond.metrics import (constant_velocity, heading_detrended_error_deg, hold_newest, interpolate_reference,
-                                 newest_before, rotations, sigma_coverage, two_sided_offsets)
+                                 rotations, two_sided_offsets)
     from fusiond.recording import load_recording
     from fusiond.replay import replay
 
@@ -200,12 +200,8 @@ def score_session(path: Path, configs: dict, cells, with_kalman: bool = True) ->
     tp, tq, valid = interpolate_reference(truth["ts"], truth["p"], truth["q"], ts)
     seqs, ts, arr, tp, tq = seqs[valid], ts[valid], arr[valid], tp[valid], tq[valid]
     # the newest valid fix that had arrived at each pose, and how long before the pose it was sampled
-    pos = rec.pos[0]
-    t_fix = _map_stream(pos)
-    ok = np.all(np.isfinite(pos["p"]), axis=1)
-    order = np.argsort(pos["arrival"], kind="stable")
-    j = newest_before(arr, pos["arrival"][order], ok[order])
-    age_ms = np.where(j >= 0, (ts - t_fix[order][np.maximum(j, 0)]) / 1000.0, np.inf)
+    fx = arrived_fixes(rec.pos[0])
+    age_ms = newest_fix_age_ms(fx, arr, ts)
     vis = age_ms <= VISION_MS
     drift = (age_ms >= DRIFT_S[0] * 1000) & (age_ms < DRIFT_S[1] * 1000)
     out.update(n=int(len(seqs)), vision_share=float(vis.mean()))
@@ -228,8 +224,8 @@ def score_session(path: Path, configs: dict, cells, with_kalman: bool = True) ->
             sc["cov_ori"] = _cov_counts(rv, qs)
             sc["sigma_pos_vis_mm"] = float(np.median(ps[vis]))
         out["variants"][name].update(sc)
-    hp, vh = hold_newest(arr, pos["arrival"][order], pos["p"][order])
-    cp, vc = constant_velocity(arr, ts, pos["arrival"][order], t_fix[order], pos["p"][order])
+    hp, vh = hold_newest(arr, fx["arrival"], fx["p"])
+    cp, vc = constant_velocity(arr, ts, fx["arrival"], fx["t"], fx["p"])
     base = {"hold": (hp, vh), "cv": (cp, vc)}
     if kal is not None:
         kp_arr = np.array([kp[int(s)] for s in seqs])
@@ -362,7 +358,7 @@ def report(result: dict, default: str = "filter", trained: dict | None = None, l
     tr = [r for r in rows if r["family"] in trained.get(d, ("general",))]
     cov = [r["variants"][d] for r in rows if "cov_pos_vis" in r["variants"][d]]
     log("")
-    log(f"CPU per pose (replay, same run; medians): " + ", ".join(
+    log("CPU per pose (replay, same run; medians): " + ", ".join(
         f"{n} {_med(r['variants'][n]['cpu_us_per_pose'] for r in rows):.0f} us" for n in names)
         + f" on {platform.processor() or platform.machine()}")
     if cov:

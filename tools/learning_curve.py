@@ -294,8 +294,8 @@ def score_session(work: Path, rec_path: Path, model_dirs: dict) -> dict:
     """Every model directory (cascade), the filter and the baselines on one unseen recording, on shared poses."""
     from accuracy import VISION_MS, _scores
     from fusiond.core.fusion import FusionConfig
-    from fusiond.learn.labels import _map_stream
-    from fusiond.metrics import constant_velocity, hold_newest, interpolate_reference, newest_before, rotations, \
+    from fusiond.learn.labels import arrived_fixes, newest_fix_age_ms
+    from fusiond.metrics import constant_velocity, hold_newest, interpolate_reference, rotations, \
         two_sided_offsets
     from fusiond.recording import load_recording
     from fusiond.replay import compare_with_recorded, replay
@@ -332,12 +332,8 @@ def score_session(work: Path, rec_path: Path, model_dirs: dict) -> dict:
     ts, arr = ref["ts"][ri], ref["arr"][ri]
     tp, tq, valid = interpolate_reference(truth["ts"], truth["p"], truth["q"], ts)
     seqs, ts, arr, tp, tq = seqs[valid], ts[valid], arr[valid], tp[valid], tq[valid]
-    pos = rec.pos[0]
-    t_fix = _map_stream(pos)
-    ok = np.all(np.isfinite(pos["p"]), axis=1)
-    order = np.argsort(pos["arrival"], kind="stable")
-    j = newest_before(arr, pos["arrival"][order], ok[order])
-    age_ms = np.where(j >= 0, (ts - t_fix[order][np.maximum(j, 0)]) / 1000.0, np.inf)
+    fx = arrived_fixes(rec.pos[0])
+    age_ms = newest_fix_age_ms(fx, arr, ts)
     vis = age_ms <= VISION_MS
     none = np.zeros(len(seqs), bool)
     settled = ts >= ts[0] + SETTLE_US  # informative: the start-up transient left out, for every estimator alike
@@ -351,8 +347,8 @@ def score_session(work: Path, rec_path: Path, model_dirs: dict) -> dict:
         sc["ori"] = float(np.degrees(((cw * rotations(tq) * cb).inv() * rotations(Q)).magnitude()).mean())
         out["estimators"][name] = {k: sc[k] for k in ("all", "vis", "ori")}
         out["estimators"][name]["settled"] = float(np.abs(P - tp)[settled].mean(axis=1).mean())
-    hp, vh = hold_newest(arr, pos["arrival"][order], pos["p"][order])
-    cp, vc = constant_velocity(arr, ts, pos["arrival"][order], t_fix[order], pos["p"][order])
+    hp, vh = hold_newest(arr, fx["arrival"], fx["p"])
+    cp, vc = constant_velocity(arr, ts, fx["arrival"], fx["t"], fx["p"])
     kp_arr = np.array([kp[int(s)] for s in seqs])
     for name, (p, v) in {"cv": (cp, vc), "hold": (hp, vh), "kalman": (kp_arr, np.ones(len(seqs), bool))}.items():
         e = p - tp

@@ -105,6 +105,40 @@ def _map_stream(s: dict[str, np.ndarray]) -> np.ndarray:
     return fit.to_local(s["ts"], index=np.arange(s["ts"].size))
 
 
+def arrived_fixes(pos: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """A stylus's stereo fixes in arrival order, as a scorer needs them to ask "what had arrived by then".
+
+    Parameters
+    ----------
+    pos : dict of str to ndarray
+        One stylus's ``pos`` stream of :func:`fusiond.recording.load_recording` (``ts``, ``tx``, ``arrival``, ``p``).
+
+    Returns
+    -------
+    dict of str to ndarray
+        ``arrival`` (us, non-decreasing), ``t`` (the fix's sample instant on the daemon clock, us), ``p`` (mm,
+        NaN for ``nil``) and ``ok`` (a valid position), sorted by arrival (stable).
+    """
+    t = _map_stream(pos)
+    order = np.argsort(pos["arrival"], kind="stable")
+    p = np.asarray(pos["p"])[order]
+    return {"arrival": np.asarray(pos["arrival"])[order], "t": np.asarray(t)[order], "p": p,
+            "ok": np.all(np.isfinite(p), axis=1)}
+
+
+def newest_fix_age_ms(fixes: dict[str, np.ndarray], arrival_us: np.ndarray, at_us: np.ndarray) -> np.ndarray:
+    """How old the newest valid fix that had arrived is at each pose, ms (inf before the first one).
+
+    ``age = at - t_fix`` with ``t_fix`` the sample instant of the newest valid fix of ``fixes``
+    (:func:`arrived_fixes`) whose arrival is at or before the pose's ``arrival_us``; ``at_us`` is the pose's
+    own instant.  The scorers split poses by it: in vision (a recent fix) or in an occlusion.
+    """
+    from fusiond.metrics import newest_before
+
+    j = newest_before(arrival_us, fixes["arrival"], fixes["ok"])
+    return np.where(j >= 0, (np.asarray(at_us) - fixes["t"][np.maximum(j, 0)]) / 1000.0, np.inf)
+
+
 @dataclass
 class StylusSeries:
     """One stylus's IMU series with its labels at every IMU sample.
