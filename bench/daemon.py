@@ -263,7 +263,10 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
     for h in hogs:
         h.start()
     t_spawn = time.monotonic()
-    daemon = subprocess.Popen(cmd, cwd=ROOT)
+    # a session of its own, as a systemd service has: with autogroup scheduling (the Linux default) the daemon
+    # would otherwise share one scheduling group with the load generator, whose busy pacing at nice -20 then
+    # starves it (3.5 % CPU and poses 10 s old while other work ran on the machine)
+    daemon = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True)
     try:
         deadline = t_spawn + 15
         while _status(sock_path) is None:

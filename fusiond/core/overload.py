@@ -2,10 +2,10 @@
 
 When the daemon cannot keep up (a loaded machine, a slow core), datagrams wait in the
 socket; ticking through every one of them in turn would publish poses that are later and
-later.  The shell instead takes everything that is waiting, and a stylus whose oldest
+later.  The shell instead takes everything that is waiting, and when a stylus's oldest
 waiting IMU sample arrived more than ``max_age_us`` ago (the kernel's receive time, so a
-burst the link delivered at once is not "waiting") has its waiting samples merged into
-one sample, whose pose is for the newest:
+burst the link delivered at once is not "waiting") the loop is behind: every stylus then
+has its waiting samples merged into one sample, whose pose is for the newest:
 
 * the merged sample has the newest merged ``seq``, ``ts`` and ``tx``, and the means of
   ``a`` and ``g``; ``n`` says how many consecutive samples it stands for (wire key ``n``,
@@ -13,14 +13,13 @@ one sample, whose pose is for the newest:
   rotation is ``mean(g) n dt`` and the velocity change ``mean(a) n dt`` (to first order);
 * the core runs it as one tick of ``n`` IMU periods
   (:class:`~fusiond.core.tracker.Tracker`), publishing one pose, flagged with ``ov = n``;
-* only runs of consecutive ``seq`` merge.  Of a behind stylus's waiting DMP orientations
-  only the newest is kept (each costs a rewind; the newest supersedes the others); stereo
+* only runs of consecutive ``seq`` merge.  Of each stylus's waiting DMP orientations only
+  the newest is kept (each costs a rewind; the newest supersedes the others); stereo
   fixes (20 Hz) are all kept, each applied at its own instant whatever the ticks are.
 
-So a wakeup costs at most one tick per stylus that is behind, and a sample waits at
-most about ``max_age_us`` plus the time of the ticks that arrived within it: under a core
-twice as slow as the sensors' rate, the age of a pose stays near twice ``max_age_us``,
-however long the overload lasts.
+So a wakeup that finds the loop behind costs one tick per stylus, and a sample waits at
+most about ``max_age_us`` plus the length of one such wakeup, however long the overload
+lasts.
 
 The rule depends only on the datagrams taken together and the instant they were taken,
 and the daemon records the merged samples (what the core was given), so a recording
@@ -37,7 +36,7 @@ _U32 = 0xFFFFFFFF
 
 
 def merge_stale(items: list, max_age_us: int, now_us: int, received: list | None = None) -> tuple[list, int, int]:
-    """Merge the IMU samples of each stylus that is behind (see the module docstring).
+    """Merge every stylus's waiting IMU samples when one of them is behind (see the module docstring).
 
     Parameters
     ----------
@@ -45,8 +44,8 @@ def merge_stale(items: list, max_age_us: int, now_us: int, received: list | None
         Decoded sensor messages in arrival order (everything that was waiting), each with
         its arrival on the daemon clock, us.
     max_age_us : int
-        A stylus is behind when its oldest IMU sample among ``items`` arrived more than this
-        before ``now_us``, us; its samples are then merged.
+        The loop is behind when a stylus's oldest IMU sample among ``items`` arrived more than
+        this before ``now_us``, us; every stylus's samples are then merged.
     now_us : int
         When the items were taken, us.
     received : list of int, optional
@@ -57,9 +56,9 @@ def merge_stale(items: list, max_age_us: int, now_us: int, received: list | None
     Returns
     -------
     (list, int, int)
-        The items with each run of consecutive samples of a stylus that is behind
-        replaced by one merged sample, at the place of the run's newest sample, and its
-        older DMP orientations left out; the number of IMU samples merged away (the
+        The items with each run of consecutive samples of a stylus replaced by one merged
+        sample, at the place of the run's newest sample, and the older DMP orientations left
+        out (the items themselves when the loop is not behind); the number of IMU samples merged away (the
         input's IMU samples minus the output's); the number of DMP datagrams left out.
     """
     oldest: dict[int, int] = {}
@@ -68,9 +67,12 @@ def merge_stale(items: list, max_age_us: int, now_us: int, received: list | None
             t = received[i]
         if type(msg) is Imu and t < oldest.get(msg.dev, now_us + 1):
             oldest[msg.dev] = t
-    behind = {d for d, t in oldest.items() if now_us - t > max_age_us}
-    if not behind:
+    if not any(now_us - t > max_age_us for t in oldest.values()):
         return items, 0, 0
+    # One stylus behind means the loop is: every stylus's waiting samples merge, so that the wakeup costs one
+    # tick per stylus.  Merging only the styluses past the age ticked the others sample by sample, ~5 ticks each
+    # at 4 x 1 kHz, and their poses came out ~20 ms old, older than the merged ones (bench/daemon.py overload).
+    behind = set(oldest)
     run: dict[int, list] = {}  # dev -> the indices of its open run of consecutive samples
     runs: list[list] = []
     for i, (msg, _) in enumerate(items):

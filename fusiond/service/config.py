@@ -143,11 +143,11 @@ class IngestConfig:
         batch size in docs/LEARNING.md, ``bench/daemon.py`` with ``[ingest] batch_max``).
     max_imu_age_ms : float
         Graceful overload: when a batch fills up, everything waiting in the socket (up to
-        ``drain_max`` datagrams) is taken, and a stylus whose oldest waiting IMU sample
-        arrived (kernel receive time) more than this long ago has its waiting samples merged
-        into one tick (:mod:`fusiond.core.overload`; the pose carries ``ov``), instead of
-        queued into poses that grow ever older.  The age of a pose under overload stays
-        near twice this.  0 turns it off.
+        ``drain_max`` datagrams) is taken, and when a stylus's oldest waiting IMU sample
+        arrived (kernel receive time) more than this long ago, every stylus has its waiting
+        samples merged into one tick (:mod:`fusiond.core.overload`; the pose carries ``ov``),
+        instead of queued into poses that grow ever older.  A pose under overload is about
+        this plus one wakeup old.  0 turns it off.
     drain_max : int
         Most datagrams taken in one go when overloaded.
     coalesce_us : int

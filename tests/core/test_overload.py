@@ -34,20 +34,21 @@ def test_a_burst_that_has_not_waited_is_left_alone_however_long_it_spans():
     assert out is items and merged == dropped == 0
 
 
-def test_a_stylus_that_is_behind_gets_its_samples_merged_into_the_newest():
+def test_one_stylus_behind_merges_every_stylus_samples_into_their_newest():
     old_dmp = (Dmp(0, 2, 10_002_000, (1.0, 0.0, 0.0, 0.0)), 50)
     dmp = (Dmp(0, 3, 10_004_000, (1.0, 0.0, 0.0, 0.0)), 100)
     items = [(_imu(0, k), k) for k in range(2)] + [old_dmp] + [(_imu(0, k), k) for k in range(2, 4)] + [dmp]
     items += [(_imu(0, k), k) for k in range(4, 12)]
-    items += [(_imu(1, k), 9_000 + k) for k in range(3)]  # stylus 1 arrived 1 ms ago: untouched
-    out, merged, dropped = merge_stale(items, 5_000, 10_000)  # stylus 0's oldest waited 10 ms
-    assert merged == 11 and dropped == 1  # and only its newest DMP orientation is kept
+    items += [(_imu(1, k), 9_000 + k) for k in range(3)]  # stylus 1 arrived 1 ms ago ...
+    out, merged, dropped = merge_stale(items, 5_000, 10_000)  # ... but stylus 0's oldest waited 10 ms: the loop is behind
+    assert merged == 11 + 2 and dropped == 1  # and only stylus 0's newest DMP orientation is kept
     assert out[0] == dmp  # fixes keep their place before the merged tick
     m, arrival = out[1]
     assert (m.dev, m.seq, m.ts, m.tx, m.n, arrival) == (0, 11, 10_011_000, 18, 12, 11)
     assert m.a == pytest.approx((0.1 * 5.5, 0.0, 9.8))  # the means over the span
     assert m.g == pytest.approx((0.0, 0.01 * 5.5, 0.0))
-    assert [x for x, _ in out[2:]] == [_imu(1, k) for k in range(3)]
+    (m1, arrival1), = out[2:]  # stylus 1's three samples as one too: the wakeup costs one tick per stylus
+    assert (m1.dev, m1.seq, m1.n, arrival1) == (1, 2, 3, 9_002)
     # the merged sample goes on the wire (recordings) and comes back the same
     assert decode(encode(m)) == m
 
