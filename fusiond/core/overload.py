@@ -35,7 +35,8 @@ __all__ = ["merge_stale"]
 _U32 = 0xFFFFFFFF
 
 
-def merge_stale(items: list, max_age_us: int, now_us: int, received: list | None = None) -> tuple[list, int, int]:
+def merge_stale(items: list, max_age_us: int, now_us: int, received: list | None = None, *,
+                behind: bool = False) -> tuple[list, int, int]:
     """Merge every stylus's waiting IMU samples when one of them is behind (see the module docstring).
 
     Parameters
@@ -52,6 +53,12 @@ def merge_stale(items: list, max_age_us: int, now_us: int, received: list | None
         When each item reached the host (the kernel's receive time), us; default their
         arrivals.  The shell hands the core the time it read each datagram (what the
         clock alignment was tuned on) and decides on the kernel's.
+    behind : bool
+        The caller's previous call merged something: the loop is still behind while a stylus has
+        two or more samples waiting, whatever their age.  Without this the loop alternated
+        between a wakeup that merged (short) and one that found every sample younger than
+        ``max_age_us`` and ticked them one by one (long: ~5 slow ticks per stylus), which made
+        the next samples old enough to merge again.
 
     Returns
     -------
@@ -62,21 +69,25 @@ def merge_stale(items: list, max_age_us: int, now_us: int, received: list | None
         input's IMU samples minus the output's); the number of DMP datagrams left out.
     """
     oldest: dict[int, int] = {}
+    waiting: dict[int, int] = {}
     for i, (msg, t) in enumerate(items):
         if received is not None:
             t = received[i]
-        if type(msg) is Imu and t < oldest.get(msg.dev, now_us + 1):
-            oldest[msg.dev] = t
-    if not any(now_us - t > max_age_us for t in oldest.values()):
+        if type(msg) is Imu:
+            waiting[msg.dev] = waiting.get(msg.dev, 0) + 1
+            if t < oldest.get(msg.dev, now_us + 1):
+                oldest[msg.dev] = t
+    stale = any(now_us - t > max_age_us for t in oldest.values())
+    if not stale and not (behind and max(waiting.values(), default=0) > 1):
         return items, 0, 0
     # One stylus behind means the loop is: every stylus's waiting samples merge, so that the wakeup costs one
     # tick per stylus.  Merging only the styluses past the age ticked the others sample by sample, ~5 ticks each
     # at 4 x 1 kHz, and their poses came out ~20 ms old, older than the merged ones (bench/daemon.py overload).
-    behind = set(oldest)
+    late = set(oldest)
     run: dict[int, list] = {}  # dev -> the indices of its open run of consecutive samples
     runs: list[list] = []
     for i, (msg, _) in enumerate(items):
-        if type(msg) is not Imu or msg.dev not in behind:
+        if type(msg) is not Imu or msg.dev not in late:
             continue
         cur = run.get(msg.dev)
         if cur and ((msg.seq - items[cur[-1]][0].seq) & _U32) == 1:
@@ -87,7 +98,7 @@ def merge_stale(items: list, max_age_us: int, now_us: int, received: list | None
     drop: set[int] = set()
     newest_dmp: dict[int, int] = {}
     for i, (msg, _) in enumerate(items):
-        if type(msg) is Dmp and msg.dev in behind:
+        if type(msg) is Dmp and msg.dev in late:
             j = newest_dmp.get(msg.dev)
             if j is not None:
                 drop.add(j if msg.ts >= items[j][0].ts else i)

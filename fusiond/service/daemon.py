@@ -132,6 +132,7 @@ class Daemon(Publisher, Status, Lifecycle):
         self.batched = 0  # datagrams in those calls
         self.coalesced = 0  # wakeups that waited [ingest] coalesce_us for more datagrams
         self._drained = False  # the last wakeup read the ingest socket empty
+        self._behind = False  # the last wakeup merged stale samples (graceful overload; merge_stale(behind=))
         self._woke = 0.0  # when (time.monotonic, s)
         self.overload = {"events": 0, "merged_imu": 0, "dropped_dmp": 0, "backlog_max": 0}
         self._core_errors_seen: set[str] = set()
@@ -275,10 +276,13 @@ class Daemon(Publisher, Status, Lifecycle):
             self._drained = drained
             if batch is not None and taken >= self.batch_max - 1 and self.max_age_us:
                 n_in = len(batch)
-                batch, merged, dropped = merge_stale(batch, self.max_age_us, _time_ns() // 1000)
+                batch, merged, dropped = merge_stale(batch, self.max_age_us, _time_ns() // 1000, behind=self._behind)
+                self._behind = merged > 0  # still behind next time while samples pile up (merge_stale)
                 self.overload["backlog_max"] = max(self.overload["backlog_max"], n_in)
                 if merged or dropped:
                     self._overloaded(merged, dropped)
+            else:
+                self._behind = False
             if batch is not None and len(batch) == 1:
                 (msg, now), batch = batch[0], None
             if batch is not None:

@@ -174,3 +174,14 @@ def test_a_merged_sample_on_the_cascade_is_bridged_but_counted_as_merged_and_fla
     covered = {p.imu_seq - k for p in poses for k in range(p.merged or 1)}
     sent = [m.seq for m, _ in items if type(m) is Imu and m.seq >= poses[0].imu_seq]
     assert all(q in covered for q in sent)
+
+
+def test_once_behind_the_loop_keeps_merging_while_samples_pile_up_whatever_their_age():
+    fresh = [(_imu(0, k), 9_000 + k) for k in range(3)] + [(_imu(1, k), 9_500 + k) for k in range(1)]
+    out, merged, _ = merge_stale(fresh, 5_000, 10_000)  # nothing waited 5 ms: left alone
+    assert out is fresh and merged == 0
+    out, merged, _ = merge_stale(fresh, 5_000, 10_000, behind=True)  # the last wakeup merged: stylus 0 piles up
+    assert merged == 2 and [(m.dev, m.seq, m.n) for m, _ in out] == [(0, 2, 3), (1, 0, None)]
+    one_each = [(_imu(0, 3), 9_900), (_imu(1, 1), 9_950)]
+    out, merged, _ = merge_stale(one_each, 5_000, 10_000, behind=True)  # one sample each: caught up
+    assert out is one_each and merged == 0
