@@ -169,8 +169,13 @@ def model_card(ckpt: Checkpoint) -> str:
         + (f", initialization `{mc.gamma}`" if mc.target == "position" else ""),
         f"- output: increment over one IMU step, {unit}",
         f"- training: Adam lr {tc.lr}, batch {tc.batch}, up to {tc.epochs} epochs (patience {tc.patience}), "
-        f"seed {tc.seed}, stride {tc.stride}, loss weighting `{tc.loss_weighting}`",
+        f"seed {tc.seed}, stride {tc.stride}, loss weighting `{tc.loss_weighting}`, schedule `{tc.lr_schedule}`"
+        + (f" (to {tc.lr_final:g} lr)" if tc.lr_schedule == "cosine" else ""),
     ]
+    init = (ckpt.metrics or {}).get("fine_tuned_from")
+    if init:
+        lines.append(f"- fine-tuned from `{init.get('name')}` (code revision `{init.get('git_rev')}`), normalisation "
+                     f"{'refitted' if tc.init_stats == 'refit' else 'kept'}")
     if ckpt.history:
         best = min(ckpt.history, key=lambda h: h["val_loss"])
         secs = sum(h.get("seconds", 0.0) for h in ckpt.history)

@@ -120,6 +120,10 @@ class TrainConfig:
         the constant rate).
     lr_final : float
         Cosine schedule: last epoch's learning rate as a fraction of ``lr`` (0 < lr_final <= 1).
+    init_stats : str
+        Fine-tuning only (an ``init`` checkpoint): ``"keep"`` the init checkpoint's normalisation (its
+        weights were fitted to it), or ``"refit"`` it to the training windows as a fresh model does, the
+        init weights rescaled so the model starts as the same function (:func:`fusiond.learn.train.renormalise`).
     """
 
     lr: float = _r.LR
@@ -133,6 +137,7 @@ class TrainConfig:
     max_minutes: float = 10.0
     lr_schedule: str = "constant"
     lr_final: float = _r.LR_FINAL
+    init_stats: str = "keep"
 
     def __post_init__(self) -> None:
         _check(self.lr > 0, "lr", f"must be > 0, got {self.lr}")
@@ -145,6 +150,7 @@ class TrainConfig:
         _check(self.max_minutes > 0, "max_minutes", "must be > 0")
         _check(self.lr_schedule in ("constant", "cosine"), "lr_schedule", "'constant' or 'cosine'")
         _check(0 < self.lr_final <= 1, "lr_final", f"must be in (0, 1], got {self.lr_final}")
+        _check(self.init_stats in ("keep", "refit"), "init_stats", "'keep' or 'refit'")
 
     def lr_at(self, epoch: int) -> float:
         """Learning rate of ``epoch`` (1-based) under ``lr_schedule``, same unit as ``lr``."""

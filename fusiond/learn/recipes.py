@@ -25,6 +25,12 @@ The shipped recipe (:data:`RECIPES`)
 Per target: the model shape, the window (label kinds: ``dmp_lag`` and ``pos_spline``, see
 :class:`fusiond.learn.data.WindowConfig`) and the optimiser settings; with the simulated
 training data (:data:`SIM`) it reproduces ``models/orientation.*`` and ``models/position.*``.
+
+The fine-tune recipe (:data:`FINE_TUNE`)
+----------------------------------------
+``fusiond train all --from DIR`` starts from trained weights; the optimiser values of
+:data:`FINE_TUNE` then replace the shipped recipe's (``recipe(target, fine_tune=True)``), and the
+sidecar records them (``"recipe": {"name": "fine-tune", "train": ...}``).
 """
 
 from __future__ import annotations
@@ -60,6 +66,21 @@ RECIPES = {
     ),
 }
 
+#: The fine-tune recipe (``fusiond train all --from DIR``): per target, the ``train`` values that replace the
+#: shipped recipe's when a cell starts from trained weights (the shape and the label kinds stay the recipe's).
+#: Chosen on the held-out windows of the training recordings only (the test split, the last tenth of every
+#: series, scored against the labels; no truth, no unseen session), on 1 and 2.5 min of ``tilt`` recorded
+#: through the daemon: docs/LEARNING.md, "The fine-tune recipe".
+FINE_TUNE = {
+    # every training window (stride 1), batches of 64, 60 epochs on the cosine schedule run to its end (patience
+    # 60: the best validation epoch's weights are kept): with the shipped values the fine-tune on 1 min made
+    # ~420 Adam steps and its validation loss was still falling
+    "orientation": dict(stride=1, batch=64, epochs=60, lr_schedule="cosine", patience=60),
+    # the shipped optimiser values, the normalisation refitted to the new recordings (tilt moves 2-5x the
+    # shipped features' spread), the shipped weights rescaled to it (fusiond.learn.train.renormalise)
+    "position": dict(init_stats="refit"),
+}
+
 #: The shipped models' simulated training data (``tools/train_shipped.py``): seeds, length, styluses, IMU rate.
 SIM = dict(train_seeds=tuple(range(1000, 1006)), eval_seeds=tuple(range(2000, 2005)), duration_s=120.0,
            styluses=2, imu_rate_hz=200)
@@ -68,11 +89,17 @@ SIM = dict(train_seeds=tuple(range(1000, 1006)), eval_seeds=tuple(range(2000, 20
 QUICK = dict(samples=6000, epochs=2, patience=2, stride=8)
 
 
-def recipe(target: str, quick: bool = False) -> dict:
-    """A deep copy of :data:`RECIPES` ``[target]`` (``model``, ``window``, ``train``); ``quick`` shortens training."""
+def recipe(target: str, quick: bool = False, fine_tune: bool = False) -> dict:
+    """A deep copy of :data:`RECIPES` ``[target]`` (``model``, ``window``, ``train``).
+
+    ``fine_tune``: the ``train`` values of :data:`FINE_TUNE` replace the shipped ones (starting from trained
+    weights); ``quick`` then shortens training as for any recipe.
+    """
     if target not in RECIPES:
         raise ValueError(f"no recipe for {target!r}; one of {sorted(RECIPES)}")
     r = copy.deepcopy(RECIPES[target])
+    if fine_tune:
+        r["train"].update(FINE_TUNE[target])
     if quick:
         r["train"].update(epochs=QUICK["epochs"], patience=QUICK["patience"],
                           stride=max(r["train"]["stride"], QUICK["stride"]))
@@ -81,4 +108,4 @@ def recipe(target: str, quick: bool = False) -> dict:
 
 
 __all__ = ["M", "HIDDEN", "LR", "BATCH", "SEED", "THREADS", "LR_FINAL", "PATIENCE", "PROTOCOL_PATIENCE",
-           "DMP_LAG", "POS_SPLINE", "RECIPES", "SIM", "QUICK", "recipe"]
+           "DMP_LAG", "POS_SPLINE", "RECIPES", "FINE_TUNE", "SIM", "QUICK", "recipe"]

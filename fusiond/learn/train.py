@@ -191,13 +191,44 @@ def _val_loss(model, data: Prepared, batch: int = 4096) -> float:
     return tot / max(cnt, 1)
 
 
+@torch.no_grad()
+def renormalise(model, feat_mean, feat_std, y_mean, y_std) -> None:
+    """Give ``model`` new normalisation statistics and rescale its weights so it computes the same function.
+
+    Every input of a unit's first LSTM layer is an affine function of its old normalised value (features:
+    ``x_old = (s'/s) x_new + (mu' - mu)/s``; PCasLSTM's auxiliary step increments alike with the step
+    statistics ``y / n``), so the input weights are scaled per column and the offset moved into the bias;
+    the head's normalised step output is mapped likewise (``d_new = (d_old s_s + mu_s - mu_s')/s_s'``).  The
+    physical increments are unchanged up to float rounding (``tests/learn/test_train.py``).
+    """
+    old = {k: getattr(model, k).clone() for k in ("feat_mean", "feat_std", "y_mean", "y_std")}
+    model.set_stats(feat_mean, feat_std, y_mean, y_std)
+    new = {k: getattr(model, k).clone() for k in old}
+    n = model.cfg.n
+    scale = [new["feat_std"] / old["feat_std"]]
+    shift = [(new["feat_mean"] - old["feat_mean"]) / old["feat_std"]]
+    ss_o, ss_n, sm_o, sm_n = old["y_std"] / n, new["y_std"] / n, old["y_mean"] / n, new["y_mean"] / n
+    units = list(model.units) if isinstance(model, PCasLSTM) else [model.unit]
+    if isinstance(model, PCasLSTM):  # the aux inputs are normalised step increments
+        scale.append(ss_n / ss_o)
+        shift.append((sm_n - sm_o) / ss_o)
+    scale, shift = torch.cat(scale), torch.cat(shift)
+    for unit in units:
+        lstm, head = unit.cell.lstm, unit.cell.head
+        lstm.bias_ih_l0.add_(lstm.weight_ih_l0 @ shift)
+        lstm.weight_ih_l0.mul_(scale[None, :])
+        head.bias.copy_((head.bias * ss_o + sm_o - sm_n) / ss_n)
+        head.weight.mul_((ss_o / ss_n)[:, None])
+
+
 def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress=True, log=print, init: Checkpoint | None = None):
     """Train a model on ``splits`` (``.train``, ``.val``, ``.test`` Windows).
 
     ``progress``: True for a per-model tqdm bar, False for none, or a tqdm bar to advance by one per
     epoch (``fusiond train all``'s bar over both models; the epochs an early stop skips are added at
     the end).  ``init``: a checkpoint of the same shape to start from (fine-tuning): its weights and
-    its normalisation (the weights were fitted to it) replace the fresh ones.
+    its normalisation (the weights were fitted to it) replace the fresh ones; with ``tcfg.init_stats ==
+    "refit"`` the fresh normalisation is kept and the init weights are rescaled to it (:func:`renormalise`).
 
     Returns
     -------
@@ -236,7 +267,11 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress=True, log=print, 
             raise ValueError(f"cannot fine-tune from {init.name}: its shape {init.model.to_dict()} is not "
                              f"{mcfg.to_dict()}")
         model.load_state_dict(init.state_dict)
-        stats = {k: np.asarray(init.stats[k], dtype=np.float64) for k in ("feat_mean", "feat_std", "y_mean", "y_std")}
+        if tcfg.init_stats == "refit":  # the training windows' normalisation, the same function to start from
+            renormalise(model, stats["feat_mean"], stats["feat_std"], stats["y_mean"], stats["y_std"])
+        else:  # the init's normalisation, which its weights were fitted to
+            stats = {k: np.asarray(init.stats[k], dtype=np.float64)
+                     for k in ("feat_mean", "feat_std", "y_mean", "y_std")}
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr)
     weights = _weights(mcfg.k, tcfg.loss_weighting)
     gen = torch.Generator().manual_seed(tcfg.seed)
@@ -435,4 +470,4 @@ def _print_metrics(ckpt: Checkpoint) -> None:
     print(f"trained in {m.get('train_seconds', 0):.0f} s")
 
 
-__all__ = ["fit", "train", "evaluate", "prepare", "predict_units", "predict_selffed", "add_arguments", "main"]
+__all__ = ["fit", "renormalise", "train", "evaluate", "prepare", "predict_units", "predict_selffed", "add_arguments", "main"]

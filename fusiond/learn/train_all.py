@@ -4,6 +4,7 @@ One command from recordings to a model directory ``fusiond run --model DIR`` loa
 
     fusiond train all --data rig-*.mcap --out models/myrig/          # from scratch, the shipped recipe
     fusiond train all --data rig-*.mcap --out models/myrig/ --from models/   # fine-tune the shipped weights
+                                                                             # (the fine-tune recipe)
     fusiond train all --data s.mcap --out /tmp/m --quick             # a smoke run (tests)
 
 Per cell (orientation, then position): windows cut with the recipe's label kinds
@@ -32,12 +33,13 @@ TARGETS = ("orientation", "position")
 
 
 def configs(kind: str, quick: bool = False, samples: int | None = None, dmp_lag: str | None = recipes.DMP_LAG,
-            pos_spline: str = recipes.POS_SPLINE):
-    """``(ModelConfig, TrainConfig, WindowConfig)`` of the recipe for ``kind`` (``quick``: a short run)."""
+            pos_spline: str = recipes.POS_SPLINE, fine_tune: bool = False):
+    """``(ModelConfig, TrainConfig, WindowConfig)`` of the recipe for ``kind`` (``quick``: a short run;
+    ``fine_tune``: the optimiser values of :data:`fusiond.learn.recipes.FINE_TUNE`)."""
     from fusiond.learn.config import TrainConfig, default_model_config
     from fusiond.learn.data import WindowConfig
 
-    r = recipes.recipe(kind, quick=quick)
+    r = recipes.recipe(kind, quick=quick, fine_tune=fine_tune)
     mk = dict(r["model"])
     n = mk.pop("n")
     mcfg = default_model_config(kind, n, **mk)
@@ -87,7 +89,8 @@ def train_all(paths, out_dir, quick: bool = False, init_dir=None, shipped_dir=No
     quick : bool
         :data:`fusiond.learn.recipes.QUICK`: a few thousand samples, two epochs (tests).
     init_dir : path, optional
-        Fine-tune from ``init_dir/NAME.pt`` (same shapes as the recipe).
+        Fine-tune from ``init_dir/NAME.pt`` (same shapes as the recipe), with the fine-tune recipe
+        (:data:`fusiond.learn.recipes.FINE_TUNE`); the sidecars say ``"recipe": {"name": "fine-tune"}``.
     shipped_dir : path, optional
         Models to compare with (default: the shipped ``models/``); skipped where absent.
     """
@@ -102,7 +105,8 @@ def train_all(paths, out_dir, quick: bool = False, init_dir=None, shipped_dir=No
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     shipped_dir = Path(shipped_dir) if shipped_dir else default_model_dir()
-    plan = {k: configs(k, quick=quick, dmp_lag=dmp_lag, pos_spline=pos_spline) for k in TARGETS}
+    fine_tune = init_dir is not None
+    plan = {k: configs(k, quick=quick, dmp_lag=dmp_lag, pos_spline=pos_spline, fine_tune=fine_tune) for k in TARGETS}
     bar = None
     if progress:
         from tqdm import tqdm
@@ -139,11 +143,13 @@ def train_all(paths, out_dir, quick: bool = False, init_dir=None, shipped_dir=No
     for kind in TARGETS:
         sc = out_dir / f"{kind}.json"
         meta = json.loads(sc.read_text())
+        meta["recipe"]["name"] = "fine-tune" if fine_tune else "shipped"  # recipes.FINE_TUNE or recipes.RECIPES
         meta["coverage"] = dict(cov, source="the recordings `fusiond train all` trained on: "
                                 + ", ".join(Path(p).name for p in paths))
         sc.write_text(json.dumps(meta, indent=2) + "\n")
     (out_dir / "comparison.json").write_text(json.dumps(
         {"data": [str(p) for p in paths], "shipped_dir": str(shipped_dir), "quick": quick,
+         "recipe": "fine-tune" if fine_tune else "shipped",
          "held_out": "test split: the last tenth in time of every stylus series", "results": results},
         indent=2, default=lambda x: x.tolist() if hasattr(x, "tolist") else str(x)) + "\n")
     return results

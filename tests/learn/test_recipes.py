@@ -40,6 +40,26 @@ def test_quick_recipe_shortens_training_and_leaves_the_recipe_alone():
     assert recipes.RECIPES["position"]["train"]["epochs"] == 10 and "samples" not in recipes.RECIPES["position"]["window"]
 
 
+def test_fine_tune_recipe_replaces_the_optimiser_values_only_and_leaves_the_recipe_alone():
+    from fusiond.learn.train_all import configs
+
+    for kind in ("orientation", "position"):
+        ft = recipes.recipe(kind, fine_tune=True)
+        want = dict(recipes.RECIPES[kind]["train"], **recipes.FINE_TUNE[kind])
+        assert ft["train"] == want
+        assert ft["model"] == recipes.RECIPES[kind]["model"] and ft["window"] == recipes.RECIPES[kind]["window"]
+        _, t_ft, _ = configs(kind, fine_tune=True)
+        _, t_sc, _ = configs(kind)
+        for key, value in recipes.FINE_TUNE[kind].items():
+            assert getattr(t_ft, key) == value, (kind, key)
+        for key, value in recipes.RECIPES[kind]["train"].items():
+            assert getattr(t_sc, key) == value, (kind, key)
+    assert recipes.FINE_TUNE["orientation"], "the orientation fine-tune differs from the shipped recipe"
+    assert recipes.RECIPES["orientation"]["train"]["stride"] == 2 and "lr_schedule" not in recipes.RECIPES["orientation"]["train"]
+    q = recipes.recipe("orientation", quick=True, fine_tune=True)
+    assert q["train"]["epochs"] == recipes.QUICK["epochs"]
+
+
 def test_train_command_takes_the_shipped_label_kinds_by_default_and_as_options():
     import argparse
 

@@ -247,3 +247,41 @@ def test_train_refuses_a_file_that_is_not_a_recording_with_the_message_of_every_
     assert capsys.readouterr().err == (f"fusiond train: {bad}: not an MCAP recording "
                                        "(it does not start with the MCAP magic bytes)\n")
     assert not (tmp_path / "o.pt").exists()
+
+
+@pytest.mark.parametrize("target", ["orientation", "position"])
+def test_renormalise_keeps_the_function_under_new_statistics(target):
+    from fusiond.core.features import feature_size
+    from fusiond.learn.train import renormalise
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(target, m=4, n=3, k=1 if target == "orientation" else 2, hidden=8,
+                      features="ag_up" if target == "orientation" else "enu")
+    model = build_model(cfg)
+    f = feature_size(cfg.features)
+    rng = np.random.default_rng(1)
+    model.set_stats(rng.normal(size=f), rng.uniform(0.5, 2, f), rng.normal(size=3), rng.uniform(0.5, 2, 3))
+    x = torch.randn(16, cfg.window, f) * 3
+    g = torch.randn(16, cfg.window, 3) if target == "position" else None
+    with torch.no_grad():
+        before = [model.increment(d) for d in model(x, g)]
+        renormalise(model, rng.normal(size=f), rng.uniform(0.2, 5, f), rng.normal(size=3), rng.uniform(0.2, 5, 3))
+        after = [model.increment(d) for d in model(x, g)]
+    assert not torch.allclose(model.feat_std, torch.ones(f))
+    for a, b in zip(after, before):
+        assert torch.allclose(a, b, atol=1e-5, rtol=1e-5)
+
+
+def test_fine_tuning_keeps_or_refits_the_init_normalisation():
+    cfg = ModelConfig("orientation", m=4, n=2, hidden=8, features="ag")
+    splits = toy_splits("orientation", cfg.m, cfg.n, samples=800)
+    tcfg = TrainConfig(epochs=1, batch=64, threads=1, seed=5)
+    model, hist, stats, _ = fit(splits, cfg, tcfg, progress=False, log=lambda *_: None)
+    init = SimpleNamespace(name="init", model=cfg, state_dict=model.state_dict(),
+                           stats={k: np.asarray(v) * 2.0 for k, v in stats.items()})  # another normalisation
+    init.state_dict["feat_std"] = torch.as_tensor(init.stats["feat_std"], dtype=torch.float32)
+    kept = fit(splits, cfg, tcfg, progress=False, log=lambda *_: None, init=init)[2]
+    refit = fit(splits, cfg, TrainConfig(epochs=1, batch=64, threads=1, seed=5, init_stats="refit"),
+                progress=False, log=lambda *_: None, init=init)[2]
+    assert np.allclose(kept["feat_std"], init.stats["feat_std"])
+    assert np.allclose(refit["feat_std"], stats["feat_std"])  # the training windows' own

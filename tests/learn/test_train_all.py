@@ -23,6 +23,7 @@ def test_train_all_quick_fine_tunes_exports_and_compares_with_the_shipped_models
     from fusiond.core.cells import load_cells
     from fusiond.core.fusion import FusionConfig
     from fusiond.core.recipe_check import recipe_mismatches
+    from fusiond.learn import recipes
     from fusiond.learn.checkpoint import load_checkpoint
 
     out = tmp_path / "myrig"
@@ -36,8 +37,20 @@ def test_train_all_quick_fine_tunes_exports_and_compares_with_the_shipped_models
         meta = json.loads((out / f"{kind}.json").read_text())
         assert meta["recipe"]["window"]["dmp_lag"] == "estimate"
         assert (out / f"{kind}.md").exists()
-        assert load_checkpoint(out / f"{kind}.pt").metrics["fine_tuned_from"]["name"] == kind
+        ck = load_checkpoint(out / f"{kind}.pt")
+        assert ck.metrics["fine_tuned_from"]["name"] == kind
+        # the fine-tune recipe, used and recorded (quick shortens epochs, patience and stride only)
+        assert meta["recipe"]["name"] == "fine-tune"
+        want = recipes.recipe(kind, quick=True, fine_tune=True)["train"]
+        assert {k: meta["recipe"]["train"][k] for k in want} == want
+        assert ck.train.to_dict() == meta["recipe"]["train"]
+        assert [h["lr"] for h in ck.history] == [ck.train.lr_at(h["epoch"]) for h in ck.history]
+    ori = load_checkpoint(out / "orientation.pt")
+    assert ori.train.lr_schedule == recipes.FINE_TUNE["orientation"]["lr_schedule"] == "cosine"
+    assert ori.history[-1]["lr"] < ori.train.lr  # the cosine schedule ran, not the shipped constant rate
+    assert ori.train.batch == recipes.FINE_TUNE["orientation"]["batch"] != recipes.BATCH
     assert json.loads((out / "position.json").read_text())["recipe"]["window"]["pos_spline"] == "kalman"
+    assert json.loads((out / "comparison.json").read_text())["recipe"] == "fine-tune"
     cmp = json.loads((out / "comparison.json").read_text())["results"]
     for kind in ("orientation", "position"):
         assert cmp[kind]["shipped"]["windows"] == cmp[kind]["new"]["windows"] > 0  # the same held-out windows
