@@ -87,8 +87,7 @@ NONE = 0  # nothing more to do for this datagram
 TICK = 1  # a tick is in progress: run_ticks() finishes it
 
 _PERIOD_MEAN_N = 20  # IMU steps averaged for the first period estimate; an EMA follows
-_SUBSTEP_US = 5000  # a merged sample's internal ticks integrate at most this much (the 200 Hz step) ...
-_MAX_SUBSTEPS = 4  # ... up to this many internal ticks: past that, longer ones (a tick's cost stays bounded)
+_SUBSTEP_US = 5000  # a merged sample's internal ticks integrate at most this much (the 200 Hz step)
 _FIXUP_S = 1.5  # longest run of IMU time fix-ups, s of samples at the measured period
 
 
@@ -366,17 +365,13 @@ class Tracker(FixIntake, Restarts):
     def _substeps(self, step: int, t: int, a, g) -> int:
         """Run the ``step`` samples a merged one stands for but the last chunk as internal ticks of its means.
 
-        Each internal tick integrates ``_SUBSTEP_US`` of samples (one period at 200 Hz, five at 1 kHz), so
-        the attitude moves on between them; returns the samples left to the published tick.  A step longer
-        than ``_MAX_SUBSTEPS + 1`` such chunks runs as ``_MAX_SUBSTEPS`` internal ticks of ``ceil(step /
-        (_MAX_SUBSTEPS + 1))`` samples and the published one: a merged sample exists because the core is
-        behind, and internal ticks in proportion to the backlog would make the next wakeup's backlog longer
-        still (under a core twice too slow, wakeups of 150-350 ms merging ~900 samples, poses 1 s old).
+        Each internal tick integrates at most ``_SUBSTEP_US`` of samples (one period at 200 Hz, five at
+        1 kHz), so the attitude moves on between them; returns the samples left to the published tick.
+        (Longer internal ticks past a few, to bound a long merge's cost, were tried: under a core twice too
+        slow the position diverged to metres in one run of three and the wakeups grew longer, not shorter.)
         """
         t0 = self.t_last
         chunk = max(1, int(_SUBSTEP_US / self.period))
-        if step > (_MAX_SUBSTEPS + 1) * chunk:
-            chunk = -(-step // (_MAX_SUBSTEPS + 1))  # ceil(step / (_MAX_SUBSTEPS + 1))
         done = 0
         while step - done > chunk:
             done += chunk
