@@ -382,15 +382,16 @@ def _score(received, session, styluses, shift_us, late, startup_s, cpu, rss_peak
     lost = sum(1 for k in after_init if k not in covered)
     lat = np.array([p.lat for _, p in poses], dtype=float) if poses else np.zeros(1)
     age = np.array([(t_rx - p.ts) / 1000.0 for t_rx, p in poses]) if poses else np.zeros(1)
-    truth = {}
+    truth, true_us = {}, {}  # (dev, imu seq) -> the true position; -> the true instant on the run's clock, us
     for d in session.truth:
         r = msgpack.unpackb(d.data)
         truth[(r["dev"], r["imu_seq"])] = r["p"]
+        true_us[(r["dev"], r["imu_seq"])] = r["ts"] + shift_us
     err = [np.linalg.norm(np.array(p.p) - truth[(p.dev, p.imu_seq)]) for _, p in poses if (p.dev, p.imu_seq) in truth]
     # age at publication: the daemon's send instant (the IMU datagram's arrival + lat) - the sample's true instant
-    true_us = {(r["dev"], r["imu_seq"]): r["ts"] + shift_us for r in (msgpack.unpackb(d.data) for d in session.truth)}
-    pub = np.array([(sent_us[k] + p.lat - true_us[k]) / 1000.0 for _, p in poses
-                    for k in [(p.dev, p.imu_seq)] if sent_us and k in sent_us and k in true_us]) if poses else np.zeros(1)
+    sent_us = sent_us or {}
+    keys = [((p.dev, p.imu_seq), p.lat) for _, p in poses]
+    pub = np.array([(sent_us[k] + lat - true_us[k]) / 1000.0 for k, lat in keys if k in sent_us and k in true_us])
     if not pub.size:
         pub = np.full(1, np.nan)
     ov = status.get("overload") or {}

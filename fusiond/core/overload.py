@@ -35,24 +35,19 @@ __all__ = ["merge_stale"]
 _U32 = 0xFFFFFFFF
 
 
-def merge_stale(items: list, max_age_us: int, now_us: int, received: list | None = None, *,
-                behind: bool = False) -> tuple[list, int, int]:
+def merge_stale(items: list, max_age_us: int, now_us: int, *, behind: bool = False) -> tuple[list, int, int]:
     """Merge every stylus's waiting IMU samples when one of them is behind (see the module docstring).
 
     Parameters
     ----------
     items : list of (msg, arrival_us)
         Decoded sensor messages in arrival order (everything that was waiting), each with
-        its arrival on the daemon clock, us.
+        its arrival on the daemon clock (the kernel's receive time), us.
     max_age_us : int
         The loop is behind when a stylus's oldest IMU sample among ``items`` arrived more than
         this before ``now_us``, us; every stylus's samples are then merged.
     now_us : int
         When the items were taken, us.
-    received : list of int, optional
-        When each item reached the host (the kernel's receive time), us; default their
-        arrivals.  The shell hands the core the time it read each datagram (what the
-        clock alignment was tuned on) and decides on the kernel's.
     behind : bool
         The caller's previous call merged something: the loop is still behind while a stylus has
         two or more samples waiting, whatever their age.  Without this the loop alternated
@@ -70,9 +65,7 @@ def merge_stale(items: list, max_age_us: int, now_us: int, received: list | None
     """
     oldest: dict[int, int] = {}
     waiting: dict[int, int] = {}
-    for i, (msg, t) in enumerate(items):
-        if received is not None:
-            t = received[i]
+    for msg, t in items:
         if type(msg) is Imu:
             waiting[msg.dev] = waiting.get(msg.dev, 0) + 1
             if t < oldest.get(msg.dev, now_us + 1):
@@ -83,11 +76,10 @@ def merge_stale(items: list, max_age_us: int, now_us: int, received: list | None
     # One stylus behind means the loop is: every stylus's waiting samples merge, so that the wakeup costs one
     # tick per stylus.  Merging only the styluses past the age ticked the others sample by sample, ~5 ticks each
     # at 4 x 1 kHz, and their poses came out ~20 ms old, older than the merged ones (bench/daemon.py overload).
-    late = set(oldest)
     run: dict[int, list] = {}  # dev -> the indices of its open run of consecutive samples
     runs: list[list] = []
     for i, (msg, _) in enumerate(items):
-        if type(msg) is not Imu or msg.dev not in late:
+        if type(msg) is not Imu:
             continue
         cur = run.get(msg.dev)
         if cur and ((msg.seq - items[cur[-1]][0].seq) & _U32) == 1:
@@ -98,7 +90,7 @@ def merge_stale(items: list, max_age_us: int, now_us: int, received: list | None
     drop: set[int] = set()
     newest_dmp: dict[int, int] = {}
     for i, (msg, _) in enumerate(items):
-        if type(msg) is Dmp and msg.dev in late:
+        if type(msg) is Dmp and msg.dev in oldest:  # a stylus with IMU samples waiting
             j = newest_dmp.get(msg.dev)
             if j is not None:
                 drop.add(j if msg.ts >= items[j][0].ts else i)

@@ -41,6 +41,7 @@ from scipy.interpolate import CubicSpline, make_smoothing_spline
 from scipy.spatial.transform import Rotation, RotationSpline
 
 from fusiond.core.clock_fit import fit_clock
+from fusiond.metrics import newest_before
 from fusiond.learn.windows import WindowConfig
 
 __all__ = [
@@ -133,8 +134,6 @@ def newest_fix_age_ms(fixes: dict[str, np.ndarray], arrival_us: np.ndarray, at_u
     (:func:`arrived_fixes`) whose arrival is at or before the pose's ``arrival_us``; ``at_us`` is the pose's
     own instant.  The scorers split poses by it: in vision (a recent fix) or in an occlusion.
     """
-    from fusiond.metrics import newest_before
-
     j = newest_before(arrival_us, fixes["arrival"], fixes["ok"])
     return np.where(j >= 0, (np.asarray(at_us) - fixes["t"][np.maximum(j, 0)]) / 1000.0, np.inf)
 
