@@ -252,6 +252,25 @@ def test_fix_older_than_the_history_is_dropped_and_the_same_fix_twice_is_ignored
     assert est.m == m
 
 
+def test_the_history_drops_one_tick_at_a_time_with_its_snapshots_and_fixes():
+    # no batch of ticks freed together on one tick (it was 64 at once, ~300 us, the tick's p99 at 200 Hz)
+    est, tl = _timeline()
+    for k in range(1, 200):
+        _tick(tl, k)
+        if k % 3 == 0:
+            tl.file(POS, 5000 * k - 1000, k, (0.0, 0.0, 20.0), 2500)
+    lengths = set()
+    for k in range(200, 400):
+        _tick(tl, k)
+        if k % 3 == 0:
+            tl.file(POS, 5000 * k - 1000, k, (0.0, 0.0, 20.0), 2500)
+        lengths.add(len(tl.t))
+        assert min(tl.fixes) >= tl.base and tl.snap_k[0] >= tl.base
+    assert lengths == {200}  # exactly the capacity, every tick once full
+    assert tl.base == 400 - 200
+    assert len(tl._state) == sum(len(v) for v in tl.fixes.values())  # forgotten with their ticks
+
+
 def test_the_kernel_is_built_where_a_c_compiler_is():
     import importlib.util
     import os
