@@ -381,6 +381,33 @@ class Fusion:
             active = [d for d in active if pos[d] < len(queues[d])]
         return out
 
+    def warm_up(self, seconds: float = 0.5) -> int:
+        """Run a synthetic still stylus through a throwaway core of this configuration; its poses.
+
+        The first datagram of a stylus otherwise pays the engine's imports (the estimator, the
+        timeline, the compiled kernel: ~15 ms on the lab VM), its first cell runs and its buffers'
+        first allocations, in the tick path of whatever stream is then arriving (4 styluses
+        starting together under load: one 20-25 ms wake and poses 60 ms old while the backlog
+        drained).  The daemon calls this once after start-up, before any sensor datagram is
+        read.  ``self`` is not touched (its trackers, events and clocks stay as they were): the
+        synthetic stylus (nominal IMU rate, DMP at half of it, stereo fixes at a tenth, a still
+        stylus 100 mm above the origin) lives in a new :class:`Fusion`, so replay and the poses
+        of the live run are unchanged.
+        """
+        twin = Fusion(self.config, self.cells, self._gamma_fn, self.clock_config)
+        period = int(round(1e6 / float(self.config.nominal_imu_rate_hz)))  # us
+        t0 = 1 << 40  # us, any instant: the twin's clocks align to it
+        poses = 0
+        for k in range(max(1, int(seconds * 1e6 / period))):
+            ts = t0 + k * period
+            if k % 10 == 0:
+                twin.ingest(Pos(0, k // 10, ts, (0.0, 0.0, 100.0)), ts + 20_000)
+            if k % 2 == 0:
+                twin.ingest(Dmp(0, k // 2, ts, (1.0, 0.0, 0.0, 0.0)), ts + 1_000)
+            poses += len(twin.ingest(Imu(0, k, ts, (0.0, 0.0, 9.80665), (0.0, 0.0, 0.0)), ts + 500))
+            twin.settle()
+        return poses
+
     def take_events(self) -> list[dict]:
         """The events the trackers reported since the last call (controller restarts), oldest first.
 

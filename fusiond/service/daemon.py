@@ -113,6 +113,7 @@ class Daemon(Publisher, Status, Lifecycle):
         self._status_server: asyncio.AbstractServer | None = None
         self._stop: asyncio.Event | None = None
         self._housekeeping: asyncio.TimerHandle | None = None
+        self._warm_handle: asyncio.TimerHandle | None = None  # the core's warm-up, once after start-up
         self.started_mono = time.monotonic()
         self.rcvbuf_granted: int | None = None
         # counters

@@ -29,6 +29,7 @@ log = logging.getLogger("fusiond")
 
 HOUSEKEEPING_S = 0.1  # lease expiry, recorder hand-off, idle watchdog
 STATUS_LINE_S = 5.0  # sd_notify STATUS= refresh
+WARM_UP_AFTER_S = 0.05  # after ready: the core's warm-up (Fusion.warm_up), once the first status queries are answered
 _time_ns = time.time_ns
 
 
@@ -158,6 +159,7 @@ class Lifecycle:
             loop.add_signal_handler(sig, self.request_stop, sig)
         loop.add_signal_handler(signal.SIGHUP, self.reload)
         self._housekeeping = loop.call_later(HOUSEKEEPING_S, self._housekeep)
+        self._warm_handle = loop.call_later(WARM_UP_AFTER_S, self._warm_up)
         # Everything built so far (modules, ONNX sessions, buffers) lives as long as the daemon:
         # move it out of the collector's reach, so a full collection scans only what the tick
         # path allocates instead of ~10^5 start-up objects (a multi-ms pause in the tick path).
@@ -215,6 +217,27 @@ class Lifecycle:
             log.warning("ingest listens on %s but [ingest.allow] is not set: sensor data is accepted from "
                         "loopback only; list the controllers' addresses in the config (see docs/DEPLOY.md)",
                         cfg.ingest.listen)
+
+    def _warm_up(self) -> None:
+        """Warm the core up (``Fusion.warm_up``) if no sensor datagram has come yet; then freeze what it built.
+
+        Off start-up's path (the status socket answers first) and skipped once a stylus is seen
+        (its first datagram has then paid the cost the warm-up would save).
+        """
+        self._warm_handle = None
+        core = self.fusion
+        warm = getattr(core, "warm_up", None)
+        if warm is None or core.devs:
+            return
+        t0 = time.monotonic()
+        try:
+            poses = warm()
+        except Exception:  # a warm-up is an optimisation: never a reason to stop
+            log.exception("core warm-up failed (the first datagrams pay its cost instead)")
+            return
+        gc.collect()
+        gc.freeze()  # the engine's modules and first allocations join the start-up objects out of the collector's reach
+        log.info("core warmed up in %.0f ms (%d synthetic poses, a throwaway core)", (time.monotonic() - t0) * 1e3, poses)
 
     def _housekeep(self) -> None:
         now = _time_ns() // 1000
@@ -357,6 +380,8 @@ class Lifecycle:
         self.notifier.stopping("stopping")
         if self._housekeeping is not None:
             self._housekeeping.cancel()
+        if self._warm_handle is not None:
+            self._warm_handle.cancel()
         for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
             try:
                 loop.remove_signal_handler(sig)

@@ -213,3 +213,16 @@ def test_an_early_occlusion_of_a_nearly_still_hand_stays_near_the_held_fix():
     assert drift > 10.0  # what the filter alone does here
     assert blend < 2.5 and blend < drift / 5  # measured 1.8 against 17.2 mm
     assert np.all(ps > 0) and np.mean(blend_max < 3 * ps + 1.0) > 0.9  # the blended sigma still covers the error
+
+
+def test_warm_up_runs_a_throwaway_stylus_and_leaves_the_core_as_it_was():
+    items = _items(simulate(2230, 3.0))
+    _, cold = _run(items)
+    fusion = Fusion(FusionConfig(), _NoCells())
+    assert fusion.warm_up() > 50  # the synthetic still stylus was tracked (measured 99 poses in 0.5 s)
+    assert fusion.devs == [] and fusion.events == []
+    poses = []
+    for msg, arr in items:
+        poses += fusion.ingest(msg, arr)
+        fusion.settle()
+    assert poses == cold  # every field of every pose: a warmed-up core tracks as a cold one
