@@ -263,6 +263,14 @@ class FilterEngine:
     # ------------------------------------------------------------------
     # fixes
 
+    def hold_fixes(self) -> None:
+        """Fixes placed until :meth:`release_fixes` share one rewind (``Timeline.hold``)."""
+        self.tl.hold()
+
+    def release_fixes(self) -> None:
+        """Run the one rewind the fixes placed since :meth:`hold_fixes` need."""
+        self.tl.release()
+
     def place(self, kind: int, t: int, v, seq: int) -> None:
         """File a fix for motion instant ``t`` us (0 position mm, 1 DMP quaternion wxyz)."""
         host = self.host

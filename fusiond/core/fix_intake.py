@@ -26,6 +26,7 @@ pose.
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,6 +38,10 @@ __all__ = ["FixIntake", "Deferred"]
 
 _SEQ_KEEP = 16  # recent fix seqs kept per source (duplicate detection)
 _WORK_MAX = 64  # deferred items at most (IMU stream stopped): beyond, the oldest runs at once
+
+
+def _due(item) -> int:
+    return item.after
 
 
 @dataclass(slots=True)
@@ -83,7 +88,9 @@ class FixIntake:
         """Ingest one DMP orientation (an orientation fix); with ``defer_fix_work``, after the next pose."""
         self.settle()  # work already due (batched: not settled since the last tick) runs first, as one by one
         if self._defer:
-            self._defer_work(Deferred(self.counts["imu_packets"], "dmp", msg, arrival_us))
+            c = self.counts["imu_packets"]
+            k = max(1, int(self._dmp_batch_us / self.period + 0.5))  # IMU datagrams per batch (period: measured, us)
+            self._defer_work(Deferred((c // k + 1) * k - 1, "dmp", msg, arrival_us))  # due at the next multiple of k
         else:
             self._on_dmp(msg, arrival_us)
 
@@ -146,17 +153,21 @@ class FixIntake:
 
     def _defer_work(self, item: Deferred) -> None:
         w = self.work
-        w.append(item)
+        if w and w[-1].after > item.after:  # behind DMP work waiting for its batch: kept in order of when it is due
+            bisect.insort(w, item, key=_due)
+        else:
+            w.append(item)
         if len(w) > _WORK_MAX:
             self._run_work(w.pop(0))
 
     def defer_refresh(self, t_us: int) -> None:
         """Hold the cascade's refresh after a stereo fix at ``t_us`` (one refresh per datagram covers both)."""
         w, n = self.work, self.counts["imu_packets"]
-        if w and w[-1].after == n and w[-1].kind == "refresh":
-            w[-1].t_us = max(w[-1].t_us, t_us)  # the newer fix's, as on arrival
-        else:
-            self._defer_work(Deferred(n, "refresh", t_us=t_us))
+        for it in w:
+            if it.after == n and it.kind == "refresh":
+                it.t_us = max(it.t_us, t_us)  # the newer fix's, as on arrival
+                return
+        self._defer_work(Deferred(n, "refresh", t_us=t_us))
 
     def _run_work(self, item: Deferred) -> None:
         if item.kind == "dmp":
@@ -171,11 +182,35 @@ class FixIntake:
 
         Rule: work deferred after the stylus's c-th IMU datagram runs once the
         (c+1)-th has been ingested: here, right after that tick's pose, or at
-        the start of the next IMU datagram.  It depends only on the order of
-        the datagrams, so one-by-one ingest + settle and batched ingest +
-        settle give the same poses.
+        the start of the next IMU datagram.  DMP work waits for its batch
+        (``dmp_batch_ms``): it runs once the stylus's IMU datagram count reaches
+        the next multiple of ``k`` (the IMU datagrams in ``dmp_batch_ms``, at least
+        1) after c.  Every fix due at the same point is filed with one rewind
+        (``hold_fixes`` / ``release_fixes`` of the filter engine): the same state as
+        one rewind each, for a fraction of the re-run ticks.  All of it depends only
+        on the order of the datagrams, so one-by-one ingest + settle and batched
+        ingest + settle give the same poses.
         """
         w = self.work
         n = self.counts["imu_packets"]
-        while w and w[0].after < n:
+        if not w or w[0].after >= n:  # the list is in order of when its items are due
+            return
+        if len(w) == 1 or w[1].after >= n:
             self._run_work(w.pop(0))
+            return
+        i = 2
+        while i < len(w) and w[i].after < n:
+            i += 1
+        due = w[:i]
+        del w[:i]
+        hold = getattr(self.engine, "hold_fixes", None)  # the filter: one rewind for all the fixes due together
+        if hold is None or self.state == INITIALIZING:
+            for x in due:
+                self._run_work(x)
+            return
+        hold()
+        try:
+            for x in due:
+                self._run_work(x)
+        finally:
+            self.engine.release_fixes()

@@ -182,6 +182,13 @@ class FusionConfig:
         right after a tick, at a small cost in position accuracy: the figures
         are in docs/LEARNING.md (the ``defer_fix_work`` row of the deviations'
         table).  Recordings made before this key existed replay with False.
+    dmp_batch_ms : float
+        With ``defer_fix_work``: a DMP datagram's work waits until the stylus's IMU
+        datagram count reaches the next multiple of the IMU datagrams in this span
+        (at least the next one, as with 0), and every fix then due shares one
+        rewind: at 100 DMP fixes a second, 20 ms files them in pairs, re-running
+        about a third fewer ticks, for a fix reaching the pose up to 15 ms later.
+        The figures are in docs/LEARNING.md (*Cost*).
     seed : int
         Seed of the Gamma ``random`` initialisation (per stylus: seed + dev).
     """
@@ -211,6 +218,7 @@ class FusionConfig:
     dmp_lag_prior_ms: float = field(default=5.0, metadata=check(number(ge=-50, le=100, unit="ms")))
     gyro_delay_ms: float = field(default=4.8, metadata=check(number(ge=0, le=50, unit="ms")))
     defer_fix_work: bool = field(default=True, metadata=check(boolean))
+    dmp_batch_ms: float = field(default=0.0, metadata=check(number(ge=0, le=100, unit="ms")))
     seed: int = field(default=0, metadata=check(integer(0)))
     estimator: str = field(default="filter", metadata=check(one_of(ESTIMATORS)))
     imu_link_latency_ms: float = field(default=0.5, metadata=check(number(ge=0, le=50, unit="ms")))

@@ -82,7 +82,7 @@ class Timeline:
     """
 
     __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "res", "rot", "base", "snap_k", "snap_v", "fixes",
-                 "pending", "t_cov", "counts", "_state", "applied_since", "rejects", "ori_at_newest")
+                 "pending", "t_cov", "counts", "_state", "applied_since", "rejects", "ori_at_newest", "_held")
     span_rewinds = True  # a rewind runs the mean-only ticks between covariance steps as spans (False: tick by tick)
 
     def __init__(self, est: Estimator, capacity: int, cov_step_us: int, ori_at_newest: bool = False) -> None:
@@ -110,6 +110,7 @@ class Timeline:
         # (kind, seq) filed and still in the history -> _NEW (not applied yet), _TAKEN (accepted once:
         # counted and flagged), _GATED (its latest application was gated out)
         self._state: dict = {}
+        self._held: int | None = None  # between hold() and release(): the earliest snapshot a filed fix needs (-1: none yet)
 
     # ------------------------------------------------------------------
 
@@ -180,8 +181,28 @@ class Timeline:
         lst = self.fixes.setdefault(self.base + k, [])
         lst.append(item)
         lst.sort(key=_order)
+        if self._held is not None:  # held: one rewind for every fix filed until release()
+            if self._held < 0 or s < self._held:
+                self._held = s
+            return APPLIED
         self._rewind(s)
         return REJECTED if self._state[key] == _GATED else APPLIED
+
+    def hold(self) -> None:
+        """Until :meth:`release`, file fixes without rewinding (their ticks are run again once, then).
+
+        The state after ``hold(); file(a); file(b); release()`` is the state after ``file(a);
+        file(b)`` (a tick's work is a function of the ticks and fixes in time order), with one
+        rewind instead of two; :meth:`file` then answers APPLIED for a fix the gate may still
+        refuse at the release (``counts`` tell).
+        """
+        self._held = -1
+
+    def release(self) -> None:
+        """End a :meth:`hold`: rewind once, to the earliest snapshot the fixes filed meanwhile need."""
+        s, self._held = self._held, None
+        if s is not None and s >= 0:
+            self._rewind(s)
 
     # ------------------------------------------------------------------
 

@@ -145,6 +145,7 @@ class Tracker(FixIntake, Restarts):
         self._max_step = max(int(config.imu_timeout_s * rate), config.max_bridge_samples + 1)  # samples
         self._jump_us = int(config.time_jump_us)
         self._defer = bool(config.defer_fix_work)
+        self._dmp_batch_us = float(config.dmp_batch_ms) * 1e3  # DMP work batched over this span (deferred), us
         self.lag = DmpLagEstimator(prior_us=config.dmp_lag_prior_ms * 1e3) if config.dmp_lag_estimate else None
         self._gdelay_us = float(config.gyro_delay_ms) * 1e3
         self.work: list[Deferred] = []

@@ -252,6 +252,32 @@ def test_fix_older_than_the_history_is_dropped_and_the_same_fix_twice_is_ignored
     assert est.m == m
 
 
+def test_fixes_filed_while_held_share_one_rewind_and_end_in_the_same_state():
+    fixes = [(POS, 40 * 5000 - 200, 2, (0.9, 0.1, 20.2)), (ORI, 46 * 5000, 3, (Q.qexp(0.0, 0.001, 0.0), 3e-4)),
+             (ORI, 48 * 5000, 4, (Q.qexp(0.001, 0.0, 0.0), 3e-4))]
+    ends = {}
+    for held in (False, True):
+        est, tl = _timeline()
+        for k in range(1, 50):
+            _tick(tl, k)
+        if held:
+            tl.hold()
+        for f in fixes:
+            assert tl.file(*f, 2500) in (APPLIED, REJECTED)
+        if held:
+            assert tl.counts["rewinds"] == 0  # nothing re-run yet
+            tl.release()
+        for k in range(50, 55):
+            _tick(tl, k)
+        ends[held] = (list(est.m), est.P.copy(), dict(tl.counts))
+    (m0, P0, c0), (m1, P1, c1) = ends[False], ends[True]
+    assert m1 == m0 and np.array_equal(P1, P0)  # bit for bit
+    assert c1["rewinds"] == 1 and c0["rewinds"] == 3
+    assert c1["rewound_ticks"] < c0["rewound_ticks"]
+    assert all(c1[k] == c0[k] for k in ("applied_pos", "applied_ori", "gated_pos", "gated_ori"))
+    assert c1["applied_pos"] + c1["applied_ori"] + c1["gated_pos"] + c1["gated_ori"] == 3
+
+
 def test_the_history_drops_one_tick_at_a_time_with_its_snapshots_and_fixes():
     # no batch of ticks freed together on one tick (it was 64 at once, ~300 us, the tick's p99 at 200 Hz)
     est, tl = _timeline()

@@ -226,3 +226,41 @@ def test_warm_up_runs_a_throwaway_stylus_and_leaves_the_core_as_it_was():
         poses += fusion.ingest(msg, arr)
         fusion.settle()
     assert poses == cold  # every field of every pose: a warmed-up core tracks as a cold one
+
+
+def test_dmp_work_waits_for_its_batch_and_shares_a_rewind_batched_or_one_by_one():
+    items = _items(simulate(2231, 4.0))
+    cfg = dataclasses.replace(FusionConfig(), dmp_batch_ms=20.0)  # 4 IMU datagrams at 200 Hz
+    fusion, ref = _run(items, cfg)
+    tr = fusion.tracker(0)
+    # every DMP datagram's work waited for a multiple of 4 IMU datagrams: far fewer rewinds than DMP fixes
+    assert tr.counts["dmp_packets"] > 350
+    assert tr.engine.tl.counts["rewinds"] < 0.75 * (tr.counts["dmp_packets"] + tr.counts["pos_packets"])
+    _, unbatched = _run(items)
+    assert len(unbatched) == len(ref) and [p.imu_seq for p in unbatched] == [p.imu_seq for p in ref]
+    batched = Fusion(cfg, _NoCells())  # the daemon's batched ingest: the same poses
+    got = []
+    for k in range(0, len(items), 7):
+        got += batched.ingest_many(items[k:k + 7])
+        batched.settle()
+    assert got == ref
+
+
+def test_dmp_work_is_due_at_the_next_multiple_of_the_batch():
+    from fusiond.protocol.messages import Dmp, Imu
+
+    cfg = dataclasses.replace(FusionConfig(), dmp_batch_ms=20.0)
+    fusion = Fusion(cfg, _NoCells())
+    tr = fusion.tracker(0)
+    t = 1 << 40
+    for k in range(6):  # IMU datagrams 1..6
+        fusion.ingest(Imu(0, k, t + 5000 * k, (0.0, 0.0, 9.8), (0.0, 0.0, 0.0)), t + 5000 * k + 300)
+        fusion.settle()
+    fusion.ingest(Dmp(0, 0, t + 25_000, (1.0, 0.0, 0.0, 0.0)), t + 26_000)  # after the 6th IMU datagram
+    assert [w.after for w in tr.work] == [7]  # runs once the 8th is in (k = 4)
+    fusion.ingest(Imu(0, 6, t + 30_000, (0.0, 0.0, 9.8), (0.0, 0.0, 0.0)), t + 30_300)
+    fusion.settle()
+    assert tr.counts["dmp_packets"] == 0 and len(tr.work) == 1
+    fusion.ingest(Imu(0, 7, t + 35_000, (0.0, 0.0, 9.8), (0.0, 0.0, 0.0)), t + 35_300)
+    fusion.settle()
+    assert tr.counts["dmp_packets"] == 1 and tr.work == []
