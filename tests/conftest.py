@@ -7,6 +7,7 @@ out through fixtures (``acc`` is a namespace of the malformed-datagram helpers).
 from __future__ import annotations
 
 import math
+import os
 import types
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,6 +15,13 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+from hypothesis import settings
+
+# fixed seeds everywhere: the property tests draw the same examples on every run (a failure is reproducible,
+# and a red CI run is not a roll of the dice); HYPOTHESIS_PROFILE=explore draws new ones
+settings.register_profile("fixed", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "fixed"))
 
 from fusiond.protocol.codec import decode
 from fusiond.protocol.limits import MAX_DATAGRAM, REASONS, UINT32_MAX, ProtocolError

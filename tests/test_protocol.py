@@ -114,7 +114,7 @@ any_values = st.recursive(
 # round trips
 
 KNOWN_KEYS = {"v", "t", "dev", "seq", "ts", "tx", "a", "g", "q", "p", "e", "n", "imu_seq", "ypr", "m", "lat", "lease_s",
-              "ps", "qs", "ov"}
+              "ps", "qs", "ov", "ck"}
 
 
 @pytest.mark.parametrize(
@@ -463,3 +463,42 @@ def test_pose_datagram_is_the_bytes_of_the_pose_message(ps, qs, ov):
     pe = PoseEstimate(3, 41, 987654, (1.0, np.float64(2.5), 3), (1.0, 0.0, 0.0, 0.0), (10.0, -5.0, 0.5), 3, 900000,
                       ps, qs, ov)
     assert pose_datagram(pe, 12, 321) == encode(pose_message(pe, 12, 321))
+
+
+_POSE = {"v": 1, "t": "pose", "dev": 2, "seq": 7, "ts": 1_700_000_000_000_000, "imu_seq": 9, "p": (1.0, -2.0, 30.5),
+         "q": (1.0, 0.0, 0.0, 0.0), "ypr": (10.0, -5.0, 0.25), "m": 3, "lat": 412}
+
+
+@pytest.mark.parametrize("extra", [{}, {"tx": 99}, {"ps": 0.3, "qs": 0.05}, {"ov": 3}, {"lat": -5, "ps": 0.0}])
+def test_pose_fast_path_decodes_what_the_checked_path_decodes(extra):
+    from fusiond.protocol.codec import _pose_checked
+    data = msgpack.packb({**_POSE, **extra})
+    got = decode(data)
+    assert got == _pose_checked(msgpack.unpackb(data, use_list=False), DEFAULT_LIMITS)
+    assert got.p == (1.0, -2.0, 30.5) and got.p_sigma == extra.get("ps")
+
+
+@pytest.mark.parametrize("bad, reason", [
+    ({"p": (float("nan"), 0.0, 1.0)}, "non_finite"),
+    ({"ypr": (float("inf"), 0.0, 1.0)}, "non_finite"),
+    ({"q": (0.9, 0.0, 0.0, 0.0)}, "out_of_range"),
+    ({"q": (1.0, 0.0, 0.0)}, "bad_type"),
+    ({"ps": -0.1}, "out_of_range"),
+    ({"qs": float("nan")}, "non_finite"),
+    ({"ps": 1}, None),  # an integer is a number: accepted by the checked path
+    ({"p": (1, 2, 3)}, None),
+    ({"m": 4}, "out_of_range"),
+    ({"lat": 2**63}, "out_of_range"),
+    ({"ov": 0}, "out_of_range"),
+    ({"imu_seq": "x"}, "bad_type"),
+])
+def test_pose_outside_the_fast_path_gets_the_checked_paths_answer(bad, reason):
+    from fusiond.protocol.codec import _pose_checked
+    from fusiond.protocol.limits import ProtocolError
+    data = msgpack.packb({**_POSE, **bad})
+    if reason is None:
+        assert decode(data) == _pose_checked(msgpack.unpackb(data, use_list=False), DEFAULT_LIMITS)
+    else:
+        with pytest.raises(ProtocolError) as exc:
+            decode(data)
+        assert exc.value.reason == reason

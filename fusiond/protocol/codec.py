@@ -273,6 +273,41 @@ def _pos(d: dict, limits: Limits) -> Pos:
 
 
 def _pose(d: dict, limits: Limits) -> Pose:
+    """A ``pose`` map; the well-formed case checked inline (a client decodes 200-4000 a second).
+
+    As :func:`_imu`: what the inline checks do not accept goes through :func:`_pose_checked`,
+    which names the reason; both return the same :class:`Pose` for a valid map.
+    """
+    get = d.get
+    dev, seq, ts, tx, imu_seq, m, lat = get("dev"), get("seq"), get("ts"), get("tx"), get("imu_seq"), get("m"), get("lat")
+    p, q, ypr, ps, qs, ov = get("p"), get("q"), get("ypr"), get("ps"), get("qs"), get("ov")
+    if (type(dev) is int and 0 <= dev <= 255 and type(seq) is int and 0 <= seq <= UINT32_MAX
+            and type(ts) is int and 0 <= ts <= UINT64_MAX and (tx is None or (type(tx) is int and 0 <= tx <= UINT64_MAX))
+            and type(imu_seq) is int and 0 <= imu_seq <= UINT32_MAX and type(m) is int and 0 <= m <= 3
+            and type(lat) is int and -_I64 <= lat < _I64
+            and (ps is None or (type(ps) is float and 0.0 <= ps < _INF))
+            and (qs is None or (type(qs) is float and 0.0 <= qs < _INF))
+            and (ov is None or (type(ov) is int and 1 <= ov <= 65535))
+            and type(p) is tuple and len(p) == 3 and type(q) is tuple and len(q) == 4
+            and type(ypr) is tuple and len(ypr) == 3):
+        p0, p1, p2 = p
+        w, x, y, z = q
+        r0, r1, r2 = ypr
+        if (type(p0) is float and type(p1) is float and type(p2) is float and type(w) is float and type(x) is float
+                and type(y) is float and type(z) is float and type(r0) is float and type(r1) is float
+                and type(r2) is float
+                and -_INF < p0 < _INF and -_INF < p1 < _INF and -_INF < p2 < _INF  # finite: NaN compares false
+                and -_INF < r0 < _INF and -_INF < r1 < _INF and -_INF < r2 < _INF
+                and abs(math.sqrt(w * w + x * x + y * y + z * z) - 1.0) <= limits.quat_norm_tol):
+            return Pose(dev, seq, ts, imu_seq, p, q, ypr, m, lat, tx, ps, qs, ov)
+    return _pose_checked(d, limits)
+
+
+_I64 = 2**63
+_INF = float("inf")
+
+
+def _pose_checked(d: dict, limits: Limits) -> Pose:
     dev, seq, ts, tx = _head(d)
     imu_seq = _int(d, "imu_seq", 0, UINT32_MAX)
     p = _vec(d, "p", 3)
