@@ -46,7 +46,8 @@ Usage::
     python bench/daemon.py --only 1x200 --duration 20 --runs 1
     python bench/daemon.py --only hog --sched none           # the hog without real-time scheduling
     python bench/daemon.py --only 1x200 --foxglove           # fusiond with the live view on (one Foxglove
-                                                             # client subscribed to every channel) beside off
+                                                             # client subscribed to every channel) beside off:
+                                                             # the daemon's process, and the view's own beside it
 """
 
 from __future__ import annotations
@@ -308,9 +309,15 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
 
         rx = threading.Thread(target=receive, daemon=True)
         rx.start()
-        if foxglove:
-            viewer = threading.Thread(target=_view_client, args=((_status(sock_path) or {})["foxglove"], view_stop,
-                                                                 view_counts), daemon=True)
+        view_pid = None
+        if foxglove:  # the view's process starts once the daemon answers: its URL comes when it serves
+            end = time.monotonic() + 15
+            while not (st := _status(sock_path) or {}).get("foxglove"):
+                if time.monotonic() > end:
+                    raise RuntimeError(f"the live view did not start: {st.get('foxglove_view')}")
+                time.sleep(0.01)
+            view_pid = st["foxglove_view"]["pid"]
+            viewer = threading.Thread(target=_view_client, args=(st["foxglove"], view_stop, view_counts), daemon=True)
             viewer.start()
         # the session is re-timed to start 1 s from now (same datagrams, same spacing)
         base = session.datagrams[0].arrival_us
@@ -322,6 +329,7 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
         tx.start()
         time.sleep(max(0.0, t0 - time.time()))
         cpu0, main0, wall0 = _cpu_ticks(daemon.pid), _main_thread_ticks(daemon.pid), time.monotonic()
+        view0 = _cpu_ticks(view_pid) if view_pid else (0, 0)
         rss_peak = _rss_mb(daemon.pid)
         while not parent.poll(1.0):  # the sender reports when done (read it first: it does not fit the pipe)
             if not tx.is_alive():
@@ -332,6 +340,8 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
         tx.join()
         time.sleep(0.3)
         cpu1, main1, wall1 = _cpu_ticks(daemon.pid), _main_thread_ticks(daemon.pid), time.monotonic()
+        view1 = _cpu_ticks(view_pid) if view_pid else (0, 0)
+        view_state = ((_status(sock_path) or {}).get("foxglove_view") or {}) if view_pid else {}
         rss_peak = max(rss_peak, _rss_mb(daemon.pid))
         drops = _udp_drops(ingest)
         status = _status(sock_path) or {}
@@ -358,6 +368,9 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
             sent_us[(m.dev, m.seq)] = int(round((due + dl) * 1e6))
     out = _score(received, session, styluses, shift_us, late, startup_s, cpu, rss_peak, drops, status, sent_us)
     out["view_messages"] = view_counts.get("messages", 0)
+    # the view's own process (fusiond.service.foxglove_view): the lab PC pays it too, beside the daemon
+    out["view_cpu_pct"] = 100.0 * (sum(view1) - sum(view0)) / span
+    out["view_frames"], out["view_dropped"] = view_state.get("frames", 0), view_state.get("dropped", 0)
     out["cpu_main_pct"] = 100.0 * (main1 - main0) / span  # the main thread's share; the rest: other threads
     return out
 
@@ -444,19 +457,23 @@ def main_foxglove(args) -> int:
                              foxglove=key == "on")
                 rows[key].append(r)
                 extra = f"  main thread {r['cpu_main_pct']:.1f} %, other threads {r['cpu_pct'] - r['cpu_main_pct']:.1f} %"
-                extra += f", view messages {r['view_messages']}" if key == "on" else ""
+                extra += (f"; the view's process {r['view_cpu_pct']:.1f} %, frames {r['view_frames']} (dropped "
+                          f"{r['view_dropped']}), messages to the client {r['view_messages']}") if key == "on" else ""
                 print(f"  run {i + 1} view {key:<3} {_fmt(r)}{extra}", flush=True)
         valid = {k: [r for r in v if r["valid"]] for k, v in rows.items()}
         if not valid["off"] or not valid["on"]:
             print("  INVALID: the sender fell behind by more than 1 ms at p99 in every run of a side; nothing is reported")
             continue
-        med = {k: {m: _median(v, m) for m in ("lat_p50_us", "lat_p99_us", "cpu_pct")} for k, v in valid.items()}
+        med = {k: {m: _median(v, m) for m in ("lat_p50_us", "lat_p99_us", "cpu_pct", "view_cpu_pct")}
+               for k, v in valid.items()}
         off, on = med["off"], med["on"]
         print(f"  medians: view off lat p50 {off['lat_p50_us']:.0f} us, p99 {off['lat_p99_us']:.0f} us, CPU "
               f"{off['cpu_pct']:.1f} %; view on lat p50 {on['lat_p50_us']:.0f} us, p99 {on['lat_p99_us']:.0f} us, "
-              f"CPU {on['cpu_pct']:.1f} %")
-        print(f"  on / off: CPU {on['cpu_pct'] / off['cpu_pct']:.2f}x, lat p99 {on['lat_p99_us'] / off['lat_p99_us']:.2f}x "
-              f"({(on['lat_p99_us'] - off['lat_p99_us']):+.0f} us)")
+              f"CPU {on['cpu_pct']:.1f} % (the daemon's process; the view's own process {on['view_cpu_pct']:.1f} % "
+              f"beside it)")
+        print(f"  on / off, the daemon's process: CPU {on['cpu_pct'] / off['cpu_pct']:.2f}x, lat p99 "
+              f"{on['lat_p99_us'] / off['lat_p99_us']:.2f}x ({(on['lat_p99_us'] - off['lat_p99_us']):+.0f} us); "
+              f"with the view's process: CPU {(on['cpu_pct'] + on['view_cpu_pct']) / off['cpu_pct']:.2f}x")
     return 0
 
 

@@ -1,18 +1,22 @@
 #!/usr/bin/env python3
-"""What the live view (``fusiond run --foxglove``) costs, in process: the tick-path hooks, the encoding, and the
-whole process's CPU with the view off and on, side by side.
+"""What the live view (``fusiond run --foxglove``) costs: the daemon's side (the tick path's hooks, the feed) and the
+view's own process (the Foxglove SDK, the messages), and both processes' CPU with the view off and on, side by side.
 
-1. The tick path: the hooks around ``publish`` (per pose) and ``_admit`` (per datagram), ns over the unwrapped
-   calls (medians of repeats).
-2. One message of each kind as the view logs it (the Foxglove SDK's classes), with one client subscribed, us
-   (medians).
-3. The process's CPU, % of one core: a child process runs an event loop fed at the simulator's rates (one
-   stylus: a pose every 5 ms, a DMP orientation every 10 ms, a stereo fix every 50 ms) through stand-ins for
-   ``publish`` and ``_admit``, for ``--seconds``, with the view off (no view) or on (the view attached, its
-   rate ``--view-hz``, one Foxglove client in another process subscribed to every channel).  Off and on run
-   at the same time, over the same span (the machine's other load falls on both), ``--repeats`` times; the figures are medians, the main thread (event loop, the view's
-   encoding) and the other threads (the SDK's server) apart.  The difference is the view's cost; the whole
-   daemon spends about 13-15 % of a core at 1 x 200 Hz (``bench/daemon.py``), so 5 % of it is ~0.7 points.
+The view runs in a process of its own (``fusiond.service.foxglove_view`` feeds ``fusiond.service.view_process``):
+
+1. The tick path: ``Daemon.publish`` (one pose) and ``Daemon._admit`` (one DMP datagram) with the view's hooks
+   (a store, a comparison) over the same calls with the view off, ns (medians of repeats); and one frame as the
+   daemon forwards it once a view period (a pose encoded, the newest fixes, one ``send``), us of this thread's CPU.
+2. The view's process: one frame logged to the Foxglove SDK (decode, the SDK's message classes, one client
+   subscribed in another process), us of this thread's CPU (medians).
+3. The processes' CPU, % of one core: a child process stands for the daemon (a real ``Daemon``, not started: its own
+   ``_admit`` and ``publish``, no subscriber) fed at the simulator's rates (one stylus: a pose every 5 ms, a DMP
+   orientation every 10 ms, a stereo fix every 50 ms) for ``--seconds``, with the view off, or on (its process
+   started as the daemon starts it, at ``--view-hz``, one Foxglove client in another process subscribed to every
+   channel).  Off and on run at the same time, over the same span (the machine's other load falls on both),
+   ``--repeats`` times; the figures are medians: the daemon's process (its main thread apart) and, beside it,
+   the view's process, which the lab PC pays too.  The whole daemon spends about 13-17 % of a core at 1 x 200 Hz
+   (``bench/daemon.py``), so 5 % of it is ~0.8 points.
 
     python bench/foxglove_view.py [--repeats 5] [--seconds 10] [--view-hz 30] [--fixes all] [--skip-micro]
 
@@ -24,40 +28,44 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
+import socket
 import statistics
 import subprocess
 import sys
 import time
-import types
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from fusiond.core.poses import PoseEstimate  # noqa: E402
-from fusiond.protocol.limits import DEFAULT_LIMITS  # noqa: E402
+from fusiond.protocol.codec import encode  # noqa: E402
 from fusiond.protocol.messages import Dmp, Imu, Pos  # noqa: E402
-from fusiond.service.config import FoxgloveConfig  # noqa: E402
+from fusiond.service.config import DaemonConfig, FoxgloveConfig  # noqa: E402
 
 T0_US = 1_700_000_000_000_000
+ADDR = ("127.0.0.1", 40000)
+CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
-def _pose(k: int) -> PoseEstimate:
-    ts = T0_US + 5000 * k
-    return PoseEstimate(0, k, ts, (1.0 + k * 1e-3, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, ts, 0.3, 0.1)
+def _pose(k: int, now: int) -> PoseEstimate:
+    return PoseEstimate(0, k, now, (1.0 + k * 1e-3, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, now, 0.3, 0.1)
 
 
-def _fake_daemon(view_hz: float, fixes: str = "newest"):
-    def publish(poses):
-        return None
+def _daemon(view_hz: float, fixes: str = "newest"):
+    """A real Daemon, not started (no socket: no subscriber, nothing recorded), and the view's config."""
+    from fusiond.service.daemon import Daemon
 
-    def admit(data, addr, now):  # the stand-in decodes nothing: the "datagram" is the message
-        return data
+    cfg = DaemonConfig()
+    d = Daemon(cfg, engine_factory=lambda c: (None, {}), env={})
+    return d, FoxgloveConfig(listen="127.0.0.1:0", view_hz=view_hz, fixes=fixes)
 
-    return types.SimpleNamespace(limits=DEFAULT_LIMITS, publish=publish, _admit=admit,
-                                 status_document=lambda: {"state": "tracking", "ticks": 1, "published": 1},
-                                 cfg=types.SimpleNamespace(foxglove=FoxgloveConfig(listen="127.0.0.1:0",
-                                                                                   view_hz=view_hz, fixes=fixes)))
+
+def _cpu_s(pid: int) -> float:
+    """utime + stime of ``pid``, s."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
 
 
 # ----------------------------------------------------------------------------
@@ -75,54 +83,56 @@ def _client_main(url: str, seconds: float) -> None:
 
 
 def _side_main(side: str, seconds: float, view_hz: float, fixes: str) -> None:
-    d = _fake_daemon(view_hz, fixes)
+    from fusiond.service.foxglove_view import LiveView
+
+    d, vcfg = _daemon(view_hz, fixes)
     loop = asyncio.new_event_loop()
     view = client = None
     if side == "on":
-        from fusiond.service.foxglove_view import LiveView
-
-        view = LiveView(d, d.cfg.foxglove)
-        view.attach(loop)
-        flush = view.flush
-
-        def timed_flush(now_us=None) -> None:  # the view's own work, this thread's CPU
-            t = time.thread_time()
-            flush(now_us)
-            flush_s[0] += time.thread_time() - t
-            flush_s[1] += 1
-
-        view.flush = timed_flush
+        view = LiveView(d, vcfg)
+        view.start(loop)
+        d.view = view
+        end = time.monotonic() + 20
+        while view.url is None and time.monotonic() < end:
+            loop.run_until_complete(asyncio.sleep(0.01))
+        if view.url is None:
+            raise SystemExit(f"the view did not start: {view.status()}")
         client = subprocess.Popen([sys.executable, __file__, "--client", view.url, "--seconds", str(seconds + 4)],
                                   stdout=subprocess.PIPE, text=True)
-    flush_s = [0.0, 0]
     k = [0]
+    imu, dmp, pos = ([encode(m(i)) for i in range(1, 4001)] for m in (
+        lambda i: Imu(0, i, T0_US, (0.0, 0.0, 9.81), (0.0, 0.0, 0.0)), lambda i: Dmp(0, i, T0_US, (1.0, 0.0, 0.0, 0.0)),
+        lambda i: Pos(0, i, T0_US, (10.0, 20.0, 30.0))))
 
     def feed() -> None:  # 200 Hz: a pose per tick, a DMP every 2nd, a stereo fix every 10th
         i = k[0] = k[0] + 1
-        now = T0_US + 5000 * i
-        d._admit(Imu(0, i, now, (0.0, 0.0, 9.81), (0.0, 0.0, 0.0)), None, now)
+        now = time.time_ns() // 1000
+        j = i % 4000
+        d._admit(imu[j], ADDR, now)
         if i % 2 == 0:
-            d._admit(Dmp(0, i, now, (1.0, 0.0, 0.0, 0.0)), None, now)
+            d._admit(dmp[j], ADDR, now)
         if i % 10 == 0:
-            d._admit(Pos(0, i, now, (10.0, 20.0, 30.0)), None, now)
-        d.publish([_pose(i)])
+            d._admit(pos[j], ADDR, now)
+        d.publish([_pose(i, now)])
         loop.call_at(t_next[0] + 0.005 * i, feed)
 
     t_next = [loop.time()]
     loop.call_soon(feed)
     loop.run_until_complete(asyncio.sleep(3.0))  # the client connects and subscribes
-    flush_s[:] = [0.0, 0]
+    pid = None if view is None else view.proc.pid
     c0, m0, w0 = time.process_time(), time.thread_time(), time.monotonic()  # the process; this (main) thread
+    v0 = _cpu_s(pid) if pid else 0.0
     loop.run_until_complete(asyncio.sleep(seconds))
     c1, m1, w1 = time.process_time(), time.thread_time(), time.monotonic()
-    received = None
+    v1 = _cpu_s(pid) if pid else 0.0
+    received = counts = None
     if view is not None:
-        view.close()
+        counts = dict(view.counts)
+        loop.run_until_complete(view.stop())
         received = int(client.communicate(timeout=30)[0].strip() or 0)
     span = w1 - w0
     print(json.dumps({"cpu": 100 * (c1 - c0) / span, "main": 100 * (m1 - m0) / span, "ticks": k[0],
-                      "flush": 100 * flush_s[0] / span, "flushes": flush_s[1],
-                      "received": received, "logged": None if view is None else view.log.counts}))
+                      "view": 100 * (v1 - v0) / span, "received": received, "counts": counts}))
 
 
 # ----------------------------------------------------------------------------
@@ -136,51 +146,92 @@ def _per_call_ns(fn, n, *a) -> float:
     return (time.perf_counter() - t) / n * 1e9
 
 
-def _hooks_and_encoding(repeats: int) -> None:
+def _tick_path(repeats: int) -> None:
     from fusiond.service.foxglove_view import LiveView
+    from fusiond.service.view_process import DMP
 
-    d = _fake_daemon(50.0)
-    publish, admit = d.publish, d._admit
-    view = LiveView(d, d.cfg.foxglove)
-    view.attach(types.SimpleNamespace(call_later=lambda *a: None))
-    poses, n = [_pose(1)], 200_000
-    imu = Imu(0, 1, T0_US, (0.0, 0.0, 9.81), (0.0, 0.0, 0.0))
-    pub = [_per_call_ns(d.publish, n, poses) - _per_call_ns(publish, n, poses) for _ in range(repeats)]
-    adm = [_per_call_ns(d._admit, n, imu, None, 0) - _per_call_ns(admit, n, imu, None, 0) for _ in range(repeats)]
-    print(f"1. tick path: publish hook +{statistics.median(pub):.0f} ns per call (one pose), _admit hook "
-          f"+{statistics.median(adm):.0f} ns per datagram (medians of {repeats} x {n})")
-    client = subprocess.Popen([sys.executable, __file__, "--client", view.url, "--seconds", "60"],
+    n = 100_000
+    d, vcfg = _daemon(20.0)
+    view = LiveView(d, vcfg)
+    ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    view.feed(ours)
+    view.period_us, view.due_us = 1 << 62, 1 << 61  # never due here: the per-call hooks alone
+    poses = [_pose(1, T0_US)]
+    dmp = encode(Dmp(0, 1, T0_US, (1.0, 0.0, 0.0, 0.0)))
+    pub, adm = [], []
+    for _ in range(repeats):
+        d.view = None
+        p_off, a_off = _per_call_ns(d.publish, n, poses), _per_call_ns(d._admit, n, dmp, ADDR, T0_US)
+        d.view = view
+        p_on, a_on = _per_call_ns(d.publish, n, poses), _per_call_ns(d._admit, n, dmp, ADDR, T0_US)
+        pub.append(p_on - p_off)
+        adm.append(a_on - a_off)
+    fwd = []
+    msg = d._decode(dmp)
+    for _ in range(repeats):
+        t = time.thread_time()
+        for i in range(2000):
+            view.latest[0] = poses[0]
+            view.fix(DMP, msg, dmp, T0_US)
+            view.forward(T0_US)
+            if i % 100 == 99:
+                while True:  # keep the feed from filling (the view's process reads it)
+                    try:
+                        theirs.recv(1 << 17, socket.MSG_DONTWAIT)
+                    except BlockingIOError:
+                        break
+        fwd.append((time.thread_time() - t) / 2000 * 1e6)
+    ours.close()
+    theirs.close()
+    print(f"1. tick path, the view's hooks: publish +{statistics.median(pub):.0f} ns per call (one pose), _admit "
+          f"+{statistics.median(adm):.0f} ns per DMP datagram (medians of {repeats} x {n}); one frame forwarded (a pose, "
+          f"a fix, one send) {statistics.median(fwd):.1f} us of this thread's CPU, once a view period")
+
+
+def _view_process_frames(repeats: int) -> None:
+    """The view's process's work per frame, here in this process (the same code): decode, the SDK's messages."""
+    import foxglove
+
+    from fusiond.core.poses import pose_datagram
+    from fusiond.foxglove_log import _NOBODY, FoxgloveLog
+    from fusiond.service.view_process import DMP, POS, POSE, TICK, ViewSink, record
+
+    ctx = foxglove.Context()
+    fl = FoxgloveLog(ctx, ((-100.0, -100.0, 0.0), (100.0, 100.0, 200.0)))
+    server = foxglove.start_server(name="bench", host="127.0.0.1", port=0, context=ctx)
+    client = subprocess.Popen([sys.executable, __file__, "--client", f"ws://127.0.0.1:{server.port}", "--seconds", "60"],
                               stdout=subprocess.DEVNULL)  # another process: no GIL shared with this one
-    fl = view.log
-    for k in range(100):  # every channel advertised and subscribed
-        fl.pose(0, T0_US, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), 0.3, 0.1, 0, None, T0_US)
-        fl.stereo(0, T0_US, (1.0, 2.0, 3.0), T0_US)
-        fl.dmp(0, T0_US, (1.0, 0.0, 0.0, 0.0), T0_US)
-        fl.scene(T0_US, T0_US)
-        time.sleep(0.03)
-    ch = fl._channel("/stylus/0/pose", "PoseInFrameChannel")
-    with_sinks = ch.has_sinks()
+    sink = ViewSink(fl, 20.0)
 
-    cases = [("pose + sigma", lambda: fl.pose(0, T0_US, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), 0.3, 0.1, 0, None,
-                                              T0_US)),
-             ("stereo", lambda: fl.stereo(0, T0_US, (1.0, 2.0, 3.0), T0_US)),
-             ("dmp", lambda: fl.dmp(0, T0_US, (1.0, 0.0, 0.0, 0.0), T0_US)),
-             ("scene", lambda: fl.scene(T0_US, T0_US))]
+    def frame(fixes: bool) -> bytes:
+        now = time.time_ns() // 1000
+        parts = [record(TICK, now), record(POSE, now, pose_datagram(_pose(1, now), 1, 100))]
+        if fixes:
+            parts += [record(DMP, now, encode(Dmp(0, 1, now, (1.0, 0.0, 0.0, 0.0)))),
+                      record(POS, now, encode(Pos(0, 1, now, (10.0, 20.0, 30.0))))]
+        return b"".join(parts)
+
+    for _ in range(100):  # every channel advertised and subscribed
+        sink.frame(frame(True))
+        time.sleep(0.03)
+    with_sinks = fl._channel("/stylus/0/pose", "PoseInFrameChannel") is not _NOBODY
     out = []
-    for name, fn in cases:
+    for name, fixes in (("a pose (+ sigma)", False), ("a pose, a DMP orientation, a stereo fix", True)):
         us = []
         for _ in range(repeats):
-            t = time.thread_time()  # this thread's CPU (the SDK's own threads apart)
+            t = time.thread_time()
             for _ in range(200):
-                fn()
+                sink.frame(frame(fixes))
             us.append((time.thread_time() - t) / 200 * 1e6)
             time.sleep(0.05)  # let the server drain
-        out.append(f"{name} {statistics.median(us):.1f}")
+        out.append(f"{name} {statistics.median(us):.0f}")
     client.kill()
     client.wait()
-    view.close()
-    print(f"2. one message, this thread's CPU, logged with {'one client subscribed' if with_sinks else 'NO client subscribed'}, us "
-          f"(medians of {repeats} x 200): " + ", ".join(out))
+    server.stop()
+    fl.close()
+    print(f"2. the view's process, one frame logged (scene every 2nd), this thread's CPU, "
+          f"{'one client subscribed' if with_sinks else 'NO client subscribed'}, us (medians of {repeats} x 200): "
+          + ", ".join(out))
 
 
 def main() -> int:
@@ -189,7 +240,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=10.0, help="measured span of each side's run, s")
     ap.add_argument("--view-hz", type=float, default=FoxgloveConfig().view_hz)
     ap.add_argument("--fixes", choices=("newest", "all"), default=FoxgloveConfig().fixes)
-    ap.add_argument("--skip-micro", action="store_true", help="only the process CPU, view off / on (3.)")
+    ap.add_argument("--skip-micro", action="store_true", help="only the processes' CPU, view off / on (3.)")
     ap.add_argument("--side", choices=("off", "on"), help=argparse.SUPPRESS)
     ap.add_argument("--client", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -200,7 +251,8 @@ def main() -> int:
         _side_main(args.side, args.seconds, args.view_hz, args.fixes)
         return 0
     if not args.skip_micro:
-        _hooks_and_encoding(args.repeats)
+        _tick_path(args.repeats)
+        _view_process_frames(args.repeats)
     rows: dict[str, list] = {"off": [], "on": []}
     for r in range(args.repeats):
         # both sides at once, over the same span: the machine's other load falls on both alike
@@ -214,18 +266,19 @@ def main() -> int:
             rows[side].append(json.loads(out.strip().splitlines()[-1]))
         for side in ("off", "on"):
             x = rows[side][-1]
-            print(f"   run {r + 1} view {side:<3} cpu {x['cpu']:5.2f} % (main thread {x['main']:5.2f}, other threads "
-                  f"{x['cpu'] - x['main']:5.2f})" + (f"; the view's flushes {x['flush']:.2f} ({x['flushes']} of them), the "
-                                                    f"client received {x['received']}" if side == "on" else ""),
+            print(f"   run {r + 1} view {side:<3} the daemon's process {x['cpu']:5.2f} % (main thread {x['main']:5.2f}, "
+                  f"other threads {x['cpu'] - x['main']:5.2f})" + (
+                      f"; the view's process {x['view']:5.2f} %, frames {x['counts']['frames']} (dropped "
+                      f"{x['counts']['dropped']}), the client received {x['received']}" if side == "on" else ""),
                   flush=True)
-    med = {s: {k: statistics.median(x[k] for x in v) for k in ("cpu", "main")} for s, v in rows.items()}
+    med = {s: {k: statistics.median(x[k] for x in v) for k in ("cpu", "main", "view")} for s, v in rows.items()}
     off, on = med["off"], med["on"]
     diff = statistics.median(a["cpu"] - b["cpu"] for a, b in zip(rows["on"], rows["off"]))
-    print(f"3. process CPU, % of one core, medians of {args.repeats} x {args.seconds:.0f} s, one stylus at 200 Hz, "
-          f"view at {args.view_hz:g} Hz, fixes {args.fixes}: off {off['cpu']:.2f} (main {off['main']:.2f}), on {on['cpu']:.2f} "
-          f"(main {on['main']:.2f}, other threads {on['cpu'] - on['main']:.2f}): the view costs "
-          f"{on['cpu'] - off['cpu']:+.2f} points (main thread {on['main'] - off['main']:+.2f}; median of the runs' "
-          f"differences {diff:+.2f})")
+    print(f"3. CPU, % of one core, medians of {args.repeats} x {args.seconds:.0f} s, one stylus at 200 Hz, view at "
+          f"{args.view_hz:g} Hz, fixes {args.fixes}: the daemon's process off {off['cpu']:.2f} (main {off['main']:.2f}), "
+          f"on {on['cpu']:.2f} (main {on['main']:.2f}): the view costs it {on['cpu'] - off['cpu']:+.2f} points (main "
+          f"thread {on['main'] - off['main']:+.2f}; median of the runs' differences {diff:+.2f}); the view's own "
+          f"process beside it {on['view']:.2f}")
     return 0
 
 

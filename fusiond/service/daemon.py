@@ -69,12 +69,14 @@ from fusiond.service.recorder import Recorder, _peek
 from fusiond.service.sdnotify import Notifier
 from fusiond.service.stats import LatencyWindow, SourceStats, new_reason_counts
 from fusiond.service.status import STATUS_CLIENT_TIMEOUT_S, Status, overall_state, state_reason  # noqa: F401
+from fusiond.service.view_process import DMP, POS
 
 log = logging.getLogger("fusiond")
 
 
 _time_ns = time.time_ns
 _monotonic = time.monotonic
+_VIEW_KIND = {"pos": POS, "dmp": DMP}  # a fix stream -> its record kind in the live view's feed
 
 
 class Daemon(Publisher, Status, Lifecycle):
@@ -142,7 +144,7 @@ class Daemon(Publisher, Status, Lifecycle):
         self.warnings: dict[str, str] = {}  # key -> message, in the status document and logged once
         self.leases = LeaseTable(cfg.publish.max_subscribers, LEASE_S * 1_000_000)
         self.cookies = ReturnCheck()  # return-address check of sub (fusiond.service.cookies)
-        self.view = None  # the Foxglove live view (fusiond.service.foxglove_view), with --foxglove
+        self.view = None  # the Foxglove live view's feed and process (fusiond.service.foxglove_view), with --foxglove
         self._apply_live(cfg)
 
     # -- live-applicable parts of the config --------------------------------
@@ -191,6 +193,8 @@ class Daemon(Publisher, Status, Lifecycle):
             self.rejected["not_allowed"] += 1
             return None
         self.sources[stream].add(now)
+        if stream != "imu" and self.view is not None:
+            self.view.fix(_VIEW_KIND[stream], msg, data, now)  # the live view keeps it (a store)
         return msg
 
     def _record(self, items: list, raw: dict) -> None:

@@ -1,184 +1,337 @@
-"""The daemon's live view: a Foxglove WebSocket server (``fusiond run --foxglove [HOST:]PORT``).
+"""The daemon's live view (``fusiond run --foxglove [HOST:]PORT``): a Foxglove WebSocket server in a process of its own.
 
-On the tick path it costs a dictionary store per published pose and per stereo fix / DMP
-orientation: :meth:`LiveView.attach` wraps the daemon's ``publish`` (keeping each stylus's newest
-pose) and ``_admit`` (keeping the newest fix of each kind, or every fix with ``[foxglove] fixes =
-"all"``).  Once a view period (``[foxglove] view_hz``, default 20 Hz) has passed, the publish that
-finds it due hands the newest poses, their sigma records and the kept fixes to the Foxglove SDK
-after its own poses are out; the scene goes at most at 10 Hz, the status document once a second
-(a 1 s timer, which also carries the fixes and the workspace box while no pose flows).  The view
-has no timer at the view rate: its work rides the loop wake the pose came in.
+The Foxglove SDK, its server threads and the building of every message live in the view's process
+(:mod:`fusiond.service.view_process`); the daemon only feeds it, over a connected ``AF_UNIX``
+``SOCK_SEQPACKET`` socket pair, non-blocking on the daemon's side.  What the daemon pays:
 
-What the view costs is per message and per flush, not per pose: a flush's messages are built
-first (the SDK's message classes) and handed over back to back (the SDK's first message after an idle spell
-wakes its server threads, ~60 us of this thread's CPU on the lab VM).  Topics:
-:mod:`fusiond.foxglove_log`.  Figures: ``bench/foxglove_view.py``, ``bench/daemon.py --foxglove``.
+- per published pose, a dictionary store (each stylus's newest :class:`PoseEstimate`), done in
+  :meth:`fusiond.service.publisher.Publisher.publish`, and one comparison;
+- per stereo fix / DMP orientation, a dictionary store of its datagram as received and its
+  arrival (``[foxglove] fixes = "all"``: a list append), in ``Daemon._admit``;
+- once a view period (``[foxglove] view_hz``, 20 Hz by default), after the publish that finds it
+  due: each stylus's newest pose encoded as its ``pose`` wire datagram, the kept fixes, all in one
+  frame (:mod:`fusiond.service.view_process`), one ``send``;
+- once a second (a timer of its own, never in a tick's wake): the status document as JSON, with
+  the fixes kept while no pose flows.
+
+A full feed (the view process fell behind) drops the frame and counts it (``dropped``); the tick
+path never waits for the view.  The process is started after the daemon is ready (its
+``import foxglove`` never delays the status socket); it reports the port it bound, and the status
+document's ``foxglove`` gives ``ws://HOST:PORT`` once it serves (``foxglove_view``: its state,
+pid, frames sent and dropped).  If it fails or dies the daemon logs it once, shows it in the
+status (``foxglove_view.state`` ``failed``, a warning) and goes on tracking.  It ends at the
+daemon's stop (the feed closed, then SIGTERM), and by itself when the daemon dies (the feed's end
+of file).  Figures: ``bench/foxglove_view.py``, ``bench/daemon.py --foxglove``.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
+import socket
+import subprocess
+import sys
 import time
 
-from fusiond.protocol.messages import Dmp, Pos
+from fusiond.core.poses import pose_datagram
+from fusiond.service.view_process import DMP, FRAME_MAX, POSE, RECORD, STATUS, TICK
 
 log = logging.getLogger("fusiond")
 
-SCENE_HZ = 10.0  # the scene's rate at most, Hz (every view tick below it)
-IDLE_S = 1.0  # the slow timer's period, s (status; fixes and the box while no pose is published)
+IDLE_S = 1.0  # the slow timer's period, s (status; the fixes while no pose is published)
+FEED_SNDBUF = 1 << 16  # the feed's send buffer asked, bytes (Linux doubles it): a few s of frames
+FIXES_MAX = 500  # fixes kept between two frames at most (fixes = "all"; more are dropped and counted)
+EXIT_WAIT_S = 1.0  # at stop: how long the view may take to exit once its feed is closed, s
+_time_ns = time.time_ns
+_pack = RECORD.pack
+_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # where this fusiond is
+# the view process runs this fusiond (not one in its working directory), whatever started the daemon
+_CHILD_MAIN = ("import sys; r = %r\n"
+               "if '' in sys.path: sys.path.remove('')\n"
+               "if r not in sys.path: sys.path.insert(0, r)\n"
+               "from fusiond.service.view_process import main; sys.exit(main(sys.argv[1:]))")
 
 
 class LiveView:
-    """Foxglove server + channels fed from the daemon, off its hot path.
+    """The daemon's side of the live view: the feed, the view process, its state.
 
     Parameters
     ----------
     daemon : fusiond.service.daemon.Daemon
-        The daemon (its ``publish``, ``_admit`` and ``status_document``).
+        The daemon (its ``limits``, ``_pose_seq`` and ``status_document``).
     cfg : fusiond.service.config.FoxgloveConfig
         ``listen``, ``view_hz``, ``fixes``, ``cameras_mm``, ``registration``.
+
+    Raises
+    ------
+    ValueError
+        ``registration`` is not a stereo calibration with ``rig_to_enu``; OSError: it cannot be read.
     """
 
     def __init__(self, daemon, cfg) -> None:
-        import foxglove
-
-        from fusiond.foxglove_log import FoxgloveLog
         from fusiond.validate import parse_hostport
 
-        host, port = parse_hostport(cfg.listen)
+        self.host, self.port_asked = parse_hostport(cfg.listen)
         self.daemon = daemon
-        self.period_s = 1.0 / cfg.view_hz
-        self.scene_every = max(1, round(cfg.view_hz / SCENE_HZ))  # view ticks per scene
+        self.view_hz = cfg.view_hz
+        self.period_us = int(round(1e6 / cfg.view_hz))
+        self.due_us = 0  # arrival (us) from which the next published pose makes a frame due
         self.all_fixes = cfg.fixes == "all"
-        self.context = foxglove.Context()
-        lim = daemon.limits
-        cameras = list(cfg.cameras_mm)
+        cameras = [tuple(map(float, c)) for c in cfg.cameras_mm]
         if getattr(cfg, "registration", None):
             from fusiond.foxglove_log import cameras_from_registration
 
             cameras += cameras_from_registration(cfg.registration)
-        self.log = FoxgloveLog(self.context, (lim.workspace_min, lim.workspace_max), cameras)
-        for topic, kind in (("/scene", "SceneUpdateChannel"), ("/status", "json")):
-            self.log._channel(topic, kind)  # advertised before any client connects (the per-stylus ones come later)
-        self.server = foxglove.start_server(name="fusiond", host=host, port=port, context=self.context)
-        self.port = self.server.port
-        self.host = host
-        self.latest: dict = {}  # dev -> newest PoseEstimate (the publish wrapper writes it)
-        self.fixes: list = []  # (msg, arrival_us) of pos / dmp (the _admit wrapper appends; fixes = "all")
-        self.newest: dict = {}  # (dev, Pos or Dmp) -> (msg, arrival_us), the newest (fixes = "newest")
-        self._handle = None
-        self._ticks = 0
+        lim = daemon.limits
+        self.child_cfg = {"host": self.host, "port": self.port_asked, "view_hz": cfg.view_hz,
+                          "workspace_mm": [list(lim.workspace_min), list(lim.workspace_max)],
+                          "cameras_mm": [list(c) for c in cameras],
+                          "log_level": logging.getLevelName(logging.getLogger("fusiond").getEffectiveLevel())}
+        self.latest: dict = {}  # dev -> newest PoseEstimate (Publisher.publish writes it)
+        self.newest: dict = {}  # (dev, kind) -> (kind, datagram, arrival_us): fixes = "newest"
+        self.fixes: list = []  # (kind, datagram, arrival_us): fixes = "all"
+        self.fix = self._fix_all if self.all_fixes else self._fix_newest  # Daemon._admit calls it per fix
+        self.sock: socket.socket | None = None
+        self.proc: subprocess.Popen | None = None
+        self.state = "off"  # starting, serving, failed, stopped
+        self.port: int | None = None
+        self.error: str | None = None
+        self.counts = {"frames": 0, "dropped": 0, "fixes_dropped": 0}
+        self._loop = None
+        self._timer = None
         self._last_status = 0.0
-        self.logged = 0
+        self._logged_failure = False
+
+    # -- state ------------------------------------------------------------------
 
     @property
-    def url(self) -> str:
-        """``ws://HOST:PORT`` of the server (what to open in Foxglove)."""
-        return f"ws://{self.host}:{self.port}"
+    def url(self) -> str | None:
+        """``ws://HOST:PORT`` of the server once it serves (what to open in Foxglove), else None."""
+        return f"ws://{self.host}:{self.port}" if self.state == "serving" else None
 
-    def attach(self, loop) -> None:
-        """Wrap the daemon's ``publish`` and ``_admit`` and start the view's 1 s timer on ``loop``."""
-        d = self.daemon
-        publish, admit = d.publish, d._admit
-        latest = self.latest
-        view = self
+    def status(self) -> dict:
+        """The status document's ``foxglove_view``."""
+        return {"state": self.state, "url": self.url, "listen": f"{self.host}:{self.port_asked}",
+                "pid": None if self.proc is None else self.proc.pid, "error": self.error, **self.counts}
 
-        period_us = int(round(self.period_s * 1e6))
-        due = [0]  # arrival (us) from which the next pose asks for a flush
-        flush = self._flush_safely
+    def feed(self, sock: socket.socket) -> None:
+        """Feed ``sock`` as a serving view's feed, without a process (tests and benches read its other end)."""
+        sock.setblocking(False)
+        self.sock, self.state, self.port = sock, "serving", self.port_asked
 
-        def publish_and_view(poses) -> None:
-            publish(poses)
-            for pe in poses:
-                latest[pe.dev] = pe
-            if poses:
-                a = poses[-1].arrival_us
-                if a >= due[0] or due[0] - a > period_us:  # due (or the clock stepped back)
-                    due[0] = a + period_us
-                    flush()  # the pose is out; in this wake of the loop (no timer, no loop iteration of its own)
+    # -- the tick path ----------------------------------------------------------
 
-        if self.all_fixes:
-            def admit_and_view(data, addr, now):
-                msg = admit(data, addr, now)
-                if msg is not None and (type(msg) is Pos or type(msg) is Dmp):
-                    view.fixes.append((msg, now))
-                return msg
+    def _fix_newest(self, kind: int, msg, data: bytes, now: int) -> None:
+        if kind == DMP or msg.p is not None:  # a nil stereo fix never hides a real one
+            self.newest[(msg.dev, kind)] = (kind, data, now)
+
+    def _fix_all(self, kind: int, msg, data: bytes, now: int) -> None:
+        if len(self.fixes) < FIXES_MAX:
+            self.fixes.append((kind, data, now))
         else:
-            newest = self.newest
+            self.counts["fixes_dropped"] += 1
 
-            def admit_and_view(data, addr, now):
-                msg = admit(data, addr, now)
-                t = type(msg)
-                if t is Dmp or (t is Pos and msg.p is not None):  # a nil stereo fix never hides a real one
-                    newest[(msg.dev, t)] = (msg, now)
-                return msg
+    def _take_fixes(self) -> list:
+        if self.all_fixes:
+            fixes, self.fixes = self.fixes, []
+            return fixes
+        fixes = list(self.newest.values())
+        self.newest.clear()
+        return fixes
 
-        d.publish = publish_and_view
-        d._admit = admit_and_view
-        self._loop = loop
-        self._handle = loop.call_later(IDLE_S, self._tick)
+    def forward(self, arrival_us: int) -> None:
+        """Send one frame: a view tick, the kept fixes and each stylus's newest pose.
 
-    def _flush_safely(self) -> None:
+        ``publish`` calls it when the pose that arrived at ``arrival_us`` (us) finds a frame due; the
+        next is due a view period after that arrival.
+        """
+        now = _time_ns() // 1000
+        self.due_us = arrival_us + self.period_us
+        if self.state != "serving":
+            self.latest.clear()
+            self._take_fixes()
+            return
+        parts = [_pack(TICK, now, 0)]
+        for kind, data, t in self._take_fixes():
+            parts.append(_pack(kind, t, len(data)))
+            parts.append(data)
+        latest = self.latest
+        if latest:
+            seqs = self.daemon._pose_seq
+            for pe in latest.values():
+                data = pose_datagram(pe, (seqs.get(pe.dev, 1) - 1) & 0xFFFFFFFF, now - pe.arrival_us)
+                parts.append(_pack(POSE, now, len(data)))
+                parts.append(data)
+            latest.clear()
+        self._send(b"".join(parts))
+
+    def _send(self, frame: bytes) -> None:
+        if len(frame) > FRAME_MAX:
+            self.counts["dropped"] += 1
+            return
         try:
-            self.flush()
-        except Exception:  # the view must never stop the daemon
-            log.exception("live view: logging failed")
+            self.sock.send(frame)
+            self.counts["frames"] += 1
+        except (BlockingIOError, InterruptedError):  # the view fell behind: drop, count, never wait
+            self.counts["dropped"] += 1
+        except OSError as exc:
+            self.counts["dropped"] += 1
+            self._lost(f"its feed failed ({type(exc).__name__})")
 
     def _tick(self) -> None:
-        """The slow timer: the status document, and the fixes and box while no pose flows."""
-        self._flush_safely()
-        self._handle = self._loop.call_later(IDLE_S, self._tick)
-
-    def flush(self, now_us: int | None = None) -> None:
-        """Hand what arrived since the last call to the SDK (the fixes, the newest poses, scene, status)."""
-        now = time.time_ns() // 1000 if now_us is None else now_us
-        fl = self.log
-        fl.begin()  # encode everything first, then hand it to the SDK back to back (one wake of its threads)
+        """The slow timer: the status document, and the fixes while no pose flows."""
+        self._timer = self._loop.call_later(IDLE_S, self._tick)
+        if self.state != "serving":
+            return
         try:
-            if self.all_fixes:
-                fixes, self.fixes = self.fixes, []
-            else:
-                fixes = list(self.newest.values())
-                self.newest.clear()
-            for msg, t in fixes:
-                if type(msg) is Pos:
-                    if msg.p is not None:
-                        fl.stereo(msg.dev, msg.ts, msg.p, t)
-                else:
-                    fl.dmp(msg.dev, msg.ts, msg.q, t)
-            latest = self.latest
-            if latest:
-                poses = list(latest.values())
-                latest.clear()
-                for pe in poses:
-                    fl.pose(pe.dev, pe.ts_us, pe.p, pe.q, pe.p_sigma_mm, pe.q_sigma_deg, pe.m, None, now)
-                    self.logged += 1
-            self._ticks += 1
-            if self._ticks % self.scene_every == 0 and fl.last:
-                fl.scene(now, now)
+            now = _time_ns() // 1000
+            parts = []
+            if now - self.due_us > self.period_us:  # no frame for a view period: no pose flows
+                for kind, data, t in self._take_fixes():
+                    parts.append(_pack(kind, t, len(data)))
+                    parts.append(data)
             mono = time.monotonic()
             if mono - self._last_status >= 1.0:
                 self._last_status = mono
-                fl.status(self.daemon.status_document(), now)
-                if not fl.last and fl.workspace_mm is not None:
-                    fl.scene(now, now)  # the box before any stylus
-        finally:
-            fl.commit()
+                doc = json.dumps(self.daemon.status_document(now), default=str).encode()
+                parts.append(_pack(STATUS, now, len(doc)))
+                parts.append(doc)
+            if parts:
+                self._send(b"".join(parts))
+        except Exception:  # the view must never stop the daemon
+            log.exception("live view: the status frame failed")
 
-    def close(self) -> None:
-        """Stop the timer and the server (the wrappers stay, flushing to channels without sinks)."""
-        if self._handle is not None:
-            self._handle.cancel()
+    # -- the process --------------------------------------------------------------
+
+    def start(self, loop) -> None:
+        """Start the view process fed from this side, and the 1 s timer on ``loop`` (returns at once)."""
+        self._loop = loop
+        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
-            self.server.stop()
+            ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, FEED_SNDBUF)
+            ours.setblocking(False)
+            cmd = [sys.executable, "-c", _CHILD_MAIN % _ROOT, "--fd", str(theirs.fileno()),
+                   "--config", json.dumps(self.child_cfg)]
+            self.proc = subprocess.Popen(cmd, pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL,
+                                         stdout=subprocess.DEVNULL)
         except Exception:
-            pass
-        self.log.close()
+            ours.close()
+            raise
+        finally:
+            theirs.close()  # the process holds its end: when it exits, ours reads end of file
+        self.sock = ours
+        self.state = "starting"
+        loop.add_reader(ours.fileno(), self._on_readable)
+        self._timer = loop.call_later(IDLE_S, self._tick)
+        log.info("live view (Foxglove): its process (pid %d) starts, to serve on %s:%s", self.proc.pid, self.host,
+                 self.port_asked)
+
+    def _on_readable(self) -> None:
+        """A report of the view process (``{"port": P}`` or ``{"error": ...}``), or its end."""
+        try:
+            data = self.sock.recv(4096)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as exc:
+            data = b""
+            self.error = self.error or type(exc).__name__
+        if not data:
+            self._lost("its process exited")
+            return
+        try:
+            doc = json.loads(data)
+        except ValueError:
+            return
+        if "port" in doc and self.state == "starting":
+            self.port = int(doc["port"])
+            self.state = "serving"
+            log.info("live view (Foxglove) on %s: open it in Foxglove (Open connection > Foxglove WebSocket)",
+                     self.url)
+        elif "error" in doc:
+            self.error = str(doc["error"])
+
+    def _lost(self, what: str) -> None:
+        """The view process is gone or its feed broke: stop feeding it; log once (with its exit status when known)."""
+        if self.state in ("failed", "stopped"):
+            return
+        self.state = "failed"
+        self._close_feed()
+        self.daemon.warnings["foxglove"] = self._failure(what, None)
+        self._report_failure(what, 10)
+
+    def _failure(self, what: str, code: int | None) -> str:
+        why = what + (f" with status {code}" if code is not None else "") + (f": {self.error}" if self.error else "")
+        return (f"live view (Foxglove) on {self.host}:{self.port_asked} is off: {why}; the daemon goes on tracking "
+                "without it")
+
+    def _report_failure(self, what: str, tries: int) -> None:
+        code = None if self.proc is None else self.proc.poll()
+        if code is None and tries > 0 and self._loop is not None:
+            self._loop.call_later(0.05, self._report_failure, what, tries - 1)  # let it exit, to name its status
+            return
+        if self._logged_failure:
+            return
+        self._logged_failure = True
+        msg = self._failure(what, code)
+        self.daemon.warnings["foxglove"] = msg
+        log.error("%s", msg)
+
+    def _close_feed(self) -> None:
+        if self.sock is not None:
+            try:
+                if self._loop is not None:
+                    self._loop.remove_reader(self.sock.fileno())
+            except Exception:
+                pass
+            self.sock.close()
+            self.sock = None
+
+    async def stop(self) -> None:
+        """Stop the timer, close the feed (the process exits at its end of file), SIGTERM it if it lingers."""
+        import asyncio
+
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        if self.state in ("starting", "serving"):
+            self.state = "stopped"
+        self._close_feed()
+        proc = self.proc
+        if proc is None:
+            return
+        for signal_it in (None, proc.terminate, proc.kill):
+            if signal_it is not None:
+                try:
+                    signal_it()
+                except OSError:
+                    pass
+            end = time.monotonic() + EXIT_WAIT_S
+            while proc.poll() is None and time.monotonic() < end:
+                await asyncio.sleep(0.01)
+            if proc.poll() is not None:
+                return
+
+    def close_now(self) -> None:
+        """Stop without waiting (a failed start-up): close the feed, SIGTERM the process."""
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        self.state = "stopped"
+        self._close_feed()
+        if self.proc is not None and self.proc.poll() is None:
+            try:
+                self.proc.terminate()
+            except OSError:
+                pass
 
 
-def start_view(daemon, loop):
-    """Start the live view of ``daemon.cfg.foxglove`` on ``loop``; a :class:`LiveView`."""
-    view = LiveView(daemon, daemon.cfg.foxglove)
-    view.attach(loop)
-    log.info("live view (Foxglove) on %s: open it in Foxglove (Open connection > Foxglove WebSocket)", view.url)
-    return view
+def sdk_missing() -> str | None:
+    """Why the Foxglove SDK cannot be imported (checked without importing it), or None when it can."""
+    import importlib.util
+
+    try:
+        spec = importlib.util.find_spec("foxglove")
+    except (ImportError, ValueError) as exc:
+        return str(exc)
+    return None if spec is not None else "No module named 'foxglove'"

@@ -135,14 +135,15 @@ class Lifecycle:
         except ConfigError as exc:
             raise StartupError(EXIT_CONFIG, str(exc)) from None
         self._warn_open_ingest()
-        if cfg.foxglove.listen:  # the live view: hooks around publish/_admit, its own timer (off the tick path)
-            try:
-                from fusiond.service.foxglove_view import start_view
+        if cfg.foxglove.listen:  # the live view: its process is started once the daemon is ready (below)
+            from fusiond.service.foxglove_view import LiveView, sdk_missing
 
-                self.view = start_view(self, loop)
-            except ImportError as exc:
-                raise StartupError(EXIT_FAILURE, f"--foxglove needs the Foxglove SDK ({exc}): "
-                                                 "pip install -e '.[foxglove]'") from None
+            missing = sdk_missing()  # checked without importing it: only the view's process imports the SDK
+            if missing:
+                raise StartupError(EXIT_FAILURE, f"--foxglove needs the Foxglove SDK ({missing}): "
+                                                 "pip install -e '.[foxglove]'")
+            try:
+                view = LiveView(self, cfg.foxglove)
             except Exception as exc:
                 raise StartupError(EXIT_FAILURE, f"cannot serve the live view on {cfg.foxglove.listen}: {exc}") from None
         # stage 4: status socket, signals, ready
@@ -166,6 +167,17 @@ class Lifecycle:
         self.notifier.ready(self._status_line())
         log.info("ready: status on %s, watchdog %s", self.status_path,
                  f"every {self.notifier.ping_every_us / 1e6:g} s" if self.notifier.ping_every_us else "off")
+        if cfg.foxglove.listen:
+            # after ready: the view's start (its import of the SDK, its server) never delays the status socket;
+            # the status document gives its URL once it serves (fusiond.service.foxglove_view)
+            try:
+                view.start(loop)
+            except Exception as exc:
+                log.error("live view (Foxglove): its process did not start (%s: %s); the daemon goes on tracking "
+                          "without it", type(exc).__name__, exc)
+                view.state, view.error = "failed", f"{type(exc).__name__}: {exc}"
+                self.warnings["foxglove"] = f"live view (Foxglove) on {cfg.foxglove.listen} is off: its process did not start"
+            self.view = view
         uncached = _modules_without_bytecode()
         if uncached:
             log.warning("%d of the daemon's modules had no bytecode cache and were compiled at start-up (e.g. %s), "
@@ -366,7 +378,7 @@ class Lifecycle:
             t.close()
         self._transports.clear()
         if self.view is not None:
-            self.view.close()
+            await self.view.stop()
         if self._status_server is not None:
             self._status_server.close()
             try:
@@ -408,7 +420,7 @@ class Lifecycle:
         if self.recorder is not None:
             self.recorder.close()
         if self.view is not None:
-            self.view.close()
+            self.view.close_now()
 
 
 

@@ -65,7 +65,8 @@ class Publisher:
 
 
     def publish(self, poses) -> None:
-        """Send each ``PoseEstimate`` to its stylus's subscribers and static destinations."""
+        """Send each ``PoseEstimate`` to its stylus's subscribers and static destinations (and, once a view
+        period, each stylus's newest to the live view)."""
         sock = self.publish_sock
         leases = self.leases
         leases.expire(_time_ns() // 1000)  # O(1) until the earliest lease is due
@@ -94,6 +95,17 @@ class Publisher:
             if rec is not None:
                 rec.add(("pose", data, sent_us, pe.ts_us))
             self.latency.add(_time_ns() // 1000 - pe.arrival_us)  # tick latency: arrival -> sent, us
+        view = self.view
+        if view is not None and poses:
+            # the live view (fusiond.service.foxglove_view): each stylus's newest pose kept, forwarded to the
+            # view's process once a view period, after these poses are out and their latency counted
+            latest = view.latest
+            for pe in poses:
+                latest[pe.dev] = pe
+            a = poses[-1].arrival_us
+            due = view.due_us
+            if a >= due or due - a > view.period_us:  # due (or the clock stepped back)
+                view.forward(a)
 
     def _sendto(self, sock: socket.socket, data: bytes, addr) -> int:
         try:

@@ -60,6 +60,7 @@ class Status:
             "static_destinations": len(self.static_cfg),
             "cookies": self.cookies.status(),
             "foxglove": None if self.view is None else self.view.url,
+            "foxglove_view": None if self.view is None else self.view.status(),
             "leases": [{"addr": f"{lease.addr[0]}:{lease.addr[1]}", "dev": lease.dev,
                         "expires_in_s": round((lease.expires_us - now) / 1e6, 2)} for lease in self.leases.leases()],
             "ingest": _sockname(self.ingest_sock) or self.cfg.ingest.listen,

@@ -1,21 +1,24 @@
 """The live view (``fusiond run --foxglove``): a WebSocket client speaking the Foxglove protocol
 (the foxglove.sdk.v1 subprotocol of the Foxglove SDK, formerly foxglove.websocket.v1) subscribes to every advertised channel and receives the poses, fixes, scene and status,
-each decoding with the schema its channel advertised."""
+each decoding with the schema its channel advertised; the view lives in a process of its own, fed by the daemon
+at the view rate (a full feed drops, a dead view leaves the daemon tracking, a dead daemon ends the view)."""
 
 from __future__ import annotations
 
 import json
 import socket
 import subprocess
+import sys
 import threading
 import time
+import types
 
 import pytest
 
 pytest.importorskip("foxglove")
 pytest.importorskip("websockets")
 
-from helpers.live import addr_of, start_daemon, stop_all  # noqa: E402
+from helpers.live import addr_of, start_daemon, status_or_none, stop_all, wait_for  # noqa: E402
 
 pytestmark = pytest.mark.integration
 
@@ -46,8 +49,9 @@ def test_foxglove_client_receives_poses_scene_and_status_decoding_with_their_sch
     got: dict[str, list] = {}
     topics: set[str] = set()
     try:
-        url = before["foxglove"]
-        assert url and url.startswith("ws://127.0.0.1:")
+        # the view's process starts once the daemon answers; the status gives its URL once it serves
+        url = wait_for(lambda: (status_or_none(str(tmp_path / "s.sock")) or {}).get("foxglove"), 30, "the view's URL")
+        assert url.startswith("ws://127.0.0.1:") and before["foxglove_view"]["state"] in ("starting", "serving")
         sender = threading.Thread(target=_stream, args=(items, addr_of(before["ingest"]), stop), daemon=True)
         sender.start()
         want = {"/stylus/0/pose", "/stylus/0/stereo", "/stylus/0/dmp", "/stylus/0/sigma", "/scene", "/status"}
@@ -96,9 +100,9 @@ def test_camera_positions_come_from_the_stereo_registration(tmp_path):
 
 
 class _Recorder:
-    """Stands for FoxgloveLog: what the view hands over, call by call."""
+    """Stands for FoxgloveLog: what the view's process hands over, call by call."""
 
-    workspace_mm = None
+    workspace_mm = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
 
     def __init__(self) -> None:
         self.calls: list = []
@@ -115,69 +119,273 @@ class _Recorder:
         pass
 
 
-def _view(fixes: str, view_hz: float = 20.0):
-    import types
+T0 = 1_700_000_000_000_000
 
-    from fusiond.protocol.limits import DEFAULT_LIMITS
+
+def _daemon_with_view(tmp_path, svc, fixes: str = "newest", view_hz: float = 20.0, sndbuf: int | None = None):
+    """A daemon (not started) whose live view feeds one end of a socket pair; the other end for the test."""
     from fusiond.service.config import FoxgloveConfig
+    from fusiond.service.daemon import Daemon
     from fusiond.service.foxglove_view import LiveView
 
-    published: list = []
-    d = types.SimpleNamespace(limits=DEFAULT_LIMITS, publish=published.extend, _admit=lambda data, addr, now: data,
-                              status_document=lambda: {"state": "tracking"})
+    d = Daemon(svc.loopback_config(tmp_path), engine_factory=lambda c: (svc.FakeFusion(), svc.MODEL), env={})
     view = LiveView(d, FoxgloveConfig(listen="127.0.0.1:0", view_hz=view_hz, fixes=fixes))
-    view.log.close()
-    view.log = _Recorder()
-    view.attach(types.SimpleNamespace(call_later=lambda *a: None))
-    return view, d, published
+    ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    if sndbuf:
+        ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, sndbuf)
+    view.feed(ours)
+    d.view = view
+    return d, view, theirs
 
 
-def _feed(d, n: int) -> None:
-    """``n`` ticks of one stylus at 200 Hz: an IMU sample and a pose each, a DMP orientation every 2nd, a stereo
-    fix every 10th (a nil one between)."""
-    from fusiond.core.poses import PoseEstimate
+def _tick(d, i: int, svc) -> None:
+    """Tick ``i`` of one stylus at 200 Hz through the daemon's own ``_admit`` and ``publish``: an IMU datagram and its
+    pose, a DMP orientation every 2nd, a stereo fix every 10th (a nil one between)."""
+    from fusiond.protocol.codec import encode
     from fusiond.protocol.messages import Dmp, Imu, Pos
 
-    t0 = 1_700_000_000_000_000
-    for i in range(1, n + 1):
-        now = t0 + 5000 * i
-        d._admit(Imu(0, i, now, (0.0, 0.0, 9.81), (0.0, 0.0, 0.0)), None, now)
-        if i % 2 == 0:
-            d._admit(Dmp(0, i, now, (1.0, 0.0, 0.0, 0.0)), None, now)
-        if i % 10 == 0:
-            d._admit(Pos(0, i, now, (10.0, 20.0, 30.0)), None, now)
-        if i % 10 == 1:
-            d._admit(Pos(0, i, now, None), None, now)  # the cameras lost it
-        d.publish([PoseEstimate(0, i, now, (1.0, 2.0, float(i)), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, now,
+    now, addr = T0 + 5000 * i, ("127.0.0.1", 40000)
+    d._admit(encode(Imu(0, i, now, (0.0, 0.0, 9.81), (0.0, 0.0, 0.0))), addr, now)
+    if i % 2 == 0:
+        d._admit(encode(Dmp(0, i, now, (1.0, 0.0, 0.0, 0.0))), addr, now)
+    if i % 10 == 0:
+        d._admit(encode(Pos(0, i, now, (10.0, 20.0, 30.0))), addr, now)
+    if i % 10 == 1:
+        d._admit(encode(Pos(0, i, now, None)), addr, now)  # the cameras lost it
+    d.publish([svc.PoseEstimate(0, i, now, (1.0, 2.0, float(i)), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, now,
                                 0.3, 0.1)])
 
 
-def test_view_hands_over_the_newest_pose_and_newest_fixes_once_per_view_period():
-    view, d, published = _view("newest", view_hz=20.0)
-    try:
-        _feed(d, 200)  # 1 s at 200 Hz
-    finally:
-        view.close()
-    assert len(published) == 200  # every pose still published, first
-    calls = view.log.calls
-    poses = [a for name, a in calls if name == "pose"]
-    assert len(poses) == 20  # 20 Hz: one flush every 10 poses (the first pose starts one)
-    assert [p[2][2] for p in poses] == [float(i) for i in range(1, 200, 10)]  # the newest pose at each flush
-    assert [name for name, _ in calls].count("begin") == [name for name, _ in calls].count("commit") == 20
-    dmps = [a for name, a in calls if name == "dmp"]
-    stereo = [a for name, a in calls if name == "stereo"]
-    assert len(dmps) == 19 and [a[1] for a in dmps] == [1_700_000_000_000_000 + 5000 * i for i in range(10, 200, 10)]  # the newest of each period's 5
-    assert len(stereo) == 19 and all(a[2] == (10.0, 20.0, 30.0) for a in stereo)  # a nil fix after it hides none
-    scenes = [a for name, a in calls if name == "scene"]
-    assert len(scenes) == 10  # at most 10 Hz
+def _frames(sock) -> list:
+    """Every frame waiting at the test's end of the feed, each as its records."""
+    from fusiond.service.view_process import FRAME_MAX, records
+
+    sock.setblocking(False)
+    out = []
+    while True:
+        try:
+            out.append(list(records(sock.recv(FRAME_MAX + 1))))
+        except BlockingIOError:
+            return out
 
 
-def test_view_with_all_fixes_hands_over_every_fix_as_it_arrived():
-    view, d, _ = _view("all", view_hz=20.0)
+def test_the_tick_path_forwards_only_at_the_view_rate(tmp_path, svc):
+    from fusiond.protocol.codec import decode
+    from fusiond.service.view_process import DMP, POS, POSE, TICK
+
+    d, view, theirs = _daemon_with_view(tmp_path, svc)
+    for i in range(1, 201):  # 1 s at 200 Hz, on the daemon clock of the arrivals
+        _tick(d, i, svc)
+    frames = _frames(theirs)
+    assert d.ticks == 200  # every pose still published (counted) first
+    assert len(frames) == 20 == view.counts["frames"]  # 20 Hz: one frame every 10 poses (the first pose starts one)
+    assert all(f[0][0] == TICK for f in frames)
+    poses = [decode(p) for f in frames for k, _, p in f if k == POSE]
+    assert [p.p[2] for p in poses] == [float(i) for i in range(1, 200, 10)]  # the newest pose at each frame
+    assert poses[-1].p_sigma == pytest.approx(0.3) and poses[-1].q_sigma == pytest.approx(0.1)
+    dmps = [(t, decode(p)) for f in frames for k, t, p in f if k == DMP]
+    assert [t for t, _ in dmps] == [T0 + 5000 * i for i in range(10, 200, 10)]  # the newest of each period's 5, as it arrived
+    stereo = [decode(p) for f in frames for k, _, p in f if k == POS]
+    assert len(stereo) == 19 and all(m.p == (10.0, 20.0, 30.0) for m in stereo)  # a nil fix after it hides none
+    theirs.close()
+
+
+def test_the_view_process_logs_the_frames_newest_pose_fixes_and_the_scene_at_most_at_10_hz(tmp_path, svc):
+    from fusiond.service.view_process import FRAME_MAX, ViewSink
+
+    d, view, theirs = _daemon_with_view(tmp_path, svc)
+    for i in range(1, 201):
+        _tick(d, i, svc)
+    sink = ViewSink(_Recorder(), view.view_hz)
+
+    theirs.setblocking(False)
+    while True:
+        try:
+            sink.frame(theirs.recv(FRAME_MAX + 1))
+        except BlockingIOError:
+            break
+    calls = sink.log.calls
+    names = [n for n, _ in calls]
+    assert names.count("pose") == 20 and names.count("begin") == names.count("commit") == 20
+    assert [a[2][2] for n, a in calls if n == "pose"] == [float(i) for i in range(1, 200, 10)]
+    assert names.count("dmp") == 19 and names.count("stereo") == 19
+    assert names.count("scene") == 10  # at most 10 Hz
+    assert sink.counts["bad"] == 0
+    theirs.close()
+
+
+def test_the_view_process_takes_every_waiting_frame_without_waiting_and_sees_the_feed_end():
+    from fusiond.service.view_process import TICK, ViewSink, drain, record
+
+    ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    sink = ViewSink(_Recorder(), 20.0)
+    assert drain(theirs, sink) is True and sink.counts["frames"] == 0  # nothing waiting: back at once
+    for t in range(3):
+        ours.send(record(TICK, T0 + t))
+    ours.send(b"\x01 cut")  # a broken frame is counted, never the end of the view
+    assert drain(theirs, sink) is True and sink.counts["frames"] == 4 and sink.counts["bad"] == 1
+    ours.close()  # the daemon stopped or died
+    assert drain(theirs, sink) is False
+    theirs.close()
+
+
+def test_view_with_all_fixes_forwards_every_fix_as_it_arrived(tmp_path, svc):
+    from fusiond.service.view_process import DMP, POS
+
+    d, view, theirs = _daemon_with_view(tmp_path, svc, fixes="all")
+    for i in range(1, 201):
+        _tick(d, i, svc)
+    frames = _frames(theirs)
+    kinds = [k for f in frames for k, _, _ in f]
+    assert kinds.count(DMP) == 95  # all but the 5 waiting since the last frame
+    assert kinds.count(POS) == 19 + 20  # every fix but the last, nil ones too (the view's process skips those)
+    theirs.close()
+
+
+def test_the_status_document_goes_once_a_second_from_the_views_own_timer(tmp_path, svc):
+    from fusiond.service.view_process import STATUS
+
+    d, view, theirs = _daemon_with_view(tmp_path, svc)
+    timers: list = []
+    view._loop = types.SimpleNamespace(call_later=lambda s, fn: timers.append(s))
+    view._tick()
+    view._tick()  # within the second: no second status
+    (frame,) = _frames(theirs)
+    (kind, _, payload), = frame
+    assert kind == STATUS and json.loads(payload)["foxglove_view"]["state"] == "serving"
+    assert timers == [1.0, 1.0]
+    theirs.close()
+
+
+def test_a_full_view_feed_drops_and_counts_rather_than_blocking(tmp_path, svc):
+    d, view, theirs = _daemon_with_view(tmp_path, svc, sndbuf=4096)  # nobody reads the other end
+    n = 2000
+    for i in range(1, 10 * n + 1):  # n view periods
+        _tick(d, i, svc)
+    c = view.counts
+    assert c["frames"] + c["dropped"] == n and c["dropped"] > 0 and c["frames"] > 0
+    assert d.ticks == 10 * n and view.state == "serving"  # the daemon went on; a full feed is not a dead view
+    theirs.close()
+
+
+def test_a_view_whose_feed_closed_is_failed_once_and_the_tick_path_goes_on(tmp_path, svc, caplog):
+    d, view, theirs = _daemon_with_view(tmp_path, svc)
+    theirs.close()  # the view's process died
+    with caplog.at_level("ERROR", logger="fusiond"):
+        for i in range(1, 101):
+            _tick(d, i, svc)
+    assert view.state == "failed" and d.ticks == 100
+    assert [r for r in caplog.records if "live view" in r.getMessage()].__len__() == 1
+    assert "goes on tracking" in d.warnings["foxglove"]
+    assert view.url is None and view.status()["state"] == "failed"
+
+
+def test_a_missing_sdk_is_found_without_importing_it(monkeypatch):
+    import importlib.util
+
+    from fusiond.service.foxglove_view import sdk_missing
+
+    assert sdk_missing() is None
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)
+    assert sdk_missing() == "No module named 'foxglove'"
+
+
+def test_the_view_process_never_imports_torch():
+    code = ("import sys; from fusiond.service import view_process; view_process.import_sdk(); "
+            "print(sorted(m for m in ('torch', 'numpy') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "torch" not in out.stdout
+
+
+def _proc_gone(pid: int) -> bool:
+    """``pid`` exited (gone, or a zombie nobody reaped yet)."""
     try:
-        _feed(d, 200)
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
+
+
+def _serving(path: str) -> dict:
+    return wait_for(lambda: ((status_or_none(path) or {}).get("foxglove_view") or {}).get("state") == "serving"
+                    and status_or_none(path), 30, "the view serving")
+
+
+def test_view_process_exits_when_the_daemon_dies(tmp_path):
+    path = str(tmp_path / "s.sock")
+    proc, _ = start_daemon(["--foxglove", "127.0.0.1:0"], path, tmp_path, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL)
+    try:
+        pid = _serving(path)["foxglove_view"]["pid"]
+        assert not _proc_gone(pid)
+        proc.kill()  # SIGKILL: no shutdown, the kernel closes the daemon's end of the feed
+        proc.wait()
+        wait_for(lambda: _proc_gone(pid), 30, "the view process to exit")
     finally:
-        view.close()
-    calls = view.log.calls
-    assert len([a for name, a in calls if name == "dmp"]) == 95  # all but the 5 waiting since the last flush
-    assert len([a for name, a in calls if name == "stereo"]) == 19  # every real fix (nil ones are not logged)
+        stop_all(proc)
+
+
+def test_the_daemon_stops_its_view_process_at_shutdown(tmp_path):
+    path = str(tmp_path / "s.sock")
+    proc, _ = start_daemon(["--foxglove", "127.0.0.1:0"], path, tmp_path, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE)
+    try:
+        pid = _serving(path)["foxglove_view"]["pid"]
+        proc.terminate()
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err
+        assert _proc_gone(pid)  # stopped (and reaped) before the daemon exited
+    finally:
+        stop_all(proc)
+
+
+def test_the_daemon_goes_on_tracking_when_its_view_process_dies(tmp_path, acc):
+    import os
+    import signal
+
+    from fusiond.sim import simulate
+
+    items = [it for it in acc.session_items(simulate(seed=3, duration_s=8.0, styluses=1)) if it.stream != "truth"]
+    path = str(tmp_path / "s.sock")
+    err = open(tmp_path / "daemon.err", "w")
+    proc, before = start_daemon(["--foxglove", "127.0.0.1:0"], path, tmp_path, stdout=subprocess.DEVNULL, stderr=err)
+    stop = threading.Event()
+    try:
+        pid = _serving(path)["foxglove_view"]["pid"]
+        sender = threading.Thread(target=_stream, args=(items, addr_of(before["ingest"]), stop), daemon=True)
+        sender.start()
+        wait_for(lambda: (status_or_none(path) or {}).get("ticks", 0) > 50, 30, "ticks")
+        os.kill(pid, signal.SIGKILL)
+        doc = wait_for(lambda: (lambda s: s if s and s["foxglove_view"]["state"] == "failed" else None)(
+            status_or_none(path)), 30, "the view failed")
+        ticks = doc["ticks"]
+        assert doc["foxglove"] is None and any("live view" in w for w in doc["warnings"])
+        wait_for(lambda: (status_or_none(path) or {}).get("ticks", 0) > ticks + 50, 30, "ticks after the view died")
+        assert proc.poll() is None
+    finally:
+        stop.set()
+        stop_all(proc)
+    err.close()
+    log = (tmp_path / "daemon.err").read_text()
+    assert log.count("live view (Foxglove) on 127.0.0.1:0 is off") == 1, log[-2000:]
+    assert "with status -9" in log
+
+
+def test_a_view_that_cannot_serve_is_reported_and_the_daemon_runs_on(tmp_path):
+    taken = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    taken.bind(("127.0.0.1", 0))
+    taken.listen(1)
+    port = taken.getsockname()[1]
+    path = str(tmp_path / "s.sock")
+    proc, _ = start_daemon(["--foxglove", f"127.0.0.1:{port}"], path, tmp_path, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL)
+    try:
+        doc = wait_for(lambda: (lambda s: s if s and s["foxglove_view"]["state"] == "failed" else None)(
+            status_or_none(path)), 30, "the view failed")
+        assert doc["foxglove_view"]["error"] and doc["foxglove"] is None
+        assert any(f"127.0.0.1:{port} is off" in w for w in doc["warnings"])
+        assert proc.poll() is None
+    finally:
+        stop_all(proc)
+        taken.close()
