@@ -14,7 +14,8 @@ Topics (per stylus ``N``; frame ``"fusion"``, the ENU fusion frame; Foxglove's u
 | ``/status`` | JSON schema ``fusiond.Status`` | the daemon's status document (live view only) |
 
 The Foxglove SDK (``foxglove-sdk``, extra ``[foxglove]``) is imported when a :class:`FoxgloveLog` is
-made, never by the daemon otherwise.
+made: by the converter, and by the live view's own process (:mod:`fusiond.service.view_process`),
+never by the daemon's.
 """
 
 from __future__ import annotations

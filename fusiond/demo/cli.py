@@ -96,7 +96,15 @@ def main(args: argparse.Namespace) -> int:
                 print("demo: the daemon did not answer on its status socket within 10 s", file=sys.stderr)
                 return 1
             time.sleep(0.05)
-        url = (_read_status(status_sock) or {}).get("foxglove")
+        url = None
+        while view:  # the view's process starts once the daemon answers: its URL comes when it serves
+            st = _read_status(status_sock) or {}
+            url, state = st.get("foxglove"), (st.get("foxglove_view") or {}).get("state")
+            if url or state not in ("starting", None) or time.monotonic() > deadline + 10.0:
+                if not url:
+                    print(f"demo: no live view: {(st.get('foxglove_view') or {}).get('error') or state}")
+                break
+            time.sleep(0.05)
         if url:
             print(f"demo: live view: open Foxglove (the desktop app, or https://app.foxglove.dev in a browser) > "
                   f"Open connection > Foxglove WebSocket > {url}; then Layouts > Import "

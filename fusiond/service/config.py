@@ -292,8 +292,8 @@ class FoxgloveConfig:
     listen : str or None
         ``HOST:PORT`` of its WebSocket server (Foxglove's protocol; ``PORT`` alone: 127.0.0.1), None: off.
     view_hz : float
-        Rate the view hands messages to the Foxglove SDK, Hz: each stylus's newest fused pose and its sigma
-        record per view tick (decimated from the tick rate); the scene at ``min(view_hz, 10)`` Hz.
+        Rate the daemon forwards to the view's process, Hz: each stylus's newest fused pose (and so its
+        sigma record) per view tick (decimated from the tick rate); the scene at ``min(view_hz, 10)`` Hz.
     fixes : str
         ``"newest"``: per view tick, each stylus's newest stereo fix and newest DMP orientation (a fix
         stream slower than ``view_hz`` keeps every fix); ``"all"``: every fix as it arrived (each is one

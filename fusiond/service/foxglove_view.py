@@ -9,8 +9,10 @@ The Foxglove SDK, its server threads and the building of every message live in t
 - per stereo fix / DMP orientation, a dictionary store of its datagram as received and its
   arrival (``[foxglove] fixes = "all"``: a list append), in ``Daemon._admit``;
 - once a view period (``[foxglove] view_hz``, 20 Hz by default), after the publish that finds it
-  due: each stylus's newest pose encoded as its ``pose`` wire datagram, the kept fixes, all in one
-  frame (:mod:`fusiond.service.view_process`), one ``send``;
+  due (its poses are out, their latency counted): each stylus's newest pose encoded as its ``pose``
+  wire datagram, the kept fixes, all in one frame (:mod:`fusiond.service.view_process`), one
+  ``send``: ~15 us hot, 80-100 us of CPU as it runs there, cold, on the loaded lab VM (~2 ms a
+  second at 20 Hz);
 - once a second (a timer of its own, never in a tick's wake): the status document as JSON, with
   the fixes kept while no pose flows.
 
@@ -21,7 +23,8 @@ document's ``foxglove`` gives ``ws://HOST:PORT`` once it serves (``foxglove_view
 pid, frames sent and dropped).  If it fails or dies the daemon logs it once, shows it in the
 status (``foxglove_view.state`` ``failed``, a warning) and goes on tracking.  It ends at the
 daemon's stop (the feed closed, then SIGTERM), and by itself when the daemon dies (the feed's end
-of file).  Figures: ``bench/foxglove_view.py``, ``bench/daemon.py --foxglove``.
+of file).  SIGHUP leaves it as it is (a changed ``[foxglove]`` is logged as needing a restart).
+Figures: ``bench/foxglove_view.py``, ``bench/daemon.py --foxglove``.
 """
 
 from __future__ import annotations
@@ -102,6 +105,7 @@ class LiveView:
         self._timer = None
         self._last_status = 0.0
         self._logged_failure = False
+        self._logged_frame_error = False
 
     # -- state ------------------------------------------------------------------
 
@@ -152,19 +156,28 @@ class LiveView:
             self.latest.clear()
             self._take_fixes()
             return
-        parts = [_pack(TICK, now, 0)]
-        for kind, data, t in self._take_fixes():
-            parts.append(_pack(kind, t, len(data)))
-            parts.append(data)
-        latest = self.latest
-        if latest:
-            seqs = self.daemon._pose_seq
-            for pe in latest.values():
-                data = pose_datagram(pe, (seqs.get(pe.dev, 1) - 1) & 0xFFFFFFFF, now - pe.arrival_us)
-                parts.append(_pack(POSE, now, len(data)))
+        try:
+            parts = [_pack(TICK, now, 0)]
+            for kind, data, t in self._take_fixes():
+                parts.append(_pack(kind, t, len(data)))
                 parts.append(data)
-            latest.clear()
-        self._send(b"".join(parts))
+            latest = self.latest
+            if latest:
+                seqs = self.daemon._pose_seq
+                for pe in latest.values():
+                    data = pose_datagram(pe, (seqs.get(pe.dev, 1) - 1) & 0xFFFFFFFF, now - pe.arrival_us)
+                    parts.append(_pack(POSE, now, len(data)))
+                    parts.append(data)
+                latest.clear()
+            frame = b"".join(parts)
+        except Exception:  # the view must never stop the tick path
+            self.latest.clear()
+            self.counts["dropped"] += 1
+            if not self._logged_frame_error:
+                self._logged_frame_error = True
+                log.exception("live view: a frame could not be built (further ones are only counted under dropped)")
+            return
+        self._send(frame)
 
     def _send(self, frame: bytes) -> None:
         if len(frame) > FRAME_MAX:
@@ -254,6 +267,11 @@ class LiveView:
     def _lost(self, what: str) -> None:
         """The view process is gone or its feed broke: stop feeding it; log once (with its exit status when known)."""
         if self.state in ("failed", "stopped"):
+            return
+        stop = getattr(self.daemon, "_stop", None)
+        if stop is not None and stop.is_set():  # the daemon is stopping (systemd signals the whole service)
+            self.state = "stopped"
+            self._close_feed()
             return
         self.state = "failed"
         self._close_feed()
