@@ -46,6 +46,7 @@ IDLE_S = 1.0  # the slow timer's period, s (status; the fixes while no pose is p
 FEED_SNDBUF = 1 << 16  # the feed's send buffer asked, bytes (Linux doubles it): a few s of frames
 FIXES_MAX = 500  # fixes kept between two frames at most (fixes = "all"; more are dropped and counted)
 EXIT_WAIT_S = 1.0  # at stop: how long the view may take to exit once its feed is closed, s
+STOP_GRACE_S = 0.2  # a view that ended is reported this much later, s (unless the daemon is stopping by then)
 _time_ns = time.time_ns
 _pack = RECORD.pack
 _ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # where this fusiond is
@@ -268,15 +269,21 @@ class LiveView:
         """The view process is gone or its feed broke: stop feeding it; log once (with its exit status when known)."""
         if self.state in ("failed", "stopped"):
             return
-        stop = getattr(self.daemon, "_stop", None)
-        if stop is not None and stop.is_set():  # the daemon is stopping (systemd signals the whole service)
+        if self._stopping():  # the daemon is stopping (systemd signals the whole service)
             self.state = "stopped"
             self._close_feed()
             return
         self.state = "failed"
         self._close_feed()
         self.daemon.warnings["foxglove"] = self._failure(what, None)
-        self._report_failure(what, 10)
+        if self._loop is not None:  # reported a moment later: a stop signalled with the view's (systemd) wins
+            self._loop.call_later(STOP_GRACE_S, self._report_failure, what, 10)
+        else:
+            self._report_failure(what, 0)
+
+    def _stopping(self) -> bool:
+        stop = getattr(self.daemon, "_stop", None)
+        return stop is not None and stop.is_set()
 
     def _failure(self, what: str, code: int | None) -> str:
         why = what + (f" with status {code}" if code is not None else "") + (f": {self.error}" if self.error else "")
@@ -284,6 +291,10 @@ class LiveView:
                 "without it")
 
     def _report_failure(self, what: str, tries: int) -> None:
+        if self._stopping():
+            self.state = "stopped"
+            self.daemon.warnings.pop("foxglove", None)
+            return
         code = None if self.proc is None else self.proc.poll()
         if code is None and tries > 0 and self._loop is not None:
             self._loop.call_later(0.05, self._report_failure, what, tries - 1)  # let it exit, to name its status

@@ -389,3 +389,21 @@ def test_a_view_that_cannot_serve_is_reported_and_the_daemon_runs_on(tmp_path):
     finally:
         stop_all(proc)
         taken.close()
+
+
+def test_a_stop_signalled_to_the_daemon_and_its_view_together_is_no_failure(tmp_path):
+    import os
+    import signal
+
+    path = str(tmp_path / "s.sock")
+    proc, _ = start_daemon(["--foxglove", "127.0.0.1:0"], path, tmp_path, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE)
+    try:
+        pid = _serving(path)["foxglove_view"]["pid"]
+        os.kill(pid, signal.SIGTERM)  # what systemd does at stop: every process of the service, the view first here
+        proc.terminate()
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err
+        assert "is off" not in err and "ERROR" not in err, err[-2000:]
+    finally:
+        stop_all(proc)
