@@ -231,6 +231,7 @@ def serve(sock: socket.socket, cfg: dict) -> int:
         except Exception:
             pass
         flog.close()
+        log.info("live view: the feed ended after %s; messages logged to a client: %s", sink.counts, flog.counts)
     return 0
 
 
