@@ -176,6 +176,13 @@ def model_card(ckpt: Checkpoint) -> str:
     if init:
         lines.append(f"- fine-tuned from `{init.get('name')}` (code revision `{init.get('git_rev')}`), normalisation "
                      f"{'refitted' if tc.init_stats == 'refit' else 'kept'}")
+        extra = [f"rehearsal {tc.rehearsal:g} x the training windows"
+                 + (f" (at most {tc.rehearsal_max})" if tc.rehearsal_max else "")
+                 + ", drawn afresh each epoch from the init's own training data" if tc.rehearsal > 0 else "", f"L2-SP {tc.l2sp:g}" if tc.l2sp > 0 else "",
+                 f"weight average (decay {tc.ema:g} per step)" if tc.ema > 0 else "",
+                 f"weights interpolated to {tc.wise:g} of the way from the init's" if tc.wise < 1 else ""]
+        if any(extra):
+            lines.append("- fine-tune: " + "; ".join(e for e in extra if e))
     if ckpt.history:
         best = min(ckpt.history, key=lambda h: h["val_loss"])
         secs = sum(h.get("seconds", 0.0) for h in ckpt.history)

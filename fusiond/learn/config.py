@@ -124,6 +124,29 @@ class TrainConfig:
         Fine-tuning only (an ``init`` checkpoint): ``"keep"`` the init checkpoint's normalisation (its
         weights were fitted to it), or ``"refit"`` it to the training windows as a fresh model does, the
         init weights rescaled so the model starts as the same function (:func:`fusiond.learn.train.renormalise`).
+    l2sp : float
+        Fine-tuning only: the L2-SP penalty, ``l2sp * sum((w - w0)^2)`` over every weight, added to the
+        training loss (``w0``: the starting weights, after a refit of the normalisation); 0 (the default) for
+        none.  The loss is the MSE of normalised targets, so ``l2sp`` is in those units per squared weight.
+    ema : float
+        The decay per Adam step of an exponential moving average of the weights (0, the default: none).  With
+        it, validation, early stopping and the weights kept are the average's, not the raw weights'.
+    wise : float
+        Fine-tuning only: the weights kept are ``w0 + wise * (w - w0)``, an interpolation in weight space
+        between the starting weights (0) and the trained ones (1, the default: the trained ones), applied
+        after training (to the best validation epoch's weights).
+    rehearsal : float
+        Fine-tuning only, with rehearsal windows given to :func:`fusiond.learn.train.fit`: each epoch adds
+        ``rehearsal`` x as many windows as the (strided) training windows, drawn afresh each epoch from
+        them (the data the init was trained on); 0 (the default) for none.  Validation and the test split
+        stay the recordings'.
+    rehearsal_max : int
+        At most this many rehearsal windows an epoch (0, the default: no cap): with long recordings the new data
+        is plenty and the cap keeps the epoch's cost.
+    train_on_val : bool
+        The validation windows join the training windows (every epoch is then validated on windows it trained
+        on, so nothing stops early: every epoch runs and the last one's weights are kept).  The test split stays
+        held out.  False (the default): the validation split decides early stopping and the weights kept.
     """
 
     lr: float = _r.LR
@@ -138,6 +161,12 @@ class TrainConfig:
     lr_schedule: str = "constant"
     lr_final: float = _r.LR_FINAL
     init_stats: str = "keep"
+    l2sp: float = 0.0
+    ema: float = 0.0
+    wise: float = 1.0
+    rehearsal: float = 0.0
+    rehearsal_max: int = 0
+    train_on_val: bool = False
 
     def __post_init__(self) -> None:
         _check(self.lr > 0, "lr", f"must be > 0, got {self.lr}")
@@ -151,6 +180,11 @@ class TrainConfig:
         _check(self.lr_schedule in ("constant", "cosine"), "lr_schedule", "'constant' or 'cosine'")
         _check(0 < self.lr_final <= 1, "lr_final", f"must be in (0, 1], got {self.lr_final}")
         _check(self.init_stats in ("keep", "refit"), "init_stats", "'keep' or 'refit'")
+        _check(self.l2sp >= 0, "l2sp", f"must be >= 0, got {self.l2sp}")
+        _check(0 <= self.ema < 1, "ema", f"must be in [0, 1), got {self.ema}")
+        _check(0 <= self.wise <= 1, "wise", f"must be in [0, 1], got {self.wise}")
+        _check(self.rehearsal >= 0, "rehearsal", f"must be >= 0, got {self.rehearsal}")
+        _check(self.rehearsal_max >= 0, "rehearsal_max", f"must be >= 0, got {self.rehearsal_max}")
 
     def lr_at(self, epoch: int) -> float:
         """Learning rate of ``epoch`` (1-based) under ``lr_schedule``, same unit as ``lr``."""

@@ -30,7 +30,9 @@ The fine-tune recipe (:data:`FINE_TUNE`)
 ----------------------------------------
 ``fusiond train all --from DIR`` starts from trained weights; the optimiser values of
 :data:`FINE_TUNE` then replace the shipped recipe's (``recipe(target, fine_tune=True)``), and the
-sidecar records them (``"recipe": {"name": "fine-tune", "train": ...}``).
+sidecar records them (``"recipe": {"name": "fine-tune", "train": ...}``).  A fine-tune with ``rehearsal`` > 0
+mixes windows of the shipped cells' own training data (:data:`REHEARSAL`, simulated afresh by ``fusiond train
+all``) into every epoch, and the sidecar says which (``"recipe": {"rehearsal": ...}``).
 """
 
 from __future__ import annotations
@@ -85,6 +87,12 @@ FINE_TUNE = {
 SIM = dict(train_seeds=tuple(range(1000, 1006)), eval_seeds=tuple(range(2000, 2005)), duration_s=120.0,
            styluses=2, imu_rate_hz=200)
 
+#: The rehearsal data of a fine-tune (``FINE_TUNE[...]["rehearsal"]``): the first of the shipped models' own simulated
+#: training sessions (:data:`SIM`), simulated afresh by ``fusiond train all --from`` (deterministic for the seeds; ~10 s a
+#: session here), their training split cut with the recipe's windows; ``quick_duration_s``: ``--quick``'s shorter ones.
+REHEARSAL = dict(seeds=SIM["train_seeds"][:2], duration_s=SIM["duration_s"], styluses=SIM["styluses"],
+                 quick_duration_s=20.0)
+
 #: ``--quick`` (tests, smoke runs): the recipe's shape, a few epochs on a few thousand samples.
 QUICK = dict(samples=6000, epochs=2, patience=2, stride=8)
 
@@ -108,4 +116,4 @@ def recipe(target: str, quick: bool = False, fine_tune: bool = False) -> dict:
 
 
 __all__ = ["M", "HIDDEN", "LR", "BATCH", "SEED", "THREADS", "LR_FINAL", "PATIENCE", "PROTOCOL_PATIENCE",
-           "DMP_LAG", "POS_SPLINE", "RECIPES", "FINE_TUNE", "SIM", "QUICK", "recipe"]
+           "DMP_LAG", "POS_SPLINE", "RECIPES", "FINE_TUNE", "SIM", "REHEARSAL", "QUICK", "recipe"]

@@ -221,7 +221,20 @@ def renormalise(model, feat_mean, feat_std, y_mean, y_std) -> None:
         head.weight.mul_((ss_o / ss_n)[:, None])
 
 
-def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress=True, log=print, init: Checkpoint | None = None):
+def l2sp_penalty(model, anchor: dict) -> torch.Tensor:
+    """The L2-SP term ``sum((w - w0)^2)`` over ``model``'s parameters, ``anchor`` the starting ones (by name)."""
+    return sum(((p - anchor[k]) ** 2).sum() for k, p in model.named_parameters())
+
+
+@torch.no_grad()
+def interpolate_weights(model, anchor: dict, wise: float) -> None:
+    """``w <- w0 + wise * (w - w0)`` for every parameter (``anchor``: ``w0`` by name); buffers are kept."""
+    for k, p in model.named_parameters():
+        p.copy_(anchor[k] + wise * (p - anchor[k]))
+
+
+def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress=True, log=print, init: Checkpoint | None = None,
+        rehearsal=None):
     """Train a model on ``splits`` (``.train``, ``.val``, ``.test`` Windows).
 
     ``progress``: True for a per-model tqdm bar, False for none, or a tqdm bar to advance by one per
@@ -229,6 +242,9 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress=True, log=print, 
     the end).  ``init``: a checkpoint of the same shape to start from (fine-tuning): its weights and
     its normalisation (the weights were fitted to it) replace the fresh ones; with ``tcfg.init_stats ==
     "refit"`` the fresh normalisation is kept and the init weights are rescaled to it (:func:`renormalise`).
+    ``rehearsal``: windows of the data the init was trained on (a ``Windows`` object); with ``tcfg.rehearsal``
+    > 0 each epoch trains on the training windows plus ``tcfg.rehearsal`` x as many of these, drawn afresh
+    (seeded).  ``tcfg.l2sp``, ``tcfg.ema`` and ``tcfg.wise``: see :class:`~fusiond.learn.config.TrainConfig`.
 
     Returns
     -------
@@ -253,6 +269,11 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress=True, log=print, 
     te = prepare(splits.test, mcfg, np.random.default_rng(tcfg.seed + 2))
     if len(tr) == 0 or len(va) == 0:
         raise ValueError(f"need training and validation windows, got {len(tr)} and {len(va)}")
+    if tcfg.train_on_val:  # the validation windows (strided like the training ones) join training
+        vs = prepare(splits.val, mcfg, np.random.default_rng(tcfg.seed + 1), tcfg.stride)
+        tr = Prepared(torch.cat([tr.x, vs.x]), None if tr.gamma is None else torch.cat([tr.gamma, vs.gamma]),
+                      torch.cat([tr.y, vs.y]), torch.cat([tr.y_truth, vs.y_truth]),
+                      np.concatenate([tr.y_prev, vs.y_prev]))
     flat = tr.x.reshape(-1, tr.x.shape[-1]).numpy().astype(np.float64)
     stats = {
         "feat_mean": flat.mean(axis=0),
@@ -272,10 +293,24 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress=True, log=print, 
         else:  # the init's normalisation, which its weights were fitted to
             stats = {k: np.asarray(init.stats[k], dtype=np.float64)
                      for k in ("feat_mean", "feat_std", "y_mean", "y_std")}
+    anchor = None  # the starting weights (L2-SP, weight-space interpolation)
+    if init is not None and (tcfg.l2sp > 0 or tcfg.wise < 1):
+        anchor = {k: p.detach().clone() for k, p in model.named_parameters()}
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr)
     weights = _weights(mcfg.k, tcfg.loss_weighting)
     gen = torch.Generator().manual_seed(tcfg.seed)
     y_norm = model.norm_y(tr.y)
+    reh = None  # the rehearsal pool: prepared once, a fresh draw of it joins every epoch
+    if rehearsal is not None and tcfg.rehearsal > 0 and len(rehearsal.y):
+        reh = prepare(rehearsal, mcfg, np.random.default_rng(tcfg.seed + 3))
+        reh_y = model.norm_y(reh.y)
+        n_reh = min(len(reh), int(round(tcfg.rehearsal * len(tr))), tcfg.rehearsal_max or len(reh))
+        reh_gen = torch.Generator().manual_seed(tcfg.seed + 3)
+        log(f"rehearsal: {n_reh} of {len(reh)} windows of the init's data join the {len(tr)} training windows "
+            f"each epoch")
+    ema = None
+    if tcfg.ema > 0:
+        ema = {k: v.detach().clone() for k, v in model.state_dict().items()}
     best = (math.inf, None, 0)
     history = []
     t_start = time.monotonic()
@@ -295,22 +330,42 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress=True, log=print, 
         model.train()
         if mcfg.target == "position" and mcfg.gamma == "random":
             tr.gamma = torch.from_numpy(gamma_steps("random", tr.y_prev, mcfg.n, mcfg.window, rng))  # fresh draw
+        ex, eg, ey = tr.x, tr.gamma, y_norm
+        if reh is not None:  # this epoch's draw of the rehearsal pool, after the training windows
+            pick = torch.randperm(len(reh), generator=reh_gen)[:n_reh]
+            ex = torch.cat([tr.x, reh.x[pick]])
+            eg = None if tr.gamma is None else torch.cat([tr.gamma, reh.gamma[pick]])
+            ey = torch.cat([y_norm, reh_y[pick]])
         tot, cnt = 0.0, 0
-        for idx in _batches(len(tr), tcfg.batch, gen):
-            g = None if tr.gamma is None else tr.gamma[idx]
-            losses = unit_losses(model(tr.x[idx], g), y_norm[idx])
+        for idx in _batches(len(ex), tcfg.batch, gen):
+            g = None if eg is None else eg[idx]
+            losses = unit_losses(model(ex[idx], g), ey[idx])
             loss = (losses * weights).sum()  # one loss per unit, summed (or weighted)
+            if anchor is not None and tcfg.l2sp > 0:  # L2-SP: pulled towards the starting weights
+                loss = loss + tcfg.l2sp * l2sp_penalty(model, anchor)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if ema is not None:
+                with torch.no_grad():
+                    for k, v in model.state_dict().items():
+                        if v.dtype.is_floating_point:
+                            ema[k].mul_(tcfg.ema).add_(v.detach(), alpha=1.0 - tcfg.ema)
+                        else:
+                            ema[k].copy_(v)
             tot += float(loss.detach()) * len(idx)
             cnt += len(idx)
+        if ema is not None:  # validate (and keep) the average
+            raw = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            model.load_state_dict(ema)
         val = _val_loss(model, va)
         h = {"epoch": epoch, "train_loss": tot / cnt, "val_loss": val, "lr": tcfg.lr_at(epoch),
              "seconds": time.monotonic() - t0}
         history.append(h)
-        if val < best[0]:
+        if val < best[0] or tcfg.train_on_val:  # train_on_val: the last epoch's weights
             best = (val, {k: v.detach().clone() for k, v in model.state_dict().items()}, epoch)
+        if ema is not None:
+            model.load_state_dict(raw)
         if bar is not None:
             bar.set_postfix(train=f"{h['train_loss']:.4f}", val=f"{val:.4f}", best=f"{best[0]:.4f}@{best[2]}")
             bar.update(1)
@@ -329,15 +384,18 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress=True, log=print, 
         bar.update(tcfg.epochs - epoch)  # the epochs an early stop skipped: the shared bar's total stays right
     history[-1]["stop"] = stop
     model.load_state_dict(best[1])
+    if anchor is not None and tcfg.wise < 1:  # weight-space interpolation towards the starting weights
+        interpolate_weights(model, anchor, tcfg.wise)
     model.eval()
     return model, history, stats, {"train": tr, "val": va, "test": te}
 
 
 def train(splits, mcfg: ModelConfig, tcfg: TrainConfig, out: str | Path, window: dict | None = None,
-          sources: list | None = None, progress=True, log=print, init: Checkpoint | None = None) -> Checkpoint:
+          sources: list | None = None, progress=True, log=print, init: Checkpoint | None = None,
+          rehearsal=None) -> Checkpoint:
     """:func:`fit`, :func:`evaluate` on the test split, and save the checkpoint + model card at ``out``."""
     t0 = time.monotonic()
-    model, history, stats, prep = fit(splits, mcfg, tcfg, progress=progress, log=log, init=init)
+    model, history, stats, prep = fit(splits, mcfg, tcfg, progress=progress, log=log, init=init, rehearsal=rehearsal)
     metrics = evaluate(model, prep["test"]) if len(prep["test"]) else {"windows": 0}
     metrics["train_seconds"] = time.monotonic() - t0
     if init is not None:
@@ -471,4 +529,4 @@ def _print_metrics(ckpt: Checkpoint) -> None:
     print(f"trained in {m.get('train_seconds', 0):.0f} s")
 
 
-__all__ = ["fit", "renormalise", "train", "evaluate", "prepare", "predict_units", "predict_selffed", "add_arguments", "main"]
+__all__ = ["fit", "l2sp_penalty", "interpolate_weights", "renormalise", "train", "evaluate", "prepare", "predict_units", "predict_selffed", "add_arguments", "main"]

@@ -63,6 +63,25 @@ def score(ckpt, test_windows, seed: int = recipes.SEED) -> dict:
     return evaluate(ckpt.build(), data) if len(data) else {"windows": 0}
 
 
+def rehearsal_recordings(workdir, quick: bool = False, log=print) -> list[Path]:
+    """The rehearsal sessions of :data:`fusiond.learn.recipes.REHEARSAL`, simulated into ``workdir``: the first of
+    the shipped models' training sessions, as ``tools/train_shipped.py`` simulates them (``quick``: shorter)."""
+    from fusiond.recording import write_session
+    from fusiond.sim import SimConfig, simulate
+
+    r = recipes.REHEARSAL
+    dur = r["quick_duration_s"] if quick else r["duration_s"]
+    paths = []
+    for seed in r["seeds"]:
+        p = Path(workdir) / f"rehearsal-seed{seed}-{dur:g}s-{r['styluses']}st.mcap"
+        t0 = time.monotonic()
+        write_session(p, simulate(seed=seed, duration_s=dur, styluses=r["styluses"],
+                                  config=SimConfig(imu_rate_hz=recipes.SIM["imu_rate_hz"])))
+        log(f"rehearsal: simulated seed {seed} ({dur:g} s, {r['styluses']} styluses) in {time.monotonic() - t0:.1f} s")
+        paths.append(p)
+    return paths
+
+
 def _shipped_checkpoint(shipped_dir: Path, kind: str, mcfg):
     """The shipped checkpoint of ``kind`` if it has ``mcfg``'s window shape, else ``(None, why)``."""
     from fusiond.learn.checkpoint import load_checkpoint
@@ -90,10 +109,14 @@ def train_all(paths, out_dir, quick: bool = False, init_dir=None, shipped_dir=No
         :data:`fusiond.learn.recipes.QUICK`: a few thousand samples, two epochs (tests).
     init_dir : path, optional
         Fine-tune from ``init_dir/NAME.pt`` (same shapes as the recipe), with the fine-tune recipe
-        (:data:`fusiond.learn.recipes.FINE_TUNE`); the sidecars say ``"recipe": {"name": "fine-tune"}``.
+        (:data:`fusiond.learn.recipes.FINE_TUNE`); the sidecars say ``"recipe": {"name": "fine-tune"}``.  A target
+        whose fine-tune rehearses (``rehearsal`` > 0) also trains on windows of the shipped cells' own training
+        sessions (:data:`fusiond.learn.recipes.REHEARSAL`, simulated into a temporary directory first).
     shipped_dir : path, optional
         Models to compare with (default: the shipped ``models/``); skipped where absent.
     """
+    import tempfile
+
     import torch
     from fusiond.core.cells import default_model_dir
     from fusiond.learn.checkpoint import load_checkpoint
@@ -113,6 +136,12 @@ def train_all(paths, out_dir, quick: bool = False, init_dir=None, shipped_dir=No
 
         bar = tqdm(total=sum(t.epochs for _, t, _ in plan.values()), unit="epoch", desc="train all")
     results: dict = {}
+    tmp = None
+    reh_paths: list[Path] = []
+    if fine_tune and any(t.rehearsal > 0 for _, t, _ in plan.values()):  # the init's own data, simulated again
+        tmp = tempfile.TemporaryDirectory(prefix="fusiond-rehearsal-")
+        reh_paths = rehearsal_recordings(tmp.name, quick=quick, log=log)
+    rehearsal_meta: dict = {}
     try:
         for kind in TARGETS:
             mcfg, tcfg, wcfg = plan[kind]
@@ -124,11 +153,21 @@ def train_all(paths, out_dir, quick: bool = False, init_dir=None, shipped_dir=No
                 f"(N={mcfg.window}, labels dmp_lag={wcfg.dmp_lag}"
                 + (f", pos_spline={wcfg.pos_spline}" if kind == "position" else "") + f") in {time.monotonic() - t0:.1f} s")
             init = load_checkpoint(Path(init_dir) / f"{kind}.pt") if init_dir else None
+            rehearsal = None
+            if init is not None and tcfg.rehearsal > 0:
+                t1 = time.monotonic()
+                rehearsal = build_dataset([str(p) for p in reh_paths], wcfg, progress=False).train
+                rehearsal_meta[kind] = {"seeds": list(recipes.REHEARSAL["seeds"]), "windows": len(rehearsal),
+                                        "duration_s": recipes.REHEARSAL["quick_duration_s" if quick else "duration_s"],
+                                        "styluses": recipes.REHEARSAL["styluses"], "split": "train",
+                                        "source": "the shipped models' simulated training sessions (recipes.SIM)"}
+                log(f"{kind}: {len(rehearsal)} rehearsal windows (seeds {rehearsal_meta[kind]['seeds']}) in "
+                    f"{time.monotonic() - t1:.1f} s")
             if bar is not None:
                 bar.set_description(f"{kind}: training")
             sources = [dict(s, path=Path(s["path"]).name) for s in splits.sources]
             ckpt = train(splits, mcfg, tcfg, out_dir / f"{kind}.pt", window=dataclasses.asdict(wcfg), sources=sources,
-                         progress=bar if bar is not None else False, log=log, init=init)
+                         progress=bar if bar is not None else False, log=log, init=init, rehearsal=rehearsal)
             export_checkpoint(ckpt, out_dir / f"{kind}.onnx")
             shipped, why = _shipped_checkpoint(shipped_dir, kind, mcfg)
             results[kind] = {"new": ckpt.metrics, "shipped": score(shipped, splits.test) if shipped else None,
@@ -137,6 +176,8 @@ def train_all(paths, out_dir, quick: bool = False, init_dir=None, shipped_dir=No
     finally:
         if bar is not None:
             bar.close()
+        if tmp is not None:
+            tmp.cleanup()
     from fusiond.learn.coverage import coverage_of_paths
 
     cov = coverage_of_paths(paths)  # what these cells trained on: the reference for the next recordings
@@ -144,6 +185,8 @@ def train_all(paths, out_dir, quick: bool = False, init_dir=None, shipped_dir=No
         sc = out_dir / f"{kind}.json"
         meta = json.loads(sc.read_text())
         meta["recipe"]["name"] = "fine-tune" if fine_tune else "shipped"  # recipes.FINE_TUNE or recipes.RECIPES
+        if kind in rehearsal_meta:  # what the rehearsal windows were (recipes.REHEARSAL)
+            meta["recipe"]["rehearsal"] = rehearsal_meta[kind]
         meta["coverage"] = dict(cov, source="the recordings `fusiond train all` trained on: "
                                 + ", ".join(Path(p).name for p in paths))
         sc.write_text(json.dumps(meta, indent=2) + "\n")

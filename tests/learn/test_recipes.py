@@ -58,6 +58,16 @@ def test_fine_tune_recipe_replaces_the_optimiser_values_only_and_leaves_the_reci
     assert recipes.RECIPES["orientation"]["train"]["stride"] == 2 and "lr_schedule" not in recipes.RECIPES["orientation"]["train"]
     q = recipes.recipe("orientation", quick=True, fine_tune=True)
     assert q["train"]["epochs"] == recipes.QUICK["epochs"]
+    # rehearsal and L2-SP-like options belong to the fine-tune only: the shipped recipe (from scratch) has none
+    for kind in ("orientation", "position"):
+        _, t_sc, _ = configs(kind)
+        assert (t_sc.rehearsal, t_sc.l2sp, t_sc.ema, t_sc.wise, t_sc.train_on_val) == (0.0, 0.0, 0.0, 1.0, False)
+
+
+def test_rehearsal_data_is_the_first_of_the_shipped_training_sessions():
+    assert set(recipes.REHEARSAL["seeds"]) <= set(recipes.SIM["train_seeds"])
+    assert recipes.REHEARSAL["duration_s"] == recipes.SIM["duration_s"]
+    assert recipes.REHEARSAL["styluses"] == recipes.SIM["styluses"]
 
 
 def test_train_command_takes_the_shipped_label_kinds_by_default_and_as_options():

@@ -1,5 +1,6 @@
 """Training, checkpoints and export on a small physics toy shaped like fusiond.learn.data's Windows."""
 
+import dataclasses
 from types import SimpleNamespace
 
 import numpy as np
@@ -285,3 +286,93 @@ def test_fine_tuning_keeps_or_refits_the_init_normalisation():
                 progress=False, log=lambda *_: None, init=init)[2]
     assert np.allclose(kept["feat_std"], init.stats["feat_std"])
     assert np.allclose(refit["feat_std"], stats["feat_std"])  # the training windows' own
+
+
+def _toy_init(cfg, splits):
+    """A trained checkpoint-like init of ``cfg`` (the toy's own fit)."""
+    model, _, stats, _ = fit(splits, cfg, TrainConfig(epochs=1, batch=64, threads=1, seed=5), progress=False,
+                             log=lambda *_: None)
+    return SimpleNamespace(name="init", model=cfg, state_dict=model.state_dict(), stats=stats)
+
+
+def test_l2sp_penalty_is_zero_at_the_starting_weights_and_grows_away_from_them():
+    from fusiond.learn.train import l2sp_penalty
+
+    torch.manual_seed(0)
+    model = build_model(ModelConfig("orientation", m=4, n=2, hidden=8, features="ag"))
+    anchor = {k: p.detach().clone() for k, p in model.named_parameters()}
+    assert float(l2sp_penalty(model, anchor).detach()) == 0.0
+    with torch.no_grad():
+        next(model.parameters()).add_(0.5)
+    n = next(model.parameters()).numel()
+    assert float(l2sp_penalty(model, anchor).detach()) == pytest.approx(0.25 * n)
+
+
+def test_l2sp_keeps_a_fine_tune_closer_to_its_starting_weights():
+    from fusiond.learn.train import l2sp_penalty
+
+    cfg = ModelConfig("orientation", m=4, n=2, hidden=8, features="ag")
+    splits = toy_splits("orientation", cfg.m, cfg.n, samples=800)
+    init = _toy_init(cfg, toy_splits("orientation", cfg.m, cfg.n, samples=800, seed=3))
+    start = build_model(cfg)
+    start.load_state_dict(init.state_dict)
+    anchor = {k: p.detach().clone() for k, p in start.named_parameters()}
+    dist = {}
+    for alpha in (0.0, 1.0):
+        tcfg = TrainConfig(epochs=2, batch=64, threads=1, seed=5, l2sp=alpha)
+        model = fit(splits, cfg, tcfg, progress=False, log=lambda *_: None, init=init)[0]
+        dist[alpha] = float(l2sp_penalty(model, anchor).detach())
+    assert 0 < dist[1.0] < dist[0.0]
+
+
+def test_weight_interpolation_ends_between_the_starting_and_the_trained_weights():
+    cfg = ModelConfig("orientation", m=4, n=2, hidden=8, features="ag")
+    splits = toy_splits("orientation", cfg.m, cfg.n, samples=800)
+    init = _toy_init(cfg, toy_splits("orientation", cfg.m, cfg.n, samples=800, seed=3))
+    kw = dict(epochs=2, batch=64, threads=1, seed=5)
+    full = fit(splits, cfg, TrainConfig(**kw), progress=False, log=lambda *_: None, init=init)[0].state_dict()
+    half = fit(splits, cfg, TrainConfig(**kw, wise=0.5), progress=False, log=lambda *_: None, init=init)[0].state_dict()
+    for k, w0 in init.state_dict.items():
+        assert torch.allclose(half[k], 0.5 * (w0 + full[k]), atol=1e-6), k  # buffers (stats) alike: unchanged
+
+
+def test_weight_average_is_what_validation_sees_and_what_is_kept():
+    cfg = ModelConfig("orientation", m=4, n=2, hidden=8, features="ag")
+    splits = toy_splits("orientation", cfg.m, cfg.n, samples=800)
+    tcfg = TrainConfig(epochs=3, batch=64, threads=1, seed=5, ema=0.9, patience=3)
+    model, hist, _, prep = fit(splits, cfg, tcfg, progress=False, log=lambda *_: None)
+    raw = fit(splits, cfg, dataclasses.replace(tcfg, ema=0.0), progress=False, log=lambda *_: None)[1]
+    assert _val_loss(model, prep["val"]) == pytest.approx(min(h["val_loss"] for h in hist), rel=1e-5)
+    assert [h["val_loss"] for h in hist] != [h["val_loss"] for h in raw]
+
+
+def test_rehearsal_draws_the_given_share_of_old_windows_every_epoch():
+    cfg = ModelConfig("orientation", m=4, n=2, hidden=8, features="ag")
+    splits = toy_splits("orientation", cfg.m, cfg.n, samples=800)
+    old = toy_splits("orientation", cfg.m, cfg.n, samples=1600, seed=3).train
+    init = _toy_init(cfg, toy_splits("orientation", cfg.m, cfg.n, samples=800, seed=3))
+    lines = []
+    tcfg = TrainConfig(epochs=2, batch=64, threads=1, seed=5, rehearsal=0.5)
+    a = fit(splits, cfg, tcfg, progress=False, log=lines.append, init=init, rehearsal=old)[1]
+    b = fit(splits, cfg, tcfg, progress=False, log=lambda *_: None, init=init, rehearsal=old)[1]
+    none = fit(splits, cfg, dataclasses.replace(tcfg, rehearsal=0.0), progress=False, log=lambda *_: None,
+               init=init, rehearsal=old)[1]
+    n_train = len(prepare(splits.train, cfg, np.random.default_rng(0)))
+    assert any(f"rehearsal: {round(0.5 * n_train)} of " in line for line in lines), lines
+    assert [h["val_loss"] for h in a] == [h["val_loss"] for h in b]  # seeded draws
+    assert [h["val_loss"] for h in a] != [h["val_loss"] for h in none]
+    capped = []
+    fit(splits, cfg, dataclasses.replace(tcfg, epochs=1, rehearsal_max=7), progress=False, log=capped.append, init=init,
+        rehearsal=old)
+    assert any("rehearsal: 7 of " in line for line in capped), capped
+
+
+def test_training_on_the_validation_windows_runs_every_epoch_and_keeps_the_last():
+    cfg = ModelConfig("orientation", m=4, n=2, hidden=8, features="ag")
+    splits = toy_splits("orientation", cfg.m, cfg.n, samples=800)
+    tcfg = TrainConfig(epochs=3, batch=64, threads=1, seed=5, patience=1, train_on_val=True)
+    model, hist, _, prep = fit(splits, cfg, tcfg, progress=False, log=lambda *_: None)
+    assert len(hist) == 3 and hist[-1]["stop"] == "epochs"
+    assert _val_loss(model, prep["val"]) == pytest.approx(hist[-1]["val_loss"], rel=1e-5)
+    n_train = len(prepare(splits.train, cfg, np.random.default_rng(0)))
+    assert len(prep["train"]) == n_train + len(prep["val"])
