@@ -30,9 +30,9 @@ The fine-tune recipe (:data:`FINE_TUNE`)
 ----------------------------------------
 ``fusiond train all --from DIR`` starts from trained weights; the optimiser values of
 :data:`FINE_TUNE` then replace the shipped recipe's (``recipe(target, fine_tune=True)``), and the
-sidecar records them (``"recipe": {"name": "fine-tune", "train": ...}``).  A fine-tune with ``rehearsal`` > 0
-mixes windows of the shipped cells' own training data (:data:`REHEARSAL`, simulated afresh by ``fusiond train
-all``) into every epoch, and the sidecar says which (``"recipe": {"rehearsal": ...}``).
+sidecar records them (``"recipe": {"name": "fine-tune", "train": ...}``).  The orientation fine-tune rehearses:
+each epoch mixes in windows of the shipped cells' own training data (:data:`REHEARSAL`, simulated afresh by
+``fusiond train all``), and the sidecar says which (``"recipe": {"rehearsal": ...}``).
 """
 
 from __future__ import annotations
@@ -72,12 +72,17 @@ RECIPES = {
 #: shipped recipe's when a cell starts from trained weights (the shape and the label kinds stay the recipe's).
 #: Chosen on the held-out windows of the training recordings only (the test split, the last tenth of every
 #: series, scored against the labels; no truth, no unseen session), on 1 and 2.5 min of ``tilt`` recorded
-#: through the daemon: docs/LEARNING.md, "The fine-tune recipe".
+#: through the daemon: docs/LEARNING.md, "The fine-tune recipe"; the orientation refit and rehearsal since on two
+#: validation sessions of their own through the daemon (never the unseen ones): "The second fine-tune search".
 FINE_TUNE = {
     # every training window (stride 1), batches of 64, 60 epochs on the cosine schedule run to its end (patience
     # 60: the best validation epoch's weights are kept): with the shipped values the fine-tune on 1 min made
-    # ~420 Adam steps and its validation loss was still falling
-    "orientation": dict(stride=1, batch=64, epochs=60, lr_schedule="cosine", patience=60),
+    # ~420 Adam steps and its validation loss was still falling.  Since the second search (chosen on validation
+    # sessions of their own, through the daemon): the normalisation refitted (tilt turns 2-4x faster than the
+    # shipped data, and the kept one lost most at high rates) and rehearsal, half as many windows of the shipped
+    # cells' own training data (REHEARSAL) drawn afresh each epoch, at most 12000 (the 5-minute run's time)
+    "orientation": dict(stride=1, batch=64, epochs=60, lr_schedule="cosine", patience=60, init_stats="refit",
+                        rehearsal=0.5, rehearsal_max=12000),
     # the shipped optimiser values, the normalisation refitted to the new recordings (tilt moves 2-5x the
     # shipped features' spread), the shipped weights rescaled to it (fusiond.learn.train.renormalise)
     "position": dict(init_stats="refit"),

@@ -49,6 +49,13 @@ def test_train_all_quick_fine_tunes_exports_and_compares_with_the_shipped_models
     assert ori.train.lr_schedule == recipes.FINE_TUNE["orientation"]["lr_schedule"] == "cosine"
     assert ori.history[-1]["lr"] < ori.train.lr  # the cosine schedule ran, not the shipped constant rate
     assert ori.train.batch == recipes.FINE_TUNE["orientation"]["batch"] != recipes.BATCH
+    # the orientation fine-tune refits the normalisation and rehearses the shipped cells' own data; the sidecar
+    # says which data (recipes.REHEARSAL), the position one has none
+    assert ori.train.init_stats == "refit" and ori.train.rehearsal == recipes.FINE_TUNE["orientation"]["rehearsal"] > 0
+    reh = json.loads((out / "orientation.json").read_text())["recipe"]["rehearsal"]
+    assert reh["seeds"] == list(recipes.REHEARSAL["seeds"]) and reh["windows"] > 0 and reh["split"] == "train"
+    assert "rehearsal" not in json.loads((out / "position.json").read_text())["recipe"]
+    assert "rehearsal 0.5 x" in (out / "orientation.md").read_text()
     assert json.loads((out / "position.json").read_text())["recipe"]["window"]["pos_spline"] == "kalman"
     assert json.loads((out / "comparison.json").read_text())["recipe"] == "fine-tune"
     cmp = json.loads((out / "comparison.json").read_text())["results"]
