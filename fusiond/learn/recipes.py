@@ -30,7 +30,9 @@ The fine-tune recipe (:data:`FINE_TUNE`)
 ----------------------------------------
 ``fusiond train all --from DIR`` starts from trained weights; the optimiser values of
 :data:`FINE_TUNE` then replace the shipped recipe's (``recipe(target, fine_tune=True)``), and the
-sidecar records them (``"recipe": {"name": "fine-tune", "train": ...}``).
+sidecar records them (``"recipe": {"name": "fine-tune", "train": ...}``).  The orientation fine-tune rehearses:
+each epoch mixes in windows of the shipped cells' own training data (:data:`REHEARSAL`, simulated afresh by
+``fusiond train all``), and the sidecar says which (``"recipe": {"rehearsal": ...}``).
 """
 
 from __future__ import annotations
@@ -70,12 +72,17 @@ RECIPES = {
 #: shipped recipe's when a cell starts from trained weights (the shape and the label kinds stay the recipe's).
 #: Chosen on the held-out windows of the training recordings only (the test split, the last tenth of every
 #: series, scored against the labels; no truth, no unseen session), on 1 and 2.5 min of ``tilt`` recorded
-#: through the daemon: docs/LEARNING.md, "The fine-tune recipe".
+#: through the daemon: docs/LEARNING.md, "The fine-tune recipe"; the orientation refit and rehearsal since on two
+#: validation sessions of their own through the daemon (never the unseen ones): "The second fine-tune search".
 FINE_TUNE = {
     # every training window (stride 1), batches of 64, 60 epochs on the cosine schedule run to its end (patience
     # 60: the best validation epoch's weights are kept): with the shipped values the fine-tune on 1 min made
-    # ~420 Adam steps and its validation loss was still falling
-    "orientation": dict(stride=1, batch=64, epochs=60, lr_schedule="cosine", patience=60),
+    # ~420 Adam steps and its validation loss was still falling.  Since the second search (chosen on validation
+    # sessions of their own, through the daemon): the normalisation refitted (tilt turns 2-4x faster than the
+    # shipped data, and the kept one lost most at high rates) and rehearsal, half as many windows of the shipped
+    # cells' own training data (REHEARSAL) drawn afresh each epoch, at most 12000 (the 5-minute run's time)
+    "orientation": dict(stride=1, batch=64, epochs=60, lr_schedule="cosine", patience=60, init_stats="refit",
+                        rehearsal=0.5, rehearsal_max=12000),
     # the shipped optimiser values, the normalisation refitted to the new recordings (tilt moves 2-5x the
     # shipped features' spread), the shipped weights rescaled to it (fusiond.learn.train.renormalise)
     "position": dict(init_stats="refit"),
@@ -84,6 +91,12 @@ FINE_TUNE = {
 #: The shipped models' simulated training data (``tools/train_shipped.py``): seeds, length, styluses, IMU rate.
 SIM = dict(train_seeds=tuple(range(1000, 1006)), eval_seeds=tuple(range(2000, 2005)), duration_s=120.0,
            styluses=2, imu_rate_hz=200)
+
+#: The rehearsal data of a fine-tune (``FINE_TUNE[...]["rehearsal"]``): the first of the shipped models' own simulated
+#: training sessions (:data:`SIM`), simulated afresh by ``fusiond train all --from`` (deterministic for the seeds; ~10 s a
+#: session here), their training split cut with the recipe's windows; ``quick_duration_s``: ``--quick``'s shorter ones.
+REHEARSAL = dict(seeds=SIM["train_seeds"][:2], duration_s=SIM["duration_s"], styluses=SIM["styluses"],
+                 quick_duration_s=20.0)
 
 #: ``--quick`` (tests, smoke runs): the recipe's shape, a few epochs on a few thousand samples.
 QUICK = dict(samples=6000, epochs=2, patience=2, stride=8)
@@ -108,4 +121,4 @@ def recipe(target: str, quick: bool = False, fine_tune: bool = False) -> dict:
 
 
 __all__ = ["M", "HIDDEN", "LR", "BATCH", "SEED", "THREADS", "LR_FINAL", "PATIENCE", "PROTOCOL_PATIENCE",
-           "DMP_LAG", "POS_SPLINE", "RECIPES", "FINE_TUNE", "SIM", "QUICK", "recipe"]
+           "DMP_LAG", "POS_SPLINE", "RECIPES", "FINE_TUNE", "SIM", "REHEARSAL", "QUICK", "recipe"]
