@@ -227,23 +227,35 @@ def _hog(stop) -> None:
 
 
 def _sched_prefix(sched: str | None) -> list[str]:
-    """``chrt`` / ``nice`` prefix of the daemon's command for ``fifo:P``, ``rr:P``, ``nice:N`` or ``none``."""
-    if not sched or sched == "none":
-        return []
-    kind, _, val = sched.partition(":")
+    """``chrt`` / ``nice`` prefix of the daemon's command for ``fifo:P``, ``rr:P``, ``nice:N`` or ``none``.
+
+    Always a policy of its own: this process runs at SCHED_FIFO 20 (:func:`_realtime`), and a child
+    inherits it.  Until session 9 the daemon did (floor and fusiond alike, and the hog configuration
+    whatever ``--sched`` said): a real-time daemon near a whole core was throttled by the kernel for
+    ~50 ms once a second (``sched_rt_runtime_us``), the overloaded runs' oldest poses.
+    """
+    kind, _, val = (sched or "none").partition(":")
+    if kind == "none":
+        return ["chrt", "--other", "0"]  # what a unit without scheduling settings gets
     if kind in ("fifo", "rr"):
         return ["chrt", f"--{kind}", val or "10"]
     if kind == "nice":
-        return ["nice", "-n", val or "-5"]
+        return ["chrt", "--other", "0", "nice", "-n", val or "-5"]
     raise SystemExit(f"--sched: fifo:P, rr:P, nice:N or none, not {sched!r}")
 
 
-def _view_client(url: str, stop, counts: dict) -> None:
-    """A Foxglove WebSocket client (fusiond.foxglove_ws) subscribed to every advertised channel, counting messages."""
+def _view_client(url: str, stop, count) -> None:
+    """A Foxglove WebSocket client (fusiond.foxglove_ws) subscribed to every advertised channel, counting messages
+    (a child process at SCHED_OTHER, nice 0)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # not the parent's SCHED_FIFO
+    except (OSError, AttributeError):
+        pass
     from fusiond.foxglove_ws import messages
 
     for _ in messages(url, until=stop.is_set):
-        counts["messages"] = counts.get("messages", 0) + 1
+        with count.get_lock():
+            count.value += 1
 
 
 def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us: int = 0,
@@ -262,8 +274,9 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
                                   "--log-level", "warning", "--core", core, "--config", cfg_path]
     if foxglove:
         cmd += ["--foxglove", "127.0.0.1:0"]
-    view_counts: dict = {}
-    view_stop = threading.Event()
+    view_count = mp.Value("l", 0)  # messages the Foxglove client received
+    view_stop = mp.Event()
+    viewer = None
     stop_hog = mp.Event()
     hogs = [mp.Process(target=_hog, args=(stop_hog,), daemon=True) for _ in range(os.cpu_count() or 1)] if hog else []
     for h in hogs:
@@ -317,7 +330,9 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
                     raise RuntimeError(f"the live view did not start: {st.get('foxglove_view')}")
                 time.sleep(0.01)
             view_pid = st["foxglove_view"]["pid"]
-            viewer = threading.Thread(target=_view_client, args=(st["foxglove"], view_stop, view_counts), daemon=True)
+            # a process of its own at the normal policy, as the Foxglove app on the lab PC: a thread here would
+            # share this process's SCHED_FIFO (and the receiver's GIL) and outrank the daemon it measures
+            viewer = mp.Process(target=_view_client, args=(st["foxglove"], view_stop, view_count), daemon=True)
             viewer.start()
         # the session is re-timed to start 1 s from now (same datagrams, same spacing)
         base = session.datagrams[0].arrival_us
@@ -348,6 +363,8 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
         stop.set()
         rx.join()
         view_stop.set()
+        if viewer is not None:
+            viewer.join(5)
     finally:
         stop_hog.set()
         for h in hogs:
@@ -367,7 +384,7 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
             m = decode(data)
             sent_us[(m.dev, m.seq)] = int(round((due + dl) * 1e6))
     out = _score(received, session, styluses, shift_us, late, startup_s, cpu, rss_peak, drops, status, sent_us)
-    out["view_messages"] = view_counts.get("messages", 0)
+    out["view_messages"] = view_count.value
     # the view's own process (fusiond.service.foxglove_view): the lab PC pays it too, beside the daemon
     out["view_cpu_pct"] = 100.0 * (sum(view1) - sum(view0)) / span
     out["view_frames"], out["view_dropped"] = view_state.get("frames", 0), view_state.get("dropped", 0)
