@@ -69,14 +69,12 @@ from fusiond.service.recorder import Recorder, _peek
 from fusiond.service.sdnotify import Notifier
 from fusiond.service.stats import LatencyWindow, SourceStats, new_reason_counts
 from fusiond.service.status import STATUS_CLIENT_TIMEOUT_S, Status, overall_state, state_reason  # noqa: F401
-from fusiond.service.view_process import DMP, POS
 
 log = logging.getLogger("fusiond")
 
 
 _time_ns = time.time_ns
 _monotonic = time.monotonic
-_VIEW_KIND = {"pos": POS, "dmp": DMP}  # a fix stream -> its record kind in the live view's feed
 
 
 class Daemon(Publisher, Status, Lifecycle):
@@ -195,7 +193,7 @@ class Daemon(Publisher, Status, Lifecycle):
             return None
         self.sources[stream].add(now)
         if stream != "imu" and self.view is not None:
-            self.view.fix(_VIEW_KIND[stream], msg, data, now)  # the live view keeps it (a store)
+            self.view.fix(stream, msg, data, now)  # the live view keeps it (a store)
         return msg
 
     def _record(self, items: list, raw: dict) -> None:

@@ -38,7 +38,7 @@ import sys
 import time
 
 from fusiond.core.poses import pose_datagram
-from fusiond.service.view_process import DMP, FRAME_MAX, POSE, RECORD, STATUS, TICK
+from fusiond.service.view_process import DMP, FRAME_MAX, POS, POSE, RECORD, STATUS, TICK
 
 log = logging.getLogger("fusiond")
 
@@ -49,6 +49,7 @@ EXIT_WAIT_S = 1.0  # at stop: how long the view may take to exit once its feed i
 STOP_GRACE_S = 0.2  # a view that ended is reported this much later, s (unless the daemon is stopping by then)
 _time_ns = time.time_ns
 _pack = RECORD.pack
+_KIND = {"pos": POS, "dmp": DMP}  # a fix stream -> its record kind in the feed
 _ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # where this fusiond is
 # the view process runs this fusiond (not one in its working directory), whatever started the daemon
 _CHILD_MAIN = ("import sys; r = %r\n"
@@ -127,13 +128,14 @@ class LiveView:
 
     # -- the tick path ----------------------------------------------------------
 
-    def _fix_newest(self, kind: int, msg, data: bytes, now: int) -> None:
+    def _fix_newest(self, stream: str, msg, data: bytes, now: int) -> None:
+        kind = _KIND[stream]
         if kind == DMP or msg.p is not None:  # a nil stereo fix never hides a real one
             self.newest[(msg.dev, kind)] = (kind, data, now)
 
-    def _fix_all(self, kind: int, msg, data: bytes, now: int) -> None:
+    def _fix_all(self, stream: str, msg, data: bytes, now: int) -> None:
         if len(self.fixes) < FIXES_MAX:
-            self.fixes.append((kind, data, now))
+            self.fixes.append((_KIND[stream], data, now))
         else:
             self.counts["fixes_dropped"] += 1
 
