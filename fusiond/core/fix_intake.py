@@ -203,14 +203,13 @@ class FixIntake:
             i += 1
         due = w[:i]
         del w[:i]
-        hold = getattr(self.engine, "hold_fixes", None)  # the filter: one rewind for all the fixes due together
-        if hold is None or self.state == INITIALIZING:
-            for x in due:
-                self._run_work(x)
-            return
-        hold()
+        # the filter: one rewind for all the fixes due together (while initializing no fix reaches it)
+        held = self.state != INITIALIZING and hasattr(self.engine, "hold_fixes")
+        if held:
+            self.engine.hold_fixes()
         try:
             for x in due:
                 self._run_work(x)
         finally:
-            self.engine.release_fixes()
+            if held:
+                self.engine.release_fixes()

@@ -329,10 +329,7 @@ class Timeline:
         old = self.base
         drop = len(self.t) - self.capacity
         self.base = old + drop
-        if drop == 1:
-            del self.t[0], self.dt[0], self.f[0], self.g[0], self.res[0], self.rot[0]
-        else:
-            del self.t[:drop], self.dt[:drop], self.f[:drop], self.g[:drop], self.res[:drop], self.rot[:drop]
+        del self.t[:drop], self.dt[:drop], self.f[:drop], self.g[:drop], self.res[:drop], self.rot[:drop]
         sk = self.snap_k
         if sk and sk[0] < self.base:
             n = bisect.bisect_left(sk, self.base)
