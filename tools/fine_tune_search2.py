@@ -65,7 +65,7 @@ def rehearsal_pool():
         if rc.exists():
             _reh = pickle.loads(rc.read_bytes())
         else:
-            from train_shipped import simulate_training_data
+            from fusiond.learn.train_all import simulate_training_data
             t = time.monotonic()
             paths = simulate_training_data(HERE / "sim", seeds=a.reh_seeds)
             print(f"simulated in {time.monotonic() - t:.0f} s", flush=True); t = time.monotonic()

@@ -1,7 +1,7 @@
 """Write the coverage of the shipped models' training data into their sidecars (``"coverage"``).
 
 The shipped cells trained on simulated sessions (``fusiond.learn.recipes.SIM``: seeds 1000-1005,
-120 s, 2 styluses); this simulates the same sessions (``tools/train_shipped.simulate_training_data``,
+120 s, 2 styluses); this simulates the same sessions (``fusiond.learn.train_all.simulate_training_data``,
 deterministic) and records :func:`fusiond.learn.coverage.coverage_of` of them in
 ``models/orientation.json`` and ``models/position.json`` (the ONNX files and their sha256 are not
 touched), the reference ``fusiond summarize --coverage`` and ``fusiond capture`` compare with.
@@ -29,7 +29,7 @@ def main(argv=None) -> int:
     ap.add_argument("--models", default=str(ROOT / "models"))
     ap.add_argument("--data-dir", default=None, help="keep the simulated sessions here (default: a temporary dir)")
     args = ap.parse_args(argv)
-    from train_shipped import simulate_training_data
+    from fusiond.learn.train_all import simulate_training_data
 
     from fusiond.learn.coverage import coverage_of_paths
 

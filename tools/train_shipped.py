@@ -40,6 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from fusiond.learn import recipes  # noqa: E402  (the recipe's one definition)
+from fusiond.learn.train_all import simulate_training_data  # noqa: E402
 
 TRAIN_SEEDS = recipes.SIM["train_seeds"]  # simulator seeds of the training sessions
 EVAL_SEEDS = recipes.SIM["eval_seeds"]  # never trained on (bench/accuracy.py, tests use 2100+)
@@ -48,26 +49,6 @@ STYLUSES = recipes.SIM["styluses"]
 
 # per target: model shape, window (label kinds), train config (fusiond/learn/recipes.py)
 RECIPES = recipes.RECIPES
-
-
-def simulate_training_data(workdir: Path, seeds=TRAIN_SEEDS, duration_s: float = DURATION_S,
-                           styluses: int = STYLUSES, log=print, imu_rate_hz: int = 200) -> list[Path]:
-    """Write one MCAP recording per seed into ``workdir`` (kept when already there); returns the paths."""
-    from fusiond.recording import write_session
-    from fusiond.sim import SimConfig, simulate
-
-    workdir.mkdir(parents=True, exist_ok=True)
-    paths = []
-    rate = "" if imu_rate_hz == 200 else f"-{imu_rate_hz}Hz"
-    for seed in seeds:
-        p = workdir / f"train-seed{seed}-{duration_s:g}s-{styluses}st{rate}.mcap"
-        if not p.exists():
-            t0 = time.monotonic()
-            write_session(p, simulate(seed=seed, duration_s=duration_s, styluses=styluses,
-                                      config=SimConfig(imu_rate_hz=imu_rate_hz)))
-            log(f"simulated seed {seed}: {p.name} ({time.monotonic() - t0:.1f} s)")
-        paths.append(p)
-    return paths
 
 
 def drawn_parameters(paths) -> list[dict]:

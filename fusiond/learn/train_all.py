@@ -63,23 +63,36 @@ def score(ckpt, test_windows, seed: int = recipes.SEED) -> dict:
     return evaluate(ckpt.build(), data) if len(data) else {"windows": 0}
 
 
-def rehearsal_recordings(workdir, quick: bool = False, log=print) -> list[Path]:
-    """The rehearsal sessions of :data:`fusiond.learn.recipes.REHEARSAL`, simulated into ``workdir``: the first of
-    the shipped models' training sessions, as ``tools/train_shipped.py`` simulates them (``quick``: shorter)."""
+def simulate_training_data(workdir, seeds=recipes.SIM["train_seeds"], duration_s: float = recipes.SIM["duration_s"],
+                           styluses: int = recipes.SIM["styluses"], log=print,
+                           imu_rate_hz: int = recipes.SIM["imu_rate_hz"]) -> list[Path]:
+    """The shipped models' simulated training sessions (:data:`fusiond.learn.recipes.SIM`), one MCAP recording per
+    seed in ``workdir`` (kept when already there); their paths.  ``tools/train_shipped.py`` trains on them, the
+    fine-tune rehearses on the first of them (:func:`rehearsal_recordings`)."""
     from fusiond.recording import write_session
     from fusiond.sim import SimConfig, simulate
 
-    r = recipes.REHEARSAL
-    dur = r["quick_duration_s"] if quick else r["duration_s"]
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
     paths = []
-    for seed in r["seeds"]:
-        p = Path(workdir) / f"rehearsal-seed{seed}-{dur:g}s-{r['styluses']}st.mcap"
-        t0 = time.monotonic()
-        write_session(p, simulate(seed=seed, duration_s=dur, styluses=r["styluses"],
-                                  config=SimConfig(imu_rate_hz=recipes.SIM["imu_rate_hz"])))
-        log(f"rehearsal: simulated seed {seed} ({dur:g} s, {r['styluses']} styluses) in {time.monotonic() - t0:.1f} s")
+    rate = "" if imu_rate_hz == 200 else f"-{imu_rate_hz}Hz"
+    for seed in seeds:
+        p = workdir / f"train-seed{seed}-{duration_s:g}s-{styluses}st{rate}.mcap"
+        if not p.exists():
+            t0 = time.monotonic()
+            write_session(p, simulate(seed=seed, duration_s=duration_s, styluses=styluses,
+                                      config=SimConfig(imu_rate_hz=imu_rate_hz)))
+            log(f"simulated seed {seed}: {p.name} ({time.monotonic() - t0:.1f} s)")
         paths.append(p)
     return paths
+
+
+def rehearsal_recordings(workdir, quick: bool = False, log=print) -> list[Path]:
+    """The rehearsal sessions of :data:`fusiond.learn.recipes.REHEARSAL`, simulated into ``workdir``: the first of
+    the shipped models' training sessions (``quick``: shorter)."""
+    r = recipes.REHEARSAL
+    return simulate_training_data(workdir, r["seeds"], r["quick_duration_s"] if quick else r["duration_s"],
+                                  r["styluses"], log=log)
 
 
 def _shipped_checkpoint(shipped_dir: Path, kind: str, mcfg):
