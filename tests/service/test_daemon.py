@@ -464,44 +464,22 @@ def test_status_socket_in_a_missing_directory_is_refused_naming_it_and_nothing_i
     assert (kind == "missing") == (not parent.exists())
 
 
-def test_the_core_is_warmed_up_once_after_start_up_off_the_first_datagrams_path(tmp_path, run, svc):
+@pytest.mark.parametrize("devs, warmed", [([], 1), ([0], 0)], ids=["no stylus yet", "a stylus seen"])
+def test_the_core_is_warmed_up_once_after_start_up_unless_a_stylus_was_seen(tmp_path, run, svc, devs, warmed):
     class WarmFusion(svc.FakeFusion):
-        warmed = 0
-        devs: list = []
-
         def warm_up(self):
             self.warmed += 1
             return 7
 
     async def body():
         fusion = WarmFusion()
+        fusion.warmed, fusion.devs = 0, devs  # devs: a stylus's datagram came before the warm-up was due
         d = await svc.start_daemon(svc.loopback_config(tmp_path), fusion=fusion)
         try:
             assert fusion.warmed == 0  # not in start-up: the status socket answers first
-            await svc.settle(d, lambda: fusion.warmed == 1)
-            await asyncio.sleep(0.2)
-            assert fusion.warmed == 1 and fusion.seen == []  # once, and no datagram reached the core
-        finally:
-            await d.shutdown()
-
-    run(body())
-
-
-def test_no_warm_up_once_a_stylus_has_been_seen(tmp_path, run, svc):
-    class SeenFusion(svc.FakeFusion):
-        warmed = 0
-        devs = [0]  # a stylus's datagram came before the warm-up was due
-
-        def warm_up(self):
-            self.warmed += 1
-            return 0
-
-    async def body():
-        fusion = SeenFusion()
-        d = await svc.start_daemon(svc.loopback_config(tmp_path), fusion=fusion)
-        try:
-            await asyncio.sleep(0.3)
-            assert fusion.warmed == 0
+            await svc.settle(d, lambda: d._warm_handle is None)  # the warm-up's turn came
+            await asyncio.sleep(0.1)
+            assert fusion.warmed == warmed and fusion.seen == []  # once at most, and no datagram reached the core
         finally:
             await d.shutdown()
 
