@@ -8,7 +8,8 @@ filter needs no models, the cascade the shipped ones) through the daemon's own p
 :class:`fusiond.core.driver.Driver` (the datagram's bytes decoded, classified and ingested, then
 ``settle``), twice: as fast as possible, and paced at the datagrams' arrival times (sleeping in
 between, as the daemon does), and prints the median and p99 of decode + ingest per stream and of the
-``settle`` calls that had deferred work to do.
+``settle`` calls that had deferred work to do; and the IMU datagram's p99 in this thread's CPU time (what
+the tick costs without the machine's other load), with the filter's rewinds and the ticks they ran again.
 
 Usage::
 
@@ -46,7 +47,8 @@ def run(items, cells, paced: bool) -> dict:
     driver = Driver(fusion)
     times = {s: [] for s in STREAMS}
     times["settle (with work)"] = []
-    clock = time.perf_counter_ns
+    cpu = []  # per IMU datagram: decode + ingest in this thread's CPU time, us (the machine's other load left out)
+    clock, tclock = time.perf_counter_ns, time.thread_time_ns
     t_start = time.perf_counter()
     first = items[0][2]
     for stream, data, arrival in items:
@@ -54,11 +56,13 @@ def run(items, cells, paced: bool) -> dict:
             lag = (arrival - first) / 1e6 - (time.perf_counter() - t_start)
             if lag > 0:
                 time.sleep(lag)
-        t0 = clock()
+        c0, t0 = tclock(), clock()
         msg = driver.admit(data)
         if msg is not None:
             driver.ingest([(msg, arrival)])
         t1 = clock()
+        if stream == "imu":
+            cpu.append((tclock() - c0) / 1e3)
         work = any(tr.work for tr in (fusion.tracker(d) for d in fusion.devs))
         driver.settle()
         t2 = clock()
@@ -68,6 +72,10 @@ def run(items, cells, paced: bool) -> dict:
     refused = {k: v for k, v in driver.rejected.items() if v}
     if refused:  # a simulated session should decode whole; say so rather than time a shorter run
         print(f"  (the driver refused datagrams: {refused})")
+    times["imu CPU"] = cpu
+    # the filter's rewinds (the deferred fix work): how many, and the ticks they ran again
+    tls = [tr.engine.tl.counts for tr in (fusion.tracker(d) for d in fusion.devs) if hasattr(tr.engine, "tl")]
+    times["rewinds"] = (sum(c["rewinds"] for c in tls), sum(c["rewound_ticks"] for c in tls)) if tls else None
     return times
 
 
@@ -94,6 +102,7 @@ def main(argv=None) -> int:
         times = run(items, cells, paced)
         print("paced at arrival times (sleeping between datagrams):" if paced else "back to back:")
         total = 0.0
+        cpu, rewinds = times.pop("imu CPU"), times.pop("rewinds")
         for k, v in times.items():
             if v:
                 v = np.asarray(v)
@@ -103,6 +112,11 @@ def main(argv=None) -> int:
         # the core's share of one core over the session: what it adds to the daemon's CPU
         print(f"  core total {total / 1e3:.0f} ms over a {args.duration:g} s session: {100 * total / 1e6 / args.duration:.1f} % "
               "of one core")
+        c = np.asarray(cpu)
+        print(f"  imu, this thread's CPU time: median {np.median(c):6.0f} us  p99 {np.percentile(c, 99):6.0f} us  "
+              f"(total {c.sum() / 1e3:.0f} ms)")
+        if rewinds:
+            print(f"  rewinds {rewinds[0]}, ticks run again {rewinds[1]}")
     return 0
 
 
