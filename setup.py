@@ -1,6 +1,7 @@
-"""Build of the one compiled module, ``fusiond.core._ekf`` (the estimator's hot loops).
+"""Build of the compiled modules: ``fusiond.core._ekf`` (the estimator's hot loops) and
+``fusiond.core._envelope`` (the clock aligner's envelope fit).
 
-Everything else is in pyproject.toml.  The extension is optional: without a C
+Everything else is in pyproject.toml.  The extensions are optional: without a C
 compiler the install still succeeds and the estimator runs its pure-Python
 reference path (slower; ``fusiond status`` and the daemon's start-up log say so).
 """
@@ -8,4 +9,7 @@ reference path (slower; ``fusiond status`` and the daemon's start-up log say so)
 from setuptools import Extension, setup
 
 setup(ext_modules=[Extension("fusiond.core._ekf", ["fusiond/core/_ekf.c"], optional=True,
-                             extra_compile_args=["-O2", "-std=c99", "-Wall", "-Wextra"])])
+                             extra_compile_args=["-O2", "-std=c99", "-Wall", "-Wextra"]),
+                   # bit-identical to the Python it replaces: no fused multiply-add (fusiond/core/_envelope.c)
+                   Extension("fusiond.core._envelope", ["fusiond/core/_envelope.c"], optional=True,
+                             extra_compile_args=["-O2", "-std=gnu11", "-Wall", "-Wextra", "-ffp-contract=off"])])

@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import os
 from dataclasses import asdict, dataclass, field
 
 from fusiond.validate import check, check_fields, integer, number, require
@@ -157,6 +158,23 @@ def envelope_line(
                 slope = max_slope if s > 0 else -max_slope
     d_a = min(d - slope * (t - t_a) for t, d in zip(ts, ds))  # line through the lowest point
     return t_a, d_a, slope
+
+
+try:  # the same fit compiled (fusiond/core/_envelope.c), bit-identical; optional like the estimator's kernel
+    from fusiond.core._envelope import envelope_line as _envelope_c
+except ImportError:  # not built: the Python above
+    _envelope_c = None
+if os.environ.get("FUSIOND_PURE_PYTHON"):
+    _envelope_c = None
+
+
+def _refit(ts: list, ds: list, prior_slope: float, max_slope: float, min_span: float) -> tuple[float, float, float]:
+    """:func:`envelope_line` of the aligner's integer points: compiled when built (None: inputs it cannot take)."""
+    if _envelope_c is not None:
+        r = _envelope_c(ts, ds, prior_slope, max_slope, min_span)
+        if r is not None:
+            return r
+    return envelope_line(ts, ds, prior_slope, max_slope, min_span)
 
 
 # ----------------------------------------------------------------------------
@@ -391,6 +409,6 @@ class ClockAligner:
                 self._bd.insert(j, d)
                 refit = True
         if refit:
-            self._t_a, self._d_a, self._slope = envelope_line(
+            self._t_a, self._d_a, self._slope = _refit(
                 self._bt, self._bd, self._slope, self._max_slope, self._drift_span
             )

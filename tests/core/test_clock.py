@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from fusiond.core import clock
 from fusiond.core.clock import ClockAligner, ClockConfig
 from fusiond.core.clock_fit import fit_clock
 
@@ -225,3 +226,37 @@ def test_realign_maps_a_restarted_clock_at_once_and_keeps_the_drift():
     assert abs(al.to_local(s_new + 5000) - (t_new + 5000 + MIN_DELAY)) < 200  # mapped at once, not after a run
     assert al.resets == 1 and al.drift_ppm == drift
     assert abs(al.residual_us(s_new + 5000, t_new + 5000 + MIN_DELAY + 60)) < 100
+
+
+# ---------------------------------------------------------------------------
+# the compiled envelope fit (fusiond/core/_envelope.c) against the Python reference
+
+
+def _envelope_points(rng, n: int, spread_us: int, slope: float, jitter_us: int, base: int = 0):
+    ts = sorted(int(x) for x in rng.choice(spread_us, size=n, replace=False)) if n else []
+    ds = [base + int(round(slope * t)) + int(rng.integers(0, jitter_us + 1)) for t in ts]
+    return [base + t for t in ts], ds
+
+
+@pytest.mark.skipif(clock._envelope_c is None, reason="the compiled envelope fit is not built")
+@pytest.mark.parametrize("seed", range(12))
+def test_compiled_envelope_fit_is_bit_identical_to_the_python(seed):
+    rng = np.random.default_rng(seed)
+    for n in (1, 2, 3, 5, 40, 41, 200):
+        for slope in (0.0, 3e-5, -4e-5, 5e-3):  # the last beyond max_slope: clipped
+            ts, ds = _envelope_points(rng, n, 4_000_000, slope, 500, base=int(rng.integers(-10**12, 10**12)))
+            for prior, min_span in ((0.0, 1e6), (1e-5, 0.0), (2e-5, 1e12)):  # hull, hull from any span, prior slope
+                want = clock.envelope_line(ts, ds, prior, 2e-3, min_span)
+                got = clock._envelope_c(ts, ds, prior, 2e-3, min_span)
+                assert got == want, (n, slope, prior, min_span)
+                assert [type(x) for x in got] == [float, float, float]
+
+
+@pytest.mark.skipif(clock._envelope_c is None, reason="the compiled envelope fit is not built")
+def test_compiled_envelope_fit_declines_what_it_cannot_take_exactly_and_the_python_answers():
+    big = 2 ** 60  # beyond 2^53: not exact as a double; the Python's integers are
+    ts, ds = [0, 1_000_000, 2_000_000], [big, big + 10, big + 30]
+    assert clock._envelope_c(ts, ds, 0.0, 2e-3, 1e6) is None
+    assert clock._envelope_c([0.0, 1e6], [1.0, 2.0], 0.0, 2e-3, 1e6) is None  # floats: not the aligner's points
+    assert clock._envelope_c([], [], 0.0, 2e-3, 1e6) is None
+    assert clock._refit(ts, ds, 0.0, 2e-3, 1e6) == clock.envelope_line(ts, ds, 0.0, 2e-3, 1e6)
