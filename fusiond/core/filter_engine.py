@@ -283,7 +283,7 @@ class FilterEngine:
         r = self.tl.file(k, t_tick, seq, value, 0.5 * host.period)
         if r == TOO_OLD:
             host.counts["fix_too_old"] += 1
-        elif r in (APPLIED, REJECTED):  # filed at a past tick: the ticks since were run again
+        elif r in (APPLIED, REJECTED) and not self.tl.last_direct:  # filed at a past tick: the ticks since run again
             host.counts["rewinds_pos" if kind == 0 else "rewinds_ori"] += 1
 
     def status(self) -> dict:

@@ -78,12 +78,15 @@ class Timeline:
     counts : dict
         ``applied_pos``, ``applied_ori``, ``gated_pos``, ``gated_ori`` (fixes whose first
         application was outside the gate), ``too_old``, ``rewinds``, ``rewound_ticks``,
-        ``gate_resets``.
+        ``gate_resets``, ``at_newest`` (fixes filed at the newest tick and applied there
+        without a rewind).
     """
 
     __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "res", "rot", "base", "snap_k", "snap_v", "fixes",
-                 "pending", "t_cov", "counts", "_state", "applied_since", "rejects", "ori_at_newest", "_held")
+                 "pending", "t_cov", "counts", "_state", "applied_since", "rejects", "ori_at_newest", "_held",
+                 "last_direct")
     span_rewinds = True  # a rewind runs the mean-only ticks between covariance steps as spans (False: tick by tick)
+    extend_newest = True  # a fix filed last at the newest tick is applied there (False: by a rewind, the reference)
 
     def __init__(self, est: Estimator, capacity: int, cov_step_us: int, ori_at_newest: bool = False) -> None:
         self.est = est
@@ -106,11 +109,12 @@ class Timeline:
         self.rejects = [0, 0]  # consecutive gated-out fixes per kind
         self.applied_since = [0, 0]  # fixes applied since the caller last took the flags (pos, ori)
         self.counts = dict.fromkeys(("applied_pos", "applied_ori", "gated_pos", "gated_ori", "too_old",
-                                     "rewinds", "rewound_ticks", "gate_resets"), 0)
+                                     "rewinds", "rewound_ticks", "gate_resets", "at_newest"), 0)
         # (kind, seq) filed and still in the history -> _NEW (not applied yet), _TAKEN (accepted once:
         # counted and flagged), _GATED (its latest application was gated out)
         self._state: dict = {}
         self._held: int | None = None  # between hold() and release(): the earliest snapshot a filed fix needs (-1: none yet)
+        self.last_direct = False  # the last fix file() applied went on at the newest tick, without a rewind
 
     # ------------------------------------------------------------------
 
@@ -184,8 +188,13 @@ class Timeline:
         if self._held is not None:  # held: one rewind for every fix filed until release()
             if self._held < 0 or s < self._held:
                 self._held = s
+            self.last_direct = False
             return APPLIED
-        self._rewind(s)
+        if k == len(ts) - 1 and lst[-1] is item and self.extend_newest:
+            self._extend_newest(item)  # at the newest tick, after its other fixes: nothing to run again
+        else:
+            self.last_direct = False
+            self._rewind(s)
         return REJECTED if self._state[key] == _GATED else APPLIED
 
     def hold(self) -> None:
@@ -239,6 +248,31 @@ class Timeline:
                     break
             self._run(i)
             i += 1
+
+    def _extend_newest(self, item) -> None:
+        """Apply a fix filed at the newest tick, last in that tick's order, without a rewind.
+
+        What the rewind would compute, exactly, for a fraction of its work: the newest tick's
+        state is its snapshot's when it made a covariance step (nothing changes the estimator
+        between ticks), or the newest snapshot's propagated by mean-only steps when it did not;
+        re-running it would repeat those steps and its earlier fixes unchanged, then make the
+        covariance step (``T = t - t_cov``), apply this fix and snapshot.  So: the step when the
+        tick had none, the fix, and the tick's snapshot (replaced when it had one).
+        """
+        self.last_direct = True
+        self.counts["at_newest"] += 1
+        i = self.newest
+        j = i - self.base
+        t = self.t[j]
+        est = self.est
+        if self.snap_k[-1] == i:  # it made its step: the state is this snapshot's, which is replaced
+            del self.snap_k[-1], self.snap_v[-1]
+        else:
+            est.propagate_cov((t - self.t_cov) * 1e-6)
+            self.t_cov = t
+        self._apply(item, t, j)
+        self.snap_k.append(i)
+        self.snap_v.append((est.snapshot(), t, (self.rejects[0], self.rejects[1])))
 
     def _run(self, i: int, correct=None) -> None:
         est = self.est

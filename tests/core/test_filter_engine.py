@@ -264,3 +264,26 @@ def test_dmp_work_is_due_at_the_next_multiple_of_the_batch():
     fusion.ingest(Imu(0, 7, t + 35_000, (0.0, 0.0, 9.8), (0.0, 0.0, 0.0)), t + 35_300)
     fusion.settle()
     assert tr.counts["dmp_packets"] == 1 and tr.work == []
+
+
+@pytest.mark.parametrize("rewind_dmp", [False, True])
+def test_a_fix_at_the_newest_tick_is_applied_there_with_the_poses_of_a_rewind(monkeypatch, rewind_dmp):
+    from fusiond.core.timeline import Timeline
+
+    items = _items(simulate(2240, 4.0))
+    cfg = dataclasses.replace(FusionConfig(), rewind_dmp=rewind_dmp)
+    fusion, direct = _run(items, cfg)
+    tl = fusion.tracker(0).engine.tl
+    monkeypatch.setattr(Timeline, "extend_newest", False)  # the reference: every fix in the past by a rewind
+    ref_fusion, ref = _run(items, cfg)
+    assert direct == ref and len(ref) > 700  # every field of every pose
+    ref_tl = ref_fusion.tracker(0).engine.tl
+    assert ref_tl.counts["at_newest"] == 0
+    if rewind_dmp:
+        return
+    # the DMP fixes, filed at the newest tick (bridged back by the gyro), no longer re-run any tick
+    dmp = fusion.tracker(0).counts["dmp_packets"]
+    assert tl.counts["at_newest"] > 0.8 * dmp  # the rest: while initializing, or due together with a stereo fix
+    assert tl.counts["rewinds"] + tl.counts["at_newest"] == ref_tl.counts["rewinds"]
+    assert tl.counts["rewound_ticks"] < 0.5 * ref_tl.counts["rewound_ticks"]
+    assert fusion.tracker(0).counts["rewinds_ori"] < 0.2 * dmp
