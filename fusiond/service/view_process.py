@@ -26,8 +26,10 @@ it exits 1).  It polls the feed (:func:`drain`: a view blocked on it would make 
 wake it, paid on the daemon's tick path).  It exits when the feed ends (the daemon stopped, or died:
 the kernel closes its end), on SIGTERM, and ignores SIGINT (a terminal's Ctrl-C reaches the daemon,
 which then closes the feed).
-It runs at a lower priority than the daemon (``SCHED_OTHER``, nice :data:`NICE`): when the machine
-is short of CPU the view lags, not the tick path.
+It runs below the daemon (:func:`_lower_priority`): ``SCHED_IDLE`` where the kernel allows it, else
+``SCHED_OTHER`` at nice :data:`NICE`.  When the machine is short of CPU the view lags (its frames
+wait in the feed, then drop, counted), not the tick path; on a machine whose every core is kept
+busy by normal-priority work, a ``SCHED_IDLE`` view gets next to nothing.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ import time
 TICK, POSE, POS, DMP, STATUS = 0, 1, 2, 3, 4
 RECORD = struct.Struct("<BqI")  # kind, t_us, payload length
 FRAME_MAX = 1 << 17  # the largest frame the daemon sends, bytes (below the feed's send buffer)
-NICE = 10  # the view process's niceness (the daemon's tick path first)
+NICE = 10  # the view process's niceness where SCHED_IDLE is refused (the daemon's tick path first)
 POLLS_PER_FRAME = 2  # the view polls its feed this many times a view period (drain)
 SCENE_HZ = 10.0  # the scene's rate at most, Hz (every view tick below it)
 
@@ -185,13 +187,36 @@ def import_sdk():
     return foxglove, FoxgloveLog
 
 
-def _lower_priority() -> None:
+def _lower_priority() -> str:
+    """Put this process below the daemon, before it starts any thread (the SDK's threads inherit it).
+
+    ``SCHED_IDLE`` where the kernel allows it (Linux lets any process lower itself to it): the fair
+    scheduler runs the view only on time no other task wants, a waking daemon preempts it at once,
+    and a core running only the view counts as idle when the kernel places a waking task.  Else
+    ``SCHED_OTHER`` at nice :data:`NICE` (or the daemon's own nice, if higher), which only weights the
+    view at ~1/9 of a nice-0 task.  The nice level is raised in both cases (it shows in ``ps``).
+    A daemon under ``chrt`` never passes its real-time policy on to the view.
+
+    Returns
+    -------
+    str
+        ``"SCHED_IDLE"``, or ``"SCHED_OTHER nice N"``, or ``"unchanged"`` when the kernel refused both.
+    """
     try:
-        if os.sched_getscheduler(0) != os.SCHED_OTHER:  # a daemon under chrt: the view does not share its policy
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         os.setpriority(os.PRIO_PROCESS, 0, max(NICE, os.getpriority(os.PRIO_PROCESS, 0)))
     except (OSError, AttributeError):
         pass
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        return "SCHED_IDLE"
+    except (OSError, AttributeError):
+        pass
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:  # a daemon under chrt: the view does not share its policy
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        return f"SCHED_OTHER nice {os.getpriority(os.PRIO_PROCESS, 0)}"
+    except (OSError, AttributeError):
+        return "unchanged"
 
 
 def _report(sock: socket.socket, **doc) -> None:
@@ -245,7 +270,7 @@ def main(argv=None) -> int:
     logging.basicConfig(level=str(cfg.get("log_level", "info")).upper(), stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _lower_priority()
+    log.debug("live view: its process runs at %s", _lower_priority())
     sock = socket.socket(fileno=args.fd)
     sock.setblocking(True)
     try:

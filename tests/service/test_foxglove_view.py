@@ -298,6 +298,36 @@ def test_the_view_process_never_imports_torch():
     assert "torch" not in out.stdout
 
 
+_PRIORITY = ("import os, sys\n"
+             "from fusiond.service import view_process\n"
+             "if sys.argv[1] == 'refused':\n"
+             "    real = os.sched_setscheduler\n"
+             "    def refuse(pid, policy, param):\n"
+             "        if policy == os.SCHED_IDLE:\n"
+             "            raise PermissionError(1, 'not here')\n"
+             "        return real(pid, policy, param)\n"
+             "    os.sched_setscheduler = refuse\n"
+             "print(view_process._lower_priority(), os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0))")
+
+
+@pytest.mark.parametrize("sched_idle", ["allowed", "refused"])
+def test_the_view_process_lowers_itself_to_sched_idle_or_else_to_nice_10_never_keeping_a_realtime_policy(sched_idle):
+    import os
+
+    # started as a real-time daemon's child would be (chrt --fifo): the view must not inherit that policy
+    out = subprocess.run(["chrt", "--fifo", "1", sys.executable, "-c", _PRIORITY, sched_idle], capture_output=True,
+                         text=True, timeout=60)
+    if out.returncode and "chrt" in out.stderr:
+        pytest.skip(f"chrt --fifo not permitted here: {out.stderr.strip()}")
+    assert out.returncode == 0, out.stderr
+    *said, policy, nice = out.stdout.split()
+    if sched_idle == "allowed":
+        assert said == ["SCHED_IDLE"] and int(policy) == os.SCHED_IDLE
+    else:
+        assert said == ["SCHED_OTHER", "nice", "10"] and int(policy) == os.SCHED_OTHER
+    assert int(nice) >= 10  # raised either way
+
+
 def _proc_gone(pid: int) -> bool:
     """``pid`` exited (gone, or a zombie nobody reaped yet)."""
     try:
@@ -322,6 +352,22 @@ def test_view_process_exits_when_the_daemon_dies(tmp_path):
         proc.kill()  # SIGKILL: no shutdown, the kernel closes the daemon's end of the feed
         proc.wait()
         wait_for(lambda: _proc_gone(pid), 30, "the view process to exit")
+    finally:
+        stop_all(proc)
+
+
+def test_the_view_process_and_its_server_threads_run_at_sched_idle(tmp_path):
+    import os
+
+    path = str(tmp_path / "s.sock")
+    proc, _ = start_daemon(["--foxglove", "127.0.0.1:0"], path, tmp_path, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL)
+    try:
+        pid = _serving(path)["foxglove_view"]["pid"]
+        threads = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+        assert len(threads) > 1  # the SDK's server threads, started after the process lowered itself
+        assert {os.sched_getscheduler(t) for t in threads} == {os.SCHED_IDLE}
+        assert os.sched_getscheduler(proc.pid) == os.SCHED_OTHER  # the daemon keeps its own
     finally:
         stop_all(proc)
 
