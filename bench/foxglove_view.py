@@ -6,7 +6,8 @@ The view runs in a process of its own (``fusiond.service.foxglove_view`` feeds `
 
 1. The tick path: ``Daemon.publish`` (one pose) and ``Daemon._admit`` (one DMP datagram) with the view's hooks
    (a store, a comparison) over the same calls with the view off, ns (medians of repeats); and one frame as the
-   daemon forwards it once a view period (a pose encoded, the newest fixes, one ``send``), us of this thread's CPU.
+   daemon forwards it once a view period (a pose, the newest fixes, one ``send``), us of this thread's CPU: with the
+   pose encoded in the frame (nobody subscribed) and with the bytes published to a subscriber reused.
 2. The view's process: one frame logged to the Foxglove SDK (decode, the SDK's message classes, one client
    subscribed in another process), us of this thread's CPU (medians).
 3. The processes' CPU, % of one core: a child process stands for the daemon (a real ``Daemon``, not started: its own
@@ -147,8 +148,8 @@ def _per_call_ns(fn, n, *a) -> float:
 
 
 def _tick_path(repeats: int) -> None:
+    from fusiond.core.poses import pose_datagram
     from fusiond.service.foxglove_view import LiveView
-    from fusiond.service.view_process import DMP
 
     n = 100_000
     d, vcfg = _daemon(20.0)
@@ -166,26 +167,30 @@ def _tick_path(repeats: int) -> None:
         p_on, a_on = _per_call_ns(d.publish, n, poses), _per_call_ns(d._admit, n, dmp, ADDR, T0_US)
         pub.append(p_on - p_off)
         adm.append(a_on - a_off)
-    fwd = []
     msg = d._decode(dmp)
+    published = pose_datagram(poses[0], 1, 100)
+    fwd: dict = {None: [], published: []}
     for _ in range(repeats):
-        t = time.thread_time()
-        for i in range(2000):
-            view.latest[0] = poses[0]
-            view.fix(DMP, msg, dmp, T0_US)
-            view.forward(T0_US)
-            if i % 100 == 99:
-                while True:  # keep the feed from filling (the view's process reads it)
-                    try:
-                        theirs.recv(1 << 17, socket.MSG_DONTWAIT)
-                    except BlockingIOError:
-                        break
-        fwd.append((time.thread_time() - t) / 2000 * 1e6)
+        for data, us in fwd.items():  # the pose encoded in the frame (nobody subscribed), or its published bytes
+            t = time.thread_time()
+            for i in range(2000):
+                view.latest[0] = (poses[0], data)
+                view.fix("dmp", msg, dmp, T0_US)
+                view.forward(T0_US)
+                if i % 100 == 99:
+                    while True:  # keep the feed from filling (the view's process reads it)
+                        try:
+                            theirs.recv(1 << 17, socket.MSG_DONTWAIT)
+                        except BlockingIOError:
+                            break
+            us.append((time.thread_time() - t) / 2000 * 1e6)
     ours.close()
     theirs.close()
+    enc, reused = (statistics.median(v) for v in fwd.values())
     print(f"1. tick path, the view's hooks: publish +{statistics.median(pub):.0f} ns per call (one pose), _admit "
           f"+{statistics.median(adm):.0f} ns per DMP datagram (medians of {repeats} x {n}); one frame forwarded (a pose, "
-          f"a fix, one send) {statistics.median(fwd):.1f} us of this thread's CPU, once a view period")
+          f"a fix, one send) {enc:.1f} us of this thread's CPU with the pose encoded in it (nobody subscribed), "
+          f"{reused:.1f} us with its published bytes reused (a subscriber), once a view period")
 
 
 def _view_process_frames(repeats: int) -> None:

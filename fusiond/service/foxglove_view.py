@@ -4,15 +4,17 @@ The Foxglove SDK, its server threads and the building of every message live in t
 (:mod:`fusiond.service.view_process`); the daemon only feeds it, over a connected ``AF_UNIX``
 ``SOCK_SEQPACKET`` socket pair, non-blocking on the daemon's side.  What the daemon pays:
 
-- per published pose, a dictionary store (each stylus's newest :class:`PoseEstimate`), done in
-  :meth:`fusiond.service.publisher.Publisher.publish`, and one comparison;
+- per published pose, a dictionary store (each stylus's newest :class:`PoseEstimate` and the
+  ``pose`` datagram its subscribers got), done in :meth:`fusiond.service.publisher.Publisher.publish`,
+  and one comparison;
 - per stereo fix / DMP orientation, a dictionary store of its datagram as received and its
   arrival (``[foxglove] fixes = "all"``: a list append), in ``Daemon._admit``;
 - once a view period (``[foxglove] view_hz``, 20 Hz by default), after the publish that finds it
-  due (its poses are out, their latency counted): each stylus's newest pose encoded as its ``pose``
-  wire datagram, the kept fixes, all in one frame (:mod:`fusiond.service.view_process`), one
-  ``send``: ~15 us hot, 80-100 us of CPU as it runs there, cold, on the loaded lab VM (~2 ms a
-  second at 20 Hz);
+  due (its poses are out, their latency counted): each stylus's newest pose as its ``pose`` wire
+  datagram (the bytes published, reused; encoded there only when it went to nobody), the kept
+  fixes, all in one frame (:mod:`fusiond.service.view_process`), one ``send``: ~15 us hot,
+  80-100 us of CPU as it runs there, cold, on the loaded lab VM (~2 ms a second at 20 Hz; measured
+  with the pose encoded in the frame);
 - once a second (a timer of its own, never in a tick's wake): the status document as JSON, with
   the fixes kept while no pose flows.
 
@@ -93,7 +95,9 @@ class LiveView:
                           "workspace_mm": [list(lim.workspace_min), list(lim.workspace_max)],
                           "cameras_mm": [list(c) for c in cameras],
                           "log_level": logging.getLevelName(logging.getLogger("fusiond").getEffectiveLevel())}
-        self.latest: dict = {}  # dev -> newest PoseEstimate (Publisher.publish writes it)
+        # dev -> (newest PoseEstimate, the pose datagram published for it, or None when none was encoded: nobody
+        # subscribed, nothing recorded); Publisher.publish writes it
+        self.latest: dict = {}
         self.newest: dict = {}  # (dev, kind) -> (kind, datagram, arrival_us): fixes = "newest"
         self.fixes: list = []  # (kind, datagram, arrival_us): fixes = "all"
         self.fix = self._fix_all if self.all_fixes else self._fix_newest  # Daemon._admit calls it per fix
@@ -151,7 +155,9 @@ class LiveView:
         """Send one frame: a view tick, the kept fixes and each stylus's newest pose.
 
         ``publish`` calls it when the pose that arrived at ``arrival_us`` (us) finds a frame due; the
-        next is due a view period after that arrival.
+        next is due a view period after that arrival.  A pose's record is the datagram published for it
+        (its ``lat``: arrival -> send, us), or, when it went to nobody, encoded here (``lat``: arrival ->
+        this handover, us); the view's process does not show ``lat``.
         """
         now = _time_ns() // 1000
         self.due_us = arrival_us + self.period_us
@@ -167,8 +173,9 @@ class LiveView:
             latest = self.latest
             if latest:
                 seqs = self.daemon._pose_seq
-                for pe in latest.values():
-                    data = pose_datagram(pe, (seqs.get(pe.dev, 1) - 1) & 0xFFFFFFFF, now - pe.arrival_us)
+                for pe, data in latest.values():
+                    if data is None:  # not published to anyone: encoded here, its lat the handover's
+                        data = pose_datagram(pe, (seqs.get(pe.dev, 1) - 1) & 0xFFFFFFFF, now - pe.arrival_us)
                     parts.append(_pack(POSE, now, len(data)))
                     parts.append(data)
                 latest.clear()

@@ -72,6 +72,8 @@ class Publisher:
         leases.expire(_time_ns() // 1000)  # O(1) until the earliest lease is due
         rec = self.recorder
         seqs = self._pose_seq
+        view = self.view
+        latest = None if view is None else view.latest  # the live view's: dev -> (newest pose, its datagram or None)
         for pe in poses:
             dev = pe.dev
             seq = seqs.get(dev, 0)
@@ -81,6 +83,8 @@ class Publisher:
             static = self._static_targets(dev)
             if not targets and not static and rec is None:
                 self.latency.add(_time_ns() // 1000 - pe.arrival_us)
+                if latest is not None:
+                    latest[dev] = (pe, None)  # nothing encoded: the view's frame encodes it, if still the newest
                 continue
             sent_us = _time_ns() // 1000
             data = pose_datagram(pe, seq, sent_us - pe.arrival_us)  # lat = send time - arrival, us
@@ -95,13 +99,11 @@ class Publisher:
             if rec is not None:
                 rec.add(("pose", data, sent_us, pe.ts_us))
             self.latency.add(_time_ns() // 1000 - pe.arrival_us)  # tick latency: arrival -> sent, us
-        view = self.view
-        if view is not None and poses:
-            # the live view (fusiond.service.foxglove_view): each stylus's newest pose kept, forwarded to the
-            # view's process once a view period, after these poses are out and their latency counted
-            latest = view.latest
-            for pe in poses:
-                latest[pe.dev] = pe
+            if latest is not None:
+                latest[dev] = (pe, data)  # the view's frame reuses these bytes rather than encoding the pose again
+        if latest is not None and poses:
+            # the live view (fusiond.service.foxglove_view): each stylus's newest pose kept (above), forwarded to
+            # the view's process once a view period, after these poses are out and their latency counted
             a = poses[-1].arrival_us
             due = view.due_us
             if a >= due or due - a > view.period_us:  # due (or the clock stepped back)

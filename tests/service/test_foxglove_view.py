@@ -190,6 +190,25 @@ def test_the_tick_path_forwards_only_at_the_view_rate(tmp_path, svc):
     theirs.close()
 
 
+def test_a_published_pose_reaches_the_view_as_the_bytes_published_without_encoding_it_again(tmp_path, svc,
+                                                                                            monkeypatch):
+    from fusiond.protocol.codec import decode
+    from fusiond.service import foxglove_view
+    from fusiond.service.view_process import POSE
+
+    d, view, theirs = _daemon_with_view(tmp_path, svc)
+    published: list = []
+    d.recorder = types.SimpleNamespace(add=published.append)  # someone takes the poses: each is encoded once
+    monkeypatch.setattr(foxglove_view, "pose_datagram", lambda *a: pytest.fail("the view encoded a published pose"))
+    for i in range(1, 21):
+        _tick(d, i, svc)
+    sent = {decode(data).imu_seq: data for topic, data, _, _ in published if topic == "pose"}
+    poses = [p for f in _frames(theirs) for k, _, p in f if k == POSE]
+    assert len(sent) == 20 and len(poses) == 2
+    assert [decode(p).imu_seq for p in poses] == [1, 11] and all(p == sent[decode(p).imu_seq] for p in poses)
+    theirs.close()
+
+
 def test_the_view_process_logs_the_frames_newest_pose_fixes_and_the_scene_at_most_at_10_hz(tmp_path, svc):
     from fusiond.service.view_process import FRAME_MAX, ViewSink
 
