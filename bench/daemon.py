@@ -40,14 +40,35 @@ Configurations (targets of issue 10; medians of the valid runs):
               scheduling (nice -10; ``--sched`` to change): lat p99 <= 2 ms
     all: start-up <= 0.5 s, RSS <= 100 MB
 
+``--foxglove`` (issue 14) compares fusiond with itself instead: the live view off, and on
+(``fusiond run --foxglove``, one Foxglove WebSocket client in a process of its own, at normal
+priority as the Foxglove app would be, subscribed to every channel), in **pairs** of runs on the
+same session (pair ``i``: seed + ``i``), the order alternating (off, on; then on, off; ...) so that
+the shared machine's drift falls on both sides alike; 6 pairs by default (``--runs``).  The view-on
+run starts streaming once the client has received its first message; both sides start 2 s after
+the daemon is ready.  Per pair, the on / off ratios of:
+
+- the daemon's **main thread's** CPU (the tick path: the event loop, where ``publish`` forwards the
+  view's frames), from the scheduler's count of its time on a CPU (``/proc/PID/task/PID/schedstat``,
+  ns): the target figure;
+- the daemon's whole process's CPU, counted alike (its threads' schedstat summed; the run line's
+  ``cpu`` is ``/proc/PID/stat``'s, in 10 ms clock ticks, with its kernel share), and with the view's
+  process added (``/proc/PID/stat``);
+- lat p99 (the target figure) and p50;
+
+then the medians of the kept pairs' runs in absolute terms (the view's and the client's processes
+beside them), each ratio's median over the pairs and its spread (min-max), and MET / NOT MET for
+the two targets: the tick path's CPU and lat p99 with the view on <= 1.05x off (medians of the
+pairs), with how many pairs lie above the bound.  A pair with an invalid run (the sender rule
+above) is dropped and named.  On the 2-core shared VM a run of ``--duration 20`` takes ~25 s: the
+default 6 pairs ~5 min.
+
 Usage::
 
     python bench/daemon.py                                   # every configuration, 3 runs each
     python bench/daemon.py --only 1x200 --duration 20 --runs 1
     python bench/daemon.py --only hog --sched none           # the hog without real-time scheduling
-    python bench/daemon.py --only 1x200 --foxglove           # fusiond with the live view on (one Foxglove
-                                                             # client subscribed to every channel) beside off:
-                                                             # the daemon's process, and the view's own beside it
+    python bench/daemon.py --only 1x200 --foxglove --duration 20   # the live view on / off: 6 pairs, ~5 min
 """
 
 from __future__ import annotations
@@ -125,11 +146,35 @@ def _cpu_ticks(pid: int) -> tuple[int, int]:
     return int(fields[11]), int(fields[12])
 
 
-def _main_thread_ticks(pid: int) -> int:
-    """utime + stime of ``pid``'s main thread (the event loop), clock ticks: the rest of the process is its
-    other threads (the recorder's, the Foxglove SDK's)."""
-    fields = Path(f"/proc/{pid}/task/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return int(fields[11]) + int(fields[12])
+def _main_thread_ns(pid: int) -> int:
+    """CPU time of ``pid``'s main thread (the event loop: the tick path), ns; the rest of the process is its other
+    threads (the recorder's).
+
+    The scheduler's own count (``/proc/PID/task/PID/schedstat``, its first field: time on a CPU, ns) where the kernel
+    has it; else ``utime + stime`` in clock ticks (10 ms each: ~0.5 % of a 20 s run's ~10 % of a core).
+    """
+    try:
+        return int(Path(f"/proc/{pid}/task/{pid}/schedstat").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        fields = Path(f"/proc/{pid}/task/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) * 1_000_000_000 // CLK_TCK
+
+
+def _threads_ns(pid: int) -> dict:
+    """Each live thread of ``pid`` -> its CPU time, ns (``/proc/PID/task/TID/schedstat``); {} where the kernel has no
+    such count.  Summed over a span (a thread born in it from 0), the process's CPU in the main thread's units; a
+    thread that ended within the span is missing (the daemon's are long-lived)."""
+    out = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            out[int(tid)] = int(Path(f"/proc/{pid}/task/{tid}/schedstat").read_text().split()[0])
+        except (OSError, ValueError, IndexError):
+            pass
+    return out
 
 
 def _rss_mb(pid: int) -> float:
@@ -259,9 +304,41 @@ def _view_client(url: str, stop, count) -> None:
 
 
 def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us: int = 0,
-             hog: bool = False, sched: str | None = None, foxglove: bool = False) -> dict:
-    """Stream ``session`` to one daemon (``core`` "fusion" or "hold"; ``foxglove``: the live view on, one
-    client connected); what it did."""
+             hog: bool = False, sched: str | None = None, foxglove: bool = False, settle_s: float = 0.0) -> dict:
+    """Stream ``session`` to one daemon; what it did (:func:`_score`'s figures and the CPU of the parts).
+
+    Parameters
+    ----------
+    core : str
+        ``"fusion"`` (fusiond) or ``"hold"`` (the floor).
+    session : fusiond.sim.session.SimSession
+        What to stream, re-timed to start 1 s after the daemon is ready (and ``settle_s`` has passed).
+    styluses : int
+        How many styluses ``session`` has.
+    config : str or None
+        A daemon TOML file whose text goes into the run's config.
+    slow_tick_us : int
+        ``[core] slow_tick_us``, us (0: not slowed).
+    hog : bool
+        A busy process on every core during the run.
+    sched : str or None
+        The daemon's scheduling (:func:`_sched_prefix`).
+    foxglove : bool
+        The live view on (``--foxglove``), one Foxglove client connected: streaming starts once that client has
+        received its first message.
+    settle_s : float
+        Streaming starts no sooner than this long after the daemon answered its status socket, s (both sides of
+        a comparison alike, whatever the view's start took).
+
+    Returns
+    -------
+    dict
+        :func:`_score`'s keys, and ``cpu_main_pct`` (the daemon's main thread, % of one core),
+        ``view_cpu_pct`` (the view's process), ``client_cpu_pct`` (the Foxglove client's process), ``view_frames``,
+        ``view_dropped``, ``view_messages`` (what the client received), ``settled_s`` (daemon ready -> streaming
+        start, s), ``cpu_threads_pct`` (the daemon's process as the sum of its threads' CPU, counted as the main
+        thread's is: :func:`_threads_ns`).
+    """
     ingest, publish = _free_port(), _free_port()
     tmp = tempfile.mkdtemp(prefix="fusiond-bench-")
     sock_path = os.path.join(tmp, "status.sock")
@@ -334,6 +411,13 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
             # share this process's SCHED_FIFO (and the receiver's GIL) and outrank the daemon it measures
             viewer = mp.Process(target=_view_client, args=(st["foxglove"], view_stop, view_count), daemon=True)
             viewer.start()
+            end = time.monotonic() + 15
+            while view_count.value == 0:  # connected and subscribed: the status goes to it once a second
+                if time.monotonic() > end or not viewer.is_alive():
+                    raise RuntimeError("the Foxglove client received nothing from the live view")
+                time.sleep(0.01)
+        time.sleep(max(0.0, t_spawn + startup_s + settle_s - time.monotonic()))
+        settled_s = time.monotonic() - t_spawn - startup_s
         # the session is re-timed to start 1 s from now (same datagrams, same spacing)
         base = session.datagrams[0].arrival_us
         t0 = time.time() + 1.0
@@ -343,8 +427,10 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
         tx = mp.Process(target=_send, args=(datagrams, ingest, child), daemon=True)
         tx.start()
         time.sleep(max(0.0, t0 - time.time()))
-        cpu0, main0, wall0 = _cpu_ticks(daemon.pid), _main_thread_ticks(daemon.pid), time.monotonic()
+        threads0 = _threads_ns(daemon.pid)
+        cpu0, main0, wall0 = _cpu_ticks(daemon.pid), _main_thread_ns(daemon.pid), time.monotonic()
         view0 = _cpu_ticks(view_pid) if view_pid else (0, 0)
+        client0 = _cpu_ticks(viewer.pid) if viewer is not None else (0, 0)
         rss_peak = _rss_mb(daemon.pid)
         while not parent.poll(1.0):  # the sender reports when done (read it first: it does not fit the pipe)
             if not tx.is_alive():
@@ -354,8 +440,10 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
         sent_late = parent.recv()
         tx.join()
         time.sleep(0.3)
-        cpu1, main1, wall1 = _cpu_ticks(daemon.pid), _main_thread_ticks(daemon.pid), time.monotonic()
+        cpu1, main1, wall1 = _cpu_ticks(daemon.pid), _main_thread_ns(daemon.pid), time.monotonic()
+        threads1 = _threads_ns(daemon.pid)
         view1 = _cpu_ticks(view_pid) if view_pid else (0, 0)
+        client1 = _cpu_ticks(viewer.pid) if viewer is not None else (0, 0)
         view_state = ((_status(sock_path) or {}).get("foxglove_view") or {}) if view_pid else {}
         rss_peak = max(rss_peak, _rss_mb(daemon.pid))
         drops = _udp_drops(ingest)
@@ -388,7 +476,12 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
     # the view's own process (fusiond.service.foxglove_view): the lab PC pays it too, beside the daemon
     out["view_cpu_pct"] = 100.0 * (sum(view1) - sum(view0)) / span
     out["view_frames"], out["view_dropped"] = view_state.get("frames", 0), view_state.get("dropped", 0)
-    out["cpu_main_pct"] = 100.0 * (main1 - main0) / span  # the main thread's share; the rest: other threads
+    out["client_cpu_pct"] = 100.0 * (sum(client1) - sum(client0)) / span  # the Foxglove client (the lab PC's app)
+    out["cpu_main_pct"] = 100.0 * (main1 - main0) / 1e9 / (wall1 - wall0)  # the main thread's; the rest: other threads
+    # the process in the same units (every thread's schedstat), else /proc/PID/stat's clock ticks
+    out["cpu_threads_pct"] = (100.0 * sum(ns - threads0.get(tid, 0) for tid, ns in threads1.items()) / 1e9
+                              / (wall1 - wall0)) if threads1 and daemon.pid in threads1 else out["cpu_pct"]
+    out["settled_s"] = settled_s
     return out
 
 
@@ -457,47 +550,122 @@ def _median(rows: list, key: str) -> float:
     return statistics.median(r[key] for r in rows)
 
 
+FOXGLOVE_PAIRS = 6  # --foxglove's default number of pairs (--runs): ~5 min at --duration 20
+FOXGLOVE_TARGET = 1.05  # issue 14: the tick path's CPU and lat p99 with the view on <= 1.05x off
+FOXGLOVE_SETTLE_S = 2.0  # both sides start streaming this long after the daemon is ready (the view's start inside)
+
+
+def _pair_ratios(off: dict, on: dict) -> dict:
+    """One pair's on / off ratios: ``main`` (the daemon's main thread's CPU: the tick path), ``process`` (the daemon's
+    whole process), ``lat_p99``, ``lat_p50``."""
+    return {"main": on["cpu_main_pct"] / off["cpu_main_pct"], "process": on["cpu_threads_pct"] / off["cpu_threads_pct"],
+            "lat_p99": on["lat_p99_us"] / off["lat_p99_us"], "lat_p50": on["lat_p50_us"] / off["lat_p50_us"]}
+
+
+def _spread(values: list) -> str:
+    """``median [min-max]`` of ratios."""
+    return f"{statistics.median(values):.3f}x [{min(values):.3f}-{max(values):.3f}]"
+
+
+def _verdict(values: list, what: str) -> tuple[str, bool]:
+    """The MET / NOT MET line of a ratio's target (the median of the pairs <= :data:`FOXGLOVE_TARGET`), and whether
+    it is met; says where the pairs' spread lies against the bound (a median within it, from pairs on both sides of
+    it, is not resolved)."""
+    med, n = statistics.median(values), len(values)
+    above = sum(v > FOXGLOVE_TARGET for v in values)
+    if not above:
+        where = f"every pair at or below {FOXGLOVE_TARGET}"
+    elif above == n:
+        where = f"every pair above {FOXGLOVE_TARGET}"
+    else:
+        where = f"{above} of {n} pairs above {FOXGLOVE_TARGET}: the spread straddles the bound"
+    ok = med <= FOXGLOVE_TARGET
+    return (f"{'MET    ' if ok else 'NOT MET'} {what} on / off <= {FOXGLOVE_TARGET}x (median of {n} pairs "
+            f"{med:.3f}x, spread {min(values):.3f}-{max(values):.3f}; {where})"), ok
+
+
 def main_foxglove(args) -> int:
-    """``--foxglove``: fusiond with the live view off and on (one client), same sessions; CPU and lat ratios."""
+    """``--foxglove``: fusiond with the live view off and on (one client), in pairs; per-pair on / off ratios.
+
+    Pair ``i`` streams simulator seed ``args.seed + i`` to both sides, the view off then on for even ``i``, on then
+    off for odd ``i`` (the machine's drift over the pairs falls on both sides alike).  A pair with an invalid run
+    (the sender behind) is dropped.  Printed: each run, each pair's ratios, the absolute medians of the kept pairs'
+    runs, the ratios' medians and spreads (min-max), and MET / NOT MET for issue 14's two targets (the main
+    thread's CPU, lat p99: each <= 1.05x off, median of the pairs).  Returns 0 when every target is met.
+    """
+    pairs_asked = args.runs if args.runs is not None else FOXGLOVE_PAIRS
+    all_ok = True
     for name, c in CONFIGS.items():
         if args.only and name not in args.only:
             continue
         duration = args.duration or c["duration"]
+        sched = args.sched if args.sched is not None else c.get("sched")
         print(f"\n== {name} --foxglove: {c['styluses']} stylus(es) x {c['imu_rate']} Hz, {duration:.0f} s, "
-              f"{args.runs} run(s), view off / on", flush=True)
-        rows: dict[str, list] = {"off": [], "on": []}
-        for i in range(args.runs):
+              f"{pairs_asked} pair(s) of runs, view off / on, the order alternating (off, on / on, off)"
+              + ("" if pairs_asked % 2 == 0 else "; an odd number of pairs: one order once more than the other"),
+              flush=True)
+        kept: list = []  # (pair number, off, on, ratios)
+        for i in range(pairs_asked):
             session = simulate(args.seed + i, duration, c["styluses"], SimConfig(imu_rate_hz=c["imu_rate"]))
-            for key in ("off", "on"):
+            order = ("off", "on") if i % 2 == 0 else ("on", "off")
+            pair = {}
+            for key in order:
                 r = run_once("fusion", session, c["styluses"], args.config, c.get("slow_tick_us", 0),
-                             c.get("hog", False), args.sched if args.sched is not None else c.get("sched"),
-                             foxglove=key == "on")
-                rows[key].append(r)
-                extra = f"  main thread {r['cpu_main_pct']:.1f} %, other threads {r['cpu_pct'] - r['cpu_main_pct']:.1f} %"
+                             c.get("hog", False), sched, foxglove=key == "on", settle_s=FOXGLOVE_SETTLE_S)
+                pair[key] = r
+                extra = (f"  main thread {r['cpu_main_pct']:.2f} %, other threads "
+                         f"{r['cpu_threads_pct'] - r['cpu_main_pct']:.2f} %")
                 extra += (f"; the view's process {r['view_cpu_pct']:.1f} %, frames {r['view_frames']} (dropped "
-                          f"{r['view_dropped']}), messages to the client {r['view_messages']}") if key == "on" else ""
-                print(f"  run {i + 1} view {key:<3} {_fmt(r)}{extra}", flush=True)
-        valid = {k: [r for r in v if r["valid"]] for k, v in rows.items()}
-        if not valid["off"] or not valid["on"]:
-            print("  INVALID: the sender fell behind by more than 1 ms at p99 in every run of a side; nothing is reported")
+                          f"{r['view_dropped']}), the client's process {r['client_cpu_pct']:.1f} %, messages to it "
+                          f"{r['view_messages']}") if key == "on" else ""
+                print(f"  pair {i + 1} view {key:<3} {_fmt(r)}{extra}", flush=True)
+            bad = [k for k in order if not pair[k]["valid"]]
+            if bad:
+                print(f"  pair {i + 1} DROPPED: the sender was behind (late p99 > {SENDER_LATE_P99_US / 1000:.0f} ms) "
+                      f"in the view-{' and view-'.join(bad)} run", flush=True)
+                continue
+            q = _pair_ratios(pair["off"], pair["on"])
+            kept.append((i + 1, pair["off"], pair["on"], q))
+            print(f"  pair {i + 1} ({', '.join(order)}) on / off: main thread CPU {q['main']:.3f}x, process CPU "
+                  f"{q['process']:.3f}x, lat p99 {q['lat_p99']:.3f}x, p50 {q['lat_p50']:.3f}x", flush=True)
+        if not kept:
+            print("  INVALID: every pair had a run whose sender fell behind by more than 1 ms at p99; nothing is "
+                  "reported")
+            all_ok = False
             continue
-        med = {k: {m: _median(v, m) for m in ("lat_p50_us", "lat_p99_us", "cpu_pct", "view_cpu_pct")}
-               for k, v in valid.items()}
+        n = len(kept)
+        print(f"  {n} of {pairs_asked} pair(s) kept" + ("" if n == pairs_asked else
+                                                       f" (dropped: {pairs_asked - n}, their runs not used)"))
+        med = {side: {k: statistics.median(p[1 + j][k] for p in kept)
+                      for k in ("cpu_main_pct", "cpu_threads_pct", "lat_p50_us", "lat_p99_us", "view_cpu_pct",
+                                "client_cpu_pct")}
+               for j, side in enumerate(("off", "on"))}
         off, on = med["off"], med["on"]
-        print(f"  medians: view off lat p50 {off['lat_p50_us']:.0f} us, p99 {off['lat_p99_us']:.0f} us, CPU "
-              f"{off['cpu_pct']:.1f} %; view on lat p50 {on['lat_p50_us']:.0f} us, p99 {on['lat_p99_us']:.0f} us, "
-              f"CPU {on['cpu_pct']:.1f} % (the daemon's process; the view's own process {on['view_cpu_pct']:.1f} % "
-              f"beside it)")
-        print(f"  on / off, the daemon's process: CPU {on['cpu_pct'] / off['cpu_pct']:.2f}x, lat p99 "
-              f"{on['lat_p99_us'] / off['lat_p99_us']:.2f}x ({(on['lat_p99_us'] - off['lat_p99_us']):+.0f} us); "
-              f"with the view's process: CPU {(on['cpu_pct'] + on['view_cpu_pct']) / off['cpu_pct']:.2f}x")
-    return 0
+        print(f"  medians of the kept runs: view off main thread {off['cpu_main_pct']:.2f} %, process "
+              f"{off['cpu_threads_pct']:.2f} %, lat p50 {off['lat_p50_us']:.0f} us, p99 {off['lat_p99_us']:.0f} us; "
+              f"view on main thread {on['cpu_main_pct']:.2f} %, process {on['cpu_threads_pct']:.2f} %, lat p50 "
+              f"{on['lat_p50_us']:.0f} "
+              f"us, p99 {on['lat_p99_us']:.0f} us; beside it the view's process {on['view_cpu_pct']:.2f} % and the "
+              f"client's {on['client_cpu_pct']:.2f} %")
+        ratios = {k: [p[3][k] for p in kept] for k in ("main", "process", "lat_p99", "lat_p50")}
+        with_view = [(p[2]["cpu_threads_pct"] + p[2]["view_cpu_pct"]) / p[1]["cpu_threads_pct"] for p in kept]
+        print(f"  on / off, median [min-max] of the {n} pairs' ratios: main thread CPU (the tick path) "
+              f"{_spread(ratios['main'])}; the daemon's process CPU {_spread(ratios['process'])}, with the view's "
+              f"process added {_spread(with_view)}; lat p99 {_spread(ratios['lat_p99'])}, p50 "
+              f"{_spread(ratios['lat_p50'])}")
+        for values, what in ((ratios["main"], "the tick path's CPU (the daemon's main thread)"),
+                             (ratios["lat_p99"], "lat p99")):
+            line, ok = _verdict(values, what)
+            print(f"  {line}")
+            all_ok &= ok
+    return 0 if all_ok else 1
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", choices=sorted(CONFIGS), action="append", help="run this configuration (repeatable)")
-    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--runs", type=int, default=None,
+                    help=f"runs of each side (default 3); with --foxglove, pairs of runs (default {FOXGLOVE_PAIRS})")
     ap.add_argument("--duration", type=float, default=None, help="override the session length (s)")
     ap.add_argument("--config", default=None, help="daemon TOML config for fusiond (e.g. [fusion] keys)")
     ap.add_argument("--sched", default=None,
@@ -510,11 +678,13 @@ def main() -> int:
     args = ap.parse_args()
     _compile_bytecode()
     rt = _realtime(20)  # the receiver thread outranks the daemon and the hogs (the sender child: nice -20)
-    if args.foxglove:
-        return main_foxglove(args)
     print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; Python {platform.python_version()}; "
           f"Linux {platform.release()}; load generator and receiver "
           f"{'at nice -20 / SCHED_FIFO 20' if rt else 'at normal priority (not permitted to raise it)'}", flush=True)
+    if args.foxglove:
+        return main_foxglove(args)
+    if args.runs is None:
+        args.runs = 3
     all_ok = True
     for name, c in CONFIGS.items():
         if args.only and name not in args.only:
