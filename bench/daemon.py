@@ -59,7 +59,9 @@ the daemon is ready.  Per pair, the on / off ratios of:
 then the medians of the kept pairs' runs in absolute terms (the view's and the client's processes
 beside them), each ratio's median over the pairs and its spread (min-max), and MET / NOT MET for
 the two targets: the tick path's CPU and lat p99 with the view on <= 1.05x off (medians of the
-pairs), with how many pairs lie above the bound.  A pair with an invalid run (the sender rule
+pairs), with how many pairs lie above the bound: the min-max spread of n pairs bounds their median
+with a confidence of 1 - 2 / 2^n whatever the distribution (97 % for 6), so a target is resolved
+when every pair lies on one side of 1.05, not resolved (more pairs needed) when they straddle it.  A pair with an invalid run (the sender rule
 above) is dropped and named.  On the 2-core shared VM a run of ``--duration 20`` takes ~25 s: the
 default 6 pairs ~5 min.
 
@@ -569,16 +571,23 @@ def _spread(values: list) -> str:
 
 def _verdict(values: list, what: str) -> tuple[str, bool]:
     """The MET / NOT MET line of a ratio's target (the median of the pairs <= :data:`FOXGLOVE_TARGET`), and whether
-    it is met; says where the pairs' spread lies against the bound (a median within it, from pairs on both sides of
-    it, is not resolved)."""
+    it is met.
+
+    It also says whether the pairs resolve it: the smallest and largest of ``n`` pairs' ratios bound their median
+    with a confidence of ``1 - 2 / 2**n`` whatever the ratios' distribution (97 % for 6 pairs; each pair on either
+    side of the true median with even odds), so a bound outside that spread is resolved, one inside it is not.
+    """
     med, n = statistics.median(values), len(values)
     above = sum(v > FOXGLOVE_TARGET for v in values)
-    if not above:
-        where = f"every pair at or below {FOXGLOVE_TARGET}"
+    conf = 100.0 * (1.0 - 2.0 ** (1 - n))
+    if n < 2:
+        where = "one pair: nothing resolved"
+    elif not above:
+        where = f"every pair at or below {FOXGLOVE_TARGET}: met, resolved at {conf:.0f} %"
     elif above == n:
-        where = f"every pair above {FOXGLOVE_TARGET}"
+        where = f"every pair above {FOXGLOVE_TARGET}: not met, resolved at {conf:.0f} %"
     else:
-        where = f"{above} of {n} pairs above {FOXGLOVE_TARGET}: the spread straddles the bound"
+        where = f"{above} of {n} pairs above {FOXGLOVE_TARGET}: not resolved by these pairs (more: --runs)"
     ok = med <= FOXGLOVE_TARGET
     return (f"{'MET    ' if ok else 'NOT MET'} {what} on / off <= {FOXGLOVE_TARGET}x (median of {n} pairs "
             f"{med:.3f}x, spread {min(values):.3f}-{max(values):.3f}; {where})"), ok

@@ -55,8 +55,9 @@ def test_pairs_alternate_the_order_on_the_same_session_and_the_targets_are_the_m
     (cpu,) = [ln for ln in out if "the tick path's CPU" in ln]
     (lat,) = [ln for ln in out if "MET" in ln and "lat p99" in ln]
     assert cpu.strip().startswith("MET ") and "median of 4 pairs 1.025x" in cpu and "spread 1.010-1.090" in cpu
-    assert "1 of 4 pairs above 1.05" in cpu
+    assert "1 of 4 pairs above 1.05: not resolved" in cpu
     assert lat.strip().startswith("MET ") and "median of 4 pairs 1.020x" in lat and "spread 0.900-1.200" in lat
+    assert "1 of 4 pairs above 1.05: not resolved" in lat
     assert rc == 0
 
 
@@ -68,4 +69,14 @@ def test_a_pair_with_an_invalid_run_is_dropped_and_named_and_an_unmet_target_fai
     assert any("1 of 2 pair(s) kept" in ln for ln in out)
     (cpu,) = [ln for ln in out if "the tick path's CPU" in ln]
     assert cpu.strip().startswith("NOT MET") and "median of 1 pairs 1.100x" in cpu  # the dropped pair's 1.2 unused
+    assert "one pair: nothing resolved" in cpu
     assert rc == 1
+
+
+def test_a_target_is_resolved_only_when_every_pair_lies_on_one_side_of_the_bound(bench):
+    line, ok = bench._verdict([1.01, 1.02, 1.00, 1.03, 0.99, 1.04], "x")
+    assert ok and line.startswith("MET ") and "met, resolved at 97 %" in line  # 1 - 2 / 2**6
+    line, ok = bench._verdict([1.06, 1.10, 1.07, 1.20, 1.09, 1.08], "x")
+    assert not ok and line.startswith("NOT MET") and "not met, resolved at 97 %" in line
+    line, ok = bench._verdict([1.01, 1.02, 1.00, 1.03, 0.99, 1.30], "x")
+    assert ok and "1 of 6 pairs above 1.05: not resolved" in line
