@@ -15,8 +15,11 @@ The Foxglove SDK, its server threads and the building of every message live in t
   fixes, all in one frame (:mod:`fusiond.service.view_process`), one ``send``: ~15 us hot,
   80-100 us of CPU as it runs there, cold, on the loaded lab VM (~2 ms a second at 20 Hz; measured
   with the pose encoded in the frame);
-- once a second (a timer of its own, never in a tick's wake): the status document as JSON, with
-  the fixes kept while no pose flows.
+- once a second, the status document as JSON (~1-3 ms to build on the lab VM): in the frame after
+  a publish while poses flow, so that a datagram never waits behind it (at 200 Hz the next IMU
+  datagram is 5 ms away; built from a timer of its own, it landed on waiting datagrams and
+  pushed some past the overload bound); from a 1 s timer, with the fixes kept, while no pose
+  flows.
 
 A full feed (the view process fell behind) drops the frame and counts it (``dropped``); the tick
 path never waits for the view.  The process is started after the daemon is ready (its
@@ -110,6 +113,7 @@ class LiveView:
         self._loop = None
         self._timer = None
         self._last_status = 0.0
+        self._logged_status_error = False
         self._logged_failure = False
         self._logged_frame_error = False
 
@@ -179,6 +183,10 @@ class LiveView:
                     parts.append(_pack(POSE, now, len(data)))
                     parts.append(data)
                 latest.clear()
+            mono = time.monotonic()
+            if mono - self._last_status >= 1.0:  # the status, after a publish: its ~1-3 ms keep no datagram waiting
+                self._last_status = mono
+                self._append_status(parts, now)
             frame = b"".join(parts)
         except Exception:  # the view must never stop the tick path
             self.latest.clear()
@@ -209,21 +217,32 @@ class LiveView:
             return
         try:
             now = _time_ns() // 1000
-            parts = []
-            if now - self.due_us > self.period_us:  # no frame for a view period: no pose flows
-                for kind, data, t in self._take_fixes():
-                    parts.append(_pack(kind, t, len(data)))
-                    parts.append(data)
+            if now - self.due_us <= self.period_us:  # frames flow: they carry the fixes and the status
+                return
+            parts = []  # no frame for a view period: no pose flows
+            for kind, data, t in self._take_fixes():
+                parts.append(_pack(kind, t, len(data)))
+                parts.append(data)
             mono = time.monotonic()
             if mono - self._last_status >= 1.0:
                 self._last_status = mono
-                doc = json.dumps(self.daemon.status_document(now), default=str).encode()
-                parts.append(_pack(STATUS, now, len(doc)))
-                parts.append(doc)
+                self._append_status(parts, now)
             if parts:
                 self._send(b"".join(parts))
         except Exception:  # the view must never stop the daemon
             log.exception("live view: the status frame failed")
+
+    def _append_status(self, parts: list, now: int) -> None:
+        """The status document's record into ``parts``; a document that fails is logged once, the frame goes on."""
+        try:
+            doc = json.dumps(self.daemon.status_document(now), default=str).encode()
+        except Exception:
+            if not self._logged_status_error:
+                self._logged_status_error = True
+                log.exception("live view: the status document could not be built (the view goes on without it)")
+            return
+        parts.append(_pack(STATUS, now, len(doc)))
+        parts.append(doc)
 
     # -- the process --------------------------------------------------------------
 

@@ -91,8 +91,24 @@ class LatencyWindow:
         if not self.values:
             return {"p50": None, "p99": None, "max": None, "n": 0}
         a = np.fromiter(self.values, dtype=np.int64, count=len(self.values))
-        p50, p99 = np.percentile(a, [50, 99])
-        return {"p50": int(round(p50)), "p99": int(round(p99)), "max": int(a.max()), "n": int(a.size)}
+        a.sort()
+        return {"p50": _percentile(a, 50), "p99": _percentile(a, 99), "max": int(a[-1]), "n": int(a.size)}
+
+
+def _percentile(a: np.ndarray, q: float) -> int:
+    """``round(np.percentile(a, q))`` of sorted integers ``a`` (its default linear method), without its machinery.
+
+    ``x = (n - 1) q / 100``, ``i = floor(x)``: ``a[i] + (x - i) (a[i+1] - a[i])``, rounded half to even as
+    ``round`` does.  The status document builds this once a second in the daemon's loop (the live view's
+    status frame): ``np.percentile`` cost ~0.4 ms a call there and ~27 ms on its first (its lazy imports),
+    long enough for IMU datagrams to wait past the overload bound and be merged.
+    """
+    x = (a.size - 1) * (q / 100.0)
+    i = int(x)
+    lo = float(a[i])
+    if i + 1 >= a.size:
+        return int(round(lo))
+    return int(round(lo + (x - i) * (float(a[i + 1]) - lo)))
 
 
 def new_reason_counts() -> dict[str, int]:

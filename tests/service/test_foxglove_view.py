@@ -276,6 +276,28 @@ def test_the_status_document_goes_once_a_second_from_the_views_own_timer(tmp_pat
     theirs.close()
 
 
+def test_while_poses_flow_the_status_rides_in_a_frame_after_a_publish_and_the_timer_sends_nothing(tmp_path, svc):
+    import time
+
+    from fusiond.service.view_process import POSE, STATUS
+
+    d, view, theirs = _daemon_with_view(tmp_path, svc)
+    for i in range(1, 41):  # 4 frames within the same second
+        _tick(d, i, svc)
+    frames = _frames(theirs)
+    assert len(frames) == 4
+    assert [[k for k, _, _ in f].count(STATUS) for f in frames] == [1, 0, 0, 0]
+    (status,) = [json.loads(p) for k, _, p in frames[0] if k == STATUS]
+    assert status["foxglove_view"]["state"] == "serving" and POSE in [k for k, _, _ in frames[0]]
+    timers: list = []
+    view._loop = types.SimpleNamespace(call_later=lambda s, fn: timers.append(s))
+    view._last_status = 0.0  # a status is due, but the next frame (due soon) carries it
+    view.due_us = time.time_ns() // 1000 + 10_000
+    view._tick()
+    assert _frames(theirs) == [] and timers == [1.0]
+    theirs.close()
+
+
 def test_a_full_view_feed_drops_and_counts_rather_than_blocking(tmp_path, svc):
     d, view, theirs = _daemon_with_view(tmp_path, svc, sndbuf=4096)  # nobody reads the other end
     n = 2000

@@ -25,3 +25,19 @@ def test_reason_counts_cover_codec_and_service_reasons():
     r = new_reason_counts()
     assert {"bad_msgpack", "out_of_range", "not_allowed", "too_many_subscribers"} <= set(r)
     assert not any(r.values())
+
+
+def test_latency_percentiles_are_numpy_percentiles_rounded_on_any_window():
+    import numpy as np
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 10, 99, 100, 101, 4096):
+        w = LatencyWindow(size=4096)
+        vals = rng.integers(50, 20_000, size=n)
+        if n == 10:
+            vals[:] = 700  # all equal
+        for v in vals:
+            w.add(int(v))
+        s = w.summary()
+        p50, p99 = np.percentile(vals, [50, 99])
+        assert (s["p50"], s["p99"], s["max"], s["n"]) == (int(round(p50)), int(round(p99)), int(vals.max()), n)
