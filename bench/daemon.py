@@ -9,6 +9,10 @@ two daemons in turn, each a real ``fusiond run`` subprocess on ephemeral loopbac
 * **fusiond**, the real core (the shipped configuration).
 
 and fusiond's CPU and latency are printed beside the floor's, as ratios, with the CPU model.
+The two go in turn in alternating order (floor first in odd runs, fusiond first in even ones),
+and fusiond's CPU over the floor's is also given run by run, with the median and range of
+those paired ratios: on a shared VM, whose speed drifts by +-10 % over minutes, the pairs
+are less exposed to it than the ratio of the two sides' medians, which the targets use.
 
 What is measured, per run:
 
@@ -705,13 +709,19 @@ def main() -> int:
               + (f", a busy process on each of {os.cpu_count()} cores, daemon scheduling {sched or 'none'}"
                  if c.get("hog") else ""), flush=True)
         rows: dict[str, list] = {"floor": [], "fusiond": []}
+        paired: list = []  # per run with both sides valid: fusiond's CPU over the floor's
         for i in range(args.runs):
             session = simulate(args.seed + i, duration, c["styluses"], SimConfig(imu_rate_hz=c["imu_rate"]))
-            for core in (("hold", "floor"), ("fusion", "fusiond")) if c["floor"] else (("fusion", "fusiond"),):
+            cores = (("hold", "floor"), ("fusion", "fusiond")) if c["floor"] else (("fusion", "fusiond"),)
+            run = {}
+            for core in cores if i % 2 == 0 else cores[::-1]:  # the order alternates: the machine's drift on both
                 r = run_once(core[0], session, c["styluses"], args.config if core[0] == "fusion" else None,
                              c.get("slow_tick_us", 0), c.get("hog", False), sched)
                 rows[core[1]].append(r)
+                run[core[1]] = r
                 print(f"  run {i + 1} {core[1]:<8} {_fmt(r)}", flush=True)
+            if c["floor"] and all(r["valid"] for r in run.values()):
+                paired.append(run["fusiond"]["cpu_pct"] / run["floor"]["cpu_pct"])
         valid = {k: [r for r in v if r["valid"]] for k, v in rows.items()}
         fz, fl = valid["fusiond"], valid["floor"]
         if not fz or (c["floor"] and not fl):
@@ -735,6 +745,9 @@ def main() -> int:
             print(f"  fusiond / floor: CPU {med['cpu_pct'] / fm['cpu_pct']:.2f}x, lat p50 "
                   f"{med['lat_p50_us'] / fm['lat_p50_us']:.2f}x, lat p99 {med['lat_p99_us'] / fm['lat_p99_us']:.2f}x "
                   f"(+{(med['lat_p99_us'] - fm['lat_p99_us']) / 1000:.2f} ms)")
+            if paired:  # the same sessions back to back, the order alternating: less exposed to the machine's drift
+                print(f"  fusiond / floor CPU run by run (both sides valid): {', '.join(f'{x:.2f}x' for x in paired)}; "
+                      f"median {statistics.median(paired):.2f}x [{min(paired):.2f}-{max(paired):.2f}]")
         if name == "1x200" and fl:
             checks += [(f"CPU <= 2x the floor ({med['cpu_pct'] / fm['cpu_pct']:.2f}x)", med["cpu_pct"] <= 2 * fm["cpu_pct"]),
                        (f"lat p99 <= the floor's + 0.3 ms (+{(med['lat_p99_us'] - fm['lat_p99_us']) / 1000:.2f} ms)",
