@@ -35,7 +35,7 @@ def summary_line(cfg, model: dict) -> str:
 def main(args: argparse.Namespace) -> int:
     """Check ``args.config``; print one line and return the exit status ``fusiond run`` would have at start."""
     from fusiond.service.cli import EXIT_CONFIG, build_config
-    from fusiond.service.daemon import StartupError, load_engine
+    from fusiond.service.engine import StartupError, load_engine
     from fusiond.validate import ConfigError
 
     ns = argparse.Namespace(config=args.config, ingest=None, publish=None, status_socket=None, model=None,

@@ -52,23 +52,14 @@ from fusiond.protocol.messages import SENSOR_TYPES
 from fusiond.service.access import AllowList, LeaseTable, SenderPolicy
 from fusiond.service.config import DaemonConfig
 from fusiond.service.cookies import ReturnCheck
-from fusiond.service.engine import (  # noqa: F401  (the daemon's API before its split, re-exported)
-    EXIT_CONFIG,
-    EXIT_FAILURE,
-    EXIT_NO_MODEL,
-    EXIT_OK,
-    StartupError,
-    filter_model_info,
-    load_engine,
-    model_info,
-)
-from fusiond.service.lifecycle import HOUSEKEEPING_S, STATUS_LINE_S, Lifecycle, _merge_live  # noqa: F401
+from fusiond.service.engine import StartupError, load_engine
+from fusiond.service.lifecycle import Lifecycle
 from fusiond.service.net import _ANC_BYTES, _RECV_BYTES, _errname, _kernel_us
 from fusiond.service.publisher import Publisher
 from fusiond.service.recorder import Recorder, _peek
 from fusiond.service.sdnotify import Notifier
 from fusiond.service.stats import LatencyWindow, SourceStats, new_reason_counts
-from fusiond.service.status import STATUS_CLIENT_TIMEOUT_S, Status, overall_state, state_reason  # noqa: F401
+from fusiond.service.status import Status
 
 log = logging.getLogger("fusiond")
 

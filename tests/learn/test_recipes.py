@@ -128,7 +128,7 @@ def test_recipe_check_says_when_a_sidecar_has_no_recipe(tmp_path):
 
 def test_daemon_warns_at_start_up_when_the_recipe_does_not_fit(tmp_path, caplog):
     from fusiond.service.config_load import parse_config
-    from fusiond.service.daemon import load_engine
+    from fusiond.service.engine import load_engine
 
     d = tmp_path / "models"
     shutil.copytree(ROOT / "models", d)

@@ -46,7 +46,7 @@ def test_check_config_checks_the_model_directory_when_run_would_load_cells(tmp_p
 
 def test_filter_engine_warns_that_a_missing_model_directory_is_not_used(tmp_path, caplog):
     from fusiond.service.config_load import parse_config
-    from fusiond.service.daemon import load_engine
+    from fusiond.service.engine import load_engine
 
     cfg = parse_config({"model": {"dir": str(tmp_path / "nowhere")}}, "f.toml")
     _, model = load_engine(cfg)  # the default engine loads no cells: a warning, not an error

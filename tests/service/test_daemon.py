@@ -239,7 +239,7 @@ def test_status_socket_answers_one_json_document_with_the_protocol_keys(tmp_path
 
 
 def test_second_daemon_on_the_same_status_socket_refuses_to_start(tmp_path, run, svc):
-    from fusiond.service.daemon import StartupError
+    from fusiond.service.engine import StartupError
 
     async def body():
         d = await svc.start_daemon(svc.loopback_config(tmp_path))
@@ -326,7 +326,7 @@ def test_send_errors_are_counted_and_dropped_and_refused_is_retried_once(tmp_pat
 def test_taken_port_is_a_startup_error_naming_the_address(tmp_path, run, svc):
     import socket
 
-    from fusiond.service.daemon import StartupError
+    from fusiond.service.engine import StartupError
 
     taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     taken.bind(("127.0.0.1", 0))
@@ -443,7 +443,7 @@ def test_the_filter_engine_is_not_warned_about_the_cells_rate(tmp_path, svc, cap
 
 @pytest.mark.parametrize("kind", ["missing", "file"])
 def test_status_socket_in_a_missing_directory_is_refused_naming_it_and_nothing_is_created(tmp_path, run, svc, kind):
-    from fusiond.service.daemon import StartupError
+    from fusiond.service.engine import StartupError
 
     parent = tmp_path / "no-such-dir"
     if kind == "file":

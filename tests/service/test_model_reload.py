@@ -75,7 +75,8 @@ def test_sighup_model_takes_over_once_warm_and_every_tick_is_published(tmp_path,
 
 
 def test_sighup_model_that_fails_to_load_keeps_the_running_one(tmp_path, run, svc, caplog):
-    from fusiond.service.daemon import Daemon, StartupError
+    from fusiond.service.daemon import Daemon
+    from fusiond.service.engine import StartupError
 
     Fusion = _fakes(svc)
     calls = []
@@ -129,7 +130,7 @@ def test_record_train_all_quick_sighup_and_the_new_models_publish(tmp_path):
 
     from fusiond.core.cells import load_cells
     from fusiond.protocol.codec import decode
-    from fusiond.service.daemon import model_info
+    from fusiond.service.engine import model_info
     from fusiond.service.status_cli import query
     from fusiond.sim import simulate
     from helpers.live import PoseReceiver, addr_of, start_daemon, stop_all, wait_for

@@ -143,7 +143,7 @@ def test_explain_prints_one_line_per_figure_with_what_to_do(tmp_path, capsys):
 
 
 def test_state_reason_names_stopped_streams_and_degraded_styluses():
-    from fusiond.service.daemon import state_reason
+    from fusiond.service.status import state_reason
     from fusiond.service.stats import SourceStats
 
     def sources(**last):
