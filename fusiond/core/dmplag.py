@@ -9,6 +9,7 @@ instant) and by training (moving the DMP labels the same way, :mod:`fusiond.lear
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -146,13 +147,18 @@ class DmpLagEstimator:
         sn = math.sqrt(x * x + y * y + z * z)
         f = 2.0 * math.atan2(sn, w) / sn if sn > 1e-12 else 2.0  # rotvec = 2 atan2(|v|, w) v / |v|
         r = np.array((f * x, f * y, f * z))
-        tw = np.array(self.t[self.pos : self.pos + self.size])
         a, b = t0 - self.cands, t1 - self.cands
-        if a[-1] < tw[0] or b[0] > tw[-1]:
+        p, k, t = self.pos, self.size, self.t
+        if a[-1] < t[p] or b[0] > t[p + k - 1]:
             return  # the gyro history does not cover the interval
+        # only the samples around the queried instants (~20 of the 128): np.interp takes the same two
+        # neighbours of each query, so the same values, for half the cost of converting the whole ring
+        i0 = bisect.bisect_right(t, float(a[-1]), p, p + k) - 1
+        i1 = bisect.bisect_left(t, float(b[0]), p, p + k) + 1
+        tw = np.array(t[i0:i1])
         d = np.empty((3, self.cands.size))
         for c in range(3):
-            gw = np.array(self.G[c][self.pos : self.pos + self.size])
+            gw = np.array(self.G[c][i0:i1])
             d[c] = np.interp(b, tw, gw) - np.interp(a, tw, gw)  # G(t1 - L) - G(t0 - L)
         self.S = self.forget * self.S + ((r[:, None] - d) ** 2).sum(axis=0)
         self.updates += 1
@@ -165,5 +171,6 @@ class DmpLagEstimator:
                 if den > 0:
                     lag += 0.5 * (s0 - s2) / den * (self.cands[1] - self.cands[0])  # parabola vertex
             self.lag_us = float(lag)
+
 
 

@@ -59,3 +59,30 @@ def test_lag_estimator_keeps_its_prior_until_ready():
     for t, kind, v in _rotation_session(9000.0, seconds=2.0):
         (est.gyro if kind == 0 else est.dmp)(t, v)
     assert not est.ready and est.lag_us == 5000.0
+
+
+def test_lag_comparisons_over_the_neighbouring_samples_equal_those_over_the_whole_gyro_ring(monkeypatch):
+    import numpy
+
+    from fusiond.core import dmplag
+
+    class WholeRing:  # np.interp over every kept sample, as before the window was narrowed: the reference
+        @staticmethod
+        def bisect_right(t, x, lo, hi):
+            return lo + 1
+
+        @staticmethod
+        def bisect_left(t, x, lo, hi):
+            return hi - 1
+
+    events = _rotation_session(8000.0, seconds=6.0, seed=4)
+    runs = []
+    for patch in (False, True):
+        if patch:
+            monkeypatch.setattr(dmplag, "bisect", WholeRing)
+        est = DmpLagEstimator(prior_us=0.0)
+        for t, kind, v in events:
+            (est.gyro if kind == 0 else est.dmp)(t, v)
+        runs.append((est.S.copy(), est.lag_us, est.updates))
+    (s_new, lag_new, n_new), (s_ref, lag_ref, n_ref) = runs
+    assert n_new == n_ref > 100 and numpy.array_equal(s_new, s_ref) and lag_new == lag_ref
