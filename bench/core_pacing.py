@@ -16,6 +16,9 @@ Usage::
     .venv/bin/python bench/core_pacing.py                  # 20 s, seed 7
     .venv/bin/python bench/core_pacing.py --duration 10 --seed 3
     .venv/bin/python bench/core_pacing.py --rate 1000 --set rewind_dmp=false   # a 1 kHz IMU, a FusionConfig override
+    # the core's instructions (deterministic, unlike its time on a shared VM): one pass minus none
+    valgrind --tool=callgrind --callgrind-out-file=cg.1 .venv/bin/python bench/core_pacing.py --passes 1
+    valgrind --tool=callgrind --callgrind-out-file=cg.0 .venv/bin/python bench/core_pacing.py --passes 0
 """
 
 from __future__ import annotations
@@ -86,6 +89,9 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=None, help="model directory (default: the shipped models)")
     ap.add_argument("--rate", type=int, default=200, help="IMU rate, Hz")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="FusionConfig overrides (JSON values)")
+    ap.add_argument("--passes", type=int, default=None, metavar="N",
+                    help="only run N back-to-back passes, untimed and silent: for an instruction count, e.g. "
+                         "valgrind --tool=callgrind with N = 1 and N = 0 (the difference is the core's N passes)")
     args = ap.parse_args(argv)
     import dataclasses
     import json
@@ -97,6 +103,10 @@ def main(argv=None) -> int:
     sess = simulate(seed=args.seed, duration_s=args.duration, config=SimConfig(imu_rate_hz=args.rate))
     items = [(d.stream, d.data, d.arrival_us) for d in session_datagrams(sess)]
     cells = load_cells(args.model) if CONFIG.estimator != "filter" or CONFIG.residual_cells else None
+    if args.passes is not None:
+        for _ in range(args.passes):
+            run(items, cells, paced=False)
+        return 0
     run(items[:2000], cells, paced=False)  # warm-up
     for paced in (False, True):
         times = run(items, cells, paced)

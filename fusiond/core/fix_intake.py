@@ -119,15 +119,18 @@ class FixIntake:
         if lag is not None:
             lag.dmp(t, msg.q)
             t = int(t - lag.lag_us - self._gdelay_us)  # the DMP content describes the motion this long before its stamp
-        y, pi, r = quat_to_ypr_deg(msg.q)
-        v = np.array((y, pi, r))
+        if self.cfg.estimator == "cascade":  # its cells read the DMP fixes as [yaw, pitch, roll]
+            y, pi, r = quat_to_ypr_deg(msg.q)
+            v = np.array((y, pi, r))
+        else:  # the filter takes the quaternion; only the fix's instant is read here (initialisation)
+            v = None
         self.ori_fixes.add(t, v)
         if self.dmp_newest is None or t > self.dmp_newest[0]:
             self.dmp_newest = (t, msg.q)
         if self.last_t["dmp"] is None or t > self.last_t["dmp"]:
             self.last_t["dmp"] = t
         if self.state != INITIALIZING:
-            self.engine.place(1, t, msg.q if self.cfg.estimator != "cascade" else v, msg.seq)
+            self.engine.place(1, t, msg.q if v is None else v, msg.seq)
 
     def _on_pos(self, msg, arrival_us: int) -> None:
         c = self.counts

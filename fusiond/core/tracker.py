@@ -165,7 +165,8 @@ class Tracker(FixIntake, Restarts):
         self._g_last = (0.0, 0.0, 0.0)
 
         self.pos_fixes = RecentFixes()  # valid stereo fixes, mm, at their sample instants
-        self.ori_fixes = RecentFixes()  # DMP fixes as [yaw, pitch, roll] deg, at their motion instants
+        # DMP fixes at their motion instants: [yaw, pitch, roll] deg for the cascade, None for the filter
+        self.ori_fixes = RecentFixes()
         self.dmp_newest: tuple[int, tuple] | None = None  # (motion instant, q) of the newest DMP fix
         self._recent_seq = {"dmp": [], "pos": []}
         self._newest_seq = {"dmp": None, "pos": None}  # newest fix seq per source (restart detection)
