@@ -171,6 +171,3 @@ class DmpLagEstimator:
                 if den > 0:
                     lag += 0.5 * (s0 - s2) / den * (self.cands[1] - self.cands[0])  # parabola vertex
             self.lag_us = float(lag)
-
-
-
