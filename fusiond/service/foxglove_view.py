@@ -186,7 +186,7 @@ class LiveView:
             mono = time.monotonic()
             # the status, after a publish (its ~1-3 ms keep no datagram waiting), once a second give or take half a
             # view period (at view_hz 1 a frame a second on the arrivals' clock must not miss it by a microsecond)
-            if mono - self._last_status >= 1.0 - 0.5e-6 * self.period_us:
+            if mono - self._last_status >= 1.0 - min(0.5e-6 * self.period_us, 0.5):
                 self._last_status = mono
                 self._append_status(parts, now)
             frame = b"".join(parts)
