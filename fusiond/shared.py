@@ -65,6 +65,11 @@ def jsonable(x: Any, *, nonfinite: Callable[[float], Any] = repr, skip_private: 
     skip_private : bool
         Leave out dict keys that begin with ``_``.
     """
+    t = type(x)
+    if t is int or t is str or t is bool or x is None:  # the leaves, first: most of a status document's nodes
+        return x
+    if t is float:
+        return x if math.isfinite(x) else nonfinite(x)
     if is_dataclass(x) and not isinstance(x, type):
         return jsonable(asdict(x), nonfinite=nonfinite, skip_private=skip_private)
     if isinstance(x, dict):
