@@ -280,10 +280,12 @@ class FilterEngine:
             lag = host.lag
             value, k = (tuple(v), _LAG_SETTLED_S if lag is None or lag.ready else _LAG_UNSETTLED_S), ORI
         t_tick = t + self._delay_us if self._rewind else host.t_last  # rewind off: applied on arrival
-        r = self.tl.file(k, t_tick, seq, value, 0.5 * host.period)
+        tl = self.tl
+        at_newest = tl.counts["at_newest"]
+        r = tl.file(k, t_tick, seq, value, 0.5 * host.period)
         if r == TOO_OLD:
             host.counts["fix_too_old"] += 1
-        elif r in (APPLIED, REJECTED) and not self.tl.last_direct:  # filed at a past tick: the ticks since run again
+        elif r in (APPLIED, REJECTED) and tl.counts["at_newest"] == at_newest:  # filed in the past: ticks run again
             host.counts["rewinds_pos" if kind == 0 else "rewinds_ori"] += 1
 
     def status(self) -> dict:

@@ -83,8 +83,7 @@ class Timeline:
     """
 
     __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "res", "rot", "base", "snap_k", "snap_v", "fixes",
-                 "pending", "t_cov", "counts", "_state", "applied_since", "rejects", "ori_at_newest", "_held",
-                 "last_direct")
+                 "pending", "t_cov", "counts", "_state", "applied_since", "rejects", "ori_at_newest", "_held")
     span_rewinds = True  # a rewind runs the mean-only ticks between covariance steps as spans (False: tick by tick)
     extend_newest = True  # a fix filed last at the newest tick is applied there (False: by a rewind, the reference)
 
@@ -114,7 +113,6 @@ class Timeline:
         # counted and flagged), _GATED (its latest application was gated out)
         self._state: dict = {}
         self._held: int | None = None  # between hold() and release(): the earliest snapshot a filed fix needs (-1: none yet)
-        self.last_direct = False  # the last fix file() applied went on at the newest tick, without a rewind
 
     # ------------------------------------------------------------------
 
@@ -188,12 +186,10 @@ class Timeline:
         if self._held is not None:  # held: one rewind for every fix filed until release()
             if self._held < 0 or s < self._held:
                 self._held = s
-            self.last_direct = False
             return APPLIED
         if k == len(ts) - 1 and lst[-1] is item and self.extend_newest:
             self._extend_newest(item)  # at the newest tick, after its other fixes: nothing to run again
         else:
-            self.last_direct = False
             self._rewind(s)
         return REJECTED if self._state[key] == _GATED else APPLIED
 
@@ -259,7 +255,6 @@ class Timeline:
         covariance step (``T = t - t_cov``), apply this fix and snapshot.  So: the step when the
         tick had none, the fix, and the tick's snapshot (replaced when it had one).
         """
-        self.last_direct = True
         self.counts["at_newest"] += 1
         i = self.newest
         j = i - self.base
