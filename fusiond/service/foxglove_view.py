@@ -171,9 +171,7 @@ class LiveView:
             return
         try:
             parts = [_pack(TICK, now, 0)]
-            for kind, data, t in self._take_fixes():
-                parts.append(_pack(kind, t, len(data)))
-                parts.append(data)
+            self._append_fixes(parts)
             latest = self.latest
             if latest:
                 seqs = self.daemon._pose_seq
@@ -183,12 +181,7 @@ class LiveView:
                     parts.append(_pack(POSE, now, len(data)))
                     parts.append(data)
                 latest.clear()
-            mono = time.monotonic()
-            # the status, after a publish (its ~1-3 ms keep no datagram waiting), once a second give or take half a
-            # view period (at view_hz 1 a frame a second on the arrivals' clock must not miss it by a microsecond)
-            if mono - self._last_status >= 1.0 - min(0.5e-6 * self.period_us, 0.5):
-                self._last_status = mono
-                self._append_status(parts, now)
+            self._append_status(parts, now)  # after a publish: its ~1-3 ms keep no datagram waiting
             frame = b"".join(parts)
         except Exception:  # the view must never stop the tick path
             self.latest.clear()
@@ -222,20 +215,30 @@ class LiveView:
             if now - self.due_us <= self.period_us:  # frames flow: they carry the fixes and the status
                 return
             parts = []  # no frame for a view period: no pose flows
-            for kind, data, t in self._take_fixes():
-                parts.append(_pack(kind, t, len(data)))
-                parts.append(data)
-            mono = time.monotonic()
-            if mono - self._last_status >= 1.0:
-                self._last_status = mono
-                self._append_status(parts, now)
+            self._append_fixes(parts)
+            self._append_status(parts, now)
             if parts:
                 self._send(b"".join(parts))
         except Exception:  # the view must never stop the daemon
             log.exception("live view: the status frame failed")
 
+    def _append_fixes(self, parts: list) -> None:
+        """The kept fixes' records into ``parts`` (taken: each goes in one frame)."""
+        for kind, data, t in self._take_fixes():
+            parts.append(_pack(kind, t, len(data)))
+            parts.append(data)
+
     def _append_status(self, parts: list, now: int) -> None:
-        """The status document's record into ``parts``; a document that fails is logged once, the frame goes on."""
+        """The status document's record into ``parts`` when one is due (once a second); one that fails is logged once.
+
+        Due a second after the last, give or take half a view period: at ``view_hz`` 1 a frame comes once a second
+        on the arrivals' clock and must not miss it by a microsecond.  A document that fails is left out, the frame
+        goes on.
+        """
+        mono = time.monotonic()
+        if mono - self._last_status < 1.0 - min(0.5e-6 * self.period_us, 0.5):
+            return
+        self._last_status = mono
         try:
             doc = json.dumps(self.daemon.status_document(now), default=str).encode()
         except Exception:
