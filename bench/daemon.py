@@ -747,7 +747,7 @@ def main() -> int:
                   f"(+{(med['lat_p99_us'] - fm['lat_p99_us']) / 1000:.2f} ms)")
             if paired:  # the same sessions back to back, the order alternating: less exposed to the machine's drift
                 print(f"  fusiond / floor CPU run by run (both sides valid): {', '.join(f'{x:.2f}x' for x in paired)}; "
-                      f"median {statistics.median(paired):.2f}x [{min(paired):.2f}-{max(paired):.2f}]")
+                      f"median {_spread(paired)}")
         if name == "1x200" and fl:
             checks += [(f"CPU <= 2x the floor ({med['cpu_pct'] / fm['cpu_pct']:.2f}x)", med["cpu_pct"] <= 2 * fm["cpu_pct"]),
                        (f"lat p99 <= the floor's + 0.3 ms (+{(med['lat_p99_us'] - fm['lat_p99_us']) / 1000:.2f} ms)",
