@@ -44,21 +44,13 @@ def simulate(workdir: Path, log=print) -> list[Path]:
     sys.path.insert(0, str(ROOT / "bench"))
     from accuracy import eval_sim_config  # stereo 35 ms, occlusions 3/min: the accuracy sessions' timing
 
-    from fusiond.recording import write_session
-    from fusiond.sim import simulate as sim
+    from fusiond.learn.train_all import simulated_recording
 
     workdir.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for fam in TRAINING_FAMILIES:
-        for seed in SEEDS[fam]:
-            p = workdir / f"residual-{fam}-{seed}-{DURATION_S:g}s-{STYLUSES}st.mcap"
-            if not p.exists():
-                t0 = time.monotonic()
-                write_session(p, sim(seed=seed, duration_s=DURATION_S, styluses=STYLUSES,
-                                     config=eval_sim_config(family=fam)))
-                log(f"simulated {fam} seed {seed} ({time.monotonic() - t0:.1f} s)")
-            paths.append(p)
-    return paths
+    return [simulated_recording(workdir / f"residual-{fam}-{seed}-{DURATION_S:g}s-{STYLUSES}st.mcap",
+                                f"{fam} seed {seed}", log, seed=seed, duration_s=DURATION_S, styluses=STYLUSES,
+                                config=eval_sim_config(family=fam))
+            for fam in TRAINING_FAMILIES for seed in SEEDS[fam]]
 
 
 def train_one(target: str, paths, out_dir: Path, log=print, cache: dict | None = None) -> dict:

@@ -69,22 +69,29 @@ def simulate_training_data(workdir, seeds=recipes.SIM["train_seeds"], duration_s
     """The shipped models' simulated training sessions (:data:`fusiond.learn.recipes.SIM`), one MCAP recording per
     seed in ``workdir`` (kept when already there); their paths.  ``tools/train_shipped.py`` trains on them, the
     fine-tune rehearses on the first of them (:func:`rehearsal_recordings`)."""
-    from fusiond.recording import write_session
-    from fusiond.sim import SimConfig, simulate
+    from fusiond.sim import SimConfig
 
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    paths = []
     rate = "" if imu_rate_hz == 200 else f"-{imu_rate_hz}Hz"
-    for seed in seeds:
-        p = workdir / f"train-seed{seed}-{duration_s:g}s-{styluses}st{rate}.mcap"
-        if not p.exists():
-            t0 = time.monotonic()
-            write_session(p, simulate(seed=seed, duration_s=duration_s, styluses=styluses,
-                                      config=SimConfig(imu_rate_hz=imu_rate_hz)))
-            log(f"simulated seed {seed}: {p.name} ({time.monotonic() - t0:.1f} s)")
-        paths.append(p)
-    return paths
+    return [simulated_recording(workdir / f"train-seed{seed}-{duration_s:g}s-{styluses}st{rate}.mcap",
+                                f"seed {seed}", log, seed=seed, duration_s=duration_s, styluses=styluses,
+                                config=SimConfig(imu_rate_hz=imu_rate_hz))
+            for seed in seeds]
+
+
+def simulated_recording(path: Path, what: str, log=print, **session) -> Path:
+    """``path``: the simulated session ``fusiond.sim.simulate(**session)`` as an MCAP recording, written unless it is
+    there already (a cache: the simulator is deterministic in its seed and configuration, which the name must say).
+    ``what`` names it in the log line."""
+    from fusiond.recording import write_session
+    from fusiond.sim import simulate
+
+    if not path.exists():
+        t0 = time.monotonic()
+        write_session(path, simulate(**session))
+        log(f"simulated {what}: {path.name} ({time.monotonic() - t0:.1f} s)")
+    return path
 
 
 def rehearsal_recordings(workdir, quick: bool = False, log=print) -> list[Path]:
