@@ -5,6 +5,7 @@ at the view rate (a full feed drops, a dead view leaves the daemon tracking, a d
 
 from __future__ import annotations
 
+import contextlib
 import json
 import socket
 import subprocess
@@ -383,48 +384,42 @@ def _serving(path: str) -> dict:
                     and status_or_none(path), 30, "the view serving")
 
 
-def test_view_process_exits_when_the_daemon_dies(tmp_path):
+@contextlib.contextmanager
+def _daemon_serving_its_view(tmp_path, stderr=subprocess.DEVNULL):
+    """A live daemon with ``--foxglove`` on an ephemeral port, once its view serves: ``(proc, view pid)``; stopped
+    after."""
     path = str(tmp_path / "s.sock")
-    proc, _ = start_daemon(["--foxglove", "127.0.0.1:0"], path, tmp_path, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL)
+    proc, _ = start_daemon(["--foxglove", "127.0.0.1:0"], path, tmp_path, stdout=subprocess.DEVNULL, stderr=stderr)
     try:
-        pid = _serving(path)["foxglove_view"]["pid"]
+        yield proc, _serving(path)["foxglove_view"]["pid"]
+    finally:
+        stop_all(proc)
+
+
+def test_view_process_exits_when_the_daemon_dies(tmp_path):
+    with _daemon_serving_its_view(tmp_path) as (proc, pid):
         assert not _proc_gone(pid)
         proc.kill()  # SIGKILL: no shutdown, the kernel closes the daemon's end of the feed
         proc.wait()
         wait_for(lambda: _proc_gone(pid), 30, "the view process to exit")
-    finally:
-        stop_all(proc)
 
 
 def test_the_view_process_and_its_server_threads_run_at_sched_idle(tmp_path):
     import os
 
-    path = str(tmp_path / "s.sock")
-    proc, _ = start_daemon(["--foxglove", "127.0.0.1:0"], path, tmp_path, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL)
-    try:
-        pid = _serving(path)["foxglove_view"]["pid"]
+    with _daemon_serving_its_view(tmp_path) as (proc, pid):
         threads = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
         assert len(threads) > 1  # the SDK's server threads, started after the process lowered itself
         assert {os.sched_getscheduler(t) for t in threads} == {os.SCHED_IDLE}
         assert os.sched_getscheduler(proc.pid) == os.SCHED_OTHER  # the daemon keeps its own
-    finally:
-        stop_all(proc)
 
 
 def test_the_daemon_stops_its_view_process_at_shutdown(tmp_path):
-    path = str(tmp_path / "s.sock")
-    proc, _ = start_daemon(["--foxglove", "127.0.0.1:0"], path, tmp_path, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.PIPE)
-    try:
-        pid = _serving(path)["foxglove_view"]["pid"]
+    with _daemon_serving_its_view(tmp_path, stderr=subprocess.PIPE) as (proc, pid):
         proc.terminate()
         _, err = proc.communicate(timeout=30)
         assert proc.returncode == 0, err
         assert _proc_gone(pid)  # stopped (and reaped) before the daemon exited
-    finally:
-        stop_all(proc)
 
 
 def test_the_daemon_goes_on_tracking_when_its_view_process_dies(tmp_path, acc):
@@ -482,15 +477,9 @@ def test_a_stop_signalled_to_the_daemon_and_its_view_together_is_no_failure(tmp_
     import os
     import signal
 
-    path = str(tmp_path / "s.sock")
-    proc, _ = start_daemon(["--foxglove", "127.0.0.1:0"], path, tmp_path, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.PIPE)
-    try:
-        pid = _serving(path)["foxglove_view"]["pid"]
+    with _daemon_serving_its_view(tmp_path, stderr=subprocess.PIPE) as (proc, pid):
         os.kill(pid, signal.SIGTERM)  # what systemd does at stop: every process of the service, the view first here
         proc.terminate()
         _, err = proc.communicate(timeout=30)
         assert proc.returncode == 0, err
         assert "is off" not in err and "ERROR" not in err, err[-2000:]
-    finally:
-        stop_all(proc)
