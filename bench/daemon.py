@@ -63,9 +63,11 @@ the daemon is ready.  Per pair, the on / off ratios of:
 then the medians of the kept pairs' runs in absolute terms (the view's and the client's processes
 beside them), each ratio's median over the pairs and its spread (min-max), and MET / NOT MET for
 the two targets: the tick path's CPU and lat p99 with the view on <= 1.05x off (medians of the
-pairs), with how many pairs lie above the bound: the min-max spread of n pairs bounds their median
-with a confidence of 1 - 2 / 2^n whatever the distribution (97 % for 6), so a target is resolved
-when every pair lies on one side of 1.05, not resolved (more pairs needed) when they straddle it.  A pair with an invalid run (the sender rule
+pairs), with how many pairs lie above the bound and whether the pairs resolve it: the k-th smallest
+and k-th largest of n pairs bound their median with a confidence of 1 - 2 P(Binomial(n, 1/2) < k)
+whatever the distribution (k = 1, the min-max spread, up to 8 pairs: 97 % for 6; the 3rd of 12,
+96 %; the 4th of 16, 98 %: the largest k at 95 % or more), so a target is resolved when that
+interval lies on one side of 1.05, not resolved (more pairs needed) when it holds it.  A pair with an invalid run (the sender rule
 above) is dropped and named.  On the 2-core shared VM a run of ``--duration 20`` takes ~25 s: the
 default 6 pairs ~5 min.
 
@@ -80,6 +82,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import math
 import multiprocessing as mp
 import os
 import platform
@@ -557,6 +560,7 @@ def _median(rows: list, key: str) -> float:
 
 
 FOXGLOVE_PAIRS = 6  # --foxglove's default number of pairs (--runs): ~5 min at --duration 20
+MEDIAN_CONFIDENCE = 0.95  # the confidence of the median's interval that resolves a target (_median_interval)
 FOXGLOVE_TARGET = 1.05  # issue 14: the tick path's CPU and lat p99 with the view on <= 1.05x off
 FOXGLOVE_SETTLE_S = 2.0  # both sides start streaming this long after the daemon is ready (the view's start inside)
 
@@ -573,28 +577,56 @@ def _spread(values: list) -> str:
     return f"{statistics.median(values):.3f}x [{min(values):.3f}-{max(values):.3f}]"
 
 
+def _median_interval(n: int) -> tuple[int, float]:
+    """The order statistics that bound the median of ``n`` pairs: ``(k, confidence %)``.
+
+    The ``k``-th smallest and ``k``-th largest of ``n`` ratios bound their true median with the confidence
+    ``1 - 2 P(B <= k - 1)``, ``B ~ Binomial(n, 1/2)`` (each pair falls on either side of the median with even odds;
+    distribution-free).  ``k`` is the largest that keeps it at or above :data:`MEDIAN_CONFIDENCE` (95 %), and 1 (the
+    min-max spread, ``1 - 2 / 2**n``) when no ``k`` does (``n`` < 6).
+    """
+    def conf(k: int) -> float:
+        return 1.0 - 2.0 * sum(math.comb(n, j) for j in range(k)) / 2.0 ** n  # 1 - 2 P(B <= k - 1)
+
+    k = 1
+    while 2 * (k + 1) <= n and conf(k + 1) >= MEDIAN_CONFIDENCE:
+        k += 1
+    return k, 100.0 * conf(k)
+
+
 def _verdict(values: list, what: str) -> tuple[str, bool]:
     """The MET / NOT MET line of a ratio's target (the median of the pairs <= :data:`FOXGLOVE_TARGET`), and whether
     it is met.
 
-    It also says whether the pairs resolve it: the smallest and largest of ``n`` pairs' ratios bound their median
-    with a confidence of ``1 - 2 / 2**n`` whatever the ratios' distribution (97 % for 6 pairs; each pair on either
-    side of the true median with even odds), so a bound outside that spread is resolved, one inside it is not.
+    It also says whether the pairs resolve it: the median's distribution-free interval (:func:`_median_interval`:
+    the min-max spread up to 8 pairs, 97 % for 6; the 3rd smallest to the 3rd largest of 12, 96 %) lying wholly on
+    one side of the bound resolves it; an interval that holds the bound does not (more pairs: ``--runs``).
     """
     med, n = statistics.median(values), len(values)
     above = sum(v > FOXGLOVE_TARGET for v in values)
-    conf = 100.0 * (1.0 - 2.0 ** (1 - n))
+    k, conf = _median_interval(n)
+    lo, hi = sorted(values)[k - 1], sorted(values)[n - k]
+    span = "every pair" if k == 1 else f"the median's {conf:.0f} % interval [{lo:.3f}-{hi:.3f}] (the {k}{_th(k)} " \
+                                       f"smallest to the {k}{_th(k)} largest pair)"
     if n < 2:
         where = "one pair: nothing resolved"
-    elif not above:
-        where = f"every pair at or below {FOXGLOVE_TARGET}: met, resolved at {conf:.0f} %"
-    elif above == n:
-        where = f"every pair above {FOXGLOVE_TARGET}: not met, resolved at {conf:.0f} %"
-    else:
+    elif hi <= FOXGLOVE_TARGET:
+        where = f"{span} at or below {FOXGLOVE_TARGET}: met, resolved at {conf:.0f} %"
+    elif lo > FOXGLOVE_TARGET:
+        where = f"{span} above {FOXGLOVE_TARGET}: not met, resolved at {conf:.0f} %"
+    elif k == 1:
         where = f"{above} of {n} pairs above {FOXGLOVE_TARGET}: not resolved by these pairs (more: --runs)"
+    else:
+        where = (f"{above} of {n} pairs above {FOXGLOVE_TARGET}, {span} holds it: not resolved by these pairs "
+                 f"(more: --runs)")
     ok = med <= FOXGLOVE_TARGET
     return (f"{'MET    ' if ok else 'NOT MET'} {what} on / off <= {FOXGLOVE_TARGET}x (median of {n} pairs "
             f"{med:.3f}x, spread {min(values):.3f}-{max(values):.3f}; {where})"), ok
+
+
+def _th(k: int) -> str:
+    """The English ordinal suffix of ``k`` (1st, 2nd, 3rd, 4th)."""
+    return {1: "st", 2: "nd", 3: "rd"}.get(k if k < 20 else k % 10, "th")
 
 
 def main_foxglove(args) -> int:

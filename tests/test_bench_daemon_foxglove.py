@@ -80,3 +80,16 @@ def test_a_target_is_resolved_only_when_every_pair_lies_on_one_side_of_the_bound
     assert not ok and line.startswith("NOT MET") and "not met, resolved at 97 %" in line
     line, ok = bench._verdict([1.01, 1.02, 1.00, 1.03, 0.99, 1.30], "x")
     assert ok and "1 of 6 pairs above 1.05: not resolved" in line
+
+
+def test_with_more_pairs_the_median_interval_resolves_a_target_a_stray_pair_would_not(bench):
+    # 12 pairs: the 3rd smallest and 3rd largest bound the median at 1 - 2 P(B(12, 1/2) <= 2) = 96 %
+    assert bench._median_interval(12) == (3, pytest.approx(100.0 * (1.0 - 2.0 * (1 + 12 + 66) / 4096)))
+    assert bench._median_interval(6)[0] == 1 and bench._median_interval(9)[0] == 2
+    values = [1.01, 1.02, 1.00, 1.03, 0.99, 1.04, 1.06, 1.02, 1.03, 1.01, 1.08, 1.00]  # two pairs above 1.05
+    line, ok = bench._verdict(values, "x")
+    assert ok and "[1.000-1.040]" in line and "met, resolved at 96 %" in line
+    line, ok = bench._verdict(values[:-3] + [1.07, 1.09, 1.06], "x")  # now the 3rd largest is above the bound
+    assert ok and "not resolved" in line
+    line, ok = bench._verdict([v + 0.1 for v in values], "x")
+    assert not ok and "not met, resolved at 96 %" in line
