@@ -436,6 +436,8 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
         tx = mp.Process(target=_send, args=(datagrams, ingest, child), daemon=True)
         tx.start()
         time.sleep(max(0.0, t0 - time.time()))
+        # the feed's own count of its CPU time on the main thread (read before the main thread's count starts)
+        feed0 = (((_status(sock_path) or {}).get("foxglove_view") or {}).get("feed_cpu_us", 0)) if view_pid else 0
         threads0 = _threads_ns(daemon.pid)
         cpu0, main0, wall0 = _cpu_ticks(daemon.pid), _main_thread_ns(daemon.pid), time.monotonic()
         view0 = _cpu_ticks(view_pid) if view_pid else (0, 0)
@@ -485,6 +487,8 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
     # the view's own process (fusiond.service.foxglove_view): the lab PC pays it too, beside the daemon
     out["view_cpu_pct"] = 100.0 * (sum(view1) - sum(view0)) / span
     out["view_frames"], out["view_dropped"] = view_state.get("frames", 0), view_state.get("dropped", 0)
+    # what the feed counted of its own frames' building and sending on the main thread (not the per-pose store)
+    out["feed_cpu_pct"] = 100.0 * (view_state.get("feed_cpu_us", 0) - feed0) / 1e6 / (wall1 - wall0)
     out["client_cpu_pct"] = 100.0 * (sum(client1) - sum(client0)) / span  # the Foxglove client (the lab PC's app)
     out["cpu_main_pct"] = 100.0 * (main1 - main0) / 1e9 / (wall1 - wall0)  # the main thread's; the rest: other threads
     # the process in the same units (every thread's schedstat), else /proc/PID/stat's clock ticks
@@ -660,7 +664,8 @@ def main_foxglove(args) -> int:
                 pair[key] = r
                 extra = (f"  main thread {r['cpu_main_pct']:.2f} %, other threads "
                          f"{r['cpu_threads_pct'] - r['cpu_main_pct']:.2f} %")
-                extra += (f"; the view's process {r['view_cpu_pct']:.1f} %, frames {r['view_frames']} (dropped "
+                extra += (f"; the feed's own {r['feed_cpu_pct']:.3f} %; the view's process {r['view_cpu_pct']:.1f} %, "
+                          f"frames {r['view_frames']} (dropped "
                           f"{r['view_dropped']}), the client's process {r['client_cpu_pct']:.1f} %, messages to it "
                           f"{r['view_messages']}") if key == "on" else ""
                 print(f"  pair {i + 1} view {key:<3} {_fmt(r)}{extra}", flush=True)
@@ -683,7 +688,7 @@ def main_foxglove(args) -> int:
                                                        f" (dropped: {pairs_asked - n}, their runs not used)"))
         med = {side: {k: statistics.median(p[1 + j][k] for p in kept)
                       for k in ("cpu_main_pct", "cpu_threads_pct", "lat_p50_us", "lat_p99_us", "view_cpu_pct",
-                                "client_cpu_pct")}
+                                "client_cpu_pct", "feed_cpu_pct")}
                for j, side in enumerate(("off", "on"))}
         off, on = med["off"], med["on"]
         print(f"  medians of the kept runs: view off main thread {off['cpu_main_pct']:.2f} %, process "
@@ -698,6 +703,11 @@ def main_foxglove(args) -> int:
               f"{_spread(ratios['main'])}; the daemon's process CPU {_spread(ratios['process'])}, with the view's "
               f"process added {_spread(with_view)}; lat p99 {_spread(ratios['lat_p99'])}, p50 "
               f"{_spread(ratios['lat_p50'])}")
+        direct = [p[2]["feed_cpu_pct"] / p[1]["cpu_main_pct"] for p in kept]  # the feed's own count / the off run's
+        print(f"  the feed's own count of its CPU on the main thread (frames built and sent, the status inside; not the "
+              f"per-pose store): {on['feed_cpu_pct']:.3f} % of a core, {100 * statistics.median(direct):.2f} % "
+              f"[{100 * min(direct):.2f}-{100 * max(direct):.2f}] of the view-off main thread (the direct part of the "
+              f"difference; the rest is the view's process and its client beside it on the shared cores)")
         for values, what in ((ratios["main"], "the tick path's CPU (the daemon's main thread)"),
                              (ratios["lat_p99"], "lat p99")):
             line, ok = _verdict(values, what)

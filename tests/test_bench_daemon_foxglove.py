@@ -26,7 +26,7 @@ def _run(main_pct: float, p99_us: float, valid: bool = True) -> dict:
             "age_max_ms": 3.0, "pub_age_p50_ms": 1.0, "pub_age_p99_ms": 2.0, "pub_age_max_ms": 3.0, "rss_peak_mb": 45.0,
             "startup_s": 0.3, "poses": 1000, "imu_sent": 1000, "lost_ticks": 0, "kernel_drops": 0, "merged_imu": 0,
             "pos_err_mm": 0.6, "late_p99_us": 100.0 if valid else 2000.0, "valid": valid, "view_cpu_pct": 1.5,
-            "client_cpu_pct": 1.0, "view_frames": 400, "view_dropped": 0, "view_messages": 1700, "settled_s": 2.0}
+            "client_cpu_pct": 1.0, "feed_cpu_pct": 0.2, "view_frames": 400, "view_dropped": 0, "view_messages": 1700, "settled_s": 2.0}
 
 
 def _compare(bench, monkeypatch, capsys, results: dict, pairs: int):

@@ -53,6 +53,7 @@ FIXES_MAX = 500  # fixes kept between two frames at most (fixes = "all"; more ar
 EXIT_WAIT_S = 1.0  # at stop: how long the view may take to exit once its feed is closed, s
 STOP_GRACE_S = 0.2  # a view that ended is reported this much later, s (unless the daemon is stopping by then)
 _time_ns = time.time_ns
+_thread_ns = time.thread_time_ns  # the calling thread's CPU time, ns (the feed's own cost on the tick path)
 _pack = RECORD.pack
 _KIND = {"pos": POS, "dmp": DMP}  # a fix stream -> its record kind in the feed
 _ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # where this fusiond is
@@ -109,7 +110,8 @@ class LiveView:
         self.state = "off"  # starting, serving, failed, stopped
         self.port: int | None = None
         self.error: str | None = None
-        self.counts = {"frames": 0, "dropped": 0, "fixes_dropped": 0}
+        # feed_cpu_us: the main thread's CPU time in building and sending frames (forward, the slow timer), us
+        self.counts = {"frames": 0, "dropped": 0, "fixes_dropped": 0, "feed_cpu_us": 0}
         self._loop = None
         self._timer = None
         self._last_status = 0.0
@@ -161,8 +163,14 @@ class LiveView:
         ``publish`` calls it when the pose that arrived at ``arrival_us`` (us) finds a frame due; the
         next is due a view period after that arrival.  A pose's record is the datagram published for it
         (its ``lat``: arrival -> send, us), or, when it went to nobody, encoded here (``lat``: arrival ->
-        this handover, us); the view's process does not show ``lat``.
+        this handover, us); the view's process does not show ``lat``.  Its CPU time is counted
+        (``feed_cpu_us``).
         """
+        t0 = _thread_ns()
+        self._forward(arrival_us)
+        self.counts["feed_cpu_us"] += (_thread_ns() - t0) // 1000
+
+    def _forward(self, arrival_us: int) -> None:
         now = _time_ns() // 1000
         self.due_us = arrival_us + self.period_us
         if self.state != "serving":
@@ -210,6 +218,7 @@ class LiveView:
         self._timer = self._loop.call_later(IDLE_S, self._tick)
         if self.state != "serving":
             return
+        t0 = _thread_ns()
         try:
             now = _time_ns() // 1000
             if now - self.due_us <= self.period_us:  # frames flow: they carry the fixes and the status
@@ -221,6 +230,8 @@ class LiveView:
                 self._send(b"".join(parts))
         except Exception:  # the view must never stop the daemon
             log.exception("live view: the status frame failed")
+        finally:
+            self.counts["feed_cpu_us"] += (_thread_ns() - t0) // 1000
 
     def _append_fixes(self, parts: list) -> None:
         """The kept fixes' records into ``parts`` (taken: each goes in one frame)."""

@@ -288,6 +288,7 @@ def test_while_poses_flow_the_status_rides_in_a_frame_after_a_publish_and_the_ti
     frames = _frames(theirs)
     assert len(frames) == 4
     assert [[k for k, _, _ in f].count(STATUS) for f in frames] == [1, 0, 0, 0]
+    assert view.counts["feed_cpu_us"] > 0  # the frames' building (the status inside) counted on the main thread
     (status,) = [json.loads(p) for k, _, p in frames[0] if k == STATUS]
     assert status["foxglove_view"]["state"] == "serving" and POSE in [k for k, _, _ in frames[0]]
     timers: list = []
