@@ -28,11 +28,15 @@ What is measured, per run:
 - CPU (% of one core, ``/proc/PID/stat`` over the streaming span; the kernel share apart), peak RSS, start-up (process
   start to the status socket answering);
 - the sender: datagrams are encoded before the run and sent in time slices from a separate
-  process, spinning (not sleeping) in the last 4 ms before each is due, because a sleep on
-  these virtual machines overshoots by up to ~3 ms at p99 even at real-time priority; a run
-  whose sender was late by more than 1 ms at p99 is **invalid** and not used.
-  The sender runs at nice -20 and the receiving client at SCHED_FIFO 20 when the bench may (root
-  or CAP_SYS_NICE), so that neither the daemon nor the hog delays the measuring apparatus.
+  process at SCHED_FIFO 20, sleeping until 0.5 ms before each is due and spinning the rest
+  (``--spin-ms``); a run whose sender was late by more than 1 ms at p99 is **invalid** and not used.
+  Until session 11 it spun the last 4 ms at nice -20: at 200 Hz that is all the time, a whole
+  core, and a task that never sleeps loses its turn to the hogs and the daemon, so with a hog
+  on every core every run was invalid (late 1.6-2.8 ms at p99); sleeping, at a real-time policy
+  it is late by ~0.1 ms at p99 with the hogs (and a spin of 0.5 ms in 3 ms keeps it far under the
+  kernel's real-time throttling).  ``--spin-ms 4`` (or any spin of 1 ms and more) is the old sender
+  at nice -20.  The receiving client runs at SCHED_FIFO 20 when the bench may (root or
+  CAP_SYS_NICE), so that neither the daemon nor the hog delays the measuring apparatus.
 
 Configurations (targets of issue 10; medians of the valid runs):
 
@@ -41,7 +45,7 @@ Configurations (targets of issue 10; medians of the valid runs):
     overload  4 x 1 kHz with the core slowed on purpose ([core] slow_tick_us = 500: twice the
               250 us a tick may cost at 4 kHz), 20 s: every pose published <= 20 ms old (``sent``), the status says why
     hog       1 x 200 Hz with a busy process on every core, the daemon at the shipped unit's
-              scheduling (nice -10; ``--sched`` to change): lat p99 <= 2 ms
+              scheduling (SCHED_FIFO 10; ``--sched`` to change): lat p99 <= 2 ms
     all: start-up <= 0.5 s, RSS <= 100 MB
 
 ``--foxglove`` (issue 14) compares fusiond with itself instead: the live view off, and on
@@ -112,12 +116,13 @@ CONFIGS = {
     "1x200": dict(styluses=1, imu_rate=200, duration=60.0, floor=True),
     "4x1000": dict(styluses=4, imu_rate=1000, duration=60.0, floor=True),
     "overload": dict(styluses=4, imu_rate=1000, duration=20.0, floor=False, slow_tick_us=500),
-    "hog": dict(styluses=1, imu_rate=200, duration=30.0, floor=True, hog=True, sched="nice:-10"),
+    "hog": dict(styluses=1, imu_rate=200, duration=30.0, floor=True, hog=True, sched="fifo:10"),
 }
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 SENDER_LATE_P99_US = 1000.0
 SLICE_S = 1e-4  # the sender's time slice: datagrams due within it go out together
-SPIN_S = 0.004  # the sender spins this long before a datagram is due: sleeping overshoots by up to ~3 ms at p99 here
+RT_SPIN_MAX_S = 0.001  # a sender spinning less than this runs at SCHED_FIFO 20 (it sleeps most of the time)
+SPIN_S = 0.0005  # the sender spins this long before a datagram is due (it sleeps until then), s
 
 
 def cpu_model() -> str:
@@ -232,12 +237,17 @@ def _realtime(priority: int) -> bool:
 def _send(datagrams: list, port: int, conn) -> None:
     """Send pre-encoded ``(arrival_s, bytes)`` at their instants in time slices; report the lateness.
 
-    It spins before each datagram, so it runs at nice -20 rather than a real-time policy (the kernel
-    throttles a spinning real-time task for ~50 ms a second: sched_rt_runtime_us).
+    It sleeps until :data:`SPIN_S` before each datagram and spins the rest, at SCHED_FIFO 20 (a real-time task
+    wakes on time whatever runs at a fair policy); with a spin of :data:`RT_SPIN_MAX_S` or more it runs at nice -20
+    instead (the kernel throttles a real-time task that spins most of the time for ~50 ms a second:
+    sched_rt_runtime_us).
     """
     try:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # not the parent's SCHED_FIFO
-        os.setpriority(os.PRIO_PROCESS, 0, -20)
+        if SPIN_S >= RT_SPIN_MAX_S:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # not the parent's SCHED_FIFO
+            os.setpriority(os.PRIO_PROCESS, 0, -20)
+        else:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
     except (OSError, AttributeError):
         pass
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -250,7 +260,7 @@ def _send(datagrams: list, port: int, conn) -> None:
         now = clock()
         due = datagrams[i][0]
         if due - now > SPIN_S:
-            time.sleep(due - now - SPIN_S)  # a sleep here may overshoot by ~3 ms: wake early, then spin
+            time.sleep(due - now - SPIN_S)  # wake early, then spin
             continue
         while now < due:
             now = clock()
@@ -717,6 +727,7 @@ def main_foxglove(args) -> int:
 
 
 def main() -> int:
+    global SPIN_S
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", choices=sorted(CONFIGS), action="append", help="run this configuration (repeatable)")
     ap.add_argument("--runs", type=int, default=None,
@@ -725,17 +736,23 @@ def main() -> int:
     ap.add_argument("--config", default=None, help="daemon TOML config for fusiond (e.g. [fusion] keys)")
     ap.add_argument("--sched", default=None,
                     help="the daemon's scheduling in the hog configuration: fifo:P, rr:P, nice:N or none "
-                         "(default nice:-10, as the shipped unit)")
+                         "(default fifo:10, as the shipped unit)")
+    ap.add_argument("--spin-ms", type=float, default=None,
+                    help=f"the sender spins this long before each datagram is due, ms (default {SPIN_S * 1e3:g})")
     ap.add_argument("--seed", type=int, default=101, help="first simulator seed (run i uses seed + i)")
     ap.add_argument("--foxglove", action="store_true",
                     help="compare fusiond with the live view on (one Foxglove client connected) against off, "
                          "instead of fusiond against its floor")
     args = ap.parse_args()
+    if args.spin_ms is not None:
+        SPIN_S = args.spin_ms * 1e-3  # the sender process (forked) reads it
     _compile_bytecode()
-    rt = _realtime(20)  # the receiver thread outranks the daemon and the hogs (the sender child: nice -20)
+    rt = _realtime(20)  # the receiver thread outranks the daemon and the hogs (the sender child: see _send)
+    sender = ("SCHED_FIFO 20" if SPIN_S < RT_SPIN_MAX_S else "nice -20") if rt else "normal priority"
     print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; Python {platform.python_version()}; "
-          f"Linux {platform.release()}; load generator and receiver "
-          f"{'at nice -20 / SCHED_FIFO 20' if rt else 'at normal priority (not permitted to raise it)'}", flush=True)
+          f"Linux {platform.release()}; receiver at "
+          f"{'SCHED_FIFO 20' if rt else 'normal priority (not permitted to raise it)'}, load generator at {sender}, "
+          f"sleeping until {SPIN_S * 1e3:g} ms before each datagram, then spinning", flush=True)
     if args.foxglove:
         return main_foxglove(args)
     if args.runs is None:

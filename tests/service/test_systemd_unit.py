@@ -37,11 +37,13 @@ def test_unit_is_a_hardened_notify_service_with_watchdog():
     assert "2" in s["RestartPreventExitStatus"][0].split()  # a bad config is not restarted in a loop
 
 
-def test_unit_raises_the_daemons_priority_without_giving_it_real_time_or_capabilities():
+def test_unit_asks_for_a_modest_real_time_priority_that_the_daemon_cannot_raise_or_pass_on():
     s = _service_section()
-    assert -20 <= int(s["Nice"][0]) < 0
-    assert "CPUSchedulingPolicy" not in s  # measured no better than Nice here (docs/DEPLOY.md, Scheduling)
+    # measured to bound lat p99 with a hog on every core where Nice=-10 did not (docs/DEPLOY.md, Scheduling)
+    assert s["CPUSchedulingPolicy"] == ["fifo"] and 1 <= int(s["CPUSchedulingPriority"][0]) <= 20
+    assert s["CPUSchedulingResetOnFork"] == ["yes"]  # the live view's process starts at the normal policy
     assert s["RestrictRealtime"] == ["yes"] and s["CapabilityBoundingSet"] == [""]  # the daemon cannot raise it
+    assert "Nice" not in s  # a fair-scheduler weight means nothing to a real-time task
 
 
 def test_systemd_analyze_verify_accepts_the_unit(tmp_path):
