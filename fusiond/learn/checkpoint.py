@@ -180,6 +180,8 @@ def model_card(ckpt: Checkpoint) -> str:
                  + (f" (at most {tc.rehearsal_max})" if tc.rehearsal_max else "")
                  + ", drawn afresh each epoch from the init's own training data" if tc.rehearsal > 0 else "", f"L2-SP {tc.l2sp:g}" if tc.l2sp > 0 else "",
                  f"weight average (decay {tc.ema:g} per step)" if tc.ema > 0 else "",
+                 "half the training windows mirrored afresh each epoch" if getattr(tc, "augment", "none") == "mirror"
+                 else "",
                  f"weights interpolated to {tc.wise:g} of the way from the init's" if tc.wise < 1 else ""]
         if any(extra):
             lines.append("- fine-tune: " + "; ".join(e for e in extra if e))

@@ -147,6 +147,11 @@ class TrainConfig:
         The validation windows join the training windows (every epoch is then validated on windows it trained
         on, so nothing stops early: every epoch runs and the last one's weights are kept).  The test split stays
         held out.  False (the default): the validation split decides early stopping and the weights kept.
+    augment : str
+        Orientation only: ``"mirror"``: each epoch a fresh seeded draw replaces half of the recordings' training
+        windows by their mirror images (the motion reflected across a vertical plane, the body frame with it:
+        :mod:`fusiond.learn.augment`); the rehearsal and validation windows are never mirrored.  ``"none"`` (the
+        default): no augmentation.
     """
 
     lr: float = _r.LR
@@ -167,6 +172,7 @@ class TrainConfig:
     rehearsal: float = 0.0
     rehearsal_max: int = 0
     train_on_val: bool = False
+    augment: str = "none"
 
     def __post_init__(self) -> None:
         _check(self.lr > 0, "lr", f"must be > 0, got {self.lr}")
@@ -185,6 +191,7 @@ class TrainConfig:
         _check(0 <= self.wise <= 1, "wise", f"must be in [0, 1], got {self.wise}")
         _check(self.rehearsal >= 0, "rehearsal", f"must be >= 0, got {self.rehearsal}")
         _check(self.rehearsal_max >= 0, "rehearsal_max", f"must be >= 0, got {self.rehearsal_max}")
+        _check(self.augment in ("none", "mirror"), "augment", f"'none' or 'mirror', got {self.augment!r}")
 
     def lr_at(self, epoch: int) -> float:
         """Learning rate of ``epoch`` (1-based) under ``lr_schedule``, same unit as ``lr``."""

@@ -67,6 +67,7 @@ import torch
 
 from fusiond.core.cells import gamma_steps
 from fusiond.core.features import feature_rows
+from fusiond.learn.augment import feature_signs, mirror_features, mirror_labels
 from fusiond.learn.checkpoint import Checkpoint, git_revision, save_checkpoint
 from fusiond.learn.config import GAMMA_ALIASES, ModelConfig, TrainConfig, default_model_config
 from fusiond.learn.models import PCasLSTM, build_model, unit_losses
@@ -244,7 +245,7 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress=True, log=print, 
     "refit"`` the fresh normalisation is kept and the init weights are rescaled to it (:func:`renormalise`).
     ``rehearsal``: windows of the data the init was trained on (a ``Windows`` object); with ``tcfg.rehearsal``
     > 0 each epoch trains on the training windows plus ``tcfg.rehearsal`` x as many of these, drawn afresh
-    (seeded).  ``tcfg.l2sp``, ``tcfg.ema`` and ``tcfg.wise``: see :class:`~fusiond.learn.config.TrainConfig`.
+    (seeded).  ``tcfg.augment``, ``tcfg.l2sp``, ``tcfg.ema`` and ``tcfg.wise``: see :class:`~fusiond.learn.config.TrainConfig`.
 
     Returns
     -------
@@ -308,6 +309,14 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress=True, log=print, 
         reh_gen = torch.Generator().manual_seed(tcfg.seed + 3)
         log(f"rehearsal: {n_reh} of {len(reh)} windows of the init's data join the {len(tr)} training windows "
             f"each epoch")
+    aug = None  # symmetry augmentation of the training windows (not the rehearsal ones)
+    if tcfg.augment != "none":
+        if mcfg.target != "orientation":
+            raise ValueError(f"augment {tcfg.augment!r}: orientation cells only (the position labels' tip offset "
+                             f"is not mirror-symmetric)")
+        feature_signs(mcfg.features)  # the layout has a mirror
+        aug, aug_gen = tcfg.augment, torch.Generator().manual_seed(tcfg.seed + 4)
+        log(f"augment: {aug}, half of the {len(tr)} training windows mirrored afresh each epoch")
     ema = None
     if tcfg.ema > 0:
         ema = {k: v.detach().clone() for k, v in model.state_dict().items()}
@@ -331,11 +340,15 @@ def fit(splits, mcfg: ModelConfig, tcfg: TrainConfig, progress=True, log=print, 
         if mcfg.target == "position" and mcfg.gamma == "random":
             tr.gamma = torch.from_numpy(gamma_steps("random", tr.y_prev, mcfg.n, mcfg.window, rng))  # fresh draw
         ex, eg, ey = tr.x, tr.gamma, y_norm
+        if aug is not None:  # this epoch's draw: half of the training windows mirrored (physical units, then normalised)
+            flip = torch.rand(len(tr), generator=aug_gen) < 0.5
+            ex = torch.where(flip[:, None, None], mirror_features(mcfg.features, tr.x), tr.x)
+            ey = model.norm_y(torch.where(flip[:, None], mirror_labels(tr.y), tr.y))
         if reh is not None:  # this epoch's draw of the rehearsal pool, after the training windows
             pick = torch.randperm(len(reh), generator=reh_gen)[:n_reh]
-            ex = torch.cat([tr.x, reh.x[pick]])
+            ex = torch.cat([ex, reh.x[pick]])
             eg = None if tr.gamma is None else torch.cat([tr.gamma, reh.gamma[pick]])
-            ey = torch.cat([y_norm, reh_y[pick]])
+            ey = torch.cat([ey, reh_y[pick]])
         tot, cnt = 0.0, 0
         for idx in _batches(len(ex), tcfg.batch, gen):
             g = None if eg is None else eg[idx]
