@@ -32,7 +32,8 @@ The fine-tune recipe (:data:`FINE_TUNE`)
 :data:`FINE_TUNE` then replace the shipped recipe's (``recipe(target, fine_tune=True)``), and the
 sidecar records them (``"recipe": {"name": "fine-tune", "train": ...}``).  The orientation fine-tune rehearses:
 each epoch mixes in windows of the shipped cells' own training data (:data:`REHEARSAL`, simulated afresh by
-``fusiond train all``), and the sidecar says which (``"recipe": {"rehearsal": ...}``).
+``fusiond train all``), and the sidecar says which (``"recipe": {"rehearsal": ...}``); and it mirrors half of its
+training windows afresh each epoch (``augment = "mirror"``, :mod:`fusiond.learn.augment`).
 """
 
 from __future__ import annotations
@@ -80,9 +81,11 @@ FINE_TUNE = {
     # ~420 Adam steps and its validation loss was still falling.  Since the second search (chosen on validation
     # sessions of their own, through the daemon): the normalisation refitted (tilt turns 2-4x faster than the
     # shipped data, and the kept one lost most at high rates) and rehearsal, half as many windows of the shipped
-    # cells' own training data (REHEARSAL) drawn afresh each epoch, at most 12000 (the 5-minute run's time)
+    # cells' own training data (REHEARSAL) drawn afresh each epoch, at most 12000 (the 5-minute run's time).  Since:
+    # half the training windows mirrored afresh each epoch (fusiond.learn.augment; ahead of scratch with twice the
+    # data on the validation sessions at 1 and 2.5 min, docs/LEARNING.md "Mirror augmentation")
     "orientation": dict(stride=1, batch=64, epochs=60, lr_schedule="cosine", patience=60, init_stats="refit",
-                        rehearsal=0.5, rehearsal_max=12000),
+                        rehearsal=0.5, rehearsal_max=12000, augment="mirror"),
     # the shipped optimiser values, the normalisation refitted to the new recordings (tilt moves 2-5x the
     # shipped features' spread), the shipped weights rescaled to it (fusiond.learn.train.renormalise)
     "position": dict(init_stats="refit"),

@@ -62,6 +62,10 @@ def test_fine_tune_recipe_replaces_the_optimiser_values_only_and_leaves_the_reci
     for kind in ("orientation", "position"):
         _, t_sc, _ = configs(kind)
         assert (t_sc.rehearsal, t_sc.l2sp, t_sc.ema, t_sc.wise, t_sc.train_on_val) == (0.0, 0.0, 0.0, 1.0, False)
+        assert t_sc.augment == "none"
+    # the mirror: the orientation fine-tune's only (the position labels have no mirror)
+    assert configs("orientation", fine_tune=True)[1].augment == "mirror"
+    assert configs("position", fine_tune=True)[1].augment == "none"
 
 
 def test_rehearsal_data_is_the_first_of_the_shipped_training_sessions():

@@ -56,6 +56,8 @@ def test_train_all_quick_fine_tunes_exports_and_compares_with_the_shipped_models
     assert reh["seeds"] == list(recipes.REHEARSAL["seeds"]) and reh["windows"] > 0 and reh["split"] == "train"
     assert "rehearsal" not in json.loads((out / "position.json").read_text())["recipe"]
     assert "rehearsal 0.5 x" in (out / "orientation.md").read_text()
+    assert ori.train.augment == "mirror" == json.loads((out / "orientation.json").read_text())["recipe"]["train"]["augment"]
+    assert "mirrored afresh each epoch" in (out / "orientation.md").read_text()
     assert json.loads((out / "position.json").read_text())["recipe"]["window"]["pos_spline"] == "kalman"
     assert json.loads((out / "comparison.json").read_text())["recipe"] == "fine-tune"
     cmp = json.loads((out / "comparison.json").read_text())["results"]
