@@ -34,8 +34,9 @@ What is measured, per run:
   core, and a task that never sleeps loses its turn to the hogs and the daemon, so with a hog
   on every core every run was invalid (late 1.6-2.8 ms at p99); sleeping, at a real-time policy
   it is late by ~0.1 ms at p99 with the hogs (and a spin of 0.5 ms in 3 ms keeps it far under the
-  kernel's real-time throttling).  ``--spin-ms 4`` (or any spin of 1 ms and more) is the old sender
-  at nice -20.  The receiving client runs at SCHED_FIFO 20 when the bench may (root or
+  kernel's real-time throttling).  Where the datagrams come closer than two spins apart on average
+  (4 x 1 kHz) it would spin nearly all the time and be throttled, so there it runs at nice -20, as
+  ``--spin-ms 4`` (or any spin of 1 ms and more, the old sender) does everywhere.  The receiving client runs at SCHED_FIFO 20 when the bench may (root or
   CAP_SYS_NICE), so that neither the daemon nor the hog delays the measuring apparatus.
 
 Configurations (targets of issue 10; medians of the valid runs):
@@ -238,12 +239,14 @@ def _send(datagrams: list, port: int, conn) -> None:
     """Send pre-encoded ``(arrival_s, bytes)`` at their instants in time slices; report the lateness.
 
     It sleeps until :data:`SPIN_S` before each datagram and spins the rest, at SCHED_FIFO 20 (a real-time task
-    wakes on time whatever runs at a fair policy); with a spin of :data:`RT_SPIN_MAX_S` or more it runs at nice -20
-    instead (the kernel throttles a real-time task that spins most of the time for ~50 ms a second:
-    sched_rt_runtime_us).
+    wakes on time whatever runs at a fair policy); with a spin of :data:`RT_SPIN_MAX_S` or more, or datagrams closer
+    than two spins apart on average (4 x 1 kHz: it would spin nearly all the time), it runs at nice -20 instead (the
+    kernel throttles a real-time task that spins most of the time for ~50 ms a second: sched_rt_runtime_us).
     """
+    n = len(datagrams)
+    dense = n > 1 and (datagrams[-1][0] - datagrams[0][0]) / (n - 1) < 2 * SPIN_S  # it would spin most of the time
     try:
-        if SPIN_S >= RT_SPIN_MAX_S:
+        if SPIN_S >= RT_SPIN_MAX_S or dense:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # not the parent's SCHED_FIFO
             os.setpriority(os.PRIO_PROCESS, 0, -20)
         else:
@@ -255,7 +258,7 @@ def _send(datagrams: list, port: int, conn) -> None:
     addr = ("127.0.0.1", port)
     late = np.zeros(len(datagrams))
     clock, sendto = time.time, tx.sendto
-    i, n = 0, len(datagrams)
+    i = 0
     while i < n:
         now = clock()
         due = datagrams[i][0]
@@ -748,7 +751,8 @@ def main() -> int:
         SPIN_S = args.spin_ms * 1e-3  # the sender process (forked) reads it
     _compile_bytecode()
     rt = _realtime(20)  # the receiver thread outranks the daemon and the hogs (the sender child: see _send)
-    sender = ("SCHED_FIFO 20" if SPIN_S < RT_SPIN_MAX_S else "nice -20") if rt else "normal priority"
+    sender = ("SCHED_FIFO 20 (nice -20 where datagrams come closer than two spins apart)" if SPIN_S < RT_SPIN_MAX_S
+              else "nice -20") if rt else "normal priority"
     print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; Python {platform.python_version()}; "
           f"Linux {platform.release()}; receiver at "
           f"{'SCHED_FIFO 20' if rt else 'normal priority (not permitted to raise it)'}, load generator at {sender}, "
