@@ -57,6 +57,7 @@ from fusiond.service.lifecycle import Lifecycle
 from fusiond.service.net import _ANC_BYTES, _RECV_BYTES, _errname, _kernel_us
 from fusiond.service.publisher import Publisher
 from fusiond.service.recorder import Recorder, _peek
+from fusiond.service.rt_guard import RealtimeGuard, current_policy
 from fusiond.service.sdnotify import Notifier
 from fusiond.service.stats import LatencyWindow, SourceStats, new_reason_counts
 from fusiond.service.status import Status
@@ -127,6 +128,7 @@ class Daemon(Publisher, Status, Lifecycle):
         self._behind = False  # the last wakeup merged stale samples (graceful overload; merge_stale(behind=))
         self._woke = 0.0  # when (time.monotonic, s)
         self.overload = {"events": 0, "merged_imu": 0, "dropped_dmp": 0, "backlog_max": 0}
+        self.rt_guard = RealtimeGuard(*current_policy())  # an overloaded real-time daemon steps down (rt_guard)
         self._core_errors_seen: set[str] = set()
         self._pose_seq: dict[int, int] = {}
         self._last_status_line = 0.0

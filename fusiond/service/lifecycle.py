@@ -258,6 +258,8 @@ class Lifecycle:
             self.recorder.handoff()
         self.notifier.watchdog(now)  # proves the loop runs when no sensor data arrives
         mono = time.monotonic()
+        if self.rt_guard.realtime and self.rt_guard.check(mono, time.thread_time(), self.overload["events"], now):
+            self._stepped_down()
         if mono - self._last_rate_check >= 1.0:
             self._last_rate_check = mono
             self._check_imu_rates()
@@ -266,6 +268,21 @@ class Lifecycle:
             self.notifier.status(self._status_line())
         if self._stop is not None and not self._stop.is_set():
             self._housekeeping = asyncio.get_running_loop().call_later(HOUSEKEEPING_S, self._housekeep)
+
+    def _stepped_down(self) -> None:
+        """Log and list the real-time guard's step down (fusiond.service.rt_guard), once."""
+        d = self.rt_guard.demoted
+        if d["error"] is None:
+            msg = (f"overloaded at a real-time policy ({self.rt_guard.policy} {self.rt_guard.priority}): the loop "
+                   f"used {100 * d['cpu_share']:.0f} % of a CPU over the last second while merging stale samples; "
+                   f"every thread now runs at the normal policy (SCHED_OTHER) so that the kernel's real-time "
+                   f"throttling never stops the loop for ~50 ms; restart the daemon to get the real-time policy back")
+        else:
+            msg = (f"overloaded at a real-time policy ({self.rt_guard.policy} {self.rt_guard.priority}), and the "
+                   f"step down to the normal policy failed ({d['error']}): the kernel's real-time throttling may "
+                   f"stop the loop for ~50 ms a second")
+        self.warnings["realtime"] = msg
+        log.warning("%s", msg)
 
     def request_stop(self, sig: int | None = None) -> None:
         """Ask the daemon to stop (signal handler)."""

@@ -55,6 +55,7 @@ class Status:
             "overload": {**self.overload, "max_imu_age_ms": self.max_age_us / 1000,
                          "reason": ("the core fell behind the sensors: stale IMU samples were merged"
                                     if self.overload["events"] else None)},
+            "scheduling": self.rt_guard.status(),
             "send_errors": dict(self.send_errors),
             "socket_errors": dict(self.socket_errors),
             "static_destinations": len(self.static_cfg),
