@@ -245,14 +245,14 @@ def _send(datagrams: list, port: int, conn) -> None:
     """
     n = len(datagrams)
     dense = n > 1 and (datagrams[-1][0] - datagrams[0][0]) / (n - 1) < 2 * SPIN_S  # it would spin most of the time
-    try:
-        if SPIN_S >= RT_SPIN_MAX_S or dense:
+    if SPIN_S >= RT_SPIN_MAX_S or dense:
+        try:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # not the parent's SCHED_FIFO
             os.setpriority(os.PRIO_PROCESS, 0, -20)
-        else:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
-    except (OSError, AttributeError):
-        pass
+        except (OSError, AttributeError):
+            pass
+    else:
+        _realtime(20)
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     tx.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
     addr = ("127.0.0.1", port)
@@ -622,7 +622,8 @@ def _verdict(values: list, what: str) -> tuple[str, bool]:
     med, n = statistics.median(values), len(values)
     above = sum(v > FOXGLOVE_TARGET for v in values)
     k, conf = _median_interval(n)
-    lo, hi = sorted(values)[k - 1], sorted(values)[n - k]
+    ordered = sorted(values)
+    lo, hi = ordered[k - 1], ordered[n - k]
     span = "every pair" if k == 1 else f"the median's {conf:.0f} % interval [{lo:.3f}-{hi:.3f}] (the {k}{_th(k)} " \
                                        f"smallest to the {k}{_th(k)} largest pair)"
     if n < 2:
