@@ -67,54 +67,17 @@ static int get_floats(PyObject *seq, double *out, Py_ssize_t n, const char *what
 }
 
 /*
- * propagate_cov(P, m, R, w, u, fc, fb, T, q1, q2, q3) -> None
+ * The covariance step on raw arrays (propagate_cov below is its Python face; run_span calls it too):
  *
  *     B = A T (the 9 dynamic rows, 72 non-zeros)
  *     P <- P + B P + (B P)^T + B P B^T + Qd,   Qd = q1 T + q2 T^2 / 2 + q3 T^3 / 3
  *
  * q1, q2, q3: 44 values each, at the diagonal (38) then position-velocity and
- * velocity-position (3 + 3), as estimator._Q_IDX orders them.
+ * velocity-position (3 + 3), as estimator._Q_IDX orders them; c = f_C, f = f_b.
  */
-static PyObject *propagate_cov(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+static void cov_step(double *P, const double *m, const double *R, const double *w, const double *u, const double *c,
+                     const double *f, double T, const double *q1, const double *q2, const double *q3)
 {
-    (void)self;
-    if (nargs != 11) {
-        PyErr_SetString(PyExc_TypeError, "propagate_cov(P, m, R, w, u, fc, fb, T, q1, q2, q3)");
-        return NULL;
-    }
-    double m[NM], R[9], w[3], u[3], c[3], f[3];
-    if (get_floats(args[1], m, NM, "m") < 0 || get_floats(args[2], R, 9, "R") < 0
-        || get_floats(args[3], w, 3, "w") < 0 || get_floats(args[4], u, 3, "u") < 0
-        || get_floats(args[5], c, 3, "fc") < 0 || get_floats(args[6], f, 3, "fb") < 0)
-        return NULL;
-    double T = PyFloat_AsDouble(args[7]);
-    if (T == -1.0 && PyErr_Occurred())
-        return NULL;
-    if (T <= 0.0)
-        Py_RETURN_NONE;
-    Py_buffer vp, v1, v2, v3;
-    double *P = get_doubles(args[0], &vp, N * N, 1, "P");
-    if (P == NULL)
-        return NULL;
-    double *q1 = get_doubles(args[8], &v1, N + 6, 0, "q1");
-    if (q1 == NULL) {
-        PyBuffer_Release(&vp);
-        return NULL;
-    }
-    double *q2 = get_doubles(args[9], &v2, N + 6, 0, "q2");
-    if (q2 == NULL) {
-        PyBuffer_Release(&vp);
-        PyBuffer_Release(&v1);
-        return NULL;
-    }
-    double *q3 = get_doubles(args[10], &v3, N + 6, 0, "q3");
-    if (q3 == NULL) {
-        PyBuffer_Release(&vp);
-        PyBuffer_Release(&v1);
-        PyBuffer_Release(&v2);
-        return NULL;
-    }
-
     const double *e = m + M_EG, *a = m + M_EA;
     const double k = 1000.0 * T;
     double B[NDYN][N];
@@ -194,6 +157,58 @@ static PyObject *propagate_cov(PyObject *self, PyObject *const *args, Py_ssize_t
         P[(3 + i) * N + 6 + i] += q1[N + i] * T + q2[N + i] * t2 + q3[N + i] * t3;
         P[(6 + i) * N + 3 + i] += q1[N + 3 + i] * T + q2[N + 3 + i] * t2 + q3[N + 3 + i] * t3;
     }
+}
+
+/*
+ * propagate_cov(P, m, R, w, u, fc, fb, T, q1, q2, q3) -> None
+ *
+ *     B = A T (the 9 dynamic rows, 72 non-zeros)
+ *     P <- P + B P + (B P)^T + B P B^T + Qd,   Qd = q1 T + q2 T^2 / 2 + q3 T^3 / 3
+ *
+ * q1, q2, q3: 44 values each, at the diagonal (38) then position-velocity and
+ * velocity-position (3 + 3), as estimator._Q_IDX orders them.
+ */
+static PyObject *propagate_cov(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 11) {
+        PyErr_SetString(PyExc_TypeError, "propagate_cov(P, m, R, w, u, fc, fb, T, q1, q2, q3)");
+        return NULL;
+    }
+    double m[NM], R[9], w[3], u[3], c[3], f[3];
+    if (get_floats(args[1], m, NM, "m") < 0 || get_floats(args[2], R, 9, "R") < 0
+        || get_floats(args[3], w, 3, "w") < 0 || get_floats(args[4], u, 3, "u") < 0
+        || get_floats(args[5], c, 3, "fc") < 0 || get_floats(args[6], f, 3, "fb") < 0)
+        return NULL;
+    double T = PyFloat_AsDouble(args[7]);
+    if (T == -1.0 && PyErr_Occurred())
+        return NULL;
+    if (T <= 0.0)
+        Py_RETURN_NONE;
+    Py_buffer vp, v1, v2, v3;
+    double *P = get_doubles(args[0], &vp, N * N, 1, "P");
+    if (P == NULL)
+        return NULL;
+    double *q1 = get_doubles(args[8], &v1, N + 6, 0, "q1");
+    if (q1 == NULL) {
+        PyBuffer_Release(&vp);
+        return NULL;
+    }
+    double *q2 = get_doubles(args[9], &v2, N + 6, 0, "q2");
+    if (q2 == NULL) {
+        PyBuffer_Release(&vp);
+        PyBuffer_Release(&v1);
+        return NULL;
+    }
+    double *q3 = get_doubles(args[10], &v3, N + 6, 0, "q3");
+    if (q3 == NULL) {
+        PyBuffer_Release(&vp);
+        PyBuffer_Release(&v1);
+        PyBuffer_Release(&v2);
+        return NULL;
+    }
+
+    cov_step(P, m, R, w, u, c, f, T, q1, q2, q3);
     PyBuffer_Release(&vp);
     PyBuffer_Release(&v1);
     PyBuffer_Release(&v2);
@@ -844,6 +859,175 @@ static PyObject *ahead(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     return tuple_of_parts(parts, sizes, 2);
 }
 
+#define M_DTS 14
+#define X_DTS 13
+
+/* The tip (mm, W) dt s after the tick: p + v dt + R' r, R' = R(q Exp(w dt)), or R itself when dt is 0
+ * (Estimator.tip); R' into Rp_out when given. */
+static void tip_at(const double *m, const double *R, const double *w, double dt, double *tip, double *Rp_out)
+{
+    double Rp[9];
+    if (dt != 0.0 || Rp_out != NULL) {
+        double e[4], q[4];
+        qexp(w[0] * dt, w[1] * dt, w[2] * dt, e);
+        qmul(m, e, q);
+        qrot(q, Rp);
+    }
+    const double *Rt = dt != 0.0 ? Rp : R;
+    const double *r = m + M_LR;
+    for (int i = 0; i < 3; i++)
+        tip[i] = m[M_P + i] + m[M_V + i] * dt + Rt[3 * i] * r[0] + Rt[3 * i + 1] * r[1] + Rt[3 * i + 2] * r[2];
+    if (Rp_out != NULL)
+        memcpy(Rp_out, Rp, sizeof Rp);
+}
+
+/*
+ * pos_update(P, m, R, w, z, dt, Rm, gate, H) -> ((d2, dx) or None, y)
+ *
+ * A stereo tip fix z (mm, W) for dt s after the current tick (Estimator.update_position):
+ *
+ *     dt' = dt + dts / 1000,  R' = R Exp(w dt'),  h = p + v dt' + R' r,  y = z - h
+ *     H: dp I,  dv dt' I,  dtheta -[R' r]x R,  dr R',  ddts v_tip / 1000,   v_tip = v + R (w x r)
+ *
+ * the Kalman update with noise Rm (3 x 3); H (3 x 14, float64, written) is the model's Jacobian,
+ * for the noise adaptation after it (pos_noise); y the innovation (mm).
+ */
+static PyObject *pos_update(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "pos_update(P, m, R, w, z, dt, Rm, gate, H)");
+        return NULL;
+    }
+    double m[NM], R[9], w[3], z[3];
+    if (get_floats(args[1], m, NM, "m") < 0 || get_floats(args[2], R, 9, "R") < 0 || get_floats(args[3], w, 3, "w") < 0
+        || get_floats(args[4], z, 3, "z") < 0)
+        return NULL;
+    const double dt = PyFloat_AsDouble(args[5]), gate = PyFloat_AsDouble(args[7]);
+    if (PyErr_Occurred())
+        return NULL;
+    const int k = X_DTS + 1;
+    const double dtp = dt + m[M_DTS] * 1e-3; /* the sample instant, corrected by the stereo time offset */
+    double h[3], Rp[9], y[3];
+    tip_at(m, R, w, dtp, h, Rp);
+    for (int i = 0; i < 3; i++)
+        y[i] = z[i] - h[i];
+    const double *r = m + M_LR;
+    double rw[3], c[3], vt[3];
+    for (int i = 0; i < 3; i++) /* the lever arm in W at the fix's instant */
+        rw[i] = Rp[3 * i] * r[0] + Rp[3 * i + 1] * r[1] + Rp[3 * i + 2] * r[2];
+    c[0] = w[1] * r[2] - w[2] * r[1]; /* w x r */
+    c[1] = w[2] * r[0] - w[0] * r[2];
+    c[2] = w[0] * r[1] - w[1] * r[0];
+    for (int i = 0; i < 3; i++)
+        vt[i] = m[M_V + i] + R[3 * i] * c[0] + R[3 * i + 1] * c[1] + R[3 * i + 2] * c[2];
+    const double sk[9] = {0.0, -rw[2], rw[1], rw[2], 0.0, -rw[0], -rw[1], rw[0], 0.0}; /* [R' r]x */
+    Py_buffer vh, vp, vr;
+    double *H = get_doubles(args[8], &vh, 3 * k, 1, "H");
+    if (H == NULL)
+        return NULL;
+    memset(H, 0, 3 * k * sizeof(double));
+    for (int i = 0; i < 3; i++) {
+        double *row = H + i * k;
+        for (int j = 0; j < 3; j++) {
+            row[j] = -(sk[3 * i] * R[j] + sk[3 * i + 1] * R[3 + j] + sk[3 * i + 2] * R[6 + j]); /* -[R' r]x R */
+            row[10 + j] = Rp[3 * i + j];
+        }
+        row[3 + i] = 1.0;
+        row[6 + i] = dtp;
+        row[X_DTS] = vt[i] * 1e-3; /* mm per ms of time offset */
+    }
+    const double *Rm = get_doubles(args[6], &vr, 9, 0, "Rm");
+    if (Rm == NULL) {
+        PyBuffer_Release(&vh);
+        return NULL;
+    }
+    double *P = get_doubles(args[0], &vp, N * N, 1, "P");
+    if (P == NULL) {
+        PyBuffer_Release(&vh);
+        PyBuffer_Release(&vr);
+        return NULL;
+    }
+    double d2 = 0.0, dx[N];
+    const int rc = kalman(P, H, k, y, Rm, gate, &d2, dx);
+    PyBuffer_Release(&vp);
+    PyBuffer_Release(&vh);
+    PyBuffer_Release(&vr);
+    PyObject *res = kalman_result(rc, d2, dx);
+    if (res == NULL)
+        return NULL;
+    return Py_BuildValue("(NN)", res, tuple_of(y, 3));
+}
+
+/*
+ * pos_noise(Rn, P, H, m, R, w, z, dt, a, floor) -> None
+ *
+ * The stereo fix noise learned from the post-fit residual (Estimator.update_position), into Rn (3 x 3,
+ * float64, which holds R on entry):
+ *
+ *     e = z - h(x+),  Rn <- (1 - a) R + a (e e^T + H P+ H^T),  Rn <- (Rn + Rn^T) / 2 + floor I
+ *
+ * with H (3 x 14) the fix's Jacobian before the update and h(x+) the tip at dt + dts / 1000 of the
+ * updated mean m and its R.
+ */
+static PyObject *pos_noise(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 10) {
+        PyErr_SetString(PyExc_TypeError, "pos_noise(Rn, P, H, m, R, w, z, dt, a, floor)");
+        return NULL;
+    }
+    double m[NM], R[9], w[3], z[3];
+    if (get_floats(args[3], m, NM, "m") < 0 || get_floats(args[4], R, 9, "R") < 0 || get_floats(args[5], w, 3, "w") < 0
+        || get_floats(args[6], z, 3, "z") < 0)
+        return NULL;
+    const double dt = PyFloat_AsDouble(args[7]), a = PyFloat_AsDouble(args[8]), fl = PyFloat_AsDouble(args[9]);
+    if (PyErr_Occurred())
+        return NULL;
+    const int k = X_DTS + 1;
+    double h[3], e[3];
+    tip_at(m, R, w, dt + m[M_DTS] * 1e-3, h, NULL);
+    for (int i = 0; i < 3; i++)
+        e[i] = z[i] - h[i]; /* post-fit residual */
+    Py_buffer vn, vp, vh;
+    double *Rn = get_doubles(args[0], &vn, 9, 1, "Rn");
+    if (Rn == NULL)
+        return NULL;
+    const double *P = get_doubles(args[1], &vp, N * N, 0, "P");
+    if (P == NULL) {
+        PyBuffer_Release(&vn);
+        return NULL;
+    }
+    const double *H = get_doubles(args[2], &vh, 3 * k, 0, "H");
+    if (H == NULL) {
+        PyBuffer_Release(&vn);
+        PyBuffer_Release(&vp);
+        return NULL;
+    }
+    double HP[3][X_DTS + 1], S[9];
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < k; j++) {
+            double s = 0.0;
+            for (int l = 0; l < k; l++)
+                s += H[i * k + l] * P[l * N + j];
+            HP[i][j] = s;
+        }
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) {
+            double s = 0.0;
+            for (int l = 0; l < k; l++)
+                s += HP[i][l] * H[j * k + l];
+            S[3 * i + j] = (1.0 - a) * Rn[3 * i + j] + a * (e[i] * e[j] + s);
+        }
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            Rn[3 * i + j] = 0.5 * (S[3 * i + j] + S[3 * j + i]) + (i == j ? fl : 0.0);
+    PyBuffer_Release(&vn);
+    PyBuffer_Release(&vp);
+    PyBuffer_Release(&vh);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
     {"propagate_cov", (PyCFunction)(void (*)(void))propagate_cov, METH_FASTCALL,
      "propagate_cov(P, m, R, w, u, fc, fb, T, q1, q2, q3): the covariance step over T s, in place."},
@@ -859,6 +1043,10 @@ static PyMethodDef methods[] = {
      "dmp_update(P, m, w, q_m, dt, D, back, var, gate): a DMP fix's Kalman update; (d2, dx) or None."},
     {"ahead", (PyCFunction)(void (*)(void))ahead, METH_FASTCALL,
      "ahead(m, w, alpha, a, d): tip (mm) and orientation d s after the tick, to second order."},
+    {"pos_update", (PyCFunction)(void (*)(void))pos_update, METH_FASTCALL,
+     "pos_update(P, m, R, w, z, dt, Rm, gate, H): a stereo fix's Kalman update (H written); ((d2, dx) or None, y)."},
+    {"pos_noise", (PyCFunction)(void (*)(void))pos_noise, METH_FASTCALL,
+     "pos_noise(Rn, P, H, m, R, w, z, dt, a, floor): the stereo noise adapted to the post-fit residual, into Rn."},
     {"tip_sigma", (PyCFunction)(void (*)(void))tip_sigma, METH_FASTCALL,
      "tip_sigma(P, R, r, d): the published tip's per-axis 1-sigma, mm."},
     {NULL, NULL, 0, NULL},

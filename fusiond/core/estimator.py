@@ -191,7 +191,7 @@ class Estimator:
     """
 
     __slots__ = ("noise", "m", "P", "R", "w", "u", "fc", "fb", "a_prev", "g_prev", "gate", "Rpos",
-                 "qc", "_q1", "_q2", "_q3", "_B", "_I", "started", "lever0", "f", "r_alpha", "_r_floor", "w_end", "alpha", "step_rot",
+                 "qc", "_q1", "_q2", "_q3", "_B", "_I", "started", "lever0", "f", "r_alpha", "_r_floor", "_r_floor_var", "_Hpos", "w_end", "alpha", "step_rot",
                  "step_dp")
 
     def __init__(self, noise: NoiseModel, lever_mm, pos_sigma_mm: float, gate_chi2: float) -> None:
@@ -199,7 +199,9 @@ class Estimator:
         self.gate = float(gate_chi2)
         self.Rpos = np.eye(3) * float(pos_sigma_mm) ** 2
         self.r_alpha = 1.0 / noise.pos_noise_fixes if noise.pos_noise_fixes else 0.0
-        self._r_floor = np.eye(3) * (1e-3 * noise.pos_floor_um) ** 2 * self.r_alpha
+        self._r_floor_var = (1e-3 * noise.pos_floor_um) ** 2 * self.r_alpha  # mm^2, added to the diagonal
+        self._r_floor = np.eye(3) * self._r_floor_var
+        self._Hpos = np.zeros((3, XDTS + 1))  # the compiled stereo update's Jacobian (written by it, read after)
         self.lever0 = tuple(float(x) for x in lever_mm)
         self.m = [0.0] * _NM
         self.m[_Q] = 1.0
@@ -643,7 +645,24 @@ class Estimator:
         (depth several times the lateral) without configuration.
 
         Returns ``(d2, y)``: the innovation's ``d^2`` (None when gated out) and the innovation (mm).
+        Compiled when built (``_ekf.pos_update`` and ``_ekf.pos_noise``, the same model),
+        :meth:`_update_position_py` otherwise.
         """
+        if _ekf is None:
+            return self._update_position_py(z, dt)
+        H = self._Hpos
+        r, y = _ekf.pos_update(self.P, self.m, self.R, self.w, z, dt, self.Rpos, self.gate, H)
+        if r is None:
+            return None, y
+        self._inject(r[1])
+        if self.r_alpha > 0.0:
+            Rn = self.Rpos.copy()  # a new array: snapshots hold the one before
+            _ekf.pos_noise(Rn, self.P, H, self.m, self.R, self.w, z, dt, self.r_alpha, self._r_floor_var)
+            self.Rpos = Rn
+        return r[0], y
+
+    def _update_position_py(self, z, dt: float) -> tuple[float | None, np.ndarray]:
+        """The reference of :meth:`update_position`."""
         m = self.m
         dtp = dt + m[_DTS] * 1e-3  # the sample instant, corrected by the stereo time offset
         h = self.tip(dtp)

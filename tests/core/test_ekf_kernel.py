@@ -171,6 +171,47 @@ def test_compiled_dmp_update_equals_the_reference(bridged):
     np.testing.assert_allclose(a.P, b.P, rtol=1e-9, atol=1e-15)
 
 
+@pytest.mark.parametrize("dt", [0.0, 0.002])
+def test_compiled_stereo_update_and_noise_adaptation_equal_the_reference(dt):
+    a = _state(19)
+    a.m[14] = 3.0  # a stereo time offset (ms), so dt' differs from dt and the offset column is exercised
+    a.Rpos = np.array([[0.09, 0.01, 0.0], [0.01, 0.12, 0.02], [0.0, 0.02, 0.4]])
+    b = _twin(a)
+    b.Rpos = a.Rpos.copy()
+    R0 = a.Rpos.copy()
+    assert a.r_alpha > 0.0  # the adaptation runs
+    tip = a.tip(dt + a.m[14] * 1e-3)
+    z = (tip[0] + 0.3, tip[1] - 0.2, tip[2] + 0.5)
+    da, ya = a.update_position(z, dt)
+    db, yb = b._update_position_py(z, dt)
+    assert da == pytest.approx(db, rel=1e-10) and np.allclose(ya, yb, rtol=0, atol=1e-12)
+    assert a.m == pytest.approx(b.m, rel=1e-10, abs=1e-12)
+    np.testing.assert_allclose(a.P, b.P, rtol=1e-9, atol=1e-12)  # cancellation in the smallest entries: ~1e-14
+    # the adapted noise: against the reference within the updates' rounding (P's ~1e-14 times H P H^T's lever
+    # arm of ~90 mm, squared: ~1e-11 mm^2), and exactly the formula on the compiled path's own state and Jacobian
+    np.testing.assert_allclose(a.Rpos, b.Rpos, rtol=1e-9, atol=1e-10)
+    H = a._Hpos
+    h = a.tip(dt + a.m[14] * 1e-3)
+    e = np.subtract(z, h)
+    Rn = (1.0 - a.r_alpha) * R0 + a.r_alpha * (np.outer(e, e) + H @ a.P[:14, :14] @ H.T)
+    np.testing.assert_allclose(a.Rpos, 0.5 * (Rn + Rn.T) + a._r_floor, rtol=1e-13)
+    for name in ("R", "fb", "fc", "a_prev"):
+        assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-12, abs=1e-12), name
+
+
+def test_compiled_stereo_update_gates_an_outlier_like_the_reference():
+    a = _state(23)
+    b = _twin(a)
+    b.Rpos = a.Rpos.copy()
+    tip = a.tip(a.m[14] * 1e-3)
+    z = (tip[0] + 500.0, tip[1], tip[2])
+    before_m, before_P, before_R = list(a.m), a.P.copy(), a.Rpos
+    da, ya = a.update_position(z, 0.0)
+    db, yb = b._update_position_py(z, 0.0)
+    assert da is None and db is None and np.allclose(ya, yb, rtol=0, atol=1e-12)
+    assert a.m == before_m and np.array_equal(a.P, before_P) and a.Rpos is before_R
+
+
 def test_compiled_look_ahead_equals_the_reference():
     est = _state(17)
     for d in (0.0, 0.004, -0.003):
