@@ -570,64 +570,165 @@ static PyObject *strapdown(PyObject *self, PyObject *const *args, Py_ssize_t nar
 }
 
 /*
- * strapdown_span(m, g_prev, w_end, a_prev, dts, fs, gs, rots, j0, j1) -> the last step's terms, or None
+ * run_span(m, g_prev, w_end, a_prev, dts, fs, gs, rots, ts, j0, j1, t_cov, step_us, P, q1, q2, q3, Rpos, rej,
+ *          base, snap_k, snap_v) -> (t_cov, the last step's terms or None)
  *
- * The strapdown steps of ticks j0 .. j1-1 in a row (a rewind's ticks that need no covariance step,
- * fix or correction: Timeline._rewind), exactly as j1 - j0 calls of strapdown would run them, each
- * tick's rate the next one's g_prev: dts[j] (s), fs[j], gs[j] the ticks' inputs (lists), rots[j]
- * set to each tick's step rotation (rad).  m is written back once, at the end.  Returns the last
- * step's (R, u, w, w_end, alpha, fb, fc, a, step_rot, step_dp); None when the span is empty.
+ * Ticks j0 .. j1-1 of a rewind that carry no fix and no correction (Timeline._rewind), exactly as
+ * Timeline._run runs them one by one: the strapdown step of each (each tick's rate the next one's g_prev,
+ * rots[j] set to its step rotation), and at every tick
+ * due a covariance step (ts[j] - t_cov >= step_us, us) the step over T = (ts[j] - t_cov) 1e-6 s
+ * (cov_step, P in place), then t_cov = ts[j] and the snapshot Estimator.snapshot would take:
+ * snap_k gets base + j, snap_v gets ((m, P.copy(), R, w, u, fc, fb, a, g, fs[j], Rpos, w_end, alpha),
+ * ts[j], rej).  m is written back once, at the end.
  */
-static PyObject *strapdown_span(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+static PyObject *run_span(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     (void)self;
-    if (nargs != 10) {
-        PyErr_SetString(PyExc_TypeError, "strapdown_span(m, g_prev, w_end, a_prev, dts, fs, gs, rots, j0, j1)");
+    if (nargs != 22) {
+        PyErr_SetString(PyExc_TypeError, "run_span(m, g_prev, w_end, a_prev, dts, fs, gs, rots, ts, j0, j1, t_cov, "
+                                         "step_us, P, q1, q2, q3, Rpos, rej, base, snap_k, snap_v)");
         return NULL;
     }
-    PyObject *mlist = args[0], *dts = args[4], *fs = args[5], *gs = args[6], *rots = args[7];
+    PyObject *mlist = args[0], *dts = args[4], *fs = args[5], *gs = args[6], *rots = args[7], *ts = args[8];
+    PyObject *Pobj = args[13], *Rpos = args[17], *rej = args[18], *snap_k = args[20], *snap_v = args[21];
     if (!PyList_CheckExact(mlist) || PyList_GET_SIZE(mlist) != NM) {
         PyErr_SetString(PyExc_TypeError, "m: a list of 39 floats");
         return NULL;
     }
-    if (!PyList_CheckExact(dts) || !PyList_CheckExact(fs) || !PyList_CheckExact(gs) || !PyList_CheckExact(rots)) {
-        PyErr_SetString(PyExc_TypeError, "dts, fs, gs, rots: lists");
+    if (!PyList_CheckExact(dts) || !PyList_CheckExact(fs) || !PyList_CheckExact(gs) || !PyList_CheckExact(rots)
+        || !PyList_CheckExact(ts) || !PyList_CheckExact(snap_k) || !PyList_CheckExact(snap_v)) {
+        PyErr_SetString(PyExc_TypeError, "dts, fs, gs, rots, ts, snap_k, snap_v: lists");
         return NULL;
     }
-    const Py_ssize_t j0 = PyLong_AsSsize_t(args[8]), j1 = PyLong_AsSsize_t(args[9]);
-    if ((j0 == -1 || j1 == -1) && PyErr_Occurred())
+    const Py_ssize_t j0 = PyLong_AsSsize_t(args[9]), j1 = PyLong_AsSsize_t(args[10]);
+    long long t_cov = PyLong_AsLongLong(args[11]);
+    const long long step_us = PyLong_AsLongLong(args[12]);
+    const Py_ssize_t base = PyLong_AsSsize_t(args[19]);
+    if (PyErr_Occurred())
         return NULL;
-    const Py_ssize_t len = PyList_GET_SIZE(dts);
-    if (j0 < 0 || j1 > len || PyList_GET_SIZE(fs) < j1 || PyList_GET_SIZE(gs) < j1 || PyList_GET_SIZE(rots) < j1) {
-        PyErr_SetString(PyExc_IndexError, "strapdown_span: j0 .. j1 outside the lists");
+    if (j0 < 0 || j1 > PyList_GET_SIZE(dts) || PyList_GET_SIZE(fs) < j1 || PyList_GET_SIZE(gs) < j1
+        || PyList_GET_SIZE(rots) < j1 || PyList_GET_SIZE(ts) < j1) {
+        PyErr_SetString(PyExc_IndexError, "run_span: j0 .. j1 outside the lists");
         return NULL;
     }
     if (j1 <= j0)
-        Py_RETURN_NONE;
+        return Py_BuildValue("(LO)", t_cov, Py_None);
     double m[NM], gp[3], wp[3], ap[3], g[3], f[3], out[36];
     if (get_floats(mlist, m, NM, "m") < 0 || get_floats(args[1], gp, 3, "g_prev") < 0
         || get_floats(args[2], wp, 3, "w_end") < 0 || get_floats(args[3], ap, 3, "a_prev") < 0)
         return NULL;
+    Py_buffer vp, v1, v2, v3;
+    double *P = get_doubles(Pobj, &vp, N * N, 1, "P");
+    if (P == NULL)
+        return NULL;
+    const double *q1 = get_doubles(args[14], &v1, N + 6, 0, "q1");
+    if (q1 == NULL) {
+        PyBuffer_Release(&vp);
+        return NULL;
+    }
+    const double *q2 = get_doubles(args[15], &v2, N + 6, 0, "q2");
+    if (q2 == NULL) {
+        PyBuffer_Release(&vp);
+        PyBuffer_Release(&v1);
+        return NULL;
+    }
+    const double *q3 = get_doubles(args[16], &v3, N + 6, 0, "q3");
+    if (q3 == NULL) {
+        PyBuffer_Release(&vp);
+        PyBuffer_Release(&v1);
+        PyBuffer_Release(&v2);
+        return NULL;
+    }
+    PyObject *result = NULL;
     for (Py_ssize_t j = j0; j < j1; j++) {
         const double dt = PyFloat_AsDouble(PyList_GET_ITEM(dts, j));
-        if (dt == -1.0 && PyErr_Occurred())
-            return NULL;
-        if (get_floats(PyList_GET_ITEM(gs, j), g, 3, "g") < 0 || get_floats(PyList_GET_ITEM(fs, j), f, 3, "f") < 0)
-            return NULL;
+        const long long t = PyLong_AsLongLong(PyList_GET_ITEM(ts, j));
+        if (PyErr_Occurred())
+            goto done;
+        PyObject *fobj = PyList_GET_ITEM(fs, j);
+        if (get_floats(PyList_GET_ITEM(gs, j), g, 3, "g") < 0 || get_floats(fobj, f, 3, "f") < 0)
+            goto done;
         step(m, gp, g, f, wp, ap, dt, out);
         PyObject *rot = tuple_of(out + 30, 3);
         if (rot == NULL)
-            return NULL;
+            goto done;
         PyList_SetItem(rots, j, rot); /* steals rot */
         for (int i = 0; i < 3; i++) {
             gp[i] = g[i];
             wp[i] = out[15 + i]; /* w_end */
             ap[i] = out[27 + i]; /* a_prev */
         }
+        if (t - t_cov < step_us)
+            continue;
+        /* the covariance step (R, w, u, f_C, f_b of this step), then the snapshot */
+        cov_step(P, m, out, out + 12, out + 9, out + 24, out + 21, (double)(t - t_cov) * 1e-6, q1, q2, q3);
+        t_cov = t;
+        PyObject *mc = PyList_New(NM);
+        if (mc == NULL)
+            goto done;
+        for (int i = 0; i < NM; i++) {
+            PyObject *x = PyFloat_FromDouble(m[i]);
+            if (x == NULL) {
+                Py_DECREF(mc);
+                goto done;
+            }
+            PyList_SET_ITEM(mc, i, x);
+        }
+        PyObject *Pc = PyObject_CallMethod(Pobj, "copy", NULL);
+        /* R, w, u, fc, fb, a_prev, g_prev, w_end, alpha */
+        const double *const parts[9] = {out, out + 12, out + 9, out + 24, out + 21, out + 27, g, out + 15, out + 18};
+        static const int sizes[9] = {9, 3, 3, 3, 3, 3, 3, 3, 3};
+        PyObject *pt = Pc == NULL ? NULL : tuple_of_parts(parts, sizes, 9);
+        if (pt == NULL) {
+            Py_DECREF(mc);
+            Py_XDECREF(Pc);
+            goto done;
+        }
+        PyObject *snap = PyTuple_New(13);
+        if (snap == NULL) {
+            Py_DECREF(mc);
+            Py_DECREF(Pc);
+            Py_DECREF(pt);
+            goto done;
+        }
+        PyTuple_SET_ITEM(snap, 0, mc);
+        PyTuple_SET_ITEM(snap, 1, Pc);
+        for (int i = 0; i < 7; i++) { /* R, w, u, fc, fb, a_prev, g_prev */
+            PyObject *x = PyTuple_GET_ITEM(pt, i);
+            Py_INCREF(x);
+            PyTuple_SET_ITEM(snap, 2 + i, x);
+        }
+        Py_INCREF(fobj);
+        PyTuple_SET_ITEM(snap, 9, fobj);
+        Py_INCREF(Rpos);
+        PyTuple_SET_ITEM(snap, 10, Rpos);
+        for (int i = 7; i < 9; i++) { /* w_end, alpha */
+            PyObject *x = PyTuple_GET_ITEM(pt, i);
+            Py_INCREF(x);
+            PyTuple_SET_ITEM(snap, 4 + i, x);
+        }
+        Py_DECREF(pt);
+        PyObject *entry = Py_BuildValue("(NLO)", snap, t, rej);
+        PyObject *kk = entry == NULL ? NULL : PyLong_FromSsize_t(base + j);
+        if (kk == NULL || PyList_Append(snap_k, kk) < 0 || PyList_Append(snap_v, entry) < 0) {
+            Py_XDECREF(kk);
+            Py_XDECREF(entry);
+            goto done;
+        }
+        Py_DECREF(kk);
+        Py_DECREF(entry);
     }
     if (write_back(mlist, m, step_changed, N_STEP_CHANGED) < 0)
-        return NULL;
-    return step_result(out);
+        goto done;
+    PyObject *terms = step_result(out);
+    if (terms != NULL)
+        result = Py_BuildValue("(LN)", t_cov, terms);
+done:
+    PyBuffer_Release(&vp);
+    PyBuffer_Release(&v1);
+    PyBuffer_Release(&v2);
+    PyBuffer_Release(&v3);
+    return result;
 }
 
 /*
@@ -1035,8 +1136,9 @@ static PyMethodDef methods[] = {
      "update(P, H, y, Rm, gate): the Kalman update in place; (d2, dx) or None when gated out."},
     {"strapdown", (PyCFunction)(void (*)(void))strapdown, METH_FASTCALL,
      "strapdown(m, g_prev, g, f, w_end, a_prev, dt): one IMU step of the mean (m in place); the derived terms."},
-    {"strapdown_span", (PyCFunction)(void (*)(void))strapdown_span, METH_FASTCALL,
-     "strapdown_span(m, g_prev, w_end, a_prev, dts, fs, gs, rots, j0, j1): the steps of ticks j0..j1-1 in a row."},
+    {"run_span", (PyCFunction)(void (*)(void))run_span, METH_FASTCALL,
+     "run_span(m, g_prev, w_end, a_prev, dts, fs, gs, rots, ts, j0, j1, t_cov, step_us, P, q1, q2, q3, Rpos, rej, "
+     "base, snap_k, snap_v): a rewind's ticks without fixes: mean steps, the covariance steps due, their snapshots."},
     {"inject", (PyCFunction)(void (*)(void))inject, METH_FASTCALL,
      "inject(m, dx, f): add the error estimate to the mean (m in place); (R, fb, fc, a) at the new state."},
     {"dmp_update", (PyCFunction)(void (*)(void))dmp_update, METH_FASTCALL,

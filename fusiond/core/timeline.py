@@ -84,7 +84,7 @@ class Timeline:
 
     __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "res", "rot", "base", "snap_k", "snap_v", "fixes",
                  "pending", "t_cov", "counts", "_state", "applied_since", "rejects", "ori_at_newest", "_held")
-    span_rewinds = True  # a rewind runs the mean-only ticks between covariance steps as spans (False: tick by tick)
+    span_rewinds = True  # ticks without fixes run as spans (Estimator.run_span), new or rewound (False: each by _run)
     extend_newest = True  # a fix filed last at the newest tick is applied there (False: by a rewind, the reference)
 
     def __init__(self, est: Estimator, capacity: int, cov_step_us: int, ori_at_newest: bool = False) -> None:
@@ -154,7 +154,14 @@ class Timeline:
             self.fixes.setdefault(i, []).append(pend.pop(0))
         if i in self.fixes:
             self.fixes[i].sort(key=_order)
-        self._run(i, correct)
+            self._run(i, correct)
+        elif correct is None and self.span_rewinds:  # no fix, no correction: one call, as a rewind's span
+            j = i - self.base
+            self.t_cov = self.est.run_span(self.dt, self.f, self.g, self.rot, self.t, j, j + 1, self.t_cov,
+                                           self.cov_step_us, (self.rejects[0], self.rejects[1]), self.base,
+                                           self.snap_k, self.snap_v)
+        else:
+            self._run(i, correct)
         if len(self.t) > self.capacity:
             self._trim()
 
@@ -226,24 +233,22 @@ class Timeline:
             for i in range(k + 1, n + 1):
                 self._run(i)
             return
-        # The ticks between covariance steps and fixes only propagate the mean: each such span
-        # runs in one call (Estimator.propagate_span), the ticks that need more through _run.
-        ts, step, est, fixes = self.t, self.cov_step_us, self.est, self.fixes
+        # The ticks between fixes (mean steps, and the covariance steps and snapshots due among them)
+        # run in one call (Estimator.run_span, the same work in the same order); the fix ticks through _run.
+        est, fixes, rej = self.est, self.fixes, (self.rejects[0], self.rejects[1])
         i = k + 1
         while i <= n:
-            c = bisect.bisect_left(ts, self.t_cov + step, i - base) + base  # the first tick due a covariance step
-            if c > n + 1:
-                c = n + 1
             e = i
-            while e < c and e not in fixes:  # ... or with a fix
+            while e <= n and e not in fixes:
                 e += 1
-            if e > i + 1:  # two or more: one call (a single tick is cheaper through _run)
-                est.propagate_span(self.dt, self.f, self.g, self.rot, i - base, e - base)
-                i = e
-                if i > n:
-                    break
-            self._run(i)
-            i += 1
+            if e > i:
+                self.t_cov = est.run_span(self.dt, self.f, self.g, self.rot, self.t, i - base, e - base, self.t_cov,
+                                          self.cov_step_us, rej, base, self.snap_k, self.snap_v)
+            if e > n:
+                break
+            self._run(e)
+            rej = (self.rejects[0], self.rejects[1])
+            i = e + 1
 
     def _extend_newest(self, item) -> None:
         """Apply a fix filed at the newest tick, last in that tick's order, without a rewind.

@@ -222,27 +222,37 @@ def test_compiled_look_ahead_equals_the_reference():
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_compiled_strapdown_span_equals_steps_one_by_one(seed):
+def test_compiled_span_equals_the_reference_steps_covariance_and_snapshots(seed, monkeypatch):
     a = _state(seed)
     b = _twin(a)
     rng = np.random.default_rng(300 + seed)
     n = 12
-    dts = [0.001 * (1.0 + 0.01 * k) for k in range(n)]
+    dts = [0.005 * (1.0 + 0.01 * k) for k in range(n)]
+    ts = [1_000_000 + 5_000 * k + (k * 37) % 11 for k in range(n)]
     fs = [tuple(float(x) for x in rng.normal(size=3) + (0.0, 0.0, 9.8)) for _ in range(n)]
     gs = [tuple(float(x) for x in rng.normal(size=3) * 3.0) for _ in range(n)]
     rots_a, rots_b = [None] * n, [None] * n
-    a.propagate_span(dts, fs, gs, rots_a, 2, 9)  # ticks 2..8 in one call
-    for j in range(2, 9):
-        b.propagate(dts[j], fs[j], gs[j])
-        rots_b[j] = b.step_rot
-    assert a.m == b.m  # the same arithmetic: bit for bit
-    assert rots_a == rots_b and rots_a[:2] == [None, None] and rots_a[9:] == [None] * 3
+    ka, va, kb, vb = [], [], [], []
+    t_a = a.run_span(dts, fs, gs, rots_a, ts, 2, 9, ts[1], 10_000, (1, 0), 40, ka, va)  # ticks 2..8 in one call
+    monkeypatch.setattr(E, "_ekf", None)
+    t_b = b.run_span(dts, fs, gs, rots_b, ts, 2, 9, ts[1], 10_000, (1, 0), 40, kb, vb)  # the reference, tick by tick
+    monkeypatch.undo()
+    assert t_a == t_b and ka == kb and len(ka) >= 2  # a covariance step every 10 ms: two or three of seven ticks
+    assert a.m == pytest.approx(b.m, rel=1e-12, abs=1e-12)
+    np.testing.assert_allclose(a.P, b.P, rtol=1e-9, atol=1e-12)
+    assert np.allclose(rots_a[2:9], rots_b[2:9], rtol=1e-12, atol=1e-15)
+    assert rots_a[:2] == [None, None] and rots_a[9:] == [None] * 3
+    for (sa, ta, ra), (sb, tb, rb) in zip(va, vb):
+        assert ta == tb and ra == rb == (1, 0)
+        assert len(sa) == len(sb) == 13 and sa[9] is sb[9] and sa[10] is a.Rpos  # f and Rpos by reference
+        np.testing.assert_allclose(sa[1], sb[1], rtol=1e-9, atol=1e-12)
+        for x, y in zip(sa[:1] + sa[2:9] + sa[11:], sb[:1] + sb[2:9] + sb[11:]):
+            assert tuple(x) == pytest.approx(tuple(y), rel=1e-12, abs=1e-12)
     for name in ("R", "u", "w", "w_end", "alpha", "fb", "fc", "a_prev", "step_rot", "step_dp", "g_prev", "f"):
-        assert getattr(a, name) == getattr(b, name), name
-    a.propagate_span(dts, fs, gs, rots_a, 5, 5)  # an empty span changes nothing
-    assert a.m == b.m
+        assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-12, abs=1e-12), name
+    assert a.run_span(dts, fs, gs, rots_a, ts, 5, 5, t_a, 10_000, (0, 0), 40, ka, va) == t_a  # empty: nothing
     with pytest.raises(IndexError):
-        a.propagate_span(dts, fs, gs, rots_a, 0, n + 1)
+        a.run_span(dts, fs, gs, rots_a, ts, 0, n + 1, t_a, 10_000, (0, 0), 40, ka, va)
 
 
 @pytest.mark.parametrize("rate", [200, 1000])
