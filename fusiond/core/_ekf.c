@@ -571,22 +571,23 @@ static PyObject *strapdown(PyObject *self, PyObject *const *args, Py_ssize_t nar
 
 /*
  * run_span(m, g_prev, w_end, a_prev, dts, fs, gs, rots, ts, j0, j1, t_cov, step_us, P, q1, q2, q3, Rpos, rej,
- *          base, snap_k, snap_v) -> (t_cov, the last step's terms or None)
+ *          base, snap_k, snap_v, fix_last) -> (t_cov, the last step's terms or None)
  *
- * Ticks j0 .. j1-1 of a rewind that carry no fix and no correction (Timeline._rewind), exactly as
+ * Ticks j0 .. j1-1 that carry no fix and no correction (Timeline.tick, Timeline._rewind), exactly as
  * Timeline._run runs them one by one: the strapdown step of each (each tick's rate the next one's g_prev,
- * rots[j] set to its step rotation), and at every tick
- * due a covariance step (ts[j] - t_cov >= step_us, us) the step over T = (ts[j] - t_cov) 1e-6 s
- * (cov_step, P in place), then t_cov = ts[j] and the snapshot Estimator.snapshot would take:
- * snap_k gets base + j, snap_v gets ((m, P.copy(), R, w, u, fc, fb, a, g, fs[j], Rpos, w_end, alpha),
- * ts[j], rej).  m is written back once, at the end.
+ * rots[j] set to its step rotation), and at every tick due a covariance step (ts[j] - t_cov >= step_us,
+ * us) the step over T = (ts[j] - t_cov) 1e-6 s (cov_step, P in place), then t_cov = ts[j] and the
+ * snapshot Estimator.snapshot would take: snap_k gets base + j, snap_v gets ((m, P.copy(), R, w, u, fc,
+ * fb, a, g, fs[j], Rpos, w_end, alpha), ts[j], rej).  With fix_last the last tick carries fixes: its
+ * step and its covariance step (whatever the interval), no snapshot (the caller applies the fixes,
+ * then takes it).  m is written back once, at the end.
  */
 static PyObject *run_span(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     (void)self;
-    if (nargs != 22) {
+    if (nargs != 23) {
         PyErr_SetString(PyExc_TypeError, "run_span(m, g_prev, w_end, a_prev, dts, fs, gs, rots, ts, j0, j1, t_cov, "
-                                         "step_us, P, q1, q2, q3, Rpos, rej, base, snap_k, snap_v)");
+                                         "step_us, P, q1, q2, q3, Rpos, rej, base, snap_k, snap_v, fix_last)");
         return NULL;
     }
     PyObject *mlist = args[0], *dts = args[4], *fs = args[5], *gs = args[6], *rots = args[7], *ts = args[8];
@@ -604,7 +605,8 @@ static PyObject *run_span(PyObject *self, PyObject *const *args, Py_ssize_t narg
     long long t_cov = PyLong_AsLongLong(args[11]);
     const long long step_us = PyLong_AsLongLong(args[12]);
     const Py_ssize_t base = PyLong_AsSsize_t(args[19]);
-    if (PyErr_Occurred())
+    const int fix_last = PyObject_IsTrue(args[22]);
+    if (PyErr_Occurred() || fix_last < 0)
         return NULL;
     if (j0 < 0 || j1 > PyList_GET_SIZE(dts) || PyList_GET_SIZE(fs) < j1 || PyList_GET_SIZE(gs) < j1
         || PyList_GET_SIZE(rots) < j1 || PyList_GET_SIZE(ts) < j1) {
@@ -658,11 +660,16 @@ static PyObject *run_span(PyObject *self, PyObject *const *args, Py_ssize_t narg
             wp[i] = out[15 + i]; /* w_end */
             ap[i] = out[27 + i]; /* a_prev */
         }
-        if (t - t_cov < step_us)
+        const int fixed = fix_last && j == j1 - 1;
+        if (!fixed && t - t_cov < step_us)
             continue;
         /* the covariance step (R, w, u, f_C, f_b of this step), then the snapshot */
-        cov_step(P, m, out, out + 12, out + 9, out + 24, out + 21, (double)(t - t_cov) * 1e-6, q1, q2, q3);
+        const double T = (double)(t - t_cov) * 1e-6;
+        if (T > 0.0) /* as propagate_cov: nothing over an empty interval */
+            cov_step(P, m, out, out + 12, out + 9, out + 24, out + 21, T, q1, q2, q3);
         t_cov = t;
+        if (fixed)
+            break;
         PyObject *mc = PyList_New(NM);
         if (mc == NULL)
             goto done;
@@ -1138,7 +1145,8 @@ static PyMethodDef methods[] = {
      "strapdown(m, g_prev, g, f, w_end, a_prev, dt): one IMU step of the mean (m in place); the derived terms."},
     {"run_span", (PyCFunction)(void (*)(void))run_span, METH_FASTCALL,
      "run_span(m, g_prev, w_end, a_prev, dts, fs, gs, rots, ts, j0, j1, t_cov, step_us, P, q1, q2, q3, Rpos, rej, "
-     "base, snap_k, snap_v): a rewind's ticks without fixes: mean steps, the covariance steps due, their snapshots."},
+     "base, snap_k, snap_v, fix_last): ticks without fixes (fix_last: but the last): mean steps, the covariance "
+     "steps due, their snapshots."},
     {"inject", (PyCFunction)(void (*)(void))inject, METH_FASTCALL,
      "inject(m, dx, f): add the error estimate to the mean (m in place); (R, fb, fc, a) at the new state."},
     {"dmp_update", (PyCFunction)(void (*)(void))dmp_update, METH_FASTCALL,

@@ -359,29 +359,34 @@ class Estimator:
         self.f = f
 
     def run_span(self, dts: list, fs: list, gs: list, rots: list, ts: list, j0: int, j1: int, t_cov: int,
-                 step_us: int, rej: tuple, base: int, snap_k: list, snap_v: list) -> int:
+                 step_us: int, rej: tuple, base: int, snap_k: list, snap_v: list, fix_last: bool = False) -> int:
         """Ticks ``j0 .. j1-1`` of the lists with no fix and no correction, as :class:`~fusiond.core.timeline.Timeline` runs them.
 
         Per tick the mean step (:meth:`propagate`, its rotation into ``rots[j]``); at a tick due a
         covariance step (``ts[j] - t_cov >= step_us``, us) the step over ``T = (ts[j] - t_cov) 1e-6`` s
         (:meth:`propagate_cov`), ``t_cov = ts[j]``, and the tick's snapshot appended: ``base + j`` to
-        ``snap_k``, ``(snapshot, ts[j], rej)`` to ``snap_v``.  Returns the new ``t_cov``.  One compiled
-        call for the span (``_ekf.run_span``: the same kernels in the same order, so the same state),
-        or the calls of the methods when the kernel is not built.
+        ``snap_k``, ``(snapshot, ts[j], rej)`` to ``snap_v``.  With ``fix_last`` the last tick carries
+        fixes: its mean step and its covariance step whatever the interval, no snapshot (the caller
+        applies the fixes and takes it).  Returns the new ``t_cov``.  One compiled call for the span
+        (``_ekf.run_span``: the same kernels in the same order, so the same state), or the calls of the
+        methods when the kernel is not built.
         """
         if _ekf is None:
             for j in range(j0, j1):
                 self._propagate_py(dts[j], fs[j], gs[j])
                 rots[j] = self.step_rot
                 t = ts[j]
-                if t - t_cov >= step_us:
+                fixed = fix_last and j == j1 - 1
+                if fixed or t - t_cov >= step_us:
                     self._propagate_cov_py((t - t_cov) * 1e-6)
                     t_cov = t
-                    snap_k.append(base + j)
-                    snap_v.append((self.snapshot(), t, rej))
+                    if not fixed:
+                        snap_k.append(base + j)
+                        snap_v.append((self.snapshot(), t, rej))
             return t_cov
         t_cov, r = _ekf.run_span(self.m, self.g_prev, self.w_end, self.a_prev, dts, fs, gs, rots, ts, j0, j1, t_cov,
-                                 step_us, self.P, self._q1, self._q2, self._q3, self.Rpos, rej, base, snap_k, snap_v)
+                                 step_us, self.P, self._q1, self._q2, self._q3, self.Rpos, rej, base, snap_k, snap_v,
+                                 fix_last)
         if r is not None:
             (self.R, self.u, self.w, self.w_end, self.alpha, self.fb, self.fc, self.a_prev, self.step_rot,
              self.step_dp) = r

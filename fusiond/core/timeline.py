@@ -152,14 +152,11 @@ class Timeline:
         pend = self.pending
         while pend and pend[0][0] <= t_us + tol_us:  # waiting fixes whose tick this is
             self.fixes.setdefault(i, []).append(pend.pop(0))
-        if i in self.fixes:
-            self.fixes[i].sort(key=_order)
-            self._run(i, correct)
-        elif correct is None and self.span_rewinds:  # no fix, no correction: one call, as a rewind's span
-            j = i - self.base
-            self.t_cov = self.est.run_span(self.dt, self.f, self.g, self.rot, self.t, j, j + 1, self.t_cov,
-                                           self.cov_step_us, (self.rejects[0], self.rejects[1]), self.base,
-                                           self.snap_k, self.snap_v)
+        fx = self.fixes.get(i)
+        if fx is not None:
+            fx.sort(key=_order)
+        if correct is None and self.span_rewinds:  # no correction: one call, as a rewind's spans
+            self._span(i, i + 1, fx is not None)
         else:
             self._run(i, correct)
         if len(self.t) > self.capacity:
@@ -233,22 +230,35 @@ class Timeline:
             for i in range(k + 1, n + 1):
                 self._run(i)
             return
-        # The ticks between fixes (mean steps, and the covariance steps and snapshots due among them)
-        # run in one call (Estimator.run_span, the same work in the same order); the fix ticks through _run.
-        est, fixes, rej = self.est, self.fixes, (self.rejects[0], self.rejects[1])
+        # Each run of ticks up to and including the next fix tick (mean steps, the covariance steps and
+        # snapshots due among them, the fix tick's step) in one call (Estimator.run_span, the same work in
+        # the same order as _run tick by tick); then that tick's fixes and snapshot (_span).
+        fixes = self.fixes
         i = k + 1
         while i <= n:
             e = i
             while e <= n and e not in fixes:
                 e += 1
-            if e > i:
-                self.t_cov = est.run_span(self.dt, self.f, self.g, self.rot, self.t, i - base, e - base, self.t_cov,
-                                          self.cov_step_us, rej, base, self.snap_k, self.snap_v)
-            if e > n:
-                break
-            self._run(e)
-            rej = (self.rejects[0], self.rejects[1])
+            self._span(i, min(e, n) + 1, e <= n)
             i = e + 1
+
+    def _span(self, i: int, e: int, fix_last: bool) -> None:
+        """Run ticks ``i .. e-1`` (absolute), none with a correction and only the last (``fix_last``) with fixes.
+
+        What :meth:`_run` does tick by tick, in one :meth:`Estimator.run_span` call, then the
+        last tick's fixes and its snapshot.
+        """
+        base = self.base
+        self.t_cov = self.est.run_span(self.dt, self.f, self.g, self.rot, self.t, i - base, e - base, self.t_cov,
+                                       self.cov_step_us, (self.rejects[0], self.rejects[1]), base, self.snap_k,
+                                       self.snap_v, fix_last)
+        if fix_last:
+            j = e - 1 - base
+            t = self.t[j]
+            for item in self.fixes[e - 1]:
+                self._apply(item, t, j)
+            self.snap_k.append(e - 1)
+            self.snap_v.append((self.est.snapshot(), t, (self.rejects[0], self.rejects[1])))
 
     def _extend_newest(self, item) -> None:
         """Apply a fix filed at the newest tick, last in that tick's order, without a rewind.

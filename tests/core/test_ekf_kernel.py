@@ -255,6 +255,30 @@ def test_compiled_span_equals_the_reference_steps_covariance_and_snapshots(seed,
         a.run_span(dts, fs, gs, rots_a, ts, 0, n + 1, t_a, 10_000, (0, 0), 40, ka, va)
 
 
+def test_compiled_span_with_a_fix_tick_last_steps_its_covariance_and_leaves_its_snapshot(monkeypatch):
+    a = _state(4)
+    b = _twin(a)
+    rng = np.random.default_rng(44)
+    n = 6
+    dts = [0.005] * n
+    ts = [2_000_000 + 5_000 * k for k in range(n)]
+    fs = [tuple(float(x) for x in rng.normal(size=3) + (0.0, 0.0, 9.8)) for _ in range(n)]
+    gs = [tuple(float(x) for x in rng.normal(size=3)) for _ in range(n)]
+    out = []
+    for e, ref in ((a, False), (b, True)):
+        if ref:
+            monkeypatch.setattr(E, "_ekf", None)
+        k, v = [], []
+        # ticks 1..3, a covariance step due at tick 2 (10 ms), the fix tick 3 only 5 ms after it
+        t = e.run_span(dts, fs, gs, [None] * n, ts, 1, 4, ts[0], 10_000, (0, 0), 0, k, v, fix_last=True)
+        out.append((t, k, e))
+    monkeypatch.undo()
+    (ta, ka, _), (tb, kb, _) = out
+    assert ta == tb == ts[3] and ka == kb == [2]  # the fix tick's step made, its snapshot left to the caller
+    assert a.m == pytest.approx(b.m, rel=1e-12, abs=1e-12)
+    np.testing.assert_allclose(a.P, b.P, rtol=1e-9, atol=1e-12)
+
+
 @pytest.mark.parametrize("rate", [200, 1000])
 def test_span_rewinds_give_the_same_poses_as_tick_by_tick_rewinds(monkeypatch, rate):
     from fusiond.core.timeline import Timeline
