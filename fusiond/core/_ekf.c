@@ -577,7 +577,7 @@ static PyObject *strapdown(PyObject *self, PyObject *const *args, Py_ssize_t nar
  * Timeline._run runs them one by one: the strapdown step of each (each tick's rate the next one's g_prev,
  * rots[j] set to its step rotation), and at every tick due a covariance step (ts[j] - t_cov >= step_us,
  * us) the step over T = (ts[j] - t_cov) 1e-6 s (cov_step, P in place), then t_cov = ts[j] and the
- * snapshot Estimator.snapshot would take: snap_k gets base + j, snap_v gets ((m, P.copy(), R, w, u, fc,
+ * snapshot Estimator.snapshot would take: snap_k gets base + j, snap_v gets ((m, P.tobytes(), R, w, u, fc,
  * fb, a, g, fs[j], Rpos, w_end, alpha), ts[j], rej).  With fix_last the last tick carries fixes: its
  * step and its covariance step (whatever the interval), no snapshot (the caller applies the fixes,
  * then takes it).  m is written back once, at the end.
@@ -681,7 +681,7 @@ static PyObject *run_span(PyObject *self, PyObject *const *args, Py_ssize_t narg
             }
             PyList_SET_ITEM(mc, i, x);
         }
-        PyObject *Pc = PyObject_CallMethod(Pobj, "copy", NULL);
+        PyObject *Pc = PyBytes_FromStringAndSize((const char *)P, N * N * (Py_ssize_t)sizeof(double)); /* P.tobytes() */
         /* R, w, u, fc, fb, a_prev, g_prev, w_end, alpha */
         const double *const parts[9] = {out, out + 12, out + 9, out + 24, out + 21, out + 27, g, out + 15, out + 18};
         static const int sizes[9] = {9, 3, 3, 3, 3, 3, 3, 3, 3};

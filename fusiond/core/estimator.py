@@ -314,16 +314,21 @@ class Estimator:
             P[k, k] = var
 
     def snapshot(self) -> tuple:
-        """Everything a rewind must restore (a copy)."""
-        return (self.m.copy(), self.P.copy(), self.R, self.w, self.u, self.fc, self.fb, self.a_prev, self.g_prev,
+        """Everything a rewind must restore (a copy; ``P`` as the bytes of its float64 values, row-major).
+
+        Bytes, not an array copy: a snapshot is taken at every covariance step and fix (~500 a
+        second at 200 Hz with the rewinds), and ``ndarray.copy`` cost ~10k instructions a time
+        against one ``memcpy`` of 11.5 kB for ``tobytes`` (callgrind, ``bench/core_pacing.py``).
+        """
+        return (self.m.copy(), self.P.tobytes(), self.R, self.w, self.u, self.fc, self.fb, self.a_prev, self.g_prev,
                 self.f, self.Rpos, self.w_end, self.alpha)
 
     def restore(self, snap: tuple) -> None:
-        """Return to a :meth:`snapshot` (its arrays are copied, so the snapshot stays valid)."""
+        """Return to a :meth:`snapshot` (its values are copied, so the snapshot stays valid)."""
         (m, P, self.R, self.w, self.u, self.fc, self.fb, self.a_prev, self.g_prev, self.f, self.Rpos, self.w_end,
          self.alpha) = snap
         self.m[:] = m
-        self.P[:] = P
+        memoryview(self.P).cast("B")[:] = P  # P is C-contiguous float64: the bytes back in place
 
     # ------------------------------------------------------------------
     # strapdown (mean, per tick)

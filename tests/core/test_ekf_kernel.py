@@ -245,7 +245,8 @@ def test_compiled_span_equals_the_reference_steps_covariance_and_snapshots(seed,
     for (sa, ta, ra), (sb, tb, rb) in zip(va, vb):
         assert ta == tb and ra == rb == (1, 0)
         assert len(sa) == len(sb) == 13 and sa[9] is sb[9] and sa[10] is a.Rpos  # f and Rpos by reference
-        np.testing.assert_allclose(sa[1], sb[1], rtol=1e-9, atol=1e-12)
+        assert type(sa[1]) is type(sb[1]) is bytes  # P's values
+        np.testing.assert_allclose(np.frombuffer(sa[1]), np.frombuffer(sb[1]), rtol=1e-9, atol=1e-12)
         for x, y in zip(sa[:1] + sa[2:9] + sa[11:], sb[:1] + sb[2:9] + sb[11:]):
             assert tuple(x) == pytest.approx(tuple(y), rel=1e-12, abs=1e-12)
     for name in ("R", "u", "w", "w_end", "alpha", "fb", "fc", "a_prev", "step_rot", "step_dp", "g_prev", "f"):
