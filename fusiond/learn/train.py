@@ -465,7 +465,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--features", default=None,
                         help=f"feature layout, fusiond.core.features.LAYOUTS ({per_target('features')})")
     parser.add_argument("--seed", type=int, default=None, help=f"seed of torch, numpy and the batch order "
-                                                                 f"(default {t.seed})")
+                        f"(default {t.seed}); train all: the training seed of both cells (recipes.SEED unless "
+                        f"given; recorded in the sidecars)")
     parser.add_argument("--samples", type=int, default=WindowConfig.samples,
                         help="first IMU samples per recording (0 = all)")
     parser.add_argument("--batch", type=int, default=None, help=f"windows per batch (default {t.batch})")

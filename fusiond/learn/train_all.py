@@ -33,9 +33,10 @@ TARGETS = ("orientation", "position")
 
 
 def configs(kind: str, quick: bool = False, samples: int | None = None, dmp_lag: str | None = recipes.DMP_LAG,
-            pos_spline: str = recipes.POS_SPLINE, fine_tune: bool = False):
+            pos_spline: str = recipes.POS_SPLINE, fine_tune: bool = False, seed: int = recipes.SEED):
     """``(ModelConfig, TrainConfig, WindowConfig)`` of the recipe for ``kind`` (``quick``: a short run;
-    ``fine_tune``: the optimiser values of :data:`fusiond.learn.recipes.FINE_TUNE`)."""
+    ``fine_tune``: the optimiser values of :data:`fusiond.learn.recipes.FINE_TUNE`; ``seed``: the training seed,
+    ``TrainConfig.seed``, from which every draw of the training derives: weights, batch order, rehearsal, mirror)."""
     from fusiond.learn.config import TrainConfig, default_model_config
     from fusiond.learn.windows import WindowConfig
 
@@ -43,7 +44,7 @@ def configs(kind: str, quick: bool = False, samples: int | None = None, dmp_lag:
     mk = dict(r["model"])
     n = mk.pop("n")
     mcfg = default_model_config(kind, n, **mk)
-    tcfg = TrainConfig(seed=recipes.SEED, threads=recipes.THREADS, max_minutes=60.0, **r["train"])
+    tcfg = TrainConfig(seed=seed, threads=recipes.THREADS, max_minutes=60.0, **r["train"])
     wk = dict(r["window"])
     wk["dmp_lag"] = dmp_lag
     if kind == "position":
@@ -116,7 +117,8 @@ def _shipped_checkpoint(shipped_dir: Path, kind: str, mcfg):
 
 
 def train_all(paths, out_dir, quick: bool = False, init_dir=None, shipped_dir=None, progress: bool = True,
-              dmp_lag: str | None = recipes.DMP_LAG, pos_spline: str = recipes.POS_SPLINE, log=print) -> dict:
+              dmp_lag: str | None = recipes.DMP_LAG, pos_spline: str = recipes.POS_SPLINE, log=print,
+              seed: int = recipes.SEED) -> dict:
     """Train, export and score both cells; returns ``{kind: {"new": metrics, "shipped": metrics|None, ...}}``.
 
     Parameters
@@ -134,6 +136,12 @@ def train_all(paths, out_dir, quick: bool = False, init_dir=None, shipped_dir=No
         sessions (:data:`fusiond.learn.recipes.REHEARSAL`, simulated into a temporary directory first).
     shipped_dir : path, optional
         Models to compare with (default: the shipped ``models/``); skipped where absent.
+    seed : int
+        The training seed of both cells (``TrainConfig.seed``, recorded in the sidecars' ``recipe.train`` and the
+        cards; default :data:`fusiond.learn.recipes.SEED`).  Every draw of the training derives from it (initial
+        weights, batch order, the rehearsal and mirror draws, :func:`fusiond.learn.train.train`), and the shipped
+        cells are scored with it on the same held-out windows as the new ones.  The rehearsal *sessions* are data,
+        not a draw: they stay :data:`fusiond.learn.recipes.REHEARSAL`'s seeds.
     """
     import tempfile
 
@@ -149,7 +157,8 @@ def train_all(paths, out_dir, quick: bool = False, init_dir=None, shipped_dir=No
     out_dir.mkdir(parents=True, exist_ok=True)
     shipped_dir = Path(shipped_dir) if shipped_dir else default_model_dir()
     fine_tune = init_dir is not None
-    plan = {k: configs(k, quick=quick, dmp_lag=dmp_lag, pos_spline=pos_spline, fine_tune=fine_tune) for k in TARGETS}
+    plan = {k: configs(k, quick=quick, dmp_lag=dmp_lag, pos_spline=pos_spline, fine_tune=fine_tune, seed=seed)
+            for k in TARGETS}
     bar = None
     if progress:
         from tqdm import tqdm
@@ -190,7 +199,7 @@ def train_all(paths, out_dir, quick: bool = False, init_dir=None, shipped_dir=No
                          progress=bar if bar is not None else False, log=log, init=init, rehearsal=rehearsal)
             export_checkpoint(ckpt, out_dir / f"{kind}.onnx")
             shipped, why = _shipped_checkpoint(shipped_dir, kind, mcfg)
-            results[kind] = {"new": ckpt.metrics, "shipped": score(shipped, splits.test) if shipped else None,
+            results[kind] = {"new": ckpt.metrics, "shipped": score(shipped, splits.test, seed=seed) if shipped else None,
                              "shipped_note": why, "epochs": len(ckpt.history), "seconds": time.monotonic() - t0,
                              "fine_tuned": init is not None}
     finally:
@@ -212,7 +221,7 @@ def train_all(paths, out_dir, quick: bool = False, init_dir=None, shipped_dir=No
         sc.write_text(json.dumps(meta, indent=2) + "\n")
     (out_dir / "comparison.json").write_text(json.dumps(
         {"data": [str(p) for p in paths], "shipped_dir": str(shipped_dir), "quick": quick,
-         "recipe": "fine-tune" if fine_tune else "shipped",
+         "recipe": "fine-tune" if fine_tune else "shipped", "seed": seed,
          "held_out": "test split: the last tenth in time of every stylus series", "results": results},
         indent=2, default=lambda x: x.tolist() if hasattr(x, "tolist") else str(x)) + "\n")
     return results
@@ -258,7 +267,8 @@ def main_all(args) -> int:
     with truncation_as_lines("train", {i.path for i in infos}):
         results = train_all(list(args.data), out, quick=args.quick, init_dir=args.init_from,
                             shipped_dir=args.shipped, progress=not args.no_progress,
-                            dmp_lag=None if args.dmp_lag == "none" else args.dmp_lag, pos_spline=args.pos_spline)
+                            dmp_lag=None if args.dmp_lag == "none" else args.dmp_lag, pos_spline=args.pos_spline,
+                            seed=recipes.SEED if getattr(args, "seed", None) is None else args.seed)
     for line in comparison_lines(results):
         print(line)
     print(f"models: {out}/ (orientation, position: .onnx, .json, .md, .pt; comparison.json) in "

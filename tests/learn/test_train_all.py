@@ -71,3 +71,27 @@ def test_train_all_wants_a_directory(recording, tmp_path, capsys):
 
     assert fusiond_main(["train", "all", "--data", str(recording), "--out", str(tmp_path / "m.pt"), "--quick"]) == 2
     assert "model directory" in capsys.readouterr().out
+
+
+def test_train_all_seed_is_the_training_seed_recorded_in_the_sidecars(recording, tmp_path):
+    """``--seed N``: both cells' TrainConfig.seed, in the sidecars and the cards; another seed, other weights."""
+    import torch
+    from fusiond.cli import main as fusiond_main
+    from fusiond.learn import recipes
+    from fusiond.learn.checkpoint import load_checkpoint
+
+    outs = {}
+    for seed in (None, 1):
+        out = outs[seed] = tmp_path / f"m{seed}"
+        argv = ["train", "all", "--data", str(recording), "--out", str(out), "--quick", "--no-progress"]
+        assert fusiond_main(argv + (["--seed", str(seed)] if seed is not None else [])) == 0
+    for kind in ("orientation", "position"):
+        for seed, want in ((None, recipes.SEED), (1, 1)):
+            meta = json.loads((outs[seed] / f"{kind}.json").read_text())
+            assert meta["recipe"]["train"]["seed"] == want == load_checkpoint(outs[seed] / f"{kind}.pt").train.seed
+            assert f"seed {want}," in (outs[seed] / f"{kind}.md").read_text()
+            assert json.loads((outs[seed] / "comparison.json").read_text())["seed"] == want
+        a = load_checkpoint(outs[None] / f"{kind}.pt").state_dict
+        b = load_checkpoint(outs[1] / f"{kind}.pt").state_dict
+        assert a.keys() == b.keys()
+        assert any(not torch.equal(a[k], b[k]) for k in a)  # the seed reached the training
