@@ -21,6 +21,10 @@ an interruption):
 2. **train**: per point of ``--minutes`` (a cumulative length: 1, 2.5, 5 or 10) and per variant,
    ``fusiond train all --data live-3000.mcap ... --out models-Nmin-VARIANT/`` (``scratch``, and
    ``fine-tuned`` with ``--from`` the shipped ``models/``), as a subprocess, its output in ``logs/``.
+   ``--train-seeds S ...`` (default 0): each point and variant once per training seed (``train all --seed S``,
+   every draw of the training); seed 0 keeps the names above (``recipes.SEED``, 0, is ``train all``'s default
+   seed), another seed adds ``-seedS`` to the model directory and the log and `` seedS`` to the estimator's
+   name (``5min scratch seed1``; its pose caches likewise).
 3. **score**: every unseen recording is replayed through the daemon's core (:func:`fusiond.replay.replay`,
    what ``fusiond replay --model DIR`` runs) with the cascade and each model directory (the shipped
    one and every trained one), and with the default filter (no cells); the poses are scored against
@@ -33,7 +37,12 @@ an interruption):
    the shipped cells is checked against the poses the live
    daemon published (``identical``).
 4. **report**: a table per model directory (medians over the unseen sessions, and per session), the
-   JSON (``--json``) and the curve as a PNG (``--png``).
+   JSON (``--json``) and the curve as a PNG (``--png``; training seed 0 only).  With more than one training
+   seed, "medians over training seeds": per point and variant the per-seed figures (each the median over the
+   unseen sessions), their median and min-max; per fine-tune/scratch pair (fine-tuned on at most half the
+   minutes) the verdict from the medians over the seeds both models have (reached when fine-tuned <= scratch),
+   the per-seed differences and in how many seeds the fine-tune reaches scratch with the same seed
+   (:func:`over_seeds`; in the JSON as ``over_training_seeds``).
 
 Cost on the shared 2-core machine: ~13 min of real-time recording, then one full ``train all`` per
 point and variant (about 1-8 min each, longer for more minutes), then ~30 s of replay per unseen
@@ -45,6 +54,9 @@ Usage::
         --png docs/figures/learning-curve.png
     nice -n 15 .venv/bin/python tools/learning_curve.py --work out/lc --minutes 5       # the 5-minute point only
     .venv/bin/python tools/learning_curve.py --work out/lc --report-only --json out/lc/curve.json   # re-print
+    nice -n 19 .venv/bin/python tools/learning_curve.py --work out/lc --minutes 5 --variants scratch \\
+        --train-seeds 1 2                                        # two more training seeds of one model
+    .venv/bin/python tools/learning_curve.py --work out/lc --report-only --train-seeds 0 1 2  # with the seeds
 """
 
 from __future__ import annotations
@@ -232,14 +244,32 @@ def train_sessions_for(minutes: float) -> list[int]:
     raise SystemExit(f"--minutes {minutes:g}: one of {', '.join(f'{c:g}' for c in cum)} (cumulative session lengths)")
 
 
-def model_dir(work: Path, minutes: float, variant: str) -> Path:
-    """``work/models-5min-scratch``, ``work/models-2p5min-fine-tuned`` (``train all --out`` takes no dot)."""
-    return work / f"models-{minutes:g}min-{variant}".replace(".", "p")
+def model_dir(work: Path, minutes: float, variant: str, seed: int = 0) -> Path:
+    """``work/models-5min-scratch``, ``work/models-2p5min-fine-tuned`` (``train all --out`` takes no dot); training
+    seed ``seed`` other than 0: ``work/models-5min-scratch-seed1``."""
+    return work / (f"models-{minutes:g}min-{variant}".replace(".", "p") + (f"-seed{seed}" if seed else ""))
 
 
-def ensure_model(work: Path, paths: dict, minutes: float, variant: str, shipped: Path) -> Path:
-    """``fusiond train all`` on the first ``minutes`` of training recordings (skipped when already done)."""
-    out = model_dir(work, minutes, variant)
+def model_name(minutes: float, variant: str, seed: int = 0) -> str:
+    """The estimator's name in the tables, the JSON and the pose caches: ``5min scratch``, ``5min scratch seed1``."""
+    return f"{minutes:g}min {variant}" + (f" seed{seed}" if seed else "")
+
+
+def parse_name(name: str):
+    """``(minutes, variant, seed)`` of a :func:`model_name`, None for another estimator (``shipped``)."""
+    head, _, rest = name.partition("min ")
+    if not rest:
+        return None
+    variant, _, s = rest.partition(" seed")
+    try:
+        return float(head), variant, int(s) if s else 0
+    except ValueError:
+        return None
+
+
+def ensure_model(work: Path, paths: dict, minutes: float, variant: str, shipped: Path, seed: int = 0) -> Path:
+    """``fusiond train all --seed SEED`` on the first ``minutes`` of training recordings (skipped when already done)."""
+    out = model_dir(work, minutes, variant, seed)
     if (out / "comparison.json").exists():
         return out
     data = [str(paths[s]) for s in train_sessions_for(minutes)]
@@ -247,10 +277,12 @@ def ensure_model(work: Path, paths: dict, minutes: float, variant: str, shipped:
            str(shipped)]
     if variant == "fine-tuned":
         cmd += ["--from", str(shipped)]
+    if seed:  # seed 0: the command as before (recipes.SEED, 0, is train all's default)
+        cmd += ["--seed", str(seed)]
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    logf = work / "logs" / f"train-{minutes:g}min-{variant}.log"
+    logf = work / "logs" / (f"train-{minutes:g}min-{variant}" + (f"-seed{seed}" if seed else "") + ".log")
     logf.parent.mkdir(exist_ok=True)
-    log(f"train: {minutes:g} min {variant} ({len(data)} recording(s)) -> {out.name} (log {logf})")
+    log(f"train: {minutes:g} min {variant}, training seed {seed} ({len(data)} recording(s)) -> {out.name} (log {logf})")
     t = time.monotonic()
     with open(logf, "w") as f:
         rc = subprocess.run(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, cwd=str(ROOT)).returncode
@@ -373,6 +405,85 @@ def _med(xs):
     return statistics.median(xs) if xs else float("nan")
 
 
+def over_seeds(result: dict) -> dict:
+    """Per point and variant, its figures per training seed and over the seeds; the fine-tune/scratch pairs.
+
+    A model's figure at one seed is the median over the unseen sessions (as in the tables); over the seeds, the
+    median of those (and their min-max).  A pair (fine-tuned on ``small`` minutes, scratch on ``big`` >= 2 x
+    ``small``) is judged on the seeds both models have: "reached" when the median over those seeds of the
+    fine-tuned figure is <= the scratch one's; ``paired`` counts the seeds where the fine-tune with that seed
+    reaches scratch with the same seed.  Empty unless some model has more than one training seed.
+    """
+    sessions = result["sessions"]
+    names = list(next(iter(sessions.values()))["estimators"])
+    per: dict = {}
+    for n in names:
+        key = parse_name(n)
+        if key is None:
+            continue
+        m, v, seed = key
+        per.setdefault((m, v), {})[seed] = {k: _med([s["estimators"][n][k] for s in sessions.values()])
+                                            for k in ("all", "ori")}
+    if not any(len(d) > 1 for d in per.values()):
+        return {}
+    models = {}
+    for (m, v), d in sorted(per.items(), key=lambda kv: (kv[0][0], VARIANTS.index(kv[0][1]))):
+        seeds = sorted(d)
+        models[model_name(m, v)] = {"minutes": m, "variant": v, "seeds": seeds, **{
+            k: {"median": statistics.median(d[s][k] for s in seeds), "per_seed": {str(s): d[s][k] for s in seeds},
+                "min": min(d[s][k] for s in seeds), "max": max(d[s][k] for s in seeds)} for k in ("all", "ori")}}
+    pairs = []
+    mins = sorted({m for m, _ in per})
+    for big in mins:
+        for small in mins:
+            ft, sc = per.get((small, "fine-tuned")), per.get((big, "scratch"))
+            if small > big / 2 or ft is None or sc is None:
+                continue
+            seeds = sorted(set(ft) & set(sc))
+            if len(seeds) < 2:
+                continue
+            pr = {"fine_tuned_minutes": small, "scratch_minutes": big, "seeds": seeds}
+            for k in ("all", "ori"):
+                f, c = statistics.median(ft[s][k] for s in seeds), statistics.median(sc[s][k] for s in seeds)
+                diff = {str(s): ft[s][k] - sc[s][k] for s in seeds}
+                pr[k] = {"fine_tuned": f, "scratch": c, "reached": bool(f <= c), "diff_per_seed": diff,
+                         "rel_diff_per_seed": {str(s): (ft[s][k] - sc[s][k]) / sc[s][k] for s in seeds},
+                         "paired_reached": sum(ft[s][k] <= sc[s][k] for s in seeds)}
+            pairs.append(pr)
+    return {"models": models, "pairs": pairs}
+
+
+def seed_lines(ov: dict) -> list[str]:
+    """The "medians over training seeds" section of the report (:func:`over_seeds`)."""
+    if not ov:
+        return []
+    lines = ["medians over training seeds (train all --seed; a seed's figure is the median over the unseen sessions, "
+             "as above; median over the seeds (per seed in brackets) [min-max]):",
+             f"  {'model':<20} {'seeds':<8} {'pos all mm':>36} {'ori deg':>40}"]
+    for n, d in ov["models"].items():
+        cells = []
+        for k, fmt in (("all", "{:.3f}"), ("ori", "{:.4f}")):
+            e = d[k]
+            cells.append((fmt.format(e["median"]) + " (" + "/".join(fmt.format(x) for x in e["per_seed"].values())
+                          + f") [{fmt.format(e['min'])}-{fmt.format(e['max'])}]").rjust(36 if k == "all" else 40))
+        lines.append(f"  {n:<20} {','.join(map(str, d['seeds'])):<8} " + " ".join(cells))
+    lines.append("  fine-tuned reaches scratch with more data: the medians over the seeds both have (fine-tuned <= "
+                 "scratch); per seed fine-tuned - scratch (relative), and in how many seeds the fine-tune reaches "
+                 "scratch with the same seed:")
+    for pr in ov["pairs"]:
+        parts = []
+        for k, lab, fmt in (("orientation", "ori", "{:.4f}"), ("position", "all", "{:.3f}")):
+            e = pr[lab]
+            parts.append(f"{k} {fmt.format(e['fine_tuned'])} vs {fmt.format(e['scratch'])} "
+                         f"({'yes' if e['reached'] else 'NO'}; per seed "
+                         + "/".join(f"{e['diff_per_seed'][str(s)]:+.4f} ({100 * e['rel_diff_per_seed'][str(s)]:+.1f} %)"
+                                    for s in pr["seeds"])
+                         + f"; paired {e['paired_reached']}/{len(pr['seeds'])})")
+        lines.append(f"  fine-tuned on {pr['fine_tuned_minutes']:g} min vs scratch on {pr['scratch_minutes']:g} min "
+                     f"(seeds {', '.join(map(str, pr['seeds']))}): " + "; ".join(parts))
+    return lines
+
+
 def report(result: dict) -> list[str]:
     """The tables: per estimator, medians over the unseen sessions, then per session."""
     sessions = result["sessions"]
@@ -430,6 +541,7 @@ def report(result: dict) -> list[str]:
         lines.append("the live daemon's overload while recording (share of IMU samples merged / DMP fixes dropped): "
                      + ", ".join(f"{seed} {share(r, 'merged_imu', 'imu'):.1f}/{share(r, 'dropped_dmp', 'dmp'):.1f} %"
                                  for seed, r in recs.items()))
+    lines += seed_lines(over_seeds(result))
     checks = {seed: s["live_replay_identical"] for seed, s in sessions.items()}
     lines.append(f"replay of the live recordings with the shipped cells equals the poses the daemon published: "
                  f"{checks}")
@@ -483,6 +595,9 @@ def main(argv=None) -> int:
     ap.add_argument("--minutes", type=float, nargs="+", default=[1, 2.5, 5, 10],
                     help="cumulative training minutes (of 1, 2.5, 5, 10)")
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    ap.add_argument("--train-seeds", type=int, nargs="+", default=[0], metavar="N",
+                    help="training seeds (train all --seed) of every point and variant; 0 keeps the model "
+                    "directories' plain names, another seed S adds -seedS (default 0)")
     ap.add_argument("--work", required=True, help="directory for the recordings, models, logs and caches")
     ap.add_argument("--shipped", default=str(ROOT / "models"), help="the shipped models (default models/)")
     ap.add_argument("--json", default=None)
@@ -498,15 +613,15 @@ def main(argv=None) -> int:
     if args.record_only:
         return 0
     model_dirs = {"shipped": shipped}
-    points = [(m, v) for m in args.minutes for v in args.variants]
-    for i, (m, v) in enumerate(points):
-        out = model_dir(work, m, v)
+    points = [(m, v, s) for m in args.minutes for v in args.variants for s in args.train_seeds]
+    for i, (m, v, s) in enumerate(points):
+        out = model_dir(work, m, v, s)
         if args.report_only:
             if (out / "comparison.json").exists():
-                model_dirs[f"{m:g}min {v}"] = out
+                model_dirs[model_name(m, v, s)] = out
             continue
-        log(f"[{i + 1}/{len(points)}] {m:g} min {v}")
-        model_dirs[f"{m:g}min {v}"] = ensure_model(work, paths, m, v, shipped)
+        log(f"[{i + 1}/{len(points)}] {m:g} min {v}" + (f", training seed {s}" if len(args.train_seeds) > 1 or s else ""))
+        model_dirs[model_name(m, v, s)] = ensure_model(work, paths, m, v, shipped, s)
     result = {"family": FAMILY, "train_sessions": TRAIN_SESSIONS, "unseen_sessions": UNSEEN_SESSIONS,
               "recordings": json.loads((work / "recordings.json").read_text()), "sessions": {},
               "train_seconds": {n: float((d / "train_seconds.txt").read_text()) for n, d in model_dirs.items()
@@ -514,6 +629,9 @@ def main(argv=None) -> int:
     for seed, _ in UNSEEN_SESSIONS:
         log(f"score: live-{seed}.mcap, {len(model_dirs)} model dir(s) + filter + baselines")
         result["sessions"][str(seed)] = score_session(work, paths[seed], model_dirs)
+    ov = over_seeds(result)
+    if ov:
+        result["over_training_seeds"] = ov
     for line in report(result):
         print(line)
     if args.json:
