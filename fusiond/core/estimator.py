@@ -317,8 +317,9 @@ class Estimator:
         """Everything a rewind must restore (a copy; ``P`` as the bytes of its float64 values, row-major).
 
         Bytes, not an array copy: a snapshot is taken at every covariance step and fix (~500 a
-        second at 200 Hz with the rewinds), and ``ndarray.copy`` cost ~10k instructions a time
-        against one ``memcpy`` of 11.5 kB for ``tobytes`` (callgrind, ``bench/core_pacing.py``).
+        second at 200 Hz with the rewinds); ``ndarray.copy`` went through numpy's generic copy
+        (~10k instructions a time), and bytes made the core's pass 1.1 % cheaper in instructions
+        (callgrind over ``bench/core_pacing.py --passes 1``).
         """
         return (self.m.copy(), self.P.tobytes(), self.R, self.w, self.u, self.fc, self.fb, self.a_prev, self.g_prev,
                 self.f, self.Rpos, self.w_end, self.alpha)
