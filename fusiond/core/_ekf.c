@@ -159,6 +159,33 @@ static void cov_step(double *P, const double *m, const double *R, const double *
     }
 }
 
+/* The covariance step's buffers: P (N x N, writable) and q1, q2, q3 (N + 6 each), into v[0..3] and the
+ * pointers; -1 (nothing held, an exception set) on failure.  Release with release_cov_buffers. */
+static int get_cov_buffers(PyObject *P, PyObject *q1, PyObject *q2, PyObject *q3, Py_buffer *v, double **Pp,
+                           const double **q)
+{
+    static const char *const names[3] = {"q1", "q2", "q3"};
+    PyObject *const qs[3] = {q1, q2, q3};
+    *Pp = get_doubles(P, &v[0], N * N, 1, "P");
+    if (*Pp == NULL)
+        return -1;
+    for (int i = 0; i < 3; i++) {
+        q[i] = get_doubles(qs[i], &v[1 + i], N + 6, 0, names[i]);
+        if (q[i] == NULL) {
+            for (int j = 0; j <= i; j++)
+                PyBuffer_Release(&v[j]);
+            return -1;
+        }
+    }
+    return 0;
+}
+
+static void release_cov_buffers(Py_buffer *v)
+{
+    for (int i = 0; i < 4; i++)
+        PyBuffer_Release(&v[i]);
+}
+
 /*
  * propagate_cov(P, m, R, w, u, fc, fb, T, q1, q2, q3) -> None
  *
@@ -185,34 +212,13 @@ static PyObject *propagate_cov(PyObject *self, PyObject *const *args, Py_ssize_t
         return NULL;
     if (T <= 0.0)
         Py_RETURN_NONE;
-    Py_buffer vp, v1, v2, v3;
-    double *P = get_doubles(args[0], &vp, N * N, 1, "P");
-    if (P == NULL)
+    Py_buffer v[4];
+    double *P;
+    const double *q[3];
+    if (get_cov_buffers(args[0], args[8], args[9], args[10], v, &P, q) < 0)
         return NULL;
-    double *q1 = get_doubles(args[8], &v1, N + 6, 0, "q1");
-    if (q1 == NULL) {
-        PyBuffer_Release(&vp);
-        return NULL;
-    }
-    double *q2 = get_doubles(args[9], &v2, N + 6, 0, "q2");
-    if (q2 == NULL) {
-        PyBuffer_Release(&vp);
-        PyBuffer_Release(&v1);
-        return NULL;
-    }
-    double *q3 = get_doubles(args[10], &v3, N + 6, 0, "q3");
-    if (q3 == NULL) {
-        PyBuffer_Release(&vp);
-        PyBuffer_Release(&v1);
-        PyBuffer_Release(&v2);
-        return NULL;
-    }
-
-    cov_step(P, m, R, w, u, c, f, T, q1, q2, q3);
-    PyBuffer_Release(&vp);
-    PyBuffer_Release(&v1);
-    PyBuffer_Release(&v2);
-    PyBuffer_Release(&v3);
+    cov_step(P, m, R, w, u, c, f, T, q[0], q[1], q[2]);
+    release_cov_buffers(v);
     Py_RETURN_NONE;
 }
 
@@ -591,7 +597,7 @@ static PyObject *run_span(PyObject *self, PyObject *const *args, Py_ssize_t narg
         return NULL;
     }
     PyObject *mlist = args[0], *dts = args[4], *fs = args[5], *gs = args[6], *rots = args[7], *ts = args[8];
-    PyObject *Pobj = args[13], *Rpos = args[17], *rej = args[18], *snap_k = args[20], *snap_v = args[21];
+    PyObject *Rpos = args[17], *rej = args[18], *snap_k = args[20], *snap_v = args[21];
     if (!PyList_CheckExact(mlist) || PyList_GET_SIZE(mlist) != NM) {
         PyErr_SetString(PyExc_TypeError, "m: a list of 39 floats");
         return NULL;
@@ -619,28 +625,11 @@ static PyObject *run_span(PyObject *self, PyObject *const *args, Py_ssize_t narg
     if (get_floats(mlist, m, NM, "m") < 0 || get_floats(args[1], gp, 3, "g_prev") < 0
         || get_floats(args[2], wp, 3, "w_end") < 0 || get_floats(args[3], ap, 3, "a_prev") < 0)
         return NULL;
-    Py_buffer vp, v1, v2, v3;
-    double *P = get_doubles(Pobj, &vp, N * N, 1, "P");
-    if (P == NULL)
+    Py_buffer v[4];
+    double *P;
+    const double *q[3];
+    if (get_cov_buffers(args[13], args[14], args[15], args[16], v, &P, q) < 0)
         return NULL;
-    const double *q1 = get_doubles(args[14], &v1, N + 6, 0, "q1");
-    if (q1 == NULL) {
-        PyBuffer_Release(&vp);
-        return NULL;
-    }
-    const double *q2 = get_doubles(args[15], &v2, N + 6, 0, "q2");
-    if (q2 == NULL) {
-        PyBuffer_Release(&vp);
-        PyBuffer_Release(&v1);
-        return NULL;
-    }
-    const double *q3 = get_doubles(args[16], &v3, N + 6, 0, "q3");
-    if (q3 == NULL) {
-        PyBuffer_Release(&vp);
-        PyBuffer_Release(&v1);
-        PyBuffer_Release(&v2);
-        return NULL;
-    }
     PyObject *result = NULL;
     for (Py_ssize_t j = j0; j < j1; j++) {
         const double dt = PyFloat_AsDouble(PyList_GET_ITEM(dts, j));
@@ -666,55 +655,48 @@ static PyObject *run_span(PyObject *self, PyObject *const *args, Py_ssize_t narg
         /* the covariance step (R, w, u, f_C, f_b of this step), then the snapshot */
         const double T = (double)(t - t_cov) * 1e-6;
         if (T > 0.0) /* as propagate_cov: nothing over an empty interval */
-            cov_step(P, m, out, out + 12, out + 9, out + 24, out + 21, T, q1, q2, q3);
+            cov_step(P, m, out, out + 12, out + 9, out + 24, out + 21, T, q[0], q[1], q[2]);
         t_cov = t;
         if (fixed)
             break;
-        PyObject *mc = PyList_New(NM);
-        if (mc == NULL)
+        /* (m, P.tobytes(), R, w, u, fc, fb, a_prev, g_prev, f, Rpos, w_end, alpha), as Estimator.snapshot */
+        PyObject *snap = PyTuple_New(13);
+        if (snap == NULL)
             goto done;
+        PyObject *mc = PyList_New(NM);
+        if (mc == NULL) {
+            Py_DECREF(snap);
+            goto done;
+        }
+        PyTuple_SET_ITEM(snap, 0, mc);
         for (int i = 0; i < NM; i++) {
             PyObject *x = PyFloat_FromDouble(m[i]);
             if (x == NULL) {
-                Py_DECREF(mc);
+                Py_DECREF(snap);
                 goto done;
             }
             PyList_SET_ITEM(mc, i, x);
         }
-        PyObject *Pc = PyBytes_FromStringAndSize((const char *)P, N * N * (Py_ssize_t)sizeof(double)); /* P.tobytes() */
-        /* R, w, u, fc, fb, a_prev, g_prev, w_end, alpha */
+        static const int slot[9] = {2, 3, 4, 5, 6, 7, 8, 11, 12}, sizes[9] = {9, 3, 3, 3, 3, 3, 3, 3, 3};
         const double *const parts[9] = {out, out + 12, out + 9, out + 24, out + 21, out + 27, g, out + 15, out + 18};
-        static const int sizes[9] = {9, 3, 3, 3, 3, 3, 3, 3, 3};
-        PyObject *pt = Pc == NULL ? NULL : tuple_of_parts(parts, sizes, 9);
-        if (pt == NULL) {
-            Py_DECREF(mc);
-            Py_XDECREF(Pc);
+        PyObject *Pc = PyBytes_FromStringAndSize((const char *)P, N * N * (Py_ssize_t)sizeof(double)); /* P.tobytes() */
+        if (Pc == NULL) {
+            Py_DECREF(snap);
             goto done;
         }
-        PyObject *snap = PyTuple_New(13);
-        if (snap == NULL) {
-            Py_DECREF(mc);
-            Py_DECREF(Pc);
-            Py_DECREF(pt);
-            goto done;
-        }
-        PyTuple_SET_ITEM(snap, 0, mc);
         PyTuple_SET_ITEM(snap, 1, Pc);
-        for (int i = 0; i < 7; i++) { /* R, w, u, fc, fb, a_prev, g_prev */
-            PyObject *x = PyTuple_GET_ITEM(pt, i);
-            Py_INCREF(x);
-            PyTuple_SET_ITEM(snap, 2 + i, x);
+        for (int i = 0; i < 9; i++) {
+            PyObject *x = tuple_of(parts[i], sizes[i]);
+            if (x == NULL) {
+                Py_DECREF(snap); /* its slots not yet set are NULL, which tuple deallocation skips */
+                goto done;
+            }
+            PyTuple_SET_ITEM(snap, slot[i], x);
         }
         Py_INCREF(fobj);
         PyTuple_SET_ITEM(snap, 9, fobj);
         Py_INCREF(Rpos);
         PyTuple_SET_ITEM(snap, 10, Rpos);
-        for (int i = 7; i < 9; i++) { /* w_end, alpha */
-            PyObject *x = PyTuple_GET_ITEM(pt, i);
-            Py_INCREF(x);
-            PyTuple_SET_ITEM(snap, 4 + i, x);
-        }
-        Py_DECREF(pt);
         PyObject *entry = Py_BuildValue("(NLO)", snap, t, rej);
         PyObject *kk = entry == NULL ? NULL : PyLong_FromSsize_t(base + j);
         if (kk == NULL || PyList_Append(snap_k, kk) < 0 || PyList_Append(snap_v, entry) < 0) {
@@ -731,10 +713,7 @@ static PyObject *run_span(PyObject *self, PyObject *const *args, Py_ssize_t narg
     if (terms != NULL)
         result = Py_BuildValue("(LN)", t_cov, terms);
 done:
-    PyBuffer_Release(&vp);
-    PyBuffer_Release(&v1);
-    PyBuffer_Release(&v2);
-    PyBuffer_Release(&v3);
+    release_cov_buffers(v);
     return result;
 }
 
