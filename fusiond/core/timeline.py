@@ -257,8 +257,7 @@ class Timeline:
             t = self.t[j]
             for item in self.fixes[e - 1]:
                 self._apply(item, t, j)
-            self.snap_k.append(e - 1)
-            self.snap_v.append((self.est.snapshot(), t, (self.rejects[0], self.rejects[1])))
+            self._snapshot(e - 1, t)
 
     def _extend_newest(self, item) -> None:
         """Apply a fix filed at the newest tick, last in that tick's order, without a rewind.
@@ -281,8 +280,7 @@ class Timeline:
             est.propagate_cov((t - self.t_cov) * 1e-6)
             self.t_cov = t
         self._apply(item, t, j)
-        self.snap_k.append(i)
-        self.snap_v.append((est.snapshot(), t, (self.rejects[0], self.rejects[1])))
+        self._snapshot(i, t)
 
     def _run(self, i: int, correct=None) -> None:
         est = self.est
@@ -304,8 +302,12 @@ class Timeline:
         if fx:
             for item in fx:
                 self._apply(item, t, j)
+        self._snapshot(i, t)
+
+    def _snapshot(self, i: int, t: int) -> None:
+        """Keep the estimator's state after tick ``i`` (absolute, instant ``t``) with the gate's run of rejects."""
         self.snap_k.append(i)
-        self.snap_v.append((est.snapshot(), t, (self.rejects[0], self.rejects[1])))
+        self.snap_v.append((self.est.snapshot(), t, (self.rejects[0], self.rejects[1])))
 
     def _apply(self, item, t_tick: int, j: int) -> None:
         t_f, kind, seq, value = item
