@@ -244,15 +244,20 @@ def train_sessions_for(minutes: float) -> list[int]:
     raise SystemExit(f"--minutes {minutes:g}: one of {', '.join(f'{c:g}' for c in cum)} (cumulative session lengths)")
 
 
+def seed_tag(seed: int, sep: str = "-") -> str:
+    """What a training seed adds to a name: nothing for seed 0 (the names before seeds existed), else ``-seedS``."""
+    return f"{sep}seed{seed}" if seed else ""
+
+
 def model_dir(work: Path, minutes: float, variant: str, seed: int = 0) -> Path:
     """``work/models-5min-scratch``, ``work/models-2p5min-fine-tuned`` (``train all --out`` takes no dot); training
     seed ``seed`` other than 0: ``work/models-5min-scratch-seed1``."""
-    return work / (f"models-{minutes:g}min-{variant}".replace(".", "p") + (f"-seed{seed}" if seed else ""))
+    return work / (f"models-{minutes:g}min-{variant}".replace(".", "p") + seed_tag(seed))
 
 
 def model_name(minutes: float, variant: str, seed: int = 0) -> str:
     """The estimator's name in the tables, the JSON and the pose caches: ``5min scratch``, ``5min scratch seed1``."""
-    return f"{minutes:g}min {variant}" + (f" seed{seed}" if seed else "")
+    return f"{minutes:g}min {variant}" + seed_tag(seed, " ")
 
 
 def parse_name(name: str):
@@ -280,7 +285,7 @@ def ensure_model(work: Path, paths: dict, minutes: float, variant: str, shipped:
     if seed:  # seed 0: the command as before (recipes.SEED, 0, is train all's default)
         cmd += ["--seed", str(seed)]
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    logf = work / "logs" / (f"train-{minutes:g}min-{variant}" + (f"-seed{seed}" if seed else "") + ".log")
+    logf = work / "logs" / f"train-{minutes:g}min-{variant}{seed_tag(seed)}.log"
     logf.parent.mkdir(exist_ok=True)
     log(f"train: {minutes:g} min {variant}, training seed {seed} ({len(data)} recording(s)) -> {out.name} (log {logf})")
     t = time.monotonic()
