@@ -19,6 +19,17 @@ Usage::
     # the core's instructions (deterministic, unlike its time on a shared VM): one pass minus none
     valgrind --tool=callgrind --callgrind-out-file=cg.1 .venv/bin/python bench/core_pacing.py --passes 1
     valgrind --tool=callgrind --callgrind-out-file=cg.0 .venv/bin/python bench/core_pacing.py --passes 0
+    # the IMU tick's cost against the wait before it: paced at 0, 10 %, 30 % and 100 % of the real gaps,
+    # busy-waiting (the thread never sleeps), the phases apart
+    .venv/bin/python bench/core_pacing.py --gaps 0 0.1 0.3 1
+
+``--gaps`` separates two things a paced run mixes: what the machine does to a thread that sleeps (the
+virtual CPU idles, the host runs others) and what it does to the caches meanwhile.  The thread
+busy-waits between datagrams, so it never sleeps; a tick that still costs more after a longer wait
+pays for its working set being evicted (by the host's other tenants on a shared VM), and the three
+phases (decode, the tick's first stage ``Tracker.begin``, ``run_ticks`` with the pose) show whether
+that cost sits in one place or is spread over the whole path.  The scales run in the order given,
+then again in reverse, and each is reported as the median over its two passes.
 """
 
 from __future__ import annotations
@@ -82,6 +93,48 @@ def run(items, cells, paced: bool) -> dict:
     return times
 
 
+def gap_profile(items, scales) -> dict:
+    """Per gap scale: median (us) of each phase of an IMU datagram, paced at ``scale`` x the real gaps, busy-waiting.
+
+    Phases: ``decode`` (:meth:`Driver.admit`), ``begin`` (``Tracker.begin``), ``run_ticks`` (the tick's other
+    stages and its pose), ``total``; ``Fusion.ingest`` does the last two for one IMU message.  Each scale runs
+    twice (in the given order, then reversed: a drift of the machine over the run falls on both ends) and the
+    two passes' medians are averaged.
+    """
+    from fusiond.core.tracker import TICK, run_ticks
+    from fusiond.protocol.messages import Imu
+
+    clock = time.perf_counter_ns
+    first = items[0][2]
+    out = {s: [] for s in scales}
+    for scale in list(scales) + list(reversed(scales)):
+        fusion = Fusion(CONFIG, None)
+        driver = Driver(fusion)
+        phases = {"decode": [], "begin": [], "run_ticks": [], "total": []}
+        t_start = time.perf_counter()
+        for _stream, data, arrival in items:
+            due = t_start + (arrival - first) / 1e6 * scale
+            while time.perf_counter() < due:  # busy: the thread never sleeps
+                pass
+            c0 = clock()
+            msg = driver.admit(data)
+            c1 = clock()
+            if type(msg) is Imu:
+                tr = fusion.tracker(msg.dev)
+                started = tr.begin(msg, arrival, [])
+                c2 = clock()
+                if started == TICK:
+                    run_ticks([tr])
+                c3 = clock()
+                for k, v in (("decode", c1 - c0), ("begin", c2 - c1), ("run_ticks", c3 - c2), ("total", c3 - c0)):
+                    phases[k].append(v / 1e3)
+            elif msg is not None:
+                fusion.ingest(msg, arrival)
+            driver.settle()
+        out[scale].append({k: float(np.median(v)) for k, v in phases.items()})
+    return {s: {k: float(np.mean([p[k] for p in passes])) for k in passes[0]} for s, passes in out.items()}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=20.0, help="session length, s")
@@ -92,6 +145,9 @@ def main(argv=None) -> int:
     ap.add_argument("--passes", type=int, default=None, metavar="N",
                     help="only run N back-to-back passes, untimed and silent: for an instruction count, e.g. "
                          "valgrind --tool=callgrind with N = 1 and N = 0 (the difference is the core's N passes)")
+    ap.add_argument("--gaps", type=float, nargs="+", default=None, metavar="SCALE",
+                    help="only the gap profile: the IMU tick's phases paced at these fractions of the real gaps, "
+                         "busy-waiting (the filter; see the module docstring)")
     args = ap.parse_args(argv)
     import dataclasses
     import json
@@ -103,6 +159,19 @@ def main(argv=None) -> int:
     sess = simulate(seed=args.seed, duration_s=args.duration, config=SimConfig(imu_rate_hz=args.rate))
     items = [(d.stream, d.data, d.arrival_us) for d in session_datagrams(sess)]
     cells = load_cells(args.model) if CONFIG.estimator != "filter" or CONFIG.residual_cells else None
+    if args.gaps is not None:
+        if CONFIG.estimator != "filter" or CONFIG.residual_cells:
+            raise SystemExit("--gaps times the filter's path (no cells): drop the estimator / residual overrides")
+        if any(g < 0 for g in args.gaps):
+            raise SystemExit("--gaps: scales must be >= 0 (0: back to back)")
+        run(items[:2000], cells, paced=False)  # warm-up
+        print(f"IMU datagram phases (median us) against the wait before it, {args.rate} Hz, busy-waiting:")
+        print(f"  {'gap scale':>9} {'mean gap':>9} {'decode':>7} {'begin':>7} {'run_ticks':>9} {'total':>7}")
+        gap_ms = (items[-1][2] - items[0][2]) / 1e3 / max(len(items) - 1, 1)
+        for scale, ph in gap_profile(items, args.gaps).items():
+            print(f"  {scale:>9g} {scale * gap_ms:>7.2f}ms {ph['decode']:>7.0f} {ph['begin']:>7.0f} "
+                  f"{ph['run_ticks']:>9.0f} {ph['total']:>7.0f}")
+        return 0
     if args.passes is not None:
         for _ in range(args.passes):
             run(items, cells, paced=False)
