@@ -737,7 +737,9 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=None,
                     help=f"runs of each side (default 3); with --foxglove, pairs of runs (default {FOXGLOVE_PAIRS})")
     ap.add_argument("--duration", type=float, default=None, help="override the session length (s)")
-    ap.add_argument("--config", default=None, help="daemon TOML config for fusiond (e.g. [fusion] keys)")
+    ap.add_argument("--config", default=None,
+                    help="daemon TOML config, for both daemons: fusiond's [fusion] keys (the floor's core ignores them) "
+                         "and the shell's [ingest] / [publish] keys, which the floor runs too")
     ap.add_argument("--sched", default=None,
                     help="the daemon's scheduling in the hog configuration: fifo:P, rr:P, nice:N or none "
                          "(default fifo:10, as the shipped unit)")
@@ -779,8 +781,11 @@ def main() -> int:
             cores = (("hold", "floor"), ("fusion", "fusiond")) if c["floor"] else (("fusion", "fusiond"),)
             run = {}
             for core in cores if i % 2 == 0 else cores[::-1]:  # the order alternates: the machine's drift on both
-                r = run_once(core[0], session, c["styluses"], args.config if core[0] == "fusion" else None,
-                             c.get("slow_tick_us", 0), c.get("hog", False), sched)
+                # the config to both: its shell keys ([ingest], [publish]) are the floor's as much as fusiond's
+                # (until session 13 the floor ran the defaults, so a coalescing or batching setting compared
+                # fusiond's shell under it against a floor without it); the floor's core ignores [fusion]
+                r = run_once(core[0], session, c["styluses"], args.config, c.get("slow_tick_us", 0),
+                             c.get("hog", False), sched)
                 rows[core[1]].append(r)
                 run[core[1]] = r
                 print(f"  run {i + 1} {core[1]:<8} {_fmt(r)}", flush=True)
