@@ -27,8 +27,8 @@ Usage::
 virtual CPU idles, the host runs others) and what it does to the caches meanwhile.  The thread
 busy-waits between datagrams, so it never sleeps; a tick that still costs more after a longer wait
 pays for its working set being evicted meanwhile (on a shared VM, most likely by the host's other
-tenants), and the three phases (decode, the tick's first stage ``Tracker.begin``, ``run_ticks`` with the pose) show whether
-that cost sits in one place or is spread over the whole path.  The scales run in the order given,
+tenants), and the three phases (decode, the tick's first stage ``Tracker.begin``, ``run_ticks``
+with the pose) show whether that cost sits in one place or is spread over the whole path.  The scales run in the order given,
 then again in reverse, and each is reported as the median over its two passes.
 """
 
