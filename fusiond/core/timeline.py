@@ -56,6 +56,7 @@ REFILED = 5  # the same (kind, seq) was already filed: ignored
 
 _NEW, _TAKEN, _GATED = 0, 1, 2
 
+_TRIM_CHUNK = 128  # ticks the lists' heads lose together (Timeline._trim)
 RESET_AFTER = (4, 20)  # consecutive gated-out fixes (pos, ori) after which the track re-acquires
 
 
@@ -82,7 +83,7 @@ class Timeline:
         without a rewind).
     """
 
-    __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "res", "rot", "base", "snap_k", "snap_v", "fixes",
+    __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "res", "rot", "base", "first", "snap_k", "snap_v", "fixes",
                  "pending", "t_cov", "counts", "_state", "applied_since", "rejects", "ori_at_newest", "_held")
     span_rewinds = True  # ticks without fixes run as spans (Estimator.run_span), new or rewound (False: each by _run)
     extend_newest = True  # a fix filed last at the newest tick is applied there (False: by a rewind, the reference)
@@ -99,6 +100,7 @@ class Timeline:
         self.rot: list = []  # per tick: the strapdown rotation of its step (rad, C), for bridging a DMP fix back
         self.ori_at_newest = bool(ori_at_newest)
         self.base = 0  # absolute index of self.t[0]
+        self.first = 0  # absolute index of the oldest tick of the history (>= base: the lists' heads go in chunks)
         # snapshots after covariance-step ticks: the ticks (absolute, increasing) and (estimator, t_cov, rejects)
         self.snap_k: list[int] = []
         self.snap_v: list[tuple] = []
@@ -125,7 +127,7 @@ class Timeline:
         """Begin at instant ``t_us`` (the tick the estimator was started on)."""
         self.t, self.dt, self.f, self.g, self.res = [t_us], [0.0], [self.est.f], [self.est.g_prev], [None]
         self.rot = [(0.0, 0.0, 0.0)]
-        self.base = 0
+        self.base = self.first = 0
         self.fixes.clear()
         self.pending.clear()
         self._state.clear()
@@ -159,7 +161,7 @@ class Timeline:
             self._span(i, i + 1, fx is not None)
         else:
             self._run(i, correct)
-        if len(self.t) > self.capacity:
+        if len(self.t) - (self.first - self.base) > self.capacity:
             self._trim()
 
     def file(self, kind: int, t_us: int, seq: int, value, tol_us: float) -> int:
@@ -173,9 +175,10 @@ class Timeline:
             bisect.insort(self.pending, item, key=_order)
             self._state[key] = _NEW
             return PENDING
-        k = bisect.bisect_left(ts, t_us - tol_us)  # first tick at or after t - tol
+        lo = self.first - self.base  # the history's oldest tick in the lists
+        k = bisect.bisect_left(ts, t_us - tol_us, lo)  # first tick at or after t - tol
         if kind == ORI and self.ori_at_newest:
-            if k == 0 and ts[0] > t_us + tol_us:  # before the history: no rotation to bridge it back with
+            if k == lo and ts[lo] > t_us + tol_us:  # before the history: no rotation to bridge it back with
                 self.counts["too_old"] += 1
                 return TOO_OLD
             k = len(ts) - 1  # filed at the newest tick, bridged back to its instant (_apply)
@@ -366,27 +369,36 @@ class Timeline:
         return D, (t_f - ts[k]) * 1e-6
 
     def _trim(self) -> None:
-        """Drop the ticks beyond the capacity (one per tick once full), their snapshots and fixes.
+        """Drop the ticks beyond the capacity (one per tick once full): their snapshots and fixes at once, their
+        list entries in chunks.
 
-        A tick at a time, not in batches: dropping 64 ticks in one go (their snapshots' arrays and
-        fixes freed together) cost ~300 us once every 64 ticks, 1.5 % of the ticks at 200 Hz and so
-        the tick's p99; one at a time costs the same on average, spread evenly.
+        The history is the last ``capacity`` ticks, from :attr:`first`, exactly, every tick: a fix before it is
+        too old, its snapshots and fixes are forgotten as the tick leaves (one at a time: dropping 64 ticks'
+        snapshots and fixes in one go cost ~300 us once every 64 ticks, the tick's p99 at 200 Hz).  The six
+        per-tick lists keep the ticks before :attr:`first` until :data:`_TRIM_CHUNK` of them have gathered, then
+        lose them in one slice deletion each: deleting one head entry a tick moved the whole list every tick (six
+        lists of ``capacity`` pointers, 24 KB a tick at the default 1 kHz sizing, whatever the stream's rate; a
+        perf profile of the daemon at 4 x 1 kHz had ``memmove`` at 2.5 % of its samples).  A chunk frees
+        ~1800 small objects at once (tens of us, once every 128 ticks).  Exact: the same states and answers as
+        dropping every entry with its tick (:meth:`file` searches the lists from :attr:`first`).
         """
-        old = self.base
-        drop = len(self.t) - self.capacity
-        self.base = old + drop
-        del self.t[:drop], self.dt[:drop], self.f[:drop], self.g[:drop], self.res[:drop], self.rot[:drop]
+        old = self.first
+        first = self.first = self.base + len(self.t) - self.capacity
         sk = self.snap_k
-        if sk and sk[0] < self.base:
-            n = bisect.bisect_left(sk, self.base)
+        if sk and sk[0] < first:
+            n = bisect.bisect_left(sk, first)
             del sk[:n], self.snap_v[:n]
         fixes = self.fixes
         if fixes:
-            for k in range(old, self.base):  # fixes are filed at ticks still in the history (k >= base)
+            for k in range(old, first):  # fixes are filed at ticks still in the history (k >= first)
                 fx = fixes.pop(k, None)
                 if fx is not None:
                     for _, kind, seq, _v in fx:
                         self._state.pop((kind, seq), None)
+        drop = first - self.base
+        if drop >= _TRIM_CHUNK:
+            del self.t[:drop], self.dt[:drop], self.f[:drop], self.g[:drop], self.res[:drop], self.rot[:drop]
+            self.base = first
 
 
 def _order(item):

@@ -11,6 +11,7 @@ import pytest
 from fusiond.core import estimator as E
 from fusiond.core import poses as Q
 from fusiond.core.noise import NoiseModel
+from fusiond.core import timeline as TL
 from fusiond.core.timeline import APPLIED, ORI, PENDING, POS, REJECTED, TOO_OLD, Timeline
 
 F_B = (0.8, -1.2, 9.5)  # m/s^2, body
@@ -279,22 +280,42 @@ def test_fixes_filed_while_held_share_one_rewind_and_end_in_the_same_state():
 
 
 def test_the_history_drops_one_tick_at_a_time_with_its_snapshots_and_fixes():
-    # no batch of ticks freed together on one tick (it was 64 at once, ~300 us, the tick's p99 at 200 Hz)
+    # no batch of snapshots and fixes freed together on one tick (it was 64 ticks at once, ~300 us, the tick's p99
+    # at 200 Hz); only the per-tick lists lose their heads in chunks (one slice deletion per _TRIM_CHUNK ticks)
     est, tl = _timeline()
     for k in range(1, 200):
         _tick(tl, k)
         if k % 3 == 0:
             tl.file(POS, 5000 * k - 1000, k, (0.0, 0.0, 20.0), 2500)
-    lengths = set()
-    for k in range(200, 400):
+    history, bases = set(), set()
+    for k in range(200, 600):
         _tick(tl, k)
         if k % 3 == 0:
             tl.file(POS, 5000 * k - 1000, k, (0.0, 0.0, 20.0), 2500)
-        lengths.add(len(tl.t))
-        assert min(tl.fixes) >= tl.base and tl.snap_k[0] >= tl.base
-    assert lengths == {200}  # exactly the capacity, every tick once full
-    assert tl.base == 400 - 200
+        history.add(tl.newest - tl.first + 1)
+        bases.add(tl.base)
+        assert min(tl.fixes) >= tl.first and tl.snap_k[0] >= tl.first
+        assert 200 <= len(tl.t) < 200 + TL._TRIM_CHUNK
+    assert history == {200}  # exactly the capacity, every tick once full
+    assert tl.first == 600 - 200
+    assert sorted(bases) == [b for b in range(0, tl.first + 1, TL._TRIM_CHUNK)]  # the heads went in chunks
     assert len(tl._state) == sum(len(v) for v in tl.fixes.values())  # forgotten with their ticks
+
+
+def test_a_fix_before_the_history_is_too_old_while_its_tick_still_waits_to_be_freed():
+    # the lists keep up to _TRIM_CHUNK - 1 ticks before the history; a fix there is as old as one past the lists
+    for ori_at_newest in (False, True):
+        est, tl = _timeline(ori_at_newest)
+        for k in range(1, 300):
+            _tick(tl, k)
+        assert tl.base < tl.first  # the ticks before the history are still in the lists
+        t_old = tl.t[tl.first - tl.base - 1]  # the newest tick that left the history
+        kind, value = (ORI, (Q.qexp(0.0, 0.001, 0.0), 3e-4)) if ori_at_newest else (POS, (0.0, 0.0, 20.0))
+        m = list(est.m)
+        assert tl.file(kind, t_old - 2500 - 1, 7, value, 2500) == TOO_OLD
+        assert tl.counts["too_old"] == 1 and est.m == m and tl.counts["rewinds"] == 0
+        # just after the history's oldest snapshot (a fix needs one before its tick): filed
+        assert tl.file(kind, tl.t[tl.snap_k[0] + 1 - tl.base] + 100, 8, value, 2500) in (APPLIED, REJECTED)
 
 
 def test_the_kernel_is_built_where_a_c_compiler_is():
