@@ -56,7 +56,7 @@ REFILED = 5  # the same (kind, seq) was already filed: ignored
 
 _NEW, _TAKEN, _GATED = 0, 1, 2
 
-_TRIM_CHUNK = 128  # ticks the lists' heads lose together (Timeline._trim)
+_TRIM_CHUNK = 32  # ticks the lists' heads lose together (Timeline._trim)
 RESET_AFTER = (4, 20)  # consecutive gated-out fixes (pos, ori) after which the track re-acquires
 
 
@@ -377,10 +377,10 @@ class Timeline:
         snapshots and fixes in one go cost ~300 us once every 64 ticks, the tick's p99 at 200 Hz).  The six
         per-tick lists keep the ticks before :attr:`first` until :data:`_TRIM_CHUNK` of them have gathered, then
         lose them in one slice deletion each: deleting one head entry a tick moved the whole list every tick (six
-        lists of ``capacity`` pointers, 24 KB a tick at the default 1 kHz sizing, whatever the stream's rate; a
-        perf profile of the daemon at 4 x 1 kHz had ``memmove`` at 2.5 % of its samples).  A chunk frees
-        ~1800 small objects at once (tens of us, once every 128 ticks).  Exact: the same states and answers as
-        dropping every entry with its tick (:meth:`file` searches the lists from :attr:`first`).
+        lists of ``capacity`` pointers, 24 KB a tick at the default 1 kHz sizing, whatever the stream's rate;
+        4.4 us a tick on the session-13 VM, against 12 us once every 32 ticks, 0.4 us a tick; with chunks of 128,
+        the core's L1 read misses -12.8 % at 1 kHz in callgrind's cache model).  Exact: the same states and answers as dropping
+        every entry with its tick (:meth:`file` searches the lists from :attr:`first`).
         """
         old = self.first
         first = self.first = self.base + len(self.t) - self.capacity
