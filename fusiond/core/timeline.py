@@ -83,8 +83,8 @@ class Timeline:
         without a rewind).
     """
 
-    __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "res", "rot", "base", "first", "snap_k", "snap_v", "fixes",
-                 "pending", "t_cov", "counts", "_state", "applied_since", "rejects", "ori_at_newest", "_held")
+    __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "res", "rot", "base", "first", "snap_k", "snap_v",
+                 "fixes", "pending", "t_cov", "counts", "_state", "applied_since", "rejects", "ori_at_newest", "_held")
     span_rewinds = True  # ticks without fixes run as spans (Estimator.run_span), new or rewound (False: each by _run)
     extend_newest = True  # a fix filed last at the newest tick is applied there (False: by a rewind, the reference)
 
@@ -379,8 +379,8 @@ class Timeline:
         lose them in one slice deletion each: deleting one head entry a tick moved the whole list every tick (six
         lists of ``capacity`` pointers, 24 KB a tick at the default 1 kHz sizing, whatever the stream's rate;
         4.4 us a tick on the session-13 VM, against 12 us once every 32 ticks, 0.4 us a tick; with chunks of 128,
-        the core's L1 read misses -12.8 % at 1 kHz in callgrind's cache model).  Exact: the same states and answers as dropping
-        every entry with its tick (:meth:`file` searches the lists from :attr:`first`).
+        the core's L1 read misses -12.8 % at 1 kHz in callgrind's cache model).  Exact: the same states and
+        answers as dropping every entry with its tick (:meth:`file` searches the lists from :attr:`first`).
         """
         old = self.first
         first = self.first = self.base + len(self.t) - self.capacity
