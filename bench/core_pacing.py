@@ -160,7 +160,7 @@ def main(argv=None) -> int:
     items = [(d.stream, d.data, d.arrival_us) for d in session_datagrams(sess)]
     cells = load_cells(args.model) if CONFIG.estimator != "filter" or CONFIG.residual_cells else None
     if args.gaps is not None:
-        if CONFIG.estimator != "filter" or CONFIG.residual_cells:
+        if cells is not None:
             raise SystemExit("--gaps times the filter's path (no cells): drop the estimator / residual overrides")
         if any(g < 0 for g in args.gaps):
             raise SystemExit("--gaps: scales must be >= 0 (0: back to back)")

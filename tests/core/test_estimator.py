@@ -11,8 +11,7 @@ import pytest
 from fusiond.core import estimator as E
 from fusiond.core import poses as Q
 from fusiond.core.noise import NoiseModel
-from fusiond.core import timeline as TL
-from fusiond.core.timeline import APPLIED, ORI, PENDING, POS, REJECTED, TOO_OLD, Timeline
+from fusiond.core.timeline import _TRIM_CHUNK, APPLIED, ORI, PENDING, POS, REJECTED, TOO_OLD, Timeline
 
 F_B = (0.8, -1.2, 9.5)  # m/s^2, body
 G_B = (1.0, -2.0, 3.0)  # rad/s, body
@@ -295,10 +294,10 @@ def test_the_history_drops_one_tick_at_a_time_with_its_snapshots_and_fixes():
         history.add(tl.newest - tl.first + 1)
         bases.add(tl.base)
         assert min(tl.fixes) >= tl.first and tl.snap_k[0] >= tl.first
-        assert 200 <= len(tl.t) < 200 + TL._TRIM_CHUNK
+        assert 200 <= len(tl.t) < 200 + _TRIM_CHUNK
     assert history == {200}  # exactly the capacity, every tick once full
     assert tl.first == 600 - 200
-    assert sorted(bases) == [b for b in range(0, tl.first + 1, TL._TRIM_CHUNK)]  # the heads went in chunks
+    assert sorted(bases) == [b for b in range(0, tl.first + 1, _TRIM_CHUNK)]  # the heads went in chunks
     assert len(tl._state) == sum(len(v) for v in tl.fixes.values())  # forgotten with their ticks
 
 
