@@ -750,6 +750,14 @@ def main() -> int:
                     help="compare fusiond with the live view on (one Foxglove client connected) against off, "
                          "instead of fusiond against its floor")
     args = ap.parse_args()
+    if args.config:  # both daemons read it: a bad file is said once, here, before any session is simulated
+        from fusiond.service.config_load import load_config
+        from fusiond.validate import ConfigError
+
+        try:
+            load_config(args.config)
+        except ConfigError as exc:
+            raise SystemExit(f"bench/daemon.py --config: bad configuration: {exc}") from None
     if args.spin_ms is not None:
         SPIN_S = args.spin_ms * 1e-3  # the sender process (forked) reads it
     _compile_bytecode()
