@@ -1,5 +1,6 @@
-"""Build of the compiled modules: ``fusiond.core._ekf`` (the estimator's hot loops) and
-``fusiond.core._envelope`` (the clock aligner's envelope fit).
+"""Build of the compiled modules: ``fusiond.core._ekf`` (the estimator's hot loops),
+``fusiond.core._envelope`` (the clock aligner's envelope fit) and ``fusiond.protocol._codec``
+(the codec's per-tick cases).
 
 Everything else is in pyproject.toml.  The extensions are optional: without a C
 compiler the install still succeeds and the estimator runs its pure-Python
@@ -12,4 +13,7 @@ setup(ext_modules=[Extension("fusiond.core._ekf", ["fusiond/core/_ekf.c"], optio
                              extra_compile_args=["-O2", "-std=c99", "-Wall", "-Wextra"]),
                    # bit-identical to the Python it replaces: no fused multiply-add (fusiond/core/_envelope.c)
                    Extension("fusiond.core._envelope", ["fusiond/core/_envelope.c"], optional=True,
-                             extra_compile_args=["-O2", "-std=gnu11", "-Wall", "-Wextra", "-ffp-contract=off"])])
+                             extra_compile_args=["-O2", "-std=gnu11", "-Wall", "-Wextra", "-ffp-contract=off"]),
+                   # the codec's per-tick cases (an imu decode, a pose encode): fast paths over the Python's
+                   Extension("fusiond.protocol._codec", ["fusiond/protocol/_codec.c"], optional=True,
+                             extra_compile_args=["-O2", "-std=gnu11", "-Wall", "-Wextra"])])

@@ -8,6 +8,10 @@ the median and 90th percentile over the repeats of that per-call cost.  The
 target is a median decode under 10 us for a datagram of about 200 bytes (the
 daemon decodes up to ~4,000 datagrams/s per stylus set on a shared core).
 The machine is shared, so the p90 shows how noisy the figures are.
+
+Last, the daemon's two per-tick calls (an imu decode, a pose encode with ``encode_pose``) are
+timed with the compiled codec (``fusiond/protocol/_codec.c``) and without it (the Python it
+falls back to), in alternating repeats, with their ratio.
 """
 
 from __future__ import annotations
@@ -21,7 +25,8 @@ import time
 
 import msgpack
 
-from fusiond.protocol.codec import decode, encode, to_dict
+from fusiond.protocol import codec
+from fusiond.protocol.codec import decode, encode, encode_pose, to_dict
 from fusiond.protocol.messages import Ack, Dmp, Imu, Pos, Pose, Sub
 
 TARGET_US = 10.0
@@ -92,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
         if gc_was:
             gc.enable()
 
+    _compiled_vs_python(args)
+
     # the target cases: every datagram of about TARGET_BYTES (150-250 bytes)
     near = {n: r for n, r in results.items() if 0.75 * TARGET_BYTES <= r[0] <= 1.25 * TARGET_BYTES}
     met = all(med < TARGET_US for _, med in near.values())
@@ -102,6 +109,32 @@ def main(argv: list[str] | None = None) -> int:
         f"{'MET' if met else 'NOT MET'} ({detail}; slowest type {worst:.2f} us)"
     )
     return 0 if met else 1
+
+
+def _compiled_vs_python(args) -> None:
+    """The per-tick pair with the compiled fast paths and with the Python alone, alternating repeats."""
+    if codec._fast_imu is None:
+        print("\ncompiled codec: not built (fusiond/protocol/_codec.c): the Python alone")
+        return
+    imu = encode(MESSAGES["imu"])
+    pose = (1, 123456, 1_700_000_000_123_456, 123456, (12.25, -3.5, 140.125), (0.9238795, 0.0, 0.3826834, 0.0),
+            (0.0, 45.0, 0.0), 3, 180, 0.31, 0.12, None)
+    fast = (codec._fast_imu, codec._fast_pose)
+    cost = {"compiled": ([], []), "python": ([], [])}
+    gc.disable()
+    try:
+        for _ in range(args.repeats):
+            for side in ("compiled", "python"):
+                codec._fast_imu, codec._fast_pose = fast if side == "compiled" else (None, None)
+                cost[side][0].append(_time_per_call(decode, imu, args.batch))
+                cost[side][1].append(_time_per_call(lambda a: encode_pose(*a), pose, args.batch))
+    finally:
+        codec._fast_imu, codec._fast_pose = fast
+        gc.enable()
+    print(f"\nthe daemon's per-tick pair (median us, {args.repeats} alternating repeats):")
+    for k, what in enumerate(("imu decode", "pose encode")):
+        c, p = statistics.median(cost["compiled"][k]), statistics.median(cost["python"][k])
+        print(f"  {what:<12} compiled {c:6.2f}   python {p:6.2f}   python / compiled {p / c:5.1f}x")
 
 
 if __name__ == "__main__":

@@ -33,6 +33,14 @@ from fusiond.protocol.limits import (
 )
 from fusiond.protocol.messages import TYPE_NAMES, Ack, Dmp, Imu, Message, Pos, Pose, Quat, Sub, Unsub, Vec3
 
+try:  # the two per-tick cases compiled (fusiond/protocol/_codec.c): fast paths that fall back to the Python below
+    from fusiond.protocol import _codec
+
+    _codec.init(Imu)
+    _fast_imu, _fast_pose = _codec.imu, _codec.pose
+except ImportError:  # not built (no C compiler at install): the Python alone, the same results
+    _fast_imu = _fast_pose = None
+
 # ----------------------------------------------------------------------------
 # encode
 
@@ -118,7 +126,12 @@ def encode_pose(dev: int, seq: int, ts: int, imu_seq: int, p, q, ypr, m: int, la
 
     The daemon's publishing path (once per pose), written without the intermediate
     :class:`Pose` (building one per pose, then its dict, would cost more than the packing itself).
+    Compiled when built (``_codec.pose``, the same bytes); arguments it does not take go the Python way.
     """
+    if _fast_pose is not None:
+        data = _fast_pose(PROTOCOL_VERSION, dev, seq, ts, imu_seq, p, q, ypr, m, lat, ps, qs, ov)
+        if data is not None:
+            return data  # at most ~230 bytes: never too_large
     d = _pose_map(dev, seq, ts, None, imu_seq, p, q, ypr, m, lat, ps, qs, ov)
     data = _packer.pack(d)
     if len(data) > MAX_DATAGRAM:
@@ -402,6 +415,12 @@ def decode(data: bytes, limits: Limits = DEFAULT_LIMITS) -> Message:
     """
     if len(data) > MAX_DATAGRAM:
         raise ProtocolError("too_large", f"{len(data)} bytes > {MAX_DATAGRAM}")
+    if _fast_imu is not None:
+        # a plain well-formed imu datagram, compiled (fusiond/protocol/_codec.c); None for anything else,
+        # which the Python below decodes or rejects with its reason, as without the compiled path
+        msg = _fast_imu(data, limits.accel_max, limits.gyro_max, PROTOCOL_VERSION)
+        if msg is not None:
+            return msg
     try:
         d = msgpack.unpackb(data, raw=False, use_list=False, strict_map_key=False)
     except Exception as exc:  # msgpack raises a zoo of types; all mean the same here
