@@ -1,6 +1,6 @@
 """Build of the compiled modules: ``fusiond.core._ekf`` (the estimator's hot loops),
-``fusiond.core._envelope`` (the clock aligner's envelope fit) and ``fusiond.protocol._codec``
-(the codec's per-tick cases).
+``fusiond.core._envelope`` (the clock aligner's envelope fit), ``fusiond.protocol._codec``
+(the codec's per-tick cases) and ``fusiond.service._udp`` (the ingest socket's batched read).
 
 Everything else is in pyproject.toml.  The extensions are optional: without a C
 compiler the install still succeeds and the estimator runs its pure-Python
@@ -16,4 +16,7 @@ setup(ext_modules=[Extension("fusiond.core._ekf", ["fusiond/core/_ekf.c"], optio
                              extra_compile_args=["-O2", "-std=gnu11", "-Wall", "-Wextra", "-ffp-contract=off"]),
                    # the codec's per-tick cases (an imu decode, a pose encode): fast paths over the Python's
                    Extension("fusiond.protocol._codec", ["fusiond/protocol/_codec.c"], optional=True,
+                             extra_compile_args=["-O2", "-std=gnu11", "-Wall", "-Wextra"]),
+                   # the ingest socket read with recvmmsg (Linux): the daemon's shell, not its core
+                   Extension("fusiond.service._udp", ["fusiond/service/_udp.c"], optional=True,
                              extra_compile_args=["-O2", "-std=gnu11", "-Wall", "-Wextra"])])

@@ -54,7 +54,7 @@ from fusiond.service.config import DaemonConfig
 from fusiond.service.cookies import ReturnCheck
 from fusiond.service.engine import StartupError, load_engine
 from fusiond.service.lifecycle import Lifecycle
-from fusiond.service.net import _ANC_BYTES, _RECV_BYTES, _errname, _kernel_us
+from fusiond.service.net import _errname
 from fusiond.service.publisher import Publisher
 from fusiond.service.recorder import Recorder, _peek
 from fusiond.service.rt_guard import RealtimeGuard, current_policy
@@ -100,6 +100,7 @@ class Daemon(Publisher, Status, Lifecycle):
         self._pending = None  # (fusion, model, devs with a pose, cfg): a SIGHUP's model warming up beside the running one
         self.recorder: Recorder | None = None
         self.ingest_sock: socket.socket | None = None
+        self._read_ingest = None  # read(n) of the ingest socket (fusiond.service.net.batch_reader), once it is bound
         self.publish_sock: socket.socket | None = None
         self._transports: list[asyncio.BaseTransport] = []
         self._status_server: asyncio.AbstractServer | None = None
@@ -152,6 +153,7 @@ class Daemon(Publisher, Status, Lifecycle):
         self.drain_max = max(cfg.ingest.drain_max, cfg.ingest.batch_max)
         self.max_age_us = int(round(cfg.ingest.max_imu_age_ms * 1000))
         self.coalesce_s = cfg.ingest.coalesce_us * 1e-6
+        self._read_n = self.drain_max if self.batch_max > 1 and self.max_age_us else self.batch_max  # a read's most
         self.limits = self.driver.limits = cfg.limits_config()
         self.static_cfg = cfg.publish.static
         self._static: dict[int | None, tuple] = {}  # resolved once the publish socket exists
@@ -198,7 +200,7 @@ class Daemon(Publisher, Status, Lifecycle):
             rec.add((_STREAM[type(msg)], encode(msg) if data is None else data, t, msg.ts))
 
     def _on_ingest_readable(self) -> None:
-        """The ingest socket is readable: take one datagram (and what waits behind it) through the core."""
+        """The ingest socket is readable: take what waits (at most ``batch_max``, or all under overload) through the core."""
         c = self.coalesce_s
         if c:
             # dense traffic ([ingest] coalesce_us): the last wakeup emptied the socket moments ago, so
@@ -209,16 +211,18 @@ class Daemon(Publisher, Status, Lifecycle):
                 self.coalesced += 1
             self._woke = t
         try:
-            data, anc, _flags, addr = self.ingest_sock.recvmsg(_RECV_BYTES, _ANC_BYTES)
-        except (BlockingIOError, InterruptedError):
-            return
+            # [(data, addr, kernel receive time or None)], one recvmmsg: at most batch_max, or when shedding
+            # (max_imu_age_ms) all that waits up to drain_max (the batch_max first and then, if they fill
+            # the batch, the rest: the same datagrams as two reads, for one system call)
+            got = self._read_ingest(self._read_n)
         except OSError as exc:  # ICMP errors and the like: count, never stop
             self.socket_errors[_errname(exc)] = self.socket_errors.get(_errname(exc), 0) + 1
             return
-        self._on_sensor_datagram(data, addr, _kernel_us(anc, None))
+        if got:
+            self._on_sensor_datagrams(got)
 
-    def _on_sensor_datagram(self, data: bytes, addr, received: int | None = None) -> None:
-        """One ingest datagram (that reached the host at ``received``, us), with those waiting behind it.
+    def _on_sensor_datagrams(self, got: list) -> None:
+        """The datagrams of one wakeup, ``(data, addr, received)`` each (``received``: when it reached the host, us).
 
         The core gets each datagram's arrival as the kernel's receive time (SO_TIMESTAMPNS), the
         time it is read only where the kernel gives none.  The two differ by the time a datagram
@@ -227,50 +231,37 @@ class Daemon(Publisher, Status, Lifecycle):
         wait, or a backlog that grows reads as clock drift (under overload the alignment ran to its
         2000 ppm bound and reset every few seconds).  The receive time also decides whether a stylus
         is behind (graceful overload).
+
+        Datagrams that waited together (the loop fell behind, or several styluses ticked together)
+        run through the core as one batch (Fusion.ingest_many: one cell call per stage for all
+        styluses).  When more than fill the batch (``batch_max``) waited, everything waiting was
+        taken (at most ``drain_max``) and stale IMU samples are merged (fusiond.core.overload)
+        instead of queued.
         """
-        now = _time_ns() // 1000  # the daemon clock, us
-        if received is not None:
-            now = received  # arrival: when it reached the host
-        msg = self._admit(data, addr, now)
+        n_max = self.batch_max
+        if n_max > 1:
+            self._drained = len(got) < self._read_n  # the read found the socket empty
         rec = self.recorder
         raw = {}
-        if rec is not None and msg is not None:
-            raw[id(msg)] = (msg, data)  # the message kept alive with it: a merged sample made later cannot reuse its id
-        batch = None
-        if self.batch_max > 1:
-            # Datagrams already waiting in the kernel (the loop fell behind, or several
-            # styluses ticked together) are taken now and run through the core as one
-            # batch (Fusion.ingest_many: one cell call per stage for all styluses).  When
-            # the batch fills up, everything still waiting is taken too and stale IMU
-            # samples are merged (fusiond.core.overload) instead of queued.
-            recvmsg = self.ingest_sock.recvmsg
-            limit = self.batch_max - 1
-            taken = 0
-            drained = False
-            while taken < limit:
-                try:
-                    data, anc, _flags, addr = recvmsg(_RECV_BYTES, _ANC_BYTES)
-                except (BlockingIOError, InterruptedError):
-                    drained = True
-                    break
-                except OSError as exc:
-                    self.socket_errors[_errname(exc)] = self.socket_errors.get(_errname(exc), 0) + 1
-                    break
-                taken += 1
-                if taken == limit and self.max_age_us:
-                    limit = self.drain_max - 1  # full: drain what waits (bounded), then shed
-                t = _kernel_us(anc, None)  # when it reached the host (SO_TIMESTAMPNS)
-                if t is None:
-                    t = _time_ns() // 1000
-                m = self._admit(data, addr, t)
-                if m is not None:
-                    if rec is not None:
-                        raw[id(m)] = (m, data)
-                    if batch is None:
-                        batch = [] if msg is None else [(msg, now)]
-                    batch.append((m, t))
-            self._drained = drained
-            if batch is not None and taken >= self.batch_max - 1 and self.max_age_us:
+        items = []
+        first = False  # the first datagram was admitted
+        t0 = None  # the first datagram's arrival, us
+        for k, (data, addr, t) in enumerate(got):
+            if t is None:
+                t = _time_ns() // 1000  # the daemon clock, us
+            if t0 is None:
+                t0 = t
+            m = self._admit(data, addr, t)
+            if m is not None:
+                if rec is not None:
+                    raw[id(m)] = (m, data)  # the message kept alive with it: a merged sample made later cannot reuse its id
+                items.append((m, t))
+                first = first or k == 0
+        # a batch when a datagram after the first was admitted (one-by-one otherwise)
+        batch = items if len(items) > first else None
+        msg = now = None  # the one message (and its arrival) when not a batch
+        if n_max > 1:
+            if batch is not None and len(got) >= n_max and self.max_age_us:
                 n_in = len(batch)
                 batch, merged, dropped = merge_stale(batch, self.max_age_us, _time_ns() // 1000, behind=self._behind)
                 self._behind = merged > 0  # still behind next time while samples pile up (merge_stale)
@@ -280,13 +271,14 @@ class Daemon(Publisher, Status, Lifecycle):
             else:
                 self._behind = False
             if batch is not None and len(batch) == 1:
-                (msg, now), batch = batch[0], None
+                items, batch = batch, None  # merged into one
             if batch is not None:
                 self.batches += 1
                 self.batched += len(batch)
         if batch is None:
-            if msg is None:
+            if not items:
                 return
+            msg, now = items[0]
             if rec is not None:
                 self._record([(msg, now)], raw)
             poses = self._ingest_one(msg, now)
@@ -314,7 +306,7 @@ class Daemon(Publisher, Status, Lifecycle):
             self._log_core_events()
         if self._pending is not None:
             self._feed_pending([(msg, now)] if batch is None else batch)
-        self.notifier.watchdog(now)
+        self.notifier.watchdog(t0 if now is None else now)
 
     def _log_core_events(self) -> None:
         """Log what the core reported (controller restarts), one line each."""

@@ -19,7 +19,7 @@ import time
 import fusiond
 from fusiond.service.config import DaemonConfig
 from fusiond.service.engine import EXIT_CONFIG, EXIT_FAILURE, EXIT_OK, StartupError, _model_fingerprint, _utc_now
-from fusiond.service.net import _Reader, _bind_udp, _is_loopback_host, _sockname
+from fusiond.service.net import _Reader, _bind_udp, _is_loopback_host, _sockname, batch_reader
 from fusiond.service.publisher import _PublishProtocol
 from fusiond.service.recorder import Recorder
 from fusiond.shared import jsonable, nan_to_none
@@ -118,12 +118,13 @@ class Lifecycle:
                 raise StartupError(EXIT_FAILURE, f"cannot bind the {name} socket to {listen}: {exc.strerror or exc}")
             if name == "ingest":
                 self.ingest_sock, self.rcvbuf_granted = sock, granted
+                self._read_ingest = batch_reader(sock)  # a wakeup's datagrams in one recvmmsg (when built)
                 # Linux reports twice the usable size (bookkeeping overhead); capped by net.core.rmem_max
                 log.info("ingest on %s (udp), SO_RCVBUF asked %d, kernel granted %s%s", _sockname(sock),
                          cfg.ingest.rcvbuf_bytes, granted,
                          "" if granted is None or granted >= cfg.ingest.rcvbuf_bytes
                          else " (raise net.core.rmem_max to get more)")
-                # read with recvmsg, for the kernel's receive time of every datagram (SO_TIMESTAMPNS)
+                # read with recvmmsg / recvmsg, for the kernel's receive time of every datagram (SO_TIMESTAMPNS)
                 loop.add_reader(sock.fileno(), self._on_ingest_readable)
                 self._transports.append(_Reader(loop, sock))
                 continue

@@ -1,4 +1,5 @@
-"""Socket helpers of the daemon: binding UDP, the kernel's receive time, error names, the reader registration."""
+"""Socket helpers of the daemon: binding UDP, reading the ingest socket, the kernel's receive time, error names,
+the reader registration."""
 
 from __future__ import annotations
 
@@ -14,6 +15,14 @@ _RECV_BYTES = MAX_DATAGRAM + 1  # a longer datagram is still seen (and rejected)
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux: the kernel's receive time with each datagram
 _ANC_BYTES = socket.CMSG_SPACE(16)
 
+try:  # recvmmsg: a wakeup's datagrams in one system call (fusiond/service/_udp.c)
+    from fusiond.service import _udp
+
+    if _udp.RECV_BYTES != _RECV_BYTES:  # built against another MAX_DATAGRAM: not used
+        _udp = None
+except ImportError:  # not built, or not Linux: the recvmsg loop, the same datagrams
+    _udp = None
+
 
 def _kernel_us(anc, default):
     """The SO_TIMESTAMPNS receive time in ``recvmsg`` ancillary data, us; ``default`` when absent."""
@@ -22,6 +31,34 @@ def _kernel_us(anc, default):
             sec, nsec = struct.unpack_from("qq", cdata)
             return sec * 1_000_000 + nsec // 1000
     return default
+
+
+def recv_batch_py(sock: socket.socket, n: int) -> list:
+    """Up to ``n`` waiting datagrams of ``sock``, each ``(data, addr, kernel_us or None)``; fewer when it is read empty.
+
+    The Python reference of ``_udp.recv_batch`` (one ``recvmsg`` per datagram).  An error before the first
+    datagram is raised (``OSError``); one after it ends the batch, and the next read reports it.
+    """
+    out = []
+    while len(out) < n:
+        try:
+            data, anc, _flags, addr = sock.recvmsg(_RECV_BYTES, _ANC_BYTES)
+        except (BlockingIOError, InterruptedError):
+            break
+        except OSError:
+            if out:
+                break
+            raise
+        out.append((data, addr, _kernel_us(anc, None)))
+    return out
+
+
+def batch_reader(sock: socket.socket):
+    """``read(n)``: up to ``n`` waiting datagrams of ``sock`` (see :func:`recv_batch_py`), compiled when built."""
+    if _udp is not None and sock.family in (socket.AF_INET, socket.AF_INET6):
+        recv, fd = _udp.recv_batch, sock.fileno()
+        return lambda n: recv(fd, n)
+    return lambda n: recv_batch_py(sock, n)
 
 
 def _bind_udp(listen: str, rcvbuf: int | None = None) -> tuple[socket.socket, int | None]:
