@@ -18,6 +18,7 @@ into three modules costs a decode nothing.
 from __future__ import annotations
 
 import math
+import os
 
 import msgpack
 
@@ -40,6 +41,13 @@ try:  # the two per-tick cases compiled (fusiond/protocol/_codec.c): fast paths 
     _fast_imu, _fast_pose = _codec.imu, _codec.pose
 except ImportError:  # not built (no C compiler at install): the Python alone, the same results
     _fast_imu = _fast_pose = None
+if os.environ.get("FUSIOND_PURE_PYTHON"):  # the Python alone, as for the estimator's kernels
+    _fast_imu = _fast_pose = None
+
+
+def compiled() -> bool:
+    """True when the compiled fast paths are in use (built, and ``FUSIOND_PURE_PYTHON`` not set)."""
+    return _fast_imu is not None
 
 # ----------------------------------------------------------------------------
 # encode

@@ -4,6 +4,7 @@ the reader registration."""
 from __future__ import annotations
 
 import errno
+import os
 import socket
 import struct
 
@@ -22,6 +23,13 @@ try:  # recvmmsg: a wakeup's datagrams in one system call (fusiond/service/_udp.
         _udp = None
 except ImportError:  # not built, or not Linux: the recvmsg loop, the same datagrams
     _udp = None
+if os.environ.get("FUSIOND_PURE_PYTHON"):  # the Python alone, as for the estimator's kernels
+    _udp = None
+
+
+def compiled() -> bool:
+    """True when the ingest socket is read with the compiled recvmmsg (built, and ``FUSIOND_PURE_PYTHON`` not set)."""
+    return _udp is not None
 
 
 def _kernel_us(anc, default):
