@@ -60,7 +60,7 @@ from dataclasses import asdict, dataclass, field
 
 from fusiond.validate import check, check_fields, integer, number, require
 
-__all__ = ["ClockConfig", "ClockAligner", "envelope_line"]
+__all__ = ["ClockConfig", "ClockAligner", "ClockAlignerPy", "envelope_line"]
 
 _POS = number(gt=0)  # the checks of ClockConfig's fields (fusiond.validate)
 
@@ -181,8 +181,11 @@ def _refit(ts: list, ds: list, prior_slope: float, max_slope: float, min_span: f
 # online
 
 
-class ClockAligner:
+class ClockAlignerPy:
     """Online lower-envelope estimate of one sender clock (see the module docstring).
+
+    The reference: :data:`ClockAligner` is its compiled twin (``fusiond/core/_clock.c``, the same
+    arithmetic, so the same state and instants) when built, this class otherwise.
 
     Parameters
     ----------
@@ -412,3 +415,16 @@ class ClockAligner:
             self._t_a, self._d_a, self._slope = _refit(
                 self._bt, self._bd, self._slope, self._max_slope, self._drift_span
             )
+
+
+try:  # the aligner compiled (fusiond/core/_clock.c), bit-identical; optional like the estimator's kernel
+    from fusiond.core import _clock
+
+    _clock.set_refit(_refit)  # its envelope refit is this module's
+except ImportError:  # not built: the Python above
+    _clock = None
+if os.environ.get("FUSIOND_PURE_PYTHON"):
+    _clock = None
+
+#: The clock aligner the core uses: the compiled one when built, else :class:`ClockAlignerPy`.
+ClockAligner = ClockAlignerPy if _clock is None else _clock.ClockAligner
