@@ -234,9 +234,9 @@ class Daemon(Publisher, Status, Lifecycle):
 
         Datagrams that waited together (the loop fell behind, or several styluses ticked together)
         run through the core as one batch (Fusion.ingest_many: one cell call per stage for all
-        styluses).  When more than fill the batch (``batch_max``) waited, everything waiting was
-        taken (at most ``drain_max``) and stale IMU samples are merged (fusiond.core.overload)
-        instead of queued.
+        styluses).  When the batch is full (``batch_max`` datagrams or more waited), everything
+        waiting was taken (at most ``drain_max``) and stale IMU samples are merged
+        (fusiond.core.overload) instead of queued.
         """
         n_max = self.batch_max
         if n_max > 1:
