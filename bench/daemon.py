@@ -49,6 +49,10 @@ Configurations (targets of issue 10; medians of the valid runs):
               scheduling (SCHED_FIFO 10; ``--sched`` to change): lat p99 <= 2 ms
     all: start-up <= 0.5 s, RSS <= 100 MB
 
+``--profile DIR`` runs each daemon under ``bench/sampler.py`` (its CPU time by Python function, leaf and
+inclusive: where the live tick's cost falls) and writes one profile per daemon run into ``DIR``
+(``01-floor.txt``, ``02-fusion.txt``, ...); those runs' CPU figures carry the profiler's cost.
+
 ``--foxglove`` (issue 14) compares fusiond with itself instead: the live view off, and on
 (``fusiond run --foxglove``, one Foxglove WebSocket client in a process of its own, at normal
 priority as the Foxglove app would be, subscribed to every channel), in **pairs** of runs on the
@@ -124,6 +128,8 @@ SENDER_LATE_P99_US = 1000.0
 SLICE_S = 1e-4  # the sender's time slice: datagrams due within it go out together
 RT_SPIN_MAX_S = 0.001  # a sender spinning less than this runs at SCHED_FIFO 20 (it sleeps most of the time)
 SPIN_S = 0.0005  # the sender spins this long before a datagram is due (it sleeps until then), s
+PROFILE_DIR: str | None = None  # --profile: each daemon runs under bench/sampler.py, its profile written here
+_profiled = [0]  # daemons profiled so far (the files' numbers)
 
 
 def cpu_model() -> str:
@@ -368,7 +374,12 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
     extra = Path(config).read_text() if config else ""
     with open(cfg_path, "w") as fh:
         fh.write(extra + (f"\n[core]\nslow_tick_us = {int(slow_tick_us)}\n" if slow_tick_us else ""))
-    cmd = _sched_prefix(sched) + [sys.executable, "-m", "fusiond", "run", "--ingest", f"127.0.0.1:{ingest}",
+    launch = [sys.executable, "-m", "fusiond"]
+    if PROFILE_DIR:  # the same daemon under the sampling profiler (bench/sampler.py): its CPU is not comparable
+        _profiled[0] += 1
+        out = os.path.join(PROFILE_DIR, f"{_profiled[0]:02d}-{'floor' if core == 'hold' else core}.txt")
+        launch = [sys.executable, str(ROOT / "bench" / "sampler.py"), out, "fusiond"]
+    cmd = _sched_prefix(sched) + launch + ["run", "--ingest", f"127.0.0.1:{ingest}",
                                   "--publish", f"127.0.0.1:{publish}", "--status-socket", sock_path,
                                   "--log-level", "warning", "--core", core, "--config", cfg_path]
     if foxglove:
@@ -731,7 +742,7 @@ def main_foxglove(args) -> int:
 
 
 def main() -> int:
-    global SPIN_S
+    global SPIN_S, PROFILE_DIR
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", choices=sorted(CONFIGS), action="append", help="run this configuration (repeatable)")
     ap.add_argument("--runs", type=int, default=None,
@@ -746,6 +757,9 @@ def main() -> int:
     ap.add_argument("--spin-ms", type=float, default=None,
                     help=f"the sender spins this long before each datagram is due, ms (default {SPIN_S * 1e3:g})")
     ap.add_argument("--seed", type=int, default=101, help="first simulator seed (run i uses seed + i)")
+    ap.add_argument("--profile", metavar="DIR", default=None,
+                    help="run each daemon under bench/sampler.py (CPU time by Python function, leaf and inclusive) "
+                         "and write one profile per daemon run into DIR; the CPU figures are then not comparable")
     ap.add_argument("--foxglove", action="store_true",
                     help="compare fusiond with the live view on (one Foxglove client connected) against off, "
                          "instead of fusiond against its floor")
@@ -760,6 +774,11 @@ def main() -> int:
             raise SystemExit(f"bench/daemon.py --config: bad configuration: {exc}") from None
     if args.spin_ms is not None:
         SPIN_S = args.spin_ms * 1e-3  # the sender process (forked) reads it
+    if args.profile:
+        PROFILE_DIR = os.path.abspath(args.profile)
+        os.makedirs(PROFILE_DIR, exist_ok=True)
+        print(f"PROFILED (bench/sampler.py): one profile per daemon run in {PROFILE_DIR}; the CPU figures below "
+              "carry the profiler's cost and are not comparable with unprofiled runs", flush=True)
     _compile_bytecode()
     rt = _realtime(20)  # the receiver thread outranks the daemon and the hogs (the sender child: see _send)
     sender = ("SCHED_FIFO 20 (nice -20 where datagrams come closer than two spins apart)" if SPIN_S < RT_SPIN_MAX_S
