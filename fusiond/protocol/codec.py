@@ -12,7 +12,9 @@ touching the estimator.
 The decoder is on the daemon's hot path (one call per datagram, up to 4 kHz): it is written as straight-line
 checks on the unpacked dict, without reflection, and measured by ``bench/codec.py``.  Every name it uses is
 bound in this module (imported by name, not looked up through another module), so the split of the protocol
-into three modules costs a decode nothing.
+into three modules costs a decode nothing.  Its two per-tick cases (a plain well-formed imu datagram, a pose
+datagram) are also compiled (``fusiond/protocol/_codec.c``): fast paths that take only what they can do
+exactly and leave the rest, and every rejection, to the Python here.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ if os.environ.get("FUSIOND_PURE_PYTHON"):  # the Python alone, as for the estima
 def compiled() -> bool:
     """True when the compiled fast paths are in use (built, and ``FUSIOND_PURE_PYTHON`` not set)."""
     return _fast_imu is not None
+
 
 # ----------------------------------------------------------------------------
 # encode
