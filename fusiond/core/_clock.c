@@ -346,28 +346,12 @@ static int restart_run(Clock *c, const i128 *ss, const i128 *as, Py_ssize_t n)
         c->resets += 1;
     c->restarts += 1;
     c->last_restart_at = c->seen - (long long)n;
-    i128 stack_s[64], stack_a[64];
-    i128 *ps = stack_s, *pa = stack_a;
-    if (n > 64) {
-        ps = PyMem_Malloc((size_t)n * sizeof(i128));
-        pa = PyMem_Malloc((size_t)n * sizeof(i128));
-        if (ps == NULL || pa == NULL) {
-            PyMem_Free(ps);
-            PyMem_Free(pa);
-            PyErr_NoMemory();
-            return -1;
-        }
-    }
-    memcpy(ps, ss, (size_t)n * sizeof(i128)); /* the run is cleared below: its packets copied first */
-    memcpy(pa, as, (size_t)n * sizeof(i128));
+    /* clear_state only sets the run's length to 0 and accept() never writes the run, so its packets (or the
+       caller's one) stay readable while the window is refilled from them: no copy needed */
     clear_state(c);
     int r = 0;
     for (Py_ssize_t i = 0; i < n && r == 0; i++)
-        r = accept(c, ps[i], pa[i]);
-    if (n > 64) {
-        PyMem_Free(ps);
-        PyMem_Free(pa);
-    }
+        r = accept(c, ss[i], as[i]);
     return r;
 }
 
@@ -508,14 +492,20 @@ static int check_refit(void)
     return 0;
 }
 
-static PyObject *Clock_update(Clock *c, PyObject *const *args, Py_ssize_t nargs)
+/* The (sender_us, arrival_us) arguments of update, realign and residual_us; -1 with an exception set. */
+static int sender_arrival(PyObject *const *args, Py_ssize_t nargs, const char *name, i128 *s, i128 *a)
 {
     if (nargs != 2) {
-        PyErr_SetString(PyExc_TypeError, "update(sender_us, arrival_us)");
-        return NULL;
+        PyErr_Format(PyExc_TypeError, "%s(sender_us, arrival_us)", name);
+        return -1;
     }
+    return as_i128(args[0], s) < 0 || as_i128(args[1], a) < 0 ? -1 : 0;
+}
+
+static PyObject *Clock_update(Clock *c, PyObject *const *args, Py_ssize_t nargs)
+{
     i128 s, a;
-    if (check_refit() < 0 || as_i128(args[0], &s) < 0 || as_i128(args[1], &a) < 0)
+    if (sender_arrival(args, nargs, "update", &s, &a) < 0 || check_refit() < 0)
         return NULL;
     if (update(c, s, a) < 0)
         return NULL;
@@ -524,12 +514,8 @@ static PyObject *Clock_update(Clock *c, PyObject *const *args, Py_ssize_t nargs)
 
 static PyObject *Clock_realign(Clock *c, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs != 2) {
-        PyErr_SetString(PyExc_TypeError, "realign(sender_us, arrival_us)");
-        return NULL;
-    }
     i128 s, a;
-    if (check_refit() < 0 || as_i128(args[0], &s) < 0 || as_i128(args[1], &a) < 0)
+    if (sender_arrival(args, nargs, "realign", &s, &a) < 0 || check_refit() < 0)
         return NULL;
     c->seen += 1;
     if (restart_run(c, &s, &a, 1) < 0)
@@ -546,25 +532,21 @@ static PyObject *Clock_to_local(Clock *c, PyObject *arg)
     i128 s, r;
     if (as_i128(arg, &s) < 0)
         return NULL;
-    /* local = sender + round(d_a + slope * ((sender - ref) - t_a)) */
-    if (round_i128(c->d_a + c->slope * ((double)(s - c->ref) - c->t_a), &r) < 0)
+    /* local = sender + round(line(sender - ref)) */
+    if (round_i128(line_at(c, s - c->ref), &r) < 0)
         return NULL;
     return from_i128(s + r);
 }
 
 static PyObject *Clock_residual_us(Clock *c, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs != 2) {
-        PyErr_SetString(PyExc_TypeError, "residual_us(sender_us, arrival_us)");
-        return NULL;
-    }
-    if (!c->has_ref)
-        Py_RETURN_NONE;
     i128 s, a, r;
-    if (as_i128(args[0], &s) < 0 || as_i128(args[1], &a) < 0)
+    if (nargs == 2 && !c->has_ref)
+        Py_RETURN_NONE;
+    if (sender_arrival(args, nargs, "residual_us", &s, &a) < 0)
         return NULL;
-    /* round((arrival - sender) - (d_a + slope * ((sender - ref) - t_a))) */
-    if (round_i128((double)(a - s) - (c->d_a + c->slope * ((double)(s - c->ref) - c->t_a)), &r) < 0)
+    /* round((arrival - sender) - line(sender - ref)) */
+    if (round_i128((double)(a - s) - line_at(c, s - c->ref), &r) < 0)
         return NULL;
     return from_i128(r);
 }
@@ -581,7 +563,7 @@ static PyObject *Clock_offset_us(Clock *c, void *closure)
     if (!c->has_ref)
         return PyLong_FromLong(0);
     i128 r;
-    if (round_i128(c->d_a + c->slope * ((double)c->max_t - c->t_a), &r) < 0)
+    if (round_i128(line_at(c, c->max_t), &r) < 0) /* the line at the newest sender instant */
         return NULL;
     return from_i128(r);
 }

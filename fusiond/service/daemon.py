@@ -200,7 +200,7 @@ class Daemon(Publisher, Status, Lifecycle):
             rec.add((_STREAM[type(msg)], encode(msg) if data is None else data, t, msg.ts))
 
     def _on_ingest_readable(self) -> None:
-        """The ingest socket is readable: take what waits (at most ``batch_max``, or all under overload) through the core."""
+        """The ingest socket is readable: take what waits (at most ``drain_max`` when shedding, else ``batch_max``) through the core."""
         c = self.coalesce_s
         if c:
             # dense traffic ([ingest] coalesce_us): the last wakeup emptied the socket moments ago, so
