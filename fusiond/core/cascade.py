@@ -71,6 +71,7 @@ class CascadeEngine:
         For the ``random`` Gamma.
     """
 
+    one_stage = False  # the cells' stages between begin and finish (run_ticks)
     merges = False  # its cells step one IMU period: a merged sample (overload) is bridged, saving nothing
 
     def __init__(self, host, config, cells, gamma_fn, rng) -> None:

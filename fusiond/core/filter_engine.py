@@ -55,6 +55,7 @@ class FilterEngine:
 
     need_o = False
     need_p = False
+    one_stage = True  # a tick is begin then finish: no cells, no orientation stage (run_ticks)
     merges = True  # a merged IMU sample (overload): internal ticks of its mean, then its pose (Tracker._substeps)
 
     def __init__(self, host, config, cells=None) -> None:

@@ -357,12 +357,30 @@ class Fusion:
             in order per stylus, grouped by round across styluses.
         """
         queues: dict[int, list] = {}
+        n = 0
         for item in items:
+            n += 1
             tm = type(item[0])
             if tm is not Imu and tm is not Pos and tm is not Dmp:
                 raise TypeError(f"Fusion.ingest_many takes Imu, Dmp or Pos messages, not {tm.__name__}")
             queues.setdefault(item[0].dev, []).append(item)
         out: list[PoseEstimate] = []
+        if len(queues) == n:  # one message per stylus (the usual wakeup): the one round, written out
+            trackers = self._trackers
+            ticking = []
+            for (msg, arrival), in queues.values():
+                tr = trackers.get(msg.dev) or self.tracker(msg.dev)
+                tm = type(msg)
+                if tm is Imu:
+                    if tr.begin(msg, arrival, out) == TICK:
+                        ticking.append(tr)
+                elif tm is Pos:
+                    tr.on_pos(msg, arrival)
+                else:
+                    tr.on_dmp(msg, arrival)
+            if ticking:
+                out.extend(run_ticks(ticking))
+            return out
         pos = dict.fromkeys(queues, 0)
         active = list(queues)
         while active:

@@ -55,6 +55,7 @@ REJECTED = 4  # applied to its tick but outside the innovation gate
 REFILED = 5  # the same (kind, seq) was already filed: ignored
 
 _NEW, _TAKEN, _GATED = 0, 1, 2
+_NEVER = 1 << 62  # Timeline._fix_lo when no fix is filed
 
 _TRIM_CHUNK = 32  # ticks the lists' heads lose together (Timeline._trim)
 RESET_AFTER = (4, 20)  # consecutive gated-out fixes (pos, ori) after which the track re-acquires
@@ -84,7 +85,8 @@ class Timeline:
     """
 
     __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "res", "rot", "base", "first", "snap_k", "snap_v",
-                 "fixes", "pending", "t_cov", "counts", "_state", "applied_since", "rejects", "ori_at_newest", "_held")
+                 "fixes", "pending", "t_cov", "counts", "_state", "applied_since", "rejects", "ori_at_newest", "_held",
+                 "_fix_lo")
     span_rewinds = True  # ticks without fixes run as spans (Estimator.run_span), new or rewound (False: each by _run)
     extend_newest = True  # a fix filed last at the newest tick is applied there (False: by a rewind, the reference)
 
@@ -105,6 +107,7 @@ class Timeline:
         self.snap_k: list[int] = []
         self.snap_v: list[tuple] = []
         self.fixes: dict[int, list] = {}  # absolute tick -> [(t_us, kind, seq, value), ...] sorted
+        self._fix_lo = _NEVER  # the smallest tick in fixes (_NEVER: none), so _trim looks only when one leaves
         self.pending: list = []  # fixes after the newest tick, sorted by instant
         self.t_cov = 0  # instant of the last covariance step, us
         self.rejects = [0, 0]  # consecutive gated-out fixes per kind
@@ -129,6 +132,7 @@ class Timeline:
         self.rot = [(0.0, 0.0, 0.0)]
         self.base = self.first = 0
         self.fixes.clear()
+        self._fix_lo = _NEVER
         self.pending.clear()
         self._state.clear()
         self.t_cov = t_us
@@ -150,10 +154,13 @@ class Timeline:
         self.g.append(g)
         self.res.append(None)
         self.rot.append(None)
-        i = self.newest
+        i = self.base + len(self.t) - 1  # the newest tick (newest, written out: once a tick)
         pend = self.pending
-        while pend and pend[0][0] <= t_us + tol_us:  # waiting fixes whose tick this is
-            self.fixes.setdefault(i, []).append(pend.pop(0))
+        if pend and pend[0][0] <= t_us + tol_us:
+            while pend and pend[0][0] <= t_us + tol_us:  # waiting fixes whose tick this is
+                self.fixes.setdefault(i, []).append(pend.pop(0))
+            if i < self._fix_lo:
+                self._fix_lo = i
         fx = self.fixes.get(i)
         if fx is not None:
             fx.sort(key=_order)
@@ -187,6 +194,8 @@ class Timeline:
             self.counts["too_old"] += 1
             return TOO_OLD
         self._state[key] = _NEW
+        if self.base + k < self._fix_lo:
+            self._fix_lo = self.base + k
         lst = self.fixes.setdefault(self.base + k, [])
         lst.append(item)
         lst.sort(key=_order)
@@ -381,20 +390,22 @@ class Timeline:
         4.4 us a tick on the session-13 VM, against 12 us once every 32 ticks, 0.4 us a tick; with chunks of 128,
         the core's L1 read misses -12.8 % at 1 kHz in callgrind's cache model).  Exact: the same states and
         answers as dropping every entry with its tick (:meth:`file` searches the lists from :attr:`first`).
+        The fixes are looked for only when the smallest tick holding some leaves (``_fix_lo``): a ``range`` and a
+        ``dict.pop`` that found nothing nearly every tick cost 1.6 us a tick at 1 kHz, paced (session 14).
         """
-        old = self.first
         first = self.first = self.base + len(self.t) - self.capacity
         sk = self.snap_k
         if sk and sk[0] < first:
             n = bisect.bisect_left(sk, first)
             del sk[:n], self.snap_v[:n]
-        fixes = self.fixes
-        if fixes:
-            for k in range(old, first):  # fixes are filed at ticks still in the history (k >= first)
+        if self._fix_lo < first:  # a tick with fixes left (fixes are filed at ticks in the history, k >= first)
+            fixes, state = self.fixes, self._state
+            for k in range(self._fix_lo, first):
                 fx = fixes.pop(k, None)
                 if fx is not None:
                     for _, kind, seq, _v in fx:
-                        self._state.pop((kind, seq), None)
+                        state.pop((kind, seq), None)
+            self._fix_lo = min(fixes) if fixes else _NEVER
         drop = first - self.base
         if drop >= _TRIM_CHUNK:
             del self.t[:drop], self.dt[:drop], self.f[:drop], self.g[:drop], self.res[:drop], self.rot[:drop]

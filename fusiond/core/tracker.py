@@ -98,6 +98,8 @@ def run_ticks(trackers: list) -> list:
     """
     if not trackers:
         return []
+    if all(tr.engine.one_stage for tr in trackers):  # the filter: no cells, no orientation stage
+        return [tr.finish(None) for tr in trackers]
     cells = trackers[0].cells
     need = [tr for tr in trackers if tr.engine.need_o]
     res = iter(cells.orientation.predict(np.stack([tr.engine.o_window() for tr in need])) if need else ())
@@ -318,7 +320,8 @@ class Tracker(FixIntake, Restarts):
             self._try_init(seq, arrival_us, out)
             return NONE
         self.span, self.merged = span, merged
-        self._start_tick(t, seq, arrival_us, a, g, publish=True)
+        self._t_cur, self._seq_cur, self._arr_cur, self._publish = t, seq, arrival_us, True  # _start_tick, inlined
+        self.engine.begin(t, a, g)
         return TICK
 
     def _tick_time(self, t_map: int, step: int, dt: float) -> int:

@@ -294,6 +294,7 @@ def test_the_history_drops_one_tick_at_a_time_with_its_snapshots_and_fixes():
         history.add(tl.newest - tl.first + 1)
         bases.add(tl.base)
         assert min(tl.fixes) >= tl.first and tl.snap_k[0] >= tl.first
+        assert tl._fix_lo == min(tl.fixes)  # the trim looks for fixes only when this tick leaves
         assert 200 <= len(tl.t) < 200 + _TRIM_CHUNK
     assert history == {200}  # exactly the capacity, every tick once full
     assert tl.first == 600 - 200

@@ -599,3 +599,27 @@ def test_cascade_with_shipped_cells_gives_the_same_poses_batched_and_one_by_one(
         fusion.settle()
     assert fusion.tracker(0).counts["refreshes"] > 20
     assert len(batched) == len(one_by_one) > 50 and batched == one_by_one  # every field of every pose
+
+
+def test_batches_of_one_message_per_stylus_give_the_filter_poses_of_one_by_one():
+    # the usual live wakeup (one datagram per stylus) takes ingest_many's one-round path: the same poses, bit for bit
+    a = synth_session(1.5, dev=0)
+    b = synth_session(1.5, dev=1, seed=3, motion=Motion(c=(5.0, 5.0, 20.0)))
+    items = merge(a, b)
+    one = Fusion(FusionConfig(), None)
+    ref = run_settled(one, items)
+    fusion = Fusion(FusionConfig(), None)
+    got, batch, distinct = [], [], 0
+    for item in items + [None]:
+        if item is None or any(m.dev == item[0].dev for m, _ in batch):
+            distinct += len(batch) > 1
+            got += fusion.ingest_many(batch)
+            fusion.settle()
+            batch = []
+        if item is not None:
+            batch.append(item)
+    assert distinct > 100  # batches of two styluses' messages, not only single ones
+    for dev in (0, 1):
+        mine = [(p.imu_seq, p.ts_us, p.p, p.q, p.m) for p in got if p.dev == dev]
+        assert mine == [(p.imu_seq, p.ts_us, p.p, p.q, p.m) for p in ref if p.dev == dev]
+        assert fusion.tracker(dev).counts == one.tracker(dev).counts
