@@ -626,10 +626,8 @@ static PyObject *run_span(PyObject *self, PyObject *const *args, Py_ssize_t narg
         || get_floats(args[2], wp, 3, "w_end") < 0 || get_floats(args[3], ap, 3, "a_prev") < 0)
         return NULL;
     Py_buffer v[4];
-    double *P;
-    const double *q[3];
-    if (get_cov_buffers(args[13], args[14], args[15], args[16], v, &P, q) < 0)
-        return NULL;
+    double *P = NULL; /* the covariance's buffers, taken at the span's first covariance step: most one-tick spans */
+    const double *q[3]; /* (a new tick) make none, and numpy's buffer export cost more than their step */
     PyObject *result = NULL;
     for (Py_ssize_t j = j0; j < j1; j++) {
         const double dt = PyFloat_AsDouble(PyList_GET_ITEM(dts, j));
@@ -653,6 +651,8 @@ static PyObject *run_span(PyObject *self, PyObject *const *args, Py_ssize_t narg
         if (!fixed && t - t_cov < step_us)
             continue;
         /* the covariance step (R, w, u, f_C, f_b of this step), then the snapshot */
+        if (P == NULL && get_cov_buffers(args[13], args[14], args[15], args[16], v, &P, q) < 0)
+            return NULL; /* nothing held; m as it was (written back only at the end) */
         const double T = (double)(t - t_cov) * 1e-6;
         if (T > 0.0) /* as propagate_cov: nothing over an empty interval */
             cov_step(P, m, out, out + 12, out + 9, out + 24, out + 21, T, q[0], q[1], q[2]);
@@ -713,7 +713,8 @@ static PyObject *run_span(PyObject *self, PyObject *const *args, Py_ssize_t narg
     if (terms != NULL)
         result = Py_BuildValue("(LN)", t_cov, terms);
 done:
-    release_cov_buffers(v);
+    if (P != NULL)
+        release_cov_buffers(v);
     return result;
 }
 
@@ -916,22 +917,21 @@ static PyObject *dmp_update(PyObject *self, PyObject *const *args, Py_ssize_t na
  * (Estimator.ahead): phi = w d + alpha d^2 / 2, q(d) = q Exp(phi),
  * tip(d) = p + v d + a d^2 / 2 + R(q(d)) r.
  */
-static PyObject *ahead(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+static int ahead_of(PyObject *const *args, Py_ssize_t nargs, const char *usage, double *tip, double *q)
 {
-    (void)self;
     if (nargs != 5) {
-        PyErr_SetString(PyExc_TypeError, "ahead(m, w, alpha, a, d)");
-        return NULL;
+        PyErr_SetString(PyExc_TypeError, usage);
+        return -1;
     }
     double m[NM], w[3], al[3], a[3];
     if (get_floats(args[0], m, NM, "m") < 0 || get_floats(args[1], w, 3, "w") < 0
         || get_floats(args[2], al, 3, "alpha") < 0 || get_floats(args[3], a, 3, "a") < 0)
-        return NULL;
+        return -1;
     const double d = PyFloat_AsDouble(args[4]);
     if (d == -1.0 && PyErr_Occurred())
-        return NULL;
+        return -1;
     const double h = 0.5 * d * d;
-    double dq[4], q[4], R[9], tip[3];
+    double dq[4], R[9];
     qexp(w[0] * d + al[0] * h, w[1] * d + al[1] * h, w[2] * d + al[2] * h, dq);
     qmul(m, dq, q);
     if (q[0] < 0.0)
@@ -941,9 +941,59 @@ static PyObject *ahead(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     const double *r = m + M_LR;
     for (int i = 0; i < 3; i++)
         tip[i] = m[M_P + i] + m[M_V + i] * d + a[i] * h + R[3 * i] * r[0] + R[3 * i + 1] * r[1] + R[3 * i + 2] * r[2];
+    return 0;
+}
+
+static PyObject *ahead(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    double tip[3], q[4];
+    if (ahead_of(args, nargs, "ahead(m, w, alpha, a, d)", tip, q) < 0)
+        return NULL;
     const double *const parts[2] = {tip, q};
     static const int sizes[2] = {3, 4};
     return tuple_of_parts(parts, sizes, 2);
+}
+
+/* Python's float % for a positive modulus: fmod, moved to the modulus's sign (float_rem) */
+static double py_mod(double x, double w)
+{
+    double r = fmod(x, w);
+    if (r != 0.0) {
+        if ((w < 0.0) != (r < 0.0))
+            r += w;
+    } else {
+        r = copysign(0.0, w);
+    }
+    return r;
+}
+
+/*
+ * pose_ahead(m, w, alpha, a, d) -> (tip, q, ypr)
+ *
+ * ahead() and the published Euler angles of its q (deg, intrinsic Z-Y'-X'', the yaw wrapped into
+ * [-180, 180)): FilterEngine.pose's quat_to_ypr_deg and wrap180, in one call, with the Python's
+ * operations (math.atan2 / math.asin are libm's for these finite arguments, math.degrees is
+ * x * (180 / pi), float % is py_mod).  tests/core/test_ekf_kernel.py compares the bits.
+ */
+static PyObject *pose_ahead(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    double tip[3], q[4], e[3];
+    if (ahead_of(args, nargs, "pose_ahead(m, w, alpha, a, d)", tip, q) < 0)
+        return NULL;
+    static const double rad_to_deg = 180.0 / 3.14159265358979323846; /* CPython's math.degrees */
+    const double w = q[0], x = q[1], y = q[2], z = q[3];
+    const double yaw = atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z));
+    const double sp = 2.0 * (w * y - z * x);
+    const double pitch = asin(sp > 1.0 ? 1.0 : sp < -1.0 ? -1.0 : sp);
+    const double roll = atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y));
+    e[0] = py_mod(yaw * rad_to_deg + 180.0, 360.0) - 180.0; /* wrap180: (y + 180) % 360 - 180 */
+    e[1] = pitch * rad_to_deg;
+    e[2] = roll * rad_to_deg;
+    const double *const parts[3] = {tip, q, e};
+    static const int sizes[3] = {3, 4, 3};
+    return tuple_of_parts(parts, sizes, 3);
 }
 
 #define M_DTS 14
@@ -1132,6 +1182,9 @@ static PyMethodDef methods[] = {
      "dmp_update(P, m, w, q_m, dt, D, back, var, gate): a DMP fix's Kalman update; (d2, dx) or None."},
     {"ahead", (PyCFunction)(void (*)(void))ahead, METH_FASTCALL,
      "ahead(m, w, alpha, a, d): tip (mm) and orientation d s after the tick, to second order."},
+    {"pose_ahead", (PyCFunction)(void (*)(void))pose_ahead, METH_FASTCALL,
+     "pose_ahead(m, w, alpha, a, d) -> (tip, q, ypr): ahead() and its Euler angles, deg (yaw wrapped), "
+     "as FilterEngine.pose computes them"},
     {"pos_update", (PyCFunction)(void (*)(void))pos_update, METH_FASTCALL,
      "pos_update(P, m, R, w, z, dt, Rm, gate, H): a stereo fix's Kalman update (H written); ((d2, dx) or None, y)."},
     {"pos_noise", (PyCFunction)(void (*)(void))pos_noise, METH_FASTCALL,

@@ -174,12 +174,18 @@ class FilterEngine:
 
     def pose(self) -> tuple:
         """``(p, q, ypr, p_sigma, q_sigma)`` at the tick's stamped instant (mm, wxyz, deg, mm, deg)."""
-        p, q = self.est.ahead(self._ahead_s)
-        y, pi, r = quat_to_ypr_deg(q)
+        est = self.est
+        ekf = _estimator._ekf  # the compiled kernel, or None (read here: a test may switch it off)
+        if ekf is not None:  # Estimator.ahead, quat_to_ypr_deg and wrap180 in one call: the same operations
+            p, q, ypr = ekf.pose_ahead(est.m, est.w_end, est.alpha, est.a_prev, self._ahead_s)
+        else:
+            p, q = est.ahead(self._ahead_s)
+            y, pi, r = quat_to_ypr_deg(q)
+            ypr = (wrap180(y), pi, r)
         ps, qs = self._sigma()
         if self._blend_after_us:
             p, ps = self._blend_hold(p, ps)
-        return ((float(p[0]), float(p[1]), float(p[2])), q, (wrap180(y), pi, r), ps, qs)
+        return ((float(p[0]), float(p[1]), float(p[2])), q, ypr, ps, qs)
 
     def _blend_hold(self, p, ps: float):
         """In an occlusion: the filter's tip ``p`` (sigma ``ps``, mm) weighed against holding the newest fix.

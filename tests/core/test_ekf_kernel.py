@@ -3,6 +3,8 @@ reference computes, and a whole session gives the same poses on either path."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -219,6 +221,38 @@ def test_compiled_look_ahead_equals_the_reference():
         tip_py, q_py = est._ahead_py(d)
         assert tip == pytest.approx(tip_py, rel=1e-12, abs=1e-12)
         assert q == pytest.approx(q_py, rel=1e-12, abs=1e-12) and q[0] >= 0.0
+
+
+def test_the_compiled_pose_gives_the_angles_of_the_python_to_the_bit():
+    # pose_ahead: ahead() and quat_to_ypr_deg + wrap180 of its q, as FilterEngine.pose has them in Python
+    from fusiond.protocol.messages import quat_to_ypr_deg
+    from fusiond.shared import wrap180
+
+    rng = np.random.default_rng(23)
+    est = _state(5)
+    qs = [tuple(float(x) for x in v / np.linalg.norm(v)) for v in rng.normal(size=(3000, 4))]
+    qs += [(1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), (0.0, 1.0, 0.0, 0.0), (math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0),
+           (math.sqrt(0.5), 0.0, -math.sqrt(0.5), 0.0), (0.5, 0.5, 0.5, 0.5), (0.0, 0.0, 1e-300, 1.0)]
+    n_clamped = 0
+    for k, q in enumerate(qs):
+        est.m[0:4] = list(q)
+        w = tuple(float(x) for x in rng.normal(size=3) * (0.0 if k % 7 == 0 else 3.0))
+        d = (0.0, 0.0058, -0.002)[k % 3]
+        tip, qa, ypr = _ekf.pose_ahead(est.m, w, est.alpha, est.a_prev, d)
+        tip_py, qa_py = _with(est, w)._ahead_py(d)
+        y, p, r = quat_to_ypr_deg(qa)
+        assert [x.hex() for x in ypr] == [wrap180(y).hex(), p.hex(), r.hex()], (q, w, d)
+        assert tip == pytest.approx(tip_py, rel=1e-12, abs=1e-12) and qa == pytest.approx(qa_py, rel=1e-12, abs=1e-12)
+        assert -180.0 <= ypr[0] < 180.0
+        n_clamped += abs(2.0 * (qa[0] * qa[2] - qa[3] * qa[1])) >= 1.0
+    assert n_clamped >= 1  # the pitch clamp (gimbal lock) was reached
+
+
+def _with(est, w):
+    """A copy of ``est`` whose end-of-step rate is ``w`` (for the reference look-ahead)."""
+    e = _twin(est)
+    e.w_end = w
+    return e
 
 
 @pytest.mark.parametrize("seed", range(3))
