@@ -218,6 +218,50 @@ def test_compiled_imu_decode_round_trips_what_encode_writes():
         assert codec._fast_imu(encode(m), AM, GM, 1) == m
 
 
+@needs_build
+def test_a_compiled_imu_is_the_object_the_class_builds():
+    # the decoder fills the dataclass's slots rather than calling it: the same object in every respect
+    from fusiond.protocol import _codec
+
+    assert _codec.slots_filled()  # the shipped Imu is a slots dataclass of the seven fields
+    m = Imu(3, 70000, 123456789012, (0.5, -9.75, 3.5), (0.01, -0.02, 1.5), None, 4)
+    got = codec._fast_imu(encode(m), AM, GM, 1)
+    assert type(got) is Imu and got == m and hash(got) == hash(m) and repr(got) == repr(m)
+    assert [getattr(got, f) for f in Imu.__match_args__] == [getattr(m, f) for f in Imu.__match_args__]
+    got.n = 5  # plain slots, as __init__ leaves them (immutable by contract only)
+    assert got.n == 5 and not hasattr(got, "__dict__")
+
+
+def test_a_message_class_of_another_shape_is_called_rather_than_filled():
+    pytest.importorskip("fusiond.protocol._codec")
+    from dataclasses import dataclass
+
+    from fusiond.protocol import _codec
+
+    @dataclass(slots=True)
+    class Checked:  # a __post_init__ the slots could not stand in for
+        dev: int
+        seq: int
+        ts: int
+        a: tuple
+        g: tuple
+        tx: object = None
+        n: object = None
+
+        def __post_init__(self):
+            self.n = "checked"
+
+    data = encode(Imu(1, 2, 3, (0.0, 0.0, 9.5), (0.0, 0.0, 0.0)))
+    try:
+        _codec.init(Checked)
+        assert not _codec.slots_filled()
+        got = _codec.imu(data, AM, GM, 1)
+        assert type(got) is Checked and got.n == "checked"
+    finally:
+        _codec.init(Imu)
+    assert _codec.slots_filled() and type(_codec.imu(data, AM, GM, 1)) is Imu
+
+
 # ----------------------------------------------------------------------------
 # pose encode
 

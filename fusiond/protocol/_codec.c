@@ -38,8 +38,17 @@
 #include <Python.h>
 #include <stdint.h>
 #include <string.h>
+#include <structmember.h>
 
 static PyObject *imu_type = NULL; /* fusiond.protocol.messages.Imu, set by init() */
+
+/* The Imu's seven fields are slots (a dataclass with slots=True and no __post_init__): their offsets in the
+ * object, found by init(); a decoded Imu is then allocated and its slots filled, the object its generated
+ * __init__ (seven attribute stores, ~0.4 us) would make.  imu_slots_ok 0: the class is not of that shape,
+ * and the class is called instead. */
+static const char *const imu_fields[7] = {"dev", "seq", "ts", "a", "g", "tx", "n"};
+static Py_ssize_t imu_offset[7];
+static int imu_slots_ok = 0;
 
 /* ------------------------------------------------------------------------ */
 /* decode */
@@ -302,7 +311,18 @@ static PyObject *imu(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     for (int i = 0; i < 7; i++)
         if (o[i] == NULL)
             goto done;
-    out = PyObject_Vectorcall(imu_type, o, 7, NULL); /* Imu(dev, seq, ts, a, g, tx, n) */
+    if (!imu_slots_ok) {
+        out = PyObject_Vectorcall(imu_type, o, 7, NULL); /* Imu(dev, seq, ts, a, g, tx, n) */
+        goto done;
+    }
+    PyTypeObject *tp = (PyTypeObject *)imu_type;
+    out = tp->tp_alloc(tp, 0); /* object.__new__(Imu): every slot NULL */
+    if (out == NULL)
+        goto done;
+    for (int i = 0; i < 7; i++) { /* then Imu.__init__'s self.<field> = <argument>, in order */
+        *(PyObject **)((char *)out + imu_offset[i]) = o[i];
+        o[i] = NULL; /* the reference moves into the slot */
+    }
 done:
     for (int i = 0; i < 7; i++)
         Py_XDECREF(o[i]);
@@ -519,7 +539,34 @@ static PyObject *init(PyObject *self, PyObject *cls)
         return NULL;
     }
     Py_XSETREF(imu_type, Py_NewRef(cls));
+    imu_slots_ok = 0;
+    /* its fields as plain object slots, in __init__'s order, and nothing else run by __init__ */
+    PyTypeObject *tp = (PyTypeObject *)cls;
+    PyObject *fields = PyObject_GetAttrString(cls, "__match_args__"); /* a dataclass's fields, in order */
+    int ok = fields != NULL && PyTuple_Check(fields) && PyTuple_GET_SIZE(fields) == 7
+             && tp->tp_new == PyBaseObject_Type.tp_new && tp->tp_alloc == PyType_GenericAlloc;
+    for (int i = 0; ok && i < 7; i++) {
+        PyObject *d = PyDict_GetItemString(tp->tp_dict, imu_fields[i]); /* borrowed */
+        ok = PyUnicode_CompareWithASCIIString(PyTuple_GET_ITEM(fields, i), imu_fields[i]) == 0 && d != NULL
+             && Py_IS_TYPE(d, &PyMemberDescr_Type) && ((PyMemberDescrObject *)d)->d_member->type == T_OBJECT_EX
+             && !(((PyMemberDescrObject *)d)->d_member->flags & READONLY);
+        if (ok)
+            imu_offset[i] = ((PyMemberDescrObject *)d)->d_member->offset;
+    }
+    Py_XDECREF(fields);
+    if (ok && (!PyObject_HasAttrString(cls, "__dataclass_fields__") || PyObject_HasAttrString(cls, "__post_init__")))
+        ok = 0;
+    PyErr_Clear();
+    imu_slots_ok = ok;
     Py_RETURN_NONE;
+}
+
+/* slots_filled() -> bool: a decoded Imu is built by filling its slots (init found the class of that shape) */
+static PyObject *slots_filled(PyObject *self, PyObject *unused)
+{
+    (void)self;
+    (void)unused;
+    return PyBool_FromLong(imu_slots_ok);
 }
 
 static PyMethodDef methods[] = {
@@ -530,6 +577,9 @@ static PyMethodDef methods[] = {
      "pose(version, dev, seq, ts, imu_seq, p, q, ypr, m, lat, ps, qs, ov) -> bytes or None: the pose datagram "
      "msgpack packs from codec._pose_map, None when an argument is not what this path takes."},
     {"init", init, METH_O, "init(Imu): the message class imu() builds."},
+    {"slots_filled", slots_filled, METH_NOARGS,
+     "slots_filled() -> bool: imu() fills the Imu's slots rather than calling the class (init found it a "
+     "slots dataclass of the seven fields)."},
     {NULL, NULL, 0, NULL},
 };
 
