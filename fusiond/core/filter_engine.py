@@ -165,6 +165,8 @@ class FilterEngine:
     def finish(self, dp) -> int:
         """The fix flags the tick's pose carries: fixes accepted since the previous pose."""
         fl = self.tl.applied_since
+        if not fl[0] and not fl[1]:  # no fix accepted since the previous pose (most ticks)
+            return 0
         m = (M_POS if fl[0] else 0) | (M_ORI if fl[1] else 0)
         c = self.host.counts
         c["applied_pos"] += fl[0]
@@ -182,9 +184,11 @@ class FilterEngine:
             p, q = est.ahead(self._ahead_s)
             y, pi, r = quat_to_ypr_deg(q)
             ypr = (wrap180(y), pi, r)
-        ps, qs = self._sigma()
+        ps, qs = self._sig if 0 <= self.tl.t_cov - self._cov_t < self._sig_every_us else self._sigma()  # cached
         if self._blend_after_us:
-            p, ps = self._blend_hold(p, ps)
+            ts = self.host.pos_fixes.t
+            if ts and ps is not None and self._t - ts[-1] >= self._blend_after_us:  # _blend_hold's own tests
+                p, ps = self._blend_hold(p, ps)
         return ((float(p[0]), float(p[1]), float(p[2])), q, ypr, ps, qs)
 
     def _blend_hold(self, p, ps: float):

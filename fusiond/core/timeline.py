@@ -86,7 +86,7 @@ class Timeline:
 
     __slots__ = ("est", "capacity", "cov_step_us", "t", "dt", "f", "g", "res", "rot", "base", "first", "snap_k", "snap_v",
                  "fixes", "pending", "t_cov", "counts", "_state", "applied_since", "rejects", "ori_at_newest", "_held",
-                 "_fix_lo")
+                 "_fix_lo", "_res_any")
     span_rewinds = True  # ticks without fixes run as spans (Estimator.run_span), new or rewound (False: each by _run)
     extend_newest = True  # a fix filed last at the newest tick is applied there (False: by a rewind, the reference)
 
@@ -99,6 +99,7 @@ class Timeline:
         self.f: list = []
         self.g: list = []
         self.res: list = []  # per tick: the correction the residual cells gave it, or None
+        self._res_any = False  # some tick of the track got a correction (else res holds only None)
         self.rot: list = []  # per tick: the strapdown rotation of its step (rad, C), for bridging a DMP fix back
         self.ori_at_newest = bool(ori_at_newest)
         self.base = 0  # absolute index of self.t[0]
@@ -130,6 +131,7 @@ class Timeline:
         """Begin at instant ``t_us`` (the tick the estimator was started on)."""
         self.t, self.dt, self.f, self.g, self.res = [t_us], [0.0], [self.est.f], [self.est.g_prev], [None]
         self.rot = [(0.0, 0.0, 0.0)]
+        self._res_any = False
         self.base = self.first = 0
         self.fixes.clear()
         self._fix_lo = _NEVER
@@ -238,7 +240,8 @@ class Timeline:
         n = self.newest
         self.counts["rewound_ticks"] += n - k
         base = self.base
-        if not self.span_rewinds or any(r is not None for r in self.res[k + 1 - base:]):  # corrections: tick by tick
+        if not self.span_rewinds or (self._res_any and any(r is not None for r in self.res[k + 1 - base:])):
+            # corrections among them: tick by tick
             for i in range(k + 1, n + 1):
                 self._run(i)
             return
@@ -302,6 +305,7 @@ class Timeline:
         r = self.res[j] if correct is None else correct()
         if r is not None:
             self.res[j] = r
+            self._res_any = True
             est.apply_correction(r[0], r[1])
         t = self.t[j]
         fx = self.fixes.get(i)

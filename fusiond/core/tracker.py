@@ -75,7 +75,7 @@ from fusiond.core.buffers import RecentFixes
 from fusiond.core.clock import ClockAligner
 from fusiond.core.dmplag import DmpLagEstimator
 from fusiond.core.fix_intake import Deferred, FixIntake
-from fusiond.core.poses import CASES, PoseEstimate, cases_of
+from fusiond.core.poses import CASES, PoseEstimate
 from fusiond.core.restarts import HALF_U32, U32, Restarts
 from fusiond.core.states import DEGRADED, INITIALIZING, TRACKING
 from fusiond.protocol.messages import M_ORI, M_POS
@@ -98,7 +98,10 @@ def run_ticks(trackers: list) -> list:
     """
     if not trackers:
         return []
-    if all(tr.engine.one_stage for tr in trackers):  # the filter: no cells, no orientation stage
+    for tr in trackers:
+        if not tr.engine.one_stage:
+            break
+    else:  # the filter: no cells, no orientation stage
         return [tr.finish(None) for tr in trackers]
     cells = trackers[0].cells
     need = [tr for tr in trackers if tr.engine.need_o]
@@ -409,7 +412,10 @@ class Tracker(FixIntake, Restarts):
         """Stage 3: the engine's last stage, flags, state; the pose (None for an internal tick)."""
         m = self.engine.finish(dp) | self._flag
         self.counts["ticks"] += 1
-        self._update_state(self._t_cur)
+        t, lim, last = self._t_cur, self._degraded_us, self.last_t
+        lp, lo = last["pos"], last["dmp"]
+        if self.state != TRACKING or lp is None or lo is None or t - lp > lim or t - lo > lim:
+            self._update_state(t)  # the state may change (else: tracking, and both fixes recent, as _update_state has it)
         if not self._publish:
             self._flag = m  # an internal tick owes its fixes to the next published pose
             return None
@@ -419,7 +425,7 @@ class Tracker(FixIntake, Restarts):
     def _pose(self, m: int) -> PoseEstimate:
         p, q, ypr, ps, qs = self.engine.pose()
         self.counts["poses"] += 1
-        self.cases[cases_of(m)] += 1
+        self.cases[CASES[m & 3]] += 1  # cases_of(m)
         return PoseEstimate(self.dev, self._seq_cur, self._t_cur, p, q, ypr, m, self._arr_cur, ps, qs,
                             self.merged if self.merged > 1 else None)
 
