@@ -360,27 +360,33 @@ class Fusion:
             in order per stylus, grouped by round across styluses.
         """
         queues: dict[int, list] = {}
-        n = 0
+        after_imu = False  # a message follows an IMU datagram of its stylus: the rounds below
         for item in items:
-            n += 1
-            tm = type(item[0])
+            msg = item[0]
+            tm = type(msg)
             if tm is not Imu and tm is not Pos and tm is not Dmp:
                 raise TypeError(f"Fusion.ingest_many takes Imu, Dmp or Pos messages, not {tm.__name__}")
-            queues.setdefault(item[0].dev, []).append(item)
+            q = queues.get(msg.dev)
+            if q is None:
+                queues[msg.dev] = [item]
+            else:
+                after_imu = after_imu or type(q[-1][0]) is Imu
+                q.append(item)
         out: list[PoseEstimate] = []
-        if len(queues) == n:  # one message per stylus (the usual wakeup): the one round, written out
+        if not after_imu:  # each stylus's IMU datagram, if any, is its last (the usual wakeup): one round, written out
             trackers = self._trackers
             ticking = []
-            for (msg, arrival), in queues.values():
-                tr = trackers.get(msg.dev) or self.tracker(msg.dev)
-                tm = type(msg)
-                if tm is Imu:
-                    if tr.begin(msg, arrival, out) == TICK:
-                        ticking.append(tr)
-                elif tm is Pos:
-                    tr.on_pos(msg, arrival)
-                else:
-                    tr.on_dmp(msg, arrival)
+            for q in queues.values():
+                tr = trackers.get(q[0][0].dev) or self.tracker(q[0][0].dev)
+                for msg, arrival in q:
+                    tm = type(msg)
+                    if tm is Imu:
+                        if tr.begin(msg, arrival, out) == TICK:
+                            ticking.append(tr)
+                    elif tm is Pos:
+                        tr.on_pos(msg, arrival)
+                    else:
+                        tr.on_dmp(msg, arrival)
             if ticking:
                 out.extend(run_ticks(ticking))
             return out

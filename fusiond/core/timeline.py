@@ -243,7 +243,7 @@ class Timeline:
         self.rejects = list(rej)
         del self.snap_k[s + 1:], self.snap_v[s + 1:]
         self.counts["rewinds"] += 1
-        n = self.newest
+        n = self.base + len(self.t) - 1  # newest
         self.counts["rewound_ticks"] += n - k
         base = self.base
         if not self.span_rewinds or (self._res_any and any(r is not None for r in self.res[k + 1 - base:])):
@@ -291,8 +291,8 @@ class Timeline:
         tick had none, the fix, and the tick's snapshot (replaced when it had one).
         """
         self.counts["at_newest"] += 1
-        i = self.newest
-        j = i - self.base
+        j = len(self.t) - 1
+        i = self.base + j  # newest
         t = self.t[j]
         est = self.est
         if self.snap_k[-1] == i:  # it made its step: the state is this snapshot's, which is replaced

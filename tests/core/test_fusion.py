@@ -601,24 +601,40 @@ def test_cascade_with_shipped_cells_gives_the_same_poses_batched_and_one_by_one(
     assert len(batched) == len(one_by_one) > 50 and batched == one_by_one  # every field of every pose
 
 
-def test_batches_of_one_message_per_stylus_give_the_filter_poses_of_one_by_one():
-    # the usual live wakeup (one datagram per stylus) takes ingest_many's one-round path: the same poses, bit for bit
+def _window_batches(items, window_us, one_round=True):
+    """Batches of the items arriving within ``window_us`` of the batch's first; with ``one_round`` a batch also
+    ends before a stylus's message that would follow its IMU datagram (so ingest_many takes its one-round path)."""
+    batches, batch = [], []
+    for item in items:
+        if batch and (item[1] - batch[0][1] > window_us
+                      or one_round and any(m.dev == item[0].dev and type(m) is Imu for m, _ in batch)):
+            batches.append(batch)
+            batch = []
+        batch.append(item)
+    return batches + [batch]
+
+
+@pytest.mark.parametrize("window_us, one_round", [(2_000, True), (12_000, True), (12_000, False)])
+def test_batches_give_the_filter_poses_of_one_by_one(window_us, one_round):
+    # the usual live wakeups (one IMU datagram per stylus, last, after that stylus's fixes) take ingest_many's
+    # one-round path, the others its rounds: the same poses as one by one, bit for bit
     a = synth_session(1.5, dev=0)
     b = synth_session(1.5, dev=1, seed=3, motion=Motion(c=(5.0, 5.0, 20.0)))
     items = merge(a, b)
     one = Fusion(FusionConfig(), None)
     ref = run_settled(one, items)
     fusion = Fusion(FusionConfig(), None)
-    got, batch, distinct = [], [], 0
-    for item in items + [None]:
-        if item is None or any(m.dev == item[0].dev for m, _ in batch):
-            distinct += len(batch) > 1
-            got += fusion.ingest_many(batch)
-            fusion.settle()
-            batch = []
-        if item is not None:
-            batch.append(item)
-    assert distinct > 100  # batches of two styluses' messages, not only single ones
+    got, batches = [], _window_batches(items, window_us, one_round)
+    for batch in batches:
+        got += fusion.ingest_many(batch)
+        fusion.settle()
+    shapes = {(len({m.dev for m, _ in bt}) > 1, any(type(m) is not Imu for m, _ in bt[:-1])) for bt in batches}
+    assert (True, False) in shapes or (True, True) in shapes  # two styluses in one batch
+    if window_us > 2_000:
+        assert (True, True) in shapes  # fixes before an IMU datagram in the same batch
+    after = any(type(m) is Imu and any(n.dev == m.dev for n, _ in bt[k + 1:]) for bt in batches
+                for k, (m, _) in enumerate(bt))
+    assert after == (not one_round)  # a stylus's message after its IMU datagram: more than one round
     for dev in (0, 1):
         mine = [(p.imu_seq, p.ts_us, p.p, p.q, p.m) for p in got if p.dev == dev]
         assert mine == [(p.imu_seq, p.ts_us, p.p, p.q, p.m) for p in ref if p.dev == dev]
