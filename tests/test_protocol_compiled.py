@@ -262,6 +262,48 @@ def test_a_message_class_of_another_shape_is_called_rather_than_filled():
     assert _codec.slots_filled() and type(_codec.imu(data, AM, GM, 1)) is Imu
 
 
+@needs_build
+def test_a_slot_filler_makes_the_object_its_dataclass_makes():
+    import gc
+    from dataclasses import dataclass, field
+
+    from fusiond.core.poses import PoseEstimate, new_pose
+
+    args = (1, 2, 3, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 2.0), 3, 99, 0.5, 0.1, None)
+    a, b = new_pose(*args), PoseEstimate(*args)
+    assert new_pose is not PoseEstimate and type(a) is PoseEstimate
+    assert a == b and hash(a) == hash(b) and repr(a) == repr(b) and gc.is_tracked(a) == gc.is_tracked(b)
+    assert all(getattr(a, f) is getattr(b, f) for f in PoseEstimate.__match_args__)  # the arguments themselves
+    assert new_pose(*args[:8]) == PoseEstimate(*args[:8])  # defaults left out: the class is called
+    assert new_pose(*args[:8], merged=4).merged == 4  # keywords: the class is called
+    with pytest.raises(TypeError):
+        new_pose(*args, 5)  # what the class says of a twelfth argument
+
+    @dataclass(slots=True)
+    class Post:
+        x: int
+
+        def __post_init__(self):
+            self.x += 1
+
+    @dataclass(slots=True)
+    class Hidden:
+        x: int
+        y: int = field(init=False, default=7)
+
+    @dataclass(slots=True)
+    class Keyword:
+        x: int
+        y: int = field(kw_only=True, default=2)
+
+    @dataclass
+    class NoSlots:
+        x: int
+
+    for cls in (Post, Hidden, Keyword, NoSlots, int):  # __init__ does more than store, or no slots
+        assert codec.slot_filler(cls) is cls
+
+
 # ----------------------------------------------------------------------------
 # pose encode
 

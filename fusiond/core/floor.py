@@ -14,7 +14,7 @@ Pure: times are integers given by the caller; no clock is read.
 
 from __future__ import annotations
 
-from fusiond.core.poses import PoseEstimate
+from fusiond.core.poses import PoseEstimate, new_pose
 from fusiond.protocol.messages import M_ORI, M_POS, Dmp, Imu, Pos, quat_to_ypr_deg
 
 __all__ = ["HoldFusion"]
@@ -67,7 +67,7 @@ class HoldFusion:
             s.ticks += 1
             m, s.m = s.m, 0
             n = msg.n
-            return [PoseEstimate(msg.dev, msg.seq, arrival_us, s.p, s.q, s.ypr, m, arrival_us, None, None,
+            return [new_pose(msg.dev, msg.seq, arrival_us, s.p, s.q, s.ypr, m, arrival_us, None, None,
                                  n if n and n > 1 else None)]
         if tm is Pos:
             if msg.p is not None:

@@ -12,10 +12,10 @@ import math
 from dataclasses import dataclass
 
 
-from fusiond.protocol.codec import encode_pose
+from fusiond.protocol.codec import encode_pose, slot_filler
 from fusiond.shared import wrap180, wrap180_array  # noqa: F401  (the one angle wrap, re-exported)
 
-__all__ = ["PoseEstimate", "pose_message", "ypr_to_quat", "wrap180", "wrap180_array", "CASES", "cases_of", "qmul",
+__all__ = ["PoseEstimate", "new_pose", "pose_message", "ypr_to_quat", "wrap180", "wrap180_array", "CASES", "cases_of", "qmul",
            "qexp", "qlog", "qrot_matrix"]
 
 _RAD = math.pi / 180.0
@@ -74,6 +74,9 @@ class PoseEstimate:
     p_sigma_mm: float | None = None
     q_sigma_deg: float | None = None
     merged: int | None = None
+
+
+new_pose = slot_filler(PoseEstimate)  # PoseEstimate(*fields), all eleven given: its slots filled (the tick's path)
 
 
 def ypr_to_quat(yaw: float, pitch: float, roll: float) -> tuple[float, float, float, float]:

@@ -75,7 +75,7 @@ from fusiond.core.buffers import RecentFixes
 from fusiond.core.clock import ClockAligner
 from fusiond.core.dmplag import DmpLagEstimator
 from fusiond.core.fix_intake import Deferred, FixIntake
-from fusiond.core.poses import CASES, PoseEstimate
+from fusiond.core.poses import CASES, PoseEstimate, new_pose
 from fusiond.core.restarts import HALF_U32, U32, Restarts
 from fusiond.core.states import DEGRADED, INITIALIZING, TRACKING
 from fusiond.protocol.messages import M_ORI, M_POS
@@ -426,7 +426,7 @@ class Tracker(FixIntake, Restarts):
         p, q, ypr, ps, qs = self.engine.pose()
         self.counts["poses"] += 1
         self.cases[CASES[m & 3]] += 1  # cases_of(m)
-        return PoseEstimate(self.dev, self._seq_cur, self._t_cur, p, q, ypr, m, self._arr_cur, ps, qs,
+        return new_pose(self.dev, self._seq_cur, self._t_cur, p, q, ypr, m, self._arr_cur, ps, qs,
                             self.merged if self.merged > 1 else None)
 
     def _update_state(self, t: int) -> None:

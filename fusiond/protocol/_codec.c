@@ -42,12 +42,65 @@
 
 static PyObject *imu_type = NULL; /* fusiond.protocol.messages.Imu, set by init() */
 
-/* The Imu's seven fields are slots (a dataclass with slots=True and no __post_init__): their offsets in the
- * object, found by init(); a decoded Imu is then allocated and its slots filled, the object its generated
- * __init__ (seven attribute stores, ~0.4 us) would make.  imu_slots_ok 0: the class is not of that shape,
- * and the class is called instead. */
+/* ------------------------------------------------------------------------ */
+/* slots dataclasses built by filling their slots
+ *
+ * A dataclass with slots=True whose fields are all positional __init__ arguments and that has no
+ * __post_init__: its generated __init__ only stores each argument in its slot, in order.  Allocating the
+ * object and filling the slots makes that object, without running the __init__ (one store per field,
+ * ~0.4 us for the seven of an Imu).  slot_layout() tells whether a class is of that shape. */
+
+#define FILL_MAX 16
+
+/* The slot offsets of cls's fields in __init__'s order into off; the field count, or 0 when cls is not of
+ * the shape above (a class not made by object.__new__, a field that is not a plain object slot of this class,
+ * an init=False, keyword-only or class-variable field, a __post_init__, more than FILL_MAX fields). */
+static int slot_layout(PyObject *cls, Py_ssize_t *off)
+{
+    if (!PyType_Check(cls))
+        return 0;
+    PyTypeObject *tp = (PyTypeObject *)cls;
+    if (tp->tp_new != PyBaseObject_Type.tp_new || tp->tp_alloc != PyType_GenericAlloc)
+        return 0;
+    PyObject *args = PyObject_GetAttrString(cls, "__match_args__"); /* the positional __init__ fields, in order */
+    PyObject *fields = args == NULL ? NULL : PyObject_GetAttrString(cls, "__dataclass_fields__");
+    int n = 0;
+    if (fields != NULL && PyTuple_Check(args) && PyDict_Check(fields) && PyTuple_GET_SIZE(args) <= FILL_MAX
+        && PyDict_GET_SIZE(fields) == PyTuple_GET_SIZE(args) && !PyObject_HasAttrString(cls, "__post_init__")) {
+        n = (int)PyTuple_GET_SIZE(args);
+        for (int i = 0; i < n; i++) {
+            PyObject *name = PyTuple_GET_ITEM(args, i);
+            PyObject *d = PyUnicode_Check(name) ? PyDict_GetItemWithError(tp->tp_dict, name) : NULL; /* borrowed */
+            if (d == NULL || !Py_IS_TYPE(d, &PyMemberDescr_Type)
+                || ((PyMemberDescrObject *)d)->d_member->type != T_OBJECT_EX
+                || (((PyMemberDescrObject *)d)->d_member->flags & READONLY)) {
+                n = 0;
+                break;
+            }
+            off[i] = ((PyMemberDescrObject *)d)->d_member->offset;
+        }
+    }
+    Py_XDECREF(args);
+    Py_XDECREF(fields);
+    PyErr_Clear();
+    return n;
+}
+
+/* A new instance of tp (a class slot_layout() accepted, n fields at off) holding vals (borrowed), or NULL */
+static PyObject *fill(PyTypeObject *tp, const Py_ssize_t *off, int n, PyObject *const *vals)
+{
+    PyObject *o = tp->tp_alloc(tp, 0); /* object.__new__(cls): every slot NULL */
+    if (o == NULL)
+        return NULL;
+    for (int i = 0; i < n; i++) /* then __init__'s self.<field> = <argument>, in order */
+        *(PyObject **)((char *)o + off[i]) = Py_NewRef(vals[i]);
+    return o;
+}
+
+/* The Imu's fields as the decoder builds them; imu_slots_ok 0: the class is not of the shape above with these
+ * fields, and it is called instead. */
 static const char *const imu_fields[7] = {"dev", "seq", "ts", "a", "g", "tx", "n"};
-static Py_ssize_t imu_offset[7];
+static Py_ssize_t imu_offset[FILL_MAX];
 static int imu_slots_ok = 0;
 
 /* ------------------------------------------------------------------------ */
@@ -315,14 +368,7 @@ static PyObject *imu(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         out = PyObject_Vectorcall(imu_type, o, 7, NULL); /* Imu(dev, seq, ts, a, g, tx, n) */
         goto done;
     }
-    PyTypeObject *tp = (PyTypeObject *)imu_type;
-    out = tp->tp_alloc(tp, 0); /* object.__new__(Imu): every slot NULL */
-    if (out == NULL)
-        goto done;
-    for (int i = 0; i < 7; i++) { /* then Imu.__init__'s self.<field> = <argument>, in order */
-        *(PyObject **)((char *)out + imu_offset[i]) = o[i];
-        o[i] = NULL; /* the reference moves into the slot */
-    }
+    out = fill((PyTypeObject *)imu_type, imu_offset, 7, o);
 done:
     for (int i = 0; i < 7; i++)
         Py_XDECREF(o[i]);
@@ -539,23 +585,11 @@ static PyObject *init(PyObject *self, PyObject *cls)
         return NULL;
     }
     Py_XSETREF(imu_type, Py_NewRef(cls));
-    imu_slots_ok = 0;
-    /* its fields as plain object slots, in __init__'s order, and nothing else run by __init__ */
-    PyTypeObject *tp = (PyTypeObject *)cls;
-    PyObject *fields = PyObject_GetAttrString(cls, "__match_args__"); /* a dataclass's fields, in order */
-    int ok = fields != NULL && PyTuple_Check(fields) && PyTuple_GET_SIZE(fields) == 7
-             && tp->tp_new == PyBaseObject_Type.tp_new && tp->tp_alloc == PyType_GenericAlloc;
-    for (int i = 0; ok && i < 7; i++) {
-        PyObject *d = PyDict_GetItemString(tp->tp_dict, imu_fields[i]); /* borrowed */
-        ok = PyUnicode_CompareWithASCIIString(PyTuple_GET_ITEM(fields, i), imu_fields[i]) == 0 && d != NULL
-             && Py_IS_TYPE(d, &PyMemberDescr_Type) && ((PyMemberDescrObject *)d)->d_member->type == T_OBJECT_EX
-             && !(((PyMemberDescrObject *)d)->d_member->flags & READONLY);
-        if (ok)
-            imu_offset[i] = ((PyMemberDescrObject *)d)->d_member->offset;
-    }
-    Py_XDECREF(fields);
-    if (ok && (!PyObject_HasAttrString(cls, "__dataclass_fields__") || PyObject_HasAttrString(cls, "__post_init__")))
-        ok = 0;
+    int ok = slot_layout(cls, imu_offset) == 7;
+    PyObject *args = ok ? PyObject_GetAttrString(cls, "__match_args__") : NULL;
+    for (int i = 0; ok && i < 7; i++) /* the decoder's order */
+        ok = args != NULL && PyUnicode_CompareWithASCIIString(PyTuple_GET_ITEM(args, i), imu_fields[i]) == 0;
+    Py_XDECREF(args);
     PyErr_Clear();
     imu_slots_ok = ok;
     Py_RETURN_NONE;
@@ -569,6 +603,64 @@ static PyObject *slots_filled(PyObject *self, PyObject *unused)
     return PyBool_FromLong(imu_slots_ok);
 }
 
+/* A Filler: called with a class's fields positionally, it builds the instance by filling its slots; called
+ * any other way (keywords, defaults left out), it calls the class. */
+typedef struct {
+    PyObject_HEAD
+    PyObject *cls;
+    int n;
+    Py_ssize_t off[FILL_MAX];
+    vectorcallfunc vectorcall;
+} Filler;
+
+static PyObject *filler_vectorcall(PyObject *self, PyObject *const *args, size_t nargsf, PyObject *kwnames)
+{
+    Filler *f = (Filler *)self;
+    if (kwnames != NULL || PyVectorcall_NARGS(nargsf) != f->n)
+        return PyObject_Vectorcall(f->cls, args, nargsf, kwnames);
+    return fill((PyTypeObject *)f->cls, f->off, f->n, args);
+}
+
+static void filler_dealloc(PyObject *self)
+{
+    Py_XDECREF(((Filler *)self)->cls);
+    Py_TYPE(self)->tp_free(self);
+}
+
+static PyObject *filler_repr(PyObject *self)
+{
+    return PyUnicode_FromFormat("<slot filler of %R>", ((Filler *)self)->cls);
+}
+
+static PyTypeObject FillerType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "fusiond.protocol._codec.Filler",
+    .tp_basicsize = sizeof(Filler),
+    .tp_dealloc = filler_dealloc,
+    .tp_vectorcall_offset = offsetof(Filler, vectorcall),
+    .tp_call = PyVectorcall_Call,
+    .tp_repr = filler_repr,
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_HAVE_VECTORCALL,
+    .tp_doc = "cls(*fields) by filling its slots (fusiond.protocol._codec.filler).",
+};
+
+/* filler(cls) -> a Filler of cls, or cls itself when it is not a slots dataclass of the shape slot_layout takes */
+static PyObject *filler(PyObject *self, PyObject *cls)
+{
+    (void)self;
+    Py_ssize_t off[FILL_MAX];
+    int n = slot_layout(cls, off);
+    if (n == 0)
+        return Py_NewRef(cls);
+    Filler *f = PyObject_New(Filler, &FillerType);
+    if (f == NULL)
+        return NULL;
+    f->cls = Py_NewRef(cls);
+    f->n = n;
+    memcpy(f->off, off, sizeof off);
+    f->vectorcall = filler_vectorcall;
+    return (PyObject *)f;
+}
+
 static PyMethodDef methods[] = {
     {"imu", (PyCFunction)(void (*)(void))imu, METH_FASTCALL,
      "imu(data, accel_max, gyro_max, version) -> Imu or None: a plain well-formed imu datagram decoded, "
@@ -577,6 +669,9 @@ static PyMethodDef methods[] = {
      "pose(version, dev, seq, ts, imu_seq, p, q, ypr, m, lat, ps, qs, ov) -> bytes or None: the pose datagram "
      "msgpack packs from codec._pose_map, None when an argument is not what this path takes."},
     {"init", init, METH_O, "init(Imu): the message class imu() builds."},
+    {"filler", filler, METH_O,
+     "filler(cls): a callable building cls(*fields) by filling its slots (a slots dataclass whose fields are "
+     "all positional and with no __post_init__), or cls itself for any other class."},
     {"slots_filled", slots_filled, METH_NOARGS,
      "slots_filled() -> bool: imu() fills the Imu's slots rather than calling the class (init found it a "
      "slots dataclass of the seven fields)."},
@@ -587,4 +682,9 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_codec",
                                     "The codec's per-tick cases compiled (fusiond/protocol/_codec.c).", -1, methods,
                                     NULL, NULL, NULL, NULL};
 
-PyMODINIT_FUNC PyInit__codec(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__codec(void)
+{
+    if (PyType_Ready(&FillerType) < 0)
+        return NULL;
+    return PyModule_Create(&module);
+}

@@ -52,6 +52,17 @@ def compiled() -> bool:
     return _fast_imu is not None
 
 
+def slot_filler(cls):
+    """A callable for ``cls(*fields)`` (every field given, positionally) that fills the slots of a slots dataclass.
+
+    With the compiled codec: for a dataclass with ``slots=True``, all of whose fields are positional ``__init__``
+    arguments and that has no ``__post_init__``, the object its generated ``__init__`` makes, without running
+    it (~0.5 us for a pose's eleven fields); called any other way, or for a class of another shape, it calls
+    ``cls``.  Without the compiled codec: ``cls`` itself.
+    """
+    return cls if _fast_imu is None else _codec.filler(cls)
+
+
 # ----------------------------------------------------------------------------
 # encode
 
