@@ -300,7 +300,18 @@ def test_a_slot_filler_makes_the_object_its_dataclass_makes():
     class NoSlots:
         x: int
 
-    for cls in (Post, Hidden, Keyword, NoSlots, int):  # __init__ does more than store, or no slots
+    @dataclass(slots=True)
+    class Written:
+        x: int
+
+        def __init__(self, x):  # written in the class: dataclass keeps it
+            self.x = 2 * x
+
+    @dataclass(slots=True, init=False)
+    class NoInit:
+        x: int
+
+    for cls in (Post, Hidden, Keyword, NoSlots, Written, NoInit, int):  # __init__ does more than store, or no slots
         assert codec.slot_filler(cls) is cls
 
 

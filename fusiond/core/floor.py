@@ -68,7 +68,7 @@ class HoldFusion:
             m, s.m = s.m, 0
             n = msg.n
             return [new_pose(msg.dev, msg.seq, arrival_us, s.p, s.q, s.ypr, m, arrival_us, None, None,
-                                 n if n and n > 1 else None)]
+                             n if n and n > 1 else None)]
         if tm is Pos:
             if msg.p is not None:
                 s.p = msg.p

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 from fusiond.protocol.codec import encode_pose, slot_filler
 from fusiond.shared import wrap180, wrap180_array  # noqa: F401  (the one angle wrap, re-exported)
 
-__all__ = ["PoseEstimate", "new_pose", "pose_message", "ypr_to_quat", "wrap180", "wrap180_array", "CASES", "cases_of", "qmul",
-           "qexp", "qlog", "qrot_matrix"]
+__all__ = ["PoseEstimate", "new_pose", "pose_message", "ypr_to_quat", "wrap180", "wrap180_array", "CASES", "cases_of",
+           "qmul", "qexp", "qlog", "qrot_matrix"]
 
 _RAD = math.pi / 180.0
 

@@ -415,7 +415,7 @@ class Tracker(FixIntake, Restarts):
         t, lim, last = self._t_cur, self._degraded_us, self.last_t
         lp, lo = last["pos"], last["dmp"]
         if self.state != TRACKING or lp is None or lo is None or t - lp > lim or t - lo > lim:
-            self._update_state(t)  # the state may change (else: tracking, and both fixes recent, as _update_state has it)
+            self._update_state(t)  # the state may change (else: tracking with both fixes recent: nothing to do)
         if not self._publish:
             self._flag = m  # an internal tick owes its fixes to the next published pose
             return None
@@ -427,7 +427,7 @@ class Tracker(FixIntake, Restarts):
         self.counts["poses"] += 1
         self.cases[CASES[m & 3]] += 1  # cases_of(m)
         return new_pose(self.dev, self._seq_cur, self._t_cur, p, q, ypr, m, self._arr_cur, ps, qs,
-                            self.merged if self.merged > 1 else None)
+                        self.merged if self.merged > 1 else None)
 
     def _update_state(self, t: int) -> None:
         lim = self._degraded_us
