@@ -415,7 +415,13 @@ class Timeline:
                 if fx is not None:
                     for _, kind, seq, _v in fx:
                         state.pop((kind, seq), None)
-            self._fix_lo = min(fixes) if fixes else _NEVER
+            # the smallest tick left with fixes: the first at or after `first` (every filed tick is in the
+            # history), looked for tick by tick; min(fixes) went over every filed tick (~300 at 200 Hz, where
+            # the history is sized for 1 kHz) every other tick: 5.8 % of the daemon's CPU there (perf, session 15)
+            k, newest = first, self.base + len(self.t) - 1
+            while fixes and k <= newest and k not in fixes:
+                k += 1
+            self._fix_lo = _NEVER if not fixes else k if k <= newest else min(fixes)  # (min: a guard, never reached)
         drop = first - self.base
         if drop >= _TRIM_CHUNK:
             del self.t[:drop], self.dt[:drop], self.f[:drop], self.g[:drop], self.res[:drop], self.rot[:drop]
