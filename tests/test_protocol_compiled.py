@@ -251,12 +251,26 @@ def test_a_message_class_of_another_shape_is_called_rather_than_filled():
         def __post_init__(self):
             self.n = "checked"
 
+    @dataclass(slots=True)
+    class Reordered:  # the decoder's seven fields, another order: positional arguments go to other fields
+        seq: int
+        dev: int
+        ts: int
+        a: tuple
+        g: tuple
+        tx: object = None
+        n: object = None
+
     data = encode(Imu(1, 2, 3, (0.0, 0.0, 9.5), (0.0, 0.0, 0.0)))
     try:
         _codec.init(Checked)
         assert not _codec.slots_filled()
         got = _codec.imu(data, AM, GM, 1)
         assert type(got) is Checked and got.n == "checked"
+        _codec.init(Reordered)
+        assert not _codec.slots_filled()
+        got = _codec.imu(data, AM, GM, 1)
+        assert type(got) is Reordered and (got.seq, got.dev) == (1, 2)  # called: Reordered(dev, seq, ...) as before
     finally:
         _codec.init(Imu)
     assert _codec.slots_filled() and type(_codec.imu(data, AM, GM, 1)) is Imu
