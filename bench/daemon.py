@@ -91,6 +91,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import multiprocessing as mp
 import os
@@ -129,7 +130,7 @@ SLICE_S = 1e-4  # the sender's time slice: datagrams due within it go out togeth
 RT_SPIN_MAX_S = 0.001  # a sender spinning less than this runs at SCHED_FIFO 20 (it sleeps most of the time)
 SPIN_S = 0.0005  # the sender spins this long before a datagram is due (it sleeps until then), s
 PROFILE_DIR: str | None = None  # --profile: each daemon runs under bench/sampler.py, its profile written here
-_profiled = [0]  # daemons profiled so far (the files' numbers)
+_profiled = itertools.count(1)  # the profile files' numbers, one per daemon run
 
 
 def cpu_model() -> str:
@@ -376,8 +377,7 @@ def run_once(core: str, session, styluses: int, config: str | None, slow_tick_us
         fh.write(extra + (f"\n[core]\nslow_tick_us = {int(slow_tick_us)}\n" if slow_tick_us else ""))
     launch = [sys.executable, "-m", "fusiond"]
     if PROFILE_DIR:  # the same daemon under the sampling profiler (bench/sampler.py): its CPU is not comparable
-        _profiled[0] += 1
-        out = os.path.join(PROFILE_DIR, f"{_profiled[0]:02d}-{'floor' if core == 'hold' else core}.txt")
+        out = os.path.join(PROFILE_DIR, f"{next(_profiled):02d}-{'floor' if core == 'hold' else core}.txt")
         launch = [sys.executable, str(ROOT / "bench" / "sampler.py"), out, "fusiond"]
     cmd = _sched_prefix(sched) + launch + ["run", "--ingest", f"127.0.0.1:{ingest}",
                                   "--publish", f"127.0.0.1:{publish}", "--status-socket", sock_path,

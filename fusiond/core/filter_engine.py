@@ -184,10 +184,12 @@ class FilterEngine:
             p, q = est.ahead(self._ahead_s)
             y, pi, r = quat_to_ypr_deg(q)
             ypr = (wrap180(y), pi, r)
-        ps, qs = self._sig if 0 <= self.tl.t_cov - self._cov_t < self._sig_every_us else self._sigma()  # cached
+        if not 0 <= self.tl.t_cov - self._cov_t < self._sig_every_us:  # due (see _sigma): else the cached one
+            self._sigma()
+        ps, qs = self._sig
         if self._blend_after_us:
             ts = self.host.pos_fixes.t
-            if ts and ps is not None and self._t - ts[-1] >= self._blend_after_us:  # _blend_hold's own tests
+            if ts and ps is not None and self._t - ts[-1] >= self._blend_after_us:  # an occlusion: _blend_hold
                 p, ps = self._blend_hold(p, ps)
         return ((float(p[0]), float(p[1]), float(p[2])), q, ypr, ps, qs)
 
@@ -205,17 +207,14 @@ class FilterEngine:
         so a converged filter (small ``s_f``) keeps its track through an occlusion while one whose
         calibration is still settling, and whose honest sigma grows faster than a hand moves,
         stays near the fix (a 2 s occlusion 4 s into a session: 70 mm of drift against 1.7 mm of
-        motion).  Only once the fix is ``hold_blend_after_s`` old: in vision the filter alone.
-        The estimator's state is not changed; the next fix corrects it as before.
+        motion).  Only once the fix is ``hold_blend_after_s`` old (:meth:`pose` calls it then, with a
+        sigma and a fix at hand): in vision the filter alone.  The estimator's state is not changed; the
+        next fix corrects it as before.
         """
         fx = self.host.pos_fixes
         ts = fx.t
-        if not ts or ps is None:
-            return p, ps
         t_z = ts[-1]
         gap = self._t - t_z
-        if gap < self._blend_after_us:
-            return p, ps
         z = fx.v[-1]
         i = bisect.bisect_left(ts, t_z - 500_000)
         v = self._blend_speed
@@ -242,13 +241,11 @@ class FilterEngine:
         ``P`` from the last covariance step and ``d`` the look-ahead; the orientation's from the
         attitude block, the gyro's angle random walk over ``d`` and the DMP's unobserved heading
         drift since the track began (``NoiseModel.dmp_heading_drift_dpm``).
-        Computed at most once per ``cov_step_s`` of covariance steps and reused in between
-        (a DMP fix makes a step at its tick; the sigma changes slowly): a pose's sigma is at
-        most about ``2 cov_step_s`` staler than its covariance.
+        Kept in ``_sig`` and computed at most once per ``cov_step_s`` of covariance steps (:meth:`pose`
+        reuses it in between: a DMP fix makes a step at its tick; the sigma changes slowly): a pose's
+        sigma is at most about ``2 cov_step_s`` staler than its covariance.
         """
         tl = self.tl
-        if 0 <= tl.t_cov - self._cov_t < self._sig_every_us:
-            return self._sig
         est = self.est
         d = self._ahead_s
         ekf = _estimator._ekf  # the compiled kernel, or None (read here: a test may switch it off)

@@ -323,10 +323,7 @@ class Fusion:
         out: list[PoseEstimate] = []
         if tm is Imu:
             if tr.begin(msg, arrival_us, out) == TICK:
-                if tr.engine.one_stage:  # run_ticks([tr]) of the filter: its finish, the pose
-                    out.append(tr.finish(None))
-                else:
-                    out.extend(run_ticks([tr]))
+                out.extend(run_ticks([tr]))
         elif tm is Pos:
             tr.on_pos(msg, arrival_us)
         else:

@@ -167,13 +167,7 @@ class Timeline:
         if fx is not None:
             fx.sort(key=_order)
         if correct is None and self.span_rewinds:  # no correction: one call, as a rewind's spans
-            if fx is None:  # _span(i, i + 1, False), written out (once a tick)
-                j = len(self.t) - 1
-                self.t_cov = self.est.run_span(self.dt, self.f, self.g, self.rot, self.t, j, j + 1, self.t_cov,
-                                               self.cov_step_us, (self.rejects[0], self.rejects[1]), self.base,
-                                               self.snap_k, self.snap_v, False)
-            else:
-                self._span(i, i + 1, True)
+            self._span(i, i + 1, fx is not None)
         else:
             self._run(i, correct)
         if len(self.t) - (self.first - self.base) > self.capacity:

@@ -412,10 +412,7 @@ class Tracker(FixIntake, Restarts):
         """Stage 3: the engine's last stage, flags, state; the pose (None for an internal tick)."""
         m = self.engine.finish(dp) | self._flag
         self.counts["ticks"] += 1
-        t, lim, last = self._t_cur, self._degraded_us, self.last_t
-        lp, lo = last["pos"], last["dmp"]
-        if self.state != TRACKING or lp is None or lo is None or t - lp > lim or t - lo > lim:
-            self._update_state(t)  # the state may change (else: tracking with both fixes recent: nothing to do)
+        self._update_state(self._t_cur)
         if not self._publish:
             self._flag = m  # an internal tick owes its fixes to the next published pose
             return None
