@@ -529,6 +529,9 @@ static void step(double *m, const double *gp, const double *g, const double *f, 
 /* q, p, v: what a step changes in m */
 static const int step_changed[] = {0, 1, 2, 3, M_P, M_P + 1, M_P + 2, M_V, M_V + 1, M_V + 2};
 #define N_STEP_CHANGED ((int)(sizeof step_changed / sizeof step_changed[0]))
+/* every index of m */
+static const int m_all[NM] = {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19,
+                              20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38};
 
 /* The 10-tuple of a step's derived terms (out as step writes it) */
 static PyObject *step_result(const double *out)
@@ -573,6 +576,102 @@ static PyObject *strapdown(PyObject *self, PyObject *const *args, Py_ssize_t nar
     if (write_back(mlist, m, step_changed, N_STEP_CHANGED) < 0)
         return NULL;
     return step_result(out);
+}
+
+/* A snapshot's buffer: the mean state (m, then R, w, u, fc, fb, a_prev, g_prev, w_end, alpha) and P */
+#define SNAP_MEAN (NM + 9 + 8 * 3)
+#define SNAP_BYTES ((Py_ssize_t)(SNAP_MEAN + N * N) * (Py_ssize_t)sizeof(double))
+static const int snap_sizes[9] = {9, 3, 3, 3, 3, 3, 3, 3, 3}; /* R, w, u, fc, fb, a_prev, g_prev, w_end, alpha */
+
+/* (buffer, f, Rpos): Estimator.snapshot's value from the mean m, the nine parts (snap_sizes) and P */
+static PyObject *snapshot_of(const double *m, const double *const *parts, const double *P, PyObject *f,
+                             PyObject *Rpos)
+{
+    PyObject *buf = PyBytes_FromStringAndSize(NULL, SNAP_BYTES);
+    if (buf == NULL)
+        return NULL;
+    double *d = (double *)PyBytes_AS_STRING(buf);
+    memcpy(d, m, NM * sizeof(double));
+    d += NM;
+    for (int i = 0; i < 9; i++) {
+        memcpy(d, parts[i], snap_sizes[i] * sizeof(double));
+        d += snap_sizes[i];
+    }
+    memcpy(d, P, N * N * sizeof(double));
+    return Py_BuildValue("(NOO)", buf, f, Rpos);
+}
+
+/*
+ * snapshot(m, R, w, u, fc, fb, a_prev, g_prev, w_end, alpha, P, f, Rpos) -> (buffer, f, Rpos)
+ *
+ * Estimator.snapshot: the state a rewind returns to, its floats in one bytes object.
+ */
+static PyObject *snapshot(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 13) {
+        PyErr_SetString(PyExc_TypeError, "snapshot(m, R, w, u, fc, fb, a_prev, g_prev, w_end, alpha, P, f, Rpos)");
+        return NULL;
+    }
+    static const char *const names[9] = {"R", "w", "u", "fc", "fb", "a_prev", "g_prev", "w_end", "alpha"};
+    double m[NM], vals[9 + 8 * 3];
+    const double *parts[9];
+    if (get_floats(args[0], m, NM, "m") < 0)
+        return NULL;
+    double *v = vals;
+    for (int i = 0; i < 9; i++) {
+        if (get_floats(args[1 + i], v, snap_sizes[i], names[i]) < 0)
+            return NULL;
+        parts[i] = v;
+        v += snap_sizes[i];
+    }
+    Py_buffer vp;
+    const double *P = get_doubles(args[10], &vp, N * N, 0, "P");
+    if (P == NULL)
+        return NULL;
+    PyObject *snap = snapshot_of(m, parts, P, args[11], args[12]);
+    PyBuffer_Release(&vp);
+    return snap;
+}
+
+/*
+ * restore(buffer, m, P) -> (R, w, u, fc, fb, a_prev, g_prev, w_end, alpha)
+ *
+ * Estimator.restore: a snapshot's buffer back into the mean m (a list, in place) and P (in place); the
+ * nine parts as tuples.
+ */
+static PyObject *restore(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "restore(buffer, m, P)");
+        return NULL;
+    }
+    PyObject *buf = args[0], *mlist = args[1];
+    if (!PyBytes_CheckExact(buf) || PyBytes_GET_SIZE(buf) != SNAP_BYTES) {
+        PyErr_Format(PyExc_TypeError, "buffer: the bytes of a snapshot (%zd)", SNAP_BYTES);
+        return NULL;
+    }
+    if (!PyList_CheckExact(mlist) || PyList_GET_SIZE(mlist) != NM) {
+        PyErr_SetString(PyExc_TypeError, "m: a list of 39 floats");
+        return NULL;
+    }
+    Py_buffer vp;
+    double *P = get_doubles(args[2], &vp, N * N, 1, "P");
+    if (P == NULL)
+        return NULL;
+    const double *d = (const double *)PyBytes_AS_STRING(buf);
+    memcpy(P, d + SNAP_MEAN, N * N * sizeof(double));
+    PyBuffer_Release(&vp);
+    if (write_back(mlist, d, m_all, NM) < 0)
+        return NULL;
+    const double *parts[9];
+    d += NM;
+    for (int i = 0; i < 9; i++) {
+        parts[i] = d;
+        d += snap_sizes[i];
+    }
+    return tuple_of_parts(parts, snap_sizes, 9);
 }
 
 /*
@@ -659,44 +758,13 @@ static PyObject *run_span(PyObject *self, PyObject *const *args, Py_ssize_t narg
         t_cov = t;
         if (fixed)
             break;
-        /* (m, P.tobytes(), R, w, u, fc, fb, a_prev, g_prev, f, Rpos, w_end, alpha), as Estimator.snapshot */
-        PyObject *snap = PyTuple_New(13);
+        /* (buffer, f, Rpos), as Estimator.snapshot: the buffer holds m, R, w, u, fc, fb, a_prev, g_prev, w_end,
+         * alpha, then P, as float64 (one object for ~50: they are made ~250 times a second and freed as the
+         * history moves on, cold) */
+        const double *const parts[9] = {out, out + 12, out + 9, out + 24, out + 21, out + 27, g, out + 15, out + 18};
+        PyObject *snap = snapshot_of(m, parts, P, fobj, Rpos);
         if (snap == NULL)
             goto done;
-        PyObject *mc = PyList_New(NM);
-        if (mc == NULL) {
-            Py_DECREF(snap);
-            goto done;
-        }
-        PyTuple_SET_ITEM(snap, 0, mc);
-        for (int i = 0; i < NM; i++) {
-            PyObject *x = PyFloat_FromDouble(m[i]);
-            if (x == NULL) {
-                Py_DECREF(snap);
-                goto done;
-            }
-            PyList_SET_ITEM(mc, i, x);
-        }
-        static const int slot[9] = {2, 3, 4, 5, 6, 7, 8, 11, 12}, sizes[9] = {9, 3, 3, 3, 3, 3, 3, 3, 3};
-        const double *const parts[9] = {out, out + 12, out + 9, out + 24, out + 21, out + 27, g, out + 15, out + 18};
-        PyObject *Pc = PyBytes_FromStringAndSize((const char *)P, N * N * (Py_ssize_t)sizeof(double)); /* P.tobytes() */
-        if (Pc == NULL) {
-            Py_DECREF(snap);
-            goto done;
-        }
-        PyTuple_SET_ITEM(snap, 1, Pc);
-        for (int i = 0; i < 9; i++) {
-            PyObject *x = tuple_of(parts[i], sizes[i]);
-            if (x == NULL) {
-                Py_DECREF(snap); /* its slots not yet set are NULL, which tuple deallocation skips */
-                goto done;
-            }
-            PyTuple_SET_ITEM(snap, slot[i], x);
-        }
-        Py_INCREF(fobj);
-        PyTuple_SET_ITEM(snap, 9, fobj);
-        Py_INCREF(Rpos);
-        PyTuple_SET_ITEM(snap, 10, Rpos);
         PyObject *entry = Py_BuildValue("(NLO)", snap, t, rej);
         PyObject *kk = entry == NULL ? NULL : PyLong_FromSsize_t(base + j);
         if (kk == NULL || PyList_Append(snap_k, kk) < 0 || PyList_Append(snap_v, entry) < 0) {
@@ -793,9 +861,7 @@ static PyObject *inject(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     rotate_by(m, dx[0], dx[1], dx[2]); /* q <- q Exp(dtheta) */
     for (int k = 3; k < N; k++)
         m[k + 1] += dx[k];
-    static const int all[NM] = {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19,
-                                20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38};
-    if (write_back(mlist, m, all, NM) < 0)
+    if (write_back(mlist, m, m_all, NM) < 0)
         return NULL;
     double R[9], fb[3], fc[3], a[3];
     qrot(m, R);
@@ -1176,6 +1242,12 @@ static PyMethodDef methods[] = {
      "run_span(m, g_prev, w_end, a_prev, dts, fs, gs, rots, ts, j0, j1, t_cov, step_us, P, q1, q2, q3, Rpos, rej, "
      "base, snap_k, snap_v, fix_last): ticks without fixes (fix_last: but the last): mean steps, the covariance "
      "steps due, their snapshots."},
+    {"snapshot", (PyCFunction)(void (*)(void))snapshot, METH_FASTCALL,
+     "snapshot(m, R, w, u, fc, fb, a_prev, g_prev, w_end, alpha, P, f, Rpos): (buffer, f, Rpos), the state's floats "
+     "in one bytes object (Estimator.snapshot)."},
+    {"restore", (PyCFunction)(void (*)(void))restore, METH_FASTCALL,
+     "restore(buffer, m, P): a snapshot's buffer back into m and P (in place); (R, w, u, fc, fb, a_prev, g_prev, "
+     "w_end, alpha)."},
     {"inject", (PyCFunction)(void (*)(void))inject, METH_FASTCALL,
      "inject(m, dx, f): add the error estimate to the mean (m in place); (R, fb, fc, a) at the new state."},
     {"dmp_update", (PyCFunction)(void (*)(void))dmp_update, METH_FASTCALL,

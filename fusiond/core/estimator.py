@@ -91,6 +91,7 @@ from __future__ import annotations
 
 import math
 import os
+from array import array
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -147,6 +148,8 @@ def _inv3(S: np.ndarray) -> np.ndarray:
 # dtheta, so mean index = error index + 1 past the attitude
 _Q, _P, _V, _PSI, _LR, _DTS, _BG, _BA, _EG, _EA = 0, 4, 7, 10, 11, 14, 15, 18, 21, 30
 _NM = 39
+_SNAP_PARTS = (9, 3, 3, 3, 3, 3, 3, 3, 3)  # a snapshot's R, w, u, fc, fb, a_prev, g_prev, w_end, alpha
+_SNAP_MEAN = _NM + sum(_SNAP_PARTS)  # float64 values before P in a snapshot's buffer
 M_LEVER = slice(_LR, _LR + 3)  # the lever arm's place in :attr:`Estimator.m`
 M_DTS = _DTS  # the stereo time offset's
 _CAL_ERR = slice(9, N_ERR)  # the calibration's error rows: kept across re-initialisations
@@ -314,22 +317,41 @@ class Estimator:
             P[k, k] = var
 
     def snapshot(self) -> tuple:
-        """Everything a rewind must restore (a copy; ``P`` as the bytes of its float64 values, row-major).
+        """Everything a rewind must restore, a copy: ``(buffer, f, Rpos)``.
 
-        Bytes, not an array copy: a snapshot is taken at every covariance step and fix (~500 a
-        second at 200 Hz with the rewinds); ``ndarray.copy`` went through numpy's generic copy
-        (~10k instructions a time), and bytes made the core's pass 1.1 % cheaper in instructions
-        (callgrind over ``bench/core_pacing.py --passes 1``).
+        ``buffer``: the float64 values of ``m``, ``R``, ``w``, ``u``, ``fc``, ``fb``, ``a_prev``,
+        ``g_prev``, ``w_end``, ``alpha`` and then ``P`` (row-major), in one bytes object; ``f`` and
+        ``Rpos`` by reference (they are replaced, never changed in place).  One object rather than
+        ~50 (a list of floats, nine tuples, ``P``'s bytes): ~250 snapshots are taken a second at
+        200 Hz and freed cold as the history moves on; an ``ndarray.copy`` of ``P`` went through
+        numpy's generic copy (~10k instructions a time).  Compiled when built (``_ekf.snapshot``,
+        and ``_ekf.run_span`` for the snapshots of its covariance steps), the same bytes.
         """
-        return (self.m.copy(), self.P.tobytes(), self.R, self.w, self.u, self.fc, self.fb, self.a_prev, self.g_prev,
-                self.f, self.Rpos, self.w_end, self.alpha)
+        if _ekf is not None:
+            return _ekf.snapshot(self.m, self.R, self.w, self.u, self.fc, self.fb, self.a_prev, self.g_prev,
+                                 self.w_end, self.alpha, self.P, self.f, self.Rpos)
+        mean = array("d", self.m)
+        for part in (self.R, self.w, self.u, self.fc, self.fb, self.a_prev, self.g_prev, self.w_end, self.alpha):
+            mean.extend(part)
+        return (mean.tobytes() + self.P.tobytes(), self.f, self.Rpos)
 
     def restore(self, snap: tuple) -> None:
         """Return to a :meth:`snapshot` (its values are copied, so the snapshot stays valid)."""
-        (m, P, self.R, self.w, self.u, self.fc, self.fb, self.a_prev, self.g_prev, self.f, self.Rpos, self.w_end,
-         self.alpha) = snap
-        self.m[:] = m
-        memoryview(self.P).cast("B")[:] = P  # P is C-contiguous float64: the bytes back in place
+        buf, self.f, self.Rpos = snap
+        if _ekf is not None:
+            (self.R, self.w, self.u, self.fc, self.fb, self.a_prev, self.g_prev, self.w_end,
+             self.alpha) = _ekf.restore(buf, self.m, self.P)
+            return
+        v = memoryview(buf)
+        d = v[:_SNAP_MEAN * 8].cast("d").tolist()
+        self.m[:] = d[:_NM]
+        parts = []
+        i = _NM
+        for n in _SNAP_PARTS:
+            parts.append(tuple(d[i:i + n]))
+            i += n
+        self.R, self.w, self.u, self.fc, self.fb, self.a_prev, self.g_prev, self.w_end, self.alpha = parts
+        memoryview(self.P).cast("B")[:] = v[_SNAP_MEAN * 8:]  # P is C-contiguous float64: the bytes back in place
 
     # ------------------------------------------------------------------
     # strapdown (mean, per tick)

@@ -56,6 +56,34 @@ def _twin(est: E.Estimator) -> E.Estimator:
     return e2
 
 
+_SNAP_NAMES = ("R", "w", "u", "fc", "fb", "a_prev", "g_prev", "w_end", "alpha", "f")
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_compiled_snapshot_and_restore_give_the_reference_bytes_and_state(seed, monkeypatch):
+    a = _state(seed)
+    snap = a.snapshot()
+    monkeypatch.setattr(E, "_ekf", None)
+    ref = a.snapshot()  # the reference: array and bytes
+    assert snap[0] == ref[0] and snap[1] is ref[1] is a.f and snap[2] is ref[2] is a.Rpos
+    m, P, parts = list(a.m), a.P.copy(), [getattr(a, k) for k in _SNAP_NAMES]
+    for compiled in (False, True):
+        if compiled:
+            monkeypatch.undo()
+        b = _state(seed + 10)  # another state, then returned to a's
+        b.restore(snap)
+        assert b.m == m and all(type(x) is float for x in b.m)
+        assert b.P.tobytes() == P.tobytes() and b.Rpos is a.Rpos
+        assert [getattr(b, k) for k in _SNAP_NAMES] == parts
+        assert all(type(getattr(b, k)) is tuple for k in _SNAP_NAMES[:-1])
+        assert b.snapshot()[0] == snap[0]  # and a snapshot of the restored state is the same buffer
+        b.propagate_cov(0.01)
+        b.restore(snap)  # the snapshot is a copy: still a's state after b moved on
+        assert b.P.tobytes() == P.tobytes()
+    with pytest.raises(TypeError, match="snapshot"):
+        b.restore((snap[0][:-8], a.f, a.Rpos))
+
+
 @pytest.mark.parametrize("seed", range(5))
 def test_compiled_covariance_step_equals_the_reference(seed):
     a = _state(seed)
@@ -278,11 +306,9 @@ def test_compiled_span_equals_the_reference_steps_covariance_and_snapshots(seed,
     assert rots_a[:2] == [None, None] and rots_a[9:] == [None] * 3
     for (sa, ta, ra), (sb, tb, rb) in zip(va, vb):
         assert ta == tb and ra == rb == (1, 0)
-        assert len(sa) == len(sb) == 13 and sa[9] is sb[9] and sa[10] is a.Rpos  # f and Rpos by reference
-        assert type(sa[1]) is type(sb[1]) is bytes  # P's values
-        np.testing.assert_allclose(np.frombuffer(sa[1]), np.frombuffer(sb[1]), rtol=1e-9, atol=1e-12)
-        for x, y in zip(sa[:1] + sa[2:9] + sa[11:], sb[:1] + sb[2:9] + sb[11:]):
-            assert tuple(x) == pytest.approx(tuple(y), rel=1e-12, abs=1e-12)
+        assert len(sa) == len(sb) == 3 and sa[1] is sb[1] and sa[2] is a.Rpos  # f and Rpos by reference
+        assert type(sa[0]) is type(sb[0]) is bytes  # the state's floats and P's, in one buffer
+        np.testing.assert_allclose(np.frombuffer(sa[0]), np.frombuffer(sb[0]), rtol=1e-9, atol=1e-12)
     for name in ("R", "u", "w", "w_end", "alpha", "fb", "fc", "a_prev", "step_rot", "step_dp", "g_prev", "f"):
         assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-12, abs=1e-12), name
     assert a.run_span(dts, fs, gs, rots_a, ts, 5, 5, t_a, 10_000, (0, 0), 40, ka, va) == t_a  # empty: nothing

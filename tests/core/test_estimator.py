@@ -156,7 +156,7 @@ def test_outlier_outside_the_gate_is_rejected_and_changes_nothing():
     tip = est.tip(est.m[E.M_DTS] * 1e-3)
     d2, y = est.update_position((tip[0] + 30.0, tip[1], tip[2]), 0.0)
     assert d2 is None and y[0] == pytest.approx(30.0)
-    assert est.m == before[0] and est.P.tobytes() == before[1]
+    assert est.snapshot()[0] == before[0]  # the mean, its derived terms and P, bit for bit
     d2, _ = est.update_position((tip[0] + 0.2, tip[1], tip[2]), 0.0)
     assert d2 is not None and d2 < 16.27
 
