@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.installed-stamp
 
 .PHONY: demo test bench venv clean results
 
-$(STAMP): pyproject.toml setup.py fusiond/core/_ekf.c fusiond/core/_envelope.c fusiond/core/_clock.c fusiond/protocol/_codec.c fusiond/service/_udp.c
+$(STAMP): pyproject.toml setup.py fusiond/core/_ekf.c fusiond/core/_envelope.c fusiond/core/_clock.c fusiond/core/_dmplag.c fusiond/protocol/_codec.c fusiond/service/_udp.c
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	@# torch first and pinned: an unpinned torch would pull a CUDA build of several GB

@@ -1,6 +1,6 @@
 """Build of the compiled modules: ``fusiond.core._ekf`` (the estimator's hot loops),
 ``fusiond.core._envelope`` (the clock aligner's envelope fit), ``fusiond.core._clock`` (the clock
-aligner), ``fusiond.protocol._codec``
+aligner), ``fusiond.core._dmplag`` (the DMP lag estimate's comparison), ``fusiond.protocol._codec``
 (the codec's per-tick cases) and ``fusiond.service._udp`` (the ingest socket's batched read).
 
 Everything else is in pyproject.toml.  The extensions are optional: without a C
@@ -17,6 +17,9 @@ setup(ext_modules=[Extension("fusiond.core._ekf", ["fusiond/core/_ekf.c"], optio
                              extra_compile_args=["-O2", "-std=gnu11", "-Wall", "-Wextra", "-ffp-contract=off"]),
                    # the online clock aligner, bit-identical to fusiond/core/clock.py's (no fused multiply-add)
                    Extension("fusiond.core._clock", ["fusiond/core/_clock.c"], optional=True,
+                             extra_compile_args=["-O2", "-std=gnu11", "-Wall", "-Wextra", "-ffp-contract=off"]),
+                   # the DMP lag estimate's comparison step, bit-identical to fusiond/core/dmplag.py's numpy
+                   Extension("fusiond.core._dmplag", ["fusiond/core/_dmplag.c"], optional=True,
                              extra_compile_args=["-O2", "-std=gnu11", "-Wall", "-Wextra", "-ffp-contract=off"]),
                    # the codec's per-tick cases (an imu decode, a pose encode): fast paths over the Python's
                    Extension("fusiond.protocol._codec", ["fusiond/protocol/_codec.c"], optional=True,

@@ -11,8 +11,17 @@ from __future__ import annotations
 
 import bisect
 import math
+import os
+from array import array
 
 import numpy as np
+
+try:  # the comparison step compiled (fusiond/core/_dmplag.c), bit-identical; optional like the other kernels
+    from fusiond.core._dmplag import compare as _compare_c
+except ImportError:  # not built: the numpy below
+    _compare_c = None
+if os.environ.get("FUSIOND_PURE_PYTHON"):
+    _compare_c = None
 
 __all__ = ["DmpLagEstimator"]
 
@@ -54,12 +63,16 @@ class DmpLagEstimator:
     """
 
     __slots__ = ("cands", "S", "updates", "t", "G", "pos", "size", "count", "gx", "gy", "gz", "t_prev",
-                 "g_prev", "fixes", "baseline", "forget", "min_updates", "lag_us", "_since")
+                 "g_prev", "fixes", "baseline", "forget", "min_updates", "lag_us", "_since", "_S", "_cands")
 
     def __init__(self, lo_us: int = -5000, hi_us: int = 30000, step_us: int = 1000, baseline: int = 5,
                  keep: int = 128, forget: float = 0.998, min_updates: int = 40, prior_us: float = 0.0) -> None:
         self.cands = np.arange(lo_us, hi_us + 1, step_us, dtype=np.float64)
-        self.S = np.zeros(self.cands.size)
+        # the sums live in an array('d') that S views: the compiled step writes it in place, and an array's
+        # buffer costs less to take than an ndarray's
+        self._S = array("d", bytes(8 * self.cands.size))
+        self.S = np.frombuffer(self._S, dtype=np.float64)
+        self._cands = array("d", self.cands.tobytes())
         self.updates = 0
         self.size = keep
         # two copies of a ring (written at p and p + keep, so the newest ``keep`` are one slice), plain
@@ -146,7 +159,22 @@ class DmpLagEstimator:
             w, x, y, z = -w, -x, -y, -z
         sn = math.sqrt(x * x + y * y + z * z)
         f = 2.0 * math.atan2(sn, w) / sn if sn > 1e-12 else 2.0  # rotvec = 2 atan2(|v|, w) v / |v|
-        r = np.array((f * x, f * y, f * z))
+        if _compare_c is not None:
+            lag = _compare_c(self.t, self.G[0], self.G[1], self.G[2], self.pos, self.size, t0, t1, f * x, f * y,
+                             f * z, self._cands, self._S, self.forget)
+            if lag is None:
+                return  # the gyro history does not cover the interval
+            self.updates += 1
+            if self.updates >= self.min_updates:
+                self.lag_us = lag
+            return
+        self._compare(t0, t1, np.array((f * x, f * y, f * z)))
+
+    def _compare(self, t0: int, t1: int, r) -> None:
+        """The comparison over ``[t0, t1]`` (us) with the DMP's rotation ``r`` (rad): numpy, the reference.
+
+        ``_dmplag.compare`` computes the same bits when built.
+        """
         a, b = t0 - self.cands, t1 - self.cands
         p, k, t = self.pos, self.size, self.t
         if a[-1] < t[p] or b[0] > t[p + k - 1]:
@@ -160,7 +188,7 @@ class DmpLagEstimator:
         for c in range(3):
             gw = np.array(self.G[c][i0:i1])
             d[c] = np.interp(b, tw, gw) - np.interp(a, tw, gw)  # G(t1 - L) - G(t0 - L)
-        self.S = self.forget * self.S + ((r[:, None] - d) ** 2).sum(axis=0)
+        self.S[:] = self.forget * self.S + ((r[:, None] - d) ** 2).sum(axis=0)  # in place: _S holds it
         self.updates += 1
         if self.updates >= self.min_updates:
             j = int(np.argmin(self.S))

@@ -75,6 +75,7 @@ def test_lag_comparisons_over_the_neighbouring_samples_equal_those_over_the_whol
         def bisect_left(t, x, lo, hi):
             return hi - 1
 
+    monkeypatch.setattr(dmplag, "_compare_c", None)  # the numpy reference's window (the compiled one: below)
     events = _rotation_session(8000.0, seconds=6.0, seed=4)
     runs = []
     for patch in (False, True):
@@ -86,3 +87,44 @@ def test_lag_comparisons_over_the_neighbouring_samples_equal_those_over_the_whol
         runs.append((est.S.copy(), est.lag_us, est.updates))
     (s_new, lag_new, n_new), (s_ref, lag_ref, n_ref) = runs
     assert n_new == n_ref > 100 and numpy.array_equal(s_new, s_ref) and lag_new == lag_ref
+
+
+@pytest.mark.parametrize("lag_ms, seed", [(3.0, 1), (11.0, 2)])
+def test_compiled_lag_comparison_gives_the_numpy_reference_bit_for_bit(monkeypatch, lag_ms, seed):
+    from fusiond.core import dmplag
+
+    if dmplag._compare_c is None:
+        pytest.skip("fusiond.core._dmplag is not built (setup.py)")
+    events = _rotation_session(lag_ms * 1e3, seconds=5.0, seed=seed)
+    ests = [DmpLagEstimator(prior_us=0.0, min_updates=5), DmpLagEstimator(prior_us=0.0, min_updates=5)]
+    compared = 0
+    for t, kind, v in events:
+        for i, est in enumerate(ests):
+            if i == 1:
+                monkeypatch.setattr(dmplag, "_compare_c", None)  # the reference
+            (est.gyro if kind == 0 else est.dmp)(t, v)
+            monkeypatch.undo()
+        c, r = ests
+        assert c.updates == r.updates and c.lag_us == r.lag_us
+        assert c.S.tobytes() == r.S.tobytes()  # every sum, bit for bit
+        compared += kind
+    assert compared > 400 and ests[0].updates > 80 and ests[0].ready
+    assert type(ests[0].lag_us) is float
+
+
+def test_compiled_lag_comparison_leaves_the_sums_alone_when_the_gyro_does_not_cover_the_interval():
+    from fusiond.core import dmplag
+
+    if dmplag._compare_c is None:
+        pytest.skip("fusiond.core._dmplag is not built (setup.py)")
+    est = DmpLagEstimator()
+    t = [float(i * 5000) for i in range(2 * est.size)]  # the ring: 0 .. 0.635 s, the newest 128 at p = 0
+    G = [[0.0] * (2 * est.size) for _ in range(3)]
+    before = est.S.tobytes()
+    # an interval that ends after the newest gyro sample for the smallest lag (-5 ms)
+    assert dmplag._compare_c(t, *G, 0, est.size, 600_000, 640_000, 0.1, 0.0, 0.0, est._cands, est._S, 0.998) is None
+    assert est.S.tobytes() == before
+    assert dmplag._compare_c(t, *G, 0, est.size, 100_000, 200_000, 0.1, 0.0, 0.0, est._cands, est._S, 0.998) == -5000.0
+    assert est.S[0] == pytest.approx(0.01) and est.S.tobytes() != before  # covered: r^2 added to every candidate
+    with pytest.raises(TypeError, match="float64"):
+        dmplag._compare_c(t, *G, 0, est.size, 100_000, 200_000, 0.1, 0.0, 0.0, est._cands, bytearray(8), 0.998)
