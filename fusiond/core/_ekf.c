@@ -787,10 +787,12 @@ done:
 }
 
 /*
- * tip_sigma(P, R, r, d) -> float
+ * tip_sigma(P, R, r, d) -> (sigma, attitude trace)
  *
  * The published tip's per-axis 1-sigma, mm: sqrt(trace(J P J^T) / 3) with J (3 x 38) non-zero at
- * dtheta: -R [r]x,  dp: I,  dv: d I,  dr: R  (FilterEngine._sigma).
+ * dtheta: -R [r]x,  dp: I,  dv: d I,  dr: R  (FilterEngine._sigma); and the attitude block's trace,
+ * (P[0, 0] + P[1, 1]) + P[2, 2], rad^2, which the orientation's sigma starts from (the same sum as numpy's
+ * scalars give, without making them).
  */
 static PyObject *tip_sigma(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -831,8 +833,9 @@ static PyObject *tip_sigma(PyObject *self, PyObject *const *args, Py_ssize_t nar
                 s += P[idx[a] * N + idx[b]] * J[i][b];
             tr += J[i][a] * s;
         }
+    const double att = P[0] + P[N + 1] + P[2 * N + 2];
     PyBuffer_Release(&vp);
-    return PyFloat_FromDouble(sqrt(tr > 0.0 ? tr / 3.0 : 0.0));
+    return Py_BuildValue("(dd)", sqrt(tr > 0.0 ? tr / 3.0 : 0.0), att);
 }
 
 /*
@@ -1262,7 +1265,7 @@ static PyMethodDef methods[] = {
     {"pos_noise", (PyCFunction)(void (*)(void))pos_noise, METH_FASTCALL,
      "pos_noise(Rn, P, H, m, R, w, z, dt, a, floor): the stereo noise adapted to the post-fit residual, into Rn."},
     {"tip_sigma", (PyCFunction)(void (*)(void))tip_sigma, METH_FASTCALL,
-     "tip_sigma(P, R, r, d): the published tip's per-axis 1-sigma, mm."},
+     "tip_sigma(P, R, r, d): the published tip's per-axis 1-sigma, mm, and the attitude block's trace, rad^2."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -250,7 +250,7 @@ class FilterEngine:
         d = self._ahead_s
         ekf = _estimator._ekf  # the compiled kernel, or None (read here: a test may switch it off)
         if ekf is not None:
-            ps = ekf.tip_sigma(est.P, est.R, est.m[M_LEVER], d)  # the same, compiled
+            ps, att = ekf.tip_sigma(est.P, est.R, est.m[M_LEVER], d)  # the same, compiled; att as below
         else:
             P = est.P[_SIG_IDX]  # attitude, position, velocity, lever arm
             R = np.array(est.R).reshape(3, 3)
@@ -259,11 +259,12 @@ class FilterEngine:
             J[:, 0:3] = -(R @ _skew(r))  # dtheta
             J[:, 9:12] = R  # dr
             ps = math.sqrt(max(float(np.sum((J @ P) * J)), 0.0) / 3.0)  # trace(J P J^T) / 3
+            Pd = est.P
+            att = Pd[0, 0] + Pd[1, 1] + Pd[2, 2]  # the attitude block's trace, rad^2
         # the DMP's heading drifts by ~0.3 deg/min unobserved: a consider term on the yaw axis, growing with the
         # track's age (the filter does not estimate it: see docs/LEARNING.md, what limits orientation)
         drift = est.noise.dmp_heading_drift_dpm / 60.0 * (self._t - self._t_start) * 1e-6 * (math.pi / 180.0)
-        Pd = est.P
-        qv = (Pd[0, 0] + Pd[1, 1] + Pd[2, 2]) / 3.0 + est.noise.gyro_arw ** 2 * d + drift * drift / 3.0
+        qv = att / 3.0 + est.noise.gyro_arw ** 2 * d + drift * drift / 3.0
         self._sig = (ps, math.sqrt(max(qv, 0.0)) * _DEG)
         self._cov_t = tl.t_cov
         return self._sig

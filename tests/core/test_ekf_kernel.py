@@ -169,7 +169,9 @@ def test_compiled_tip_sigma_equals_the_reference(monkeypatch):
     J[:, 6:9] = np.eye(3) * d
     J[:, 9:12] = R
     ref = float(np.sqrt(np.trace(J @ est.P[_SIG_IDX] @ J.T) / 3.0))
-    assert _ekf.tip_sigma(est.P, est.R, r, d) == pytest.approx(ref, rel=1e-12)
+    ps, att = _ekf.tip_sigma(est.P, est.R, r, d)
+    assert ps == pytest.approx(ref, rel=1e-12)
+    assert att == est.P[0, 0] + est.P[1, 1] + est.P[2, 2]  # the numpy scalars' sum, bit for bit
 
 
 def test_compiled_injection_equals_the_reference():
