@@ -20,6 +20,7 @@
 #include <Python.h>
 #include <math.h>
 #include <string.h>
+#include <structmember.h>
 
 #define N 38
 #define NDYN 9
@@ -786,6 +787,177 @@ done:
     return result;
 }
 
+/* ------------------------------------------------------------------------ */
+/* Timeline._span without its Python: the span's arguments read from, and its results written to, the
+ * slots of the Timeline and its Estimator, by offset (bind()).  Python 3.11's attribute bytecodes are
+ * specialised and fast, but a span's call from Python still reads 17 attributes, packs 23 arguments,
+ * unpacks 10 results and runs two frames, a tick and again for every span of a rewind (~500 times a
+ * second at 200 Hz, paced cold).  Generic attribute access from C (PyObject_GetAttr) was measured slower
+ * than the bytecodes (session 15): a slot's offset is one load. */
+
+enum { TL_EST, TL_T, TL_DT, TL_F, TL_G, TL_ROT, TL_BASE, TL_SNAP_K, TL_SNAP_V, TL_T_COV, TL_COV_STEP, TL_REJECTS,
+       TL_N };
+static const char *const tl_names[TL_N] = {"est", "t", "dt", "f", "g", "rot", "base", "snap_k", "snap_v", "t_cov",
+                                           "cov_step_us", "rejects"};
+enum { ES_M, ES_G_PREV, ES_W_END, ES_A_PREV, ES_P, ES_Q1, ES_Q2, ES_Q3, ES_RPOS, ES_R, ES_U, ES_W, ES_ALPHA, ES_FB,
+       ES_FC, ES_STEP_ROT, ES_STEP_DP, ES_F, ES_N };
+static const char *const es_names[ES_N] = {"m", "g_prev", "w_end", "a_prev", "P", "_q1", "_q2", "_q3", "Rpos", "R",
+                                           "u", "w", "alpha", "fb", "fc", "step_rot", "step_dp", "f"};
+/* the strapdown terms run_span returns, in its order: R, u, w, w_end, alpha, fb, fc, a_prev, step_rot, step_dp */
+static const int es_terms[10] = {ES_R, ES_U, ES_W, ES_W_END, ES_ALPHA, ES_FB, ES_FC, ES_A_PREV, ES_STEP_ROT,
+                                 ES_STEP_DP};
+static PyTypeObject *tl_type = NULL, *es_type = NULL;
+static Py_ssize_t tl_off[TL_N], es_off[ES_N];
+
+/* The offsets of cls's writable object slots named names[0..n-1] into off; -1 with a TypeError otherwise */
+static int slot_offsets(PyObject *cls, const char *const *names, int n, Py_ssize_t *off)
+{
+    if (!PyType_Check(cls)) {
+        PyErr_SetString(PyExc_TypeError, "bind: classes");
+        return -1;
+    }
+    for (int i = 0; i < n; i++) {
+        PyObject *d = PyDict_GetItemString(((PyTypeObject *)cls)->tp_dict, names[i]); /* borrowed */
+        if (d == NULL || !Py_IS_TYPE(d, &PyMemberDescr_Type)
+            || ((PyMemberDescrObject *)d)->d_member->type != T_OBJECT_EX
+            || (((PyMemberDescrObject *)d)->d_member->flags & READONLY)) {
+            PyErr_Format(PyExc_TypeError, "bind: %s.%s is not a writable slot", ((PyTypeObject *)cls)->tp_name,
+                         names[i]);
+            return -1;
+        }
+        off[i] = ((PyMemberDescrObject *)d)->d_member->offset;
+    }
+    return 0;
+}
+
+/*
+ * bind(Timeline, Estimator) -> None
+ *
+ * Where span() finds the two classes' attributes (their __slots__).
+ */
+static PyObject *bind(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "bind(Timeline, Estimator)");
+        return NULL;
+    }
+    Py_ssize_t to[TL_N], eo[ES_N]; /* the bound offsets change only when both classes pass */
+    if (slot_offsets(args[0], tl_names, TL_N, to) < 0 || slot_offsets(args[1], es_names, ES_N, eo) < 0)
+        return NULL;
+    memcpy(tl_off, to, sizeof to);
+    memcpy(es_off, eo, sizeof eo);
+    Py_INCREF(args[0]);
+    Py_INCREF(args[1]);
+    Py_XSETREF(tl_type, (PyTypeObject *)args[0]);
+    Py_XSETREF(es_type, (PyTypeObject *)args[1]);
+    Py_RETURN_NONE;
+}
+
+/* obj's slot at off (borrowed), or NULL with an AttributeError when it is unset */
+static inline PyObject *slot_get(PyObject *obj, Py_ssize_t off, const char *name)
+{
+    PyObject *v = *(PyObject **)((char *)obj + off);
+    if (v == NULL)
+        PyErr_Format(PyExc_AttributeError, "%s is not set", name);
+    return v;
+}
+
+/* obj's slot at off <- v (a new reference, stolen) */
+static inline void slot_set(PyObject *obj, Py_ssize_t off, PyObject *v)
+{
+    PyObject **p = (PyObject **)((char *)obj + off);
+    PyObject *old = *p;
+    *p = v;
+    Py_XDECREF(old);
+}
+
+/*
+ * span(timeline, i, e, fix_last) -> None
+ *
+ * Timeline._span's call, ticks i .. e-1 (absolute): Estimator.run_span's work (run_span above, the same
+ * call) with its arguments from the timeline's and its estimator's slots, and its results into them: the
+ * timeline's t_cov; the estimator's strapdown terms, g_prev (a new tuple of the last tick's rates) and f.
+ */
+static PyObject *span(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "span(timeline, i, e, fix_last)");
+        return NULL;
+    }
+    PyObject *tl = args[0];
+    if (tl_type == NULL || !PyObject_TypeCheck(tl, tl_type)) {
+        PyErr_SetString(PyExc_TypeError, "span: a Timeline (after bind())");
+        return NULL;
+    }
+    PyObject *tv[TL_N], *ev[ES_N];
+    for (int k = 0; k < TL_N; k++)
+        if ((tv[k] = slot_get(tl, tl_off[k], tl_names[k])) == NULL)
+            return NULL;
+    PyObject *est = tv[TL_EST];
+    if (!PyObject_TypeCheck(est, es_type)) {
+        PyErr_SetString(PyExc_TypeError, "span: the timeline's est is not an Estimator");
+        return NULL;
+    }
+    for (int k = 0; k <= ES_RPOS; k++) /* the inputs */
+        if ((ev[k] = slot_get(est, es_off[k], es_names[k])) == NULL)
+            return NULL;
+    PyObject *rejects = tv[TL_REJECTS];
+    if (!PyList_CheckExact(rejects) || PyList_GET_SIZE(rejects) != 2) {
+        PyErr_SetString(PyExc_TypeError, "span: rejects is a list of two counts");
+        return NULL;
+    }
+    const Py_ssize_t base = PyLong_AsSsize_t(tv[TL_BASE]), i = PyLong_AsSsize_t(args[1]),
+                     e = PyLong_AsSsize_t(args[2]);
+    if (PyErr_Occurred())
+        return NULL;
+    PyObject *j0 = PyLong_FromSsize_t(i - base), *j1 = PyLong_FromSsize_t(e - base);
+    PyObject *rej = PyTuple_Pack(2, PyList_GET_ITEM(rejects, 0), PyList_GET_ITEM(rejects, 1));
+    PyObject *res = NULL;
+    if (j0 != NULL && j1 != NULL && rej != NULL) {
+        /* run_span(m, g_prev, w_end, a_prev, dts, fs, gs, rots, ts, j0, j1, t_cov, step_us, P, q1, q2, q3, Rpos,
+         *          rej, base, snap_k, snap_v, fix_last) */
+        PyObject *argv[23] = {ev[ES_M], ev[ES_G_PREV], ev[ES_W_END], ev[ES_A_PREV], tv[TL_DT], tv[TL_F], tv[TL_G],
+                              tv[TL_ROT], tv[TL_T], j0, j1, tv[TL_T_COV], tv[TL_COV_STEP], ev[ES_P], ev[ES_Q1],
+                              ev[ES_Q2], ev[ES_Q3], ev[ES_RPOS], rej, tv[TL_BASE], tv[TL_SNAP_K], tv[TL_SNAP_V],
+                              args[3]};
+        res = run_span(NULL, argv, 23);
+    }
+    Py_XDECREF(j0);
+    Py_XDECREF(j1);
+    Py_XDECREF(rej);
+    if (res == NULL)
+        return NULL;
+    PyObject *t_cov = PyTuple_GET_ITEM(res, 0), *terms = PyTuple_GET_ITEM(res, 1);
+    if (terms != Py_None) {
+        /* as Estimator.run_span: the terms, g_prev = (g[0], g[1], g[2]) of the last tick, f = its fs entry */
+        PyObject *g = PyList_GET_ITEM(tv[TL_G], e - base - 1), *f = PyList_GET_ITEM(tv[TL_F], e - base - 1);
+        PyObject *g0 = PySequence_GetItem(g, 0), *g1 = g0 == NULL ? NULL : PySequence_GetItem(g, 1),
+                 *g2 = g1 == NULL ? NULL : PySequence_GetItem(g, 2);
+        PyObject *gp = g2 == NULL ? NULL : PyTuple_Pack(3, g0, g1, g2);
+        Py_XDECREF(g0);
+        Py_XDECREF(g1);
+        Py_XDECREF(g2);
+        if (gp == NULL) {
+            Py_DECREF(res);
+            return NULL;
+        }
+        for (int k = 0; k < 10; k++) {
+            PyObject *x = PyTuple_GET_ITEM(terms, k);
+            Py_INCREF(x);
+            slot_set(est, es_off[es_terms[k]], x);
+        }
+        slot_set(est, es_off[ES_G_PREV], gp);
+        Py_INCREF(f);
+        slot_set(est, es_off[ES_F], f);
+    }
+    Py_INCREF(t_cov);
+    slot_set(tl, tl_off[TL_T_COV], t_cov);
+    Py_DECREF(res);
+    Py_RETURN_NONE;
+}
+
 /*
  * tip_sigma(P, R, r, d) -> (sigma, attitude trace)
  *
@@ -1251,6 +1423,11 @@ static PyMethodDef methods[] = {
     {"restore", (PyCFunction)(void (*)(void))restore, METH_FASTCALL,
      "restore(buffer, m, P): a snapshot's buffer back into m and P (in place); (R, w, u, fc, fb, a_prev, g_prev, "
      "w_end, alpha)."},
+    {"bind", (PyCFunction)(void (*)(void))bind, METH_FASTCALL,
+     "bind(Timeline, Estimator): where span() finds their attributes (their slots)."},
+    {"span", (PyCFunction)(void (*)(void))span, METH_FASTCALL,
+     "span(timeline, i, e, fix_last): Timeline._span's run_span call, its arguments and results in the "
+     "timeline's and its estimator's slots."},
     {"inject", (PyCFunction)(void (*)(void))inject, METH_FASTCALL,
      "inject(m, dx, f): add the error estimate to the mean (m in place); (R, fb, fc, a) at the new state."},
     {"dmp_update", (PyCFunction)(void (*)(void))dmp_update, METH_FASTCALL,

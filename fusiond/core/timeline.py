@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import bisect
 
+from fusiond.core import estimator as _estimator
 from fusiond.core.estimator import Estimator
 from fusiond.core.poses import qexp, qmul
 
@@ -263,12 +264,15 @@ class Timeline:
         What :meth:`_run` does tick by tick, in one :meth:`Estimator.run_span` call, then the
         last tick's fixes and its snapshot.
         """
-        base = self.base
-        self.t_cov = self.est.run_span(self.dt, self.f, self.g, self.rot, self.t, i - base, e - base, self.t_cov,
-                                       self.cov_step_us, (self.rejects[0], self.rejects[1]), base, self.snap_k,
-                                       self.snap_v, fix_last)
+        ekf = _estimator._ekf  # the compiled kernel, or None (read here: a test may switch it off)
+        if ekf is not None and _BOUND:  # the same call with its arguments and results in the slots: no frames
+            ekf.span(self, i, e, fix_last)
+        else:
+            self.t_cov = self.est.run_span(self.dt, self.f, self.g, self.rot, self.t, i - self.base, e - self.base,
+                                           self.t_cov, self.cov_step_us, (self.rejects[0], self.rejects[1]),
+                                           self.base, self.snap_k, self.snap_v, fix_last)
         if fix_last:
-            j = e - 1 - base
+            j = e - 1 - self.base
             t = self.t[j]
             for item in self.fixes[e - 1]:
                 self._apply(item, t, j)
@@ -424,4 +428,10 @@ class Timeline:
 
 def _order(item):
     return (item[0], item[1], item[2])
+
+
+# Timeline._span's call compiled with its arguments and results in the slots (_ekf.span), when built
+_BOUND = _estimator._ekf is not None and hasattr(_estimator._ekf, "bind")
+if _BOUND:
+    _estimator._ekf.bind(Timeline, Estimator)
 

@@ -352,3 +352,62 @@ def test_span_rewinds_give_the_same_poses_as_tick_by_tick_rewinds(monkeypatch, r
     monkeypatch.setattr(Timeline, "span_rewinds", False)
     one_by_one = _filter_poses(msgs)
     assert len(spans) > rate * 2 and spans == one_by_one  # every field of every pose (PoseEstimate equality)
+
+
+def _timeline_states(msgs) -> list:
+    """After every datagram of a filter run: its timeline's t_cov, the estimator's snapshot and the history's."""
+    from fusiond.core.fusion import Fusion, FusionConfig
+
+    fusion = Fusion(FusionConfig(), None)
+    out = []
+    for msg, t in msgs:
+        fusion.ingest(msg, t)
+        fusion.settle()
+        tl = getattr(fusion.tracker(msg.dev).engine, "tl", None)
+        if tl is not None and tl.snap_k:
+            est = tl.est
+            out.append((tl.t_cov, est.snapshot()[0], est.step_rot, est.step_dp, est.g_prev, list(tl.snap_k),
+                        [(v[0][0], v[1], v[2]) for v in tl.snap_v], list(tl.rot)))
+    return out
+
+
+def test_compiled_timeline_span_leaves_the_state_the_python_call_leaves(monkeypatch):
+    """_ekf.span (arguments and results in the slots) against Timeline._span's Python call of run_span."""
+    from fusiond.core import timeline
+    from fusiond.sim import simulate
+
+    assert timeline._BOUND  # the kernel is built (this module's skip): the timeline uses it
+    msgs = _sensor_messages(simulate(seed=6, duration_s=2.0))
+    compiled = _timeline_states(msgs)
+    monkeypatch.setattr(timeline, "_BOUND", False)
+    python = _timeline_states(msgs)
+    assert len(compiled) > 300 and compiled == python  # every state after every datagram, bit for bit
+
+
+def test_span_binding_takes_only_writable_slots():
+    from fusiond.core.estimator import Estimator
+    from fusiond.core.timeline import Timeline
+
+    class NoSlots:
+        pass
+
+    class SomeSlots:  # the first two of the timeline's, then not its "dt"
+        __slots__ = ("est", "t")
+
+    for cls in (NoSlots, SomeSlots):
+        with pytest.raises(TypeError, match="not a writable slot"):
+            _ekf.bind(cls, Estimator)
+    with pytest.raises(TypeError, match="a Timeline"):
+        _ekf.span(object(), 0, 1, False)
+    # a refused binding leaves the one before it whole: the compiled spans still give the Python's states
+    from fusiond.core import timeline
+    from fusiond.sim import simulate
+
+    msgs = _sensor_messages(simulate(seed=8, duration_s=0.8))
+    compiled = _timeline_states(msgs)
+    timeline._BOUND = False
+    try:
+        assert compiled == _timeline_states(msgs) and len(compiled) > 50
+    finally:
+        timeline._BOUND = True
+    _ekf.bind(Timeline, Estimator)  # as the timeline module left it
