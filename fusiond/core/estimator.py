@@ -322,8 +322,8 @@ class Estimator:
         ``buffer``: the float64 values of ``m``, ``R``, ``w``, ``u``, ``fc``, ``fb``, ``a_prev``,
         ``g_prev``, ``w_end``, ``alpha`` and then ``P`` (row-major), in one bytes object; ``f`` and
         ``Rpos`` by reference (they are replaced, never changed in place).  One object rather than
-        ~50 (a list of floats, nine tuples, ``P``'s bytes): ~250 snapshots are taken a second at
-        200 Hz and freed cold as the history moves on; an ``ndarray.copy`` of ``P`` went through
+        ~50 (a list of floats, nine tuples, ``P``'s bytes): a snapshot is taken at every covariance
+        step and fix tick and freed cold as the history moves on; an ``ndarray.copy`` of ``P`` went through
         numpy's generic copy (~10k instructions a time).  Compiled when built (``_ekf.snapshot``,
         and ``_ekf.run_span`` for the snapshots of its covariance steps), the same bytes.
         """
