@@ -13,6 +13,7 @@ import time
 from typing import Any
 
 from fusiond.protocol.messages import Imu
+from fusiond.service import compiled
 from fusiond.service.config import DaemonConfig
 
 log = logging.getLogger("fusiond")
@@ -98,9 +99,8 @@ def load_engine(cfg: DaemonConfig):
         from fusiond.core.estimator import KERNEL
 
         info["kernel"] = KERNEL  # the filter's hot loops: compiled ("c") or the pure-Python reference
-        if KERNEL != "c" and info.get("estimator") == "filter":
-            log.warning("the compiled filter kernel (fusiond/core/_ekf.c) is not built: running the pure-Python "
-                        "path, about twice the core's CPU; rebuild with `pip install -e .` where a C compiler is")
+        # the compiled modules whose Python reference runs instead (the start-up log names them too)
+        info["not_compiled"] = [src for src, _what, running in compiled.modules() if not running]
     if cfg.core.slow_tick_us:
         log.warning("core slowed on purpose by %d us per IMU tick ([core] slow_tick_us: testing only)",
                     cfg.core.slow_tick_us)

@@ -17,11 +17,10 @@ import sys
 import time
 
 import fusiond
-from fusiond.protocol.codec import compiled as codec_compiled
+from fusiond.service import compiled
 from fusiond.service.config import DaemonConfig
 from fusiond.service.engine import EXIT_CONFIG, EXIT_FAILURE, EXIT_OK, StartupError, _model_fingerprint, _utc_now
 from fusiond.service.net import _Reader, _bind_udp, _is_loopback_host, _sockname, batch_reader
-from fusiond.service.net import compiled as reader_compiled
 from fusiond.service.publisher import _PublishProtocol
 from fusiond.service.recorder import Recorder
 from fusiond.shared import jsonable, nan_to_none
@@ -121,12 +120,12 @@ class Lifecycle:
             if name == "ingest":
                 self.ingest_sock, self.rcvbuf_granted = sock, granted
                 self._read_ingest = batch_reader(sock)  # a wakeup's datagrams in one recvmmsg (when built)
-                missing = [m for m, built in (("fusiond/protocol/_codec.c", codec_compiled()),
-                                              ("fusiond/service/_udp.c", reader_compiled())) if not built]
+                missing = compiled.not_running()  # every compiled module, in one list (fusiond.service.compiled)
                 if missing:
-                    log.warning("not built: %s; the daemon runs the Python codec / recvmsg loop instead (the same "
-                                "datagrams and poses, ~10 us more CPU per datagram); rebuild with `pip install -e .` "
-                                "where a C compiler is", ", ".join(missing))
+                    log.warning("not compiled: %s; the daemon runs their Python instead (the same datagrams and "
+                                "poses, more CPU: the filter's about twice its core's, the codec and the read "
+                                "~10 us a datagram); rebuild with `pip install -e .` where a C compiler is",
+                                ", ".join(missing))
                 # Linux reports twice the usable size (bookkeeping overhead); capped by net.core.rmem_max
                 log.info("ingest on %s (udp), SO_RCVBUF asked %d, kernel granted %s%s", _sockname(sock),
                          cfg.ingest.rcvbuf_bytes, granted,

@@ -88,6 +88,7 @@ def test_daemon_streams_poses_reports_status_records_and_stops_cleanly(tmp_path,
         from fusiond.core.estimator import KERNEL  # the daemon runs the same build as this process
 
         assert doc["model"]["kernel"] == KERNEL
+        assert ("fusiond/core/_ekf.c" in doc["model"]["not_compiled"]) == (KERNEL != "c")  # the one list's
         ingest, publish = addr_of(doc["ingest"]), addr_of(doc["publish"])
         receiver = PoseReceiver(publish)
         receiver.start()
