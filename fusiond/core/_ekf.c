@@ -914,21 +914,26 @@ static PyObject *span(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         return NULL;
     PyObject *j0 = PyLong_FromSsize_t(i - base), *j1 = PyLong_FromSsize_t(e - base);
     PyObject *rej = PyTuple_Pack(2, PyList_GET_ITEM(rejects, 0), PyList_GET_ITEM(rejects, 1));
-    PyObject *res = NULL;
-    if (j0 != NULL && j1 != NULL && rej != NULL) {
-        /* run_span(m, g_prev, w_end, a_prev, dts, fs, gs, rots, ts, j0, j1, t_cov, step_us, P, q1, q2, q3, Rpos,
-         *          rej, base, snap_k, snap_v, fix_last) */
-        PyObject *argv[23] = {ev[ES_M], ev[ES_G_PREV], ev[ES_W_END], ev[ES_A_PREV], tv[TL_DT], tv[TL_F], tv[TL_G],
-                              tv[TL_ROT], tv[TL_T], j0, j1, tv[TL_T_COV], tv[TL_COV_STEP], ev[ES_P], ev[ES_Q1],
-                              ev[ES_Q2], ev[ES_Q3], ev[ES_RPOS], rej, tv[TL_BASE], tv[TL_SNAP_K], tv[TL_SNAP_V],
-                              args[3]};
-        res = run_span(NULL, argv, 23);
-    }
-    Py_XDECREF(j0);
-    Py_XDECREF(j1);
-    Py_XDECREF(rej);
-    if (res == NULL)
+    if (j0 == NULL || j1 == NULL || rej == NULL) {
+        Py_XDECREF(j0);
+        Py_XDECREF(j1);
+        Py_XDECREF(rej);
         return NULL;
+    }
+    /* run_span(m, g_prev, w_end, a_prev, dts, fs, gs, rots, ts, j0, j1, t_cov, step_us, P, q1, q2, q3, Rpos,
+     *          rej, base, snap_k, snap_v, fix_last) */
+    PyObject *argv[23] = {ev[ES_M], ev[ES_G_PREV], ev[ES_W_END], ev[ES_A_PREV], tv[TL_DT], tv[TL_F], tv[TL_G],
+                          tv[TL_ROT], tv[TL_T], j0, j1, tv[TL_T_COV], tv[TL_COV_STEP], ev[ES_P], ev[ES_Q1],
+                          ev[ES_Q2], ev[ES_Q3], ev[ES_RPOS], rej, tv[TL_BASE], tv[TL_SNAP_K], tv[TL_SNAP_V], args[3]};
+    /* all held until the end (j0, j1 and rej are already ours): an allocation may run the GC, whose
+     * finalisers could rebind a slot */
+    for (int k = 0; k < 23; k++)
+        if (k != 9 && k != 10 && k != 18)
+            Py_INCREF(argv[k]);
+    Py_INCREF(est);
+    PyObject *res = run_span(NULL, argv, 23), *result = NULL;
+    if (res == NULL)
+        goto done;
     PyObject *t_cov = PyTuple_GET_ITEM(res, 0), *terms = PyTuple_GET_ITEM(res, 1);
     if (terms != Py_None) {
         /* as Estimator.run_span: the terms, g_prev = (g[0], g[1], g[2]) of the last tick, f = its fs entry */
@@ -939,10 +944,8 @@ static PyObject *span(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         Py_XDECREF(g0);
         Py_XDECREF(g1);
         Py_XDECREF(g2);
-        if (gp == NULL) {
-            Py_DECREF(res);
-            return NULL;
-        }
+        if (gp == NULL)
+            goto done;
         for (int k = 0; k < 10; k++) {
             PyObject *x = PyTuple_GET_ITEM(terms, k);
             Py_INCREF(x);
@@ -954,8 +957,14 @@ static PyObject *span(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     }
     Py_INCREF(t_cov);
     slot_set(tl, tl_off[TL_T_COV], t_cov);
-    Py_DECREF(res);
-    Py_RETURN_NONE;
+    Py_INCREF(Py_None);
+    result = Py_None;
+done:
+    Py_XDECREF(res);
+    for (int k = 0; k < 23; k++)
+        Py_DECREF(argv[k]);
+    Py_DECREF(est);
+    return result;
 }
 
 /*
