@@ -75,13 +75,14 @@ static Py_ssize_t bisect(PyObject *list, double x, Py_ssize_t lo, Py_ssize_t hi,
     return lo;
 }
 
-/* a writable float64 buffer of exactly n values (array('d')), or NULL with an exception */
+/* a C-contiguous float64 buffer (writable if asked) of exactly n values (any number for n < 0), or NULL with an
+ * exception */
 static double *doubles(PyObject *obj, Py_buffer *view, Py_ssize_t n, int writable, const char *what)
 {
     if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0)
         return NULL;
     if (view->itemsize != 8 || view->format == NULL || view->format[0] != 'd' || view->format[1] != '\0'
-        || view->len != n * 8) {
+        || (n >= 0 && view->len != n * 8)) {
         PyBuffer_Release(view);
         PyErr_Format(PyExc_TypeError, "%s: a float64 buffer of %zd values", what, n);
         return NULL;
@@ -94,8 +95,8 @@ static double *doubles(PyObject *obj, Py_buffer *view, Py_ssize_t n, int writabl
  *
  * One comparison of DmpLagEstimator.dmp: t, G0, G1, G2 the ring (lists of 2 k floats, the newest k
  * at p .. p + k - 1), [t0, t1] the interval (us), r the DMP's rotation over it (rad), cands the
- * candidate lags (us, increasing, evenly spaced) and S their sums (both array('d') of one length;
- * S updated in place).  None, S untouched, when the ring does not cover the interval for every
+ * candidate lags (us, increasing, evenly spaced) and S their sums (float64 buffers of one length, S
+ * writable and updated in place).  None, S untouched, when the ring does not cover the interval for every
  * candidate; else the minimiser of the new S with its parabolic refinement (us).
  */
 static PyObject *compare(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
@@ -127,17 +128,15 @@ static PyObject *compare(PyObject *self, PyObject *const *args, Py_ssize_t nargs
             return NULL;
         }
     Py_buffer vc, vs;
-    if (PyObject_GetBuffer(args[11], &vc, PyBUF_SIMPLE) < 0)
+    const double *cands = doubles(args[11], &vc, -1, 0, "cands");
+    if (cands == NULL)
         return NULL;
     const Py_ssize_t n = vc.len / 8;
-    PyBuffer_Release(&vc);
     if (n < 1 || n > MAX_CANDS) {
+        PyBuffer_Release(&vc);
         PyErr_SetString(PyExc_ValueError, "compare: 1 to 1024 candidates");
         return NULL;
     }
-    const double *cands = doubles(args[11], &vc, n, 0, "cands");
-    if (cands == NULL)
-        return NULL;
     double *S = doubles(args[12], &vs, n, 1, "S");
     if (S == NULL) {
         PyBuffer_Release(&vc);

@@ -12,7 +12,6 @@ from __future__ import annotations
 import bisect
 import math
 import os
-from array import array
 
 import numpy as np
 
@@ -63,16 +62,12 @@ class DmpLagEstimator:
     """
 
     __slots__ = ("cands", "S", "updates", "t", "G", "pos", "size", "count", "gx", "gy", "gz", "t_prev",
-                 "g_prev", "fixes", "baseline", "forget", "min_updates", "lag_us", "_since", "_S", "_cands")
+                 "g_prev", "fixes", "baseline", "forget", "min_updates", "lag_us", "_since")
 
     def __init__(self, lo_us: int = -5000, hi_us: int = 30000, step_us: int = 1000, baseline: int = 5,
                  keep: int = 128, forget: float = 0.998, min_updates: int = 40, prior_us: float = 0.0) -> None:
         self.cands = np.arange(lo_us, hi_us + 1, step_us, dtype=np.float64)
-        # the sums live in an array('d') that S views: the compiled step writes it in place, and an array's
-        # buffer costs less to take than an ndarray's
-        self._S = array("d", bytes(8 * self.cands.size))
-        self.S = np.frombuffer(self._S, dtype=np.float64)
-        self._cands = array("d", self.cands.tobytes())
+        self.S = np.zeros(self.cands.size)  # updated in place (the compiled step writes it through its buffer)
         self.updates = 0
         self.size = keep
         # two copies of a ring (written at p and p + keep, so the newest ``keep`` are one slice), plain
@@ -161,7 +156,7 @@ class DmpLagEstimator:
         f = 2.0 * math.atan2(sn, w) / sn if sn > 1e-12 else 2.0  # rotvec = 2 atan2(|v|, w) v / |v|
         if _compare_c is not None:
             lag = _compare_c(self.t, self.G[0], self.G[1], self.G[2], self.pos, self.size, t0, t1, f * x, f * y,
-                             f * z, self._cands, self._S, self.forget)
+                             f * z, self.cands, self.S, self.forget)
             if lag is None:
                 return  # the gyro history does not cover the interval
             self.updates += 1
@@ -188,7 +183,7 @@ class DmpLagEstimator:
         for c in range(3):
             gw = np.array(self.G[c][i0:i1])
             d[c] = np.interp(b, tw, gw) - np.interp(a, tw, gw)  # G(t1 - L) - G(t0 - L)
-        self.S[:] = self.forget * self.S + ((r[:, None] - d) ** 2).sum(axis=0)  # in place: _S holds it
+        self.S[:] = self.forget * self.S + ((r[:, None] - d) ** 2).sum(axis=0)  # in place, as the compiled step
         self.updates += 1
         if self.updates >= self.min_updates:
             j = int(np.argmin(self.S))

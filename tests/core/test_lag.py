@@ -122,9 +122,9 @@ def test_compiled_lag_comparison_leaves_the_sums_alone_when_the_gyro_does_not_co
     G = [[0.0] * (2 * est.size) for _ in range(3)]
     before = est.S.tobytes()
     # an interval that ends after the newest gyro sample for the smallest lag (-5 ms)
-    assert dmplag._compare_c(t, *G, 0, est.size, 600_000, 640_000, 0.1, 0.0, 0.0, est._cands, est._S, 0.998) is None
+    assert dmplag._compare_c(t, *G, 0, est.size, 600_000, 640_000, 0.1, 0.0, 0.0, est.cands, est.S, 0.998) is None
     assert est.S.tobytes() == before
-    assert dmplag._compare_c(t, *G, 0, est.size, 100_000, 200_000, 0.1, 0.0, 0.0, est._cands, est._S, 0.998) == -5000.0
+    assert dmplag._compare_c(t, *G, 0, est.size, 100_000, 200_000, 0.1, 0.0, 0.0, est.cands, est.S, 0.998) == -5000.0
     assert est.S[0] == pytest.approx(0.01) and est.S.tobytes() != before  # covered: r^2 added to every candidate
     with pytest.raises(TypeError, match="float64"):
-        dmplag._compare_c(t, *G, 0, est.size, 100_000, 200_000, 0.1, 0.0, 0.0, est._cands, bytearray(8), 0.998)
+        dmplag._compare_c(t, *G, 0, est.size, 100_000, 200_000, 0.1, 0.0, 0.0, est.cands, bytearray(8), 0.998)
